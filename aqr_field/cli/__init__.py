@@ -1,0 +1,74 @@
+"""``aqr-fly``: one entry point, one module per subcommand.
+
+Each subcommand module exposes ``register(subparsers)`` (adds its parser and sets
+``func``) and must stay cheap to import: no torch at module level. Errors users can
+cause are ``AqrError``; they are printed as one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from aqr_field import __version__
+from aqr_field.errors import AqrError, MissionError
+
+# subcommand module names under aqr_field.cli, in the order --help lists them
+COMMAND_MODULES = [
+    "fly",
+    "check",
+    "plan",
+    "train",
+    "package",
+    "inspect_cmd",
+    "sim",
+    "dataset",
+    "report",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="aqr-fly",
+        description="Fly, rehearse, train and package AQR scout + capture missions.",
+        epilog="aqr-fly MISSION.yaml is short for aqr-fly fly MISSION.yaml.",
+    )
+    parser.add_argument("--version", action="version", version=f"aqr-fly {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"aqr_field.cli.{name}").register(subparsers)
+    return parser
+
+
+def _normalise_argv(argv: list[str], parser: argparse.ArgumentParser) -> list[str]:
+    """``aqr-fly missions/demo.yaml`` means ``aqr-fly fly missions/demo.yaml``."""
+    if argv and not argv[0].startswith("-"):
+        choices = parser._subparsers._group_actions[0].choices  # type: ignore[union-attr]
+        if argv[0] not in choices:
+            return ["fly", *argv]
+    return argv
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(_normalise_argv(list(sys.argv[1:] if argv is None else argv), parser))
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except MissionError as err:
+        for line in err.problems:
+            print(f"error: {line}", file=sys.stderr)
+        return 2
+    except AqrError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

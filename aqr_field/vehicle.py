@@ -1,0 +1,188 @@
+"""The one vehicle interface: the in-process sim, the MAVLink sim and MAVSDK all sit behind it.
+
+Designed for a real autopilot: every command is asynchronous and may be rejected
+(``CommandRejected``) or go unanswered (``CommandTimeout``); telemetry arrives as
+streams, each consumed in its own task. Altitudes in commands are metres above
+home; yaw is degrees, 0 = north, clockwise (as MAVLink uses); the gimbal pitch is
+degrees, 0 = level, negative = down.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class Clock(abc.ABC):
+    """Time as the vehicle lives it: simulated seconds in the sim, wall seconds in the field."""
+
+    @abc.abstractmethod
+    def now(self) -> float:
+        """Seconds since an arbitrary epoch."""
+
+    @abc.abstractmethod
+    async def sleep(self, seconds: float) -> None:
+        """Wait ``seconds`` of this clock's time."""
+
+
+class WallClock(Clock):
+    """The event loop's monotonic clock, for real vehicles and MAVLink peers."""
+
+    def now(self) -> float:
+        return asyncio.get_running_loop().time()
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
+
+
+@dataclass(frozen=True)
+class PositionFix:
+    """A global position as the autopilot reports it (its own estimate, or raw GPS)."""
+
+    time_s: float
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+    alt_rel_m: float
+
+
+@dataclass(frozen=True)
+class GpsInfo:
+    """Fix quality: ``fix_type`` as MAVLink GPS_FIX_TYPE (3 = 3D fix)."""
+
+    time_s: float
+    fix_type: int
+    num_satellites: int
+    hdop: float = float("nan")
+
+
+@dataclass(frozen=True)
+class Velocity:
+    """Ground velocity in ENU metres per second."""
+
+    time_s: float
+    east_m_s: float
+    north_m_s: float
+    up_m_s: float
+
+
+@dataclass(frozen=True)
+class BatteryState:
+    time_s: float
+    remaining_frac: float
+    voltage_v: float = float("nan")
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Armed, in-air and flight mode (PX4 names: HOLD, TAKEOFF, MISSION, RTL, LAND, ...)."""
+
+    time_s: float
+    armed: bool
+    in_air: bool
+    flight_mode: str
+
+
+@dataclass(frozen=True)
+class CameraPoseStamp:
+    """Where the camera was when a frame was taken: ENU metres in the field frame + angles."""
+
+    east_m: float
+    north_m: float
+    up_m: float
+    yaw_deg: float
+    pitch_deg: float
+
+
+@dataclass
+class CapturedFrame:
+    """One camera frame. ``image`` is HxWx3 BGR uint8 when the vehicle delivers pixels.
+
+    ``ground_truth_boxes`` is set only by simulators (labels from the true pose);
+    real flights leave it ``None`` and labels are projected from the plant map and
+    the filtered pose, marked as projected.
+    """
+
+    time_s: float
+    lat_deg: float
+    lon_deg: float
+    alt_rel_m: float
+    pose: CameraPoseStamp
+    image: np.ndarray | None = None
+    ground_truth_boxes: list | None = None
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Home:
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+
+
+class Vehicle(abc.ABC):
+    """An autopilot we can command. Implementations: ``vehicles.sim``, ``vehicles.mavsdk_backend``."""
+
+    name: str
+    clock: Clock
+
+    @abc.abstractmethod
+    async def connect(self, timeout_s: float) -> None:
+        """Reach the autopilot, or raise ``VehicleError`` naming the connection after ``timeout_s``."""
+
+    @abc.abstractmethod
+    async def wait_ready(self, timeout_s: float) -> Home:
+        """Wait for a 3-D GPS fix, home set and armable; return home or raise ``VehicleError``."""
+
+    @abc.abstractmethod
+    async def arm(self) -> None: ...
+
+    @abc.abstractmethod
+    async def disarm(self) -> None: ...
+
+    @abc.abstractmethod
+    async def takeoff(self, alt_rel_m: float) -> None:
+        """Command a takeoff to ``alt_rel_m`` above home; returns once the command is accepted."""
+
+    @abc.abstractmethod
+    async def goto(self, lat_deg: float, lon_deg: float, alt_rel_m: float, yaw_deg: float) -> None:
+        """Command a reposition; returns once accepted. Arrival is watched through telemetry."""
+
+    @abc.abstractmethod
+    async def set_gimbal_pitch(self, pitch_deg: float) -> None: ...
+
+    @abc.abstractmethod
+    async def capture_frame(self) -> CapturedFrame: ...
+
+    @abc.abstractmethod
+    async def hold(self) -> None: ...
+
+    @abc.abstractmethod
+    async def return_to_launch(self) -> None: ...
+
+    @abc.abstractmethod
+    async def land(self) -> None: ...
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Stop telemetry tasks and release the connection."""
+
+    # Telemetry streams: each yields values as they arrive; consume each in its own task.
+    @abc.abstractmethod
+    def position_stream(self) -> AsyncIterator[PositionFix]: ...
+
+    @abc.abstractmethod
+    def velocity_stream(self) -> AsyncIterator[Velocity]: ...
+
+    @abc.abstractmethod
+    def battery_stream(self) -> AsyncIterator[BatteryState]: ...
+
+    @abc.abstractmethod
+    def state_stream(self) -> AsyncIterator[VehicleState]: ...
+
+    @abc.abstractmethod
+    def gps_stream(self) -> AsyncIterator[GpsInfo]: ...
