@@ -1,0 +1,200 @@
+"""The capture drone's DQN (10 -> 64 -> 32 -> 5, ReLU) evaluated in numpy at flight time.
+
+Training exports the torch network's ``state_dict`` as float32 arrays in torch's
+``(out_features, in_features)`` layout under the keys ``fc1.weight, fc1.bias, ...,
+fc3.bias``. Inference accumulates in float64, so it agrees with the float32 torch
+forward pass to well under 1e-6 on the [0, 1] inputs the capture state is made of.
+No torch import here: this module is loaded by ``aqr-fly fly`` and ``inspect``.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from aqr_field.errors import PolicyError
+
+__all__ = [
+    "ACTIONS",
+    "LAYER_NAMES",
+    "STATE_DIM",
+    "HIDDEN",
+    "N_ACTIONS",
+    "STATE_FEATURES",
+    "CaptureNet",
+]
+
+ACTIONS = ("N", "S", "E", "W", "CAPTURE")
+STATE_DIM = 10
+HIDDEN = (64, 32)
+N_ACTIONS = len(ACTIONS)
+LAYER_NAMES = ("fc1", "fc2", "fc3")
+# Eq. 2: the 10-d capture state, each feature already normalised to [0, 1].
+STATE_FEATURES = (
+    ("x_n", "position across the capture region, 0 = west edge, 1 = east edge"),
+    ("z_n", "position along the capture region, 0 = south edge, 1 = north edge"),
+    ("col_n", "scout grid column of the drone, normalised by the grid width"),
+    ("row_n", "scout grid row of the drone, normalised by the grid height"),
+    ("Q_N", "scout table max-Q of the northern neighbour cell, normalised; 0 off-grid"),
+    ("Q_S", "scout table max-Q of the southern neighbour cell, normalised; 0 off-grid"),
+    ("Q_E", "scout table max-Q of the eastern neighbour cell, normalised; 0 off-grid"),
+    ("Q_W", "scout table max-Q of the western neighbour cell, normalised; 0 off-grid"),
+    ("steps_n", "capture steps taken / step budget"),
+    ("eps", "exploration rate the network runs with (the deployment epsilon)"),
+)
+_LAYER_SHAPES = ((HIDDEN[0], STATE_DIM), (HIDDEN[1], HIDDEN[0]), (N_ACTIONS, HIDDEN[1]))
+
+
+@dataclass(frozen=True)
+class CaptureNet:
+    """A validated 10-64-32-5 ReLU MLP.
+
+    ``weights[i]`` has torch's ``(out, in)`` shape; ``epsilon`` is the deployment
+    exploration rate ``act`` uses (and the value the ``eps`` input should carry).
+    """
+
+    weights: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+    epsilon: float = 0.0
+
+    def __post_init__(self) -> None:
+        if len(self.weights) != len(_LAYER_SHAPES) or len(self.biases) != len(_LAYER_SHAPES):
+            raise PolicyError(
+                f"capture network: expected {len(_LAYER_SHAPES)} layers, "
+                f"got {len(self.weights)} weights and {len(self.biases)} biases"
+            )
+        weights, biases = [], []
+        layers = zip(LAYER_NAMES, _LAYER_SHAPES, self.weights, self.biases, strict=True)
+        for name, shape, w, b in layers:
+            weights.append(_checked(f"{name}.weight", w, shape))
+            biases.append(_checked(f"{name}.bias", b, (shape[0],)))
+        object.__setattr__(self, "weights", tuple(weights))
+        object.__setattr__(self, "biases", tuple(biases))
+        eps = float(self.epsilon)
+        if not 0.0 <= eps <= 1.0:
+            raise PolicyError(f"capture network: deployment epsilon {eps} is outside [0, 1]")
+        object.__setattr__(self, "epsilon", eps)
+
+    # -- construction -------------------------------------------------------------------
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray], epsilon: float = 0.0) -> CaptureNet:
+        """Build from a ``state_dict``-like mapping (``fc1.weight`` ... ``fc3.bias``)."""
+        expected = {f"{n}.{p}" for n in LAYER_NAMES for p in ("weight", "bias")}
+        missing = sorted(expected - set(arrays))
+        extra = sorted(set(arrays) - expected)
+        if missing:
+            raise PolicyError(f"capture network: missing array(s) {', '.join(missing)}")
+        if extra:
+            raise PolicyError(f"capture network: unexpected array(s) {', '.join(extra)}")
+        return cls(
+            weights=tuple(arrays[f"{n}.weight"] for n in LAYER_NAMES),
+            biases=tuple(arrays[f"{n}.bias"] for n in LAYER_NAMES),
+            epsilon=epsilon,
+        )
+
+    @classmethod
+    def from_npz_bytes(cls, data: bytes, epsilon: float = 0.0, name: str = "capture.npz"):
+        """Parse npz bytes without ever unpickling (object arrays are refused)."""
+        if not data.startswith(b"PK\x03\x04"):
+            kind = "a pickle stream" if data[:1] == b"\x80" else "not an npz (zip) archive"
+            raise PolicyError(f"{name}: {kind}; refusing to load capture weights")
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+                arrays = {key: npz[key] for key in npz.files}
+        except ValueError as err:  # numpy raises ValueError for pickled (object) arrays
+            if "pickle" in str(err).lower() or "object" in str(err).lower():
+                raise PolicyError(f"{name}: holds pickled (object) arrays; refusing") from None
+            raise PolicyError(f"{name}: not a readable npz file ({err})") from None
+        except (OSError, EOFError, KeyError) as err:
+            raise PolicyError(f"{name}: not a readable npz file ({err})") from None
+        except Exception as err:  # zipfile.BadZipFile, zlib.error, ... from a corrupt npz
+            raise PolicyError(f"{name}: not a readable npz file ({type(err).__name__})") from None
+        return cls.from_arrays(arrays, epsilon=epsilon)
+
+    @classmethod
+    def from_npz(cls, path: str | os.PathLike, epsilon: float = 0.0) -> CaptureNet:
+        """Load ``capture.npz`` as written by ``aqr-fly train``."""
+        try:
+            with open(path, "rb") as fh:
+                data = fh.read()
+        except OSError as err:
+            raise PolicyError(f"{path}: cannot read capture weights ({err.strerror})") from None
+        return cls.from_npz_bytes(data, epsilon=epsilon, name=str(path))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The float32 ``state_dict`` layout, for writing back to npz."""
+        out: dict[str, np.ndarray] = {}
+        for name, w, b in zip(LAYER_NAMES, self.weights, self.biases, strict=True):
+            out[f"{name}.weight"] = w.astype(np.float32)
+            out[f"{name}.bias"] = b.astype(np.float32)
+        return out
+
+    def to_npz_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, **self.to_arrays())
+        return buf.getvalue()
+
+    # -- inference ----------------------------------------------------------------------
+
+    def q_values(self, states: np.ndarray) -> np.ndarray:
+        """Q-values for a batch of capture states: ``(n, 10) -> (n, 5)`` (or ``(10,) -> (5,)``)."""
+        x = np.asarray(states, dtype=np.float64)
+        single = x.ndim == 1
+        if single:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[1] != STATE_DIM:
+            raise PolicyError(f"capture state must have shape (n, {STATE_DIM}), got {x.shape}")
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = x @ w.T + b  # y = x W^T + b, torch.nn.Linear
+            if i < last:
+                x = np.maximum(x, 0.0)  # ReLU
+        return x[0] if single else x
+
+    def greedy_action(self, state: np.ndarray) -> int:
+        return int(np.argmax(self.q_values(state)))
+
+    def act(self, state: np.ndarray, rng: np.random.Generator) -> int:
+        """Epsilon-greedy with the deployment epsilon: a random action with probability eps."""
+        if self.epsilon > 0.0 and rng.random() < self.epsilon:
+            return int(rng.integers(N_ACTIONS))
+        return self.greedy_action(state)
+
+    # -- description --------------------------------------------------------------------
+
+    @property
+    def n_parameters(self) -> int:
+        return int(sum(w.size + b.size for w, b in zip(self.weights, self.biases, strict=True)))
+
+    def architecture(self) -> dict:
+        """A JSON-ready description: layer sizes, activation, parameter count, actions."""
+        return {
+            "kind": "mlp",
+            "layers": [STATE_DIM, *HIDDEN, N_ACTIONS],
+            "activation": "relu",
+            "output": "linear (one Q-value per action)",
+            "weight_layout": "torch nn.Linear (out_features, in_features), float32",
+            "array_names": [f"{n}.{p}" for n in LAYER_NAMES for p in ("weight", "bias")],
+            "parameters": self.n_parameters,
+            "actions": list(ACTIONS),
+        }
+
+
+def _checked(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.dtype == object or arr.dtype.kind not in "fiu":
+        raise PolicyError(f"capture network: {name} has dtype {arr.dtype}, expected float")
+    if arr.shape != shape:
+        raise PolicyError(
+            f"capture network: {name} has shape {tuple(arr.shape)}, expected {shape}"
+        )
+    arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise PolicyError(f"capture network: {name} holds non-finite values (NaN or inf)")
+    arr.setflags(write=False)
+    return arr

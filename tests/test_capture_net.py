@@ -1,0 +1,159 @@
+"""numpy capture-network inference against the torch network it was exported from."""
+
+from __future__ import annotations
+
+import io
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from aqr_field.errors import PolicyError
+from aqr_field.policy.capture_net import CaptureNet
+
+
+def _torch_net(seed: int) -> torch.nn.Sequential:
+    torch.manual_seed(seed)
+    return torch.nn.Sequential(
+        torch.nn.Linear(10, 64),
+        torch.nn.ReLU(),
+        torch.nn.Linear(64, 32),
+        torch.nn.ReLU(),
+        torch.nn.Linear(32, 5),
+    )
+
+
+def _export(net: torch.nn.Sequential) -> dict[str, np.ndarray]:
+    """The layout ``aqr-fly train`` writes: fc1..fc3, torch (out, in), float32."""
+    sd = net.state_dict()
+    return {
+        f"fc{i + 1}.{p}": sd[f"{idx}.{p}"].detach().numpy().astype(np.float32)
+        for i, idx in enumerate((0, 2, 4))
+        for p in ("weight", "bias")
+    }
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_numpy_matches_torch_on_10000_random_states(tmp_path, seed):
+    net = _torch_net(seed)
+    path = tmp_path / "capture.npz"
+    path.write_bytes(_npz_bytes(_export(net)))
+    capture = CaptureNet.from_npz(path)
+
+    rng = np.random.default_rng(seed)
+    states = rng.random((10_000, 10)).astype(np.float32)
+    with torch.no_grad():
+        expected = net(torch.from_numpy(states)).numpy().astype(np.float64)
+    got = capture.q_values(states)
+
+    assert got.shape == (10_000, 5)
+    assert np.max(np.abs(got - expected)) < 1e-6
+    # greedy actions agree wherever the top two Q-values are not a near tie
+    top2 = np.sort(expected, axis=1)[:, -2:]
+    clear = (top2[:, 1] - top2[:, 0]) > 1e-5
+    assert clear.mean() > 0.99
+    np.testing.assert_array_equal(got.argmax(1)[clear], expected.argmax(1)[clear])
+    # a single state gives the same row as the batch
+    np.testing.assert_allclose(capture.q_values(states[7]), got[7], rtol=0, atol=1e-12)
+
+
+def test_parameter_count_and_architecture():
+    capture = CaptureNet.from_arrays(_export(_torch_net(0)))
+    torch_count = sum(p.numel() for p in _torch_net(0).parameters())
+    assert capture.n_parameters == torch_count == 10 * 64 + 64 + 64 * 32 + 32 + 32 * 5 + 5
+    arch = capture.architecture()
+    assert arch["layers"] == [10, 64, 32, 5]
+    assert arch["parameters"] == torch_count
+
+
+def test_round_trip_through_npz_bytes_is_exact():
+    arrays = _export(_torch_net(3))
+    capture = CaptureNet.from_npz_bytes(_npz_bytes(arrays))
+    again = CaptureNet.from_npz_bytes(capture.to_npz_bytes())
+    for key, value in arrays.items():
+        np.testing.assert_array_equal(again.to_arrays()[key], value)
+
+
+def test_act_uses_the_deployment_epsilon():
+    arrays = _export(_torch_net(4))
+    state = np.full(10, 0.5)
+    greedy = CaptureNet.from_arrays(arrays, epsilon=0.0)
+    best = greedy.greedy_action(state)
+    rng = np.random.default_rng(0)
+    assert {greedy.act(state, rng) for _ in range(200)} == {best}
+
+    noisy = CaptureNet.from_arrays(arrays, epsilon=0.3)
+    rng = np.random.default_rng(1)
+    actions = np.array([noisy.act(state, rng) for _ in range(20_000)])
+    # P(non-greedy) = eps * 4/5 = 0.24; binomial sd ~0.003
+    assert abs(np.mean(actions != best) - 0.24) < 0.015
+    assert set(actions.tolist()) == {0, 1, 2, 3, 4}
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda a: a.update({"fc2.weight": a["fc2.weight"][:, :10]}), "fc2.weight has shape"),
+        (lambda a: a["fc3.bias"].__setitem__(2, np.nan), "fc3.bias holds non-finite"),
+        (lambda a: a["fc1.weight"].__setitem__((0, 0), np.inf), "fc1.weight holds non-finite"),
+        (lambda a: a.pop("fc3.bias"), "missing array(s) fc3.bias"),
+        (lambda a: a.update({"fc4.weight": np.zeros((5, 5), np.float32)}), "unexpected array"),
+        (lambda a: a.update({"fc1.bias": np.array(["x"] * 64)}), "fc1.bias has dtype"),
+    ],
+)
+def test_malformed_weights_are_refused_with_one_line(mutate, message):
+    arrays = _export(_torch_net(0))
+    mutate(arrays)
+    with pytest.raises(PolicyError) as err:
+        CaptureNet.from_npz_bytes(_npz_bytes(arrays))
+    assert message in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_object_arrays_are_never_unpickled(tmp_path):
+    arrays = {k: v for k, v in _export(_torch_net(0)).items()}
+    arrays["fc1.bias"] = np.array([{"payload": 1}] * 64, dtype=object)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    with pytest.raises(PolicyError, match="pickled"):
+        CaptureNet.from_npz_bytes(buf.getvalue())
+
+
+def test_not_an_npz_is_refused(tmp_path):
+    path = tmp_path / "capture.npz"
+    path.write_bytes(b"\x80\x04this is a pickle stream, not an npz")
+    with pytest.raises(PolicyError, match="a pickle stream; refusing"):
+        CaptureNet.from_npz(path)
+    path.write_bytes(b"hello")
+    with pytest.raises(PolicyError, match="not an npz"):
+        CaptureNet.from_npz(path)
+    path.write_bytes(_npz_bytes(_export(_torch_net(0)))[:300])  # truncated archive
+    with pytest.raises(PolicyError, match="not a readable npz"):
+        CaptureNet.from_npz(path)
+    with pytest.raises(PolicyError, match="cannot read"):
+        CaptureNet.from_npz(tmp_path / "missing.npz")
+
+
+def test_bad_state_shape_and_epsilon_are_refused():
+    arrays = _export(_torch_net(0))
+    with pytest.raises(PolicyError, match="epsilon"):
+        CaptureNet.from_arrays(arrays, epsilon=1.5)
+    with pytest.raises(PolicyError, match=r"shape \(n, 10\)"):
+        CaptureNet.from_arrays(arrays).q_values(np.zeros((3, 9)))
+
+
+def test_flight_module_does_not_import_torch():
+    import subprocess
+
+    code = (
+        "import sys, aqr_field.policy.capture_net; "
+        "sys.exit(1 if 'torch' in sys.modules else 0)"
+    )
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
