@@ -94,7 +94,9 @@ class DatasetWriter:
         if not 0.0 <= val_frac < 1.0:
             raise DatasetError(f"val_frac: {val_frac} is outside [0, 1)")
         if image_format not in IMAGE_FORMATS:
-            raise DatasetError(f"image_format: {image_format!r} is not one of {sorted(IMAGE_FORMATS)}")
+            raise DatasetError(
+                f"image_format: {image_format!r} is not one of {', '.join(IMAGE_FORMATS)}"
+            )
         self.root = Path(root)
         self.seed = int(seed)
         self.val_frac = float(val_frac)
