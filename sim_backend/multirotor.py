@@ -1,0 +1,295 @@
+"""A point-mass multirotor with PX4-like modes and a cascaded position controller.
+
+Dynamics (ENU, per horizontal axis, ``w`` the wind, ``c`` the drag coefficient):
+
+    a = sat(a_cmd, a_max) + c * (w - v)        # thrust tilt + aerodynamic drag
+    a_cmd = k_v (v_sp - v) + k_i * integral(v_sp - v)
+
+with the position loop ``v_sp = sat(k_p (p_sp - p), min(v_max, sqrt(2 a_brake d)))``.
+The integral term learns the steady wind, so the mean wind is rejected and gusts
+faster than the integrator show up as tracking error, growing with the gust (as a
+real PX4 velocity loop behaves). Vertical: ``v_sp,z = sat(k_pz (z_sp - z), -v_down,
+v_up)`` and a P velocity loop; no vertical wind.
+
+Modes carry PX4's names: ``HOLD`` (also the mode of a goto, as PX4's DO_REPOSITION
+is a loiter at the new point), ``TAKEOFF``, ``LAND``, ``RTL``; the autopilot navigates
+on its true state (an ideal onboard EKF), while the GPS it carries reports fixes
+with noise, bias and glitches to whoever listens.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from sim_backend.battery import Battery
+from sim_backend.gps import GpsModel, GpsSample
+
+GRAVITY = 9.81
+
+
+class CommandDenied(Exception):
+    """The simulated autopilot refuses a command (the MAVLink COMMAND_ACK would say DENIED)."""
+
+
+@dataclass
+class MultirotorLimits:
+    """Performance limits and controller gains, close to PX4 multicopter defaults."""
+
+    max_speed_m_s: float = 12.0  # MPC_XY_VEL_MAX
+    climb_m_s: float = 2.0  # MPC_Z_VEL_MAX_UP
+    descend_m_s: float = 1.5  # MPC_Z_VEL_MAX_DN
+    land_m_s: float = 0.7  # MPC_LAND_SPEED
+    accel_m_s2: float = 4.0  # MPC_ACC_HOR_MAX (about 22 deg tilt)
+    accel_z_m_s2: float = 3.0
+    yaw_rate_deg_s: float = 45.0  # MPC_YAWRAUTO_MAX
+    drag_per_s: float = 0.35
+    k_p: float = 1.0
+    k_v: float = 2.0
+    k_i: float = 0.6
+    k_pz: float = 1.0
+    k_vz: float = 3.0
+    disarm_after_land_s: float = 2.0  # COM_DISARM_LAND
+    rtl_alt_m: float = 20.0  # RTL_RETURN_ALT (kept under the geofence ceiling)
+
+
+def _sat(x: float, y: float, limit: float) -> tuple[float, float]:
+    n = math.hypot(x, y)
+    if n <= limit or n == 0.0:
+        return x, y
+    return x * limit / n, y * limit / n
+
+
+def _wrap180(deg: float) -> float:
+    return (deg + 180.0) % 360.0 - 180.0
+
+
+class Multirotor:
+    """One simulated drone: true state, modes, battery and GPS receiver."""
+
+    def __init__(
+        self,
+        name: str,
+        home_enu: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        limits: MultirotorLimits | None = None,
+        battery: Battery | None = None,
+        gps: GpsModel | None = None,
+    ):
+        self.name = name
+        self.limits = limits or MultirotorLimits()
+        self.battery = battery or Battery()
+        self.gps = gps or GpsModel()
+        self.home = tuple(float(v) for v in home_enu)
+        self.pos = list(self.home)
+        self.vel = [0.0, 0.0, 0.0]
+        self.acc = [0.0, 0.0, 0.0]
+        self.yaw_deg = 0.0
+        self.armed = False
+        self.on_ground = True
+        self.mode = "HOLD"
+        self.gimbal_pitch_deg = -90.0
+        self.target = list(self.home)
+        self.target_yaw_deg: float | None = None
+        self.speed_limit_m_s = self.limits.max_speed_m_s
+        self.distance_m = 0.0
+        self.last_gps: GpsSample | None = None
+        self._integral = [0.0, 0.0]
+        self._landed_for_s = 0.0
+        self._rtl_phase = ""
+
+    # ----------------------------------------------------------------- commands
+    def arm(self) -> None:
+        if self.armed:
+            return
+        if not self.on_ground:
+            raise CommandDenied("arm: already in the air")
+        if self.last_gps is None or self.last_gps.fix_type < 3:
+            raise CommandDenied("arm: no 3-D GPS fix")
+        if self.battery.remaining_frac < 0.15:
+            raise CommandDenied("arm: battery below 15 %")
+        self.armed = True
+        self._landed_for_s = 0.0
+
+    def disarm(self) -> None:
+        if self.armed and not self.on_ground:
+            raise CommandDenied("disarm: vehicle is in the air")
+        self.armed = False
+
+    def takeoff(self, alt_rel_m: float) -> None:
+        if not self.armed:
+            raise CommandDenied("takeoff: not armed")
+        if not self.on_ground:
+            raise CommandDenied("takeoff: already in the air")
+        self.mode = "TAKEOFF"
+        self.target = [self.pos[0], self.pos[1], self.home[2] + alt_rel_m]
+        self.speed_limit_m_s = self.limits.max_speed_m_s
+
+    def goto(
+        self,
+        east: float,
+        north: float,
+        up: float,
+        yaw_deg: float | None = None,
+        speed_m_s: float | None = None,
+    ) -> None:
+        """Reposition to an ENU point (metres; ``up`` relative to the ENU origin)."""
+        if not self.armed or self.on_ground:
+            raise CommandDenied("goto: not flying")
+        self.mode = "HOLD"
+        self.target = [float(east), float(north), float(up)]
+        self.target_yaw_deg = None if yaw_deg is None or math.isnan(yaw_deg) else float(yaw_deg)
+        limit = self.limits.max_speed_m_s if speed_m_s is None else speed_m_s
+        self.speed_limit_m_s = min(max(limit, 0.1), self.limits.max_speed_m_s)
+
+    def hold(self) -> None:
+        if not self.armed or self.on_ground:
+            raise CommandDenied("hold: not flying")
+        self.mode = "HOLD"
+        # stop where braking ends, as PX4's loiter does
+        self.target = list(self.pos)
+
+    def land(self) -> None:
+        if not self.armed or self.on_ground:
+            raise CommandDenied("land: not flying")
+        self.mode = "LAND"
+        self.target = [self.pos[0], self.pos[1], self.home[2]]
+
+    def return_to_launch(self) -> None:
+        if not self.armed or self.on_ground:
+            raise CommandDenied("rtl: not flying")
+        self.mode = "RTL"
+        self._rtl_phase = "climb"
+        rtl_alt = max(self.pos[2], self.home[2] + self.limits.rtl_alt_m)
+        self.target = [self.pos[0], self.pos[1], rtl_alt]
+        self.speed_limit_m_s = self.limits.max_speed_m_s
+
+    def set_gimbal_pitch(self, pitch_deg: float) -> None:
+        self.gimbal_pitch_deg = max(-90.0, min(30.0, float(pitch_deg)))
+
+    # ----------------------------------------------------------------- state
+    @property
+    def in_air(self) -> bool:
+        return not self.on_ground
+
+    @property
+    def landed_state(self) -> str:
+        """MAV_LANDED_STATE name: ON_GROUND, TAKEOFF, IN_AIR or LANDING."""
+        if self.on_ground:
+            return "ON_GROUND"
+        if self.mode == "TAKEOFF":
+            return "TAKEOFF"
+        if self.mode == "LAND" or self._rtl_phase == "land":
+            return "LANDING"
+        return "IN_AIR"
+
+    def attitude_deg(self) -> tuple[float, float]:
+        """(roll, pitch), degrees, implied by the horizontal acceleration and the yaw."""
+        yaw = math.radians(self.yaw_deg)
+        fwd = self.acc[0] * math.sin(yaw) + self.acc[1] * math.cos(yaw)
+        right = self.acc[0] * math.cos(yaw) - self.acc[1] * math.sin(yaw)
+        return (math.degrees(math.atan2(right, GRAVITY)), -math.degrees(math.atan2(fwd, GRAVITY)))
+
+    def true_enu(self) -> tuple[float, float, float]:
+        return (self.pos[0], self.pos[1], self.pos[2])
+
+    # ----------------------------------------------------------------- dynamics
+    def _rtl_update(self) -> None:
+        lim = self.limits
+        if self._rtl_phase == "climb" and abs(self.pos[2] - self.target[2]) < 0.3:
+            self._rtl_phase = "return"
+            self.target = [self.home[0], self.home[1], self.target[2]]
+        elif (
+            self._rtl_phase == "return"
+            and math.hypot(self.pos[0] - self.home[0], self.pos[1] - self.home[1]) < 0.5
+        ):
+            self._rtl_phase = "land"
+            self.target = [self.home[0], self.home[1], self.home[2]]
+        if self._rtl_phase == "return":
+            self.speed_limit_m_s = lim.max_speed_m_s
+
+    def step(self, t_s: float, dt_s: float, wind_en: tuple[float, float]) -> None:
+        """Advance by ``dt_s`` in wind ``wind_en`` (m/s); sample the GPS if due at ``t_s``."""
+        lim = self.limits
+        if self.mode == "RTL":
+            self._rtl_update()
+        flying = self.armed and (not self.on_ground or self.mode == "TAKEOFF")
+        if flying:
+            # position loop -> velocity setpoint
+            dx, dy = self.target[0] - self.pos[0], self.target[1] - self.pos[1]
+            dist = math.hypot(dx, dy)
+            vmax = min(self.speed_limit_m_s, math.sqrt(2.0 * 0.5 * lim.accel_m_s2 * dist) + 0.05)
+            vsx, vsy = _sat(lim.k_p * dx, lim.k_p * dy, vmax)
+            # velocity PI loop -> thrust acceleration, saturated
+            ex, ey = vsx - self.vel[0], vsy - self.vel[1]
+            # conditional integration (anti-windup): only while the thrust is not saturated
+            if (
+                math.hypot(
+                    lim.k_v * ex + lim.k_i * self._integral[0],
+                    lim.k_v * ey + lim.k_i * self._integral[1],
+                )
+                < lim.accel_m_s2
+            ):
+                self._integral[0] += ex * dt_s
+                self._integral[1] += ey * dt_s
+            ax, ay = _sat(
+                lim.k_v * ex + lim.k_i * self._integral[0],
+                lim.k_v * ey + lim.k_i * self._integral[1],
+                lim.accel_m_s2,
+            )
+            ax += lim.drag_per_s * (wind_en[0] - self.vel[0])
+            ay += lim.drag_per_s * (wind_en[1] - self.vel[1])
+            # vertical
+            descend = (
+                lim.land_m_s
+                if (self.mode == "LAND" or self._rtl_phase == "land")
+                else lim.descend_m_s
+            )
+            vz_sp = max(-descend, min(lim.climb_m_s, lim.k_pz * (self.target[2] - self.pos[2])))
+            if self.mode == "LAND" or self._rtl_phase == "land":
+                vz_sp = -lim.land_m_s if self.pos[2] - self.home[2] > 0.5 else -0.5 * lim.land_m_s
+            az = max(-lim.accel_z_m_s2, min(lim.accel_z_m_s2, lim.k_vz * (vz_sp - self.vel[2])))
+        else:
+            ax = ay = az = 0.0
+            self._integral = [0.0, 0.0]
+        self.acc = [ax, ay, az]
+        # semi-implicit Euler
+        for i, a in enumerate((ax, ay, az)):
+            self.vel[i] += a * dt_s
+        old = (self.pos[0], self.pos[1])
+        for i in range(3):
+            self.pos[i] += self.vel[i] * dt_s
+        self.distance_m += math.hypot(self.pos[0] - old[0], self.pos[1] - old[1])
+        ground = self.home[2]
+        if self.pos[2] <= ground and (not flying or self.vel[2] <= 0.0):
+            self.pos[2] = ground
+            if not self.on_ground and self.mode not in ("TAKEOFF",):
+                self.on_ground = True
+                self._landed_for_s = 0.0
+            self.vel = [0.0, 0.0, 0.0]
+            self._integral = [0.0, 0.0]
+        elif self.pos[2] > ground + 0.05:
+            self.on_ground = False
+        if self.mode == "TAKEOFF" and abs(self.pos[2] - self.target[2]) < 0.2:
+            self.mode = "HOLD"
+        if self.on_ground and self.armed and self.mode in ("LAND", "RTL"):
+            self._landed_for_s += dt_s
+            if self._landed_for_s >= lim.disarm_after_land_s:
+                self.armed = False
+                self.mode = "HOLD"
+                self._rtl_phase = ""
+        # yaw towards the commanded heading (or the direction of travel)
+        want = self.target_yaw_deg
+        if want is not None and flying:
+            err = _wrap180(want - self.yaw_deg)
+            step = lim.yaw_rate_deg_s * dt_s
+            self.yaw_deg = (self.yaw_deg + max(-step, min(step, err))) % 360.0
+        air = math.hypot(self.vel[0] - wind_en[0], self.vel[1] - wind_en[1])
+        self.battery.step(
+            dt_s,
+            airborne=not self.on_ground,
+            armed=self.armed,
+            air_speed_m_s=air,
+            up_m_s=self.vel[2],
+        )
+        if self.gps.due(t_s):
+            self.last_gps = self.gps.sample(t_s, self.true_enu())
