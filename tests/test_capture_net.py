@@ -135,7 +135,7 @@ def test_not_an_npz_is_refused(tmp_path):
     with pytest.raises(PolicyError, match="not an npz"):
         CaptureNet.from_npz(path)
     path.write_bytes(_npz_bytes(_export(_torch_net(0)))[:300])  # truncated archive
-    with pytest.raises(PolicyError, match="not a readable npz"):
+    with pytest.raises(PolicyError, match="truncated"):
         CaptureNet.from_npz(path)
     with pytest.raises(PolicyError, match="cannot read"):
         CaptureNet.from_npz(tmp_path / "missing.npz")
@@ -157,3 +157,36 @@ def test_flight_module_does_not_import_torch():
         "sys.exit(1 if 'torch' in sys.modules else 0)"
     )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def _npy(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return buf.getvalue()
+
+
+def test_lying_npy_header_and_oversized_arrays_are_refused():
+    import zipfile
+
+    arrays = _export(_torch_net(0))
+    good = _npy(arrays["fc1.bias"])
+    # the header claims a billion floats while the member holds 64
+    lying = good.replace(b"(64,), }        ", b"(1000000000,), }")
+    assert lying != good and len(lying) == len(good)
+
+    def npz_with(name: str, payload: bytes) -> bytes:
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+            for key, value in arrays.items():
+                if f"{key}.npy" != name:
+                    zf.writestr(f"{key}.npy", _npy(value))
+            zf.writestr(name, payload)
+        return buf.getvalue()
+
+    with pytest.raises(PolicyError, match="header declares shape"):
+        CaptureNet.from_npz_bytes(npz_with("fc1.bias.npy", lying))
+    # a zip bomb: 50 MB of zeros deflate to ~50 KB; refused before decompression
+    with pytest.raises(PolicyError, match="over the 262144-byte limit"):
+        CaptureNet.from_npz_bytes(npz_with("fc1.bias.npy", bytes(50_000_000)))
+    with pytest.raises(PolicyError, match="climbs out of the archive root"):
+        CaptureNet.from_npz_bytes(npz_with("../fc1.bias.npy", good))

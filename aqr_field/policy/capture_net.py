@@ -15,8 +15,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib import format as npy_format
 
 from aqr_field.errors import PolicyError
+from aqr_field.policy.archive import read_members
 
 __all__ = [
     "ACTIONS",
@@ -47,6 +49,7 @@ STATE_FEATURES = (
     ("eps", "exploration rate the network runs with (the deployment epsilon)"),
 )
 _LAYER_SHAPES = ((HIDDEN[0], STATE_DIM), (HIDDEN[1], HIDDEN[0]), (N_ACTIONS, HIDDEN[1]))
+_MAX_ARRAY_BYTES = 256 * 1024  # the largest real array (fc2.weight) is 8 KB
 
 
 @dataclass(frozen=True)
@@ -98,22 +101,30 @@ class CaptureNet:
         )
 
     @classmethod
-    def from_npz_bytes(cls, data: bytes, epsilon: float = 0.0, name: str = "capture.npz"):
-        """Parse npz bytes without ever unpickling (object arrays are refused)."""
+    def from_npz_bytes(
+        cls, data: bytes, epsilon: float = 0.0, name: str = "capture.npz"
+    ) -> CaptureNet:
+        """Parse npz bytes without ``np.load`` and without ever unpickling.
+
+        Each ``.npy`` member's header is read first; object dtypes (pickles) are
+        refused and the declared shape must account for exactly the member's bytes,
+        so a lying header cannot make numpy allocate more than the archive holds.
+        """
         if not data.startswith(b"PK\x03\x04"):
             kind = "a pickle stream" if data[:1] == b"\x80" else "not an npz (zip) archive"
             raise PolicyError(f"{name}: {kind}; refusing to load capture weights")
-        try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-                arrays = {key: npz[key] for key in npz.files}
-        except ValueError as err:  # numpy raises ValueError for pickled (object) arrays
-            if "pickle" in str(err).lower() or "object" in str(err).lower():
-                raise PolicyError(f"{name}: holds pickled (object) arrays; refusing") from None
-            raise PolicyError(f"{name}: not a readable npz file ({err})") from None
-        except (OSError, EOFError, KeyError) as err:
-            raise PolicyError(f"{name}: not a readable npz file ({err})") from None
-        except Exception as err:  # zipfile.BadZipFile, zlib.error, ... from a corrupt npz
-            raise PolicyError(f"{name}: not a readable npz file ({type(err).__name__})") from None
+        members = read_members(
+            data,
+            label=name,
+            error=PolicyError,
+            max_members=2 * len(LAYER_NAMES) + 2,
+            max_member_bytes=_MAX_ARRAY_BYTES,
+            max_total_bytes=4 * _MAX_ARRAY_BYTES,
+        )
+        arrays = {}
+        for member, raw in members.items():
+            key = member.removesuffix(".npy")
+            arrays[key] = _read_npy(raw, f"{name}: {key}")
         return cls.from_arrays(arrays, epsilon=epsilon)
 
     @classmethod
@@ -183,6 +194,32 @@ class CaptureNet:
             "parameters": self.n_parameters,
             "actions": list(ACTIONS),
         }
+
+
+def _read_npy(raw: bytes, label: str) -> np.ndarray:
+    """One ``.npy`` member, header checked before any data is read (never unpickled)."""
+    fp = io.BytesIO(raw)
+    try:
+        version = npy_format.read_magic(fp)
+        if version == (1, 0):
+            shape, fortran, dtype = npy_format.read_array_header_1_0(fp)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = npy_format.read_array_header_2_0(fp)
+        else:
+            raise ValueError(f"npy format version {version}")
+    except (ValueError, OSError, SyntaxError) as err:
+        raise PolicyError(f"{label}: not a valid .npy array ({err})") from None
+    if dtype.hasobject:
+        raise PolicyError(f"{label}: holds pickled (object) data; refusing")
+    count = int(np.prod(shape, dtype=np.int64))
+    expected = fp.tell() + count * dtype.itemsize
+    if expected != len(raw):
+        raise PolicyError(
+            f"{label}: header declares shape {shape} ({expected} bytes) but the member "
+            f"holds {len(raw)} bytes"
+        )
+    flat = np.frombuffer(raw, dtype=dtype, count=count, offset=fp.tell())
+    return flat.reshape(shape, order="F" if fortran else "C").copy()
 
 
 def _checked(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
