@@ -51,6 +51,8 @@ class MultirotorLimits:
     k_vz: float = 3.0
     disarm_after_land_s: float = 2.0  # COM_DISARM_LAND
     rtl_alt_m: float = 20.0  # RTL_RETURN_ALT (kept under the geofence ceiling)
+    datalink_loss_s: float | None = None  # COM_DL_LOSS_T; None = NAV_DLL_ACT disabled
+    datalink_action: str = "RTL"  # NAV_DLL_ACT: "HOLD", "RTL" or "LAND"
 
 
 def _sat(x: float, y: float, limit: float) -> tuple[float, float]:
@@ -96,6 +98,8 @@ class Multirotor:
         self._integral = [0.0, 0.0]
         self._landed_for_s = 0.0
         self._rtl_phase = ""
+        self._last_gcs_s = 0.0
+        self.datalink_failsafe = False
 
     # ----------------------------------------------------------------- commands
     def arm(self) -> None:
@@ -166,6 +170,11 @@ class Multirotor:
     def set_gimbal_pitch(self, pitch_deg: float) -> None:
         self.gimbal_pitch_deg = max(-90.0, min(30.0, float(pitch_deg)))
 
+    def gcs_heartbeat(self, t_s: float) -> None:
+        """The ground station was heard at ``t_s``; resets the datalink-loss timer."""
+        self._last_gcs_s = t_s
+        self.datalink_failsafe = False
+
     # ----------------------------------------------------------------- state
     @property
     def in_air(self) -> bool:
@@ -210,6 +219,19 @@ class Multirotor:
     def step(self, t_s: float, dt_s: float, wind_en: tuple[float, float]) -> None:
         """Advance by ``dt_s`` in wind ``wind_en`` (m/s); sample the GPS if due at ``t_s``."""
         lim = self.limits
+        if (
+            lim.datalink_loss_s is not None
+            and not self.datalink_failsafe
+            and self.armed
+            and not self.on_ground
+            and t_s - self._last_gcs_s > lim.datalink_loss_s
+        ):
+            # PX4 NAV_DLL_ACT after COM_DL_LOSS_T without a GCS heartbeat
+            self.datalink_failsafe = True
+            if self.mode not in ("RTL", "LAND"):
+                {"HOLD": self.hold, "LAND": self.land}.get(
+                    lim.datalink_action, self.return_to_launch
+                )()
         if self.mode == "RTL":
             self._rtl_update()
         flying = self.armed and (not self.on_ground or self.mode == "TAKEOFF")

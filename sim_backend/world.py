@@ -7,7 +7,9 @@ does not reshuffle the others' noise.
 
 from __future__ import annotations
 
+import heapq
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -59,6 +61,7 @@ class World:
         self.dt_s = float(dt_s)
         self.wind = wind or Wind(0.0, 0.0, gust_sigma_m_s=0.0, rng=self.rng(0))
         self.vehicles: dict[str, Multirotor] = {}
+        self._scheduled: list[tuple[float, int, Callable[[], None]]] = []
 
     def rng(self, stream: int) -> np.random.Generator:
         """The generator of random stream ``stream`` (0 = wind, 1.. = vehicles, 100.. = free)."""
@@ -92,10 +95,16 @@ class World:
         self.vehicles[name] = vehicle
         return vehicle
 
+    def schedule(self, t_s: float, action: Callable[[], None]) -> None:
+        """Run ``action()`` at the first step at or after simulated ``t_s`` (fault injection)."""
+        heapq.heappush(self._scheduled, (t_s, len(self._scheduled), action))
+
     def step(self, dt_s: float | None = None) -> float:
         """Advance wind and every vehicle by one step; return the new simulated time."""
         dt = self.dt_s if dt_s is None else dt_s
         t = self.clock.advance(dt)
+        while self._scheduled and self._scheduled[0][0] <= t + 1e-9:
+            heapq.heappop(self._scheduled)[2]()
         self.wind.step(dt)
         wind = self.wind.velocity()
         for vehicle in self.vehicles.values():

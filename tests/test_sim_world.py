@@ -160,3 +160,22 @@ def test_geodesy_against_pymap3d_and_determinism():
 
     assert trace(5) == trace(5)
     assert trace(5) != trace(6)
+
+
+def test_datalink_loss_triggers_nav_dll_act_rtl():
+    from sim_backend.multirotor import MultirotorLimits
+
+    world = World(*ORIGIN)
+    v = world.add_vehicle("a", limits=MultirotorLimits(datalink_loss_s=10.0))
+    v.arm()
+    v.takeoff(10.0)
+    for _ in range(int(20 / world.dt_s)):
+        world.step()
+        v.gcs_heartbeat(world.clock.now())
+    v.goto(30.0, 0.0, 10.0)
+    world.run_until(world.clock.now() + 9.0)
+    assert v.mode == "HOLD" and not v.datalink_failsafe  # not yet: 9 s < COM_DL_LOSS_T
+    world.schedule(world.clock.now() + 1.0, lambda: v.battery.inject_drop(0.5))
+    world.run_until(world.clock.now() + 2.0)
+    assert v.datalink_failsafe and v.mode == "RTL"
+    assert v.battery.remaining_frac <= 0.5  # the scheduled fault ran
