@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymap3d
 
-__all__ = ["GridMap"]
+__all__ = ["Geofence", "GridMap"]
 
 ArrayLike = float | np.ndarray
 
@@ -385,6 +385,75 @@ class GridMap:
             e, n, 0.0, self.origin_lat, self.origin_lon, self.origin_alt
         )
         return np.asarray(lat), np.asarray(lon)
+
+
+@dataclass(frozen=True)
+class Geofence:
+    """An inclusion fence: a polygon on the ground and a ceiling above the field's ground.
+
+    Attributes
+    ----------
+    polygon : list of (lat, lon)
+        Vertices, degrees, in order (either winding); not closed (first != last).
+    polygon_enu : ndarray, shape (k, 2)
+        The same vertices as ENU east, north in the field's frame, metres.
+    max_alt_m : float
+        Ceiling, metres above the field's ground.
+    """
+
+    polygon: list[tuple[float, float]]
+    polygon_enu: np.ndarray
+    max_alt_m: float
+
+    @classmethod
+    def from_polygon(
+        cls, grid: GridMap, polygon: list[tuple[float, float]], max_alt_m: float
+    ) -> Geofence:
+        """A fence from lat/lon vertices (degrees), placed in ``grid``'s ENU frame."""
+        lats = np.array([p[0] for p in polygon], dtype=float)
+        lons = np.array([p[1] for p in polygon], dtype=float)
+        e, n, _ = grid.geodetic_to_enu(lats, lons)
+        return cls([(float(a), float(b)) for a, b in polygon], np.column_stack([e, n]),
+                   float(max_alt_m))
+
+    @classmethod
+    def around_field(cls, grid: GridMap, margin_m: float, max_alt_m: float) -> Geofence:
+        """The field's rectangle grown by ``margin_m`` metres on every side."""
+        u = np.array([-margin_m, grid.width_m + margin_m, grid.width_m + margin_m, -margin_m])
+        v = np.array([-margin_m, -margin_m, grid.length_m + margin_m, grid.length_m + margin_m])
+        e, n = grid.field_to_enu(u, v)
+        lat, lon, _ = grid.enu_to_geodetic(e, n)
+        return cls([(float(a), float(b)) for a, b in zip(lat, lon, strict=True)],
+                   np.column_stack([e, n]), float(max_alt_m))
+
+    def contains_enu(
+        self, e: ArrayLike, n: ArrayLike, up: ArrayLike | None = None
+    ) -> bool | np.ndarray:
+        """Whether ENU positions (metres) are inside the polygon and, if ``up`` (metres
+        above the field's ground) is given, not above the ceiling."""
+        from matplotlib.path import Path  # lazy: only the fence check needs it
+
+        scalar = np.ndim(e) == 0 and np.ndim(n) == 0 and np.ndim(up) == 0
+        e_a, n_a = _as_float_arrays(e, n)
+        inside = Path(self.polygon_enu).contains_points(
+            np.column_stack([e_a.ravel(), n_a.ravel()])
+        ).reshape(e_a.shape)
+        if up is not None:
+            up_a = np.broadcast_to(np.asarray(up, dtype=float), e_a.shape)
+            inside &= up_a <= self.max_alt_m
+        return bool(inside) if scalar else inside
+
+    def distance_inside_m(self, e: float, n: float) -> float:
+        """Horizontal distance (metres) from an ENU point to the nearest fence edge;
+        negative when the point is outside."""
+        p = np.array([e, n], dtype=float)
+        a = self.polygon_enu
+        b = np.roll(a, -1, axis=0)
+        ab = b - a
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
+        nearest = a + t[:, None] * ab
+        d = float(np.min(np.hypot(*(nearest - p).T)))
+        return d if self.contains_enu(e, n) else -d
 
 
 def _check_grid(cols: int, rows: int) -> None:

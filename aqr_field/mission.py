@@ -1,0 +1,571 @@
+"""The mission file: a pydantic schema of the YAML and ``load_mission(path) -> Mission``.
+
+Every section rejects unknown keys, so a typo (``scout_alt`` for ``scout_m``) is an
+error, not a silently ignored setting. ``load_mission`` collects every problem in the
+file and raises one ``MissionError`` holding one line per problem, each naming the file
+and the field path (``missions/x.yaml: vehicles[1].connection: ...``).
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import re
+import types
+import typing
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from aqr_field.errors import MissionError
+from aqr_field.geo import Geofence, GridMap
+
+__all__ = [
+    "Altitudes",
+    "Bounds",
+    "Mission",
+    "VehicleSpec",
+    "load_mission",
+    "parse_connection_url",
+]
+
+# a field this big is almost certainly a typo in the bounds (beyond visual line of sight
+# many times over for the small drones the toolkit is for)
+MAX_FIELD_SIZE_M = 20_000.0
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegativeFloat = Annotated[float, Field(ge=0)]
+
+
+def _problem(field: str | None, message: str) -> PydanticCustomError:
+    """A validation error about sub-field ``field`` of the model being validated."""
+    return PydanticCustomError("mission", "{message}", {"message": message, "sub_field": field})
+
+
+class _Section(BaseModel):
+    # strict: YAML already types its values; "15 m" or "yes" where a number belongs is an
+    # error rather than a guess
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+# ---------------------------------------------------------------------------- field
+class Bounds(_Section):
+    """A north-aligned lat/lon box (the paper's Eq. 7), degrees."""
+
+    lat_min: Annotated[float, Field(ge=-90, le=90)]
+    lon_min: Annotated[float, Field(ge=-180, le=180)]
+    lat_max: Annotated[float, Field(ge=-90, le=90)]
+    lon_max: Annotated[float, Field(ge=-180, le=180)]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Bounds:
+        if self.lat_min >= self.lat_max:
+            raise _problem("lat_max", f"must be greater than lat_min ({self.lat_min}), "
+                                      f"got {self.lat_max}")
+        if self.lon_min >= self.lon_max:
+            raise _problem("lon_max", f"must be greater than lon_min ({self.lon_min}), "
+                                      f"got {self.lon_max} (fields across the antimeridian "
+                                      "are not supported)")
+        return self
+
+
+class Corner(_Section):
+    """The field's origin corner (col 0, row 0), degrees."""
+
+    lat: Annotated[float, Field(gt=-90, lt=90)]
+    lon: Annotated[float, Field(ge=-180, le=180)]
+
+
+class FieldSpec(_Section):
+    """Either ``bounds``, or ``corner`` + ``heading_deg`` + ``width_m`` + ``length_m``."""
+
+    bounds: Bounds | None = None
+    corner: Corner | None = None
+    heading_deg: Annotated[float, Field(ge=-360, le=360)] | None = None
+    width_m: PositiveFloat | None = None
+    length_m: PositiveFloat | None = None
+    ground_alt_amsl_m: Annotated[float, Field(ge=-500, le=9000)] = 0.0
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> FieldSpec:
+        corner_keys = {"corner": self.corner, "heading_deg": self.heading_deg,
+                       "width_m": self.width_m, "length_m": self.length_m}
+        given = [k for k, v in corner_keys.items() if v is not None]
+        if self.bounds is not None:
+            if given:
+                raise _problem(given[0], "give either bounds or corner + heading_deg + "
+                                         "width_m + length_m, not both")
+            return self
+        if not given:
+            raise _problem("bounds", "the field needs bounds, or corner + heading_deg + "
+                                     "width_m + length_m")
+        missing = [k for k in corner_keys if k not in given]
+        if missing:
+            raise _problem(missing[0], "required when the field is given by its corner")
+        return self
+
+
+class GridSpec(_Section):
+    cols: Annotated[int, Field(ge=1, le=100)] = 10
+    rows: Annotated[int, Field(ge=1, le=100)] = 10
+
+
+class CaptureGridSpec(GridSpec):
+    cols: Annotated[int, Field(ge=1, le=100)] = 5
+    rows: Annotated[int, Field(ge=1, le=100)] = 5
+
+
+# ---------------------------------------------------------------------------- flight
+class Altitudes(_Section):
+    """Flight altitudes, metres above the field's ground."""
+
+    scout_m: PositiveFloat = 15.0
+    capture_m: PositiveFloat = 4.0
+    orbit_passes_m: Annotated[list[PositiveFloat], Field(min_length=1, max_length=10)] = [0.5, 2.0]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Altitudes:
+        if self.capture_m >= self.scout_m:
+            raise _problem("capture_m", f"must be below scout_m ({self.scout_m} m), "
+                                        f"got {self.capture_m} m")
+        for i, h in enumerate(self.orbit_passes_m):
+            if h >= self.scout_m:
+                raise _problem(f"orbit_passes_m[{i}]",
+                               f"must be below scout_m ({self.scout_m} m), got {h} m")
+        return self
+
+
+class Speeds(_Section):
+    """Horizontal cruise and capture speeds, vertical climb/descent speed, m/s."""
+
+    cruise_m_s: Annotated[float, Field(gt=0, le=25)] = 5.0
+    capture_m_s: Annotated[float, Field(gt=0, le=25)] = 2.0
+    climb_m_s: Annotated[float, Field(gt=0, le=10)] = 2.0
+
+
+class ScoutSpec(_Section):
+    route: Literal["value-coverage", "greedy", "lawnmower"] = "value-coverage"
+    steps: Annotated[int, Field(ge=1, le=10_000)] = 200
+
+
+class CaptureSpec(_Section):
+    steps: Annotated[int, Field(ge=1, le=10_000)] = 50
+    top_k: Annotated[int, Field(ge=1)] = 5
+
+
+class OrbitSpec(_Section):
+    radius_m: Annotated[float, Field(gt=0, le=20)] = 1.2
+    azimuths: Annotated[int, Field(ge=1, le=36)] = 6
+
+
+class GeofenceSpec(_Section):
+    """A margin (metres) around the field or an explicit ``polygon`` of ``[lat, lon]``."""
+
+    margin_m: Annotated[float, Field(ge=0, le=1000)] | None = None
+    polygon: Annotated[list[list[float]], Field(min_length=3)] | None = None
+    max_alt_m: PositiveFloat = 40.0
+
+    @field_validator("polygon")
+    @classmethod
+    def _vertices(cls, polygon: list[list[float]] | None) -> list[list[float]] | None:
+        if polygon is None:
+            return None
+        for i, vertex in enumerate(polygon):
+            if len(vertex) != 2:
+                raise _problem(f"polygon[{i}]", f"a vertex is [lat, lon], got {vertex}")
+            lat, lon = vertex
+            if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+                raise _problem(f"polygon[{i}]", f"[lat, lon] out of range: {vertex}")
+        return polygon
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> GeofenceSpec:
+        if self.margin_m is not None and self.polygon is not None:
+            raise _problem("polygon", "give either margin_m or polygon, not both")
+        return self
+
+
+class BatterySpec(_Section):
+    reserve_frac: Annotated[float, Field(ge=0, lt=1)] = 0.25
+    capacity_min: Annotated[float, Field(gt=0, le=600)] = 20.0
+
+
+class SafetySpec(_Section):
+    min_clearance_m: NonNegativeFloat = 0.5
+    link_loss_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
+    command_retries: Annotated[int, Field(ge=0, le=20)] = 3
+
+
+# ---------------------------------------------------------------------------- vehicles
+_HOST = r"(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]*)"
+_NET_URL = re.compile(rf"^(udpin|udpout|tcpin|tcpout)://({_HOST}):(\d+)$")
+_SERIAL_URL = re.compile(r"^(serial|serial_flowcontrol)://(/?[^:]+|[A-Za-z]+\d+):(\d+)$")
+CONNECTION_FORMS = (
+    "udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, tcpout://HOST:PORT, "
+    "serial:///dev/DEVICE:BAUD or serial_flowcontrol:///dev/DEVICE:BAUD"
+)
+
+
+def parse_connection_url(url: str) -> dict[str, Any]:
+    """Split a MAVSDK connection URL into its parts; ``ValueError`` says what is wrong."""
+    m = _NET_URL.match(url)
+    if m:
+        scheme, host, port = m.group(1), m.group(2), int(m.group(3))
+        if not 1 <= port <= 65535:
+            raise ValueError(f"port {port} is out of range 1-65535")
+        if scheme.endswith("out") and host in ("", "0.0.0.0"):
+            raise ValueError(f"{scheme} needs the remote host to send to, got '{host}'")
+        return {"scheme": scheme, "host": host, "port": port}
+    m = _SERIAL_URL.match(url)
+    if m:
+        baud = int(m.group(3))
+        if baud < 1200:
+            raise ValueError(f"baud rate {baud} is too low (e.g. 57600 or 921600)")
+        return {"scheme": m.group(1), "device": m.group(2), "baud": baud}
+    hint = ""
+    if url.startswith(("udp://", "tcp://")):
+        hint = f" ('{url.split(':')[0]}://' is the old form; MAVSDK 2+ wants e.g. udpin://)"
+    raise ValueError(f"not a MAVSDK connection URL: '{url}'{hint}; use {CONNECTION_FORMS}")
+
+
+class VehicleSpec(_Section):
+    """One drone: its role in the pair, how to reach it, and its name in logs."""
+
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,31}$")]
+    role: Literal["scout", "capture", "both"]
+    backend: Literal["sim", "mavsdk"]
+    connection: str | None = None
+
+    @model_validator(mode="after")
+    def _connection(self) -> VehicleSpec:
+        if self.backend == "mavsdk":
+            if self.connection is None:
+                raise _problem("connection", "required for backend mavsdk, e.g. "
+                                             "udpin://0.0.0.0:14540 or serial:///dev/ttyACM0:57600")
+            try:
+                parse_connection_url(self.connection)
+            except ValueError as err:
+                raise _problem("connection", str(err)) from None
+        elif self.connection is not None:
+            raise _problem("connection", "only used with backend mavsdk (this vehicle is sim)")
+        return self
+
+    @property
+    def flies_scout(self) -> bool:
+        return self.role in ("scout", "both")
+
+    @property
+    def flies_capture(self) -> bool:
+        return self.role in ("capture", "both")
+
+
+# ---------------------------------------------------------------------------- sim
+class WindSpec(_Section):
+    mean_m_s: Annotated[float, Field(ge=0, le=25)] = 3.0
+    direction_deg: Annotated[float, Field(ge=0, lt=360)] = 270.0  # blowing from, compass
+    gust_sigma_m_s: Annotated[float, Field(ge=0, le=15)] = 1.0
+    gust_tau_s: PositiveFloat = 5.0
+
+
+class GpsGlitchSpec(_Section):
+    """A fixed jump added to every fix for a while (the EKF innovation gate's test)."""
+
+    start_s: NonNegativeFloat
+    duration_s: PositiveFloat
+    offset_enu_m: Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class GpsSpec(_Section):
+    sigma_m: Annotated[float, Field(ge=0, le=50)] = 1.0
+    bias_sigma_m: Annotated[float, Field(ge=0, le=50)] = 1.5
+    bias_tau_s: PositiveFloat = 30.0
+    glitch: GpsGlitchSpec | None = None
+
+
+class PlantationSpec(_Section):
+    rows: Annotated[int, Field(ge=1, le=30)] = 30
+    plants_per_row: Annotated[int, Field(ge=1, le=50)] = 50
+
+
+class SimSpec(_Section):
+    seed: Annotated[int, Field(ge=0)] = 0
+    wind: WindSpec = WindSpec()
+    gps: GpsSpec = GpsSpec()
+    plantation: PlantationSpec = PlantationSpec()
+
+
+# ---------------------------------------------------------------------------- mission
+class Mission(_Section):
+    """A whole mission file. Build it with :func:`load_mission` so paths resolve."""
+
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")]
+    description: str | None = None
+    field: FieldSpec
+    grid: GridSpec = GridSpec()
+    capture_grid: CaptureGridSpec = CaptureGridSpec()
+    altitudes: Altitudes = Altitudes()
+    speeds: Speeds = Speeds()
+    scout: ScoutSpec = ScoutSpec()
+    capture: CaptureSpec = CaptureSpec()
+    orbit: OrbitSpec = OrbitSpec()
+    geofence: GeofenceSpec = GeofenceSpec()
+    battery: BatterySpec = BatterySpec()
+    safety: SafetySpec = SafetySpec()
+    vehicles: Annotated[list[VehicleSpec], Field(min_length=1)]
+    policy: str | None = None
+    output: str
+    sim: SimSpec = SimSpec()
+
+    _source: Path | None = PrivateAttr(default=None)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Mission:
+        seen: dict[str, int] = {}
+        for i, v in enumerate(self.vehicles):
+            if v.name in seen:
+                raise _problem(f"vehicles[{i}].name",
+                               f"'{v.name}' is already the name of vehicles[{seen[v.name]}]")
+            seen[v.name] = i
+        for role, flies in (("scout", "flies_scout"), ("capture", "flies_capture")):
+            holders = [i for i, v in enumerate(self.vehicles) if getattr(v, flies)]
+            if not holders:
+                raise _problem("vehicles", f"no vehicle flies the {role} role (role {role} "
+                                           "or both)")
+            if len(holders) > 1:
+                raise _problem(f"vehicles[{holders[1]}].role",
+                               f"vehicles[{holders[0]}] already flies the {role} role; "
+                               "give one scout + one capture vehicle, or one 'both'")
+        if self.altitudes.scout_m > self.geofence.max_alt_m:
+            raise _problem("altitudes.scout_m", f"{self.altitudes.scout_m} m is above the "
+                                                f"geofence ceiling geofence.max_alt_m "
+                                                f"({self.geofence.max_alt_m} m)")
+        cells = self.grid.cols * self.grid.rows
+        if self.capture.top_k > cells:
+            raise _problem("capture.top_k", f"{self.capture.top_k} is more than the grid's "
+                                            f"{cells} cells")
+        try:
+            grid = self.grid_map()
+        except ValueError as err:
+            raise _problem("field", str(err)) from None
+        if max(grid.width_m, grid.length_m) > MAX_FIELD_SIZE_M:
+            raise _problem("field", f"{grid.width_m:.0f} m x {grid.length_m:.0f} m is larger "
+                                    f"than {MAX_FIELD_SIZE_M / 1000:.0f} km; check the "
+                                    "coordinates")
+        if self.geofence.polygon is not None:
+            fence = self.geofence_area()
+            corners = [grid.geodetic_to_enu(lat, lon) for lat, lon in grid.field_corners()]
+            outside = [i for i, (e, n, _) in enumerate(corners)
+                       if fence.distance_inside_m(float(e), float(n)) < 0]
+            if outside:
+                raise _problem("geofence.polygon", f"does not contain the field (corner "
+                                                   f"{outside[0]} of the field is outside)")
+        return self
+
+    # ------------------------------------------------------------------ derived
+    def grid_map(self) -> GridMap:
+        """The scout grid over the field, ENU origin on the ground at the origin corner."""
+        f = self.field
+        kwargs = {"cols": self.grid.cols, "rows": self.grid.rows,
+                  "origin_alt": f.ground_alt_amsl_m}
+        if f.bounds is not None:
+            b = f.bounds
+            return GridMap.from_bounds(b.lat_min, b.lon_min, b.lat_max, b.lon_max, **kwargs)
+        assert f.corner is not None and f.width_m is not None and f.length_m is not None
+        return GridMap.from_corner(f.corner.lat, f.corner.lon, f.heading_deg or 0.0,
+                                   f.width_m, f.length_m, **kwargs)
+
+    def geofence_area(self) -> Geofence:
+        """The fence: the explicit polygon, or the field grown by ``margin_m`` (default 15)."""
+        grid = self.grid_map()
+        g = self.geofence
+        if g.polygon is not None:
+            return Geofence.from_polygon(grid, [(p[0], p[1]) for p in g.polygon], g.max_alt_m)
+        return Geofence.around_field(grid, 15.0 if g.margin_m is None else g.margin_m,
+                                     g.max_alt_m)
+
+    @property
+    def source(self) -> Path | None:
+        """The file this mission was loaded from, if any."""
+        return self._source
+
+    def resolve(self, path: str | Path) -> Path:
+        """A path from the mission file, relative to the file's folder (or the cwd)."""
+        p = Path(path).expanduser()
+        if p.is_absolute():
+            return p
+        base = self._source.parent if self._source is not None else Path.cwd()
+        return (base / p).resolve()
+
+    @property
+    def policy_path(self) -> Path | None:
+        return None if self.policy is None else self.resolve(self.policy)
+
+    @property
+    def output_dir(self) -> Path:
+        return self.resolve(self.output)
+
+    def vehicle_for(self, role: Literal["scout", "capture"]) -> VehicleSpec:
+        """The vehicle flying ``role`` (validation guarantees exactly one)."""
+        attr = "flies_scout" if role == "scout" else "flies_capture"
+        return next(v for v in self.vehicles if getattr(v, attr))
+
+
+# ---------------------------------------------------------------------------- loading
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """Safe YAML that refuses a key given twice in one mapping (PyYAML keeps the last)."""
+
+
+def _construct_unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep=False):
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key '{key}' (first on line {seen[key] + 1})",
+                key_node.start_mark)
+        seen[key] = key_node.start_mark.line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+                                 _construct_unique_mapping)
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read and validate a mission file; ``MissionError`` lists every problem found."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MissionError(f"{path}: no such mission file") from None
+    except IsADirectoryError:
+        raise MissionError(f"{path}: is a folder, not a mission file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
+        raise MissionError(f"{path}: cannot read the mission file: {reason}") from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as err:
+        raise MissionError(f"{path}: {_yaml_problem(err)}") from None
+    if data is None:
+        raise MissionError(f"{path}: the file is empty; a mission is a YAML mapping "
+                           "(see missions/demo.yaml)")
+    if not isinstance(data, dict):
+        raise MissionError(f"{path}: a mission is a YAML mapping of sections (name:, field:, "
+                           f"...), got a {_yaml_type(data)}")
+    try:
+        mission = Mission.model_validate(data)
+    except ValidationError as err:
+        raise MissionError([f"{path}: {line}" for line in _problem_lines(err)]) from None
+    mission._source = path.resolve()
+    return mission
+
+
+def _yaml_problem(err: yaml.YAMLError) -> str:
+    mark = getattr(err, "problem_mark", None)
+    problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return f"YAML syntax error: {where}{problem}"
+
+
+def _yaml_type(value: Any) -> str:
+    return {list: "list", str: "string", int: "number", float: "number", bool: "boolean"}.get(
+        type(value), type(value).__name__)
+
+
+def _format_loc(loc: tuple[str | int, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + part
+    return out or "(top level)"
+
+
+def _problem_lines(err: ValidationError) -> list[str]:
+    lines = []
+    for e in err.errors(include_url=False):
+        loc = tuple(e["loc"])
+        ctx = e.get("ctx") or {}
+        message = e["msg"]
+        if e["type"] == "mission":
+            if ctx.get("sub_field"):
+                # a sub-field path may itself hold an index, e.g. "vehicles[1].name"
+                path = _format_loc(loc)
+                sub = ctx["sub_field"]
+                path = sub if path == "(top level)" else f"{path}.{sub}"
+                path = path.replace(".[", "[")
+            else:
+                path = _format_loc(loc)
+            lines.append(f"{path}: {ctx.get('message', message)}")
+            continue
+        if e["type"] == "extra_forbidden":
+            lines.append(f"{_format_loc(loc)}: {_unknown_key_message(loc)}")
+            continue
+        if e["type"] == "missing":
+            lines.append(f"{_format_loc(loc)}: required but missing")
+            continue
+        got = e.get("input")
+        suffix = "" if isinstance(got, dict | list) else f" (got {_show(got)})"
+        lines.append(f"{_format_loc(loc)}: {_lower_first(message)}{suffix}")
+    return lines
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, float) and math.isnan(value):
+        return "nan"
+    return repr(value) if isinstance(value, str) else str(value).lower() \
+        if isinstance(value, bool) or value is None else str(value)
+
+
+def _lower_first(message: str) -> str:
+    return message[:1].lower() + message[1:]
+
+
+def _unknown_key_message(loc: tuple[str | int, ...]) -> str:
+    allowed = _allowed_keys(loc[:-1])
+    if not allowed:
+        return "unknown key"
+    close = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
+    hint = f"; did you mean '{close[0]}'?" if close else ""
+    return f"unknown key{hint} (allowed: {', '.join(allowed)})"
+
+
+def _allowed_keys(loc: tuple[str | int, ...]) -> list[str]:
+    """The keys a section at ``loc`` accepts, found by walking the schema."""
+    model: Any = Mission
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        field = model.model_fields.get(part) if isinstance(model, type) else None
+        if field is None:
+            return []
+        model = _model_in(field.annotation)
+        if model is None:
+            return []
+    return list(model.model_fields) if isinstance(model, type) else []
+
+
+def _model_in(annotation: Any) -> type[BaseModel] | None:
+    """The pydantic model inside ``X | None``, ``list[X]`` or ``Annotated[X, ...]``."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType, list, typing.Annotated):
+        for arg in typing.get_args(annotation):
+            found = _model_in(arg)
+            if found is not None:
+                return found
+    return None
