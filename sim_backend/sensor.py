@@ -80,13 +80,9 @@ def coverage_matrix(plantation: Plantation, xy: np.ndarray, radius_m: float) -> 
     (k, n_positive) bool
         Column ``j`` is the ``j``-th positive plant, ``np.flatnonzero(plantation.positive)[j]``.
     """
-    pos_idx = np.flatnonzero(plantation.positive)
-    out = np.zeros((xy.shape[0], pos_idx.shape[0]), dtype=bool)
-    if pos_idx.shape[0] == 0:
-        return out
-    column = np.full(len(plantation), -1, dtype=np.intp)
-    column[pos_idx] = np.arange(pos_idx.shape[0])
-    for i, near in enumerate(plantation.query_radius_many(np.asarray(xy, float), radius_m)):
-        cols = column[near]
-        out[i, cols[cols >= 0]] = True
-    return out
+    pos = plantation.positive
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    # dense distances: k x n_positive is small (100 cells x ~250 positives), and exact
+    dx = xy[:, 0:1] - plantation.x_m[pos][None, :]
+    dy = xy[:, 1:2] - plantation.y_m[pos][None, :]
+    return dx * dx + dy * dy <= radius_m * radius_m
