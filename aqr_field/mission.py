@@ -9,6 +9,7 @@ and the field path (``missions/x.yaml: vehicles[1].connection: ...``).
 from __future__ import annotations
 
 import difflib
+import ipaddress
 import math
 import re
 import types
@@ -208,23 +209,36 @@ class SafetySpec(_Section):
 
 
 # ---------------------------------------------------------------------------- vehicles
-_HOST = r"(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]*)"
-_NET_URL = re.compile(rf"^(udpin|udpout|tcpin|tcpout)://({_HOST}):(\d+)$")
+_NET_URL = re.compile(r"^(udpin|udpout|tcpin|tcpout)://([^:/]*):(\d+)$")
 _SERIAL_URL = re.compile(r"^(serial|serial_flowcontrol)://(/?[^:]+|[A-Za-z]+\d+):(\d+)$")
+_HOSTNAME = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9\-.]*[A-Za-z0-9])?$")
 CONNECTION_FORMS = (
-    "udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, tcpout://HOST:PORT, "
+    "udpin://IP:PORT, udpout://HOST:PORT, tcpin://IP:PORT, tcpout://HOST:PORT, "
     "serial:///dev/DEVICE:BAUD or serial_flowcontrol:///dev/DEVICE:BAUD"
 )
 
 
 def parse_connection_url(url: str) -> dict[str, Any]:
-    """Split a MAVSDK connection URL into its parts; ``ValueError`` says what is wrong."""
+    """Split a MAVSDK connection URL into its parts; ``ValueError`` says what is wrong.
+
+    The rules are MAVSDK 2+'s (``cli_arg.cpp``): ``udpin``/``tcpin`` listen on a local
+    IPv4 address (``0.0.0.0`` for every interface), ``udpout``/``tcpout`` send to a
+    remote host, serial devices take a baud rate.
+    """
     m = _NET_URL.match(url)
     if m:
         scheme, host, port = m.group(1), m.group(2), int(m.group(3))
         if not 1 <= port <= 65535:
             raise ValueError(f"port {port} is out of range 1-65535")
-        if scheme.endswith("out") and host in ("", "0.0.0.0"):
+        if scheme.endswith("in"):
+            try:
+                ipaddress.IPv4Address(host)
+            except ValueError:
+                raise ValueError(
+                    f"{scheme} listens on a local IPv4 address, got '{host}' "
+                    f"(use 0.0.0.0 for every interface: {scheme}://0.0.0.0:{port})"
+                ) from None
+        elif host in ("", "0.0.0.0") or not _HOSTNAME.match(host):
             raise ValueError(f"{scheme} needs the remote host to send to, got '{host}'")
         return {"scheme": scheme, "host": host, "port": port}
     m = _SERIAL_URL.match(url)
@@ -235,7 +249,7 @@ def parse_connection_url(url: str) -> dict[str, Any]:
         return {"scheme": m.group(1), "device": m.group(2), "baud": baud}
     hint = ""
     if url.startswith(("udp://", "tcp://")):
-        hint = f" ('{url.split(':')[0]}://' is the old form; MAVSDK 2+ wants e.g. udpin://)"
+        hint = f" ('{url.split(':')[0]}://' is deprecated in MAVSDK 2+; use e.g. udpin://)"
     raise ValueError(f"not a MAVSDK connection URL: '{url}'{hint}; use {CONNECTION_FORMS}")
 
 

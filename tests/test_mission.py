@@ -125,6 +125,7 @@ def test_connection_urls_accepted(url, expected):
 
 @pytest.mark.parametrize(
     "url", ["udp://:14540", "udpin://0.0.0.0", "udpin://0.0.0.0:70000", "udpout://:14550",
+            "udpin://:14540", "udpin://localhost:14540", "udpin://[::1]:14540",
             "serial:///dev/ttyACM0", "serial:///dev/ttyACM0:9x", "http://x:1", "14540"],
 )
 def test_connection_urls_refused(url):
