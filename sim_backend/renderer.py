@@ -1,0 +1,419 @@
+"""Camera images of the simulated plantation, drawn with OpenCV on uint8.
+
+What the camera sees, far to near (painter's order):
+
+* sky above the horizon (oblique views), a vertical gradient;
+* the ground: a pre-made, tileable texture of the field (red latosol soil with noise,
+  mulch under the rows, grass strips between them, rows 3.5 m apart) mapped onto
+  the ground plane z = 0 through its homography (``cv2.warpPerspective``), hazed
+  with distance;
+* plant shadows, cast away from a sun whose direction changes per frame;
+* plants, each drawn as the projection of its canopy volume: a vertical cylinder of
+  the plant's canopy radius from the ground to its height, the same volume
+  ``aqr_field.camera`` boxes, so the labels fit what is drawn. The silhouette is the
+  convex hull of the projected volume (clipped at the near plane), filled in a
+  shaded base colour, with leaf clusters lit by the sun inside it. Colours by stage:
+  healthy stages green (flowering with white blossom, fruiting with red cherries),
+  diseased yellowed with rust-orange and brown spots, dead grey-brown, sparse twigs.
+
+Then per-frame light and colour jitter (white balance, exposure, gamma) and sensor
+noise. Sizes come from the plant arrays (the generator sizes plants by stage).
+``background="plain"`` draws plants alone on a flat grey, for tests that compare the
+drawn pixels with the label boxes.
+
+Frames: world ENU metres (x east, y north, z up); camera: OpenCV (x right, y down,
+z forward), ``x_cam = R @ x_world + t``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import cv2
+import numpy as np
+
+__all__ = ["render", "NEAR_M", "CANOPY_RING", "canopy_volume_points"]
+
+NEAR_M = 0.01  # near clipping plane, metres in front of the lens (as aqr_field.camera)
+CANOPY_RING = 24  # samples around the cylinder's top and bottom circles
+
+_ROW_SPACING_M = 3.5
+_TEX_M_PER_PX = 0.01
+_TEX_SIZE = (700, 600)  # (width across rows = 2 row spacings, length along rows), pixels
+_SHIFT = 4  # sub-pixel bits for cv2 polygon drawing
+_SCALE = 1 << _SHIFT
+_PLAIN_GREY = (128, 128, 128)
+
+# base BGR colours per stage code (seedling .. dead), before lighting
+_STAGE_BASE = np.array(
+    [
+        (60, 170, 110),  # seedling: light green
+        (50, 145, 70),  # young
+        (35, 110, 40),  # mature: dark glossy green
+        (35, 110, 40),  # flowering
+        (35, 105, 45),  # fruiting
+        (40, 150, 160),  # diseased: yellowed
+        (95, 105, 115),  # dead: grey-brown
+    ],
+    dtype=np.float64,
+)
+_BLOSSOM = (235, 245, 245)
+_CHERRY = (40, 40, 190)
+_RUST = (20, 110, 220)
+_LESION = (30, 55, 95)
+_TWIG = (55, 70, 90)
+
+
+def canopy_volume_points(x: float, y: float, height: float, radius: float, n: int = CANOPY_RING):
+    """(2n, 3) ENU points on the top and bottom circles of a plant's canopy cylinder, metres.
+
+    Their convex hull is the cylinder up to the sampling (the polygon is inscribed; at
+    n = 24 its radius is within 0.9 % of the circle's).
+    """
+    a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    ring = np.column_stack([x + radius * np.cos(a), y + radius * np.sin(a)])
+    bottom = np.column_stack([ring, np.zeros(n)])
+    top = np.column_stack([ring, np.full(n, height)])
+    return np.vstack([bottom, top])
+
+
+def _periodic_noise(shape: tuple[int, int], sigma_px: tuple[float, float], rng) -> np.ndarray:
+    """Tileable smooth noise (Gaussian-filtered white noise, filtered in Fourier space), ~N(0,1)."""
+    h, w = shape
+    white = rng.standard_normal((h, w))
+    fy = np.fft.fftfreq(h)[:, None]
+    fx = np.fft.rfftfreq(w)[None, :]
+    sy, sx = sigma_px
+    gain = np.exp(-2.0 * np.pi**2 * ((fx * sx) ** 2 + (fy * sy) ** 2))
+    out = np.fft.irfft2(np.fft.rfft2(white) * gain, s=(h, w))
+    return out / (out.std() + 1e-12)
+
+
+@functools.lru_cache(maxsize=2)
+def _field_texture(seed: int = 7) -> np.ndarray:
+    """The ground tile: columns along u (across rows), rows along v; rows at u = 0 and 3.5 m."""
+    rng = np.random.default_rng(seed)
+    w, h = _TEX_SIZE
+    u = (np.arange(w) * _TEX_M_PER_PX)[None, :]
+    fine = _periodic_noise((h, w), (1.5, 1.5), rng)
+    mid = _periodic_noise((h, w), (12.0, 12.0), rng)
+    coarse = _periodic_noise((h, w), (60.0, 60.0), rng)
+    streak = _periodic_noise((h, w), (25.0, 1.5), rng)  # grass blades along the rows
+    clods = _periodic_noise((h, w), (4.0, 4.0), rng)
+
+    soil = np.array((45.0, 70.0, 125.0))  # red latosol
+    mulch = np.array((40.0, 60.0, 85.0))  # leaf litter under the rows
+    grass = np.array((45.0, 118.0, 92.0))  # inter-row cover
+    # distance (m) across the rows to the nearest row line, with a wavy edge
+    d_row = np.abs(((u + _ROW_SPACING_M / 2) % _ROW_SPACING_M) - _ROW_SPACING_M / 2)
+    d_row = d_row + 0.12 * mid
+    w_grass = np.clip((d_row - 0.85) / 0.25, 0.0, 1.0) * np.clip(0.75 + 0.35 * coarse, 0, 1)
+    w_mulch = np.clip((0.75 - d_row) / 0.3, 0.0, 1.0) * np.clip(0.5 + 0.5 * clods, 0, 1)
+    base = soil[None, None, :] * (1.0 + 0.10 * coarse + 0.08 * mid)[..., None]
+    base = base * (1 - w_mulch[..., None]) + mulch * w_mulch[..., None]
+    grass_px = grass[None, None, :] * (1.0 + 0.18 * streak + 0.08 * coarse)[..., None]
+    base = base * (1 - w_grass[..., None]) + grass_px * w_grass[..., None]
+    base = base * (1.0 + 0.07 * fine)[..., None]
+    return np.clip(base, 0, 255).astype(np.uint8)
+
+
+def _row_phase(plants, heading_deg: float) -> float:
+    """Offset (m) of the row lines across the rows, from the plants' positions (circular mean)."""
+    x = np.asarray(getattr(plants, "x_m", ()), dtype=float)
+    if x.size == 0:
+        return 0.0
+    h = np.radians(heading_deg)
+    u = x * np.cos(h) - np.asarray(plants.y_m, dtype=float) * np.sin(h)
+    ang = 2.0 * np.pi * u / _ROW_SPACING_M
+    return float(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean()) / (2 * np.pi) * _ROW_SPACING_M)
+
+
+def _draw_ground(img, K, R, t, heading_deg, u_phase, haze_colour) -> None:
+    """Texture onto the ground plane, sky above the horizon, distance haze."""
+    height, width = img.shape[:2]
+    tex = _field_texture()
+    h = np.radians(heading_deg)
+    c, s = np.cos(h), np.sin(h)
+    m = _TEX_M_PER_PX
+    # texture pixel (a, b) -> field (u, v) = (a m + u_phase, b m) -> ENU (x, y)
+    tex_to_world = np.array(
+        [[m * c, m * s, u_phase * c], [-m * s, m * c, -u_phase * s], [0.0, 0.0, 1.0]]
+    )
+    ground_to_img = K @ np.column_stack([R[:, 0], R[:, 1], t])
+    H = ground_to_img @ tex_to_world
+    cv2.warpPerspective(
+        tex, H, (width, height), dst=img, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP
+    )
+    # ray through pixel (u, v): d = R^T K^-1 (u, v, 1); its z is linear in (u, v)
+    cam_z = float(-(R.T @ t)[2])
+    a = (R.T @ np.linalg.inv(K))[2]
+    corners = np.array([[0, 0, 1], [width, 0, 1], [0, height, 1], [width, height, 1.0]])
+    dz_corners = corners @ a
+    if cam_z <= 0:
+        img[:] = haze_colour
+        return
+    far = np.max(np.where(dz_corners < 0, cam_z / np.maximum(-dz_corners, 1e-9), np.inf))
+    if far < 25.0:
+        return  # near-nadir view: all ground close by, no sky, no haze worth drawing
+    # sky and haze vary smoothly: compute them on a coarse grid, then upsample
+    step = 8
+    cw, ch = -(-width // step), -(-height // step)
+    cols = (np.arange(cw, dtype=np.float64) * step)[None, :]
+    rows = (np.arange(ch, dtype=np.float64) * step)[:, None]
+    dz = a[0] * cols + a[1] * rows + a[2]
+    sky_mask = dz >= -1e-4
+    depth = cam_z / np.maximum(-dz, 1e-6)  # metres along the optical axis to the ground
+    haze = np.where(sky_mask, 1.0, 1.0 - np.exp(-depth / 70.0))
+    sky_top = np.array((235.0, 190.0, 140.0))  # BGR: blue overhead
+    horizon = np.asarray(haze_colour, float)
+    up = np.clip(dz / (np.abs(a[:2]).max() * height * 0.8 + 1e-9), 0.0, 1.0)[..., None]
+    fog = np.where(sky_mask[..., None], horizon + (sky_top - horizon) * up, horizon)
+    fog = cv2.resize(fog.astype(np.uint8), (width, height), interpolation=cv2.INTER_LINEAR)
+    w_fog = cv2.resize(haze.astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
+    img[:] = cv2.blendLinear(fog, img, w_fog, 1.0 - w_fog)
+
+
+def _project(K, R, t, pts):
+    """(n, 3) world points -> (n, 2) pixels and (n,) depth along the optical axis (m)."""
+    cam = pts @ R.T + t
+    uvw = cam @ K.T
+    return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
+
+
+def _clipped_hull(K, R, t, pts) -> np.ndarray | None:
+    """Pixel hull of the convex volume spanned by ``pts``, clipped at the near plane."""
+    cam = pts @ R.T + t
+    front = cam[:, 2] >= NEAR_M
+    if not front.any():
+        return None
+    keep = cam[front]
+    if not front.all():
+        back = cam[~front]
+        # every segment from a point in front to one behind crosses the plane inside the
+        # convex volume; together with the front points they span the clipped volume
+        f = keep[:, None, :]
+        b = back[None, :, :]
+        s = (f[..., 2] - NEAR_M) / (f[..., 2] - b[..., 2])
+        cross = f + (b - f) * s[..., None]
+        keep = np.vstack([keep, cross.reshape(-1, 3)])
+    uvw = keep @ K.T
+    uv = uvw[:, :2] / uvw[:, 2:3]
+    uv = np.clip(uv, -1e5, 1e5)
+    return cv2.convexHull((uv * _SCALE).astype(np.int32))
+
+
+def _visible(K, R, t, plants, width, height) -> np.ndarray:
+    """Indices of plants whose bounding sphere meets the view frustum."""
+    x = np.asarray(plants.x_m, float)
+    y = np.asarray(plants.y_m, float)
+    hgt = np.asarray(plants.height_m, float)
+    rad = np.asarray(plants.canopy_radius_m, float)
+    centre = np.column_stack([x, y, hgt / 2]) @ R.T + t
+    rho = np.hypot(rad, hgt / 2)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    # side planes of the frustum through the camera centre, inward normals (camera frame)
+    normals = np.array(
+        [[fx, 0, cx], [-fx, 0, width - cx], [0, fy, cy], [0, -fy, height - cy]], float
+    )
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    inside = (centre @ normals.T > -rho[:, None]).all(axis=1)
+    inside &= centre[:, 2] + rho > NEAR_M
+    return np.flatnonzero(inside)
+
+
+def _plant_rng(x: float, y: float) -> np.random.Generator:
+    """Same leaves for the same plant in every frame: seeded by its position (cm)."""
+    return np.random.default_rng([int(round(v * 100)) & 0xFFFFFFFF for v in (x, y)])
+
+
+def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient) -> None:
+    hull = _clipped_hull(K, R, t, canopy_volume_points(x, y, hgt, rad))
+    if hull is None:
+        return
+    height, width = img.shape[:2]
+    bx, by, bw, bh = cv2.boundingRect(hull)
+    x0, y0 = max(bx >> _SHIFT, 0), max(by >> _SHIFT, 0)
+    x1, y1 = min(((bx + bw) >> _SHIFT) + 2, width), min(((by + bh) >> _SHIFT) + 2, height)
+    if x1 <= x0 or y1 <= y0:
+        return
+    local = hull - np.array([[x0 * _SCALE, y0 * _SCALE]], np.int32)
+    roi = img[y0:y1, x0:x1]
+    base = _STAGE_BASE[stage]
+    dead = stage == 6
+    if dead:  # leafless: ground shows through a thin veil
+        veil = roi.copy()
+        cv2.fillPoly(veil, [local], tuple(base * ambient), cv2.LINE_AA, _SHIFT)
+        cv2.addWeighted(veil, 0.75, roi, 0.25, 0.0, dst=roi)
+        canvas = roi
+    else:
+        mask = np.zeros(roi.shape[:2], np.uint8)
+        cv2.fillPoly(mask, [local], 255, cv2.LINE_8, _SHIFT)
+        canvas = roi.copy()
+        cv2.fillPoly(canvas, [local], tuple(base * (0.8 * ambient)), cv2.LINE_AA, _SHIFT)
+    size_px = max(bw, bh) / _SCALE
+    prng = _plant_rng(x, y)
+    n_leaf = int(np.clip(size_px / 1.5, 6, 400))
+    # leaf clusters on the cylinder's surface: the top cap and the sides
+    on_top = prng.random(n_leaf) < 0.4
+    ang = prng.uniform(0, 2 * np.pi, n_leaf)
+    rr = np.where(on_top, rad * np.sqrt(prng.random(n_leaf)) * 0.95, rad)
+    zz = np.where(on_top, hgt, hgt * prng.uniform(0.08, 0.97, n_leaf))
+    pts = np.column_stack([x + rr * np.cos(ang), y + rr * np.sin(ang), zz])
+    side_normals = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(n_leaf)])
+    normals = np.where(on_top[:, None], np.array([[0.0, 0.0, 1.0]]), side_normals)
+    kinds = prng.random(n_leaf)
+    tilt = prng.uniform(0, 180, n_leaf)
+    facing = np.einsum("ij,ij->i", normals, cam_pos - pts) > 0
+    uv, depth = _project(K, R, t, pts)
+    keep = facing & (depth > NEAR_M)
+    light = ambient + (1.0 - ambient) * np.clip(normals @ sun, 0.0, 1.0)
+    colours = base[None, :] * (light * (0.8 + 0.4 * kinds))[:, None]
+    if dead:
+        colours = np.array(_TWIG, float)[None, :] * light[:, None]
+    elif stage == 5:
+        spot = kinds < 0.35
+        colours[spot] = (
+            np.where((kinds[spot] < 0.2)[:, None], np.array(_RUST, float), np.array(_LESION, float))
+            * light[spot, None]
+        )
+    colours = np.clip(colours, 0, 255)
+    leaf_m = rad * (0.06 if dead else 0.11)
+    r_px = np.clip(K[0, 0] * leaf_m / np.maximum(depth, NEAR_M), 0.7, 500.0) * _SCALE
+    cu = ((uv[:, 0] - x0) * _SCALE).astype(np.int64)
+    cv = ((uv[:, 1] - y0) * _SCALE).astype(np.int64)
+    for i in np.flatnonzero(keep):
+        centre = (int(cu[i]), int(cv[i]))
+        axes = (int(r_px[i]), int(r_px[i] * 0.6))
+        colour = tuple(colours[i].tolist())
+        cv2.ellipse(canvas, centre, axes, tilt[i], 0, 360, colour, -1, cv2.LINE_AA, _SHIFT)
+        if stage == 3 and kinds[i] > 0.7:  # blossom
+            cv2.circle(canvas, centre, axes[1] // 2, _BLOSSOM, -1, cv2.LINE_AA, _SHIFT)
+        elif stage == 4 and kinds[i] > 0.65:  # cherries
+            cv2.circle(canvas, centre, axes[1] // 2, _CHERRY, -1, cv2.LINE_AA, _SHIFT)
+    if dead:
+        # twigs from the stem to the rim of the volume, so the sparse plant spans its box
+        n_twig = int(np.clip(size_px / 6.0, 6, 40))
+        tang = prng.uniform(0, 2 * np.pi, n_twig)
+        tz = prng.uniform(0.3, 1.0, n_twig) * hgt
+        tips = np.column_stack([x + rad * np.cos(tang), y + rad * np.sin(tang), tz])
+        stem = np.column_stack([np.full(n_twig, x), np.full(n_twig, y), tz * 0.4])
+        uv_a, d_a = _project(K, R, t, stem)
+        uv_b, d_b = _project(K, R, t, tips)
+        thick = max(1, int(size_px / 120))
+        for pa, pb, da, db in zip(uv_a, uv_b, d_a, d_b, strict=True):
+            if da > NEAR_M and db > NEAR_M:
+                pa_i = (int((pa[0] - x0) * _SCALE), int((pa[1] - y0) * _SCALE))
+                pb_i = (int((pb[0] - x0) * _SCALE), int((pb[1] - y0) * _SCALE))
+                cv2.line(canvas, pa_i, pb_i, _TWIG, thick, cv2.LINE_AA, _SHIFT)
+        cv2.polylines(canvas, [local], True, _TWIG, thick, cv2.LINE_AA, _SHIFT)
+    if not dead:
+        np.copyto(roi, canvas, where=(mask > 0)[..., None])
+
+
+def _draw_shadows(img, K, R, t, plants, idx, sun) -> None:
+    """Darken the ground where each plant's cylinder blocks the sun."""
+    if sun[2] <= 0.05 or len(idx) == 0:
+        return
+    mask = np.zeros(img.shape[:2], np.uint8)
+    shift = -sun[:2] / sun[2]  # ground offset per metre of height, away from the sun
+    for i in idx:
+        x, y = float(plants.x_m[i]), float(plants.y_m[i])
+        hgt, rad = float(plants.height_m[i]), float(plants.canopy_radius_m[i])
+        pts = canopy_volume_points(x, y, 0.0, rad, 12)[:12]
+        top = pts.copy()
+        top[:, :2] += shift * hgt * 0.85
+        hull = _clipped_hull(K, R, t, np.vstack([pts, top]))
+        if hull is not None:
+            cv2.fillPoly(mask, [hull], 255, cv2.LINE_8, _SHIFT)
+    mask = cv2.GaussianBlur(mask, (0, 0), 2.0)
+    keep = cv2.cvtColor(255 - (mask * 0.45).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    cv2.multiply(img, keep, dst=img, scale=1.0 / 255.0)
+
+
+@functools.lru_cache(maxsize=4)
+def _grain(shape: tuple[int, ...]) -> np.ndarray:
+    """Sensor noise, sigma 3 levels; made once per image size (drawing it per frame is slow)."""
+    return np.random.default_rng(11).normal(0.0, 3.0, shape).round().astype(np.int16)
+
+
+def _colour_jitter(img, rng, noise: bool) -> None:
+    """Per-frame white balance, exposure and gamma (one LUT per channel), plus sensor noise."""
+    gains = rng.uniform(0.92, 1.08, 3) * rng.uniform(0.85, 1.15)
+    gamma = rng.uniform(0.9, 1.1)
+    levels = np.arange(256, dtype=np.float64) / 255.0
+    lut = np.stack([np.clip(255.0 * (levels**gamma) * g, 0, 255) for g in gains], axis=-1)
+    cv2.LUT(img, lut.astype(np.uint8).reshape(256, 1, 3), dst=img)
+    if noise:
+        grain = _grain(img.shape)
+        flip = int(rng.integers(-1, 3))  # one of four mirror images of the cached grain
+        grain = grain if flip == 2 else cv2.flip(grain, flip)
+        cv2.add(img, grain, dst=img, dtype=cv2.CV_8U)
+
+
+def render(
+    camera_K: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    width: int,
+    height: int,
+    plants,
+    rng: np.random.Generator | int | None = None,
+    *,
+    background: str = "field",
+    row_heading_deg: float = 0.0,
+) -> np.ndarray:
+    """One BGR uint8 frame (height, width, 3) of the plantation from a pinhole camera.
+
+    Parameters
+    ----------
+    camera_K : (3, 3) array
+        Intrinsics, pixels.
+    R, t : (3, 3), (3,) arrays
+        World ENU (m) -> camera (OpenCV axes): ``x_cam = R @ x_world + t``, t in metres.
+    width, height : int
+        Image size, pixels.
+    plants : plant map
+        Arrays ``x_m, y_m`` (ENU, m), ``height_m``, ``canopy_radius_m`` (m), ``stage``
+        (codes 0..6 as ``sim_backend.plantation.STAGES``).
+    rng : numpy Generator or seed
+        Draws the frame's light (sun, exposure, white balance) and sensor noise.
+    background : {"field", "plain"}
+        ``"plain"``: plants on flat grey, no shadows, sky or noise (for label tests).
+    row_heading_deg : float
+        Compass bearing of the rows, degrees (0: rows run north-south).
+    """
+    if background not in ("field", "plain"):
+        raise ValueError(f"background must be 'field' or 'plain', got {background!r}")
+    if width < 1 or height < 1:
+        raise ValueError(f"image size must be positive, got {width}x{height}")
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    K = np.asarray(camera_K, float)
+    R = np.asarray(R, float)
+    t = np.asarray(t, float).reshape(3)
+    cam_pos = -R.T @ t
+    sun_az = rng.uniform(0, 2 * np.pi)
+    sun_el = np.radians(rng.uniform(35, 75))
+    sun = np.array(
+        [np.cos(sun_el) * np.sin(sun_az), np.cos(sun_el) * np.cos(sun_az), np.sin(sun_el)]
+    )
+    ambient = rng.uniform(0.45, 0.6)
+
+    img = np.empty((height, width, 3), np.uint8)
+    idx = _visible(K, R, t, plants, width, height)
+    if background == "plain":
+        img[:] = _PLAIN_GREY
+    else:
+        haze = (200, 205, 210)
+        _draw_ground(img, K, R, t, row_heading_deg, _row_phase(plants, row_heading_deg), haze)
+        _draw_shadows(img, K, R, t, plants, idx, sun)
+    if len(idx):
+        x = np.asarray(plants.x_m, float)[idx]
+        y = np.asarray(plants.y_m, float)[idx]
+        hgt = np.asarray(plants.height_m, float)[idx]
+        rad = np.asarray(plants.canopy_radius_m, float)[idx]
+        stage = np.asarray(plants.stage)[idx].astype(int)
+        depth = (np.column_stack([x, y, hgt / 2]) @ R.T + t)[:, 2]
+        for j in np.argsort(-depth):  # painter's order: far to near
+            _draw_plant(img, K, R, t, cam_pos, x[j], y[j], hgt[j], rad[j], stage[j], sun, ambient)
+    _colour_jitter(img, rng, noise=background == "field")
+    return img
