@@ -19,6 +19,7 @@ from numpy.lib import format as npy_format
 
 from aqr_field.errors import PolicyError
 from aqr_field.policy.archive import read_members
+from aqr_field.policy.capture_state import STATE_DIM
 
 __all__ = [
     "ACTIONS",
@@ -31,22 +32,22 @@ __all__ = [
 ]
 
 ACTIONS = ("N", "S", "E", "W", "CAPTURE")
-STATE_DIM = 10
 HIDDEN = (64, 32)
 N_ACTIONS = len(ACTIONS)
 LAYER_NAMES = ("fc1", "fc2", "fc3")
 # Eq. 2: the 10-d capture state, each feature already normalised to [0, 1].
+# Eq. 2 as ``policy.capture_state`` builds it; every feature is already in [0, 1].
 STATE_FEATURES = (
-    ("x_n", "position across the capture region, 0 = west edge, 1 = east edge"),
-    ("z_n", "position along the capture region, 0 = south edge, 1 = north edge"),
-    ("col_n", "scout grid column of the drone, normalised by the grid width"),
-    ("row_n", "scout grid row of the drone, normalised by the grid height"),
-    ("Q_N", "scout table max-Q of the northern neighbour cell, normalised; 0 off-grid"),
-    ("Q_S", "scout table max-Q of the southern neighbour cell, normalised; 0 off-grid"),
-    ("Q_E", "scout table max-Q of the eastern neighbour cell, normalised; 0 off-grid"),
-    ("Q_W", "scout table max-Q of the western neighbour cell, normalised; 0 off-grid"),
-    ("steps_n", "capture steps taken / step budget"),
-    ("eps", "exploration rate the network runs with (the deployment epsilon)"),
+    ("x_n", "capture-subgrid column / (sub_cols - 1); 0 = the region's west edge cell"),
+    ("z_n", "capture-subgrid row / (sub_rows - 1); 0 = the region's south edge cell"),
+    ("col_n", "scout-grid column below the drone / (cols - 1)"),
+    ("row_n", "scout-grid row below the drone / (rows - 1)"),
+    ("Q_N", "scout max-Q of the northern neighbour, min-max normalised over the table; 0 off-grid"),
+    ("Q_S", "scout max-Q of the southern neighbour, min-max normalised over the table; 0 off-grid"),
+    ("Q_E", "scout max-Q of the eastern neighbour, min-max normalised over the table; 0 off-grid"),
+    ("Q_W", "scout max-Q of the western neighbour, min-max normalised over the table; 0 off-grid"),
+    ("steps_n", "capture steps taken / step budget, capped at 1"),
+    ("eps", "exploration rate the network acts with (the deployment epsilon at flight)"),
 )
 _LAYER_SHAPES = ((HIDDEN[0], STATE_DIM), (HIDDEN[1], HIDDEN[0]), (N_ACTIONS, HIDDEN[1]))
 _MAX_ARRAY_BYTES = 256 * 1024  # the largest real array (fc2.weight) is 8 KB
