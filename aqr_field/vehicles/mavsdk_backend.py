@@ -1,0 +1,539 @@
+"""The MAVSDK backend: ``Vehicle`` over the ``mavsdk`` v4 native binding (PX4, the MAVLink sim).
+
+One ``Mavsdk`` instance per vehicle (each its own connection and system), so two
+drones on two ports fly from one process. Every telemetry subscription runs in its
+own task and feeds bounded fan-out queues (a slow consumer loses the oldest values,
+never stalls the binding's callback thread). Every command is bounded in time;
+MAVSDK's refusals become ``CommandRejected`` and silences ``CommandTimeout``, each
+naming the vehicle, the action, MAVSDK's result and the autopilot's last status text.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import math
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+import numpy as np
+import pymap3d
+
+from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
+from aqr_field.vehicle import (
+    BatteryState,
+    CameraPoseStamp,
+    CapturedFrame,
+    GpsInfo,
+    Home,
+    PositionFix,
+    Vehicle,
+    VehicleState,
+    Velocity,
+    WallClock,
+)
+from aqr_field.vehicles.sim import _Stream
+
+log = logging.getLogger(__name__)
+
+COMMAND_TIMEOUT_S = 10.0  # above MAVSDK's own (3 tries x 0.5 s, plus a mode change first)
+GIMBAL_DISCOVERY_S = 5.0
+CAPTURE_WAIT_S = 5.0
+STATE_PERIOD_S = 1.0
+FIXED_CAMERA_PITCH_DEG = -90.0  # a vehicle without a gimbal: a nadir camera
+STATUS_TEXT_FRESH_S = 2.0
+# MAVSDK results that mean "nobody answered" rather than "the autopilot said no"
+_SILENT_RESULTS = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
+# MAVSDK flight-mode names -> the names every backend reports (PX4's short names)
+_MODE_NAMES = {"RETURN_TO_LAUNCH": "RTL"}
+
+_log_routed = False
+
+
+def route_mavsdk_logs() -> None:
+    """Send the C++ library's log lines to Python logging (``mavsdk`` logger), not stdout."""
+    global _log_routed
+    if _log_routed:
+        return
+    from mavsdk.logging import LogLevel, log_subscribe
+
+    levels = {
+        LogLevel.DEBUG: logging.DEBUG,
+        LogLevel.INFO: logging.INFO,
+        LogLevel.WARN: logging.WARNING,
+        LogLevel.ERROR: logging.ERROR,
+    }
+    mavsdk_log = logging.getLogger("mavsdk")
+
+    def handler(level, message, _file, _line) -> bool:
+        mavsdk_log.log(levels.get(level, logging.INFO), "%s", message)
+        return True  # suppress MAVSDK's own printing
+
+    log_subscribe(handler)
+    _log_routed = True
+
+
+class MavsdkVehicle(Vehicle):
+    """A PX4 autopilot (real, SITL, or ``aqr-fly sim serve``) reached through MAVSDK.
+
+    Parameters
+    ----------
+    name : str
+        The mission's name for the vehicle (used in every message).
+    connection_url : str
+        MAVSDK connection URL: ``udpin://0.0.0.0:14540`` (PX4 SITL, the built-in sim),
+        ``serial:///dev/ttyACM0:57600`` (telemetry radio / USB), ``tcpout://host:5760``.
+    origin : (lat deg, lon deg, alt m AMSL), optional
+        Origin of the ENU frame the camera poses are given in (the field's origin
+        corner); defaults to home.
+    command_timeout_s : float
+        Upper bound on any one command, s.
+    detector : callable, optional
+        ``detector(radius_m) -> plant indices``: a scout sensor, when the rehearsal
+        supplies one (the built-in sim's ground truth); real vehicles have none.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        connection_url: str,
+        *,
+        origin: tuple[float, float, float] | None = None,
+        command_timeout_s: float = COMMAND_TIMEOUT_S,
+        detector: Callable[[float], np.ndarray] | None = None,
+    ):
+        self.name = name
+        self.connection_url = connection_url
+        self.clock = WallClock()
+        self.origin = origin
+        self.command_timeout_s = command_timeout_s
+        self._detector = detector
+        self._mavsdk: Any = None
+        self._system: Any = None
+        self._tasks: list[asyncio.Task] = []
+        self._streams = {k: _Stream() for k in ("position", "velocity", "battery", "state", "gps")}
+        self.home: Home | None = None
+        self.health: Any = None
+        self.sysid: int | None = None
+        self._armed = False
+        self._in_air = False
+        self._mode = "UNKNOWN"
+        self._fix_type = 0
+        self._satellites = 0
+        self._hdop = math.nan
+        self._last_fix: PositionFix | None = None
+        self._yaw_deg = math.nan
+        self._gimbal_id: int | None = None
+        self._gimbal_controlled = False
+        self._gimbal_pitch: tuple[float, float] | None = None  # (time, pitch deg) reported
+        self._gimbal_commanded_at = -math.inf
+        self._commanded_pitch_deg = FIXED_CAMERA_PITCH_DEG
+        self._camera_id: int | None = None
+        self._captures: asyncio.Queue | None = None
+        self._noted: set[str] = set()
+        self.status_texts: collections.deque[tuple[float, str]] = collections.deque(maxlen=50)
+
+    # ------------------------------------------------------------- connection
+    async def connect(self, timeout_s: float) -> None:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.gimbal import GimbalAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        route_mavsdk_logs()
+        self._mavsdk = Mavsdk(
+            Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        )
+        try:
+            await self._mavsdk.add_any_connection(self.connection_url)
+        except MavsdkConnectionError as err:
+            await self.close()
+            raise VehicleError(
+                f"{self.name}: cannot open connection {self.connection_url!r}: {err}"
+            ) from None
+        system = await self._mavsdk.first_autopilot(timeout_s)
+        if system is None:
+            await self.close()
+            raise VehicleError(
+                f"{self.name}: no autopilot heard on {self.connection_url} within {timeout_s:g} s "
+                "(is PX4 or 'aqr-fly sim serve' running and sending to this address?)"
+            )
+        self._system = system
+        self.sysid = await system.get_system_id()
+        self.action = ActionAsync(system)
+        self.telemetry = TelemetryAsync(system)
+        self.gimbal = GimbalAsync(system)
+        t = self.telemetry
+        self._spawn("position", t.subscribe_position(), self._on_position)
+        self._spawn("velocity", t.subscribe_velocity_ned(), self._on_velocity)
+        self._spawn("battery", t.subscribe_battery(), self._on_battery)
+        self._spawn("gps-info", t.subscribe_gps_info(), self._on_gps_info)
+        self._spawn("raw-gps", t.subscribe_raw_gps(), self._on_raw_gps)
+        self._spawn("armed", t.subscribe_armed(), self._on_armed)
+        self._spawn("in-air", t.subscribe_in_air(), self._on_in_air)
+        self._spawn("flight-mode", t.subscribe_flight_mode(), self._on_flight_mode)
+        self._spawn("attitude", t.subscribe_attitude_euler(), self._on_attitude)
+        self._spawn("home", t.subscribe_home(), self._on_home)
+        self._spawn("health", t.subscribe_health(), self._on_health)
+        self._spawn("status-text", t.subscribe_status_text(), self._on_status_text)
+        self._spawn("gimbal-list", self.gimbal.subscribe_gimbal_list(), self._on_gimbal_list)
+        self._spawn("gimbal-attitude", self.gimbal.subscribe_attitude(), self._on_gimbal_attitude)
+        self._tasks.append(
+            asyncio.get_running_loop().create_task(
+                self._state_heartbeat(), name=f"{self.name}-state"
+            )
+        )
+        log.info("%s: connected to system %s on %s", self.name, self.sysid, self.connection_url)
+
+    def _spawn(
+        self, label: str, stream: AsyncIterator[Any], handler: Callable[[Any], None]
+    ) -> None:
+        async def consume() -> None:
+            try:
+                async for value in stream:
+                    handler(value)
+            except asyncio.CancelledError:
+                raise
+            except Exception as err:  # one broken stream must not take the others down
+                log.warning("%s: telemetry stream %s ended: %s", self.name, label, err)
+            finally:
+                await stream.aclose()
+
+        self._tasks.append(
+            asyncio.get_running_loop().create_task(consume(), name=f"{self.name}-{label}")
+        )
+
+    # ------------------------------------------------------------- telemetry handlers
+    def _on_position(self, p: Any) -> None:
+        if not math.isfinite(p.latitude_deg):
+            return
+        last = self._last_fix
+        if last is not None and (last.lat_deg, last.lon_deg, last.alt_amsl_m) == (
+            p.latitude_deg,
+            p.longitude_deg,
+            p.absolute_altitude_m,
+        ):
+            return  # the same estimate again carries no new information
+        fix = PositionFix(
+            self.clock.now(),
+            p.latitude_deg,
+            p.longitude_deg,
+            p.absolute_altitude_m,
+            p.relative_altitude_m,
+        )
+        self._last_fix = fix
+        self._streams["position"].publish(fix)
+
+    def _on_velocity(self, v: Any) -> None:
+        self._streams["velocity"].publish(
+            Velocity(self.clock.now(), v.east_m_s, v.north_m_s, -v.down_m_s)
+        )
+
+    def _on_battery(self, b: Any) -> None:
+        frac = b.remaining_percent / 100.0 if math.isfinite(b.remaining_percent) else math.nan
+        self._streams["battery"].publish(BatteryState(self.clock.now(), frac, b.voltage_v))
+
+    def _on_gps_info(self, g: Any) -> None:
+        self._fix_type, self._satellites = int(g.fix_type), int(g.num_satellites)
+        self._streams["gps"].publish(
+            GpsInfo(self.clock.now(), self._fix_type, self._satellites, self._hdop)
+        )
+
+    def _on_raw_gps(self, raw: Any) -> None:
+        self._hdop = float(raw.hdop)
+
+    def _publish_state(self) -> None:
+        self._streams["state"].publish(
+            VehicleState(self.clock.now(), self._armed, self._in_air, self._mode)
+        )
+
+    def _on_armed(self, armed: bool) -> None:
+        if armed != self._armed:
+            self._armed = bool(armed)
+            self._publish_state()
+
+    def _on_in_air(self, in_air: bool) -> None:
+        if in_air != self._in_air:
+            self._in_air = bool(in_air)
+            self._publish_state()
+
+    def _on_flight_mode(self, mode: Any) -> None:
+        name = _MODE_NAMES.get(mode.name, mode.name)
+        if name != self._mode:
+            self._mode = name
+            self._publish_state()
+
+    def _on_attitude(self, euler: Any) -> None:
+        self._yaw_deg = float(euler.yaw_deg) % 360.0
+
+    def _on_home(self, h: Any) -> None:
+        if math.isfinite(h.latitude_deg) and not (h.latitude_deg == 0 and h.longitude_deg == 0):
+            self.home = Home(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
+
+    def _on_health(self, health: Any) -> None:
+        self.health = health
+
+    def _on_status_text(self, st: Any) -> None:
+        self.status_texts.append((self.clock.now(), st.text))
+        log.info("%s: autopilot says [%s] %s", self.name, st.type.name, st.text)
+
+    def _on_gimbal_list(self, gimbals: Any) -> None:
+        if gimbals.gimbals and self._gimbal_id is None:
+            self._gimbal_id = int(gimbals.gimbals[0].gimbal_id)
+
+    def _on_gimbal_attitude(self, att: Any) -> None:
+        if self._gimbal_id is not None and att.gimbal_id == self._gimbal_id:
+            self._gimbal_pitch = (self.clock.now(), float(att.euler_angle_forward.pitch_deg))
+
+    async def _state_heartbeat(self) -> None:
+        """Republish the state every second, so a consumer that joins late learns it."""
+        while True:
+            await asyncio.sleep(STATE_PERIOD_S)
+            self._publish_state()
+
+    # ------------------------------------------------------------- readiness
+    async def wait_ready(self, timeout_s: float) -> Home:
+        self._require_connection()
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while True:
+            missing = self._not_ready()
+            if not missing:
+                return self.home
+            if loop.time() >= deadline:
+                raise VehicleError(
+                    f"{self.name} ({self.connection_url}): not ready after "
+                    f"{timeout_s:g} s: {', '.join(missing)}"
+                )
+            await asyncio.sleep(0.1)
+
+    def _not_ready(self) -> list[str]:
+        missing = []
+        if self._fix_type < 3:
+            missing.append(f"no 3-D GPS fix (fix type {self._fix_type})")
+        if self.home is None:
+            missing.append("home position not set")
+        h = self.health
+        if h is None:
+            missing.append("no health report yet")
+        else:
+            if not h.is_global_position_ok:
+                missing.append("global position not OK")
+            if not h.is_armable:
+                missing.append("pre-arm checks failing")
+        return missing
+
+    def _require_connection(self) -> None:
+        if self._system is None:
+            raise VehicleError(f"{self.name}: not connected (call connect first)")
+
+    # ------------------------------------------------------------- commands
+    def _last_status_text(self) -> str:
+        now = self.clock.now()
+        recent = [text for t, text in self.status_texts if now - t <= STATUS_TEXT_FRESH_S]
+        return f"; autopilot: {recent[-1]!r}" if recent else ""
+
+    async def _command(self, action_name: str, call: Callable[[], Any]) -> Any:
+        """Run one MAVSDK call, bounded in time, with MAVSDK's errors turned into ours."""
+        from mavsdk.exceptions import MavsdkError
+
+        self._require_connection()
+        try:
+            return await asyncio.wait_for(call(), self.command_timeout_s)
+        except asyncio.TimeoutError:
+            raise CommandTimeout(
+                f"{self.name}: {action_name}: no answer within "
+                f"{self.command_timeout_s:g} s on {self.connection_url}"
+            ) from None
+        except MavsdkError as err:
+            result = getattr(err, "result", None)
+            result_name = getattr(result, "name", str(err))
+            text = self._last_status_text()
+            if result_name in _SILENT_RESULTS:
+                raise CommandTimeout(
+                    f"{self.name}: {action_name}: no answer ({result_name}){text}"
+                ) from None
+            raise CommandRejected(
+                f"{self.name}: {action_name} refused by the autopilot ({result_name}){text}"
+            ) from None
+
+    async def arm(self) -> None:
+        await self._command("arm", self.action.arm)
+
+    async def disarm(self) -> None:
+        await self._command("disarm", self.action.disarm)
+
+    async def takeoff(self, alt_rel_m: float) -> None:
+        # PX4 climbs to MIS_TAKEOFF_ALT; MAVSDK sets that parameter for us
+        await self._command("takeoff altitude", lambda: self.action.set_takeoff_altitude(alt_rel_m))
+        await self._command("takeoff", self.action.takeoff)
+
+    async def goto(self, lat_deg: float, lon_deg: float, alt_rel_m: float, yaw_deg: float) -> None:
+        if self.home is None:
+            raise VehicleError(f"{self.name}: goto before home is known (call wait_ready first)")
+        alt_amsl = self.home.alt_amsl_m + alt_rel_m
+        await self._command(
+            "goto", lambda: self.action.goto_location(lat_deg, lon_deg, alt_amsl, yaw_deg)
+        )
+
+    async def set_speed(self, ground_speed_m_s: float) -> None:
+        """Cruise speed of the following gotos (MAV_CMD_DO_CHANGE_SPEED)."""
+        await self._command("set speed", lambda: self.action.set_current_speed(ground_speed_m_s))
+
+    async def hold(self) -> None:
+        await self._command("hold", self.action.hold)
+
+    async def return_to_launch(self) -> None:
+        await self._command("return to launch", self.action.return_to_launch)
+
+    async def land(self) -> None:
+        await self._command("land", self.action.land)
+
+    async def set_gimbal_pitch(self, pitch_deg: float) -> None:
+        from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
+
+        self._require_connection()
+        if self._gimbal_id is None:
+            await self._wait_for(lambda: self._gimbal_id is not None, GIMBAL_DISCOVERY_S)
+        if self._gimbal_id is None:
+            self._note_once(
+                "no-gimbal",
+                f"{self.name}: no gimbal found; the camera stays at {FIXED_CAMERA_PITCH_DEG:g} deg",
+            )
+            return
+        if not self._gimbal_controlled:
+            await self._command(
+                "gimbal take control",
+                lambda: self.gimbal.take_control(self._gimbal_id, ControlMode.PRIMARY),
+            )
+            self._gimbal_controlled = True
+        await self._command(
+            "gimbal pitch",
+            lambda: self.gimbal.set_angles(
+                self._gimbal_id, 0.0, pitch_deg, 0.0, GimbalMode.YAW_FOLLOW, SendMode.ONCE
+            ),
+        )
+        self._commanded_pitch_deg = float(pitch_deg)
+        self._gimbal_commanded_at = self.clock.now()
+
+    async def capture_frame(self) -> CapturedFrame:
+        """A pose-stamped frame; the picture itself stays on the camera (``meta['image_url']``)."""
+        self._require_connection()
+        fix = self._last_fix
+        if fix is None:
+            raise VehicleError(f"{self.name}: capture before any position arrived")
+        meta: dict[str, Any] = {"backend": "mavsdk", "sysid": self.sysid}
+        if self._camera_id is None:
+            meta["camera"] = "none"
+            if self._note_once(
+                "no-camera",
+                f"{self.name}: no MAVLink camera; frames carry the pose "
+                "and projected labels, no image",
+            ):
+                meta["note"] = "vehicle has no MAVLink camera: frames hold no image"
+        else:
+            meta.update(await self._take_photo())
+        # the gimbal's own report once it postdates our last command, else what we commanded
+        pitch = self._commanded_pitch_deg
+        reported = self._gimbal_pitch
+        if reported and reported[0] > self._gimbal_commanded_at and math.isfinite(reported[1]):
+            pitch = reported[1]
+        east, north = self._enu(fix.lat_deg, fix.lon_deg)
+        yaw = self._yaw_deg if math.isfinite(self._yaw_deg) else 0.0
+        pose = CameraPoseStamp(east, north, fix.alt_rel_m, yaw, pitch)
+        return CapturedFrame(fix.time_s, fix.lat_deg, fix.lon_deg, fix.alt_rel_m, pose, meta=meta)
+
+    async def _take_photo(self) -> dict[str, Any]:
+        await self._command("take photo", lambda: self.camera.take_photo(self._camera_id))
+        try:
+            info = await asyncio.wait_for(self._captures.get(), CAPTURE_WAIT_S)
+        except asyncio.TimeoutError:
+            return {
+                "camera": self._camera_id,
+                "image_url": None,
+                "note": f"no CAMERA_IMAGE_CAPTURED within {CAPTURE_WAIT_S:g} s",
+            }
+        return {
+            "camera": self._camera_id,
+            "image_url": info.file_url or None,
+            "capture_ok": bool(info.is_success),
+        }
+
+    async def enable_camera(self, timeout_s: float = 5.0) -> bool:
+        """Look for a MAVLink camera (component 100+) and use it for ``capture_frame``."""
+        from mavsdk.asyncio.plugins.camera import CameraAsync
+
+        self._require_connection()
+        self.camera = CameraAsync(self._system)
+        found: list[int] = []
+
+        async def first_camera() -> None:
+            async for cameras in self.camera.subscribe_camera_list():
+                if cameras.cameras:
+                    found.append(int(cameras.cameras[0].component_id))
+                    return
+
+        try:
+            await asyncio.wait_for(first_camera(), timeout_s)
+        except asyncio.TimeoutError:
+            return False
+        self._camera_id = found[0]
+        self._captures = asyncio.Queue(maxsize=16)
+        self._spawn("capture-info", self.camera.subscribe_capture_info(), self._on_capture_info)
+        return True
+
+    def _on_capture_info(self, info: Any) -> None:
+        if self._captures.full():
+            self._captures.get_nowait()
+        self._captures.put_nowait(info)
+
+    def _enu(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        origin = self.origin or (self.home.lat_deg, self.home.lon_deg, self.home.alt_amsl_m)
+        e, n, _ = pymap3d.geodetic2enu(lat_deg, lon_deg, origin[2], *origin)
+        return float(e), float(n)
+
+    def detect_positives(self, radius_m: float) -> np.ndarray:
+        """The rehearsal's scout sensor; a vehicle without one has none to offer."""
+        if self._detector is None:
+            raise VehicleError(f"{self.name}: no scout sensor on this vehicle")
+        return self._detector(radius_m)
+
+    def _note_once(self, key: str, message: str) -> bool:
+        if key in self._noted:
+            return False
+        self._noted.add(key)
+        log.warning("%s", message)
+        return True
+
+    async def _wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while not predicate() and loop.time() < deadline:
+            await asyncio.sleep(0.05)
+
+    async def close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks.clear()
+        if self._mavsdk is not None:
+            self._mavsdk.destroy()
+            self._mavsdk = None
+        self._system = None
+
+    # ------------------------------------------------------------- streams
+    def position_stream(self) -> AsyncIterator[PositionFix]:
+        return self._streams["position"].subscribe()
+
+    def velocity_stream(self) -> AsyncIterator[Velocity]:
+        return self._streams["velocity"].subscribe()
+
+    def battery_stream(self) -> AsyncIterator[BatteryState]:
+        return self._streams["battery"].subscribe()
+
+    def state_stream(self) -> AsyncIterator[VehicleState]:
+        return self._streams["state"].subscribe()
+
+    def gps_stream(self) -> AsyncIterator[GpsInfo]:
+        return self._streams["gps"].subscribe()

@@ -1,0 +1,866 @@
+"""The kinematic sim behind a MAVLink endpoint that MAVSDK (or QGC, MAVProxy) takes for PX4.
+
+One ``MavlinkSimServer`` steps one ``World`` in a background thread, at wall-clock
+speed times ``speed``, and serves one ``AutopilotEndpoint`` per simulated drone.
+Each endpoint is a UDP socket that sends to the client's port (``udpout``, as PX4
+SITL sends to 14540), so the client connects with ``udpin://0.0.0.0:PORT``.
+
+What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
+
+- HEARTBEAT 1 Hz: MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, SAFETY_ARMED bit, PX4
+  custom mode (main mode in byte 2, sub mode in byte 3).
+- Streams: SYS_STATUS (sensor and pre-arm bits), GLOBAL_POSITION_INT, GPS_RAW_INT,
+  ATTITUDE, LOCAL_POSITION_NED, EXTENDED_SYS_STATE, BATTERY_STATUS,
+  GIMBAL_DEVICE_ATTITUDE_STATUS; rates set by SET_MESSAGE_INTERVAL.
+- On request: AUTOPILOT_VERSION, HOME_POSITION, gimbal manager/device information,
+  any streamed message (REQUEST_MESSAGE).
+- Commands (COMMAND_LONG and COMMAND_INT, each answered by COMMAND_ACK): arm/disarm,
+  NAV_TAKEOFF (altitude from MIS_TAKEOFF_ALT, as PX4), NAV_LAND,
+  NAV_RETURN_TO_LAUNCH, DO_SET_MODE, DO_REPOSITION (AMSL altitude, yaw in radians),
+  DO_CHANGE_SPEED, DO_MOUNT_CONTROL and the gimbal-manager commands; anything else is
+  MAV_RESULT_UNSUPPORTED.
+- Parameters: PARAM_REQUEST_LIST / READ / SET (``mavlink_params``).
+- PX4's failsafes: link loss (NAV_DLL_ACT after COM_DL_LOSS_T without a GCS
+  heartbeat), low battery (COM_LOW_BAT_ACT), geofence (GF_ACTION), each after
+  holding COM_FAIL_ACT_T seconds, as PX4 does.
+
+GLOBAL_POSITION_INT carries the drone's GPS receiver fix (noise, bias, glitches):
+the sim has no onboard EKF, so the client's own filter sees what the receiver sees.
+Link timers run on wall-clock time (a link is real time at any sim speed); flight
+and failsafe delays run on sim time.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import select
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sim_backend import mavlink_params
+from sim_backend.multirotor import CommandDenied, Multirotor
+from sim_backend.world import World
+
+M = mavlink2
+
+# PX4 custom modes: (main mode, sub mode); see PX4's px4_custom_mode.h
+PX4_MODES: dict[str, tuple[int, int]] = {
+    "HOLD": (4, 3),
+    "TAKEOFF": (4, 2),
+    "MISSION": (4, 4),
+    "RTL": (4, 5),
+    "LAND": (4, 6),
+    "POSCTL": (3, 0),
+    "OFFBOARD": (6, 0),
+}
+MODE_BY_CUSTOM = {v: k for k, v in PX4_MODES.items()}
+
+COMMAND_NAMES = {
+    "arm": M.MAV_CMD_COMPONENT_ARM_DISARM,
+    "takeoff": M.MAV_CMD_NAV_TAKEOFF,
+    "land": M.MAV_CMD_NAV_LAND,
+    "rtl": M.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    "set-mode": M.MAV_CMD_DO_SET_MODE,
+    "goto": M.MAV_CMD_DO_REPOSITION,
+    "gimbal": M.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+}
+
+SENSORS = (
+    M.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_GPS
+    | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | M.MAV_SYS_STATUS_AHRS
+    | M.MAV_SYS_STATUS_SENSOR_BATTERY
+    | M.MAV_SYS_STATUS_PREARM_CHECK
+)
+
+CAPABILITIES = (
+    M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+)
+PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0, FIRMWARE_VERSION_TYPE_OFFICIAL
+
+# default stream intervals, wall seconds
+DEFAULT_INTERVALS_S: dict[int, float] = {
+    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: 0.2,
+    M.MAVLINK_MSG_ID_ATTITUDE: 0.1,
+    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.1,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 0.5,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
+    M.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: 0.2,
+    M.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS: 1.0,
+}
+
+GIMBAL_DEVICE_ID = 1  # a non-MAVLink gimbal driven by the autopilot's gimbal manager
+MAGIC_FORCE = 21196  # COMPONENT_ARM_DISARM param2 that forces arm/disarm
+
+
+def px4_custom_mode(mode: str) -> int:
+    main, sub = PX4_MODES[mode]
+    return (main << 16) | (sub << 24)
+
+
+@dataclass
+class _Failsafe:
+    """A pending PX4 failsafe: hold now, ``action`` once ``due_sim_s`` passes."""
+
+    reason: str
+    action: str  # "HOLD", "RTL" or "LAND"
+    due_sim_s: float
+    done: bool = False
+
+
+@dataclass
+class Faults:
+    """Fault switches of one endpoint; set them through ``AutopilotEndpoint`` methods."""
+
+    link_down_until_wall: float = 0.0
+    denied: dict[int, int | None] = field(
+        default_factory=dict
+    )  # command -> times left (None = always)
+
+
+class AutopilotEndpoint:
+    """One simulated drone as a MAVLink autopilot on UDP.
+
+    Parameters
+    ----------
+    server : MavlinkSimServer
+        The server whose thread steps the world and drives this endpoint.
+    vehicle : Multirotor
+        The drone in ``server.world`` this endpoint flies.
+    sysid : int
+        MAVLink system ID (1-254).
+    port : int
+        UDP port the client listens on (``udpin://0.0.0.0:PORT``); we send to it.
+    host : str
+        Address of the client.
+    gimbal : bool
+        Whether the drone carries a pitchable gimbal (MAVLink gimbal protocol v2).
+    params : dict, optional
+        PX4 parameter overrides, e.g. ``{"COM_DL_LOSS_T": 2}``.
+    """
+
+    def __init__(
+        self,
+        server: MavlinkSimServer,
+        vehicle: Multirotor,
+        sysid: int,
+        port: int,
+        host: str = "127.0.0.1",
+        gimbal: bool = True,
+        params: dict[str, float] | None = None,
+    ):
+        if not 1 <= sysid <= 254:
+            raise ValueError(f"sysid must be 1-254, got {sysid}")
+        self.server = server
+        self.world = server.world
+        self.vehicle = vehicle
+        self.sysid = sysid
+        self.target = (host, int(port))
+        self.gimbal = gimbal
+        self.params = mavlink_params.ParamStore({"MAV_SYS_ID": sysid, **(params or {})})
+        self.faults = Faults()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("0.0.0.0", 0))
+        self.sock.setblocking(False)
+        self.mav = M.MAVLink(self, srcSystem=sysid, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
+        self.mav.robust_parsing = True
+        self.intervals = dict(DEFAULT_INTERVALS_S)
+        self.next_due: dict[int, float] = {}
+        self.last_gcs_heartbeat_wall: float | None = None
+        self.link_lost = False
+        self.failsafe: _Failsafe | None = None
+        self.battery_level_acted = 0  # 0 none, 1 critical, 2 emergency
+        self.fence_breached = False
+        self.status_texts: list[str] = []
+        self.sent_counts: dict[str, int] = {}
+        self._apply_params()
+
+    # ----------------------------------------------------------------- fault switches
+    def lose_link(self, seconds: float) -> None:
+        """Drop every datagram in both directions for ``seconds`` wall-clock seconds."""
+        self.server.call_soon(
+            lambda: setattr(self.faults, "link_down_until_wall", time.monotonic() + float(seconds))
+        )
+
+    def deny_command(self, command: int | str, times: int | None = None) -> None:
+        """Answer ``command`` (a MAV_CMD id or a name in ``COMMAND_NAMES``) with DENIED.
+
+        ``times`` limits how often (``None``: until ``allow_command``).
+        """
+        cmd = COMMAND_NAMES[command] if isinstance(command, str) else int(command)
+        self.server.call_soon(lambda: self.faults.denied.__setitem__(cmd, times))
+
+    def allow_command(self, command: int | str) -> None:
+        cmd = COMMAND_NAMES[command] if isinstance(command, str) else int(command)
+        self.server.call_soon(lambda: self.faults.denied.pop(cmd, None))
+
+    def gps_glitch(
+        self, jump_m: float, duration_s: float = 10.0, bearing_deg: float = 90.0
+    ) -> None:
+        """Add a ``jump_m`` jump towards ``bearing_deg`` to every fix for ``duration_s`` sim s."""
+        offset = (
+            jump_m * math.sin(math.radians(bearing_deg)),
+            jump_m * math.cos(math.radians(bearing_deg)),
+            0.0,
+        )
+        self.server.call_soon(
+            lambda: self.vehicle.gps.add_glitch(self.world.clock.now(), duration_s, offset)
+        )
+
+    def battery_drop(self, percent: float) -> None:
+        """The battery falls to ``percent`` % at once."""
+        self.server.call_soon(lambda: self.vehicle.battery.inject_drop(percent / 100.0))
+
+    # ----------------------------------------------------------------- I/O
+    def write(self, buf: bytes) -> None:
+        """pymavlink's file interface: send one packed message unless the link is down."""
+        if time.monotonic() < self.faults.link_down_until_wall:
+            return
+        try:
+            self.sock.sendto(buf, self.target)
+        except OSError:
+            pass  # nobody listening yet (ICMP port unreachable): as a radio into the void
+
+    def send(self, msg) -> None:
+        self.mav.send(msg)
+        name = msg.get_type()
+        self.sent_counts[name] = self.sent_counts.get(name, 0) + 1
+
+    def receive(self, now_wall: float) -> None:
+        while True:
+            try:
+                data, _addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return  # ICMP errors from earlier sends surface here on Linux
+            if now_wall < self.faults.link_down_until_wall:
+                continue
+            for msg in self.mav.parse_buffer(data) or []:
+                self._handle(msg, now_wall)
+
+    # ----------------------------------------------------------------- state
+    @property
+    def mode(self) -> str:
+        return self.vehicle.mode
+
+    def _apply_params(self) -> None:
+        lim, p = self.vehicle.limits, self.params
+        lim.max_speed_m_s = p["MPC_XY_VEL_MAX"]
+        lim.climb_m_s = p["MPC_Z_VEL_MAX_UP"]
+        lim.descend_m_s = p["MPC_Z_VEL_MAX_DN"]
+        lim.land_m_s = p["MPC_LAND_SPEED"]
+        lim.rtl_alt_m = p["RTL_RETURN_ALT"]
+        lim.disarm_after_land_s = p["COM_DISARM_LAND"]
+
+    def _home_geodetic(self) -> tuple[float, float, float]:
+        return self.world.to_geodetic(*self.vehicle.home)
+
+    def _armable(self) -> bool:
+        fix = self.vehicle.last_gps
+        return (
+            fix is not None
+            and fix.fix_type >= 3
+            and self.vehicle.battery.remaining_frac >= self.params["BAT_LOW_THR"]
+        )
+
+    def _boot_ms(self) -> int:
+        return int(self.world.clock.now() * 1000) & 0xFFFFFFFF
+
+    def statustext(self, text: str, severity: int = M.MAV_SEVERITY_WARNING) -> None:
+        self.status_texts.append(text)
+        self.send(self.mav.statustext_encode(severity, text[:50].encode()))
+
+    # ----------------------------------------------------------------- messages out
+    def _message(self, msg_id: int):
+        """Build message ``msg_id`` from the current state, or None if we do not have it."""
+        v, mav = self.vehicle, self.mav
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+            base |= M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_AUTO_ENABLED
+            if v.armed:
+                base |= M.MAV_MODE_FLAG_SAFETY_ARMED
+            state = M.MAV_STATE_ACTIVE if v.armed else M.MAV_STATE_STANDBY
+            if self.failsafe and not self.failsafe.done:
+                state = M.MAV_STATE_CRITICAL
+            return mav.heartbeat_encode(
+                M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, px4_custom_mode(v.mode), state
+            )
+        if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
+            health = SENSORS
+            if v.last_gps is None or v.last_gps.fix_type < 3:
+                health &= ~M.MAV_SYS_STATUS_SENSOR_GPS
+            if not self._armable():
+                health &= ~M.MAV_SYS_STATUS_PREARM_CHECK
+            bat = v.battery
+            return mav.sys_status_encode(
+                SENSORS,
+                SENSORS,
+                health,
+                250,
+                int(bat.voltage_v * 1000),
+                -1,
+                int(round(bat.remaining_frac * 100)),
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        if msg_id in (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_GPS_RAW_INT):
+            fix = v.last_gps
+            if fix is None:
+                return None
+            if fix.fix_type < 3:
+                lat = lon = alt = 0.0
+            else:
+                lat, lon, alt = self.world.to_geodetic(fix.east_m, fix.north_m, fix.up_m)
+            if msg_id == M.MAVLINK_MSG_ID_GPS_RAW_INT:
+                ground = math.hypot(v.vel[0], v.vel[1])
+                cog = math.degrees(math.atan2(v.vel[0], v.vel[1])) % 360.0
+                return mav.gps_raw_int_encode(
+                    int(fix.time_s * 1e6),
+                    fix.fix_type,
+                    int(lat * 1e7),
+                    int(lon * 1e7),
+                    int(alt * 1000),
+                    int(fix.hdop * 100),
+                    int(fix.hdop * 150),
+                    int(ground * 100),
+                    int(cog * 100),
+                    fix.num_satellites,
+                )
+            if fix.fix_type < 3:
+                return None
+            rel = fix.up_m - v.home[2]
+            return mav.global_position_int_encode(
+                self._boot_ms(),
+                int(lat * 1e7),
+                int(lon * 1e7),
+                int(alt * 1000),
+                int(rel * 1000),
+                int(v.vel[1] * 100),
+                int(v.vel[0] * 100),
+                int(-v.vel[2] * 100),
+                int(round(v.yaw_deg * 100)) % 36000,
+            )
+        if msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
+            roll, pitch = v.attitude_deg()
+            yaw = math.radians((v.yaw_deg + 180.0) % 360.0 - 180.0)
+            return mav.attitude_encode(
+                self._boot_ms(), math.radians(roll), math.radians(pitch), yaw, 0.0, 0.0, 0.0
+            )
+        if msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            h = v.home
+            return mav.local_position_ned_encode(
+                self._boot_ms(),
+                v.pos[1] - h[1],
+                v.pos[0] - h[0],
+                -(v.pos[2] - h[2]),
+                v.vel[1],
+                v.vel[0],
+                -v.vel[2],
+            )
+        if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            landed = getattr(M, f"MAV_LANDED_STATE_{v.landed_state}")
+            return mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, landed)
+        if msg_id == M.MAVLINK_MSG_ID_BATTERY_STATUS:
+            bat = v.battery
+            cell_mv = int(bat.voltage_v / bat.cells * 1000)
+            cells = [cell_mv] * bat.cells + [65535] * (10 - bat.cells)
+            remaining_s = int(bat.remaining_frac * bat.capacity_s)
+            return mav.battery_status_encode(
+                0,
+                M.MAV_BATTERY_FUNCTION_ALL,
+                M.MAV_BATTERY_TYPE_LIPO,
+                32767,
+                cells,
+                -1,
+                -1,
+                -1,
+                int(round(bat.remaining_frac * 100)),
+                remaining_s,
+            )
+        if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
+            lat, lon, alt = self._home_geodetic()
+            return mav.home_position_encode(
+                int(lat * 1e7),
+                int(lon * 1e7),
+                int(alt * 1000),
+                0.0,
+                0.0,
+                0.0,
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+            )
+        if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return mav.autopilot_version_encode(
+                CAPABILITIES,
+                PX4_VERSION,
+                PX4_VERSION,
+                0,
+                0,
+                [0] * 8,
+                [0] * 8,
+                [0] * 8,
+                0x26AC,
+                0x0011,
+                0x5A51 << 8 | self.sysid,
+            )
+        if not self.gimbal:
+            return None
+        if msg_id == M.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION:
+            caps = (
+                M.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_AXIS
+                | M.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_LOCK
+                | M.GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_FOLLOW
+            )
+            return mav.gimbal_manager_information_encode(
+                self._boot_ms(),
+                caps,
+                GIMBAL_DEVICE_ID,
+                0.0,
+                0.0,
+                math.radians(-90),
+                math.radians(30),
+                0.0,
+                0.0,
+            )
+        if msg_id == M.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION:
+            caps = (
+                M.GIMBAL_DEVICE_CAP_FLAGS_HAS_PITCH_AXIS | M.GIMBAL_DEVICE_CAP_FLAGS_HAS_PITCH_LOCK
+            )
+            return mav.gimbal_device_information_encode(
+                self._boot_ms(),
+                b"aqr-field",
+                b"sim gimbal",
+                b"",
+                0,
+                0,
+                self.sysid,
+                caps,
+                0,
+                0.0,
+                0.0,
+                math.radians(-90),
+                math.radians(30),
+                0.0,
+                0.0,
+                GIMBAL_DEVICE_ID,
+            )
+        if msg_id == M.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS:
+            return mav.gimbal_manager_status_encode(
+                self._boot_ms(), 0, GIMBAL_DEVICE_ID, 0, 0, 0, 0
+            )
+        if msg_id == M.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS:
+            half = math.radians(v.gimbal_pitch_deg) / 2.0
+            q = [math.cos(half), 0.0, math.sin(half), 0.0]  # pitch only, vehicle (forward) frame
+            flags = (
+                M.GIMBAL_DEVICE_FLAGS_ROLL_LOCK
+                | M.GIMBAL_DEVICE_FLAGS_PITCH_LOCK
+                | M.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME
+            )
+            return mav.gimbal_device_attitude_status_encode(
+                0, 0, self._boot_ms(), flags, q, 0.0, 0.0, 0.0, 0, 0.0, 0.0, GIMBAL_DEVICE_ID
+            )
+        return None
+
+    def _send_streams(self, now_wall: float) -> None:
+        for msg_id, interval in self.intervals.items():
+            if interval <= 0:
+                continue
+            if now_wall >= self.next_due.get(msg_id, 0.0):
+                self.next_due[msg_id] = now_wall + interval
+                msg = self._message(msg_id)
+                if msg is not None:
+                    self.send(msg)
+
+    # ----------------------------------------------------------------- messages in
+    def _handle(self, msg, now_wall: float) -> None:
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if msg.type == M.MAV_TYPE_GCS:
+                self.last_gcs_heartbeat_wall = now_wall
+                if self.link_lost:
+                    self.link_lost = False
+                    self.statustext("Data link regained", M.MAV_SEVERITY_INFO)
+            return
+        target_sys = getattr(msg, "target_system", None)
+        if target_sys not in (None, 0, self.sysid):
+            return
+        target_comp = getattr(msg, "target_component", None)
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            if target_comp not in (0, M.MAV_COMP_ID_AUTOPILOT1):
+                return  # for a component we do not have (camera, ...): no answer, as on a real bus
+            result = self._command(msg)
+            self.send(
+                self.mav.command_ack_encode(
+                    msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+                )
+            )
+        elif kind == "PARAM_REQUEST_LIST":
+            for i in range(len(self.params.names)):
+                self._send_param(i)
+        elif kind == "PARAM_REQUEST_READ":
+            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else ""
+            index = (
+                msg.param_index
+                if msg.param_index >= 0
+                else (self.params.index(name) if name in self.params.values else -1)
+            )
+            if 0 <= index < len(self.params.names):
+                self._send_param(index)
+        elif kind == "PARAM_SET":
+            name = msg.param_id.rstrip("\x00")
+            if name in self.params.values:
+                spec = self.params.specs[name]
+                try:
+                    self.params.set(name, mavlink_params.decode(spec.kind, msg.param_value))
+                except ValueError:
+                    pass  # PX4 answers with the unchanged value
+                self._apply_params()
+                self._send_param(self.params.index(name))
+        elif kind == "GIMBAL_MANAGER_SET_ATTITUDE" and self.gimbal:
+            w, x, y, z = msg.q
+            if all(math.isfinite(c) for c in msg.q):
+                pitch = math.degrees(math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x)))))
+                self.vehicle.set_gimbal_pitch(pitch)
+        elif kind == "GIMBAL_MANAGER_SET_PITCHYAW" and self.gimbal:
+            if math.isfinite(msg.pitch):
+                self.vehicle.set_gimbal_pitch(math.degrees(msg.pitch))
+
+    def _send_param(self, index: int) -> None:
+        name = self.params.names[index]
+        spec = self.params.specs[name]
+        self.send(
+            self.mav.param_value_encode(
+                name.encode(),
+                mavlink_params.encode(spec.kind, self.params[name]),
+                spec.kind,
+                len(self.params.names),
+                index,
+            )
+        )
+
+    def _command(self, msg) -> int:
+        cmd = msg.command
+        if cmd in self.faults.denied:
+            left = self.faults.denied[cmd]
+            if left is not None:
+                if left <= 1:
+                    del self.faults.denied[cmd]
+                else:
+                    self.faults.denied[cmd] = left - 1
+            self.statustext(f"Command {cmd} denied (fault injection)")
+            return M.MAV_RESULT_DENIED
+        try:
+            return self._execute(cmd, msg)
+        except CommandDenied as err:
+            self.statustext(str(err))
+            return M.MAV_RESULT_DENIED
+
+    def _execute(self, cmd: int, msg) -> int:
+        v = self.vehicle
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        is_int = msg.get_type() == "COMMAND_INT"
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] >= 0.5:
+                if not self._armable() and int(p[1]) != MAGIC_FORCE:
+                    raise CommandDenied("Arming denied: pre-arm checks failed")
+                v.arm()
+            else:
+                if int(p[1]) == MAGIC_FORCE:
+                    v.armed = False  # kill: motors off wherever we are
+                else:
+                    v.disarm()
+            self.failsafe = None
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_NAV_TAKEOFF:
+            v.takeoff(self.params["MIS_TAKEOFF_ALT"])
+            self.failsafe = None
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_NAV_LAND:
+            v.land()
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            v.return_to_launch()
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_DO_SET_MODE:
+            return self._set_mode(int(p[1]), int(p[2]))
+        if cmd == M.MAV_CMD_DO_REPOSITION:
+            return self._reposition(msg, is_int)
+        if cmd == M.MAV_CMD_DO_CHANGE_SPEED:
+            if p[1] > 0:
+                self.params.set("MPC_XY_CRUISE", min(p[1], self.params["MPC_XY_VEL_MAX"]))
+                v.speed_limit_m_s = self.params["MPC_XY_CRUISE"]
+            return M.MAV_RESULT_ACCEPTED
+        if cmd in (M.MAV_CMD_DO_MOUNT_CONTROL, M.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW):
+            if not self.gimbal:
+                return M.MAV_RESULT_UNSUPPORTED
+            if math.isfinite(p[0]):
+                v.set_gimbal_pitch(p[0])
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE:
+            return M.MAV_RESULT_ACCEPTED if self.gimbal else M.MAV_RESULT_UNSUPPORTED
+        if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval_us = int(p[0]), p[1]
+            if self._message(msg_id) is None and msg_id not in self.intervals:
+                return M.MAV_RESULT_UNSUPPORTED
+            if interval_us < 0:
+                self.intervals[msg_id] = 0.0
+            elif interval_us == 0:
+                self.intervals[msg_id] = DEFAULT_INTERVALS_S.get(msg_id, 0.0)
+            else:
+                self.intervals[msg_id] = max(interval_us * 1e-6, 0.01)
+            self.next_due[msg_id] = 0.0
+            return M.MAV_RESULT_ACCEPTED
+        if cmd in (
+            M.MAV_CMD_REQUEST_MESSAGE,
+            M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+            M.MAV_CMD_GET_HOME_POSITION,
+        ):
+            msg_id = {
+                M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                M.MAV_CMD_GET_HOME_POSITION: M.MAVLINK_MSG_ID_HOME_POSITION,
+            }.get(cmd, int(p[0]))
+            out = self._message(msg_id)
+            if out is None:
+                return M.MAV_RESULT_UNSUPPORTED
+            self.send(out)
+            return M.MAV_RESULT_ACCEPTED
+        return M.MAV_RESULT_UNSUPPORTED
+
+    def _set_mode(self, main: int, sub: int) -> int:
+        mode = MODE_BY_CUSTOM.get((main, sub))
+        if mode is None and main == PX4_MODES["POSCTL"][0]:
+            mode = "POSCTL"
+        v = self.vehicle
+        if mode in ("HOLD", "POSCTL"):  # position control with centred sticks holds, too
+            if v.armed and v.in_air:
+                v.hold()
+            self.failsafe = None
+            return M.MAV_RESULT_ACCEPTED
+        if mode == "RTL":
+            v.return_to_launch()
+            return M.MAV_RESULT_ACCEPTED
+        if mode == "LAND":
+            v.land()
+            return M.MAV_RESULT_ACCEPTED
+        if mode == "TAKEOFF":
+            v.takeoff(self.params["MIS_TAKEOFF_ALT"])
+            return M.MAV_RESULT_ACCEPTED
+        if mode == "OFFBOARD":
+            raise CommandDenied("Offboard denied: no setpoint stream")
+        if mode == "MISSION":
+            raise CommandDenied("Mission denied: no mission uploaded")
+        return M.MAV_RESULT_UNSUPPORTED
+
+    def _reposition(self, msg, is_int: bool) -> int:
+        if is_int:
+            lat, lon, alt, frame = msg.x * 1e-7, msg.y * 1e-7, msg.z, msg.frame
+        else:
+            lat, lon, alt, frame = msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL
+        v = self.vehicle
+        if not (math.isfinite(lat) and math.isfinite(lon)) or (lat == 0 and lon == 0):
+            return M.MAV_RESULT_DENIED
+        home_alt = self._home_geodetic()[2]
+        if not math.isfinite(alt):
+            alt_amsl = self.world.origin[2] + v.pos[2]
+        elif frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            alt_amsl = home_alt + alt
+        else:
+            alt_amsl = alt
+        east, north, up = self.world.to_enu(lat, lon, alt_amsl)
+        yaw_rad = msg.param4
+        yaw = math.degrees(yaw_rad) % 360.0 if math.isfinite(yaw_rad) else None
+        speed = msg.param1 if msg.param1 > 0 else self.params["MPC_XY_CRUISE"]
+        v.goto(east, north, up, yaw, speed_m_s=speed)
+        self.failsafe = None
+        return M.MAV_RESULT_ACCEPTED
+
+    # ----------------------------------------------------------------- failsafes
+    def _start_failsafe(self, reason: str, action: str) -> None:
+        v = self.vehicle
+        if not (v.armed and v.in_air) or (self.failsafe and not self.failsafe.done):
+            return
+        delay = self.params["COM_FAIL_ACT_T"]
+        v.hold()
+        self.failsafe = _Failsafe(reason, action, self.world.clock.now() + delay)
+        self.statustext(f"Failsafe: {reason}, {action} in {delay:.0f} s", M.MAV_SEVERITY_CRITICAL)
+
+    def _update_failsafes(self, now_wall: float) -> None:
+        v, p = self.vehicle, self.params
+        flying = v.armed and v.in_air
+        # link loss: no GCS heartbeat for COM_DL_LOSS_T wall seconds
+        if (
+            self.last_gcs_heartbeat_wall is not None
+            and not self.link_lost
+            and now_wall - self.last_gcs_heartbeat_wall > p["COM_DL_LOSS_T"]
+        ):
+            self.link_lost = True
+            action = {1: "HOLD", 2: "RTL", 3: "LAND"}.get(int(p["NAV_DLL_ACT"]))
+            if flying and action:
+                self._start_failsafe("no GCS link", action)
+        # battery: COM_LOW_BAT_ACT at critical / emergency levels
+        frac = v.battery.remaining_frac
+        level = 2 if frac <= p["BAT_EMERGEN_THR"] else 1 if frac <= p["BAT_CRIT_THR"] else 0
+        if flying and level > self.battery_level_acted and int(p["COM_LOW_BAT_ACT"]) in (2, 3):
+            self.battery_level_acted = level
+            action = "LAND" if level == 2 or int(p["COM_LOW_BAT_ACT"]) == 2 else "RTL"
+            if level == 2 and v.mode not in ("LAND",):
+                self.failsafe = None
+                v.land()
+                self.statustext("Failsafe: battery emergency, landing", M.MAV_SEVERITY_EMERGENCY)
+            else:
+                self._start_failsafe("battery critical", action)
+        # geofence around home
+        dh = math.hypot(v.pos[0] - v.home[0], v.pos[1] - v.home[1])
+        dv = v.pos[2] - v.home[2]
+        breach = (p["GF_MAX_HOR_DIST"] > 0 and dh > p["GF_MAX_HOR_DIST"]) or (
+            p["GF_MAX_VER_DIST"] > 0 and dv > p["GF_MAX_VER_DIST"]
+        )
+        if flying and breach and not self.fence_breached:
+            self.fence_breached = True
+            action = {2: "HOLD", 3: "RTL", 5: "LAND"}.get(int(p["GF_ACTION"]))
+            if action:
+                self._start_failsafe("geofence breached", action)
+            else:
+                self.statustext("Geofence breached")
+        elif not breach:
+            self.fence_breached = False
+        fs = self.failsafe
+        if fs and not fs.done and self.world.clock.now() >= fs.due_sim_s:
+            fs.done = True
+            if v.armed and v.in_air:
+                {"HOLD": v.hold, "RTL": v.return_to_launch, "LAND": v.land}[fs.action]()
+
+    def update(self, now_wall: float) -> None:
+        """Run failsafes and send what is due (called by the server thread)."""
+        self._update_failsafes(now_wall)
+        self._send_streams(now_wall)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class MavlinkSimServer:
+    """Steps a ``World`` at ``speed`` x wall-clock time and serves its drones over MAVLink.
+
+    Use as a context manager, or ``start()`` / ``stop()``::
+
+        world = World(-20.54, -47.401, 1000.0)
+        with MavlinkSimServer(world, speed=5.0) as server:
+            server.add_vehicle(world.add_vehicle("scout"), sysid=1, port=14540)
+            ...  # MAVSDK: udpin://0.0.0.0:14540
+    """
+
+    def __init__(self, world: World, speed: float = 1.0, tick_s: float = 0.01):
+        if not speed > 0:
+            raise ValueError(f"speed must be positive, got {speed}")
+        self.world = world
+        self.speed = float(speed)
+        self.tick_s = tick_s
+        self.endpoints: list[AutopilotEndpoint] = []
+        self._calls: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+
+    def add_vehicle(
+        self,
+        vehicle: Multirotor,
+        sysid: int,
+        port: int,
+        host: str = "127.0.0.1",
+        gimbal: bool = True,
+        params: dict[str, float] | None = None,
+    ) -> AutopilotEndpoint:
+        """Serve ``vehicle`` as MAVLink system ``sysid``, sending to ``host:port``."""
+        if any(e.sysid == sysid for e in self.endpoints):
+            raise ValueError(f"sysid {sysid} already served")
+        endpoint = AutopilotEndpoint(self, vehicle, sysid, port, host, gimbal, params)
+        self.endpoints.append(endpoint)
+        return endpoint
+
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` in the server thread (every change to the sim goes through here)."""
+        if self._thread is None or not self._thread.is_alive():
+            fn()
+        else:
+            self._calls.put(fn)
+
+    def at_sim_time(self, t_s: float, fn: Callable[[], None]) -> None:
+        """Run ``fn`` in the server thread once the sim clock reaches ``t_s``."""
+        self.call_soon(lambda: self.world.schedule(t_s, fn))
+
+    def start(self) -> MavlinkSimServer:
+        self._thread = threading.Thread(target=self._run, name="mavlink-sim", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        for endpoint in self.endpoints:
+            endpoint.close()
+
+    def __enter__(self) -> MavlinkSimServer:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def _run(self) -> None:
+        try:
+            last = time.monotonic()
+            owed_s = 0.0
+            while not self._stop.is_set():
+                socks = [e.sock for e in self.endpoints]
+                if socks:
+                    select.select(socks, [], [], self.tick_s)
+                else:
+                    time.sleep(self.tick_s)
+                now = time.monotonic()
+                while not self._calls.empty():
+                    self._calls.get()()
+                for endpoint in self.endpoints:
+                    endpoint.receive(now)
+                # physics: catch the sim clock up with speed x wall time, in fixed steps
+                owed_s += min(now - last, 0.5) * self.speed
+                last = now
+                while owed_s >= self.world.dt_s:
+                    self.world.step()
+                    owed_s -= self.world.dt_s
+                for endpoint in self.endpoints:
+                    endpoint.update(now)
+        except BaseException as err:  # surfaced to the owner through .error
+            self.error = err
+            raise
