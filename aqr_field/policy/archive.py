@@ -56,7 +56,9 @@ def read_members(
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
     except zipfile.BadZipFile:
-        raise error(f"{label}: not a zip archive, or truncated") from None
+        if data.startswith(b"PK"):
+            raise error(f"{label}: truncated or damaged zip archive") from None
+        raise error(f"{label}: not a zip archive") from None
     except (OSError, EOFError, ValueError) as err:
         raise error(f"{label}: unreadable zip archive ({err})") from None
     with zf:
@@ -100,9 +102,9 @@ def read_members(
                     raw = fh.read(max_member_bytes + 1)
             except zipfile.BadZipFile as err:
                 raise error(f"{label}: member {info.filename!r} is corrupt ({err})") from None
-            except (zlib.error, EOFError, OSError, ValueError) as err:
+            except (zlib.error, EOFError, OSError, ValueError):
                 raise error(
-                    f"{label}: member {info.filename!r} is corrupt ({type(err).__name__})"
+                    f"{label}: member {info.filename!r} is corrupt (damaged compressed data)"
                 ) from None
             if len(raw) > max_member_bytes or len(raw) != info.file_size:
                 raise error(

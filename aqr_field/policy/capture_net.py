@@ -126,7 +126,10 @@ class CaptureNet:
         for member, raw in members.items():
             key = member.removesuffix(".npy")
             arrays[key] = _read_npy(raw, f"{name}: {key}")
-        return cls.from_arrays(arrays, epsilon=epsilon)
+        try:
+            return cls.from_arrays(arrays, epsilon=epsilon)
+        except PolicyError as err:
+            raise PolicyError(f"{name}: {str(err).removeprefix('capture network: ')}") from None
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike, epsilon: float = 0.0) -> CaptureNet:

@@ -301,7 +301,9 @@ def _check_signature(
 ) -> str:
     declared = manifest.signature
     if sig is None and declared is not None:
-        raise PackageError(f"{label}: manifest says it is signed but {SIGNATURE} is missing")
+        raise PackageError(
+            f"{label}: manifest says it is signed but {SIGNATURE} is missing; refusing"
+        )
     if sig is not None and declared is None:
         raise PackageError(f"{label}: {SIGNATURE} present but the manifest names no signer")
     if key is None:
