@@ -88,6 +88,16 @@ class VehicleState:
 
 
 @dataclass(frozen=True)
+class Attitude:
+    """Vehicle attitude, degrees: roll right-wing-down, pitch nose-up, yaw as everywhere."""
+
+    time_s: float
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+
+
+@dataclass(frozen=True)
 class CameraPoseStamp:
     """Where the camera was when a frame was taken: ENU metres in the field frame + angles."""
 
@@ -125,14 +135,14 @@ class Home:
 
 
 class Vehicle(abc.ABC):
-    """An autopilot we can command. Implementations: ``vehicles.sim``, ``vehicles.mavsdk_backend``."""
+    """An autopilot we can command: ``vehicles.sim``, ``vehicles.mavsdk_backend``."""
 
     name: str
     clock: Clock
 
     @abc.abstractmethod
     async def connect(self, timeout_s: float) -> None:
-        """Reach the autopilot, or raise ``VehicleError`` naming the connection after ``timeout_s``."""
+        """Reach the autopilot, or raise ``VehicleError`` naming it after ``timeout_s``."""
 
     @abc.abstractmethod
     async def wait_ready(self, timeout_s: float) -> Home:
@@ -151,6 +161,13 @@ class Vehicle(abc.ABC):
     @abc.abstractmethod
     async def goto(self, lat_deg: float, lon_deg: float, alt_rel_m: float, yaw_deg: float) -> None:
         """Command a reposition; returns once accepted. Arrival is watched through telemetry."""
+
+    async def set_speed(self, ground_speed_m_s: float) -> None:
+        """Cruise ground speed for the gotos that follow (MAV_CMD_DO_CHANGE_SPEED).
+
+        Not abstract: a backend that cannot set it keeps the autopilot's own cruise speed.
+        """
+        return None
 
     @abc.abstractmethod
     async def set_gimbal_pitch(self, pitch_deg: float) -> None: ...
@@ -186,3 +203,13 @@ class Vehicle(abc.ABC):
 
     @abc.abstractmethod
     def gps_stream(self) -> AsyncIterator[GpsInfo]: ...
+
+    def attitude_stream(self) -> AsyncIterator[Attitude]:
+        """Attitude as it arrives (feeds the wind estimate). Not abstract: a backend
+        without it yields nothing and the wind stays unknown."""
+        return _no_values()
+
+
+async def _no_values() -> AsyncIterator:
+    return
+    yield  # an async generator that ends at once

@@ -85,6 +85,7 @@ class Multirotor:
         self.pos = list(self.home)
         self.vel = [0.0, 0.0, 0.0]
         self.acc = [0.0, 0.0, 0.0]
+        self.thrust_acc = [0.0, 0.0]  # horizontal, what the tilt produces
         self.yaw_deg = 0.0
         self.armed = False
         self.on_ground = True
@@ -192,10 +193,14 @@ class Multirotor:
         return "IN_AIR"
 
     def attitude_deg(self) -> tuple[float, float]:
-        """(roll, pitch), degrees, implied by the horizontal acceleration and the yaw."""
+        """(roll, pitch), degrees, of the tilt producing the horizontal thrust, given the yaw.
+
+        Pitch is negative nose-down (forward thrust), roll positive right-wing-down.
+        """
         yaw = math.radians(self.yaw_deg)
-        fwd = self.acc[0] * math.sin(yaw) + self.acc[1] * math.cos(yaw)
-        right = self.acc[0] * math.cos(yaw) - self.acc[1] * math.sin(yaw)
+        ax, ay = self.thrust_acc
+        fwd = ax * math.sin(yaw) + ay * math.cos(yaw)
+        right = ax * math.cos(yaw) - ay * math.sin(yaw)
         return (math.degrees(math.atan2(right, GRAVITY)), -math.degrees(math.atan2(fwd, GRAVITY)))
 
     def true_enu(self) -> tuple[float, float, float]:
@@ -258,6 +263,7 @@ class Multirotor:
                 lim.k_v * ey + lim.k_i * self._integral[1],
                 lim.accel_m_s2,
             )
+            self.thrust_acc = [ax, ay]
             ax += lim.drag_per_s * (wind_en[0] - self.vel[0])
             ay += lim.drag_per_s * (wind_en[1] - self.vel[1])
             # vertical
@@ -272,6 +278,7 @@ class Multirotor:
             az = max(-lim.accel_z_m_s2, min(lim.accel_z_m_s2, lim.k_vz * (vz_sp - self.vel[2])))
         else:
             ax = ay = az = 0.0
+            self.thrust_acc = [0.0, 0.0]
             self._integral = [0.0, 0.0]
         self.acc = [ax, ay, az]
         # semi-implicit Euler
