@@ -117,6 +117,13 @@ GIMBAL_DEVICE_ID = 1  # a non-MAVLink gimbal driven by the autopilot's gimbal ma
 MAGIC_FORCE = 21196  # COMPONENT_ARM_DISARM param2 that forces arm/disarm
 
 
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port nobody on ``host`` is bound to right now (for a client to ``udpin`` on)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind((host, 0))
+        return probe.getsockname()[1]
+
+
 def px4_custom_mode(mode: str) -> int:
     main, sub = PX4_MODES[mode]
     return (main << 16) | (sub << 24)
@@ -197,6 +204,7 @@ class AutopilotEndpoint:
         self.fence_breached = False
         self.status_texts: list[str] = []
         self.sent_counts: dict[str, int] = {}
+        self.mode_log: list[tuple[float, str]] = []  # (sim s, mode) at every mode change
         self._apply_params()
 
     # ----------------------------------------------------------------- fault switches
@@ -764,6 +772,8 @@ class AutopilotEndpoint:
     def update(self, now_wall: float) -> None:
         """Run failsafes and send what is due (called by the server thread)."""
         self._update_failsafes(now_wall)
+        if not self.mode_log or self.mode_log[-1][1] != self.vehicle.mode:
+            self.mode_log.append((self.world.clock.now(), self.vehicle.mode))
         self._send_streams(now_wall)
 
     def close(self) -> None:

@@ -1,9 +1,207 @@
-"""`aqr-fly sim` (placeholder until its issue lands)."""
+"""``aqr-fly sim serve``: the built-in kinematic sim as PX4-like MAVLink autopilots on UDP.
+
+Each drone sends to ``HOST:PORT`` as PX4 SITL does, so MAVSDK connects with
+``udpin://0.0.0.0:PORT`` (QGroundControl or MAVProxy on the same port work too).
+Several drones: ``--count N`` (sysids and ports counting up from ``--sysid`` and
+``--port``) in one world, or several ``sim serve`` processes on different ports.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
+import time
+
+DEFAULT_LAT, DEFAULT_LON, DEFAULT_ALT = -20.5400, -47.4010, 1000.0  # the demo field's corner
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    pass
+    sim = subparsers.add_parser(
+        "sim", help="run the built-in simulator as MAVLink autopilots (for MAVSDK, QGC)"
+    )
+    sim_sub = sim.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
+    p = sim_sub.add_parser(
+        "serve",
+        help="serve simulated PX4 quadrotors over MAVLink/UDP until interrupted",
+        description="Fly simulated quadrotors behind PX4-like MAVLink endpoints. Each sends "
+        "to HOST:PORT; connect MAVSDK with udpin://0.0.0.0:PORT. Fault options take "
+        "AT (simulated seconds since start) and a value.",
+    )
+    p.add_argument("--sysid", type=_int_range(1, 254), default=1, help="MAVLink system ID (1)")
+    p.add_argument("--port", type=_int_range(1, 65535), default=14540, help="client UDP port")
+    p.add_argument("--host", default="127.0.0.1", help="client address (127.0.0.1)")
+    p.add_argument("--count", type=_int_range(1, 16), default=1, help="drones to serve (1)")
+    p.add_argument("--lat", type=_float_range(-90, 90), default=DEFAULT_LAT, help="home latitude")
+    p.add_argument(
+        "--lon", type=_float_range(-180, 180), default=DEFAULT_LON, help="home longitude"
+    )
+    p.add_argument("--alt", type=_float_range(-500, 9000), default=DEFAULT_ALT, help="ground AMSL")
+    p.add_argument(
+        "--spacing", type=_float_range(0, 1000), default=5.0, help="metres between homes (5)"
+    )
+    p.add_argument(
+        "--speed", type=_float_range(0.01, 100), default=1.0, help="sim speed x wall clock (1)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed of wind and GPS noise")
+    p.add_argument("--wind", type=_float_range(0, 30), default=0.0, help="mean wind, m/s (0)")
+    p.add_argument("--wind-from", type=float, default=270.0, help="wind from bearing, deg (270)")
+    p.add_argument("--gusts", type=_float_range(0, 10), default=0.0, help="gust sigma, m/s (0)")
+    p.add_argument("--gps-sigma", type=_float_range(0, 50), default=1.0, help="GPS noise, m (1)")
+    p.add_argument("--no-gimbal", action="store_true", help="drones without a pitch gimbal")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        type=_param,
+        help="PX4 parameter, e.g. COM_DL_LOSS_T=5 (repeatable)",
+    )
+    p.add_argument("--duration", type=_float_range(0, 1e6), default=None, help="stop after S s")
+    p.add_argument(
+        "--link-loss",
+        type=_fault,
+        action="append",
+        default=[],
+        metavar="AT:SECONDS",
+        help="drop the link for SECONDS (wall clock) at sim time AT",
+    )
+    p.add_argument(
+        "--gps-glitch",
+        type=_fault,
+        action="append",
+        default=[],
+        metavar="AT:METRES",
+        help="GPS fixes jump METRES east for 10 s from sim time AT",
+    )
+    p.add_argument(
+        "--battery-drop",
+        type=_fault,
+        action="append",
+        default=[],
+        metavar="AT:PERCENT",
+        help="battery falls to PERCENT at sim time AT",
+    )
+    p.add_argument(
+        "--deny",
+        action="append",
+        default=[],
+        metavar="COMMAND",
+        help="answer COMMAND (arm, takeoff, land, rtl, set-mode, goto, gimbal) with DENIED",
+    )
+    p.set_defaults(func=run)
+    sim.set_defaults(func=lambda args: sim.print_help() or 2)
+
+
+def _int_range(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be {lo}-{hi}, got {value}")
+        return value
+
+    return parse
+
+
+def _float_range(lo: float, hi: float):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}, got {text}")
+        return value
+
+    return parse
+
+
+def _fault(text: str) -> tuple[float, float]:
+    parts = text.split(":")
+    try:
+        at, value = (float(x) for x in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected AT:VALUE (two numbers), got '{text}'") from None
+    if at < 0 or value < 0:
+        raise argparse.ArgumentTypeError(f"AT and VALUE must not be negative, got '{text}'")
+    return at, value
+
+
+def _param(text: str) -> tuple[str, float]:
+    from sim_backend.mavlink_params import PX4_PARAMS
+
+    name, _, value = text.partition("=")
+    known = {spec.name for spec in PX4_PARAMS}
+    if name not in known:
+        raise argparse.ArgumentTypeError(
+            f"unknown parameter '{name}' (known: {', '.join(sorted(known))})"
+        )
+    try:
+        return name, float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name}: expected a number, got '{value}'") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from aqr_field.errors import ConfigError
+    from sim_backend.mavlink_autopilot import COMMAND_NAMES, MavlinkSimServer
+    from sim_backend.wind import Wind
+    from sim_backend.world import World
+
+    for name in args.deny:
+        if name not in COMMAND_NAMES:
+            raise ConfigError(
+                f"--deny: unknown command '{name}' (one of {', '.join(COMMAND_NAMES)})"
+            )
+    world = World(args.lat, args.lon, args.alt, seed=args.seed)
+    world.wind = Wind(args.wind, args.wind_from, gust_sigma_m_s=args.gusts, rng=world.rng(0))
+    server = MavlinkSimServer(world, speed=args.speed)
+    params = dict(args.param)
+    for i in range(args.count):
+        drone = world.add_vehicle(
+            f"drone{args.sysid + i}",
+            (i * args.spacing, 0.0, 0.0),
+            gps_sigma_m=args.gps_sigma,
+            gps_bias_sigma_m=1.5 * args.gps_sigma,
+        )
+        endpoint = server.add_vehicle(
+            drone, args.sysid + i, args.port + i, args.host, not args.no_gimbal, params
+        )
+        for name in args.deny:
+            endpoint.deny_command(name)
+        for at, seconds in args.link_loss:
+            server.at_sim_time(at, lambda e=endpoint, s=seconds: e.lose_link(s))
+        for at, metres in args.gps_glitch:
+            server.at_sim_time(at, lambda e=endpoint, m=metres: e.gps_glitch(m))
+        for at, percent in args.battery_drop:
+            server.at_sim_time(at, lambda e=endpoint, p=percent: e.battery_drop(p))
+        lat, lon, alt = world.to_geodetic(*drone.home)
+        print(
+            f"sim autopilot sysid {endpoint.sysid} ({drone.name}, PX4 quadrotor) home "
+            f"{lat:.6f}, {lon:.6f}, {alt:.1f} m: sending to {args.host}:{endpoint.target[1]}; "
+            f"connect MAVSDK with udpin://0.0.0.0:{endpoint.target[1]}",
+            flush=True,
+        )
+    server.start()
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    seen = {e.sysid: (0, "") for e in server.endpoints}
+    try:
+        while deadline is None or time.monotonic() < deadline:
+            time.sleep(0.2)
+            if server.error is not None:
+                raise ConfigError(f"simulator stopped: {server.error}")
+            for e in server.endpoints:
+                n_texts, mode = seen[e.sysid]
+                for text in e.status_texts[n_texts:]:
+                    print(f"sysid {e.sysid}: {text}", flush=True)
+                if e.vehicle.mode != mode:
+                    state = "armed" if e.vehicle.armed else "disarmed"
+                    print(f"sysid {e.sysid}: mode {e.vehicle.mode} ({state})", flush=True)
+                seen[e.sysid] = (len(e.status_texts), e.vehicle.mode)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.stop()
+    return 0
