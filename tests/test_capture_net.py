@@ -190,3 +190,19 @@ def test_lying_npy_header_and_oversized_arrays_are_refused():
         CaptureNet.from_npz_bytes(npz_with("fc1.bias.npy", bytes(50_000_000)))
     with pytest.raises(PolicyError, match="climbs out of the archive root"):
         CaptureNet.from_npz_bytes(npz_with("../fc1.bias.npy", good))
+
+
+def test_matches_the_trainers_dqn_after_learning(tmp_path):
+    """The real exporter (``CaptureDQN.arrays``) after a few hundred Adam steps."""
+    from aqr_field.training.capture_dqn import CaptureDQN
+
+    dqn = CaptureDQN(seed=7, learning_starts=64, train_every=1)
+    rng = np.random.default_rng(7)
+    for _ in range(400):
+        s, s2 = rng.random(10).astype(np.float32), rng.random(10).astype(np.float32)
+        dqn.observe(s, int(rng.integers(5)), float(rng.normal(1.0, 1.0)), s2)
+    path = tmp_path / "capture.npz"
+    np.savez(path, **dqn.arrays())
+    capture = CaptureNet.from_npz(path)
+    states = rng.random((10_000, 10)).astype(np.float32)
+    assert np.max(np.abs(capture.q_values(states) - dqn.q_values(states))) < 1e-6
