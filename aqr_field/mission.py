@@ -138,12 +138,12 @@ class Altitudes(_Section):
     @model_validator(mode="after")
     def _ordered(self) -> Altitudes:
         if self.capture_m >= self.scout_m:
-            raise _problem("capture_m", f"must be below scout_m ({self.scout_m} m), "
-                                        f"got {self.capture_m} m")
+            raise _problem("capture_m", f"must be below scout_m ({self.scout_m:g} m), "
+                                        f"got {self.capture_m:g} m")
         for i, h in enumerate(self.orbit_passes_m):
             if h >= self.scout_m:
                 raise _problem(f"orbit_passes_m[{i}]",
-                               f"must be below scout_m ({self.scout_m} m), got {h} m")
+                               f"must be below scout_m ({self.scout_m:g} m), got {h:g} m")
         return self
 
 
@@ -361,9 +361,9 @@ class Mission(_Section):
                                f"vehicles[{holders[0]}] already flies the {role} role; "
                                "give one scout + one capture vehicle, or one 'both'")
         if self.altitudes.scout_m > self.geofence.max_alt_m:
-            raise _problem("altitudes.scout_m", f"{self.altitudes.scout_m} m is above the "
+            raise _problem("altitudes.scout_m", f"{self.altitudes.scout_m:g} m is above the "
                                                 f"geofence ceiling geofence.max_alt_m "
-                                                f"({self.geofence.max_alt_m} m)")
+                                                f"({self.geofence.max_alt_m:g} m)")
         cells = self.grid.cols * self.grid.rows
         if self.capture.top_k > cells:
             raise _problem("capture.top_k", f"{self.capture.top_k} is more than the grid's "
