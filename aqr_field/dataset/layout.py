@@ -20,6 +20,7 @@ __all__ = [
     "DATA_YAML",
     "INDEX",
     "SPLITS",
+    "SOURCES",
     "FRAME_ID_PATTERN",
     "split_of",
     "image_relpath",
@@ -32,6 +33,7 @@ __all__ = [
 DATA_YAML = "data.yaml"
 INDEX = "index.jsonl"
 SPLITS = ("train", "val")
+SOURCES = ("scout", "capture", "orbit")  # flight phase that took a frame
 FRAME_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 INDEX_VERSION = 1
 

@@ -36,6 +36,7 @@ from aqr_field.dataset.layout import (
     FRAME_ID_PATTERN,
     INDEX,
     INDEX_VERSION,
+    SOURCES,
     SPLITS,
     data_yaml_document,
     image_relpath,
@@ -48,7 +49,6 @@ from aqr_field.errors import DatasetError
 
 __all__ = ["DatasetWriter", "SOURCES", "IMAGE_FORMATS"]
 
-SOURCES = ("scout", "capture", "orbit")
 IMAGE_FORMATS = {"jpg": [cv2.IMWRITE_JPEG_QUALITY, 95], "png": [cv2.IMWRITE_PNG_COMPRESSION, 1]}
 
 
