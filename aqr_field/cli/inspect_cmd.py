@@ -103,6 +103,7 @@ def _colour(t: float) -> str:
 
 
 def _print_rich(package, summary: dict) -> None:
+    import numpy as np
     from rich.console import Console
     from rich.table import Table
 
@@ -159,25 +160,26 @@ def _print_rich(package, summary: dict) -> None:
         padding=(0, 0),
     )
     table.add_column("row", justify="right", style="bold")
+    shown = np.where(np.abs(grid) < 0.05, 0.0, grid)  # no "-0.0"
+    width = max(len(f"{v:.1f}") for v in shown.ravel())
     for c in range(q.cols):
-        table.add_column(f"{c:^7}", justify="center")
+        table.add_column(f"{c:^{width + 3}}", justify="center")
     for r in reversed(range(q.rows)):
         cells = []
         for c in range(q.cols):
-            v = float(grid[r, c])
-            v = 0.0 if abs(v) < 0.05 else v  # no "-0.0"
+            v = float(shown[r, c])
             t = 0.5 if hi == lo else (v - lo) / (hi - lo)
             fg = "black" if t > 0.55 else "white"
             mark = "*" if (c, r) in top else " "
             arrow = ARROWS[q.greedy_action(r * q.cols + c)]
             style = f"{'bold ' if mark == '*' else ''}{fg} on {_colour(t)}"
-            cells.append(f"[{style}]{arrow}{v:5.1f}{mark}[/]")
-        table.add_row(f"{r} ", *cells)
+            cells.append(f"[{style}] {arrow}{v:>{width}.1f}{mark}[/]")
+        table.add_row(f"{r}", *cells)
     console.print(table)
     region = q.top_k_region(summary["scout"]["top_k"])
     console.print(
-        f"↑ N  ↓ S  → E  ← W  ● INSPECT · colour: max_a Q {lo:.2f} (dark) to {hi:.2f} "
-        f"(bright) · * top-{summary['scout']['top_k']} cell"
+        f"greedy action ↑ N  ↓ S  → E  ← W  ● INSPECT; * top-{summary['scout']['top_k']} cell\n"
+        f"colour: max_a Q from {lo:.2f} (dark) to {hi:.2f} (bright)"
     )
     console.print(
         f"top-{summary['scout']['top_k']} region: cols {region.col_min}..{region.col_max}, "
