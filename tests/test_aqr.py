@@ -71,3 +71,23 @@ def test_frame_aqr_takes_best_positive_and_ignores_healthy():
     got = frame_aqr([healthy_perfect, diseased_off, diseased_better])
     assert got == pytest.approx(1 + 2 * 0.25 + 1 - 0.1 / math.sqrt(0.5))
     assert got < AQR_MAX  # the healthy box's 4.0 is not taken
+
+
+def test_frame_aqr_of_a_projected_nadir_frame():
+    """A diseased plant straight below a nadir camera: centred, its area set by the height."""
+    from aqr_field.camera import Camera, project_plants
+    from aqr_field.vehicle import CameraPoseStamp
+
+    field = SimpleNamespace(
+        x_m=np.array([0.0, 2.0]),
+        y_m=np.array([0.0, 0.0]),
+        height_m=np.array([1.5, 1.8]),
+        canopy_radius_m=np.array([0.55, 0.7]),
+        stage=np.array([5, 2]),  # diseased below, a mature healthy plant 2 m east
+    )
+    boxes = project_plants(Camera(), CameraPoseStamp(0.0, 0.0, 5.5, 0.0, -90.0), field)
+    f = 960 / math.tan(math.radians(30))
+    side = f * 2 * 0.55 / (5.5 - 1.5)  # pixels
+    expected = 1 + 2 * min(side * side / (1920 * 1080) / 0.04, 1) + 1
+    assert frame_aqr(boxes) == pytest.approx(expected)
+    assert len(boxes) == 2 and not boxes[1].positive

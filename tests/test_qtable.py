@@ -268,3 +268,68 @@ def test_top_k_ties_break_by_flat_index():
 def test_top_k_out_of_range_is_a_config_error(k):
     with pytest.raises(ConfigError, match="top_k"):
         ScoutQTable(np.zeros((100, 5))).top_k_region(k)
+
+
+# -- the same files through the real CLI: `aqr-fly package --qtable BAD.json` ---------
+
+CLI_CASES = {
+    "9x10 table": "values: 90 rows, but grid 10x10 needs 100",
+    "NaN": "values[3][2]: not a finite number",
+    "Infinity": "values[7][0]: not a finite number",
+    "unknown version": "version: unknown version 2",
+    "wrong format": "format: expected 'aqr-field/scout-qtable'",
+    "action names": "actions: expected",
+    "string in values": "values[5][1]: expected a number, got a string",
+    "truncated JSON": "not valid JSON",
+    "empty file": "empty file",
+}
+
+
+@pytest.fixture(scope="module")
+def capture_weights(tmp_path_factory):
+    from aqr_field.policy.capture_net import LAYER_NAMES
+
+    rng = np.random.default_rng(0)
+    sizes = (10, 64, 32, 5)
+    arrays = {}
+    for name, n_in, n_out in zip(LAYER_NAMES, sizes[:-1], sizes[1:], strict=True):
+        arrays[f"{name}.weight"] = rng.normal(0, 0.1, (n_out, n_in)).astype(np.float32)
+        arrays[f"{name}.bias"] = np.zeros(n_out, dtype=np.float32)
+    path = tmp_path_factory.mktemp("weights") / "capture.npz"
+    np.savez(path, **arrays)
+    return path
+
+
+@pytest.mark.parametrize("name", sorted(CLI_CASES))
+def test_malformed_qtable_through_aqr_fly_package(tmp_path, capsys, capture_weights, name):
+    from aqr_field.cli import main
+
+    bad = tmp_path / "qtable.json"
+    if name == "truncated JSON":
+        bad.write_text(ScoutQTable(trained_like()).to_json()[:1500])
+    elif name == "empty file":
+        bad.write_bytes(b"")
+    else:
+        bad.write_text(json.dumps(BAD_DOCUMENTS[name][0]()))
+    out = tmp_path / "policy.aqrpkg"
+    rc = main(["package", "--qtable", str(bad), "--capture", str(capture_weights),
+               "--out", str(out)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and err.startswith(f"error: {bad}: "), err
+    assert CLI_CASES[name] in err
+    assert "Traceback" not in err
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["qtable.json"]
+
+
+def test_good_qtable_through_aqr_fly_package(tmp_path, capture_weights):
+    from aqr_field.cli import main
+    from aqr_field.policy.package import load_package
+
+    good = tmp_path / "qtable.json"
+    ScoutQTable(trained_like(), metadata=META).save(good)
+    out = tmp_path / "policy.aqrpkg"
+    rc = main(["package", "--qtable", str(good), "--capture", str(capture_weights),
+               "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    assert np.array_equal(load_package(out).qtable.values, ScoutQTable.load(good).values)
