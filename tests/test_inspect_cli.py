@@ -273,7 +273,8 @@ def test_inspect_json_is_machine_readable(good, capsys):
     assert doc["scout"]["grid"] == {"cols": 10, "rows": 10}
     assert doc["scout"]["greedy_action"][3][7] == q.greedy_action(3 * 10 + 7)
     np.testing.assert_allclose(doc["scout"]["max_q"], q.value_grid, atol=1e-6)
-    assert [tuple(c) for c in doc["scout"]["top_k_cells"]] == list(q.top_k_region(5).cells)
+    cells = doc["scout"]["top_k_region"]["cells"]
+    assert [tuple(c) for c in cells] == list(q.top_k_region(5).cells)
     assert doc["members"]["qtable.json"]["size"] <= 4096
 
 

@@ -51,6 +51,8 @@ def run(args: argparse.Namespace) -> int:
 
 def summarise(package, top_k: int = 5) -> dict:
     """A JSON-ready description of a verified package (what ``--json`` prints)."""
+    import dataclasses
+
     q = package.qtable
     region = q.top_k_region(top_k)
     greedy = [[q.greedy_action(r * q.cols + c) for c in range(q.cols)] for r in range(q.rows)]
@@ -74,17 +76,7 @@ def summarise(package, top_k: int = 5) -> dict:
             "max_q": [[round(float(v), 6) for v in row] for row in q.value_grid],
             "greedy_action": greedy,
             "top_k": top_k,
-            "top_k_cells": [list(c) for c in region.cells],
-            "top_k_region": {
-                "col_min": region.col_min,
-                "col_max": region.col_max,
-                "row_min": region.row_min,
-                "row_max": region.row_max,
-                "u0": region.u0,
-                "v0": region.v0,
-                "u1": region.u1,
-                "v1": region.v1,
-            },
+            "top_k_region": dataclasses.asdict(region),
         },
         "capture": {
             "architecture": package.capture.architecture(),
@@ -151,7 +143,7 @@ def _print_rich(package, summary: dict) -> None:
     q = package.qtable
     grid = q.value_grid
     lo, hi = float(grid.min()), float(grid.max())
-    top = set(map(tuple, summary["scout"]["top_k_cells"]))
+    top = set(map(tuple, summary["scout"]["top_k_region"]["cells"]))
     table = Table(
         title=f"scout Q-table {q.cols}x{q.rows}: greedy action and max_a Q (north up)",
         show_header=True,

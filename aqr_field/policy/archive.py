@@ -1,4 +1,4 @@
-"""Reading untrusted zip archives (packages, npz weights) into memory, within limits.
+"""Reading untrusted files and zip archives (packages, npz weights, keys) within limits.
 
 Nothing is ever extracted to disk. Before a byte is decompressed, every entry's name
 is checked (no absolute paths, ``..``, backslashes, drive letters, directories,
@@ -9,15 +9,29 @@ total (zip bombs); the read itself is bounded too, since declared sizes can lie.
 from __future__ import annotations
 
 import io
+import os
 import stat
 import zipfile
 import zlib
 
 from aqr_field.errors import AqrError
 
-__all__ = ["check_member_name", "read_members"]
+__all__ = ["check_member_name", "read_limited", "read_members"]
 
 _ALLOWED_COMPRESSION = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED)
+
+
+def read_limited(
+    path: str | os.PathLike, limit: int, label: str, error: type[AqrError]
+) -> bytes:
+    """The bytes of a file no larger than ``limit``; ``error`` naming ``label`` otherwise."""
+    try:
+        with open(path, "rb") as fh:
+            if os.fstat(fh.fileno()).st_size > limit:
+                raise error(f"{label}: larger than {limit} bytes; refusing")
+            return fh.read(limit + 1)
+    except OSError as err:
+        raise error(f"{label}: cannot read ({err.strerror or err})") from None
 
 
 def check_member_name(name: str) -> str | None:

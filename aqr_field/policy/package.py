@@ -41,7 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from aqr_field import __version__
 from aqr_field.errors import AqrError, PackageError, PolicyError
 from aqr_field.policy import signing
-from aqr_field.policy.archive import read_members
+from aqr_field.policy.archive import read_limited, read_members
 from aqr_field.policy.capture_net import STATE_FEATURES, CaptureNet
 from aqr_field.policy.qtable import ScoutQTable
 
@@ -395,13 +395,7 @@ def build_package(
 
 
 def _read_input(path: str | os.PathLike, flag: str) -> bytes:
-    p = Path(path)
-    try:
-        if p.stat().st_size > MAX_MEMBER_BYTES:
-            raise PackageError(f"{flag} {p}: larger than {MAX_MEMBER_BYTES} bytes; refusing")
-        return p.read_bytes()
-    except OSError as err:
-        raise PackageError(f"{flag} {p}: cannot read ({err.strerror or err})") from None
+    return read_limited(path, MAX_MEMBER_BYTES, f"{flag} {path}", PackageError)
 
 
 def _read_run(run_dir: Path) -> dict[str, Any]:

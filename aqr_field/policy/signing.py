@@ -17,6 +17,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from aqr_field.errors import PackageError
+from aqr_field.policy.archive import read_limited
 
 __all__ = [
     "SIGNATURE_BYTES",
@@ -68,13 +69,7 @@ def generate_keypair(out: str | os.PathLike) -> tuple[Path, Path]:
 
 
 def _read_key_file(path: str | os.PathLike) -> bytes:
-    p = Path(path)
-    try:
-        if p.stat().st_size > _MAX_KEY_FILE_BYTES:
-            raise PackageError(f"{p}: too large to be a key file")
-        return p.read_bytes()
-    except OSError as err:
-        raise PackageError(f"{p}: cannot read key ({err.strerror})") from None
+    return read_limited(path, _MAX_KEY_FILE_BYTES, f"key {path}", PackageError)
 
 
 def load_private_key(path: str | os.PathLike) -> Ed25519PrivateKey:
