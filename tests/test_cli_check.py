@@ -184,6 +184,17 @@ def test_there_are_at_least_twenty_malformed_cases():
     assert len(BAD_MISSIONS) >= 20
 
 
+def test_bad_mission_with_json_prints_the_problems_as_json_too(tmp_path, capsys):
+    path = tmp_path / "m.yaml"
+    path.write_text(_set("vehicles.1.backend", "px4")())
+    assert main(["check", str(path), "--json"]) == 2
+    out, err = capsys.readouterr()
+    doc = json.loads(out)
+    assert doc["valid"] is False and len(doc["problems"]) == 1
+    assert "vehicles[1].backend" in doc["problems"][0]
+    assert err.strip() == f"error: {doc['problems'][0]}"
+
+
 def test_unreadable_inputs(tmp_path, capsys):
     missing = tmp_path / "nope.yaml"
     assert main(["check", str(missing)]) == 2
@@ -252,6 +263,24 @@ def test_both_role_vehicle_carries_both_flights(capsys):
     (px4,) = est["vehicles"]
     assert px4["time_s"] == pytest.approx(est["scout"]["time_s"] + est["capture"]["time_s"],
                                           abs=0.2)
+
+
+def test_short_battery_is_a_warning_not_a_failure(tmp_path, capsys):
+    path = tmp_path / "m.yaml"
+    path.write_text(_set("battery.capacity_min", 4)())
+    assert main(["check", str(path)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: battery: capture needs about" in err and "25% reserve" in err
+
+
+def test_broken_policy_package_fails_the_check(tmp_path, capsys):
+    path = tmp_path / "m.yaml"
+    path.write_text(_set("policy", "broken.aqrpkg")())
+    (tmp_path / "broken.aqrpkg").write_bytes(b"PK\x03\x04 not really a zip")
+    assert main(["check", str(path)]) == 2
+    out, err = capsys.readouterr()
+    assert err.startswith("error: ") and "broken.aqrpkg" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_more_orbits_cost_more_time(capsys):

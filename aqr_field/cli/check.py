@@ -48,9 +48,16 @@ def _non_negative_int(text: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    from aqr_field.errors import MissionError
     from aqr_field.mission import load_mission
 
-    mission = load_mission(args.mission)
+    try:
+        mission = load_mission(args.mission)
+    except MissionError as err:
+        if args.json:  # scripts get JSON on stdout too; the dispatcher prints the lines
+            print(json.dumps({"file": str(args.mission), "valid": False,
+                              "problems": err.problems}, indent=2))
+        raise
     summary = summarise(mission, orbits=args.orbits)
     if args.json:
         print(json.dumps(summary, indent=2))
