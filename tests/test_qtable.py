@@ -140,6 +140,7 @@ BAD_DOCUMENTS = {
     ),
     "wrong index rule": (lambda: doc(index="s = col * rows + row"), "index: expected"),
     "top level list": (lambda: [1, 2, 3], "expected a JSON object, got a list"),
+    "huge integer": (lambda: _set(doc(), 2, 2, 10**400), "values[2][2]: not a finite number"),
 }
 
 
@@ -175,6 +176,7 @@ def test_malformed_document_is_one_clear_line(tmp_path, name):
         (b"{'format': 1}", "not valid JSON"),
         (b"\xff\xfe\x00", "not UTF-8"),
         (b"[" * 100_000, "not valid JSON"),
+        (b'{"version": 1, "version": 2}', "version: appears twice"),
     ],
 )
 def test_unparseable_files_are_one_clear_line(tmp_path, content, expected):

@@ -199,7 +199,9 @@ class ScoutQTable:
         if not text.strip():
             raise PolicyError(f"{source}: empty file, expected a {FORMAT_NAME} JSON document")
         try:
-            doc = json.loads(text)
+            doc = json.loads(text, object_pairs_hook=_unique_keys)
+        except _DuplicateKey as err:
+            raise PolicyError(f"{source}: {err.args[0]}: appears twice") from None
         except json.JSONDecodeError as err:
             raise PolicyError(
                 f"{source}: not valid JSON (line {err.lineno} column {err.colno}: {err.msg})"
@@ -290,9 +292,23 @@ class ScoutQTable:
             for a, x in enumerate(row):
                 if isinstance(x, bool) or not isinstance(x, (int, float)):
                     raise fail(f"values[{s}][{a}]: expected a number, got {_kind(x)}")
-                if not math.isfinite(x):
-                    raise fail(f"values[{s}][{a}]: not a finite number ({x})")
+                if not (isinstance(x, float) or abs(x) < 1e300) or not math.isfinite(x):
+                    raise fail(f"values[{s}][{a}]: not a finite number ({str(x)[:20]})")
         return cls(np.array(values, dtype=float), cols=cols, rows=rows, metadata=training)
+
+
+class _DuplicateKey(Exception):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    """JSON objects with a key given twice are refused: which one counts is a guess."""
+    out: dict = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
 
 
 def _is_int(x: object) -> bool:
