@@ -266,6 +266,8 @@ class AutopilotEndpoint:
                 return
             except OSError:
                 return  # ICMP errors from earlier sends surface here on Linux
+            # fault switches set before this datagram was sent apply to it
+            self.server.drain_calls()
             if now_wall < self.faults.link_down_until_wall:
                 continue
             for msg in self.mav.parse_buffer(data) or []:
@@ -826,6 +828,10 @@ class MavlinkSimServer:
         else:
             self._calls.put(fn)
 
+    def drain_calls(self) -> None:
+        while not self._calls.empty():
+            self._calls.get()()
+
     def at_sim_time(self, t_s: float, fn: Callable[[], None]) -> None:
         """Run ``fn`` in the server thread once the sim clock reaches ``t_s``."""
         self.call_soon(lambda: self.world.schedule(t_s, fn))
@@ -859,8 +865,7 @@ class MavlinkSimServer:
                 else:
                     time.sleep(self.tick_s)
                 now = time.monotonic()
-                while not self._calls.empty():
-                    self._calls.get()()
+                self.drain_calls()
                 for endpoint in self.endpoints:
                     endpoint.receive(now)
                 # physics: catch the sim clock up with speed x wall time, in fixed steps
