@@ -184,10 +184,10 @@ class GeofenceSpec(_Section):
             return None
         for i, vertex in enumerate(polygon):
             if len(vertex) != 2:
-                raise _problem(f"polygon[{i}]", f"a vertex is [lat, lon], got {vertex}")
+                raise _problem(f"[{i}]", f"a vertex is [lat, lon], got {vertex}")
             lat, lon = vertex
             if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-                raise _problem(f"polygon[{i}]", f"[lat, lon] out of range: {vertex}")
+                raise _problem(f"[{i}]", f"[lat, lon] out of range: {vertex}")
         return polygon
 
     @model_validator(mode="after")
