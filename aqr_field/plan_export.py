@@ -37,6 +37,8 @@ INSPECT_HOLD_S = 2.0
 MAV_CMD_NAV_WAYPOINT = 16
 MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_CHANGE_SPEED = 178
+SPEED_TYPE_GROUND = 1
 MAV_FRAME_MISSION = 2
 MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
 MAV_AUTOPILOT_PX4 = 12
@@ -163,16 +165,21 @@ def _simple_item(seq: int, command: int, frame: int, params: list, alt: float | 
 
 
 def build_qgc_plan(mission: Mission, plan: ScoutPlan) -> dict[str, Any]:
-    """A QGroundControl ``.plan`` document: takeoff, one NAV_WAYPOINT per route cell at the
-    scout altitude (relative to home), return to launch; the geofence polygon and the
-    field's origin corner as home and rally point.
+    """A QGroundControl ``.plan`` document: takeoff above home, the cruise speed, one
+    NAV_WAYPOINT per route cell at the scout altitude (relative to home), return to
+    launch; the geofence polygon, and the field's origin corner (where the simulator
+    places the drones) as planned home and rally point.
     """
     grid = mission.grid_map()
     home = [grid.origin_lat, grid.origin_lon, grid.origin_alt]
     alt = mission.altitudes.scout_m
-    first = plan.waypoints[0]
-    items = [_simple_item(1, MAV_CMD_NAV_TAKEOFF, MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                          [0, 0, 0, None, first.lat, first.lon, alt], alt)]
+    items = [
+        _simple_item(1, MAV_CMD_NAV_TAKEOFF, MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                     [0, 0, 0, None, home[0], home[1], alt], alt),
+        # QGC's cruiseSpeed only informs its time estimate; this sets the vehicle's
+        _simple_item(2, MAV_CMD_DO_CHANGE_SPEED, MAV_FRAME_MISSION,
+                     [SPEED_TYPE_GROUND, mission.speeds.cruise_m_s, -1, 0, 0, 0, 0], None),
+    ]
     for wp in plan.waypoints:
         # params: hold s, acceptance radius m, pass radius m, yaw (NaN = keep), lat, lon, alt
         items.append(_simple_item(len(items) + 1, MAV_CMD_NAV_WAYPOINT,

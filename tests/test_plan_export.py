@@ -18,6 +18,7 @@ from aqr_field.cli import main
 from aqr_field.geo import Geofence
 from aqr_field.mission import load_mission
 from aqr_field.plan_export import (
+    MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_NAV_RETURN_TO_LAUNCH,
     MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_NAV_WAYPOINT,
@@ -59,7 +60,7 @@ def test_no_package_falls_back_to_a_lawnmower_and_says_so(tmp_path, capsys):
     plan = json.loads(qgc.read_text())
     cells = {(w["col"], w["row"]) for w in _waypoint_features(geo)}
     assert len(cells) == 100  # the lawnmower covers the whole grid
-    assert len(plan["mission"]["items"]) == len(_waypoint_features(geo)) + 2
+    assert len(plan["mission"]["items"]) == len(_waypoint_features(geo)) + 3
 
 
 def test_package_route_comes_from_its_q_table(tmp_path):
@@ -124,10 +125,13 @@ def test_qgc_plan_items_are_cell_centres_at_scout_altitude(tmp_path):
     doc = build_qgc_plan(mission, plan)
     assert (doc["fileType"], doc["version"]) == ("Plan", 1)
     items = doc["mission"]["items"]
-    assert items[0]["command"] == MAV_CMD_NAV_TAKEOFF
-    assert items[-1]["command"] == MAV_CMD_NAV_RETURN_TO_LAUNCH
     grid = mission.grid_map()
-    wps = items[1:-1]
+    assert items[0]["command"] == MAV_CMD_NAV_TAKEOFF
+    assert items[0]["params"][4:7] == [grid.origin_lat, grid.origin_lon, 15.0]
+    assert items[1]["command"] == MAV_CMD_DO_CHANGE_SPEED and items[1]["params"][1] == 5.0
+    assert items[-1]["command"] == MAV_CMD_NAV_RETURN_TO_LAUNCH
+    assert [i["doJumpId"] for i in items] == list(range(1, len(items) + 1))
+    wps = items[2:-1]
     assert len(wps) == len(plan.waypoints)
     for item, wp in zip(wps, plan.waypoints, strict=True):
         assert item["command"] == MAV_CMD_NAV_WAYPOINT and item["frame"] == 3
@@ -176,7 +180,8 @@ def test_mavsdk_imports_the_plan(tmp_path):
     items = data.mission_items
     assert len(items) == len(doc["mission"]["items"])
     assert [it.command for it in items] == [i["command"] for i in doc["mission"]["items"]]
-    for it, want in zip(items[1:-1], doc["mission"]["items"][1:-1], strict=True):
+    assert items[1].param2 == pytest.approx(5.0)  # DO_CHANGE_SPEED to the cruise speed
+    for it, want in zip(items[2:-1], doc["mission"]["items"][2:-1], strict=True):
         assert it.frame == 3 and it.z == pytest.approx(15.0)
         assert it.x == round(want["params"][4] * 1e7) and it.y == round(want["params"][5] * 1e7)
     assert len(data.geofence_items) == len(doc["geoFence"]["polygons"][0]["polygon"])
