@@ -192,17 +192,36 @@ def test_lying_npy_header_and_oversized_arrays_are_refused():
         CaptureNet.from_npz_bytes(npz_with("../fc1.bias.npy", good))
 
 
-def test_matches_the_trainers_dqn_after_learning(tmp_path):
-    """The real exporter (``CaptureDQN.arrays``) after a few hundred Adam steps."""
-    from aqr_field.training.capture_dqn import CaptureDQN
+def test_matches_the_trainers_qnetwork_after_learning(tmp_path):
+    """The trainer's own ``QNetwork`` after some Adam steps, exported as its state_dict."""
+    from aqr_field.training.capture_dqn import QNetwork
 
-    dqn = CaptureDQN(seed=7, learning_starts=64, train_every=1)
-    rng = np.random.default_rng(7)
-    for _ in range(400):
-        s, s2 = rng.random(10).astype(np.float32), rng.random(10).astype(np.float32)
-        dqn.observe(s, int(rng.integers(5)), float(rng.normal(1.0, 1.0)), s2)
+    torch.manual_seed(7)
+    net = QNetwork()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    x = torch.rand(256, 10)
+    y = torch.randn(256, 5) * 3
+    for _ in range(200):
+        opt.zero_grad()
+        loss = torch.mean((net(x) - y) ** 2)
+        loss.backward()
+        opt.step()
     path = tmp_path / "capture.npz"
-    np.savez(path, **dqn.arrays())
+    np.savez(path, **{k: v.detach().numpy() for k, v in net.state_dict().items()})
     capture = CaptureNet.from_npz(path)
-    states = rng.random((10_000, 10)).astype(np.float32)
-    assert np.max(np.abs(capture.q_values(states) - dqn.q_values(states))) < 1e-6
+    states = np.random.default_rng(7).random((10_000, 10)).astype(np.float32)
+    got = capture.q_values(states)
+    with torch.no_grad():
+        as_float32 = net(torch.from_numpy(states)).numpy().astype(np.float64)
+        single = np.stack([net(torch.from_numpy(s)).numpy() for s in states[:300]])
+        exact = net.double()(torch.from_numpy(states).double()).numpy()
+    # the same function: numpy equals the exported network evaluated in float64
+    assert np.max(np.abs(got - exact)) < 1e-12
+    # against torch's own float32 pass numpy is as close as float32 rounding allows: at
+    # |Q| ~ 10 one float32 ulp is ~1e-6, and torch disagrees with itself by as much
+    # between a batch and one state at a time
+    scale = np.max(np.abs(exact))
+    assert scale > 5  # trained to a realistic Q scale, so the bound below means something
+    float32_noise = np.max(np.abs(single - as_float32[:300]))
+    assert np.max(np.abs(got - as_float32)) < max(4 * float32_noise, 1e-6 * scale)
+    np.testing.assert_array_equal(got.argmax(1)[:300], single.argmax(1))
