@@ -1,0 +1,570 @@
+"""One self-contained HTML page about a mission run or a training run.
+
+Everything is inside the file (plots as base64 PNG, inline CSS, no script, no link), so
+it can be mailed, archived or opened on a field laptop without network. The page is
+made from whatever the run folder holds and says what it could not find:
+
+* mission run (``aqr-fly rehearse`` / ``fly``): ``journal.jsonl`` (events),
+  ``telemetry.csv`` (per-vehicle samples, truth columns in simulation), ``dataset/``
+  (YOLO frames), ``summary.json``, and the mission (``mission.yaml`` in the folder or
+  the path ``summary.json`` names) for the field grid;
+* training run (``aqr-fly train``): ``episodes.csv``, ``qtable.json``, ``metrics.json``,
+  ``plots/*.png``.
+
+Plots use matplotlib's object API on the Agg canvas (no pyplot state, no display).
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from aqr_field.dataset.atomic import write_atomic
+from aqr_field.errors import AqrError
+
+__all__ = ["write_report", "build_report", "REPORT_NAME"]
+
+REPORT_NAME = "report.html"
+_VEHICLE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+_SOURCE_MARKERS = {"scout": ("s", "tab:blue"), "capture": ("o", "tab:red"), "orbit": ("*", "gold")}
+
+_CSS = """
+body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:2rem auto;
+max-width:1100px;color:#1d2327;background:#fafaf7;padding:0 1rem}
+h1{margin-bottom:.2rem}h2{margin-top:2.2rem;border-bottom:2px solid #7a9e3d;padding-bottom:.2rem}
+.sub{color:#5b6770}.missing{color:#8a5a00;background:#fff4d6;padding:.4rem .7rem;border-radius:4px}
+table{border-collapse:collapse;margin:.5rem 0}td,th{border:1px solid #d5d9dc;padding:.25rem .6rem;
+text-align:left;font-size:.92rem}th{background:#eef2e6}img{max-width:100%;height:auto;
+border:1px solid #d5d9dc;background:#fff}figure{margin:1rem 0}
+figcaption{color:#5b6770;font-size:.9rem}
+"""
+
+
+# -- reading -----------------------------------------------------------------------------
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    """Whole lines of a JSON-lines file; a torn or unreadable line ends the read."""
+    out = []
+    try:
+        with open(path, "rb") as fh:
+            for raw in fh:
+                if not raw.endswith(b"\n"):
+                    break
+                try:
+                    out.append(json.loads(raw))
+                except json.JSONDecodeError:
+                    break
+    except OSError:
+        return []
+    return out
+
+
+def _read_csv(path: Path) -> dict[str, np.ndarray | list[str]]:
+    """Columns of a CSV: numeric columns as float arrays (blank = NaN), others as strings."""
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return {}
+    cols: dict = {}
+    for key in rows[0]:
+        values = [r.get(key) or "" for r in rows]
+        try:
+            cols[key] = np.array([float(v) if v.strip() else math.nan for v in values])
+        except ValueError:
+            cols[key] = values
+    return cols
+
+
+# -- figures -----------------------------------------------------------------------------
+
+
+def _figure(width=7.5, height=4.2):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(width, height), dpi=110, layout="constrained")
+
+
+def _png_tag(fig_or_png, caption: str) -> str:
+    if isinstance(fig_or_png, bytes):
+        png = fig_or_png
+    else:
+        buf = io.BytesIO()
+        fig_or_png.savefig(buf, format="png")
+        png = buf.getvalue()
+    data = base64.b64encode(png).decode("ascii")
+    return (
+        f'<figure><img alt="{html.escape(caption)}" src="data:image/png;base64,{data}">'
+        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+    )
+
+
+def _missing(text: str) -> str:
+    return f'<p class="missing">{html.escape(text)}</p>'
+
+
+def _table(rows: list[tuple], header: tuple | None = None) -> str:
+    out = ["<table>"]
+    if header:
+        out.append("<tr>" + "".join(f"<th>{html.escape(str(h))}</th>" for h in header) + "</tr>")
+    for row in rows:
+        out.append("<tr>" + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in row) + "</tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return "-" if not math.isfinite(v) else f"{v:.4g}"
+    if isinstance(v, (dict, list)):
+        text = json.dumps(v)
+        return text if len(text) < 120 else text[:117] + "..."
+    return str(v)
+
+
+# -- the run ----------------------------------------------------------------------------
+
+
+class _Run:
+    """What a run folder holds, each piece read once and None when absent or unreadable."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.missing: list[str] = []
+        self.summary = self._get("summary.json", _read_json)
+        self.journal = self._get("journal.jsonl", _read_jsonl) or []
+        self.telemetry = self._get("telemetry.csv", _read_csv)
+        self.episodes = self._get("episodes.csv", _read_csv)
+        self.metrics = self._get("metrics.json", _read_json)
+        self.dataset = root / "dataset" if (root / "dataset" / "index.jsonl").exists() else None
+        self.qtable = self._qtable()
+        self.grid = self._grid()
+
+    def _get(self, name: str, reader: Callable):
+        path = self.root / name
+        if not path.exists():
+            return None
+        try:
+            return reader(path)
+        except (OSError, ValueError, UnicodeDecodeError) as err:
+            self.missing.append(f"{name} is unreadable ({err})")
+            return None
+
+    @property
+    def is_mission(self) -> bool:
+        return bool(self.journal) or self.telemetry is not None
+
+    @property
+    def is_training(self) -> bool:
+        return self.episodes is not None or self.metrics is not None
+
+    def _mission_file(self) -> Path | None:
+        if (self.root / "mission.yaml").exists():
+            return self.root / "mission.yaml"
+        s = self.summary if isinstance(self.summary, dict) else {}
+        for key in ("mission_file", "mission_path", "mission"):
+            value = s.get(key)
+            if isinstance(value, str) and value.endswith((".yaml", ".yml")):
+                path = Path(value)
+                path = path if path.is_absolute() else self.root / path
+                if path.exists():
+                    return path
+        return None
+
+    def _grid(self):
+        path = self._mission_file()
+        if path is None:
+            return None
+        from aqr_field.mission import load_mission
+
+        try:
+            return load_mission(path).grid_map()
+        except AqrError as err:
+            self.missing.append(f"mission {path} could not be read ({err})")
+            return None
+
+    def _qtable(self):
+        from aqr_field.policy.qtable import ScoutQTable
+
+        path = self.root / "qtable.json"
+        if path.exists():
+            try:
+                return ScoutQTable.load(path)
+            except AqrError as err:
+                self.missing.append(f"qtable.json could not be read ({err})")
+        return None
+
+    def events(self, ev: str) -> list[dict]:
+        return [e for e in self.journal if e.get("ev") == ev]
+
+
+# -- sections ----------------------------------------------------------------------------
+
+
+def _section_summary(run: _Run) -> str:
+    parts = []
+    s = run.summary
+    if isinstance(s, dict):
+        rows = [(k, v) for k, v in s.items()]
+        parts.append(_table(rows, ("summary", "value")))
+    elif run.is_mission:
+        parts.append(_missing("summary.json is missing: the run may have been interrupted."))
+    if isinstance(run.metrics, dict):
+        parts.append(_table(list(run.metrics.items()), ("metric", "value")))
+    return "".join(parts)
+
+
+def _draw_grid(ax, grid) -> None:
+    corners_u = [0, grid.width_m, grid.width_m, 0, 0]
+    corners_v = [0, 0, grid.length_m, grid.length_m, 0]
+    e, n = grid.field_to_enu(np.array(corners_u, float), np.array(corners_v, float))
+    ax.plot(e, n, color="black", lw=1.4)
+    for c in range(1, grid.cols):
+        u = c * grid.cell_width_m
+        e, n = grid.field_to_enu(np.array([u, u]), np.array([0.0, grid.length_m]))
+        ax.plot(e, n, color="grey", lw=0.5)
+    for r in range(1, grid.rows):
+        v = r * grid.cell_length_m
+        e, n = grid.field_to_enu(np.array([0.0, grid.width_m]), np.array([v, v]))
+        ax.plot(e, n, color="grey", lw=0.5)
+
+
+def _draw_region(ax, grid, region: dict) -> None:
+    keys = ("u0", "v0", "u1", "v1")
+    if not all(isinstance(region.get(k), (int, float)) for k in keys):
+        return
+    u0, v0, u1, v1 = (float(region[k]) for k in keys)
+    u = np.array([u0, u1, u1, u0, u0]) * grid.width_m
+    v = np.array([v0, v0, v1, v1, v0]) * grid.length_m
+    e, n = grid.field_to_enu(u, v)
+    ax.plot(e, n, color="red", lw=2, label="capture region (top-K)")
+
+
+def _section_field(run: _Run) -> str:
+    if not run.is_mission:
+        return ""
+    notes = []
+    fig = _figure(7.5, 6.5)
+    ax = fig.add_subplot()
+    if run.grid is not None:
+        _draw_grid(ax, run.grid)
+        for region in run.events("region")[-1:]:
+            _draw_region(ax, run.grid, region)
+    else:
+        notes.append("no mission file in the run folder: the field grid is not drawn")
+    t = run.telemetry
+    if t and "vehicle" in t:
+        vehicles = sorted(set(t["vehicle"]))
+        for k, name in enumerate(vehicles):
+            sel = np.array([v == name for v in t["vehicle"]])
+            colour = _VEHICLE_COLOURS[k % len(_VEHICLE_COLOURS)]
+            ax.plot(
+                t["filt_e_m"][sel],
+                t["filt_n_m"][sel],
+                color=colour,
+                lw=1.2,
+                label=f"{name} (filtered)",
+            )
+            if "true_e_m" in t and np.isfinite(t["true_e_m"][sel]).any():
+                ax.plot(
+                    t["true_e_m"][sel],
+                    t["true_n_m"][sel],
+                    color=colour,
+                    lw=0.7,
+                    ls="--",
+                    alpha=0.7,
+                    label=f"{name} (true)",
+                )
+    else:
+        notes.append("telemetry.csv is missing: no flight paths")
+    detections = run.events("detection")
+    if detections:
+        enu = np.array([d["enu"][:2] for d in detections if d.get("enu")], float).reshape(-1, 2)
+        sizes = [12 * len(d.get("plants", [])) for d in detections if d.get("enu")]
+        ax.scatter(
+            enu[:, 0],
+            enu[:, 1],
+            s=sizes,
+            facecolors="none",
+            edgecolors="crimson",
+            label=f"detections ({sum(len(d.get('plants', [])) for d in detections)} plants)",
+        )
+    orbits = [o["centre"][:2] for o in run.events("orbit_start") if o.get("centre")]
+    if orbits:
+        c = np.array(orbits, float)
+        ax.scatter(
+            c[:, 0],
+            c[:, 1],
+            marker="o",
+            s=120,
+            facecolors="none",
+            edgecolors="gold",
+            linewidths=1.5,
+            label=f"orbits ({len(orbits)})",
+            zorder=4,
+        )
+    if run.dataset is not None:
+        from aqr_field.dataset.layout import read_index
+
+        records = read_index(run.dataset)
+        for source, (marker, colour) in _SOURCE_MARKERS.items():
+            pts = [r["pose"] for r in records if r.get("source") == source and r.get("pose")]
+            if pts and source != "scout":
+                ax.scatter(
+                    [p["east_m"] for p in pts],
+                    [p["north_m"] for p in pts],
+                    marker=marker,
+                    s=18,
+                    color=colour,
+                    edgecolors="black",
+                    linewidths=0.3,
+                    label=f"{source} frames ({len(pts)})",
+                    zorder=3,
+                )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    body = _png_tag(
+        fig,
+        "The field, its scout grid, both drones' paths, detections, "
+        "capture and orbit frames (ENU metres from the field origin).",
+    )
+    return body + "".join(_missing(n) for n in notes)
+
+
+def _section_detection_curve(run: _Run) -> str:
+    steps = run.events("scout_step")
+    if run.is_mission and steps:
+        times = np.array([float(s.get("time_s", math.nan)) for s in steps])
+        index = np.array([int(s.get("index", k)) for k, s in enumerate(steps)])
+        found = np.zeros(len(steps))
+        for d in run.events("detection"):
+            k = np.searchsorted(times, float(d.get("time_s", math.inf)), side="left")
+            if k < len(found):
+                found[k] += len(d.get("plants", []))
+        fig = _figure()
+        ax = fig.add_subplot()
+        ax.step(index, np.cumsum(found), where="post", color="tab:red")
+        ax.set_xlabel("scout step")
+        ax.set_ylabel("positives detected (cumulative)")
+        ax.grid(alpha=0.3)
+        return _png_tag(fig, "Detection versus scout step.")
+    if run.is_mission:
+        return _missing("no scout_step events in journal.jsonl: no detection curve")
+    return ""
+
+
+def _section_kf(run: _Run) -> str:
+    t = run.telemetry
+    if not run.is_mission:
+        return ""
+    if not t or "true_e_m" not in t or not np.isfinite(t["true_e_m"]).any():
+        return _missing("telemetry has no ground-truth columns (a real flight): no KF error plot")
+    fig = _figure()
+    ax = fig.add_subplot()
+    rows = []
+    for k, name in enumerate(sorted(set(t["vehicle"]))):
+        sel = np.array([v == name for v in t["vehicle"]])
+        colour = _VEHICLE_COLOURS[k % len(_VEHICLE_COLOURS)]
+        time = t["time_s"][sel]
+        kf = np.hypot(
+            t["filt_e_m"][sel] - t["true_e_m"][sel], t["filt_n_m"][sel] - t["true_n_m"][sel]
+        )
+        ax.plot(time, kf, color=colour, lw=1.2, label=f"{name}: filtered")
+        gps = np.full_like(kf, math.nan)
+        if "gps_e_m" in t:
+            gps = np.hypot(
+                t["gps_e_m"][sel] - t["true_e_m"][sel], t["gps_n_m"][sel] - t["true_n_m"][sel]
+            )
+            ax.plot(time, gps, color=colour, lw=0.6, alpha=0.5, label=f"{name}: raw GPS")
+        rows.append((name, np.sqrt(np.nanmean(kf**2)), np.sqrt(np.nanmean(gps**2))))
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("horizontal position error (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _png_tag(fig, "Kalman-filter position error against the simulator's truth.") + _table(
+        rows, ("vehicle", "KF RMS error (m)", "raw GPS RMS error (m)")
+    )
+
+
+def _section_dataset(run: _Run) -> str:
+    if run.dataset is None:
+        return (
+            _missing("no dataset/ folder (or its index.jsonl) in the run") if run.is_mission else ""
+        )
+    from aqr_field.dataset.layout import read_index
+    from aqr_field.dataset.preview import contact_sheet, pick_frames
+    from aqr_field.dataset.stats import dataset_stats
+
+    s = dataset_stats(run.dataset)
+    parts = [
+        _table(
+            [
+                ("frames", s["frames"]),
+                ("with image / index-only", f"{s['with_image']} / {s['index_only']}"),
+                ("train / val", f"{s['frames_by_split']['train']} / {s['frames_by_split']['val']}"),
+                *((f"frames from {k}", v) for k, v in s["frames_by_source"].items()),
+                *((f"{k} boxes", v) for k, v in s["boxes_by_class"].items()),
+                ("mean AQR (all frames, zeros included)", s["aqr_mean_all"]),
+                ("mean AQR (frames with a positive)", s["aqr_mean_positive"]),
+            ]
+        )
+    ]
+    if s["frames"]:
+        fig = _figure(7.0, 3.4)
+        ax = fig.add_subplot()
+        edges = np.array(s["aqr_bin_edges"])
+        ax.bar(
+            edges[:-1],
+            s["aqr_hist"],
+            width=np.diff(edges),
+            align="edge",
+            color="#7a9e3d",
+            edgecolor="white",
+        )
+        ax.set_xlabel("frame AQR (best positive box, Eq. 4)")
+        ax.set_ylabel("frames")
+        ax.set_title(f"{s['no_positive']} frames with no positive (AQR 0) not shown", fontsize=9)
+        parts.append(_png_tag(fig, "AQR histogram of the frames with a diseased or dead plant."))
+    records = pick_frames(read_index(run.dataset), 12, "spread")
+    if records:
+        import cv2
+
+        sheet = contact_sheet(run.dataset, records, cols=4)
+        ok, png = cv2.imencode(".png", sheet)
+        if ok:
+            parts.append(
+                _png_tag(
+                    png.tobytes(),
+                    "Sample frames, low to high AQR: green healthy, orange diseased, magenta dead.",
+                )
+            )
+    else:
+        parts.append(_missing("the dataset holds no images (image-less run): no sample frames"))
+    return "".join(parts)
+
+
+def _section_qtable(run: _Run) -> str:
+    q = run.qtable
+    if q is None:
+        return _missing("no qtable.json in the run: no Q-table heatmap") if run.is_training else ""
+    from matplotlib.patches import Rectangle
+
+    fig = _figure(6.0, 5.0)
+    ax = fig.add_subplot()
+    im = ax.imshow(q.value_grid, origin="lower", cmap="viridis")
+    fig.colorbar(im, ax=ax, label="max_a Q")
+    region = q.top_k_region(5)
+    ax.add_patch(
+        Rectangle(
+            (region.col_min - 0.5, region.row_min - 0.5),
+            region.col_max - region.col_min + 1,
+            region.row_max - region.row_min + 1,
+            fill=False,
+            edgecolor="red",
+            lw=2,
+        )
+    )
+    ax.set_xlabel("column (east)")
+    ax.set_ylabel("row (north)")
+    return _png_tag(fig, "Scout Q-table: max over actions per cell; red: the top-5 capture region.")
+
+
+def _section_episodes(run: _Run) -> str:
+    e = run.episodes
+    if e is None:
+        return _missing("no episodes.csv in the run") if run.is_training else ""
+    numeric = {k: v for k, v in e.items() if isinstance(v, np.ndarray) and np.isfinite(v).any()}
+    x_key = next((k for k in ("episode", "ep") if k in numeric), None)
+    x = numeric.pop(x_key) if x_key else np.arange(len(next(iter(e.values()))))
+    if not numeric:
+        return _missing("episodes.csv has no numeric columns")
+    fig = _figure(7.5, 1.6 + 1.5 * len(numeric))
+    axes = fig.subplots(len(numeric), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, (name, values) in zip(axes, numeric.items(), strict=True):
+        ax.plot(x, values, lw=0.8, color="tab:green")
+        ax.set_ylabel(name, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel(x_key or "row")
+    return _png_tag(fig, "Training curves from episodes.csv.")
+
+
+def _section_plots(run: _Run) -> str:
+    folder = run.root / "plots"
+    if not folder.is_dir():
+        return ""
+    return "".join(_png_tag(p.read_bytes(), p.name) for p in sorted(folder.glob("*.png")))
+
+
+# -- page --------------------------------------------------------------------------------
+
+
+def build_report(run_dir: str | Path) -> str:
+    """The HTML text of the report for ``run_dir``."""
+    root = Path(run_dir)
+    if not root.is_dir():
+        raise AqrError(f"{root}: no such run folder")
+    run = _Run(root)
+    if not (run.is_mission or run.is_training or run.dataset or run.qtable):
+        raise AqrError(
+            f"{root}: not a run folder (no journal.jsonl, telemetry.csv, episodes.csv, "
+            "metrics.json, qtable.json or dataset/)"
+        )
+    kind = " and ".join(
+        k for k, on in (("mission", run.is_mission), ("training", run.is_training)) if on
+    )
+    sections = [
+        ("Summary", _section_summary(run)),
+        ("Field and flight paths", _section_field(run)),
+        ("Detections over the scout route", _section_detection_curve(run)),
+        ("Position estimate", _section_kf(run)),
+        ("Dataset", _section_dataset(run)),
+        ("Scout Q-table", _section_qtable(run)),
+        ("Training", _section_episodes(run)),
+        ("Training plots", _section_plots(run)),
+    ]
+    expected = (
+        ["summary.json", "journal.jsonl", "telemetry.csv", "dataset/"] if run.is_mission else []
+    )
+    expected += ["episodes.csv", "qtable.json", "metrics.json"] if run.is_training else []
+    absent = [name for name in expected if not (root / name.rstrip("/")).exists()]
+    notes = run.missing + ([f"not in the run folder: {', '.join(absent)}"] if absent else [])
+    body = "".join(
+        f"<h2>{html.escape(title)}</h2>{content}" for title, content in sections if content
+    )
+    title = f"aqr-field report: {root.resolve().name}"
+    return (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>"
+        f'<h1>{html.escape(title)}</h1><p class="sub">{html.escape(kind or "run")} run · '
+        f"{html.escape(str(root.resolve()))}</p>"
+        + "".join(_missing(n) for n in notes)
+        + body
+        + "</body></html>\n"
+    )
+
+
+def write_report(run_dir: str | Path, out_path: str | Path | None = None) -> Path:
+    """Write the report (default ``RUN_DIR/report.html``) atomically; return its path."""
+    text = build_report(run_dir)
+    out = Path(out_path) if out_path is not None else Path(run_dir) / REPORT_NAME
+    if not out.parent.is_dir():
+        raise AqrError(f"--out {out}: folder {out.parent} does not exist")
+    write_atomic(out, text.encode("utf-8"))
+    return out
