@@ -55,6 +55,7 @@ def test_save_load_round_trip_is_small_and_self_describing(tmp_path):
     assert np.array_equal(back.values.argmax(axis=1), table.values.argmax(axis=1))
     assert back.top_k_region(5) == table.top_k_region(5)
     assert list(tmp_path.iterdir()) == [path]  # no temp file left behind
+    assert path.stat().st_mode & 0o777 == 0o644
 
 
 @pytest.mark.parametrize("seed", range(5))
