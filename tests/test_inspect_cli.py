@@ -295,3 +295,28 @@ def test_inspect_missing_file(tmp_path, capsys):
     assert main(["inspect", str(tmp_path / "nope.aqrpkg")]) == 2
     err = capsys.readouterr().err
     assert "cannot read policy package" in err and err.count("\n") == 1
+
+
+def test_random_byte_damage_is_refused_as_package_errors_only(good):
+    """Random 1-3 byte corruptions anywhere in the file: a PackageError or, where the
+    bytes hit nothing that matters (a timestamp), the very same verified content."""
+    from aqr_field.errors import PackageError
+    from aqr_field.policy.package import load_package_bytes
+
+    data = good["path"].read_bytes()
+    reference = load_package(good["path"])
+    rng = np.random.default_rng(0)
+    refused = 0
+    for _ in range(500):
+        damaged = bytearray(data)
+        for _ in range(rng.integers(1, 4)):
+            damaged[rng.integers(len(damaged))] = rng.integers(256)
+        try:
+            pkg = load_package_bytes(bytes(damaged), "damaged.aqrpkg")
+        except PackageError as err:
+            assert "\n" not in str(err)
+            refused += 1
+            continue
+        np.testing.assert_array_equal(pkg.qtable.values, reference.qtable.values)
+        assert pkg.manifest == reference.manifest
+    assert refused > 450
