@@ -52,6 +52,13 @@ def _unwrap_scalar(value: np.ndarray, scalar: bool):
     return float(value) if scalar else value
 
 
+def _plain(*values):
+    """Python floats when every value is a scalar (numpy's 0-d results), else the arrays."""
+    if all(np.ndim(v) == 0 for v in values):
+        return tuple(float(v) for v in values)
+    return values
+
+
 @dataclass(frozen=True)
 class GridMap:
     """A field cut into ``cols`` x ``rows`` cells, with its geodetic and ENU frames.
@@ -217,10 +224,10 @@ class GridMap:
         e, n, u : float or ndarray
             East, north, up from the origin corner, metres.
         """
-        return pymap3d.geodetic2enu(
+        return _plain(*pymap3d.geodetic2enu(
             lat, lon, np.add(alt, self.origin_alt), self.origin_lat, self.origin_lon,
             self.origin_alt,
-        )
+        ))
 
     def enu_to_geodetic(
         self, e: ArrayLike, n: ArrayLike, u: ArrayLike = 0.0
@@ -237,21 +244,21 @@ class GridMap:
         lat, lon, h = pymap3d.enu2geodetic(
             e, n, u, self.origin_lat, self.origin_lon, self.origin_alt
         )
-        return lat, lon, h - self.origin_alt
+        return _plain(lat, lon, h - self.origin_alt)
 
     def enu_to_field(self, e: ArrayLike, n: ArrayLike) -> tuple[ArrayLike, ArrayLike]:
         """ENU east/north (metres) to field ``u`` (across rows), ``v`` (along rows), metres."""
         h = math.radians(self.heading_deg)
         c, s = math.cos(h), math.sin(h)
         # inverse of  east = u*cos(h) + v*sin(h),  north = -u*sin(h) + v*cos(h)
-        return np.multiply(e, c) - np.multiply(n, s), np.multiply(e, s) + np.multiply(n, c)
+        return _plain(np.multiply(e, c) - np.multiply(n, s), np.multiply(e, s) + np.multiply(n, c))
 
     def field_to_enu(self, u: ArrayLike, v: ArrayLike) -> tuple[ArrayLike, ArrayLike]:
         """Field ``u``, ``v`` (metres) to ENU east, north (metres)."""
         h = math.radians(self.heading_deg)
         c, s = math.cos(h), math.sin(h)
         # east = u*cos(h) + v*sin(h),  north = -u*sin(h) + v*cos(h)
-        return np.multiply(u, c) + np.multiply(v, s), np.multiply(v, c) - np.multiply(u, s)
+        return _plain(np.multiply(u, c) + np.multiply(v, s), np.multiply(v, c) - np.multiply(u, s))
 
     # ------------------------------------------------------------------ position -> cell
     def cells_of(self, lats: ArrayLike, lons: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
