@@ -307,16 +307,10 @@ class GpsSpec(_Section):
     glitch: GpsGlitchSpec | None = None
 
 
-class PlantationSpec(_Section):
-    rows: Annotated[int, Field(ge=1, le=30)] = 30
-    plants_per_row: Annotated[int, Field(ge=1, le=50)] = 50
-
-
 class SimSpec(_Section):
     seed: Annotated[int, Field(ge=0)] = 0
     wind: WindSpec = WindSpec()
     gps: GpsSpec = GpsSpec()
-    plantation: PlantationSpec = PlantationSpec()
 
 
 # ---------------------------------------------------------------------------- mission
