@@ -488,8 +488,9 @@ def _yaml_problem(err: yaml.YAMLError) -> str:
 
 
 def _yaml_type(value: Any) -> str:
-    return {list: "list", str: "string", int: "number", float: "number", bool: "boolean"}.get(
-        type(value), type(value).__name__)
+    names = {dict: "mapping", list: "list", str: "string", int: "number", float: "number",
+             bool: "boolean"}
+    return names.get(type(value), type(value).__name__)
 
 
 def _format_loc(loc: tuple[str | int, ...]) -> str:
@@ -503,39 +504,44 @@ def _format_loc(loc: tuple[str | int, ...]) -> str:
 
 
 def _problem_lines(err: ValidationError) -> list[str]:
+    """One ``path: problem`` line per pydantic error, in YAML's words."""
     lines = []
     for e in err.errors(include_url=False):
         loc = tuple(e["loc"])
+        path = _format_loc(loc)
         ctx = e.get("ctx") or {}
-        message = e["msg"]
-        if e["type"] == "mission":
-            if ctx.get("sub_field"):
-                # a sub-field path may itself hold an index, e.g. "vehicles[1].name"
-                path = _format_loc(loc)
-                sub = ctx["sub_field"]
-                path = sub if path == "(top level)" else f"{path}.{sub}"
-                path = path.replace(".[", "[")
-            else:
-                path = _format_loc(loc)
-            lines.append(f"{path}: {ctx.get('message', message)}")
-            continue
-        if e["type"] == "extra_forbidden":
-            lines.append(f"{_format_loc(loc)}: {_unknown_key_message(loc)}")
-            continue
-        if e["type"] == "missing":
-            lines.append(f"{_format_loc(loc)}: required but missing")
-            continue
-        got = e.get("input")
-        suffix = "" if isinstance(got, dict | list) else f" (got {_show(got)})"
-        lines.append(f"{_format_loc(loc)}: {_lower_first(message)}{suffix}")
+        if e["type"] == "mission":  # ours: the context names the sub-field
+            sub = ctx.get("sub_field")
+            if sub:
+                path = sub if not loc else f"{path}.{sub}".replace(".[", "[")
+            lines.append(f"{path}: {ctx['message']}")
+        elif e["type"] == "extra_forbidden":
+            lines.append(f"{path}: {_unknown_key_message(loc)}")
+        elif e["type"] == "missing":
+            lines.append(f"{path}: required but missing")
+        elif e["type"] == "model_type":
+            lines.append(f"{path}: expected a section of key: value settings, got "
+                         f"{_show(e['input'])}")
+        else:
+            got = e.get("input")
+            suffix = "" if isinstance(got, dict | list) else f" (got {_show(got)})"
+            lines.append(f"{path}: {_lower_first(e['msg'])}{suffix}")
     return lines
 
 
 def _show(value: Any) -> str:
+    """A value as it reads in YAML."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
     if isinstance(value, float) and math.isnan(value):
         return "nan"
-    return repr(value) if isinstance(value, str) else str(value).lower() \
-        if isinstance(value, bool) or value is None else str(value)
+    if isinstance(value, str):
+        return repr(value)
+    if isinstance(value, dict | list):
+        return f"a {_yaml_type(value)}"
+    return str(value)
 
 
 def _lower_first(message: str) -> str:
