@@ -307,7 +307,7 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient) -> N
                 cv2.line(canvas, pa_i, pb_i, _TWIG, thick, cv2.LINE_AA, _SHIFT)
         cv2.polylines(canvas, [local], True, _TWIG, thick, cv2.LINE_AA, _SHIFT)
     if not dead:
-        np.copyto(roi, canvas, where=(mask > 0)[..., None])
+        cv2.copyTo(canvas, mask, roi)
 
 
 def _draw_shadows(img, K, R, t, plants, idx, sun) -> None:
