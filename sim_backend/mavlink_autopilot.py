@@ -135,6 +135,7 @@ class _Failsafe:
 
     reason: str
     action: str  # "HOLD", "RTL" or "LAND"
+    started_sim_s: float
     due_sim_s: float
     done: bool = False
 
@@ -722,7 +723,8 @@ class AutopilotEndpoint:
             return
         delay = self.params["COM_FAIL_ACT_T"]
         v.hold()
-        self.failsafe = _Failsafe(reason, action, self.world.clock.now() + delay)
+        now = self.world.clock.now()
+        self.failsafe = _Failsafe(reason, action, now, now + delay)
         self.statustext(f"Failsafe: {reason}, {action} in {delay:.0f} s", M.MAV_SEVERITY_CRITICAL)
 
     def _update_failsafes(self, now_wall: float) -> None:

@@ -359,15 +359,15 @@ class MavsdkVehicle(Vehicle):
             ) from None
 
     async def arm(self) -> None:
-        await self._command("arm", self.action.arm)
+        await self._command("arm", lambda: self.action.arm())
 
     async def disarm(self) -> None:
-        await self._command("disarm", self.action.disarm)
+        await self._command("disarm", lambda: self.action.disarm())
 
     async def takeoff(self, alt_rel_m: float) -> None:
         # PX4 climbs to MIS_TAKEOFF_ALT; MAVSDK sets that parameter for us
         await self._command("takeoff altitude", lambda: self.action.set_takeoff_altitude(alt_rel_m))
-        await self._command("takeoff", self.action.takeoff)
+        await self._command("takeoff", lambda: self.action.takeoff())
 
     async def goto(self, lat_deg: float, lon_deg: float, alt_rel_m: float, yaw_deg: float) -> None:
         if self.home is None:
@@ -382,13 +382,13 @@ class MavsdkVehicle(Vehicle):
         await self._command("set speed", lambda: self.action.set_current_speed(ground_speed_m_s))
 
     async def hold(self) -> None:
-        await self._command("hold", self.action.hold)
+        await self._command("hold", lambda: self.action.hold())
 
     async def return_to_launch(self) -> None:
-        await self._command("return to launch", self.action.return_to_launch)
+        await self._command("return to launch", lambda: self.action.return_to_launch())
 
     async def land(self) -> None:
-        await self._command("land", self.action.land)
+        await self._command("land", lambda: self.action.land())
 
     async def set_gimbal_pitch(self, pitch_deg: float) -> None:
         from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
