@@ -44,6 +44,7 @@ __all__ = [
 # a field this big is almost certainly a typo in the bounds (beyond visual line of sight
 # many times over for the small drones the toolkit is for)
 MAX_FIELD_SIZE_M = 20_000.0
+MAX_FILE_BYTES = 1 << 20  # a mission is a few KB; refuse to parse anything absurd
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
@@ -454,6 +455,9 @@ def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission file; ``MissionError`` lists every problem found."""
     path = Path(path)
     try:
+        if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
+            raise MissionError(f"{path}: {path.stat().st_size} bytes is too big for a mission "
+                               f"file (limit {MAX_FILE_BYTES}); refusing to parse it")
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise MissionError(f"{path}: no such mission file") from None

@@ -209,6 +209,10 @@ def test_unreadable_inputs(tmp_path, capsys):
     assert capsys.readouterr().err.strip() == f"error: {missing}: no such mission file"
     assert main(["check", str(tmp_path)]) == 2
     assert "is a folder, not a mission file" in capsys.readouterr().err
+    huge = tmp_path / "huge.yaml"
+    huge.write_text(DEMO_TEXT + "#" * (2 << 20) + "\n")
+    assert main(["check", str(huge)]) == 2
+    assert "too big for a mission file" in capsys.readouterr().err
     binary = tmp_path / "bin.yaml"
     binary.write_bytes(b"\xff\xfe\x00garbage")
     assert main(["check", str(binary)]) == 2
