@@ -131,7 +131,9 @@ def _table(rows: list[tuple], header: tuple | None = None) -> str:
 def _fmt(v) -> str:
     if isinstance(v, float):
         return "-" if not math.isfinite(v) else f"{v:.4g}"
-    if isinstance(v, (dict, list)):
+    if isinstance(v, dict):
+        return ", ".join(f"{k}: {_fmt(x)}" for k, x in v.items())
+    if isinstance(v, list):
         text = json.dumps(v)
         return text if len(text) < 120 else text[:117] + "..."
     return str(v)
@@ -143,8 +145,9 @@ def _fmt(v) -> str:
 class _Run:
     """What a run folder holds, each piece read once and None when absent or unreadable."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, mission=None):
         self.root = root
+        self.mission = mission
         self.missing: list[str] = []
         self.summary = self._get("summary.json", _read_json)
         self.journal = self._get("journal.jsonl", _read_jsonl) or []
@@ -187,7 +190,9 @@ class _Run:
         return None
 
     def _grid(self):
-        path = self._mission_file()
+        if self.mission is not None and not isinstance(self.mission, (str, Path)):
+            return self.mission.grid_map()
+        path = Path(self.mission) if self.mission is not None else self._mission_file()
         if path is None:
             return None
         from aqr_field.mission import load_mission
@@ -220,7 +225,16 @@ def _section_summary(run: _Run) -> str:
     parts = []
     s = run.summary
     if isinstance(s, dict):
-        rows = [(k, v) for k, v in s.items()]
+        rows = []
+        for key, value in s.items():
+            if (
+                isinstance(value, dict)
+                and value
+                and all(isinstance(v, dict) for v in value.values())
+            ):
+                rows += [(f"{key}: {k}", v) for k, v in value.items()]  # e.g. per vehicle
+            else:
+                rows.append((key, value))
         parts.append(_table(rows, ("summary", "value")))
     elif run.is_mission:
         parts.append(_missing("summary.json is missing: the run may have been interrupted."))
@@ -244,7 +258,8 @@ def _draw_grid(ax, grid) -> None:
         ax.plot(e, n, color="grey", lw=0.5)
 
 
-def _draw_region(ax, grid, region: dict) -> None:
+def _draw_region(ax, grid, event: dict) -> None:
+    region = event.get("region", event)  # the coordinator nests the box under "region"
     keys = ("u0", "v0", "u1", "v1")
     if not all(isinstance(region.get(k), (int, float)) for k in keys):
         return
@@ -252,7 +267,8 @@ def _draw_region(ax, grid, region: dict) -> None:
     u = np.array([u0, u1, u1, u0, u0]) * grid.width_m
     v = np.array([v0, v0, v1, v1, v0]) * grid.length_m
     e, n = grid.field_to_enu(u, v)
-    ax.plot(e, n, color="red", lw=2, label="capture region (top-K)")
+    label = f"capture region ({event.get('source') or 'top-K'})"
+    ax.plot(e, n, color="red", lw=2, label=label)
 
 
 def _section_field(run: _Run) -> str:
@@ -515,12 +531,12 @@ def _section_plots(run: _Run) -> str:
 # -- page --------------------------------------------------------------------------------
 
 
-def build_report(run_dir: str | Path) -> str:
-    """The HTML text of the report for ``run_dir``."""
+def build_report(run_dir: str | Path, mission=None) -> str:
+    """The HTML text of the report for ``run_dir`` (``mission``: see ``write_report``)."""
     root = Path(run_dir)
     if not root.is_dir():
         raise AqrError(f"{root}: no such run folder")
-    run = _Run(root)
+    run = _Run(root, mission)
     if not (run.is_mission or run.is_training or run.dataset or run.qtable):
         raise AqrError(
             f"{root}: not a run folder (no journal.jsonl, telemetry.csv, episodes.csv, "
@@ -560,9 +576,14 @@ def build_report(run_dir: str | Path) -> str:
     )
 
 
-def write_report(run_dir: str | Path, out_path: str | Path | None = None) -> Path:
-    """Write the report (default ``RUN_DIR/report.html``) atomically; return its path."""
-    text = build_report(run_dir)
+def write_report(run_dir: str | Path, out_path: str | Path | None = None, mission=None) -> Path:
+    """Write the report (default ``RUN_DIR/report.html``) atomically; return its path.
+
+    ``mission`` (a ``Mission`` or the path of its YAML) gives the field grid; without it
+    the report looks for ``mission.yaml`` in the run folder, then for a YAML path in
+    ``summary.json`` (``mission_file``).
+    """
+    text = build_report(run_dir, mission)
     out = Path(out_path) if out_path is not None else Path(run_dir) / REPORT_NAME
     if not out.parent.is_dir():
         raise AqrError(f"--out {out}: folder {out.parent} does not exist")

@@ -101,15 +101,18 @@ def mission_run(root: Path, with_truth: bool = True) -> Path:
             )
     journal.write(
         "region",
-        u0=0.2,
-        v0=0.3,
-        u1=0.5,
-        v1=0.6,
-        col_min=2,
-        col_max=4,
-        row_min=3,
-        row_max=5,
+        source="scout",
         time_s=40.0,
+        region={
+            "col_min": 2,
+            "col_max": 4,
+            "row_min": 3,
+            "row_max": 5,
+            "u0": 0.2,
+            "v0": 0.3,
+            "u1": 0.5,
+            "v1": 0.6,
+        },
     )
     cam = Camera(480, 270)
     K = cam.intrinsics()
@@ -186,6 +189,16 @@ def test_mission_report_is_self_contained_and_has_the_plots(tmp_path, capsys):
     # the KF table: filtered error is the 0.3 m truth offset, raw GPS about 2 m per axis
     rms = [float(x) for x in re.findall(r"<td>(\d+\.\d+)</td>", page.split("KF RMS")[1])[:2]]
     assert 0.25 < rms[0] < 0.6 and 2.0 < rms[1] < 3.5
+
+
+def test_mission_passed_by_the_caller_draws_the_grid(tmp_path):
+    from aqr_field.mission import load_mission
+
+    run = mission_run(tmp_path / "run")
+    mission = load_mission(run / "mission.yaml")
+    (run / "mission.yaml").unlink()
+    assert "the field grid is not drawn" in build_report(run)
+    assert "the field grid is not drawn" not in build_report(run, mission)
 
 
 def test_report_says_what_is_missing(tmp_path):
