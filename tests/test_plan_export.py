@@ -148,35 +148,50 @@ def test_qgc_plan_items_are_cell_centres_at_scout_altitude(tmp_path):
     assert doc["rallyPoints"]["points"] == [home]
 
 
-async def _import_with_mavsdk(plan_path: Path):
+async def _import_and_upload_with_mavsdk(plan_path: Path):
     """MAVSDK's own QGC importer, on a system reached over loopback UDP from a second
-    MAVSDK instance acting as the autopilot (as MAVSDK's system tests do)."""
+    MAVSDK instance acting as the autopilot (as MAVSDK's system tests do); the imported
+    items are then uploaded to that autopilot's MissionRawServer."""
     from mavsdk.asyncio import Configuration, Mavsdk
     from mavsdk.asyncio.component_type import ComponentType
     from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+    from mavsdk.asyncio.plugins.mission_raw_server import MissionRawServerAsync
 
     from sim_backend.mavlink_autopilot import free_udp_port
 
     port = free_udp_port()
     autopilot = Mavsdk(Configuration.create_with_component_type(ComponentType.AUTOPILOT))
     ground = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    server = stream = None
     try:
         await ground.add_any_connection(f"udpin://127.0.0.1:{port}")
         await autopilot.add_any_connection(f"udpout://127.0.0.1:{port}")
+        server = MissionRawServerAsync(await autopilot.server_component())
+        stream = server.subscribe_incoming_mission()
+        incoming = asyncio.ensure_future(stream.__anext__())
         system = await ground.first_autopilot(10.0)
         assert system is not None, "the MAVSDK autopilot peer did not appear"
-        return await MissionRawAsync(system).import_qgroundcontrol_mission(str(plan_path))
+        mission_raw = MissionRawAsync(system)
+        data = await mission_raw.import_qgroundcontrol_mission(str(plan_path))
+        await mission_raw.upload_mission(data.mission_items)
+        result, received = await incoming
+        return data, result, received
     finally:
+        if stream is not None:
+            await stream.aclose()
+        if server is not None:
+            server.destroy()
         autopilot.destroy()
         ground.destroy()
 
 
-def test_mavsdk_imports_the_plan(tmp_path):
+def test_mavsdk_imports_the_plan_and_an_autopilot_accepts_it(tmp_path):
     path = mission_copy(tmp_path, "px4_sitl")
     qgc = tmp_path / "scout.plan"
     assert main(["plan", str(path), "--qgc", str(qgc)]) == 0
     doc = json.loads(qgc.read_text())
-    data = asyncio.run(asyncio.wait_for(_import_with_mavsdk(qgc), timeout=30))
+    data, result, received = asyncio.run(
+        asyncio.wait_for(_import_and_upload_with_mavsdk(qgc), timeout=30))
     items = data.mission_items
     assert len(items) == len(doc["mission"]["items"])
     assert [it.command for it in items] == [i["command"] for i in doc["mission"]["items"]]
@@ -186,6 +201,9 @@ def test_mavsdk_imports_the_plan(tmp_path):
         assert it.x == round(want["params"][4] * 1e7) and it.y == round(want["params"][5] * 1e7)
     assert len(data.geofence_items) == len(doc["geoFence"]["polygons"][0]["polygon"])
     assert len(data.rally_items) == 1
+    assert result.name == "SUCCESS"
+    assert [(it.command, it.x, it.y) for it in received.mission_items] == \
+        [(it.command, it.x, it.y) for it in items]
 
 
 # ---------------------------------------------------------------- GeoJSON
