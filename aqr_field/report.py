@@ -29,6 +29,7 @@ import numpy as np
 
 from aqr_field.dataset.atomic import write_atomic
 from aqr_field.errors import AqrError
+from aqr_field.journal import read_journal
 
 __all__ = ["write_report", "build_report", "REPORT_NAME"]
 
@@ -56,23 +57,6 @@ def _read_json(path: Path):
         return json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError):
         return None
-
-
-def _read_jsonl(path: Path) -> list[dict]:
-    """Whole lines of a JSON-lines file; a torn or unreadable line ends the read."""
-    out = []
-    try:
-        with open(path, "rb") as fh:
-            for raw in fh:
-                if not raw.endswith(b"\n"):
-                    break
-                try:
-                    out.append(json.loads(raw))
-                except json.JSONDecodeError:
-                    break
-    except OSError:
-        return []
-    return out
 
 
 def _read_csv(path: Path) -> dict[str, np.ndarray | list[str]]:
@@ -150,7 +134,7 @@ class _Run:
         self.mission = mission
         self.missing: list[str] = []
         self.summary = self._get("summary.json", _read_json)
-        self.journal = self._get("journal.jsonl", _read_jsonl) or []
+        self.journal = self._get("journal.jsonl", read_journal) or []
         self.telemetry = self._get("telemetry.csv", _read_csv)
         self.episodes = self._get("episodes.csv", _read_csv)
         self.metrics = self._get("metrics.json", _read_json)

@@ -192,34 +192,16 @@ def test_resume_with_another_seed_is_refused_and_duplicates_rejected(tmp_path):
     write_box_frames(root, [0.1] * 20)
     with pytest.raises(DatasetError, match="seed"):
         DatasetWriter(root, seed=1, val_frac=0.2)
+    bare = dict(pose=None, lat=0, lon=0, alt_rel=15, time_s=0, aqr=0, mission="m")
     with DatasetWriter(root, seed=0, val_frac=0.2) as w:
         with pytest.raises(DatasetError, match="already"):
-            w.write_frame(
-                None,
-                [],
-                source="scout",
-                pose=None,
-                lat=0,
-                lon=0,
-                alt_rel=15,
-                time_s=0,
-                aqr=0,
-                mission="m",
-                frame_id="f000",
-            )
+            w.write_frame(None, [], source="scout", frame_id="f000", **bare)
         with pytest.raises(DatasetError, match="source"):
-            w.write_frame(
-                None,
-                [],
-                source="drone",
-                pose=None,
-                lat=0,
-                lon=0,
-                alt_rel=15,
-                time_s=0,
-                aqr=0,
-                mission="m",
-            )
+            w.write_frame(None, [], source="drone", **bare)
+        with pytest.raises(DatasetError, match="frame_id"):
+            w.write_frame(None, [], source="scout", frame_id="../escape", **bare)
+        with pytest.raises(DatasetError, match="image"):
+            w.write_frame(np.zeros((4, 4, 3), np.float32), [], source="scout", **bare)
 
 
 def test_split_is_stable_and_near_val_frac():
