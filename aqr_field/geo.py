@@ -48,10 +48,6 @@ def _cells_from_fractions(
     )
 
 
-def _unwrap_scalar(value: np.ndarray, scalar: bool):
-    return float(value) if scalar else value
-
-
 def _plain(*values):
     """Python floats when every value is a scalar (numpy's 0-d results), else the arrays."""
     if all(np.ndim(v) == 0 for v in values):
@@ -337,7 +333,6 @@ class GridMap:
 
         Raises ``ValueError`` for a cell outside the grid.
         """
-        scalar = np.ndim(col) == 0 and np.ndim(row) == 0
         col_a, row_a = self._check_cells(col, row)
         if self.bounds is not None:
             lat_min, lon_min, lat_max, lon_max = self.bounds
@@ -347,11 +342,10 @@ class GridMap:
             lat, lon = self._field_to_geodetic(
                 (col_a + 0.5) * self.cell_width_m, (row_a + 0.5) * self.cell_length_m
             )
-        return _unwrap_scalar(lat, scalar), _unwrap_scalar(lon, scalar)
+        return _plain(lat, lon)
 
     def cell_center_enu(self, col: ArrayLike, row: ArrayLike) -> tuple[ArrayLike, ArrayLike]:
         """Centre ``(east, north)`` in metres of cell(s) ``(col, row)`` in the ENU frame."""
-        scalar = np.ndim(col) == 0 and np.ndim(row) == 0
         col_a, row_a = self._check_cells(col, row)
         if self.bounds is not None:
             lat, lon = self.cell_center(col_a, row_a)
@@ -360,7 +354,7 @@ class GridMap:
             e, n = self.field_to_enu(
                 (col_a + 0.5) * self.cell_width_m, (row_a + 0.5) * self.cell_length_m
             )
-        return _unwrap_scalar(np.asarray(e), scalar), _unwrap_scalar(np.asarray(n), scalar)
+        return _plain(e, n)
 
     def cell_corners(self, col: int, row: int) -> list[tuple[float, float]]:
         """The four corners ``(lat, lon)`` of one cell, counter-clockwise from its origin."""
