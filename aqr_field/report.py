@@ -131,7 +131,6 @@ class _Run:
 
     def __init__(self, root: Path, mission=None):
         self.root = root
-        self.mission = mission
         self.missing: list[str] = []
         self.summary = self._get("summary.json", _read_json)
         self.journal = self._get("journal.jsonl", read_journal) or []
@@ -139,8 +138,9 @@ class _Run:
         self.episodes = self._get("episodes.csv", _read_csv)
         self.metrics = self._get("metrics.json", _read_json)
         self.dataset = root / "dataset" if (root / "dataset" / "index.jsonl").exists() else None
+        self.mission = self._load_mission(mission)
+        self.grid = self.mission.grid_map() if self.mission is not None else None
         self.qtable = self._qtable()
-        self.grid = self._grid()
 
     def _get(self, name: str, reader: Callable):
         path = self.root / name
@@ -173,21 +173,23 @@ class _Run:
                     return path
         return None
 
-    def _grid(self):
-        if self.mission is not None and not isinstance(self.mission, (str, Path)):
-            return self.mission.grid_map()
-        path = Path(self.mission) if self.mission is not None else self._mission_file()
+    def _load_mission(self, mission):
+        """The run's Mission: given by the caller (object or path), else found beside the run."""
+        if mission is not None and not isinstance(mission, (str, Path)):
+            return mission
+        path = Path(mission) if mission is not None else self._mission_file()
         if path is None:
             return None
         from aqr_field.mission import load_mission
 
         try:
-            return load_mission(path).grid_map()
+            return load_mission(path)
         except AqrError as err:
             self.missing.append(f"mission {path} could not be read ({err})")
             return None
 
     def _qtable(self):
+        """The scout Q-table: the run's qtable.json, else the mission's policy package's."""
         from aqr_field.policy.qtable import ScoutQTable
 
         path = self.root / "qtable.json"
@@ -196,6 +198,15 @@ class _Run:
                 return ScoutQTable.load(path)
             except AqrError as err:
                 self.missing.append(f"qtable.json could not be read ({err})")
+                return None
+        package = self.mission.policy_path if self.mission is not None else None
+        if package is not None and package.exists():
+            from aqr_field.policy.package import load_package
+
+            try:
+                return load_package(package).qtable
+            except AqrError as err:
+                self.missing.append(f"policy {package} could not be read ({err})")
         return None
 
     def events(self, ev: str) -> list[dict]:
@@ -462,32 +473,29 @@ def _section_dataset(run: _Run) -> str:
 
 def _section_qtable(run: _Run) -> str:
     q = run.qtable
+    if (run.root / "plots" / "qtable_heatmap.png").exists():
+        return ""  # the trainer's own heatmap is on the page under "Training plots"
     if q is None:
         return _missing("no qtable.json in the run: no Q-table heatmap") if run.is_training else ""
-    from matplotlib.patches import Rectangle
+    import tempfile
 
-    fig = _figure(6.0, 5.0)
-    ax = fig.add_subplot()
-    im = ax.imshow(q.value_grid, origin="lower", cmap="viridis")
-    fig.colorbar(im, ax=ax, label="max_a Q")
-    region = q.top_k_region(5)
-    ax.add_patch(
-        Rectangle(
-            (region.col_min - 0.5, region.row_min - 0.5),
-            region.col_max - region.col_min + 1,
-            region.row_max - region.row_min + 1,
-            fill=False,
-            edgecolor="red",
-            lw=2,
-        )
+    from aqr_field.training.plots import plot_qtable_heatmap
+
+    g = run.grid
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "qtable.png"
+        plot_qtable_heatmap(q, path, *((g.width_m, g.length_m) if g is not None else ()))
+        png = path.read_bytes()
+    return _png_tag(
+        png,
+        "Scout Q-table: max over actions per cell, greedy actions, and the top-5 capture region.",
     )
-    ax.set_xlabel("column (east)")
-    ax.set_ylabel("row (north)")
-    return _png_tag(fig, "Scout Q-table: max over actions per cell; red: the top-5 capture region.")
 
 
 def _section_episodes(run: _Run) -> str:
     e = run.episodes
+    if (run.root / "plots" / "learning_curves.png").exists():
+        return ""  # the trainer's own curves are on the page under "Training plots"
     if e is None:
         return _missing("no episodes.csv in the run") if run.is_training else ""
     numeric = {k: v for k, v in e.items() if isinstance(v, np.ndarray) and np.isfinite(v).any()}

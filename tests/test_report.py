@@ -222,6 +222,17 @@ def test_training_report(tmp_path):
     assert page.count("data:image/png;base64,") == 2
 
 
+def test_training_report_embeds_the_trainers_own_plots_once(tmp_path):
+    run = training_run(tmp_path / "train")
+    (run / "plots").mkdir()
+    for name in ("learning_curves.png", "qtable_heatmap.png"):
+        ok, png = cv2.imencode(".png", np.full((60, 80, 3), 200, np.uint8))
+        (run / "plots" / name).write_bytes(png.tobytes())
+    page = build_report(run)
+    assert page.count("data:image/png;base64,") == 2  # theirs, not drawn again
+    assert "learning_curves.png" in page and "qtable_heatmap.png" in page
+
+
 def test_not_a_run_folder_is_one_line_exit_2(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["report", str(tmp_path / "empty")]) == 2
