@@ -108,7 +108,9 @@ class MavsdkVehicle(Vehicle):
         self.clock = WallClock()
         self.origin = origin
         self.command_timeout_s = command_timeout_s
-        self._detector = detector
+        if detector is not None:
+            # the executor senses through ``detect_positives`` only where the vehicle has it
+            self.detect_positives = detector
         self._mavsdk: Any = None
         self._system: Any = None
         self._tasks: list[asyncio.Task] = []
@@ -493,11 +495,10 @@ class MavsdkVehicle(Vehicle):
         e, n, _ = pymap3d.geodetic2enu(lat_deg, lon_deg, origin[2], *origin)
         return float(e), float(n)
 
-    def detect_positives(self, radius_m: float) -> np.ndarray:
-        """The rehearsal's scout sensor; a vehicle without one has none to offer."""
-        if self._detector is None:
-            raise VehicleError(f"{self.name}: no scout sensor on this vehicle")
-        return self._detector(radius_m)
+    def last_enu(self) -> tuple[float, float] | None:
+        """The last reported position in field ENU metres (east, north), or None."""
+        fix = self._last_fix
+        return None if fix is None else self._enu(fix.lat_deg, fix.lon_deg)
 
     def _note_once(self, key: str, message: str) -> bool:
         if key in self._noted:

@@ -1,0 +1,118 @@
+"""Fleets flown through MAVSDK: the built-in sim behind MAVLink, PX4 SITL, or real drones.
+
+``factory.build_fleet`` dispatches here for ``--backend mavlink-sim`` / ``sitl`` and
+for missions whose vehicles say ``backend: mavsdk``.
+
+- ``mavlink-sim``: the mission's simulated world (plantation, wind, GPS) runs in a
+  background thread behind one PX4-like MAVLink autopilot per mission vehicle, on
+  loopback ports found free, system IDs 1, 2, ...; each ``MavsdkVehicle`` connects
+  with ``udpin://127.0.0.1:PORT``. The scout's sensor is the world's truth, the
+  camera delivers no pixels, so labels are projected from the plant map.
+- ``sitl``: an already running PX4 SITL per vehicle, at the vehicle's ``connection``
+  or PX4's default for instance *i*, ``udpin://0.0.0.0:14540+i``. The plant map and
+  the scout's sensor come from the mission's simulated plantation.
+- ``mavsdk``: real vehicles at their ``connection``; no plant map, no sensor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
+
+__all__ = [
+    "DEFAULT_SIM_SPEED",
+    "PX4_SITL_BASE_PORT",
+    "build_mavlink_sim_fleet",
+    "build_mavsdk_fleet",
+]
+
+DEFAULT_SIM_SPEED = 4.0  # sim seconds per wall second; MAVSDK's timeouts stay wall-clock
+PX4_SITL_BASE_PORT = 14540  # PX4 SITL instance i sends to 14540 + i
+
+
+def _positives_near(plants: Any, position: Callable[[], tuple[float, float] | None]):
+    """A scout sensor over a plant map: positive plants within a ground radius of ``position()``."""
+
+    def detect(radius_m: float) -> np.ndarray:
+        where = position()
+        if plants is None or where is None:
+            return np.zeros(0, dtype=int)
+        idx = np.asarray(plants.query_radius(where[0], where[1], radius_m), dtype=int)
+        return idx[np.asarray(plants.positive)[idx]] if idx.size else idx
+
+    return detect
+
+
+def _px4_params(mission: Any) -> dict[str, float]:
+    """The mission's speeds and safety limits as PX4 parameters of the sim autopilot."""
+    return {
+        "MPC_XY_CRUISE": mission.speeds.cruise_m_s,
+        "MPC_Z_VEL_MAX_UP": mission.speeds.climb_m_s,
+        "RTL_RETURN_ALT": mission.altitudes.scout_m,
+        "COM_DL_LOSS_T": round(mission.safety.link_loss_timeout_s),
+        "NAV_DLL_ACT": 2,
+        "GF_MAX_VER_DIST": mission.geofence.max_alt_m,
+        "GF_ACTION": 3,
+    }
+
+
+def build_mavlink_sim_fleet(mission: Any, images: bool = True, speed: float = DEFAULT_SIM_SPEED):
+    """Start one sim autopilot per mission vehicle on loopback; vehicles are ``MavsdkVehicle``."""
+    from aqr_field.vehicles.factory import Fleet, sim_world_for
+    from sim_backend.mavlink_autopilot import MavlinkSimServer, free_udp_port
+
+    world, _runner, camera, grid = sim_world_for(mission, images)
+    server = MavlinkSimServer(world, speed=speed)
+    origin = (grid.origin_lat, grid.origin_lon, grid.origin_alt)
+    vehicles = {}
+    for sysid, spec in enumerate(mission.vehicles, start=1):
+        drone = world.vehicles[spec.name]
+        # PX4's link-loss failsafe lives in the endpoint (wall-clock link timer), not the drone
+        drone.limits = dataclasses.replace(drone.limits, datalink_loss_s=None)
+        port = free_udp_port()
+        server.add_vehicle(drone, sysid=sysid, port=port, params=_px4_params(mission))
+        vehicles[spec.name] = MavsdkVehicle(
+            spec.name,
+            f"udpin://127.0.0.1:{port}",
+            origin=origin,
+            detector=_positives_near(world.plants, lambda d=drone: d.true_enu()[:2]),
+        )
+    server.start()
+
+    async def stop() -> None:
+        server.stop()
+
+    fleet = Fleet(
+        vehicles, "mavlink-sim", plants=world.plants, camera=camera, world=world, closers=[stop]
+    )
+    fleet.server = server
+    return fleet
+
+
+def build_mavsdk_fleet(mission: Any, backend: str):
+    """``sitl``: PX4 SITL per vehicle with the mission's plantation; ``mavsdk``: real drones."""
+    from aqr_field.camera import Camera
+    from aqr_field.vehicles.factory import Fleet
+
+    grid = mission.grid_map()
+    origin = (grid.origin_lat, grid.origin_lon, grid.origin_alt)
+    plants = None
+    if backend == "sitl":
+        from sim_backend.plantation import generate_plantation
+
+        plants = generate_plantation(
+            mission.sim.seed, width_m=grid.width_m, length_m=grid.length_m
+        ).in_enu(grid.heading_deg)
+    vehicles = {}
+    for i, spec in enumerate(mission.vehicles):
+        url = spec.connection or f"udpin://0.0.0.0:{PX4_SITL_BASE_PORT + i}"
+        vehicle = MavsdkVehicle(spec.name, url, origin=origin)
+        if plants is not None:
+            vehicle.detect_positives = _positives_near(plants, vehicle.last_enu)
+        vehicles[spec.name] = vehicle
+    return Fleet(vehicles, backend, plants=plants, camera=Camera() if plants is not None else None)
