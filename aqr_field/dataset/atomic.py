@@ -11,7 +11,12 @@ TMP_SUFFIX = ".part"
 
 
 def fsync_dir(folder: Path) -> None:
-    """Make a rename in ``folder`` durable (POSIX: the directory entry lives in the folder)."""
+    """Make a rename in ``folder`` durable (POSIX: the directory entry lives in the folder).
+
+    Windows cannot open a folder for fsync (and makes renames durable itself): no-op there.
+    """
+    if os.name == "nt":
+        return
     fd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(fd)
