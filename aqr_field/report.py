@@ -35,6 +35,7 @@ __all__ = ["write_report", "build_report", "REPORT_NAME"]
 
 REPORT_NAME = "report.html"
 _VEHICLE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+_KEY_EPISODE_COLUMNS = ("detection_rate", "mean_aqr", "dataset_yield", "scout_reward", "epsilon")
 _SOURCE_MARKERS = {"scout": ("s", "tab:blue"), "capture": ("o", "tab:red"), "orbit": ("*", "gold")}
 
 _CSS = """
@@ -503,6 +504,8 @@ def _section_episodes(run: _Run) -> str:
     x = numeric.pop(x_key) if x_key else np.arange(len(next(iter(e.values()))))
     if not numeric:
         return _missing("episodes.csv has no numeric columns")
+    key = [k for k in _KEY_EPISODE_COLUMNS if k in numeric]
+    numeric = {k: numeric[k] for k in key} if key else dict(list(numeric.items())[:8])
     fig = _figure(7.5, 1.6 + 1.5 * len(numeric))
     axes = fig.subplots(len(numeric), 1, sharex=True, squeeze=False)[:, 0]
     for ax, (name, values) in zip(axes, numeric.items(), strict=True):
