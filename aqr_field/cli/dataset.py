@@ -139,11 +139,13 @@ def run_stats(args: argparse.Namespace) -> int:
 
 
 def run_preview(args: argparse.Namespace) -> int:
+    from aqr_field.dataset.layout import read_data_yaml
     from aqr_field.dataset.preview import write_contact_sheet
     from aqr_field.errors import DatasetError
 
     if args.n < 1 or args.cols < 1:
         raise DatasetError("-n and --cols must be at least 1")
+    read_data_yaml(args.dir)  # a clear error when DIR is not a dataset
     out = write_contact_sheet(args.dir, args.out, n=args.n, cols=args.cols, order=args.order)
     print(f"wrote {out}")
     return 0
