@@ -1,9 +1,198 @@
-"""`aqr-fly train` (placeholder until its issue lands)."""
+"""``aqr-fly train``: train the scout Q-table and the capture DQN in the headless simulator.
+
+Writes a run folder (``aqr_field.training.run_folder``) that ``aqr-fly package`` bundles.
+torch and the trainers are imported inside ``run``, so ``aqr-fly --help`` stays fast.
+"""
 
 from __future__ import annotations
 
 import argparse
+import shlex
+import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    pass
+    p = subparsers.add_parser(
+        "train",
+        help="train scout and capture policies in the headless plantation simulator",
+        description="Train the scout Q-table (Watkins Q-learning) and the capture DQN "
+        "(+ ICM curiosity, + AQR reward) on freshly generated plantations, and write "
+        "qtable.json, capture.npz, episodes.csv, metrics.json and plots to --out.",
+    )
+    p.add_argument("--episodes", type=_positive_int, default=None, metavar="N",
+                   help="training episodes (default 3030, the paper's)")
+    p.add_argument("--seed", type=int, default=None, help="master seed (default 0)")
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder to create")
+    p.add_argument("--config", metavar="FILE",
+                   help="YAML or JSON of TrainConfig hyperparameters (unknown keys refused)")
+    p.add_argument("--mission", metavar="MISSION.yaml",
+                   help="train on this mission's field size, grids, altitudes and budgets")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be 1 or more, got {value}")
+    return value
+
+
+def _mission_overrides(mission) -> dict:
+    """The training-relevant parts of a mission: field, grids, altitudes, budgets."""
+    from aqr_field.errors import ConfigError
+
+    grid = mission.grid_map()
+    if mission.capture_grid.cols != mission.capture_grid.rows:
+        raise ConfigError(
+            f"capture_grid: training needs a square capture grid, got "
+            f"{mission.capture_grid.cols}x{mission.capture_grid.rows}"
+        )
+    return {
+        "field_width_m": float(grid.width_m),
+        "field_length_m": float(grid.length_m),
+        "grid_cols": grid.cols,
+        "grid_rows": grid.rows,
+        "capture_grid": mission.capture_grid.cols,
+        "capture_altitude_m": mission.altitudes.capture_m,
+        "orbit_passes_m": tuple(mission.altitudes.orbit_passes_m),
+        "scout_steps": mission.scout.steps,
+        "capture_steps": mission.capture.steps,
+        "top_k": mission.capture.top_k,
+        "orbit_radius_m": mission.orbit.radius_m,
+        "orbit_azimuths": mission.orbit.azimuths,
+        "min_clearance_m": mission.safety.min_clearance_m,
+    }
+
+
+def _factory(config, mission):
+    """Plantations from the config, or from a GeoJSON plant map placed by the mission."""
+    from aqr_field.errors import ConfigError
+    from aqr_field.training.run import plantation_factory
+
+    if config.plant_map is None:
+        return plantation_factory(config)
+    if mission is None:
+        raise ConfigError("plant_map: needs --mission (the map's points are placed by its field)")
+    from sim_backend.plantation import PlantMapError, from_geojson
+
+    grid = mission.grid_map()
+    path = mission.resolve(config.plant_map)
+    args = dict(origin_lat=grid.origin_lat, origin_lon=grid.origin_lon,
+                heading_deg=grid.heading_deg, width_m=grid.width_m, length_m=grid.length_m,
+                contagion_p=config.contagion_p)
+    try:
+        from_geojson(path, rng_or_seed=0, **args)  # refuse a bad map before training starts
+    except PlantMapError as err:
+        raise ConfigError(str(err)) from None
+    return lambda rng: from_geojson(path, rng_or_seed=rng, **args)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from aqr_field.training.config import TrainConfig, load_config
+    from aqr_field.training.metrics import final_metrics
+    from aqr_field.training.plots import plot_learning_curves, plot_qtable_heatmap
+    from aqr_field.training.run import train
+    from aqr_field.training.run_folder import RunFolder
+
+    config = load_config(args.config) if args.config else TrainConfig()
+    overrides: dict = {}
+    mission = None
+    if args.mission:
+        from aqr_field.mission import load_mission
+
+        mission = load_mission(args.mission)
+        overrides.update(_mission_overrides(mission))
+    if args.episodes is not None:
+        overrides["episodes"] = args.episodes
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if overrides:
+        config = config.with_overrides(**overrides)
+    factory = _factory(config, mission)
+    folder = RunFolder(args.out, force=args.force)
+    folder.write_start(config, shlex.join(["aqr-fly", *sys.argv[1:]]))
+
+    progress = None if args.quiet else _Progress(config.episodes)
+    try:
+        if progress:
+            progress.start()
+
+        def on_episode(record):
+            folder.append_episode(record)
+            if progress:
+                progress.update(record)
+
+        result = train(config, factory=factory, on_episode=on_episode,
+                       on_checkpoint=folder.write_checkpoint)
+    finally:
+        if progress:
+            progress.stop()
+    metrics = final_metrics(result.records, result.seconds, config.seed)
+    metrics["interrupted"] = result.interrupted
+    metrics["capture_epsilon"] = result.capture_epsilon
+    folder.write_final(result, metrics)
+    if result.records:
+        plot_learning_curves(result.records, folder.path / "plots" / "learning_curves.png")
+        first = factory(np.random.default_rng(0))
+        plot_qtable_heatmap(result.qtable, folder.path / "plots" / "qtable_heatmap.png",
+                            first.width_m, first.length_m)
+    _summary(metrics, folder.path)
+    return 130 if result.interrupted else 0
+
+
+class _Progress:
+    """rich progress bar: episode, detection rate, AQR, epsilon, episodes/s."""
+
+    def __init__(self, total: int):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+        self.bar = Progress(
+            TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("det {task.fields[det]:5.1%}  AQR {task.fields[aqr]:4.2f}  "
+                       "eps {task.fields[eps]:.3f}  {task.fields[rate]:6.1f} ep/s"),
+            transient=False,
+        )
+        self.task = self.bar.add_task("train", total=total, det=0.0, aqr=0.0, eps=1.0, rate=0.0)
+        self._det: list[float] = []
+        self._aqr: list[float] = []
+
+    def start(self) -> None:
+        import time
+
+        self._t0 = time.perf_counter()
+        self.bar.start()
+
+    def update(self, record) -> None:
+        import time
+
+        self._det = (self._det + [record.detection_rate])[-50:]
+        self._aqr = (self._aqr + [record.mean_aqr])[-50:]
+        if record.episode % 10 and record.episode > 1:
+            return
+        rate = record.episode / max(time.perf_counter() - self._t0, 1e-9)
+        self.bar.update(self.task, completed=record.episode, det=sum(self._det) / len(self._det),
+                        aqr=sum(self._aqr) / len(self._aqr), eps=record.epsilon, rate=rate)
+
+    def stop(self) -> None:
+        self.bar.stop()
+
+
+def _summary(metrics: dict, out) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{metrics['episodes']} episodes in {metrics['seconds']:.1f} s -> {out}")
+    for col in ("phase", "episodes", "detection %", "yield (frames)", "mean AQR"):
+        table.add_column(col)
+    for name, row in metrics.get("phases", {}).items():
+        det, aqr = row["detection_pct"], row["aqr"]
+        table.add_row(name, row["episodes"], f"{det[0]:.1f} ± {det[1]:.1f}",
+                      str(row["dataset_yield"]), f"{aqr[0]:.2f} ± {aqr[1]:.2f}")
+    Console(stderr=True).print(table)

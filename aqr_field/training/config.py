@@ -128,8 +128,8 @@ class TrainConfig(BaseModel):
     """DQN replay capacity (transitions)."""
     dqn_learning_starts: int = Field(500, ge=0)
     """Transitions collected before the first gradient step."""
-    dqn_train_every: int = Field(2, ge=1)
-    """Capture steps between gradient steps."""
+    dqn_updates: int = Field(16, ge=1)
+    """Gradient steps per capture episode, taken at its end (about one per 3 transitions)."""
     target_sync_episodes: int = Field(10, ge=1)
     """Copy the online network into the target network every this many episodes."""
     capture_eps_start: float = Field(1.0, ge=0, le=1)

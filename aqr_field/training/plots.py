@@ -1,0 +1,89 @@
+"""PNG plots of a run: learning curves and the scout Q-table's value over the field."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from aqr_field.policy.qtable import ScoutQTable  # noqa: E402
+from aqr_field.training.run import EpisodeRecord  # noqa: E402
+
+__all__ = ["plot_learning_curves", "plot_qtable_heatmap", "rolling_mean"]
+
+
+def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over up to ``window`` samples (shorter at the start)."""
+    x = np.asarray(x, dtype=float)
+    c = np.cumsum(np.concatenate([[0.0], x]))
+    i = np.arange(1, x.size + 1)
+    lo = np.maximum(0, i - window)
+    return (c[i] - c[lo]) / (i - lo)
+
+
+def plot_learning_curves(records: Sequence[EpisodeRecord], path: Path, window: int = 50) -> None:
+    """Detection rate, mean capture AQR, dataset yield, curiosity and epsilon per episode."""
+    ep = np.array([r.episode for r in records])
+    panels = [
+        ("detection rate", [r.detection_rate for r in records], None),
+        ("mean capture AQR", [r.mean_aqr for r in records], (0, 4)),
+        ("dataset yield (frames)", [r.dataset_yield for r in records], None),
+        ("mean intrinsic reward", [r.mean_intrinsic for r in records], None),
+    ]
+    fig, axes = plt.subplots(len(panels) + 1, 1, figsize=(8, 11), sharex=True)
+    for ax, (title, y, ylim) in zip(axes, panels, strict=False):
+        ax.plot(ep, y, color="0.8", lw=0.6, label="episode")
+        ax.plot(ep, rolling_mean(np.array(y), window), color="C0", label=f"{window}-episode mean")
+        ax.set_ylabel(title)
+        if ylim:
+            ax.set_ylim(*ylim)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="lower right", fontsize=8)
+    axes[-1].plot(ep, [r.epsilon for r in records], label="scout epsilon")
+    axes[-1].plot(ep, [r.capture_epsilon for r in records], label="capture epsilon")
+    axes[-1].set_ylabel("epsilon")
+    axes[-1].set_xlabel("episode")
+    axes[-1].legend(fontsize=8)
+    axes[-1].grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_qtable_heatmap(
+    qtable: ScoutQTable, path: Path, width_m: float | None = None, length_m: float | None = None
+) -> None:
+    """``max_a Q`` per cell over the field (col 0 west, row 0 south), greedy action marked."""
+    grid = qtable.value_grid
+    extent = (0, width_m or qtable.cols, 0, length_m or qtable.rows)
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    im = ax.imshow(grid, origin="lower", extent=extent, cmap="viridis", aspect="auto")
+    arrows = {0: (0, 1), 1: (0, -1), 2: (1, 0), 3: (-1, 0)}
+    cw, cl = (extent[1] / qtable.cols), (extent[3] / qtable.rows)
+    for s in range(qtable.rows * qtable.cols):
+        row, col = divmod(s, qtable.cols)
+        x, y = (col + 0.5) * cw, (row + 0.5) * cl
+        a = qtable.greedy_action(s)
+        if a in arrows:
+            dx, dy = arrows[a]
+            ax.annotate("", (x + 0.3 * cw * dx, y + 0.3 * cl * dy), (x, y),
+                        arrowprops={"arrowstyle": "->", "color": "w", "lw": 0.8})
+        else:
+            ax.plot(x, y, "o", ms=3, color="w")  # INSPECT
+    top = qtable.top_k_region(5)
+    ax.add_patch(plt.Rectangle((top.u0 * extent[1], top.v0 * extent[3]),
+                               (top.u1 - top.u0) * extent[1], (top.v1 - top.v0) * extent[3],
+                               fill=False, ec="r", lw=1.5, label="top-5 capture region"))
+    ax.set_xlabel("u across rows (m)" if width_m else "column")
+    ax.set_ylabel("v along rows (m)" if length_m else "row")
+    ax.set_title("scout Q-table: max_a Q per cell, greedy action (o = INSPECT)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.colorbar(im, ax=ax, label="max_a Q")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,243 @@
+"""The paper's training loop, top to bottom: scout episode, coordinator, capture episode.
+
+Each episode draws a fresh plantation; the scout flies 200 steps learning its Q-table
+(Eq. 1); the coordinator hands the table's top-K region to the capture drone, which
+flies 50 steps learning its DQN (+ ICM, + AQR) over the same plantation. One config
+(``TrainConfig``) switches each component for the ablation.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from aqr_field.policy.qtable import ScoutQTable
+from aqr_field.training.capture_env import CaptureEnv, CaptureSettings
+from aqr_field.training.config import TrainConfig
+from aqr_field.training.scout_env import ScoutEnv, ScoutRewards
+from aqr_field.training.scout_q import EpsilonGate, ScoutQLearner
+from sim_backend.plantation import Plantation, generate_plantation
+
+__all__ = ["EpisodeRecord", "TrainResult", "train", "plantation_factory", "capture_settings"]
+
+CSV_FIELDS = (
+    "episode",
+    "detection_rate",
+    "positives_found",
+    "n_positive",
+    "dataset_yield",
+    "mean_aqr",
+    "mean_intrinsic",
+    "epsilon",
+    "capture_epsilon",
+    "steps",
+    "scout_reward",
+    "captures",
+    "orbits",
+    "frames",
+)
+
+
+@dataclass
+class EpisodeRecord:
+    """One row of ``episodes.csv``."""
+
+    episode: int
+    detection_rate: float
+    positives_found: int
+    n_positive: int
+    dataset_yield: int
+    mean_aqr: float  # over capture actions; a capture with no positive in frame counts 0
+    mean_intrinsic: float
+    epsilon: float  # the scout's
+    capture_epsilon: float
+    steps: int  # scout + capture steps
+    scout_reward: float
+    captures: int
+    orbits: int
+    frames: int
+
+
+@dataclass
+class TrainResult:
+    """What a run produced: the two policies and the per-episode history."""
+
+    qtable: ScoutQTable
+    capture_arrays: dict[str, np.ndarray] | None
+    capture_epsilon: float
+    records: list[EpisodeRecord] = field(default_factory=list)
+    seconds: float = 0.0
+    interrupted: bool = False
+
+
+def plantation_factory(config: TrainConfig) -> Callable[[np.random.Generator], Plantation]:
+    """Fresh plantations as the config describes them (field size, foci, contagion)."""
+    return functools.partial(
+        generate_plantation,
+        rows=config.field_rows,
+        plants_per_row=config.plants_per_row,
+        width_m=config.field_width_m,
+        length_m=config.field_length_m,
+        foci=[tuple(f) for f in config.foci],
+        focus_factor=config.focus_factor,
+        background_factor=config.background_factor,
+        contagion_p=config.contagion_p,
+    )
+
+
+def capture_settings(config: TrainConfig) -> CaptureSettings:
+    return CaptureSettings(
+        grid=config.capture_grid,
+        steps=config.capture_steps,
+        altitude_m=config.capture_altitude_m,
+        pitch_deg=config.capture_pitch_deg,
+        top_k=config.top_k,
+        aqr=config.aqr,
+        reward_move=config.capture_reward_move,
+        reward_offgrid=config.capture_reward_offgrid,
+        reward_miss=config.capture_reward_miss,
+        orbit=config.orbit,
+        orbit_radius_m=config.orbit_radius_m,
+        orbit_azimuths=config.orbit_azimuths,
+        orbit_passes_m=tuple(config.orbit_passes_m),
+        min_clearance_m=config.min_clearance_m,
+    )
+
+
+def capture_epsilon(config: TrainConfig, episode: int) -> float:
+    """Linear decay from ``capture_eps_start`` to ``capture_eps_end`` (CleanRL's schedule)."""
+    span = max(1.0, config.capture_eps_fraction * config.episodes)
+    frac = min(1.0, episode / span)
+    return config.capture_eps_start + frac * (config.capture_eps_end - config.capture_eps_start)
+
+
+def _metadata(config: TrainConfig, episode: int) -> dict:
+    return {"trainer": "aqr-field watkins-q", "episodes": episode, "seed": config.seed,
+            "alpha": config.alpha, "gamma": config.gamma}
+
+
+def train(
+    config: TrainConfig,
+    *,
+    factory: Callable[[np.random.Generator], Plantation] | None = None,
+    on_episode: Callable[[EpisodeRecord], None] | None = None,
+    on_checkpoint: Callable[[int, TrainResult], None] | None = None,
+) -> TrainResult:
+    """Run ``config.episodes`` episodes; ``KeyboardInterrupt`` stops early, result kept."""
+    t0 = time.perf_counter()
+    seeds = np.random.SeedSequence(config.seed).spawn(3)
+    field_rng, scout_rng, capture_rng = (np.random.default_rng(s) for s in seeds)
+    factory = factory or plantation_factory(config)
+    cols, rows = config.grid_cols, config.grid_rows
+
+    scout_env = ScoutEnv(
+        factory, cols=cols, rows=rows, max_steps=config.scout_steps,
+        start=(config.start_col, config.start_row),
+        moving_radius_m=config.sensor_radius_m, inspect_radius_m=config.inspect_radius_m,
+        rewards=ScoutRewards(config.reward_detect, config.reward_step, config.reward_offgrid),
+    )
+    scout_env.reset(seed=config.seed)
+    scout = ScoutQLearner(
+        cols * rows, 5, config.alpha, config.gamma, config.replay_capacity, config.replay_batch,
+        EpsilonGate(config.epsilon_start, config.epsilon_decay, config.epsilon_ema_episodes,
+                    config.epsilon_patience, config.epsilon_min),
+    )
+    capture_env = CaptureEnv(capture_settings(config), factory)
+    capture_env.reset(seed=config.seed)
+    dqn = None
+    if config.capture_dqn:
+        dqn = _make_dqn(config)
+
+    result = TrainResult(ScoutQTable(scout.q, cols, rows), None, 1.0)
+    try:
+        for episode in range(1, config.episodes + 1):
+            plantation = factory(field_rng)
+            # -- scout: Watkins Q-learning over the 200-step episode ----------------------
+            s, info = scout_env.reset(options={"plantation": plantation})
+            scout_reward = 0.0
+            for _ in range(config.scout_steps):
+                a = scout.act(int(s), scout_rng)
+                s2, r, _, _, info = scout_env.step(a)
+                scout.observe(int(s), a, r, int(s2))
+                scout_reward += r
+                s = s2
+            scout_eps = scout.epsilon
+            scout.end_episode(scout_reward, scout_rng)
+            table = ScoutQTable(scout.q, cols, rows, _metadata(config, episode))
+
+            # -- coordinator -> capture drone over the top-K region -----------------------
+            eps_c = capture_epsilon(config, episode - 1) if dqn else 1.0
+            capture_env.epsilon = eps_c
+            c, cinfo = capture_env.reset(options={"plantation": plantation, "qtable": table})
+            states, actions, rewards, nexts = [], [], [], []
+            for _ in range(config.capture_steps):
+                a = dqn.act(c, eps_c, capture_rng) if dqn else int(capture_rng.integers(5))
+                c2, r, _, _, cinfo = capture_env.step(a)
+                states.append(c)
+                actions.append(a)
+                rewards.append(r)
+                nexts.append(c2)
+                c = c2
+            r_in = np.zeros(1)
+            if dqn:
+                r_in = dqn.end_episode(np.stack(states), np.array(actions), np.array(rewards),
+                                       np.stack(nexts))
+                if episode % config.target_sync_episodes == 0:
+                    dqn.sync_target()
+
+            aqrs = cinfo["capture_aqr"]
+            record = EpisodeRecord(
+                episode=episode,
+                detection_rate=float(info["detection_rate"]),
+                positives_found=int(info["detected"]),
+                n_positive=int(info["n_positive"]),
+                dataset_yield=int(cinfo["dataset_yield"]),
+                mean_aqr=float(np.mean(aqrs)) if aqrs else 0.0,
+                mean_intrinsic=float(np.mean(r_in)),
+                epsilon=scout_eps,
+                capture_epsilon=eps_c,
+                steps=config.scout_steps + config.capture_steps,
+                scout_reward=scout_reward,
+                captures=len(aqrs),
+                orbits=int(cinfo["orbits"]),
+                frames=int(cinfo["frames"]),
+            )
+            result.records.append(record)
+            result.qtable = table
+            if dqn:
+                result.capture_arrays, result.capture_epsilon = dqn.arrays(), config.capture_eps_end
+            if on_episode:
+                on_episode(record)
+            if on_checkpoint and (episode % config.checkpoint_every == 0):
+                result.seconds = time.perf_counter() - t0
+                on_checkpoint(episode, result)
+    except KeyboardInterrupt:
+        result.interrupted = True
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def _make_dqn(config: TrainConfig):
+    """torch enters here, not at import: ``aqr-fly --help`` and flight never load it."""
+    import torch
+
+    from aqr_field.training.capture_dqn import CaptureDQN
+    from aqr_field.training.icm import Curiosity
+
+    torch.set_num_threads(config.torch_threads)
+    torch.manual_seed(config.seed)
+    return CaptureDQN(
+        gamma=config.dqn_gamma, lr=config.dqn_lr, batch=config.dqn_batch,
+        buffer=config.dqn_buffer, learning_starts=config.dqn_learning_starts,
+        updates=config.dqn_updates, double_dqn=config.double_dqn,
+        curiosity=Curiosity(config.icm_lr) if config.icm else None, beta=config.icm_beta,
+        seed=config.seed,
+    )
+
+
+def record_dict(record: EpisodeRecord) -> dict:
+    return asdict(record)
