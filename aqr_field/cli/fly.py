@@ -1,9 +1,363 @@
-"""`aqr-fly fly` (placeholder until its issue lands)."""
+"""``aqr-fly fly MISSION.yaml`` and ``aqr-fly rehearse MISSION.yaml``.
+
+``fly`` flies with the backends the mission file names (the demo's are the built-in
+simulator). ``rehearse`` forces a simulator (``--backend sim|mavlink-sim|sitl``) with
+the mission's own field, wind and GPS noise, which ``--wind``, ``--gps-sigma`` and
+``--seed`` override, and ``--fault`` injects faults. Both show a live view (rich when
+stdout is a terminal, plain progress lines otherwise), end with a summary table and
+leave a run folder: ``journal.jsonl``, ``telemetry.csv``, ``dataset/``,
+``summary.json``, ``mission.yaml`` (and ``report.html``).
+
+Cheap to import: everything heavy is imported inside ``run``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import re
+import sys
+from typing import Any
+
+ROUTES = ("value-coverage", "greedy", "lawnmower")
+FAULT_HELP = (
+    "inject a fault (repeatable): gps-jump@T (a 50 m jump for 3 s), link-loss@T[+S] "
+    "(S s, default 15), low-battery@T (charge drops to the reserve), gust@T (10 m/s for "
+    "8 s), reject:COMMAND[xN] (the next N, default retries+1, COMMANDs refused), "
+    "timeout:COMMAND[xN]; add :VEHICLE to aim at one vehicle (default all)"
+)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("mission", help="mission YAML file")
+    p.add_argument("--out", metavar="DIR", help="run folder (default: the mission's output)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a killed run in RUN_DIR")
+    p.add_argument("--force", action="store_true", help="replace an existing run folder")
+    p.add_argument("--route", choices=ROUTES, help="scout route (default: the mission's)")
+    p.add_argument(
+        "--no-images",
+        action="store_true",
+        help="simulator: labels and poses only, no rendered pixels (fastest)",
+    )
+    p.add_argument(
+        "--full-res",
+        action="store_true",
+        help="simulator: render 1920x1080 pixels (default 960x540; the labels "
+        "are the same, normalised)",
+    )
+    p.add_argument("--plain", action="store_true", help="plain progress lines, no live view")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    pass
+    fly = subparsers.add_parser(
+        "fly", help="fly a mission with the backends it names", description=__doc__.split("\n\n")[0]
+    )
+    _common(fly)
+    fly.set_defaults(func=run, rehearse=False)
+    reh = subparsers.add_parser(
+        "rehearse",
+        help="rehearse a mission end to end in simulation",
+        description="Fly the mission in a simulator with its own field, wind and GPS noise.",
+    )
+    _common(reh)
+    reh.add_argument(
+        "--backend",
+        choices=("sim", "mavlink-sim", "sitl"),
+        default="sim",
+        help="simulator: in-process (sim), the sim behind MAVLink flown by "
+        "MAVSDK (mavlink-sim), or an external PX4 SITL (sitl)",
+    )
+    reh.add_argument("--wind", type=float, metavar="M_S", help="mean wind speed, m/s")
+    reh.add_argument("--gps-sigma", type=float, metavar="M", help="GPS white noise, m per axis")
+    reh.add_argument("--seed", type=int, metavar="N", help="simulation seed")
+    reh.add_argument("--fault", action="append", default=[], metavar="SPEC", help=FAULT_HELP)
+    reh.set_defaults(func=run, rehearse=True)
+
+
+# ----------------------------------------------------------------------------- input
+def _overridden(mission: Any, args: argparse.Namespace) -> Any:
+    """The mission with ``rehearse``'s --wind / --gps-sigma / --seed applied."""
+    from aqr_field.errors import ConfigError
+
+    sim = mission.sim
+    if args.wind is not None:
+        if not 0.0 <= args.wind <= 25.0:
+            raise ConfigError(f"--wind: {args.wind} m/s is outside 0-25 m/s")
+        sim = sim.model_copy(update={"wind": sim.wind.model_copy(update={"mean_m_s": args.wind})})
+    if args.gps_sigma is not None:
+        if not 0.0 <= args.gps_sigma <= 50.0:
+            raise ConfigError(f"--gps-sigma: {args.gps_sigma} m is outside 0-50 m")
+        sim = sim.model_copy(update={"gps": sim.gps.model_copy(update={"sigma_m": args.gps_sigma})})
+    if args.seed is not None:
+        if args.seed < 0:
+            raise ConfigError(f"--seed: {args.seed} must be 0 or more")
+        sim = sim.model_copy(update={"seed": args.seed})
+    out = mission.model_copy(update={"sim": sim})
+    out._source = mission.source
+    return out
+
+
+_FAULT = re.compile(
+    r"^(?P<kind>gps-jump|link-loss|low-battery|gust)@(?P<t>\d+(\.\d*)?)(\+(?P<d>\d+(\.\d*)?))?"
+    r"(:(?P<veh>[\w.\-]+))?$|^(?P<cmd_kind>reject|timeout):(?P<cmd>[a-z]+)(x(?P<n>\d+))?"
+    r"(:(?P<cveh>[\w.\-]+))?$"
+)
+COMMANDS = ("arm", "takeoff", "goto", "speed", "gimbal", "capture", "hold", "rtl", "land")
+
+
+def parse_faults(specs: list[str], mission: Any) -> list[dict]:
+    """``--fault`` strings to fault records; ``ConfigError`` names a bad one."""
+    from aqr_field.errors import ConfigError
+
+    names = [v.name for v in mission.vehicles]
+    out = []
+    for spec in specs:
+        m = _FAULT.match(spec)
+        if not m:
+            raise ConfigError(f"--fault {spec!r}: not a fault spec; {FAULT_HELP}")
+        veh = m.group("veh") or m.group("cveh")
+        if veh is not None and veh not in names:
+            raise ConfigError(
+                f"--fault {spec!r}: no vehicle {veh!r} (vehicles: {', '.join(names)})"
+            )
+        targets = [veh] if veh else names
+        if m.group("kind"):
+            d = m.group("d")
+            out.append(
+                {
+                    "kind": m.group("kind"),
+                    "t": float(m.group("t")),
+                    "duration": None if d is None else float(d),
+                    "vehicles": targets,
+                }
+            )
+        else:
+            if m.group("cmd") not in COMMANDS:
+                raise ConfigError(f"--fault {spec!r}: command must be one of {', '.join(COMMANDS)}")
+            n = int(m.group("n")) if m.group("n") else mission.safety.command_retries + 1
+            out.append(
+                {
+                    "kind": m.group("cmd_kind"),
+                    "command": m.group("cmd"),
+                    "n": n,
+                    "vehicles": targets,
+                }
+            )
+    return out
+
+
+def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
+    """Schedule parsed faults in an in-process sim world."""
+    from aqr_field.errors import ConfigError
+
+    if faults and fleet.world is None:
+        raise ConfigError("--fault: only the in-process simulator (--backend sim) takes faults")
+    for f in faults:
+        for name in f["vehicles"]:
+            v = fleet.vehicles[name]
+            drone = fleet.world.vehicles[name]
+            kind = f["kind"]
+            if kind == "gps-jump":
+                drone.gps.add_glitch(f["t"], f["duration"] or 3.0, (50.0, 0.0, 0.0))
+            elif kind == "link-loss":
+                v.faults.link_loss.append((f["t"], f["duration"] or 15.0))
+            elif kind == "low-battery":
+                to = mission.battery.reserve_frac
+                fleet.world.schedule(f["t"], lambda d=drone, to=to: d.battery.inject_drop(to))
+            elif kind == "gust":
+                fleet.world.wind.add_gust(
+                    f["t"], f["duration"] or 8.0, 10.0, mission.sim.wind.direction_deg
+                )
+            elif kind == "reject":
+                v.faults.reject[f["command"]] = f["n"]
+            elif kind == "timeout":
+                v.faults.time_out[f["command"]] = f["n"]
+
+
+def _run_folder(args: argparse.Namespace, mission: Any):
+    """The run folder, checked: never overwrite a run without --resume or --force."""
+    import shutil
+    from pathlib import Path
+
+    from aqr_field.errors import ConfigError
+    from aqr_field.journal import JOURNAL
+
+    if args.resume:
+        run_dir = Path(args.resume)
+        if not (run_dir / JOURNAL).is_file():
+            raise ConfigError(f"--resume {run_dir}: no {JOURNAL} there; nothing to resume")
+        if args.force:
+            raise ConfigError("--resume and --force: pick one (continue the run, or replace it)")
+        return run_dir
+    if args.out:
+        run_dir = Path(args.out)
+    else:
+        run_dir = mission.resolve(mission.output)
+        if args.rehearse:
+            run_dir = run_dir.with_name(run_dir.name + "-rehearsal")
+    if run_dir.exists() and (run_dir.is_file() or any(run_dir.iterdir())):
+        if not args.force:
+            raise ConfigError(
+                f"{run_dir}: run folder exists; pass --resume {run_dir} to "
+                "continue it or --force to replace it"
+            )
+        if not (run_dir / JOURNAL).is_file():
+            raise ConfigError(
+                f"--force: {run_dir} is not a run folder (no {JOURNAL}); not deleting it"
+            )
+        shutil.rmtree(run_dir)
+    return run_dir
+
+
+# ----------------------------------------------------------------------------- display
+class _Display:
+    """Live rich table on a terminal; otherwise a line per phase change and per minute."""
+
+    def __init__(self, executor: Any, live: bool):
+        self.executor = executor
+        self.live = live
+        self._phases: dict[str, str] = {}
+        self._next_line = 0.0
+
+    def _table(self):
+        from rich.table import Table
+
+        t = Table(title="aqr-fly", expand=False)
+        for col in (
+            "vehicle",
+            "phase",
+            "mode",
+            "cell",
+            "alt m",
+            "detections",
+            "frames",
+            "battery",
+            "wind m/s",
+            "sim s",
+        ):
+            t.add_column(col)
+        for r in self.executor.status():
+            cell = "-" if r["cell"] is None else f"{r['cell'][0]},{r['cell'][1]}"
+            phase = r["phase"] + (f" [red]({r['failsafe']})[/]" if r["failsafe"] else "")
+            t.add_row(
+                r["vehicle"],
+                phase,
+                r["mode"],
+                cell,
+                f"{r['alt_m']:.1f}",
+                str(r["detections"]) if r["role"] != "capture" else "-",
+                str(r["frames"]) if r["role"] != "scout" else "-",
+                f"{r['battery']:.0%}" if r["battery"] == r["battery"] else "-",
+                f"{r['wind_m_s']:.1f}" if r["wind_m_s"] == r["wind_m_s"] else "-",
+                f"{r['time_s']:.0f}",
+            )
+        return t
+
+    def _lines(self) -> None:
+        for r in self.executor.status():
+            changed = self._phases.get(r["vehicle"]) != r["phase"]
+            if changed or r["time_s"] >= self._next_line:
+                self._phases[r["vehicle"]] = r["phase"]
+                cell = "-" if r["cell"] is None else f"{r['cell'][0]},{r['cell'][1]}"
+                print(
+                    f"[{r['time_s']:7.1f} s] {r['vehicle']:>8}: {r['phase']:<9} cell {cell:<5} "
+                    f"alt {r['alt_m']:5.1f} m  detections {r['detections']:4d}  frames "
+                    f"{r['frames']:4d}  battery {r['battery']:.0%}",
+                    flush=True,
+                )
+        times = [r["time_s"] for r in self.executor.status()]
+        if times and max(times) >= self._next_line:
+            self._next_line = max(times) + 60.0
+
+    async def run(self) -> None:
+        import asyncio
+
+        if not self.live:
+            while True:
+                if self.executor.agents:
+                    self._lines()
+                await asyncio.sleep(0.5)
+        from rich.live import Live
+
+        with Live(self._table(), refresh_per_second=4, transient=False) as live:
+            while True:
+                await asyncio.sleep(0.25)
+                live.update(self._table())
+
+
+# ----------------------------------------------------------------------------- run
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+    import json
+
+    from rich.console import Console
+
+    from aqr_field.dataset.atomic import write_atomic
+    from aqr_field.errors import ConfigError, MissionError
+    from aqr_field.executor import MissionExecutor, preflight_plan
+    from aqr_field.mission import load_mission
+    from aqr_field.policy.package import load_package
+    from aqr_field.run_summary import summary_table
+    from aqr_field.vehicles.factory import build_fleet
+
+    # everything a user can get wrong is checked here, before any vehicle is built
+    mission = load_mission(args.mission)
+    if args.rehearse:
+        mission = _overridden(mission, args)
+    faults = parse_faults(args.fault, mission) if args.rehearse else []
+    if mission.policy_path is None:
+        raise MissionError(f"{args.mission}: policy: a mission needs a policy package to fly")
+    package = load_package(mission.policy_path)
+    problems = preflight_plan(mission, package)
+    if problems:
+        raise MissionError([f"{args.mission}: {p}" for p in problems])
+    backend = args.backend if args.rehearse else None
+    if faults and backend != "sim":
+        raise ConfigError("--fault: only the in-process simulator (--backend sim) takes faults")
+    run_dir = _run_folder(args, mission)
+
+    fleet = build_fleet(
+        mission, backend, images=not args.no_images, image_scale=1.0 if args.full_res else 0.5
+    )
+    apply_faults(fleet, faults, mission)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if mission.source is not None and not (run_dir / "mission.yaml").exists():
+        write_atomic(run_dir / "mission.yaml", mission.source.read_bytes())
+    executor = MissionExecutor(
+        mission,
+        package,
+        fleet.vehicles,
+        run_dir,
+        plants=fleet.plants,
+        route=args.route,
+        resume=bool(args.resume),
+        camera=fleet.camera,
+    )
+    live = sys.stdout.isatty() and not args.plain
+    console = Console()
+
+    async def main() -> dict:
+        display = asyncio.create_task(_Display(executor, live).run())
+        try:
+            return await executor.run()
+        finally:
+            display.cancel()
+            await asyncio.gather(display, return_exceptions=True)
+            await fleet.close()
+
+    summary = asyncio.run(main())
+    summary["backend"] = fleet.backend
+    summary["mission_file"] = str(mission.source) if mission.source else None
+    write_atomic(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    console.print(summary_table(summary))
+    try:
+        from aqr_field.report import write_report
+
+        report = write_report(run_dir, mission=mission)
+        console.print(f"report: {report}")
+    except ImportError:
+        pass
+    console.print(f"run folder: {run_dir}")
+    if executor.interrupted:
+        return 130
+    safe = all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
+    return 0 if safe else 1

@@ -1,0 +1,246 @@
+"""The capture phase: the capture DQN on a 5x5 subgrid over the region, frames and orbits.
+
+Mirrors the training environment (``training.capture_env``): the subgrid's cell
+centres over the region at capture altitude, start in the centre cell, camera at
+nadir, yaw north; N/S/E/W move one subcell (a move off the subgrid stays), CAPTURE
+takes a frame. The state (Eq. 2) uses the scout cell under the *filtered* position.
+A positive plant framed for the first time gets the orbital inspection
+(``planning.plan_orbit``, 12 frames) once; frames are committed through the
+``DatasetWriter`` and journalled, so a resumed run skips what is already done.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from aqr_field.aqr import frame_aqr
+from aqr_field.policy.capture_state import capture_state_at
+
+__all__ = ["run_capture", "ORBIT_TRIGGER_M"]
+
+_MOVES = ((0, 1), (0, -1), (1, 0), (-1, 0))  # N, S, E, W
+CAPTURE = 4
+ORBIT_TRIGGER_M = 4.0  # a framed positive this close (filtered position) gets its orbit
+YAW_SETTLE_DEG = 5.0
+
+
+def subgrid_centres(grid: Any, region: Any, n_cols: int, n_rows: int) -> tuple[np.ndarray, ...]:
+    """Field-frame centres (u along columns, v along rows), metres, of the subgrid cells."""
+    u0, u1 = region.u0 * grid.width_m, region.u1 * grid.width_m
+    v0, v1 = region.v0 * grid.length_m, region.v1 * grid.length_m
+    return (
+        u0 + (np.arange(n_cols) + 0.5) * (u1 - u0) / n_cols,
+        v0 + (np.arange(n_rows) + 0.5) * (v1 - v0) / n_rows,
+    )
+
+
+async def _settle_yaw(agent: Any, yaw_deg: float, timeout_s: float = 4.0) -> None:
+    """Wait until the reported yaw is within 5 deg of ``yaw_deg`` (if yaw is reported)."""
+    deadline = agent.clock.now() + timeout_s
+    while agent.clock.now() < deadline:
+        att = getattr(agent, "attitude", None)
+        if att is None:
+            await agent.clock.sleep(1.0)  # no attitude: give the turn a second
+            return
+        if abs((att.yaw_deg - yaw_deg + 180.0) % 360.0 - 180.0) < YAW_SETTLE_DEG:
+            return
+        await agent.clock.sleep(0.1)
+
+
+async def take_frame(
+    agent: Any, ctx: Any, frame_id: str, source: str, **meta: Any
+) -> tuple[float, list[int]]:
+    """Capture, label, commit and journal one frame; returns (AQR, positive plant ids).
+
+    A frame already committed (a resumed run) is not taken again: its AQR and
+    positives come from the journal.
+    """
+    if frame_id in ctx.frames:
+        done = ctx.frames[frame_id]
+        return float(done.get("aqr") or 0.0), [int(p) for p in done.get("positives", [])]
+    frame = await agent.command_value("capture", agent.vehicle.capture_frame)
+    projected = frame.ground_truth_boxes is None
+    boxes = frame.ground_truth_boxes if not projected else ctx.project(agent, frame)
+    aqr = frame_aqr(boxes)
+    ctx.writer.write_frame(
+        frame.image,
+        boxes,
+        source=source,
+        pose=frame.pose,
+        lat=frame.lat_deg,
+        lon=frame.lon_deg,
+        alt_rel=frame.alt_rel_m,
+        time_s=frame.time_s,
+        aqr=aqr,
+        mission=ctx.mission.name,
+        projected=projected,
+        frame_id=frame_id,
+    )
+    positives = [int(b.plant_id) for b in boxes if b.positive]
+    record = ctx.journal.write(
+        "frame",
+        vehicle=agent.name,
+        frame_id=frame_id,
+        source=source,
+        aqr=round(aqr, 4),
+        boxes=len(boxes),
+        positives=positives,
+        pose=[
+            frame.pose.east_m,
+            frame.pose.north_m,
+            frame.pose.up_m,
+            frame.pose.yaw_deg,
+            frame.pose.pitch_deg,
+        ],
+        filtered=list(agent.position),
+        image=frame.image is not None,
+        time_s=frame.time_s,
+        **meta,
+    )
+    ctx.frames[frame_id] = record
+    return aqr, positives
+
+
+async def orbit_plant(agent: Any, ctx: Any, plant: int, return_to: tuple[float, float]) -> None:
+    """The 12-frame orbital inspection around ``plant`` (once per plant)."""
+    from aqr_field.planning import plan_orbit
+
+    m, plants = ctx.mission, ctx.plants
+    centre = (float(plants.x_m[plant]), float(plants.y_m[plant]))
+    d = np.hypot(np.asarray(plants.x_m) - centre[0], np.asarray(plants.y_m) - centre[1])
+    nbr = np.flatnonzero((d < m.orbit.radius_m + 3.0) & (d > 1e-6))
+    plan = plan_orbit(
+        (centre[0], centre[1], 0.0),
+        float(plants.height_m[plant]),
+        ctx.subset(nbr),
+        radius_m=m.orbit.radius_m,
+        n_azimuths=m.orbit.azimuths,
+        pass_alts_m=tuple(m.altitudes.orbit_passes_m),
+        min_clearance_m=m.safety.min_clearance_m,
+        grid=agent.grid,
+    )
+    agent.phase = "orbit"
+    ctx.journal.write(
+        "orbit_start",
+        vehicle=agent.name,
+        plant=plant,
+        centre=list(centre),
+        waypoints=len(plan.waypoints),
+        notes=plan.summary(),
+        time_s=agent.clock.now(),
+    )
+    speed = m.speeds.capture_m_s
+    for k, wp in enumerate(plan.waypoints):
+        fid = f"orbit-p{plant:05d}-w{k:02d}"
+        if fid in ctx.frames:
+            continue
+        await agent.command("gimbal", lambda wp=wp: agent.vehicle.set_gimbal_pitch(wp.pitch_deg))
+        await agent.fly_to(wp.east, wp.north, wp.up, yaw_deg=wp.yaw_deg, tol_m=0.3, speed_m_s=speed)
+        await _settle_yaw(agent, wp.yaw_deg)
+        await take_frame(
+            agent,
+            ctx,
+            fid,
+            "orbit",
+            plant=plant,
+            waypoint=k,
+            planned=[wp.east, wp.north, wp.up],
+            azimuth_deg=wp.azimuth_deg,
+        )
+    ctx.orbited.add(plant)
+    ctx.journal.write("orbit_done", vehicle=agent.name, plant=plant, time_s=agent.clock.now())
+    # climb back to capture altitude above the orbit before going on
+    last = plan.waypoints[-1] if plan.waypoints else None
+    if last is not None:
+        await agent.fly_to(last.east, last.north, m.altitudes.capture_m, tol_m=1.0, speed_m_s=speed)
+    await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
+    await agent.fly_to(
+        return_to[0], return_to[1], m.altitudes.capture_m, yaw_deg=0.0, tol_m=1.0, speed_m_s=speed
+    )
+    agent.phase = "capture"
+
+
+async def run_capture(agent: Any, ctx: Any) -> None:
+    """Fly the capture episode (``capture.steps`` steps) over the coordinator's region."""
+    m, journal, g = ctx.mission, ctx.journal, agent.grid
+    agent.phase = "handover"
+    # wait at scout altitude over the prior region (clear of everything) for the handover
+    prior = ctx.coordinator.prior
+    pu, pv = (prior.u0 + prior.u1) / 2 * g.width_m, (prior.v0 + prior.v1) / 2 * g.length_m
+    pe, pn = (float(x) for x in g.field_to_enu(pu, pv))
+    if ctx.resume.region is None:
+        await agent.fly_to(pe, pn, m.altitudes.scout_m, tol_m=2.0, speed_m_s=m.speeds.cruise_m_s)
+    source, region = await ctx.coordinator.region_for_capture(ctx.resume.region)
+    agent.phase = "capture"
+    journal.write(
+        "phase", vehicle=agent.name, phase="capture", region_source=source, time_s=agent.clock.now()
+    )
+    nc, nr = m.capture_grid.cols, m.capture_grid.rows
+    us, vs = subgrid_centres(g, region, nc, nr)
+    q = ctx.package.qtable
+    net = ctx.package.capture
+    sub = ctx.resume.capture_sub_cell or (nc // 2, nr // 2)
+
+    def centre(s: tuple[int, int]) -> tuple[float, float]:
+        e, n = g.field_to_enu(us[s[0]], vs[s[1]])
+        return float(e), float(n)
+
+    alt, speed = m.altitudes.capture_m, m.speeds.capture_m_s
+    await agent.fly_to(*centre(sub), alt, yaw_deg=0.0, tol_m=1.0, speed_m_s=speed)
+    await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
+    for step in range(ctx.resume.capture_steps_done, m.capture.steps):
+        cell = agent.cell
+        if cell is None:  # filtered position off the grid: the subcell's own scout cell
+            cell = (
+                min(int(us[sub[0]] / g.cell_width_m), g.cols - 1),
+                min(int(vs[sub[1]] / g.cell_length_m), g.rows - 1),
+            )
+        state = capture_state_at(
+            sub[0],
+            sub[1],
+            cell[0],
+            cell[1],
+            q.neighbour_max_q(*cell),
+            step,
+            sub_cols=nc,
+            sub_rows=nr,
+            cols=q.cols,
+            rows=q.rows,
+            max_steps=m.capture.steps,
+            eps=net.epsilon,
+        )
+        action = net.act(state, np.random.default_rng([m.sim.seed, 7, step]))
+        aqr = None
+        if action == CAPTURE:
+            aqr, positives = await take_frame(
+                agent, ctx, f"capture-s{step:03d}", "capture", step=step
+            )
+            here = agent.position
+            for p in positives:
+                if p in ctx.orbited or ctx.plants is None:
+                    continue
+                if (
+                    math.hypot(ctx.plants.x_m[p] - here[0], ctx.plants.y_m[p] - here[1])
+                    > ORBIT_TRIGGER_M
+                ):
+                    continue
+                await orbit_plant(agent, ctx, p, centre(sub))
+        else:
+            nxt = (sub[0] + _MOVES[action][0], sub[1] + _MOVES[action][1])
+            if 0 <= nxt[0] < nc and 0 <= nxt[1] < nr:
+                sub = nxt
+                await agent.fly_to(*centre(sub), alt, yaw_deg=0.0, tol_m=1.0, speed_m_s=speed)
+        journal.write(
+            "capture_step",
+            vehicle=agent.name,
+            step=step,
+            action=int(action),
+            sub_cell=list(sub),
+            cell=list(cell),
+            aqr=aqr,
+            time_s=agent.clock.now(),
+        )
+    journal.write("phase_done", vehicle=agent.name, phase="capture", time_s=agent.clock.now())

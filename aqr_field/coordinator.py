@@ -1,0 +1,121 @@
+"""The multi-drone coordinator: hands the capture drone its region without blocking anyone.
+
+The capture region is the bounding box of the top-K cells (SPEC: K = 5). Two sources:
+
+- the *prior*: the package's Q-table, ranked by ``max_a Q[s, a]`` (the paper's
+  coordinator; available before take-off);
+- the *observed* ranking: cells ranked by the positives this flight's scout detected
+  in them, the table's value breaking ties.
+
+We chose: the capture drone waits (holding, bounded by ``wait_s`` of its own clock)
+for the scout to *produce* a region, which it does once it has visited every cell of
+the prior top-K (the value-coverage route flies those first) or finished its route;
+when the scout is late (``wait_s`` passes: a slow greedy route, a scout in failsafe,
+a real scout without a detector) the capture drone flies the prior region. The
+region goes through an ``asyncio.Queue``: the scout never waits for the capture
+drone, and the capture drone never waits longer than ``wait_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import numpy as np
+
+from aqr_field.policy.qtable import Region, ScoutQTable
+
+__all__ = ["Coordinator", "HANDOVER_WAIT_S"]
+
+HANDOVER_WAIT_S = 120.0
+
+
+class Coordinator:
+    def __init__(
+        self,
+        qtable: ScoutQTable,
+        k: int,
+        journal: Any,
+        clock: Any,
+        wait_s: float = HANDOVER_WAIT_S,
+        detected: set[int] | None = None,
+    ):
+        self.qtable = qtable
+        self.k = k
+        self.journal = journal
+        self.clock = clock
+        self.wait_s = wait_s
+        self.detected: set[int] = set(detected or ())
+        self.cell_counts = np.zeros((qtable.rows, qtable.cols))
+        self.prior = qtable.top_k_region(k)
+        self._prior_cells = set(self.prior.cells)
+        self._visited: set[tuple[int, int]] = set()
+        self._queue: asyncio.Queue[tuple[str, Region]] = asyncio.Queue()
+        self._produced = False
+
+    def add_detections(self, plants: list[int], cell: tuple[int, int] | None) -> None:
+        self.detected.update(plants)
+        if cell is not None:
+            self.cell_counts[cell[1], cell[0]] += len(plants)
+
+    def scout_visited(self, cell: tuple[int, int]) -> None:
+        self._visited.add(cell)
+        if not self._produced and self._prior_cells <= self._visited:
+            self._produce("observed")
+
+    def scout_done(self) -> None:
+        if not self._produced:
+            self._produce("observed")
+
+    def observed_region(self) -> Region:
+        """Top-K cells by detections this flight; the prior's value breaks ties."""
+        q = self.qtable.values.max(axis=1)
+        span = float(q.max() - q.min()) or 1.0
+        score = self.cell_counts.ravel() + 0.5 * (q - q.min()) / span  # < 1 detection
+        # a table whose every action in cell s is worth score[s] ranks cells by score
+        ranked = ScoutQTable(
+            np.repeat(score[:, None], 5, axis=1), self.qtable.cols, self.qtable.rows
+        )
+        return ranked.top_k_region(self.k)
+
+    def _produce(self, source: str) -> None:
+        self._produced = True
+        region = self.observed_region() if self.cell_counts.sum() > 0 else self.prior
+        if self.cell_counts.sum() == 0:
+            source = "prior (the scout detected nothing)"
+        self._queue.put_nowait((source, region))
+
+    async def region_for_capture(self, resumed: dict | None = None) -> tuple[str, Region]:
+        """The region the capture drone should work: produced by the scout, or the prior."""
+        if resumed is not None:
+            r = resumed["region"]
+            return resumed["source"], Region(**{**r, "cells": tuple(map(tuple, r["cells"]))})
+        try:
+            source, region = self._queue.get_nowait()
+        except asyncio.QueueEmpty:
+            getter = asyncio.ensure_future(self._queue.get())
+            timer = asyncio.ensure_future(self.clock.sleep(self.wait_s))
+            done, _ = await asyncio.wait({getter, timer}, return_when=asyncio.FIRST_COMPLETED)
+            timer.cancel()
+            if getter in done:
+                source, region = getter.result()
+            else:
+                getter.cancel()
+                source, region = f"prior (scout late after {self.wait_s:g} s)", self.prior
+        self.journal.write(
+            "region",
+            source=source,
+            time_s=self.clock.now(),
+            region={
+                "col_min": region.col_min,
+                "col_max": region.col_max,
+                "row_min": region.row_min,
+                "row_max": region.row_max,
+                "u0": region.u0,
+                "v0": region.v0,
+                "u1": region.u1,
+                "v1": region.v1,
+                "cells": [list(c) for c in region.cells],
+            },
+        )
+        return source, region

@@ -1,0 +1,370 @@
+"""The mission executor: preflight, both drones' flights, failsafes, journal and resume.
+
+One asyncio task per vehicle flies its phases in turn (scout, capture, or both for a
+single ``both`` vehicle): take-off, the phase(s), return and land. The coordinator
+hands the capture drone its region through a queue, so neither drone waits on the
+other for longer than the coordinator's bound. A failsafe (``flight_agent``) cancels
+the vehicle's phase task and takes over; Ctrl-C (SIGINT) triggers the return of every
+airborne vehicle. Every event goes to the journal first; frames go through the
+``DatasetWriter`` (atomic) and are journalled after they are committed, so a resumed
+run (``resume=True``) reconciles the two and skips what is done.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from aqr_field.coordinator import HANDOVER_WAIT_S, Coordinator
+from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
+from aqr_field.flight_agent import CommandFailed, FlightAgent
+from aqr_field.journal import JOURNAL, TELEMETRY, Journal, ResumeState, TelemetryCsv, read_journal
+from aqr_field.vehicle import Vehicle
+
+__all__ = ["MissionExecutor", "RunContext", "preflight_plan"]
+
+MIN_ARM_BATTERY_MARGIN = 0.10  # above the reserve, or the vehicle does not take off
+CONNECT_TIMEOUT_S = 30.0
+
+
+@dataclass
+class RunContext:
+    """What every phase shares: the mission, the policy, the records and what is done."""
+
+    mission: Any
+    package: Any
+    journal: Journal
+    writer: Any
+    coordinator: Coordinator
+    resume: ResumeState
+    route: str | None = None
+    plants: Any = None
+    camera: Any = None
+    frames: dict[str, dict] = field(default_factory=dict)
+    orbited: set[int] = field(default_factory=set)
+
+    def subset(self, idx: Any) -> Any:
+        return self.plants.subset(idx) if hasattr(self.plants, "subset") else self.plants
+
+    def project(self, agent: FlightAgent, frame: Any) -> list:
+        """Labels for a real frame: the plant map seen from the *filtered* pose (projected)."""
+        if self.plants is None or self.camera is None:
+            return []
+        from aqr_field.camera import project_plants
+        from aqr_field.vehicle import CameraPoseStamp
+
+        e, n = agent.position
+        pose = CameraPoseStamp(e, n, frame.alt_rel_m, frame.pose.yaw_deg, frame.pose.pitch_deg)
+        return project_plants(self.camera, pose, self.plants)
+
+
+def preflight_plan(mission: Any, package: Any) -> list[str]:
+    """Problems with flying ``mission`` with ``package``, before anything connects or arms."""
+    problems = []
+    grid, fence = mission.grid_map(), mission.geofence_area()
+    q = package.qtable
+    if (q.cols, q.rows) != (grid.cols, grid.rows):
+        problems.append(
+            f"policy: the Q-table is {q.cols}x{q.rows}, the mission grid {grid.cols}x{grid.rows}"
+        )
+        return problems
+    alt = mission.altitudes.scout_m
+    for col in range(grid.cols):
+        for row in range(grid.rows):
+            e, n = grid.cell_center_enu(col, row)
+            if not fence.contains_enu(float(e), float(n), alt):
+                problems.append(f"geofence: cell ({col}, {row}) at {alt:g} m is outside the fence")
+                return problems
+    top = max(mission.altitudes.orbit_passes_m + [alt, mission.altitudes.capture_m])
+    if top > fence.max_alt_m:
+        problems.append(
+            f"geofence: flight altitude {top:g} m is above the ceiling {fence.max_alt_m:g} m"
+        )
+    return problems
+
+
+class MissionExecutor:
+    """Fly ``mission`` with ``package`` on ``vehicles`` and keep the run's records in ``run_dir``.
+
+    Parameters
+    ----------
+    mission : Mission
+    package : PolicyPackage
+    vehicles : dict of name -> Vehicle
+        One per ``mission.vehicles`` entry.
+    run_dir : Path
+        Created by the caller; journal, telemetry and dataset go there.
+    plants : plant map, optional
+        ENU plant map (the simulator's truth, or a surveyed map): orbit centres and
+        projected labels.
+    route : str, optional
+        Overrides ``mission.scout.route``.
+    resume : bool
+        Continue the run recorded in ``run_dir``.
+    """
+
+    def __init__(
+        self,
+        mission: Any,
+        package: Any,
+        vehicles: dict[str, Vehicle],
+        run_dir: str | Path,
+        *,
+        plants: Any = None,
+        route: str | None = None,
+        resume: bool = False,
+        camera: Any = None,
+        handover_wait_s: float = HANDOVER_WAIT_S,
+    ):
+        self.mission = mission
+        self.package = package
+        self.vehicles = vehicles
+        self.run_dir = Path(run_dir)
+        self.plants = plants
+        self.route = route
+        self.resume = resume
+        self.camera = camera
+        self.handover_wait_s = handover_wait_s
+        self.agents: dict[str, FlightAgent] = {}
+        self.ctx: RunContext | None = None
+        self.interrupted = False
+        self.wall_start = time.monotonic()
+        self.sim_start = 0.0
+        self.recovered_frames = 0
+
+    # ------------------------------------------------------------- set-up
+    def _open_records(self) -> tuple[Journal, Any, ResumeState]:
+        from aqr_field.dataset.layout import read_index
+        from aqr_field.dataset.writer import DatasetWriter
+
+        path = self.run_dir / JOURNAL
+        state = ResumeState()
+        if self.resume:
+            if not path.exists():
+                raise ConfigError(f"--resume: {self.run_dir} has no {JOURNAL} to resume from")
+            state = ResumeState.from_events(read_journal(path))
+            if state.finished:
+                raise ConfigError(f"--resume: the run in {self.run_dir} already finished")
+        journal = Journal(path)
+        writer = DatasetWriter(self.run_dir / "dataset", seed=self.mission.sim.seed)
+        # frames committed to the dataset but not yet journalled (killed in between)
+        for record in read_index(self.run_dir / "dataset"):
+            fid = record["frame_id"]
+            if fid not in state.frames:
+                positives = [
+                    int(b[5])
+                    for b in record.get("boxes", [])
+                    if int(b[0]) in (1, 2) and b[5] is not None
+                ]
+                state.frames[fid] = journal.write(
+                    "frame",
+                    vehicle=None,
+                    frame_id=fid,
+                    source=record.get("source"),
+                    aqr=record.get("aqr"),
+                    positives=positives,
+                    recovered=True,
+                    time_s=record.get("time_s"),
+                )
+                self.recovered_frames += 1
+        return journal, writer, state
+
+    async def _preflight(self, journal: Journal) -> None:
+        problems = preflight_plan(self.mission, self.package)
+        if problems:
+            raise MissionError(problems)
+        grid, fence = self.mission.grid_map(), self.mission.geofence_area()
+        telemetry = TelemetryCsv(self.run_dir / TELEMETRY)
+        self._telemetry = telemetry
+        for spec in self.mission.vehicles:
+            vehicle = self.vehicles[spec.name]
+            agent = FlightAgent(vehicle, spec.role, self.mission, grid, fence, journal, telemetry)
+            self.agents[spec.name] = agent
+        await asyncio.gather(*(a.start(CONNECT_TIMEOUT_S) for a in self.agents.values()))
+        reserve = self.mission.battery.reserve_frac
+        for agent in self.agents.values():
+            e, n = agent.home_enu
+            if not fence.contains_enu(e, n, 0.0):
+                raise VehicleError(
+                    f"{agent.name}: home ({e:.1f}, {n:.1f}) m is outside the "
+                    "geofence; move the vehicle or the fence"
+                )
+            if agent.battery.remaining_frac < reserve + MIN_ARM_BATTERY_MARGIN:
+                raise VehicleError(
+                    f"{agent.name}: battery {agent.battery.remaining_frac:.0%} is "
+                    f"below the reserve {reserve:.0%} + "
+                    f"{MIN_ARM_BATTERY_MARGIN:.0%}; not arming"
+                )
+            if agent.gps_info is not None and agent.gps_info.fix_type < 3:
+                raise VehicleError(f"{agent.name}: no 3-D GPS fix")
+        journal.write(
+            "preflight_ok",
+            time_s=self._now(),
+            package=self.package.manifest.get("name", self.package.source),
+            signature=getattr(self.package, "signature", None),
+            vehicles={
+                a.name: {
+                    "role": a.role,
+                    "home_enu": a.home_enu,
+                    "battery": a.battery.remaining_frac,
+                }
+                for a in self.agents.values()
+            },
+        )
+
+    def _now(self) -> float:
+        first = next(iter(self.vehicles.values()))
+        return first.clock.now()
+
+    # ------------------------------------------------------------- flight
+    def _work_left(self, agent: FlightAgent) -> bool:
+        done = self.ctx.resume.phases_done
+        scout = agent.role in ("scout", "both") and "scout" not in done
+        capture = agent.role in ("capture", "both") and "capture" not in done
+        return scout or capture
+
+    async def _flow(self, agent: FlightAgent) -> None:
+        from aqr_field.capture_phase import run_capture
+        from aqr_field.scout_phase import run_scout
+
+        m = self.mission
+        await agent.takeoff(m.altitudes.scout_m)
+        done = self.ctx.resume.phases_done
+        if agent.role in ("scout", "both") and "scout" not in done:
+            await run_scout(agent, self.ctx)
+        if agent.role in ("capture", "both") and "capture" not in done:
+            await run_capture(agent, self.ctx)
+        await agent.return_and_land()
+
+    async def _fly(self, agent: FlightAgent) -> None:
+        if not self._work_left(agent):
+            self.ctx.journal.write(
+                "vehicle_done",
+                vehicle=agent.name,
+                time_s=self._now(),
+                detail="nothing left for this vehicle in the journal",
+            )
+            if agent.role in ("scout", "both"):
+                self.ctx.coordinator.scout_done()
+            agent.phase = "done"
+            return
+        agent.mission_task = asyncio.create_task(self._flow(agent), name=f"{agent.name}-flow")
+        try:
+            await agent.mission_task
+        except asyncio.CancelledError:
+            if agent.failsafe is None:
+                raise
+        except (CommandFailed, VehicleError) as err:
+            self.ctx.journal.write(
+                "abort", vehicle=agent.name, error=str(err), time_s=self._now(), phase=agent.phase
+            )
+            if agent.in_air:
+                agent.trigger("command", "rtl", str(err))
+            else:
+                with contextlib.suppress(AqrError):
+                    await agent.vehicle.disarm()
+                agent.phase = "aborted on the ground"
+        finally:
+            if agent.role in ("scout", "both"):
+                self.ctx.coordinator.scout_done()
+        if agent.failsafe is not None:
+            await agent.finish_failsafe()
+
+    def interrupt(self) -> None:
+        """Ctrl-C: every airborne vehicle returns and lands; the run then ends normally."""
+        if self.interrupted:
+            return
+        self.interrupted = True
+        for agent in self.agents.values():
+            if agent.in_air:
+                agent.trigger("interrupt", "rtl", "Ctrl-C: return and land")
+            elif agent.mission_task is not None and not agent.mission_task.done():
+                agent.failsafe = "interrupt"
+                agent.mission_task.cancel()
+
+    async def run(self) -> dict:
+        """Fly the mission; returns the run summary (also written to ``summary.json``)."""
+        from aqr_field.run_summary import summarise
+
+        journal, writer, state = self._open_records()
+        self.sim_start = self._now()
+        journal.write(
+            "resume" if self.resume else "run_start",
+            mission=self.mission.name,
+            time_s=self.sim_start,
+            wall=time.time(),
+            recovered_frames=self.recovered_frames,
+            route=self.route or self.mission.scout.route,
+        )
+        coordinator = Coordinator(
+            self.package.qtable,
+            self.mission.capture.top_k,
+            journal,
+            next(iter(self.vehicles.values())).clock,
+            wait_s=self.handover_wait_s,
+            detected=state.detected,
+        )
+        self.ctx = RunContext(
+            self.mission,
+            self.package,
+            journal,
+            writer,
+            coordinator,
+            state,
+            route=self.route,
+            plants=self.plants,
+            camera=self.camera,
+            frames=dict(state.frames),
+            orbited=set(state.orbited),
+        )
+        loop = asyncio.get_running_loop()
+        installed = False
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(signal.SIGINT, self.interrupt)
+            installed = True
+        try:
+            await self._preflight(journal)
+            await asyncio.gather(*(self._fly(a) for a in self.agents.values()))
+            summary = summarise(self)
+            journal.write("run_end", time_s=self._now(), summary=summary)
+            return summary
+        finally:
+            if installed:
+                loop.remove_signal_handler(signal.SIGINT)
+            for agent in self.agents.values():
+                await agent.stop()
+            if getattr(self, "_telemetry", None) is not None:
+                self._telemetry.close()
+            writer.close()
+            journal.close()
+
+    # ------------------------------------------------------------- live view
+    def status(self) -> list[dict]:
+        """A snapshot per vehicle for the live display."""
+        rows = []
+        ctx = self.ctx
+        for a in self.agents.values():
+            w = a.wind.wind
+            rows.append(
+                {
+                    "vehicle": a.name,
+                    "role": a.role,
+                    "phase": a.phase,
+                    "mode": a.state.flight_mode if a.state else "-",
+                    "cell": a.cell,
+                    "alt_m": a.alt_rel_m,
+                    "battery": a.battery.remaining_frac if a.battery else math.nan,
+                    "wind_m_s": math.hypot(*w) if w else math.nan,
+                    "failsafe": a.failsafe,
+                    "detections": len(ctx.coordinator.detected) if ctx else 0,
+                    "frames": len(ctx.frames) if ctx else 0,
+                    "time_s": a.clock.now(),
+                }
+            )
+        return rows

@@ -1,0 +1,577 @@
+"""One vehicle under the executor's control: telemetry tasks, the filter, commands, failsafes.
+
+Every telemetry stream is consumed in its own task and feeds the agent's view of its
+vehicle: the Kalman filter (position from GPS, velocity from the autopilot), the
+cell tracker, battery, mode and the link watch. Every command is retried
+``command_retries`` times when refused or unanswered, then the agent aborts safely.
+Every wait is bounded in the vehicle's own clock (simulated seconds in the sim).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
+from aqr_field.estimation import CellTracker, DragWindEstimator, PositionFilter
+from aqr_field.failsafe import (
+    COM_LOW_BAT_ACT,
+    GF_ACTION,
+    NAV_DLL_ACT,
+    SAFE_ABORT_SEQUENCE,
+    LinkWatch,
+    low_battery,
+    return_energy_frac,
+)
+from aqr_field.vehicle import BatteryState, GpsInfo, PositionFix, Vehicle, VehicleState, Velocity
+
+__all__ = ["CommandFailed", "FlightAgent"]
+
+MONITOR_PERIOD_S = 0.5
+TELEMETRY_ROW_PERIOD_S = 1.0
+SETTLE_SPEED_M_S = 0.15
+SETTLE_FOR_S = 1.0
+ALT_TOLERANCE_M = 1.0
+
+
+class CommandFailed(VehicleError):
+    """A command failed every retry."""
+
+
+class FlightAgent:
+    """The executor's handle on one vehicle.
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+    role : str
+        ``scout``, ``capture`` or ``both``.
+    mission : Mission
+    grid : GridMap
+    fence : Geofence
+    journal : Journal
+    telemetry : TelemetryCsv or None
+    """
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        role: str,
+        mission: Any,
+        grid: Any,
+        fence: Any,
+        journal: Any,
+        telemetry: Any = None,
+    ):
+        self.vehicle = vehicle
+        self.name = vehicle.name
+        self.role = role
+        self.mission = mission
+        self.grid = grid
+        self.fence = fence
+        self.journal = journal
+        self.telemetry = telemetry
+        self.clock = vehicle.clock
+        gps = mission.sim.gps
+        self.filter = PositionFilter(gps.sigma_m or 1.0, gps.bias_sigma_m, gps.bias_tau_s)
+        self.cells = CellTracker(grid, margin_m=min(1.0, 0.1 * grid.cell_width_m))
+        self.wind = DragWindEstimator()
+        self.link = LinkWatch(lost_after_s=2.0, timeout_s=mission.safety.link_loss_timeout_s)
+        self.retries = mission.safety.command_retries
+        self.home_enu = (0.0, 0.0)
+        self.last_fix: PositionFix | None = None
+        self.last_gps_enu: tuple[float, float] | None = None
+        self.alt_rel_m = 0.0
+        self.velocity: Velocity | None = None
+        self.battery: BatteryState | None = None
+        self.battery_start: float | None = None
+        self.state: VehicleState | None = None
+        self.gps_info: GpsInfo | None = None
+        self.phase = "preflight"
+        self.failsafe: str | None = None
+        self.faults: list[dict] = []
+        self.distance_m = 0.0
+        self.mission_task: asyncio.Task | None = None
+        self._safe_task: asyncio.Task | None = None
+        self._tasks: list[asyncio.Task] = []
+        self._link_lost = False
+        self._slow_since: float | None = None
+        self._speed: float | None = None
+        self.attitude: Any = None
+
+    # ------------------------------------------------------------- lifecycle
+    async def start(self, timeout_s: float = 30.0) -> None:
+        """Connect, wait for a fix and home, and start consuming telemetry."""
+        await self.vehicle.connect(timeout_s)
+        home = await self.vehicle.wait_ready(timeout_s)
+        e, n, _ = self.grid.geodetic_to_enu(home.lat_deg, home.lon_deg)
+        self.home_enu = (float(e), float(n))
+        self.journal.write(
+            "ready",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            home={"lat": home.lat_deg, "lon": home.lon_deg, "enu": self.home_enu},
+        )
+        v = self.vehicle
+        for name, stream, handler in (
+            ("position", v.position_stream, self._on_fix),
+            ("velocity", v.velocity_stream, self._on_velocity),
+            ("battery", v.battery_stream, self._on_battery),
+            ("state", v.state_stream, self._on_state),
+            ("gps", v.gps_stream, self._on_gps),
+        ):
+            self._tasks.append(
+                asyncio.create_task(self._consume(stream, handler), name=f"{self.name}-{name}")
+            )
+        attitude = getattr(v, "attitude_stream", None)
+        if attitude is not None:
+            self._tasks.append(
+                asyncio.create_task(
+                    self._consume(attitude, self._on_attitude), name=f"{self.name}-attitude"
+                )
+            )
+        self._tasks.append(asyncio.create_task(self._monitor(), name=f"{self.name}-monitor"))
+        # the first fix and battery reading, bounded
+        deadline = self.clock.now() + timeout_s
+        while (self.last_fix is None or self.battery is None) and self.clock.now() < deadline:
+            await self.clock.sleep(0.1)
+        if self.last_fix is None or self.battery is None:
+            raise VehicleError(
+                f"{self.name}: no position or battery telemetry within {timeout_s:g} s"
+            )
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks.clear()
+        await self.vehicle.close()
+
+    # ------------------------------------------------------------- telemetry
+    async def _consume(self, stream: Callable[[], Any], handler: Callable[[Any], None]) -> None:
+        async for value in stream():
+            try:
+                handler(value)
+            except Exception as err:  # one bad sample must not end the stream's task
+                self.journal.write(
+                    "telemetry_error",
+                    vehicle=self.name,
+                    handler=handler.__name__,
+                    error=f"{type(err).__name__}: {err}",
+                    time_s=self.clock.now(),
+                )
+
+    def _on_fix(self, fix: PositionFix) -> None:
+        if self.link.heard(fix.time_s):
+            self.journal.write("link_restored", vehicle=self.name, time_s=fix.time_s)
+            self._link_lost = False
+        e, n, _ = self.grid.geodetic_to_enu(fix.lat_deg, fix.lon_deg)
+        e, n = float(e), float(n)
+        before = self.filter.position()
+        result = self.filter.update_gps(fix.time_s, e, n)
+        if not result.accepted:
+            self.journal.write(
+                "gps_rejected",
+                vehicle=self.name,
+                time_s=fix.time_s,
+                mahalanobis=round(result.mahalanobis, 2),
+                raw_enu=[e, n],
+            )
+        elif result.reset and self.filter.resets:
+            self.journal.write(
+                "filter_reset",
+                vehicle=self.name,
+                time_s=fix.time_s,
+                reason="GPS rejected for too long (EKF2-style reset to GPS)",
+            )
+        if self.last_fix is not None and self.state is not None and self.state.in_air:
+            after = self.filter.position()
+            self.distance_m += math.hypot(after[0] - before[0], after[1] - before[1])
+        # altitude: a short low-pass of the GPS relative altitude
+        k = 0.3 if self.last_fix is not None else 1.0
+        self.alt_rel_m += k * (fix.alt_rel_m - self.alt_rel_m)
+        self.last_fix = fix
+        self.last_gps_enu = (e, n)
+        self.cells.update(*self.filter.position())
+
+    def _on_velocity(self, vel: Velocity) -> None:
+        self.link.heard(vel.time_s)
+        self.velocity = vel
+        self.filter.update_velocity(vel.time_s, vel.east_m_s, vel.north_m_s)
+
+    def _on_battery(self, b: BatteryState) -> None:
+        self.battery = b
+        if self.battery_start is None:
+            self.battery_start = b.remaining_frac
+
+    def _on_state(self, s: VehicleState) -> None:
+        if self.state is None or (s.armed, s.in_air, s.flight_mode) != (
+            self.state.armed,
+            self.state.in_air,
+            self.state.flight_mode,
+        ):
+            self.journal.write(
+                "vehicle_state",
+                vehicle=self.name,
+                time_s=s.time_s,
+                armed=s.armed,
+                in_air=s.in_air,
+                mode=s.flight_mode,
+            )
+        self.state = s
+
+    def _on_gps(self, g: GpsInfo) -> None:
+        if g.fix_type < 3 and (self.gps_info is None or self.gps_info.fix_type >= 3):
+            self.journal.write(
+                "gps_fix_lost", vehicle=self.name, time_s=g.time_s, fix_type=g.fix_type
+            )
+        self.gps_info = g
+
+    def _on_attitude(self, att: Any) -> None:
+        self.attitude = att
+        if self.velocity is not None:
+            self.wind.update(
+                att.time_s,
+                self.velocity.east_m_s,
+                self.velocity.north_m_s,
+                att.roll_deg,
+                att.pitch_deg,
+                att.yaw_deg,
+            )
+
+    # ------------------------------------------------------------- views
+    @property
+    def position(self) -> tuple[float, float]:
+        """Filtered ENU (east, north), metres, now."""
+        return self.filter.position(self.clock.now())
+
+    @property
+    def cell(self) -> tuple[int, int] | None:
+        return self.cells.cell
+
+    @property
+    def in_air(self) -> bool:
+        return bool(self.state and self.state.in_air)
+
+    @property
+    def link_lost(self) -> bool:
+        return self._link_lost
+
+    def distance_home_m(self) -> float:
+        e, n = self.position
+        return math.hypot(e - self.home_enu[0], n - self.home_enu[1])
+
+    # ------------------------------------------------------------- commands
+    async def command(self, name: str, call: Callable[[], Awaitable[None]]) -> None:
+        """Send a command, retrying ``command_retries`` times; ``CommandFailed`` after that."""
+        last: Exception | None = None
+        for attempt in range(self.retries + 1):
+            try:
+                await call()
+                if attempt:
+                    self.journal.write(
+                        "command_ok",
+                        vehicle=self.name,
+                        command=name,
+                        attempt=attempt + 1,
+                        time_s=self.clock.now(),
+                    )
+                return
+            except (CommandRejected, CommandTimeout) as err:
+                last = err
+                kind = "rejected" if isinstance(err, CommandRejected) else "timeout"
+                self.journal.write(
+                    "command_failed",
+                    vehicle=self.name,
+                    command=name,
+                    attempt=attempt + 1,
+                    kind=kind,
+                    error=str(err),
+                    time_s=self.clock.now(),
+                )
+                self._fault(f"command_{kind}", command=name)
+                await self.clock.sleep(0.5)
+        raise CommandFailed(f"{self.name}: {name} failed after {self.retries + 1} tries: {last}")
+
+    async def command_value(self, name: str, call: Callable[[], Awaitable[Any]]) -> Any:
+        """``command`` for a call that answers with a value (a captured frame)."""
+        box: list[Any] = []
+
+        async def run() -> None:
+            box.append(await call())
+
+        await self.command(name, run)
+        return box[-1]
+
+    async def goto_enu(self, e: float, n: float, alt_rel_m: float, yaw_deg: float) -> None:
+        lat, lon, _ = self.grid.enu_to_geodetic(e, n, 0.0)
+        await self.command(
+            "goto", lambda: self.vehicle.goto(float(lat), float(lon), alt_rel_m, yaw_deg)
+        )
+
+    async def fly_to(
+        self,
+        e: float,
+        n: float,
+        alt_rel_m: float,
+        yaw_deg: float = float("nan"),
+        tol_m: float = 1.5,
+        speed_m_s: float | None = None,
+        stop: bool = True,
+    ) -> bool:
+        """Go to an ENU point and wait (bounded) until there; False if the wait timed out.
+
+        Arrival: the filtered position within ``tol_m`` and the altitude close, or the
+        vehicle settled (speed under 0.15 m/s for 1 s) after the least time the leg
+        can take: GPS bias can hold the filtered position a metre or two off a point
+        the autopilot has reached, and the autopilot knows when it is there. With
+        ``stop=False`` (the scout passing through cells) being close is enough.
+        """
+        if not self.fence.contains_enu(e, n, alt_rel_m):
+            raise VehicleError(
+                f"{self.name}: refusing a goto outside the geofence "
+                f"({e:.1f}, {n:.1f}, {alt_rel_m:.1f} m)"
+            )
+        speed = speed_m_s or self.mission.speeds.cruise_m_s
+        if speed != self._speed:
+            await self.command("speed", lambda: self.vehicle.set_speed(speed))
+            self._speed = speed
+        await self.goto_enu(e, n, alt_rel_m, yaw_deg)
+        pe, pn = self.position
+        d = math.hypot(e - pe, n - pn)
+        dz = abs(alt_rel_m - self.alt_rel_m)
+        climb = self.mission.speeds.climb_m_s
+        min_time = max(d / speed, dz / climb) * 0.8
+        timeout = max(d / speed, dz / climb) * 2.5 + 20.0
+        t0 = self.clock.now()
+        outage = 0.0
+        self._slow_since = None
+        while True:
+            await self.clock.sleep(0.1)
+            now = self.clock.now()
+            if self._link_lost:
+                outage += 0.1  # the vehicle holds at its setpoint; the link watch decides
+                continue
+            pe, pn = self.position
+            close = (
+                math.hypot(e - pe, n - pn) < tol_m
+                and abs(alt_rel_m - self.alt_rel_m) < ALT_TOLERANCE_M
+            )
+            v = self.velocity
+            speed_now = math.sqrt(v.east_m_s**2 + v.north_m_s**2 + v.up_m_s**2) if v else 1.0
+            if speed_now < SETTLE_SPEED_M_S:
+                self._slow_since = self._slow_since if self._slow_since is not None else now
+            else:
+                self._slow_since = None
+            settled = self._slow_since is not None and now - self._slow_since >= SETTLE_FOR_S
+            if (close and (not stop or speed_now < 0.5)) or (settled and now - t0 >= min_time):
+                return True
+            if now - t0 - outage > timeout:
+                self.journal.write(
+                    "arrival_timeout", vehicle=self.name, target=[e, n, alt_rel_m], time_s=now
+                )
+                self._fault("arrival_timeout")
+                return False
+
+    async def takeoff(self, alt_rel_m: float) -> None:
+        self.phase = "takeoff"
+        await self.command("arm", self.vehicle.arm)
+        self.journal.write("armed", vehicle=self.name, time_s=self.clock.now())
+        await self.command("takeoff", lambda: self.vehicle.takeoff(alt_rel_m))
+        deadline = self.clock.now() + alt_rel_m / self.mission.speeds.climb_m_s * 3 + 20.0
+        while self.clock.now() < deadline:
+            await self.clock.sleep(0.2)
+            s = self.state
+            if (
+                s is not None
+                and s.in_air
+                and s.flight_mode != "TAKEOFF"
+                and (self.alt_rel_m > alt_rel_m - ALT_TOLERANCE_M)
+            ):
+                break
+        self.journal.write(
+            "takeoff_done",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            alt_rel_m=round(self.alt_rel_m, 2),
+        )
+
+    async def wait_landed(self, timeout_s: float) -> bool:
+        """Wait until disarmed on the ground (or ``timeout_s``); True if it landed."""
+        deadline = self.clock.now() + timeout_s
+        while self.clock.now() < deadline:
+            s = self.state
+            if s is not None and not s.in_air and not s.armed and not self._link_lost:
+                return True
+            await self.clock.sleep(0.5)
+        return False
+
+    def return_timeout_s(self) -> float:
+        sp = self.mission.speeds
+        return 2.5 * (self.distance_home_m() / sp.cruise_m_s + 30.0 / 0.7) + 60.0
+
+    async def return_and_land(self) -> bool:
+        self.phase = "return"
+        self.journal.write("phase", vehicle=self.name, phase="return", time_s=self.clock.now())
+        await self.command("rtl", self.vehicle.return_to_launch)
+        landed = await self.wait_landed(self.return_timeout_s())
+        self.phase = "landed" if landed else "return"
+        self.journal.write(
+            "landed" if landed else "landing_timeout",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            enu=list(self.position),
+        )
+        return landed
+
+    # ------------------------------------------------------------- failsafes
+    def _fault(self, kind: str, **data: Any) -> None:
+        self.faults.append({"kind": kind, "time_s": self.clock.now(), **data})
+
+    def trigger(self, name: str, action: str, detail: str) -> None:
+        """Raise failsafe ``name``: stop the mission task and run ``action`` (bounded)."""
+        if self.failsafe is not None:
+            return
+        self.failsafe = name
+        self.journal.write(
+            "failsafe",
+            vehicle=self.name,
+            failsafe=name,
+            action=action,
+            detail=detail,
+            time_s=self.clock.now(),
+            phase=self.phase,
+        )
+        self._fault(name, action=action)
+        if self.mission_task is not None and not self.mission_task.done():
+            self.mission_task.cancel()
+        self._safe_task = asyncio.create_task(self._safe_action(action), name=f"{self.name}-safe")
+
+    async def _safe_action(self, action: str) -> None:
+        if action == "autopilot":  # link lost: the vehicle acts on its own (NAV_DLL_ACT)
+            return
+        order = list(SAFE_ABORT_SEQUENCE)
+        if action in order:
+            order = order[order.index(action) :]
+        for name in order:
+            call = {
+                "rtl": self.vehicle.return_to_launch,
+                "land": self.vehicle.land,
+                "hold": self.vehicle.hold,
+            }[name]
+            try:
+                await self.command(name, call)
+                self.journal.write(
+                    "safe_action", vehicle=self.name, action=name, time_s=self.clock.now()
+                )
+                return
+            except CommandFailed as err:
+                self.journal.write(
+                    "safe_action_failed",
+                    vehicle=self.name,
+                    action=name,
+                    error=str(err),
+                    time_s=self.clock.now(),
+                )
+
+    async def finish_failsafe(self) -> bool:
+        """After a failsafe: wait for its action, then for the landing (bounded)."""
+        if self._safe_task is not None:
+            await self._safe_task
+        landed = await self.wait_landed(self.return_timeout_s() + self.link.timeout_s)
+        self.phase = "landed" if landed else f"failsafe:{self.failsafe}"
+        self.journal.write(
+            "landed" if landed else "landing_timeout",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            enu=list(self.position),
+            after_failsafe=self.failsafe,
+        )
+        return landed
+
+    async def _monitor(self) -> None:
+        safety, battery = self.mission.safety, self.mission.battery
+        next_row = 0.0
+        while True:
+            await self.clock.sleep(MONITOR_PERIOD_S)
+            now = self.clock.now()
+            verdict = self.link.check(now)
+            if verdict == "lost" and not self._link_lost:
+                self._link_lost = True
+                self.journal.write(
+                    "link_lost", vehicle=self.name, time_s=now, timeout_s=safety.link_loss_timeout_s
+                )
+                self._fault("link_lost")
+            elif verdict == "timeout" and self.in_air and self.failsafe is None:
+                self.trigger(
+                    "link_loss",
+                    "autopilot",
+                    f"no telemetry for {safety.link_loss_timeout_s:g} s: the vehicle "
+                    f"returns on its own (NAV_DLL_ACT = {NAV_DLL_ACT})",
+                )
+            if self.telemetry is not None and now >= next_row:
+                next_row = now + TELEMETRY_ROW_PERIOD_S
+                self._telemetry_row(now)
+            if self._link_lost or not self.in_air or self.failsafe is not None:
+                continue
+            if self.phase in ("takeoff", "return", "landed"):
+                continue
+            e, n = self.position
+            if not self.fence.contains_enu(e, n, self.alt_rel_m):
+                self.trigger(
+                    "geofence",
+                    GF_ACTION.lower(),
+                    f"filtered position ({e:.1f}, {n:.1f}) m, {self.alt_rel_m:.1f} m "
+                    f"is outside the fence (GF_ACTION = {GF_ACTION})",
+                )
+                continue
+            if self.battery is not None:
+                need = return_energy_frac(
+                    self.distance_home_m(),
+                    self.alt_rel_m,
+                    self.mission.speeds.cruise_m_s,
+                    0.7,
+                    battery.capacity_min,
+                    rtl_alt_m=self.mission.altitudes.scout_m,
+                )
+                if low_battery(self.battery.remaining_frac, battery.reserve_frac, need):
+                    self.trigger(
+                        "low_battery",
+                        COM_LOW_BAT_ACT.lower(),
+                        f"{self.battery.remaining_frac:.0%} left, the return needs "
+                        f"{need:.0%} and the reserve is {battery.reserve_frac:.0%} "
+                        f"(COM_LOW_BAT_ACT = {COM_LOW_BAT_ACT})",
+                    )
+
+    def _telemetry_row(self, now: float) -> None:
+        fix = self.last_fix
+        e, n = self.position
+        truth = getattr(self.vehicle, "true_enu", None)
+        te, tn = truth()[:2] if truth is not None else (float("nan"), float("nan"))
+        ge, gn = self.last_gps_enu or (float("nan"), float("nan"))
+        w = self.wind.wind or (float("nan"), float("nan"))
+        s = self.state
+        self.telemetry.row(
+            time_s=now,
+            vehicle=self.name,
+            mode=s.flight_mode if s else "",
+            armed=s.armed if s else "",
+            in_air=s.in_air if s else "",
+            lat=fix.lat_deg if fix else float("nan"),
+            lon=fix.lon_deg if fix else float("nan"),
+            alt_rel_m=self.alt_rel_m,
+            gps_e_m=ge,
+            gps_n_m=gn,
+            filt_e_m=e,
+            filt_n_m=n,
+            filt_sigma_m=self.filter.position_sigma_m,
+            true_e_m=te,
+            true_n_m=tn,
+            cell="" if self.cell is None else f"{self.cell[0]},{self.cell[1]}",
+            battery_frac=self.battery.remaining_frac if self.battery else float("nan"),
+            wind_e_m_s=w[0],
+            wind_n_m_s=w[1],
+            phase=self.phase,
+        )

@@ -1,0 +1,135 @@
+"""The end-of-run summary: figures from the executor's records, as JSON and as a rich table.
+
+Mean AQR follows SPEC: over every capture action of the run, a capture with no
+positive in frame counting 0 (orbit frames are reported apart). Distance flown and
+landing position come from the simulator's truth when there is one, else from the
+filtered track.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+__all__ = ["summarise", "summary_table"]
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def summarise(executor: Any) -> dict:
+    """The run's figures (JSON-ready)."""
+    ctx = executor.ctx
+    frames = list(ctx.frames.values())
+    by_source = Counter(str(f.get("source")) for f in frames)
+    capture_aqr = [float(f.get("aqr") or 0.0) for f in frames if f.get("source") == "capture"]
+    orbit_aqr = [float(f.get("aqr") or 0.0) for f in frames if f.get("source") == "orbit"]
+    fence = executor.mission.geofence_area()
+    vehicles, faults = {}, Counter()
+    for a in executor.agents.values():
+        truth = getattr(a.vehicle, "truth", None)
+        t = truth() if truth is not None else None
+        end = t["enu"] if t else (*a.position, a.alt_rel_m)
+        landed = (
+            bool(t["on_ground"] and not t["armed"])
+            if t
+            else (a.state is not None and not a.state.in_air and not a.state.armed)
+        )
+        used = None
+        if a.battery is not None and a.battery_start is not None:
+            used = a.battery_start - a.battery.remaining_frac
+        for f in a.faults:
+            faults[f["kind"]] += 1
+        if a.filter.rejected:
+            faults["gps_rejected"] += a.filter.rejected
+        if a.filter.resets:
+            faults["filter_reset"] += a.filter.resets
+        vehicles[a.name] = {
+            "role": a.role,
+            "phase": a.phase,
+            "failsafe": a.failsafe,
+            "landed": landed,
+            "inside_fence": bool(fence.contains_enu(end[0], end[1])),
+            "end_enu_m": [round(float(v), 2) for v in end],
+            "distance_m": round(t["distance_m"] if t else a.distance_m, 1),
+            "battery_used_frac": None if used is None else round(used, 4),
+            "gps_fixes_rejected": a.filter.rejected,
+            "truth": t is not None,
+        }
+    positives = None
+    if ctx.plants is not None and hasattr(ctx.plants, "positive"):
+        positives = int(np.asarray(ctx.plants.positive).sum())
+    detected = len(ctx.coordinator.detected)
+    sim_s = executor._now() - executor.sim_start
+    wall_s = time.monotonic() - executor.wall_start
+    return {
+        "mission": executor.mission.name,
+        "route": executor.route or executor.mission.scout.route,
+        "resumed": executor.resume,
+        "interrupted": executor.interrupted,
+        "detections": detected,
+        "positives": positives,
+        "detection_rate": None if not positives else round(detected / positives, 4),
+        "frames": len(frames),
+        "frames_by_source": dict(by_source),
+        "capture_actions": len(capture_aqr),
+        "mean_aqr": None if not capture_aqr else round(_mean(capture_aqr), 4),
+        "mean_orbit_aqr": None if not orbit_aqr else round(_mean(orbit_aqr), 4),
+        "orbits": len(ctx.orbited),
+        "recovered_frames": executor.recovered_frames,
+        "faults": dict(faults),
+        "vehicles": vehicles,
+        "sim_time_s": round(sim_s, 1),
+        "wall_time_s": round(wall_s, 2),
+        "sim_wall_ratio": round(sim_s / wall_s, 1) if wall_s > 0 else None,
+    }
+
+
+def _fmt(v: Any, pct: bool = False) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if pct:
+        return f"{v:.1%}"
+    return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+
+def summary_table(summary: dict):
+    """A rich ``Table`` of the summary, for the end of ``fly`` / ``rehearse``."""
+    from rich.table import Table
+
+    table = Table(title=f"aqr-fly: {summary['mission']} ({summary['route']} route)")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    det = summary["detection_rate"]
+    table.add_row(
+        "detection rate",
+        "-" if det is None else f"{det:.1%} ({summary['detections']}/{summary['positives']})",
+    )
+    by = ", ".join(f"{k} {v}" for k, v in sorted(summary["frames_by_source"].items()))
+    table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")
+    table.add_row("mean AQR (capture actions)", _fmt(summary["mean_aqr"]))
+    table.add_row("mean AQR (orbit frames)", _fmt(summary["mean_orbit_aqr"]))
+    table.add_row("orbits", str(summary["orbits"]))
+    for name, v in summary["vehicles"].items():
+        state = "landed" if v["landed"] else "NOT LANDED"
+        fence = "inside fence" if v["inside_fence"] else "OUTSIDE FENCE"
+        fs = f", failsafe {v['failsafe']}" if v["failsafe"] else ""
+        table.add_row(
+            f"{name} ({v['role']})",
+            f"{state}, {fence}{fs}; {v['distance_m']:.0f} m flown, battery used "
+            f"{_fmt(v['battery_used_frac'], pct=True)}",
+        )
+    faults = ", ".join(f"{k} x{n}" for k, n in sorted(summary["faults"].items())) or "none"
+    table.add_row("faults met", faults)
+    ratio = summary["sim_wall_ratio"]
+    table.add_row(
+        "simulated / wall time",
+        f"{summary['sim_time_s']:.0f} s / {summary['wall_time_s']:.1f} s"
+        + (f" = {ratio:.0f}x" if ratio else ""),
+    )
+    return table
