@@ -87,7 +87,7 @@ def test_moves_and_offgrid():
     env.step(0)
     obs, r, term, trunc, _ = env.step(0)  # third N from the centre leaves the 5x5 grid
     assert r == -1.0 and (env.sub_col, env.sub_row) == (2, 4) and obs[1] == 1.0
-    for _ in range(46):
+    for _ in range(47):  # 3 steps so far, 50 in all
         _, _, term, trunc, _ = env.step(1)
     assert trunc and not term
 
