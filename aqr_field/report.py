@@ -118,6 +118,8 @@ def _fmt(v) -> str:
         return "-" if not math.isfinite(v) else f"{v:.4g}"
     if isinstance(v, dict):
         return ", ".join(f"{k}: {_fmt(x)}" for k, x in v.items())
+    if isinstance(v, list) and all(isinstance(x, (int, float)) for x in v):
+        return ", ".join(_fmt(x) for x in v)
     if isinstance(v, list):
         text = json.dumps(v)
         return text if len(text) < 120 else text[:117] + "..."
@@ -217,25 +219,28 @@ class _Run:
 # -- sections ----------------------------------------------------------------------------
 
 
+def _document_tables(doc: dict, title: str) -> str:
+    """A key/value table of ``doc``; each dict-of-dicts value (per vehicle, per training
+    phase) becomes a table of its own with one row per entry."""
+    rows, nested = [], []
+    for key, value in doc.items():
+        if isinstance(value, dict) and value and all(isinstance(v, dict) for v in value.values()):
+            columns = list(dict.fromkeys(k for v in value.values() for k in v))
+            table_rows = [(name, *(v.get(c, "") for c in columns)) for name, v in value.items()]
+            nested.append(_table(table_rows, (key, *columns)))
+        else:
+            rows.append((key, value))
+    return _table(rows, (title, "value")) + "".join(nested)
+
+
 def _section_summary(run: _Run) -> str:
     parts = []
-    s = run.summary
-    if isinstance(s, dict):
-        rows = []
-        for key, value in s.items():
-            if (
-                isinstance(value, dict)
-                and value
-                and all(isinstance(v, dict) for v in value.values())
-            ):
-                rows += [(f"{key}: {k}", v) for k, v in value.items()]  # e.g. per vehicle
-            else:
-                rows.append((key, value))
-        parts.append(_table(rows, ("summary", "value")))
+    if isinstance(run.summary, dict):
+        parts.append(_document_tables(run.summary, "summary"))
     elif run.is_mission:
         parts.append(_missing("summary.json is missing: the run may have been interrupted."))
     if isinstance(run.metrics, dict):
-        parts.append(_table(list(run.metrics.items()), ("metric", "value")))
+        parts.append(_document_tables(run.metrics, "metric"))
     return "".join(parts)
 
 

@@ -233,6 +233,16 @@ def test_training_report_embeds_the_trainers_own_plots_once(tmp_path):
     assert "learning_curves.png" in page and "qtable_heatmap.png" in page
 
 
+def test_report_of_a_real_training_run(tmp_path, capsys):
+    out = tmp_path / "train"
+    assert main(["train", "--episodes", "2", "--seed", "1", "--out", str(out), "--quiet"]) == 0
+    assert main(["report", str(out)]) == 0
+    page = (out / "report.html").read_text()
+    self_contained(page)
+    assert "learning_curves.png" in page and "qtable_heatmap.png" in page
+    assert "detection_rate" in page and 'class="missing"' not in page
+
+
 def test_not_a_run_folder_is_one_line_exit_2(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["report", str(tmp_path / "empty")]) == 2
