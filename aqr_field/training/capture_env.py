@@ -43,6 +43,7 @@ class CaptureSettings:
     pitch_deg: float = -90.0
     top_k: int = 5
     aqr: bool = True
+    repeat_reward: bool = False
     reward_move: float = -0.05
     reward_offgrid: float = -1.0
     reward_miss: float = -0.1
@@ -82,7 +83,9 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
 
     ## Rewards
     CAPTURE: Eq. 4 AQR of the best-framed positive not captured before this episode
-    (``aqr=False``: a plain +1), or ``reward_miss`` when none is in frame. A move costs
+    (``aqr=False``: a plain +1), or ``reward_miss`` when none is in frame.
+    ``repeat_reward=True`` pays every positive frame again, the paper's literal reading,
+    which rewards photographing the same plant over and over. A move costs
     ``reward_move``; a move off the subgrid ``reward_offgrid`` (the drone stays).
 
     ## Episode End
@@ -189,14 +192,15 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
         if any(b.positive for b in boxes):
             self.info["dataset_yield"] += 1
         new = [b for b in boxes if b.positive and int(near[b.plant_id]) not in self.captured]
-        if not new:
-            return s.reward_miss
         for b in new:
             plant = int(near[b.plant_id])
             self.captured.add(plant)
             if s.orbit:
                 self._orbit(plant)
-        return frame_aqr(new) if s.aqr else 1.0
+        paid = [b for b in boxes if b.positive] if s.repeat_reward else new
+        if not paid:
+            return s.reward_miss
+        return frame_aqr(paid) if s.aqr else 1.0
 
     def _orbit(self, plant: int) -> None:
         """Plan the 12-frame orbit around ``plant``; render its frames if ``orbit_render``.

@@ -100,6 +100,9 @@ class TrainConfig(BaseModel):
     """Add the ICM forward-model curiosity bonus to the capture reward."""
     aqr: bool = True
     """Capture reward = Eq. 4 AQR of the newly framed positive; false = a plain +1 per positive."""
+    capture_repeat_reward: bool = False
+    """Pay Eq. 4 for every positive frame, also of plants already photographed (the paper's
+    literal reading; it rewards re-photographing one plant). Default: once per plant."""
     double_dqn: bool = True
     """Double DQN targets (online argmax, target evaluation); false = Eq. 3 as printed."""
     top_k: int = Field(5, ge=1)

@@ -22,7 +22,14 @@ from aqr_field.training.scout_env import ScoutEnv, ScoutRewards
 from aqr_field.training.scout_q import EpsilonGate, ScoutQLearner
 from sim_backend.plantation import Plantation, generate_plantation
 
-__all__ = ["EpisodeRecord", "TrainResult", "train", "plantation_factory", "capture_settings"]
+__all__ = [
+    "EpisodeRecord",
+    "TrainResult",
+    "train",
+    "train_scout",
+    "plantation_factory",
+    "capture_settings",
+]
 
 CSV_FIELDS = (
     "episode",
@@ -97,6 +104,7 @@ def capture_settings(config: TrainConfig) -> CaptureSettings:
         pitch_deg=config.capture_pitch_deg,
         top_k=config.top_k,
         aqr=config.aqr,
+        repeat_reward=config.capture_repeat_reward,
         reward_move=config.capture_reward_move,
         reward_offgrid=config.capture_reward_offgrid,
         reward_miss=config.capture_reward_miss,
@@ -120,6 +128,57 @@ def _metadata(config: TrainConfig, episode: int) -> dict:
             "alpha": config.alpha, "gamma": config.gamma}
 
 
+def make_scout(
+    config: TrainConfig, factory: Callable[[np.random.Generator], Plantation]
+) -> tuple[ScoutEnv, ScoutQLearner]:
+    """The scout's environment (seeded) and a fresh learner, as the config describes."""
+    env = ScoutEnv(
+        factory, cols=config.grid_cols, rows=config.grid_rows, max_steps=config.scout_steps,
+        start=(config.start_col, config.start_row),
+        moving_radius_m=config.sensor_radius_m, inspect_radius_m=config.inspect_radius_m,
+        rewards=ScoutRewards(config.reward_detect, config.reward_step, config.reward_offgrid),
+    )
+    env.reset(seed=config.seed)
+    learner = ScoutQLearner(
+        config.grid_cols * config.grid_rows, 5, config.alpha, config.gamma,
+        config.replay_capacity, config.replay_batch,
+        EpsilonGate(config.epsilon_start, config.epsilon_decay, config.epsilon_ema_episodes,
+                    config.epsilon_patience, config.epsilon_min),
+    )
+    return env, learner
+
+
+def scout_episode(
+    env: ScoutEnv, learner: ScoutQLearner, plantation: Plantation, rng: np.random.Generator
+) -> tuple[float, dict]:
+    """One learning episode (Eq. 1 every step, replay + epsilon gate at the end)."""
+    s, info = env.reset(options={"plantation": plantation})
+    total = 0.0
+    for _ in range(env.max_steps):
+        a = learner.act(int(s), rng)
+        s2, r, _, _, info = env.step(a)
+        learner.observe(int(s), a, r, int(s2))
+        total += r
+        s = s2
+    learner.end_episode(total, rng)
+    return total, info
+
+
+def train_scout(
+    config: TrainConfig, factory: Callable[[np.random.Generator], Plantation] | None = None
+) -> ScoutQTable:
+    """Scout only, no capture drone: the table the route benchmarks fly."""
+    factory = factory or plantation_factory(config)
+    field_rng, scout_rng, _ = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(3)
+    )
+    env, learner = make_scout(config, factory)
+    for _ in range(config.episodes):
+        scout_episode(env, learner, factory(field_rng), scout_rng)
+    meta = _metadata(config, config.episodes)
+    return ScoutQTable(learner.q, config.grid_cols, config.grid_rows, meta)
+
+
 def train(
     config: TrainConfig,
     *,
@@ -134,18 +193,7 @@ def train(
     factory = factory or plantation_factory(config)
     cols, rows = config.grid_cols, config.grid_rows
 
-    scout_env = ScoutEnv(
-        factory, cols=cols, rows=rows, max_steps=config.scout_steps,
-        start=(config.start_col, config.start_row),
-        moving_radius_m=config.sensor_radius_m, inspect_radius_m=config.inspect_radius_m,
-        rewards=ScoutRewards(config.reward_detect, config.reward_step, config.reward_offgrid),
-    )
-    scout_env.reset(seed=config.seed)
-    scout = ScoutQLearner(
-        cols * rows, 5, config.alpha, config.gamma, config.replay_capacity, config.replay_batch,
-        EpsilonGate(config.epsilon_start, config.epsilon_decay, config.epsilon_ema_episodes,
-                    config.epsilon_patience, config.epsilon_min),
-    )
+    scout_env, scout = make_scout(config, factory)
     capture_env = CaptureEnv(capture_settings(config), factory)
     capture_env.reset(seed=config.seed)
     dqn = None
@@ -157,16 +205,8 @@ def train(
         for episode in range(1, config.episodes + 1):
             plantation = factory(field_rng)
             # -- scout: Watkins Q-learning over the 200-step episode ----------------------
-            s, info = scout_env.reset(options={"plantation": plantation})
-            scout_reward = 0.0
-            for _ in range(config.scout_steps):
-                a = scout.act(int(s), scout_rng)
-                s2, r, _, _, info = scout_env.step(a)
-                scout.observe(int(s), a, r, int(s2))
-                scout_reward += r
-                s = s2
             scout_eps = scout.epsilon
-            scout.end_episode(scout_reward, scout_rng)
+            scout_reward, info = scout_episode(scout_env, scout, plantation, scout_rng)
             table = ScoutQTable(scout.q, cols, rows, _metadata(config, episode))
 
             # -- coordinator -> capture drone over the top-K region -----------------------
