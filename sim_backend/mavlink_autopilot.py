@@ -24,8 +24,9 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
   heartbeat), low battery (COM_LOW_BAT_ACT), geofence (GF_ACTION), each after
   holding COM_FAIL_ACT_T seconds, as PX4 does.
 
-GLOBAL_POSITION_INT carries the drone's GPS receiver fix (noise, bias, glitches):
-the sim has no onboard EKF, so the client's own filter sees what the receiver sees.
+GLOBAL_POSITION_INT carries the drone's GPS receiver fix horizontally (noise, bias,
+glitches): the sim has no onboard EKF, so the client's own filter sees what the
+receiver sees; its heights are the baro-aided estimate (true height), as PX4 reports.
 Link timers run on wall-clock time (a link is real time at any sim speed); flight
 and failsafe delays run on sim time.
 """
@@ -368,13 +369,15 @@ class AutopilotEndpoint:
                 )
             if fix.fix_type < 3:
                 return None
-            rel = fix.up_m - v.home[2]
+            # height from the (ideal) baro-aided estimate, as PX4's EKF2 reports it
+            up = v.pos[2]
+            alt = self.world.origin[2] + up
             return mav.global_position_int_encode(
                 self._boot_ms(),
                 int(lat * 1e7),
                 int(lon * 1e7),
                 int(alt * 1000),
-                int(rel * 1000),
+                int((up - v.home[2]) * 1000),
                 int(v.vel[1] * 100),
                 int(v.vel[0] * 100),
                 int(-v.vel[2] * 100),

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
+from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle, ScaledWallClock
 
 __all__ = [
     "DEFAULT_SIM_SPEED",
@@ -81,6 +81,7 @@ def build_mavlink_sim_fleet(mission: Any, images: bool = True, speed: float = DE
             f"udpin://127.0.0.1:{port}",
             origin=origin,
             detector=_positives_near(world.plants, lambda d=drone: d.true_enu()[:2]),
+            clock=ScaledWallClock(speed),
         )
     server.start()
 

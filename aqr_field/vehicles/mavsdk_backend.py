@@ -25,6 +25,7 @@ from aqr_field.vehicle import (
     BatteryState,
     CameraPoseStamp,
     CapturedFrame,
+    Clock,
     GpsInfo,
     Home,
     PositionFix,
@@ -49,6 +50,26 @@ _SILENT_RESULTS = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
 _MODE_NAMES = {"RETURN_TO_LAUNCH": "RTL"}
 
 _log_routed = False
+
+
+class ScaledWallClock(Clock):
+    """Wall time times ``speed``: the clock of a simulator running ``speed`` x real time.
+
+    A sim autopilot at ``--speed 4`` moves four sim seconds per wall second; timestamping
+    its telemetry (and timing hovers) on this clock keeps the ground side's filter and
+    dwell times in the vehicle's own time, as PX4 SITL's speed factor does.
+    """
+
+    def __init__(self, speed: float):
+        if not speed > 0:
+            raise ValueError(f"speed must be positive, got {speed}")
+        self.speed = float(speed)
+
+    def now(self) -> float:
+        return asyncio.get_running_loop().time() * self.speed
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(max(0.0, seconds) / self.speed)
 
 
 def route_mavsdk_logs() -> None:
@@ -92,6 +113,9 @@ class MavsdkVehicle(Vehicle):
     detector : callable, optional
         ``detector(radius_m) -> plant indices``: a scout sensor, when the rehearsal
         supplies one (the built-in sim's ground truth); real vehicles have none.
+    clock : Clock, optional
+        ``WallClock`` (default; real vehicles, PX4 SITL at real time) or
+        ``ScaledWallClock(speed)`` for a sim autopilot running faster than real time.
     """
 
     def __init__(
@@ -102,10 +126,11 @@ class MavsdkVehicle(Vehicle):
         origin: tuple[float, float, float] | None = None,
         command_timeout_s: float = COMMAND_TIMEOUT_S,
         detector: Callable[[float], np.ndarray] | None = None,
+        clock: Clock | None = None,
     ):
         self.name = name
         self.connection_url = connection_url
-        self.clock = WallClock()
+        self.clock = clock or WallClock()
         self.origin = origin
         self.command_timeout_s = command_timeout_s
         if detector is not None:
@@ -444,7 +469,9 @@ class MavsdkVehicle(Vehicle):
         east, north = self._enu(fix.lat_deg, fix.lon_deg)
         yaw = self._yaw_deg if math.isfinite(self._yaw_deg) else 0.0
         pose = CameraPoseStamp(east, north, fix.alt_rel_m, yaw, pitch)
-        return CapturedFrame(fix.time_s, fix.lat_deg, fix.lon_deg, fix.alt_rel_m, pose, meta=meta)
+        return CapturedFrame(
+            self.clock.now(), fix.lat_deg, fix.lon_deg, fix.alt_rel_m, pose, meta=meta
+        )
 
     async def _take_photo(self) -> dict[str, Any]:
         await self._command("take photo", lambda: self.camera.take_photo(self._camera_id))
