@@ -117,7 +117,7 @@ def _print_rich(package, summary: dict) -> None:
     info.add_row("packaged by", m.get("packaging_command") or "unknown")
     config = training.get("config") or {}
     if isinstance(config, dict) and config:
-        keys = ("episodes", "seed", "double_dqn", "icm", "reward")
+        keys = ("episodes", "seed", "capture_dqn", "double_dqn", "icm", "aqr")
         shown = ", ".join(f"{k}={config[k]}" for k in keys if k in config)
         info.add_row("config", shown or f"{len(config)} settings")
     metrics = training.get("final_metrics")
