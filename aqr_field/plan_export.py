@@ -18,9 +18,9 @@ from typing import Any
 from aqr_field import __version__
 from aqr_field.errors import MissionError, PolicyError
 from aqr_field.mission import Mission
+from aqr_field.scout_phase import INSPECT_HOVER_S  # the plan hovers as long as the executor
 
 __all__ = [
-    "INSPECT_HOLD_S",
     "ScoutPlan",
     "Waypoint",
     "build_geojson",
@@ -28,10 +28,6 @@ __all__ = [
     "plan_scout",
     "write_json_atomic",
 ]
-
-# hover at an INSPECT step so the wider (14 m) inspection has time to see; our choice,
-# the paper's simulator steps instantly
-INSPECT_HOLD_S = 2.0
 
 # MAVLink enums used in the .plan (common.xml)
 MAV_CMD_NAV_WAYPOINT = 16
@@ -139,9 +135,9 @@ def _waypoints(mission: Mission, steps: list, start: tuple[int, int]) -> list[Wa
         inspect = step.action == "INSPECT"
         last_col, last_row, hold, first = cells[-1]
         if (col, row) == (last_col, last_row):
-            cells[-1] = (col, row, hold + (INSPECT_HOLD_S if inspect else 0.0), first)
+            cells[-1] = (col, row, hold + (INSPECT_HOVER_S if inspect else 0.0), first)
         else:
-            cells.append((col, row, INSPECT_HOLD_S if inspect else 0.0, i))
+            cells.append((col, row, INSPECT_HOVER_S if inspect else 0.0, i))
     out = []
     for col, row, hold, step_i in cells:
         lat, lon = grid.cell_center(col, row)
