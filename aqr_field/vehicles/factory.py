@@ -134,10 +134,14 @@ def build_fleet(
             runner=runner,
             closers=[runner.stop],
         )
-    if kinds == {"mavsdk"}:
-        raise ConfigError("backend mavsdk: not wired into aqr-fly yet")
-    if backend in ("mavlink-sim", "sitl"):
-        raise ConfigError(f"--backend {backend}: not wired into aqr-fly yet")
+    if kinds == {"mavlink-sim"}:
+        from aqr_field.vehicles.mavlink_fleet import build_mavlink_sim_fleet
+
+        return build_mavlink_sim_fleet(mission, images)
+    if kinds in ({"mavsdk"}, {"sitl"}):
+        from aqr_field.vehicles.mavlink_fleet import build_mavsdk_fleet
+
+        return build_mavsdk_fleet(mission, kinds.pop())
     if backend is not None:
         raise ConfigError(f"--backend: {backend!r} is not one of {', '.join(BACKENDS)}")
     raise ConfigError(

@@ -1,0 +1,119 @@
+"""A whole two-drone mission through the real MAVSDK client against two sim autopilots.
+
+The same small mission as the in-process executor tests (``exec_support``), flown by
+``MavsdkVehicle`` over loopback MAVLink: the outcomes must be the in-process ones
+(landed at home inside the fence, a route journalled, frames and labels written, an
+orbit around a diseased plant), with labels projected from the plant map because
+the MAVLink camera delivers no pixels.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+from exec_support import (
+    horizontal,
+    inside_fence_and_landed,
+    plant_disease_under_region,
+    write_small_mission,
+)
+
+from aqr_field.dataset.layout import read_index
+from aqr_field.executor import MissionExecutor
+from aqr_field.journal import read_journal
+from aqr_field.mission import load_mission
+from aqr_field.policy.package import load_package
+from aqr_field.vehicles.factory import build_fleet
+from aqr_field.vehicles.mavlink_fleet import build_mavlink_sim_fleet
+from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
+
+SPEED = 8.0  # sim seconds per wall second: the mission takes ~25 s of wall time
+
+
+@pytest.fixture(scope="module")
+def mavlink_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("mavlink-pair")
+    mission = load_mission(write_small_mission(folder, scout_steps=14, capture_steps=2))
+    package = load_package(mission.policy_path)
+    fleet = build_mavlink_sim_fleet(mission, images=False, speed=SPEED)
+    diseased = plant_disease_under_region(fleet, mission)
+    run_dir = folder / "run"
+    run_dir.mkdir()
+    executor = MissionExecutor(
+        mission, package, fleet.vehicles, run_dir, plants=fleet.plants, camera=fleet.camera
+    )
+
+    async def main():
+        try:
+            return await executor.run()
+        finally:
+            await fleet.close()
+
+    summary = asyncio.run(main())
+    return summary, fleet, executor, run_dir, diseased
+
+
+def test_both_drones_flew_through_mavsdk_and_landed_at_home_inside_the_fence(mavlink_run):
+    summary, fleet, executor, _, _ = mavlink_run
+    assert all(isinstance(v, MavsdkVehicle) for v in fleet.vehicles.values())
+    assert sorted(v.sysid for v in fleet.vehicles.values()) == [1, 2]
+    assert inside_fence_and_landed(fleet, executor.mission) == {"scout": True, "capture": True}
+    assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
+    for name, drone in fleet.world.vehicles.items():
+        assert horizontal(drone.true_enu(), drone.home) < 1.0, name
+    # every command went over MAVLink and was acknowledged
+    for endpoint in fleet.server.endpoints:
+        assert endpoint.sent_counts["COMMAND_ACK"] > 10
+        assert "TAKEOFF" in [mode for _, mode in endpoint.mode_log]
+
+
+def test_route_detections_frames_and_labels_as_in_process(mavlink_run):
+    summary, fleet, _, run_dir, diseased = mavlink_run
+    events = read_journal(run_dir / "journal.jsonl")
+    assert events[0]["ev"] == "run_start" and events[-1]["ev"] == "run_end"
+    steps = [e for e in events if e["ev"] == "scout_step"]
+    assert [e["index"] for e in steps] == list(range(14))
+    assert summary["detections"] > 0
+    index = read_index(run_dir / "dataset")
+    journal_frames = {e["frame_id"]: e for e in events if e["ev"] == "frame"}
+    assert len(index) == summary["frames"] > 0
+    assert {r["frame_id"] for r in index} == set(journal_frames)
+    assert summary["frames_by_source"]["capture"] == summary["capture_actions"] == 2
+    for r in index:
+        assert r["projected"] is True  # no pixels over MAVLink: labels from the plant map
+        assert journal_frames[r["frame_id"]]["aqr"] == pytest.approx(r["aqr"], abs=1e-4)
+    assert any(r["boxes"] for r in index)
+
+
+def test_orbit_flown_around_a_diseased_plant(mavlink_run):
+    _, fleet, _, run_dir, diseased = mavlink_run
+    events = read_journal(run_dir / "journal.jsonl")
+    starts = [e for e in events if e["ev"] == "orbit_start"]
+    assert starts, "no orbit was flown"
+    plants = fleet.world.plants
+    for start in starts:
+        p = start["plant"]
+        assert plants.positive[p]
+        frames = [e for e in events if e["ev"] == "frame" and e.get("plant") == p]
+        assert 1 <= len(frames) == start["waypoints"] <= 12
+
+
+def test_factory_builds_mavsdk_vehicles_for_mavlink_sim_and_sitl(tmp_path):
+    mission = load_mission(write_small_mission(tmp_path))
+    fleet = build_fleet(mission, "mavlink-sim", images=False)
+    try:
+        assert fleet.backend == "mavlink-sim"
+        urls = [v.connection_url for v in fleet.vehicles.values()]
+        assert len(set(urls)) == 2 and all(u.startswith("udpin://127.0.0.1:") for u in urls)
+        assert [e.sysid for e in fleet.server.endpoints] == [1, 2]
+    finally:
+        asyncio.run(fleet.close())
+    sitl = build_fleet(mission, "sitl")
+    assert [v.connection_url for v in sitl.vehicles.values()] == [
+        "udpin://0.0.0.0:14540",
+        "udpin://0.0.0.0:14541",
+    ]
+    assert sitl.plants is not None and all(
+        hasattr(v, "detect_positives") for v in sitl.vehicles.values()
+    )
