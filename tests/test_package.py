@@ -260,3 +260,28 @@ def test_flight_path_imports_no_torch():
         "sys.exit(1 if 'torch' in sys.modules else 0)"
     )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_real_training_run_packages_and_inspects(tmp_path, capsys):
+    """train -> package -> inspect with the real `aqr-fly train` run folder format."""
+    run = tmp_path / "runs" / "tiny"
+    assert main(["train", "--episodes", "3", "--seed", "1", "--out", str(run), "--quiet"]) == 0
+    out = tmp_path / "policies" / "tiny.aqrpkg"
+    argv = ["package", "--from-run", str(run), "--out", str(out), "--field", str(MISSION)]
+    assert main(argv) == 0
+    pkg = load_package(out)
+    np.testing.assert_array_equal(pkg.qtable.values, ScoutQTable.load(run / "qtable.json").values)
+    states = np.random.default_rng(0).random((500, 10))
+    np.testing.assert_array_equal(
+        pkg.capture.q_values(states), CaptureNet.from_npz(run / "capture.npz").q_values(states)
+    )
+    m = pkg.manifest
+    assert m["training"]["command"] == (run / "command.txt").read_text().strip()
+    assert m["training"]["config"]["episodes"] == 3
+    assert m["training"]["final_metrics"]["episodes"] == 3
+    assert m["capture"]["deployment_epsilon"] == m["training"]["config"]["capture_eps_end"]
+    assert m["members"]["qtable.json"]["size"] <= 4096
+    capsys.readouterr()
+    assert main(["inspect", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "trained by" in printed and "2,949 parameters" in printed

@@ -103,8 +103,8 @@ def _print_rich(package, summary: dict) -> None:
     m = package.manifest
     training = m.get("training") or {}
     info = Table.grid(padding=(0, 2))
-    info.add_column(style="bold")
-    info.add_column()
+    info.add_column(style="bold", no_wrap=True)
+    info.add_column(overflow="fold")
     sig = package.signature
     if package.signer:
         sig += f" (key sha256:{package.signer[:16]}...)"
