@@ -86,6 +86,10 @@ def run(args: argparse.Namespace) -> int:
         package_command=_command(args),
         overwrite=args.force,
     )
+    metrics = package.manifest["training"].get("final_metrics")
+    if isinstance(metrics, dict) and metrics.get("interrupted"):
+        print(f"note: the training run was interrupted after {metrics.get('episodes')} episodes; "
+              "the package holds the policy as it was then")
     size = sum(package.members.values())
     signed = f"signed by {package.signer[:16]}..." if package.signer else "unsigned"
     print(f"wrote {args.out} ({len(package.members)} members, {size} bytes unpacked, {signed})")
