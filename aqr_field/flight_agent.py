@@ -501,7 +501,11 @@ class FlightAgent:
             if verdict == "lost" and not self._link_lost:
                 self._link_lost = True
                 self.journal.write(
-                    "link_lost", vehicle=self.name, time_s=now, timeout_s=safety.link_loss_timeout_s
+                    "link_lost",
+                    vehicle=self.name,
+                    time_s=now,
+                    last_heard_s=self.link.last_heard_s,
+                    timeout_s=safety.link_loss_timeout_s,
                 )
                 self._fault("link_lost")
             elif verdict == "timeout" and self.in_air and self.failsafe is None:

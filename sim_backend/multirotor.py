@@ -2,10 +2,12 @@
 
 Dynamics (ENU, per horizontal axis, ``w`` the wind, ``c`` the drag coefficient):
 
-    a = sat(a_cmd, a_max) + c * (w - v)        # thrust tilt + aerodynamic drag
+    a = sat(a_cmd, g tan(tilt_max)) + c * (w - v)   # thrust tilt + aerodynamic drag
     a_cmd = k_v (v_sp - v) + k_i * integral(v_sp - v)
 
-with the position loop ``v_sp = sat(k_p (p_sp - p), min(v_max, sqrt(2 a_brake d)))``.
+with the position loop ``v_sp -> sat(k_p (p_sp - p), min(v_max, sqrt(2 a_brake d)))``,
+``v_sp`` changing at most at ``MPC_ACC_HOR_MAX``: manoeuvres are gentle, and the full
+tilt is there to fight the wind (35 deg holds against about 20 m/s).
 The integral term learns the steady wind, so the mean wind is rejected and gusts
 faster than the integrator show up as tracking error, growing with the gust (as a
 real PX4 velocity loop behaves). Vertical: ``v_sp,z = sat(k_pz (z_sp - z), -v_down,
@@ -40,7 +42,8 @@ class MultirotorLimits:
     climb_m_s: float = 2.0  # MPC_Z_VEL_MAX_UP
     descend_m_s: float = 1.5  # MPC_Z_VEL_MAX_DN
     land_m_s: float = 0.7  # MPC_LAND_SPEED
-    accel_m_s2: float = 4.0  # MPC_ACC_HOR_MAX (about 22 deg tilt)
+    accel_m_s2: float = 4.0  # MPC_ACC_HOR_MAX: how fast the velocity setpoint may change
+    tilt_max_deg: float = 35.0  # MPC_TILTMAX_AIR: the thrust against disturbances
     accel_z_m_s2: float = 3.0
     yaw_rate_deg_s: float = 45.0  # MPC_YAWRAUTO_MAX
     drag_per_s: float = 0.35
@@ -97,6 +100,7 @@ class Multirotor:
         self.distance_m = 0.0
         self.last_gps: GpsSample | None = None
         self._integral = [0.0, 0.0]
+        self._v_sp = [0.0, 0.0]
         self._landed_for_s = 0.0
         self._rtl_phase = ""
         self._last_gcs_s = 0.0
@@ -241,12 +245,16 @@ class Multirotor:
             self._rtl_update()
         flying = self.armed and (not self.on_ground or self.mode == "TAKEOFF")
         if flying:
-            # position loop -> velocity setpoint
+            # position loop -> velocity setpoint, its rate of change held to MPC_ACC_HOR_MAX
             dx, dy = self.target[0] - self.pos[0], self.target[1] - self.pos[1]
             dist = math.hypot(dx, dy)
             vmax = min(self.speed_limit_m_s, math.sqrt(2.0 * 0.5 * lim.accel_m_s2 * dist) + 0.05)
-            vsx, vsy = _sat(lim.k_p * dx, lim.k_p * dy, vmax)
-            # velocity PI loop -> thrust acceleration, saturated
+            wx, wy = _sat(lim.k_p * dx, lim.k_p * dy, vmax)
+            sx, sy = _sat(wx - self._v_sp[0], wy - self._v_sp[1], lim.accel_m_s2 * dt_s)
+            self._v_sp = [self._v_sp[0] + sx, self._v_sp[1] + sy]
+            vsx, vsy = self._v_sp
+            # velocity PI loop -> thrust acceleration, saturated at the tilt limit
+            a_tilt = GRAVITY * math.tan(math.radians(lim.tilt_max_deg))
             ex, ey = vsx - self.vel[0], vsy - self.vel[1]
             # conditional integration (anti-windup): only while the thrust is not saturated
             if (
@@ -254,14 +262,14 @@ class Multirotor:
                     lim.k_v * ex + lim.k_i * self._integral[0],
                     lim.k_v * ey + lim.k_i * self._integral[1],
                 )
-                < lim.accel_m_s2
+                < a_tilt
             ):
                 self._integral[0] += ex * dt_s
                 self._integral[1] += ey * dt_s
             ax, ay = _sat(
                 lim.k_v * ex + lim.k_i * self._integral[0],
                 lim.k_v * ey + lim.k_i * self._integral[1],
-                lim.accel_m_s2,
+                a_tilt,
             )
             self.thrust_acc = [ax, ay]
             ax += lim.drag_per_s * (wind_en[0] - self.vel[0])
@@ -280,6 +288,7 @@ class Multirotor:
             ax = ay = az = 0.0
             self.thrust_acc = [0.0, 0.0]
             self._integral = [0.0, 0.0]
+            self._v_sp = [0.0, 0.0]
         self.acc = [ax, ay, az]
         # semi-implicit Euler
         for i, a in enumerate((ax, ay, az)):

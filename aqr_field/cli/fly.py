@@ -152,6 +152,11 @@ def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
     if faults and fleet.world is None:
         raise ConfigError("--fault: only the in-process simulator (--backend sim) takes faults")
     for f in faults:
+        if f["kind"] == "gust":  # one wind field for the whole world
+            fleet.world.wind.add_gust(
+                f["t"], f["duration"] or 8.0, 10.0, mission.sim.wind.direction_deg
+            )
+            continue
         for name in f["vehicles"]:
             v = fleet.vehicles[name]
             drone = fleet.world.vehicles[name]
@@ -163,10 +168,6 @@ def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
             elif kind == "low-battery":
                 to = mission.battery.reserve_frac
                 fleet.world.schedule(f["t"], lambda d=drone, to=to: d.battery.inject_drop(to))
-            elif kind == "gust":
-                fleet.world.wind.add_gust(
-                    f["t"], f["duration"] or 8.0, 10.0, mission.sim.wind.direction_deg
-                )
             elif kind == "reject":
                 v.faults.reject[f["command"]] = f["n"]
             elif kind == "timeout":
