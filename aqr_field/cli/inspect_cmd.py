@@ -245,9 +245,12 @@ def write_png(package, path: str, top_k: int = 5) -> None:
             fill=False,
             edgecolor="red",
             lw=2,
-            label=f"top-{top_k} region",
+            label=f"top-{top_k} region (dashed: its {top_k} cells)",
         )
     )
+    for c, r in region.cells:  # the K cells themselves, inside their bounding box
+        ax.add_patch(Rectangle((c - 0.46, r - 0.46), 0.92, 0.92, fill=False, edgecolor="red",
+                               lw=1, ls="--"))
     ax.set_xticks(range(q.cols))
     ax.set_yticks(range(q.rows))
     ax.set_xlabel("column (east →)")
