@@ -87,7 +87,7 @@ def main() -> None:
                           f"{auc.mean():.3f} ± {auc.std():.3f}",
                           f"{(auc / lawn_auc).mean():.2f}", reach_txt,
                           f"{PAPER_DETECTION}" if kind == "greedy" else "")
-    Console().print(table)
+    Console(width=140).print(table)
     if args.plot:
         import matplotlib
 

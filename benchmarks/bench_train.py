@@ -83,7 +83,7 @@ def main() -> None:
     table.add_column("x CartPole-v1", justify="right")
     for name, rate in rates.items():
         table.add_row(name, f"{rate:,.0f}", f"{rate / base:.2f}")
-    Console().print(table)
+    Console(width=140).print(table)
 
 
 if __name__ == "__main__":

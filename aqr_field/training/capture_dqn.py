@@ -6,7 +6,7 @@ Targets (Eq. 3 and its Double DQN form, van Hasselt et al. 2016)::
     Double DQN:  y = r + gamma * Q_target(s', argmax_a' Q_online(s', a'))
 
 Capture episodes only end by truncation, so every target bootstraps. Loss: mean squared
-TD error over a minibatch of 32, Adam (lr 1e-3, betas 0.9/0.999). The target network is
+TD error over a minibatch of 64, Adam (lr 1e-3, betas 0.9/0.999). The target network is
 a copy of the online one, refreshed every 10 episodes by the caller (``sync_target``).
 Acting uses ``aqr_field.policy.capture_net.CaptureNet``, the numpy network that flies.
 torch is imported here and only here (and in ``icm``): flight code never loads this.
@@ -67,10 +67,10 @@ class CaptureDQN:
         self,
         gamma: float = 0.9,
         lr: float = 1e-3,
-        batch: int = 32,
+        batch: int = 64,
         buffer: int = 20000,
         learning_starts: int = 500,
-        updates: int = 16,
+        updates: int = 8,
         double_dqn: bool = True,
         curiosity: Curiosity | None = None,
         beta: float = 0.1,
@@ -81,9 +81,14 @@ class CaptureDQN:
         self.online = QNetwork(state_dim, n_actions)
         self.target = QNetwork(state_dim, n_actions)
         self.target.load_state_dict(self.online.state_dict())
-        self.optimizer = torch.optim.Adam(
-            self.online.parameters(), lr=lr, betas=(0.9, 0.999), fused=True
-        )
+        groups = [{"params": list(self.online.parameters()), "lr": lr}]
+        if curiosity is not None:
+            groups.append({"params": list(curiosity.model.parameters()), "lr": curiosity.lr})
+        # one Adam over both networks: per-parameter state, so the same as two Adams,
+        # but one fused step per update
+        self.optimizer = torch.optim.Adam(groups, betas=(0.9, 0.999), fused=True)
+        if curiosity is not None:
+            curiosity.optimizer = self.optimizer
         self.gamma, self.batch, self.double_dqn = float(gamma), int(batch), bool(double_dqn)
         self.learning_starts, self.updates = int(learning_starts), int(updates)
         self.curiosity, self.beta = curiosity, float(beta)
@@ -162,9 +167,7 @@ class CaptureDQN:
         loss = self._dqn_loss()
         self.optimizer.zero_grad(set_to_none=True)
         if self.curiosity is not None and len(a_icm):
-            self.curiosity.optimizer.zero_grad(set_to_none=True)
             (loss + self.curiosity.loss(s_icm, a_icm, s2_icm)).backward()
-            self.curiosity.optimizer.step()
         else:
             loss.backward()
         self.optimizer.step()

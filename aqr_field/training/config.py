@@ -125,14 +125,14 @@ class TrainConfig(BaseModel):
     """Capture discount factor (Eq. 3)."""
     dqn_lr: float = Field(1e-3, gt=0)
     """Adam learning rate of the capture Q-network."""
-    dqn_batch: int = Field(32, ge=1)
+    dqn_batch: int = Field(64, ge=1)
     """DQN minibatch size."""
     dqn_buffer: int = Field(20000, ge=1)
     """DQN replay capacity (transitions)."""
     dqn_learning_starts: int = Field(500, ge=0)
     """Transitions collected before the first gradient step."""
-    dqn_updates: int = Field(16, ge=1)
-    """Gradient steps per capture episode, taken at its end (about one per 3 transitions)."""
+    dqn_updates: int = Field(8, ge=1)
+    """Gradient steps per capture episode, taken at its end (8 x 64 samples per 50 steps)."""
     target_sync_episodes: int = Field(10, ge=1)
     """Copy the online network into the target network every this many episodes."""
     capture_eps_start: float = Field(1.0, ge=0, le=1)

@@ -35,6 +35,7 @@ class Curiosity:
 
     def __init__(self, lr: float = 1e-3, state_dim: int = 10, n_actions: int = 5):
         self.model = ForwardModel(state_dim, n_actions)  # initialised from torch's seeded stream
+        self.lr = float(lr)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=lr, fused=True)
         self.n_actions = n_actions
 
