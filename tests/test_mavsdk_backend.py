@@ -6,10 +6,12 @@ import asyncio
 import contextlib
 import math
 
+import pymap3d
 import pytest
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
-from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
+from aqr_field.estimation import PositionFilter
+from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle, ScaledWallClock
 from sim_backend.mavlink_autopilot import MavlinkSimServer, free_udp_port
 from sim_backend.world import World
 
@@ -50,8 +52,8 @@ async def first(stream, pred, timeout_s: float = 30.0):
         await stream.aclose()
 
 
-async def ready_vehicle(name: str, url: str) -> MavsdkVehicle:
-    v = MavsdkVehicle(name, url, origin=ORIGIN)
+async def ready_vehicle(name: str, url: str, clock=None) -> MavsdkVehicle:
+    v = MavsdkVehicle(name, url, origin=ORIGIN, clock=clock)
     await v.connect(timeout_s=10)
     await v.wait_ready(timeout_s=15)
     return v
@@ -110,7 +112,7 @@ def test_two_drones_fly_through_mavsdk_with_distinct_system_ids():
         finally:
             await asyncio.gather(a.close(), b.close())
 
-    with sim(n=2) as (server, urls):
+    with sim(n=2, speed=8.0) as (server, urls):
         asyncio.run(scenario(server, urls))
 
 
@@ -167,7 +169,7 @@ def test_link_loss_mid_route_holds_then_returns_and_lands_at_home():
             lat, lon, _ = server.world.to_geodetic(5.0, 120.0)
             await v.goto(lat, lon, 10.0, 0.0)
             await first(v.position_stream(), lambda p: drone.pos[1] > 20.0)
-            endpoint.lose_link(6.0)
+            endpoint.lose_link(4.0)
             with pytest.raises(CommandTimeout, match="scout: hold: no answer"):
                 await v.hold()  # nobody answers while the link is down
             await first(v.state_stream(), lambda s: s.flight_mode == "RTL", timeout_s=20)
@@ -186,7 +188,7 @@ def test_link_loss_mid_route_holds_then_returns_and_lands_at_home():
         finally:
             await v.close()
 
-    with sim(params=params) as (server, urls):
+    with sim(params=params, speed=8.0) as (server, urls):
         asyncio.run(scenario(server, urls))
 
 
@@ -207,4 +209,39 @@ def test_battery_drop_to_critical_returns_as_px4_does():
             await v.close()
 
     with sim(params=params) as (server, urls):
+        asyncio.run(scenario(server, urls))
+
+
+def test_gps_glitch_through_mavlink_is_rejected_by_the_position_filter():
+    async def scenario(server: MavlinkSimServer, urls: list[str]) -> None:
+        endpoint = server.endpoints[0]
+        drone = endpoint.vehicle
+        v = await ready_vehicle("scout", urls[0], clock=ScaledWallClock(4.0))
+        kf = PositionFilter(gps_sigma_m=0.5, bias_sigma_m=0.75)
+        worst_raw = worst_filtered = 0.0
+        glitched = False
+        stream = v.position_stream()
+        try:
+            async for fix in stream:
+                e, n, _ = pymap3d.geodetic2enu(fix.lat_deg, fix.lon_deg, ORIGIN[2], *ORIGIN)
+                kf.update_gps(fix.time_s, e, n)
+                if kf.accepted == 20 and not glitched:
+                    endpoint.gps_glitch(40.0, duration_s=3.0)  # 40 m east for 3 sim seconds
+                    glitched = True
+                    t_glitch = fix.time_s
+                if glitched:
+                    te, tn, _ = drone.true_enu()
+                    fe, fn = kf.position(fix.time_s)
+                    worst_raw = max(worst_raw, math.hypot(e - te, n - tn))
+                    worst_filtered = max(worst_filtered, math.hypot(fe - te, fn - tn))
+                    if fix.time_s - t_glitch > 5.0:  # sim seconds: the glitch and its aftermath
+                        break
+        finally:
+            await stream.aclose()
+            await v.close()
+        assert worst_raw > 35.0  # the jump reached the client through MAVLink
+        assert kf.rejected >= 3  # and the 5-sigma gate threw those fixes out
+        assert worst_filtered < 4.0
+
+    with sim(speed=4.0, gps_sigma_m=0.5) as (server, urls):
         asyncio.run(scenario(server, urls))

@@ -28,7 +28,7 @@ from aqr_field.vehicles.factory import build_fleet
 from aqr_field.vehicles.mavlink_fleet import build_mavlink_sim_fleet
 from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
 
-SPEED = 8.0  # sim seconds per wall second: the mission takes ~25 s of wall time
+SPEED = 10.0  # sim seconds per wall second: the mission takes ~25 s of wall time
 
 
 @pytest.fixture(scope="module")
