@@ -43,7 +43,8 @@ body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:2rem auto;
 max-width:1100px;color:#1d2327;background:#fafaf7;padding:0 1rem}
 h1{margin-bottom:.2rem}h2{margin-top:2.2rem;border-bottom:2px solid #7a9e3d;padding-bottom:.2rem}
 .sub{color:#5b6770}.missing{color:#8a5a00;background:#fff4d6;padding:.4rem .7rem;border-radius:4px}
-table{border-collapse:collapse;margin:.5rem 0}td,th{border:1px solid #d5d9dc;padding:.25rem .6rem;
+table{border-collapse:collapse;margin:.5rem 0;display:block;overflow-x:auto;max-width:100%}
+td,th{border:1px solid #d5d9dc;padding:.25rem .6rem;
 text-align:left;font-size:.92rem}th{background:#eef2e6}img{max-width:100%;height:auto;
 border:1px solid #d5d9dc;background:#fff}figure{margin:1rem 0}
 figcaption{color:#5b6770;font-size:.9rem}
@@ -296,6 +297,7 @@ def _section_field(run: _Run) -> str:
                 color=colour,
                 lw=1.2,
                 label=f"{name} (filtered)",
+                zorder=2 + 1 / max(1, sel.sum()),  # the shorter track on top, still visible
             )
             if "true_e_m" in t and np.isfinite(t["true_e_m"][sel]).any():
                 ax.plot(
@@ -459,7 +461,7 @@ def _section_dataset(run: _Run) -> str:
         ax.set_ylabel("frames")
         ax.set_title(f"{s['no_positive']} frames with no positive (AQR 0) not shown", fontsize=9)
         parts.append(_png_tag(fig, "AQR histogram of the frames with a diseased or dead plant."))
-    records = pick_frames(read_index(run.dataset), 12, "spread")
+    records = pick_frames(read_index(run.dataset), 12, "positives")
     if records:
         import cv2
 

@@ -226,28 +226,31 @@ def _plant_rng(x: float, y: float) -> np.random.Generator:
     return np.random.default_rng([int(round(v * 100)) & 0xFFFFFFFF for v in (x, y)])
 
 
-def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient) -> None:
+def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
+    """Draw one plant; return its silhouette (pixel hull, 4 sub-pixel bits) and its area in
+    the image (pixels), or None when nothing of it is in the image."""
     hull = _clipped_hull(K, R, t, canopy_volume_points(x, y, hgt, rad))
     if hull is None:
-        return
+        return None
     height, width = img.shape[:2]
     bx, by, bw, bh = cv2.boundingRect(hull)
     x0, y0 = max(bx >> _SHIFT, 0), max(by >> _SHIFT, 0)
     x1, y1 = min(((bx + bw) >> _SHIFT) + 2, width), min(((by + bh) >> _SHIFT) + 2, height)
     if x1 <= x0 or y1 <= y0:
-        return
+        return None
     local = hull - np.array([[x0 * _SCALE, y0 * _SCALE]], np.int32)
     roi = img[y0:y1, x0:x1]
     base = _STAGE_BASE[stage]
     dead = stage == 6
+    mask = np.zeros(roi.shape[:2], np.uint8)
+    cv2.fillPoly(mask, [local], 255, cv2.LINE_8, _SHIFT)
+    area = cv2.countNonZero(mask)
     if dead:  # leafless: ground shows through a thin veil
         veil = roi.copy()
         cv2.fillPoly(veil, [local], tuple(base * ambient), cv2.LINE_AA, _SHIFT)
         cv2.addWeighted(veil, 0.75, roi, 0.25, 0.0, dst=roi)
         canvas = roi
     else:
-        mask = np.zeros(roi.shape[:2], np.uint8)
-        cv2.fillPoly(mask, [local], 255, cv2.LINE_8, _SHIFT)
         canvas = roi.copy()
         cv2.fillPoly(canvas, [local], tuple(base * (0.8 * ambient)), cv2.LINE_AA, _SHIFT)
     size_px = max(bw, bh) / _SCALE
@@ -308,6 +311,7 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient) -> N
         cv2.polylines(canvas, [local], True, _TWIG, thick, cv2.LINE_AA, _SHIFT)
     if not dead:
         cv2.copyTo(canvas, mask, roi)
+    return hull, area
 
 
 def _draw_shadows(img, K, R, t, plants, idx, sun) -> None:
@@ -361,7 +365,8 @@ def render(
     *,
     background: str = "field",
     row_heading_deg: float = 0.0,
-) -> np.ndarray:
+    visibility: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """One BGR uint8 frame (height, width, 3) of the plantation from a pinhole camera.
 
     Parameters
@@ -381,6 +386,17 @@ def render(
         ``"plain"``: plants on flat grey, no shadows, sky or noise (for label tests).
     row_heading_deg : float
         Compass bearing of the rows, degrees (0: rows run north-south).
+    visibility : bool
+        Also return, per plant of ``plants``, the share of its silhouette's pixels that
+        no nearer plant covers (0 for plants not drawn): labels of plants hidden behind
+        others can then be dropped, which the camera's boxes alone cannot know.
+
+    Returns
+    -------
+    image : (height, width, 3) uint8
+        BGR.
+    visible_frac : (n,) float, only with ``visibility``
+        In [0, 1] per plant.
     """
     if background not in ("field", "plain"):
         raise ValueError(f"background must be 'field' or 'plain', got {background!r}")
@@ -413,7 +429,20 @@ def render(
         rad = np.asarray(plants.canopy_radius_m, float)[idx]
         stage = np.asarray(plants.stage)[idx].astype(int)
         depth = (np.column_stack([x, y, hgt / 2]) @ R.T + t)[:, 2]
+        owner = np.zeros((height, width), np.int32) if visibility else None
+        area = np.zeros(len(idx))
         for j in np.argsort(-depth):  # painter's order: far to near
-            _draw_plant(img, K, R, t, cam_pos, x[j], y[j], hgt[j], rad[j], stage[j], sun, ambient)
+            drawn = _draw_plant(
+                img, K, R, t, cam_pos, x[j], y[j], hgt[j], rad[j], stage[j], sun, ambient
+            )
+            if drawn is not None and owner is not None:
+                cv2.fillPoly(owner, [drawn[0]], int(j) + 1, cv2.LINE_8, _SHIFT)
+                area[j] = drawn[1]
     _colour_jitter(img, rng, noise=background == "field")
-    return img
+    if not visibility:
+        return img
+    visible = np.zeros(len(np.asarray(plants.x_m)))
+    if len(idx):
+        seen = np.bincount(owner.ravel(), minlength=len(idx) + 1)[1:]
+        visible[idx] = np.where(area > 0, seen / np.maximum(area, 1), 0.0)
+    return img, np.clip(visible, 0.0, 1.0)

@@ -133,3 +133,28 @@ def test_bad_arguments_are_refused():
         render(K, R, t, 64, 36, one_plant(2), 0, background="sunset")
     with pytest.raises(ValueError, match="image size"):
         render(K, R, t, 0, 36, one_plant(2), 0)
+
+
+def test_visibility_says_which_plants_are_hidden_behind_others():
+    cam = Camera(480, 270)
+    K = cam.intrinsics()
+    mature = STAGES.index("mature")
+    h, r = STAGE_SIZE_M[mature]
+    # three plants along a row, seen from low down the row: the nearest hides the others
+    plants = SimpleNamespace(
+        x_m=np.array([0.0, 0.0, 0.0, 3.5]),
+        y_m=np.array([1.5, 3.0, 4.5, 3.0]),
+        height_m=np.full(4, h),
+        canopy_radius_m=np.full(4, r),
+        stage=np.full(4, mature, dtype=np.int8),
+    )
+    pose = CameraPoseStamp(0.0, 0.0, 0.9, 0.0, 0.0)  # level, looking north along the row
+    R, t = camera_extrinsics(pose)
+    img, visible = render(K, R, t, 480, 270, plants, 0, background="plain", visibility=True)
+    assert img.shape == (270, 480, 3)
+    assert visible[0] == pytest.approx(1.0)
+    assert visible[1] < 0.3 and visible[2] < 0.3  # behind the first, same size, farther
+    # from above nothing overlaps: every plant in view is fully visible
+    R, t = camera_extrinsics(CameraPoseStamp(1.75, 3.0, 12.0, 0.0, -90.0))
+    _, visible = render(K, R, t, 480, 270, plants, 0, background="plain", visibility=True)
+    assert np.all(visible > 0.99)

@@ -54,8 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     preview.add_argument(
         "--order",
         default="spread",
-        choices=["spread", "best", "index"],
-        help="spread: evenly over AQR (default); best: highest AQR; index: first written",
+        choices=["spread", "positives", "best", "index"],
+        help="spread: evenly over AQR (default); positives: spread over frames with a "
+        "diseased or dead plant; best: highest AQR; index: first written",
     )
     preview.set_defaults(func=run_preview)
 

@@ -11,8 +11,16 @@ from aqr_field.dataset.atomic import write_atomic
 from aqr_field.dataset.layout import read_index
 from aqr_field.errors import DatasetError
 
-__all__ = ["CLASS_COLOURS", "draw_boxes", "pick_frames", "contact_sheet", "write_contact_sheet"]
+__all__ = [
+    "PREVIEW_ORDERS",
+    "CLASS_COLOURS",
+    "draw_boxes",
+    "pick_frames",
+    "contact_sheet",
+    "write_contact_sheet",
+]
 
+PREVIEW_ORDERS = ("spread", "positives", "best", "index")
 CLASS_COLOURS = {0: (80, 200, 60), 1: (0, 165, 255), 2: (220, 60, 220)}  # BGR per class id
 _CAPTION_PX = 22
 
@@ -29,11 +37,18 @@ def draw_boxes(image: np.ndarray, boxes: list, thickness: int = 2) -> np.ndarray
 
 
 def pick_frames(records: list[dict], n: int, order: str = "spread") -> list[dict]:
-    """Up to ``n`` frames with images: ``spread`` (evenly over AQR, low to high), ``best``
+    """Up to ``n`` frames with images: ``spread`` (evenly over AQR, low to high), ``positives``
+    (spread over the frames with a positive, topped up with others when too few), ``best``
     (highest AQR first) or ``index`` (first written)."""
-    if order not in ("spread", "best", "index"):
-        raise DatasetError(f"--order: {order!r} is not one of spread, best, index")
+    if order not in PREVIEW_ORDERS:
+        raise DatasetError(f"--order: {order!r} is not one of {', '.join(PREVIEW_ORDERS)}")
     with_image = [r for r in records if r.get("image") is not None]
+    if order == "positives":
+        positive = [r for r in with_image if (r.get("aqr") or 0) > 0]
+        if len(positive) >= n:
+            return pick_frames(positive, n, "spread")
+        rest = [r for r in with_image if not (r.get("aqr") or 0) > 0]
+        return pick_frames(rest, n - len(positive), "spread") + pick_frames(positive, n, "spread")
     if order == "index":
         return with_image[:n]
     ranked = sorted(with_image, key=lambda r: (-float(r.get("aqr") or 0), r["frame_id"]))
