@@ -327,3 +327,48 @@ def test_preview_draws_a_sheet_with_boxes(dataset, tmp_path):
     colours = {(80, 200, 60), (0, 165, 255), (220, 60, 220)}
     px = {tuple(int(v) for v in p) for p in sheet.reshape(-1, 3)[::7]}
     assert colours & px
+
+
+WRITER_LOOP = """
+import sys
+import numpy as np
+from aqr_field.camera import Box
+from aqr_field.dataset.writer import DatasetWriter
+
+w = DatasetWriter(sys.argv[1], seed=0, val_frac=0.3)
+img = np.random.default_rng(0).integers(0, 255, (540, 960, 3), dtype=np.uint8)
+k = len(w)
+while True:
+    w.write_frame(img, [Box(1, 0.5, 0.5, 0.2, 0.2, k, True)], source="capture", pose=None,
+                  lat=0.0, lon=0.0, alt_rel=4.0, time_s=float(k), aqr=None, mission="kill")
+    k += 1
+"""
+
+
+def test_sigkill_mid_write_loses_nothing_committed(tmp_path):
+    """A writer killed with SIGKILL at an arbitrary moment: on reopen every indexed frame is
+    whole (image decodes, label matches) and the folder passes check."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = tmp_path / "ds"
+    for run in range(2):  # kill, resume, kill again
+        proc = subprocess.Popen([sys.executable, "-c", WRITER_LOOP, str(root)])
+        deadline = time.monotonic() + 60
+        target = 8 * (run + 1)
+        while time.monotonic() < deadline:
+            index = root / "index.jsonl"
+            if index.exists() and index.read_bytes().count(b"\n") >= target:
+                break
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        DatasetWriter(root, seed=0, val_frac=0.3).close()  # reopen: discard the uncommitted
+        problems, summary = check_dataset(root)
+        assert problems == []
+        assert summary["frames"] >= target
+        for r in read_index(root):
+            assert cv2.imread(str(root / r["image"])) is not None
+            assert (root / r["label"]).read_text() == "1 0.500000 0.500000 0.200000 0.200000\n"
