@@ -103,3 +103,37 @@ def test_mission_field_becomes_the_training_field(tmp_path):
     assert config["field_width_m"] == pytest.approx(grid.width_m)
     assert config["field_length_m"] == pytest.approx(grid.length_m)
     assert config["capture_altitude_m"] == mission.altitudes.capture_m
+
+
+def _plant_map(path, grid, statuses):
+    feats = []
+    for i, status in enumerate(statuses):
+        u, v = 1.75 + 3.5 * (i % 20), 0.75 + 1.5 * (i // 20)
+        lat, lon = grid.enu_to_geodetic(*grid.field_to_enu(u, v))[:2]
+        feats.append({"type": "Feature", "properties": {"status": status},
+                      "geometry": {"type": "Point", "coordinates": [float(lon), float(lat)]}})
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+
+
+def test_trains_on_a_surveyed_plant_map(tmp_path, capsys):
+    from aqr_field.mission import load_mission
+
+    grid = load_mission("missions/demo.yaml").grid_map()
+    statuses = ["healthy"] * 400
+    statuses[45] = statuses[46] = "diseased"
+    _plant_map(tmp_path / "field.geojson", grid, statuses)
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("plant_map: field.geojson\n")
+    out = tmp_path / "run"
+    assert main(["train", "--episodes", "2", "--out", str(out), "--quiet", "--config", str(cfg),
+                 "--mission", "missions/demo.yaml"]) == 0
+    rows = list(csv.DictReader((out / "episodes.csv").open()))
+    assert all(2 <= int(r["n_positive"]) <= 2 + 8 for r in rows)  # the mapped 2 + contagion
+    capsys.readouterr()
+
+    statuses[3] = "purple"
+    _plant_map(tmp_path / "field.geojson", grid, statuses)
+    assert main(["train", "--episodes", "2", "--out", str(tmp_path / "r2"), "--quiet",
+                 "--config", str(cfg), "--mission", "missions/demo.yaml"]) == 2
+    assert "features[3].properties.status 'purple'" in _one_line_error(capsys)
+    assert not (tmp_path / "r2").exists()

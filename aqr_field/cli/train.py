@@ -69,8 +69,13 @@ def _mission_overrides(mission) -> dict:
     }
 
 
-def _factory(config, mission):
-    """Plantations from the config, or from a GeoJSON plant map placed by the mission."""
+def _factory(config, mission, base_dir):
+    """Plantations from the config, or from a GeoJSON plant map placed by the mission.
+
+    A relative ``plant_map`` is read from ``base_dir`` (the config file's folder).
+    """
+    from pathlib import Path
+
     from aqr_field.errors import ConfigError
     from aqr_field.training.run import plantation_factory
 
@@ -81,7 +86,7 @@ def _factory(config, mission):
     from sim_backend.plantation import PlantMapError, from_geojson
 
     grid = mission.grid_map()
-    path = mission.resolve(config.plant_map)
+    path = Path(base_dir) / config.plant_map
     args = dict(origin_lat=grid.origin_lat, origin_lon=grid.origin_lon,
                 heading_deg=grid.heading_deg, width_m=grid.width_m, length_m=grid.length_m,
                 contagion_p=config.contagion_p)
@@ -115,7 +120,9 @@ def run(args: argparse.Namespace) -> int:
         overrides["seed"] = args.seed
     if overrides:
         config = config.with_overrides(**overrides)
-    factory = _factory(config, mission)
+    from pathlib import Path
+
+    factory = _factory(config, mission, Path(args.config).parent if args.config else Path.cwd())
     folder = RunFolder(args.out, force=args.force)
     folder.write_start(config, shlex.join(["aqr-fly", *sys.argv[1:]]))
 
@@ -151,13 +158,14 @@ class _Progress:
     """rich progress bar: episode, detection rate, AQR, epsilon, episodes/s."""
 
     def __init__(self, total: int):
+        from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
         self.bar = Progress(
             TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
             TextColumn("det {task.fields[det]:5.1%}  AQR {task.fields[aqr]:4.2f}  "
                        "eps {task.fields[eps]:.3f}  {task.fields[rate]:6.1f} ep/s"),
-            transient=False,
+            console=Console(stderr=True),
         )
         self.task = self.bar.add_task("train", total=total, det=0.0, aqr=0.0, eps=1.0, rate=0.0)
         self._det: list[float] = []
@@ -195,4 +203,4 @@ def _summary(metrics: dict, out) -> None:
         det, aqr = row["detection_pct"], row["aqr"]
         table.add_row(name, row["episodes"], f"{det[0]:.1f} ± {det[1]:.1f}",
                       str(row["dataset_yield"]), f"{aqr[0]:.2f} ± {aqr[1]:.2f}")
-    Console(stderr=True).print(table)
+    Console().print(table)
