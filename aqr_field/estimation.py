@@ -6,14 +6,16 @@ scout's cell bookkeeping, the geofence check and an orbit's centre off by 50 m.
 
 ``PositionFilter`` is a filterpy ``KalmanFilter`` in ENU metres with state
 
-    x = [e, n, v_e, v_n, b_e, b_n]
+    x = [e, n, v_e, v_n, b_e, b_n, c_e, c_n]
 
 a constant-velocity model driven by white acceleration noise (``accel_sigma``), plus
-the receiver's Gauss-Markov bias ``b`` (sigma ``bias_sigma``, correlation time
-``bias_tau``), which GPS alone cannot observe. Modelling it keeps the covariance
-honest (NEES inside its chi-square bounds) instead of claiming the white noise's
-averaging as accuracy. Measurements: a GPS fix ``z = [e, n] + b + w`` and,
-when the autopilot streams it, its velocity estimate ``z_v = [v_e, v_n] + w_v``.
+the receiver's Gauss-Markov position bias ``b`` (sigma ``bias_sigma``, correlation
+time ``bias_tau``) and the Gauss-Markov error ``c`` of the autopilot's velocity
+(sigma ``vel_bias_sigma``, ``vel_bias_tau``: it comes from the same receiver's
+Doppler). Neither is observable from these measurements alone; modelling them keeps
+the covariance honest (NEES inside its chi-square bounds) instead of claiming the
+white noise's averaging as accuracy. Measurements: a GPS fix ``z = [e, n] + b + w``
+and, when the autopilot streams it, its velocity ``z_v = [v_e, v_n] + c + w_v``.
 
 GPS fixes pass a Mahalanobis gate before they are fused, mirroring PX4's
 ``EKF2_GPS_P_GATE`` (5 sigma): a fix whose innovation ``y`` has
@@ -67,7 +69,9 @@ class PositionFilter:
     accel_sigma_m_s2 : float
         Process noise: unmodelled acceleration of the vehicle, m/s^2.
     velocity_sigma_m_s : float
-        Noise of the autopilot's velocity estimate, m/s.
+        White noise of the autopilot's velocity estimate, m/s.
+    vel_bias_sigma_m_s, vel_bias_tau_s : float
+        Its slowly wandering error, m/s and s.
     gate_sigma : float
         Mahalanobis gate on GPS innovations, standard deviations (PX4: 5).
     reset_after : int
@@ -80,7 +84,9 @@ class PositionFilter:
         bias_sigma_m: float = 1.5,
         bias_tau_s: float = 30.0,
         accel_sigma_m_s2: float = 2.0,
-        velocity_sigma_m_s: float = 0.1,
+        velocity_sigma_m_s: float = 0.05,
+        vel_bias_sigma_m_s: float = 0.1,
+        vel_bias_tau_s: float = 20.0,
         gate_sigma: float = PX4_GPS_P_GATE,
         reset_after: int = 25,
     ):
@@ -90,12 +96,17 @@ class PositionFilter:
         self.accel_sigma = float(accel_sigma_m_s2)
         self.gate_sigma = float(gate_sigma)
         self.reset_after = int(reset_after)
+        self.vel_bias_sigma = max(float(vel_bias_sigma_m_s), 1e-4)
+        self.vel_bias_tau_s = float(vel_bias_tau_s)
         self._models: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-        kf = KalmanFilter(dim_x=6, dim_z=2)
-        kf.H = np.array([[1, 0, 0, 0, 1, 0], [0, 1, 0, 0, 0, 1]], dtype=float)  # z = p + b
+        kf = KalmanFilter(dim_x=8, dim_z=2)
+        kf.H = np.array(
+            [[1, 0, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 0, 1, 0, 0]], dtype=float
+        )  # z = p + b
         kf.R = np.eye(2) * self.gps_sigma_m**2
         self.kf = kf
-        self.H_vel = np.array([[0, 0, 1, 0, 0, 0], [0, 0, 0, 1, 0, 0]], dtype=float)
+        # z_v = v + c
+        self.H_vel = np.array([[0, 0, 1, 0, 0, 0, 1, 0], [0, 0, 0, 1, 0, 0, 0, 1]], dtype=float)
         self.R_vel = np.eye(2) * velocity_sigma_m_s**2
         self.initialised = False
         self.time_s: float | None = None
@@ -112,15 +123,18 @@ class PositionFilter:
         if cached is not None:
             return cached
         a = math.exp(-dt / self.bias_tau_s)
-        F = np.eye(6)
+        ac = math.exp(-dt / self.vel_bias_tau_s)
+        F = np.eye(8)
         F[0, 2] = F[1, 3] = dt  # p' = p + v dt
-        F[4, 4] = F[5, 5] = a  # b' = b exp(-dt/tau)
-        Q = np.zeros((6, 6))
+        F[4, 4] = F[5, 5] = a  # b' = b exp(-dt/tau_b)
+        F[6, 6] = F[7, 7] = ac  # c' = c exp(-dt/tau_c)
+        Q = np.zeros((8, 8))
         # white-acceleration CV block, state order [e, n, ve, vn] (filterpy, interleaved)
         Q[:4, :4] = Q_discrete_white_noise(
             2, dt=dt, var=self.accel_sigma**2, block_size=2, order_by_dim=False
         )
         Q[4, 4] = Q[5, 5] = self.bias_sigma_m**2 * (1.0 - a * a)  # keeps var(b) stationary
+        Q[6, 6] = Q[7, 7] = self.vel_bias_sigma**2 * (1.0 - ac * ac)
         if len(self._models) < 64:
             self._models[key] = (F, Q)
         return F, Q
@@ -135,17 +149,9 @@ class PositionFilter:
 
     def _reset(self, t_s: float, e: float, n: float) -> None:
         kf = self.kf
-        kf.x = np.array([e, n, 0.0, 0.0, 0.0, 0.0]).reshape(6, 1)
-        kf.P = np.diag(
-            [
-                self.gps_sigma_m**2,
-                self.gps_sigma_m**2,
-                4.0,
-                4.0,
-                self.bias_sigma_m**2,
-                self.bias_sigma_m**2,
-            ]
-        )
+        kf.x = np.array([e, n, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).reshape(8, 1)
+        b2, c2 = self.bias_sigma_m**2, self.vel_bias_sigma**2
+        kf.P = np.diag([self.gps_sigma_m**2, self.gps_sigma_m**2, 4.0, 4.0, b2, b2, c2, c2])
         # z = p + b + w and b is unknown: p's error is -(b + w), anti-correlated with b's
         kf.P[0, 0] = kf.P[1, 1] = self.gps_sigma_m**2 + self.bias_sigma_m**2
         kf.P[0, 4] = kf.P[4, 0] = kf.P[1, 5] = kf.P[5, 1] = -(self.bias_sigma_m**2)
@@ -168,12 +174,12 @@ class PositionFilter:
         d2 = (y.T @ np.linalg.solve(S, y)).item()  # Mahalanobis  d^2 = y' S^-1 y
         d = math.sqrt(max(d2, 0.0))
         if d > self.gate_sigma:
-            self.rejected += 1
             self.consecutive_rejects += 1
             if self.consecutive_rejects >= self.reset_after:
                 self._reset(t_s, e, n)
                 self.resets += 1
                 return GateResult(True, d, reset=True)
+            self.rejected += 1
             return GateResult(False, d)
         kf.update(z)  # K = P H' S^-1;  x = x + K y;  P = (I - K H) P
         self.accepted += 1

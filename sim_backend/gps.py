@@ -9,6 +9,11 @@ Per axis the reported position is ``p_gps = p_true + b + w`` with white noise
 (sigma 1 m, bias 1.5 m over 30 s) give roughly a u-blox M8's 2.5 m CEP. The vertical
 axis gets 1.5x the horizontal figures, as receivers do. A glitch adds a fixed ENU jump
 for its duration; a dropout reports no fix (``fix_type`` 0).
+
+The receiver's Doppler velocity, which an autopilot's EKF leans on, carries its own
+Gauss-Markov error (``vel_sigma`` 0.1 m/s over ``vel_tau`` 20 s per horizontal axis):
+without it a filter could integrate a perfect velocity and average the position
+bias away, which no real vehicle can.
 """
 
 from __future__ import annotations
@@ -62,6 +67,8 @@ class GpsModel:
         bias_tau_s: float = 30.0,
         rate_hz: float = 5.0,
         rng: np.random.Generator | int | None = None,
+        vel_sigma_m_s: float = 0.1,
+        vel_tau_s: float = 20.0,
     ):
         if bias_tau_s <= 0 or rate_hz <= 0:
             raise ValueError("bias_tau_s and rate_hz must be positive")
@@ -72,6 +79,9 @@ class GpsModel:
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self._axis_scale = np.array([1.0, 1.0, VERTICAL_FACTOR])
         self.bias = self.rng.normal(0.0, 1.0, 3) * self.bias_sigma_m * self._axis_scale
+        self.vel_sigma_m_s = float(vel_sigma_m_s)
+        self.vel_tau_s = float(vel_tau_s)
+        self.velocity_error = self.rng.normal(0.0, 1.0, 2) * self.vel_sigma_m_s
         self.glitches: list[GpsGlitch] = []
         self.dropouts: list[GpsDropout] = []
         self._last_t: float | None = None
@@ -102,6 +112,11 @@ class GpsModel:
                 * self.rng.normal(0.0, 1.0, 3)
                 * self._axis_scale
             )
+        if dt > 0 and self.vel_sigma_m_s > 0:
+            a = math.exp(-dt / self.vel_tau_s)
+            self.velocity_error = self.velocity_error * a + self.vel_sigma_m_s * math.sqrt(
+                1 - a * a
+            ) * self.rng.normal(0.0, 1.0, 2)
         noise = self.rng.normal(0.0, 1.0, 3) * self.sigma_m * self._axis_scale
         self._seq += 1
         if any(d.start_s <= t_s < d.start_s + d.duration_s for d in self.dropouts):

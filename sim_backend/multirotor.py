@@ -207,6 +207,11 @@ class Multirotor:
         right = ax * math.cos(yaw) - ay * math.sin(yaw)
         return (math.degrees(math.atan2(right, GRAVITY)), -math.degrees(math.atan2(fwd, GRAVITY)))
 
+    def velocity_estimate(self) -> tuple[float, float, float]:
+        """The autopilot's ENU velocity, m/s: truth + the receiver's Doppler error."""
+        ve, vn = self.gps.velocity_error
+        return (self.vel[0] + float(ve), self.vel[1] + float(vn), self.vel[2])
+
     def true_enu(self) -> tuple[float, float, float]:
         return (self.pos[0], self.pos[1], self.pos[2])
 

@@ -211,9 +211,10 @@ class SimVehicle(Vehicle):
                 self._streams["position"].publish(PositionFix(t, lat, lon, alt, up - d.home[2]))
         if t >= self._next_velocity:
             self._next_velocity = t + VELOCITY_PERIOD_S
-            noise = self._rng.normal(0.0, 0.05, 3)
+            ve, vn, vu = d.velocity_estimate()
+            noise = self._rng.normal(0.0, 0.03, 3)
             self._streams["velocity"].publish(
-                Velocity(t, d.vel[0] + noise[0], d.vel[1] + noise[1], d.vel[2] + noise[2])
+                Velocity(t, ve + noise[0], vn + noise[1], vu + noise[2])
             )
             roll, pitch = d.attitude_deg()
             self._streams["attitude"].publish(Attitude(t, roll, pitch, d.yaw_deg))
