@@ -43,6 +43,7 @@ _TEX_SIZE = (700, 600)  # (width across rows = 2 row spacings, length along rows
 _SHIFT = 4  # sub-pixel bits for cv2 polygon drawing
 _SCALE = 1 << _SHIFT
 _PLAIN_GREY = (128, 128, 128)
+_TINY_PX = 6  # plants smaller than this on screen are drawn as a flat silhouette
 
 # base BGR colours per stage code (seedling .. dead), before lighting
 _STAGE_BASE = np.array(
@@ -238,10 +239,14 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
     x1, y1 = min(((bx + bw) >> _SHIFT) + 2, width), min(((by + bh) >> _SHIFT) + 2, height)
     if x1 <= x0 or y1 <= y0:
         return None
-    local = hull - np.array([[x0 * _SCALE, y0 * _SCALE]], np.int32)
-    roi = img[y0:y1, x0:x1]
     base = _STAGE_BASE[stage]
     dead = stage == 6
+    if max(bw, bh) < _TINY_PX * _SCALE:  # a few pixels: leaves would not show
+        colour = base * ambient * (1.0 if dead else 0.9)
+        cv2.fillPoly(img, [hull], tuple(colour), cv2.LINE_AA, _SHIFT)
+        return hull, max(1.0, cv2.contourArea(hull) / _SCALE**2)
+    local = hull - np.array([[x0 * _SCALE, y0 * _SCALE]], np.int32)
+    roi = img[y0:y1, x0:x1]
     mask = np.zeros(roi.shape[:2], np.uint8)
     cv2.fillPoly(mask, [local], 255, cv2.LINE_8, _SHIFT)
     area = cv2.countNonZero(mask)
