@@ -7,6 +7,7 @@ import functools
 import numpy as np
 import pytest
 
+from aqr_field.training.run import scout_episode
 from aqr_field.training.scout_env import ScoutEnv
 from aqr_field.training.scout_q import EpsilonGate, ScoutQLearner
 from sim_backend.plantation import generate_plantation
@@ -60,17 +61,10 @@ def test_short_training_run_improves_detection():
     env, rng = ScoutEnv(factory), np.random.default_rng(0)
     learner = ScoutQLearner()
     env.reset(seed=0)
+    field_rng = np.random.default_rng(1)
     rates = []
-    for _ in range(200):
-        s, info = env.reset()
-        total = 0.0
-        for _ in range(200):
-            a = learner.act(int(s), rng)
-            s2, r, _, _, info = env.step(a)
-            learner.observe(int(s), a, r, int(s2))
-            total += r
-            s = s2
-        learner.end_episode(total, rng)
+    for _ in range(200):  # the trainer's own episode loop
+        _, info = scout_episode(env, learner, factory(field_rng), rng)
         rates.append(info["detection_rate"])
     assert learner.epsilon < 0.9
     assert np.mean(rates[-20:]) > np.mean(rates[:20]) + 0.05, (rates[:20], rates[-20:])
