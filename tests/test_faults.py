@@ -174,6 +174,7 @@ def test_killed_mid_mission_then_resumed_loses_and_duplicates_no_frame(tmp_path)
         "--out",
         str(run),
         "--plain",
+        "--no-report",
     ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)

@@ -44,6 +44,7 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="simulator: render 1920x1080 pixels (default 960x540; the labels "
         "are the same, normalised)",
     )
+    p.add_argument("--no-report", action="store_true", help="skip report.html")
     p.add_argument("--plain", action="store_true", help="plain progress lines, no live view")
 
 
@@ -347,16 +348,26 @@ def run(args: argparse.Namespace) -> int:
 
     summary = asyncio.run(main())
     summary["backend"] = fleet.backend
+    w, g = mission.sim.wind, mission.sim.gps
+    summary["sim"] = (
+        {
+            "seed": mission.sim.seed,
+            "wind_m_s": w.mean_m_s,
+            "wind_from_deg": w.direction_deg,
+            "gps_sigma_m": g.sigma_m,
+            "gps_bias_sigma_m": g.bias_sigma_m,
+            "faults": args.fault if args.rehearse else [],
+        }
+        if fleet.world is not None
+        else None
+    )
     summary["mission_file"] = str(mission.source) if mission.source else None
     write_atomic(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     console.print(summary_table(summary))
-    try:
+    if not args.no_report:
         from aqr_field.report import write_report
 
-        report = write_report(run_dir, mission=mission)
-        console.print(f"report: {report}")
-    except ImportError:
-        pass
+        console.print(f"report: {write_report(run_dir, mission=mission)}")
     console.print(f"run folder: {run_dir}")
     if executor.interrupted:
         return 130

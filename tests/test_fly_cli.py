@@ -1,0 +1,164 @@
+"""``aqr-fly fly`` / ``rehearse``: runs, run folders, overrides, refusals, Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from exec_support import write_small_mission
+
+from aqr_field.cli import main
+from aqr_field.journal import read_journal
+
+
+@pytest.fixture
+def mission(tmp_path):
+    return write_small_mission(tmp_path / "m", scout_steps=10, capture_steps=2)
+
+
+def test_fly_shorthand_flies_and_leaves_a_run_folder(mission, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main([str(mission), "--out", str(out), "--no-images"]) == 0
+    text = capsys.readouterr().out
+    assert (out / "report.html").is_file()
+    assert "detection rate" in text and "simulated / wall time" in text
+    assert "[" in text  # stdout is not a terminal: plain progress lines
+    for name in ("journal.jsonl", "telemetry.csv", "summary.json", "mission.yaml", "dataset"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["backend"] == "sim" and summary["capture_actions"] == 2
+    assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
+    assert read_journal(out / "journal.jsonl")[-1]["ev"] == "run_end"
+
+
+def test_default_run_folder_is_the_missions_output(mission, capsys):
+    assert main(["rehearse", str(mission), "--no-images", "--no-report"]) == 0
+    assert (mission.parent / "runs" / "small-rehearsal" / "summary.json").is_file()
+
+
+def test_rehearse_overrides_wind_gps_and_seed(mission, tmp_path):
+    out = tmp_path / "run"
+    args = [
+        "rehearse",
+        str(mission),
+        "--out",
+        str(out),
+        "--no-images",
+        "--wind",
+        "6",
+        "--gps-sigma",
+        "2.5",
+        "--seed",
+        "11",
+        "--route",
+        "value-coverage",
+    ]
+    assert main(args) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sim"]["wind_m_s"] == 6.0 and s["sim"]["gps_sigma_m"] == 2.5
+    assert s["sim"]["seed"] == 11 and s["route"] == "value-coverage"
+
+
+def test_existing_run_folder_is_never_overwritten(mission, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main([str(mission), "--out", str(out), "--no-images", "--no-report"]) == 0
+    before = (out / "journal.jsonl").read_bytes()
+    capsys.readouterr()
+    assert main([str(mission), "--out", str(out), "--no-images"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "exists" in err[0] and "--resume" in err[0]
+    assert (out / "journal.jsonl").read_bytes() == before
+    # --resume of a finished run refuses too; --force replaces it
+    assert main([str(mission), "--resume", str(out), "--no-images"]) == 2
+    assert main([str(mission), "--out", str(out), "--force", "--no-images", "--no-report"]) == 0
+    assert (out / "journal.jsonl").read_bytes() != before
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["rehearse", "--wind", "-3"], "--wind"),
+        (["rehearse", "--gps-sigma", "99"], "--gps-sigma"),
+        (["rehearse", "--fault", "meteor@10"], "--fault"),
+        (["rehearse", "--fault", "gps-jump@10:nobody"], "nobody"),
+        (["rehearse", "--fault", "reject:selfdestruct"], "command"),
+        (["rehearse", "--backend", "sitl", "--fault", "gust@5"], "--fault"),
+        (["fly", "--resume", "NOWHERE"], "--resume"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(mission, tmp_path, capsys, extra, needle):
+    cmd, *flags = extra
+    flags = [f if f != "NOWHERE" else str(tmp_path / "nowhere") for f in flags]
+    out = tmp_path / "run"
+    assert main([cmd, str(mission), "--out", str(out), *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and "Traceback" not in err[0]
+    assert not out.exists()  # nothing written (and nothing was built or armed)
+
+
+def test_bad_mission_and_missing_policy(tmp_path, capsys, mission):
+    assert main([str(tmp_path / "absent.yaml")]) == 2
+    assert "no such mission file" in capsys.readouterr().err
+    text = mission.read_text().replace("policy: policy.aqrpkg", "policy: gone.aqrpkg")
+    broken = mission.with_name("broken.yaml")
+    broken.write_text(text)
+    assert main([str(broken), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "gone.aqrpkg" in err[0]
+    assert not (tmp_path / "run").exists()
+
+
+def test_force_refuses_to_delete_a_folder_that_is_not_a_run(mission, tmp_path, capsys):
+    precious = tmp_path / "thesis"
+    precious.mkdir()
+    (precious / "chapter1.tex").write_text("...")
+    assert main([str(mission), "--out", str(precious), "--force"]) == 2
+    assert (precious / "chapter1.tex").is_file()
+
+
+def test_ctrl_c_returns_and_lands_every_vehicle(tmp_path):
+    path = write_small_mission(tmp_path / "m", scout_steps=60, capture_steps=40)
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-c",
+        "import sys; from aqr_field.cli import main; sys.exit(main())",
+        "rehearse",
+        str(path),
+        "--out",
+        str(out),
+        "--no-images",
+        "--plain",
+    ]
+    child = subprocess.Popen(
+        cmd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    journal = out / "journal.jsonl"
+    deadline = time.monotonic() + 120.0
+    while True:  # poll the journal until both drones are up and the scout is working
+        events = read_journal(journal) if journal.exists() else []
+        if sum(e["ev"] == "scout_step" for e in events) >= 3:
+            break
+        assert child.poll() is None, child.stderr.read().decode()[-2000:]
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    child.send_signal(signal.SIGINT)
+    assert child.wait(120) == 130
+    events = read_journal(journal)
+    interrupts = {
+        e["vehicle"] for e in events if e["ev"] == "failsafe" and e["failsafe"] == "interrupt"
+    }
+    assert interrupts == {"scout", "capture"}
+    landed = {e["vehicle"] for e in events if e["ev"] == "landed"}
+    assert landed == {"scout", "capture"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"]
+    assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
