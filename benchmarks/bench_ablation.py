@@ -5,7 +5,10 @@ Arms (``aqr_field.training.config.ABLATIONS``):
 - scout only: the scout Q-table; the capture drone flies the region at random;
 - +DQN: the capture DQN, rewarded a plain +1 per newly framed positive (no AQR);
 - +ICM: + the curiosity bonus;
-- +AQR: + the Eq. 4 reward (the full system).
+- +AQR: + the Eq. 4 reward (the full system);
+
+and, for reference, a scripted capture spiral that photographs every subcell once
+(no learning: the best a policy blind to the plants can plan).
 
 Every arm trains from the same seeds on fresh plantations; per seed the converged phase
 (the last 1 % of episodes, as Table II's 3000-3030) is averaged. Prints mean +- sd over
@@ -25,7 +28,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from aqr_field.training.config import ABLATIONS, TrainConfig
+from aqr_field.training.config import ABLATIONS, SPIRAL_BASELINE, TrainConfig
 from aqr_field.training.metrics import phase_ranges
 from aqr_field.training.run import train
 
@@ -49,7 +52,8 @@ def main() -> None:
     t0 = time.perf_counter()
     results: dict[str, list[dict[str, float]]] = {}
     curves: dict[str, list[np.ndarray]] = {}
-    for arm, switches in ABLATIONS.items():
+    arms = {**ABLATIONS, "spiral (scripted)": SPIRAL_BASELINE}
+    for arm, switches in arms.items():
         for seed in range(args.seeds):
             config = TrainConfig(seed=seed, episodes=args.episodes, **switches)
             res = train(config)

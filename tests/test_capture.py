@@ -156,3 +156,17 @@ def test_capture_state_layout_and_normalisation():
         capture_state(0, 0, 0, 0, [1, 2, 3], 0, 0)
     with pytest.raises(ValueError, match="non-finite"):
         capture_state(np.nan, 0, 0, 0, q4, 0, 0)
+
+
+def test_spiral_baseline_photographs_every_subcell_once():
+    from aqr_field.training.baselines import capture_spiral
+
+    env = CaptureEnv(CaptureSettings(orbit=False))
+    env.reset(seed=3)
+    spots = []
+    for a in capture_spiral(5):
+        if a == CAPTURE:
+            spots.append((env.sub_col, env.sub_row))
+        _, r, *_ = env.step(a)
+        assert r != -1.0  # never leaves the subgrid
+    assert len(spots) == 25 == len(set(spots)) and env.steps == 49

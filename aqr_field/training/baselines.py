@@ -14,10 +14,11 @@ import numpy as np
 
 from aqr_field.policy.qtable import ScoutQTable
 from aqr_field.policy.routes import ROUTE_KINDS, plan_route
+from aqr_field.training.capture_env import CAPTURE
 from aqr_field.training.scout_env import ACTIONS, ScoutEnv
 from sim_backend.plantation import Plantation
 
-__all__ = ["detection_curve", "route_curves", "curve_auc"]
+__all__ = ["detection_curve", "route_curves", "curve_auc", "capture_spiral"]
 
 
 def detection_curve(
@@ -67,4 +68,26 @@ def route_curves(
                 actions = [ACTIONS.index(s.action) for s in route]
             curves.append(detection_curve(env, p, actions, steps))
         out[kind] = np.array(curves)
+    return out
+
+
+def capture_spiral(grid: int = 5) -> list[int]:
+    """CAPTURE, move, CAPTURE, ... along a square spiral out from the centre subcell.
+
+    The blind reference for the capture drone: every subcell photographed once
+    (25 captures + 24 moves = 49 steps on the 5x5 grid). Actions N=0, S=1, E=2, W=3.
+    """
+    out = [CAPTURE]
+    direction, length = 0, 1
+    order = (2, 0, 3, 1)  # E, N, W, S
+    moves = 0
+    while moves < grid * grid - 1:
+        for _ in range(2):
+            for _ in range(length):
+                if moves == grid * grid - 1:
+                    break
+                out += [order[direction % 4], CAPTURE]
+                moves += 1
+            direction += 1
+        length += 1
     return out

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from aqr_field.errors import ConfigError
 
-__all__ = ["TrainConfig", "load_config", "ABLATIONS"]
+__all__ = ["TrainConfig", "load_config", "ABLATIONS", "SPIRAL_BASELINE"]
 
 
 class TrainConfig(BaseModel):
@@ -95,7 +96,10 @@ class TrainConfig(BaseModel):
 
     # --- capture (DQN) -----------------------------------------------------------------
     capture_dqn: bool = True
-    """Train the capture DQN; false = the capture drone acts at random (ablation 'scout only')."""
+    """Train the capture DQN; false = the capture drone flies ``capture_baseline``."""
+    capture_baseline: Literal["random", "spiral"] = "random"
+    """Untrained capture policy: uniform random actions (ablation 'scout only'), or a
+    scripted spiral from the centre that photographs each of the 25 subcells once."""
     icm: bool = True
     """Add the ICM forward-model curiosity bonus to the capture reward."""
     aqr: bool = True
@@ -184,6 +188,8 @@ ABLATIONS = {
     "+ICM": {"capture_dqn": True, "icm": True, "aqr": False},
     "+AQR": {"capture_dqn": True, "icm": True, "aqr": True},
 }
+# a blind scripted reference, not an arm of the paper's study
+SPIRAL_BASELINE = {"capture_dqn": False, "capture_baseline": "spiral", "icm": False}
 
 
 def _validated(data: object, source: str) -> TrainConfig:

@@ -16,7 +16,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from aqr_field.policy.qtable import ScoutQTable
-from aqr_field.training.capture_env import CaptureEnv, CaptureSettings
+from aqr_field.training.baselines import capture_spiral
+from aqr_field.training.capture_env import CAPTURE, CaptureEnv, CaptureSettings
 from aqr_field.training.config import TrainConfig
 from aqr_field.training.scout_env import ScoutEnv, ScoutRewards
 from aqr_field.training.scout_q import EpsilonGate, ScoutQLearner
@@ -196,9 +197,8 @@ def train(
     scout_env, scout = make_scout(config, factory)
     capture_env = CaptureEnv(capture_settings(config), factory)
     capture_env.reset(seed=config.seed)
-    dqn = None
-    if config.capture_dqn:
-        dqn = _make_dqn(config)
+    dqn = _make_dqn(config) if config.capture_dqn else None
+    spiral = capture_spiral(config.capture_grid)
 
     result = TrainResult(ScoutQTable(scout.q, cols, rows), None, 1.0)
     try:
@@ -214,8 +214,13 @@ def train(
             capture_env.epsilon = eps_c
             c, cinfo = capture_env.reset(options={"plantation": plantation, "qtable": table})
             states, actions, rewards, nexts = [], [], [], []
-            for _ in range(config.capture_steps):
-                a = dqn.act(c, eps_c, capture_rng) if dqn else int(capture_rng.integers(5))
+            for t in range(config.capture_steps):
+                if dqn:
+                    a = dqn.act(c, eps_c, capture_rng)
+                elif config.capture_baseline == "spiral":
+                    a = spiral[t] if t < len(spiral) else CAPTURE
+                else:
+                    a = int(capture_rng.integers(5))
                 c2, r, _, _, cinfo = capture_env.step(a)
                 states.append(c)
                 actions.append(a)
