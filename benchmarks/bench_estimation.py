@@ -118,6 +118,9 @@ def scout_run(grid, sigma: float, bias: float, seed: int, minutes: float) -> dic
         "nees_inside": float(np.mean((nees > lo) & (nees < hi))),
         "n": len(nees),
         "rejected": f.rejected,
+        "raw_flips": changes(raw_c) / max(changes(truth_c), 1),
+        "filter_flips": changes(est_c) / max(changes(truth_c), 1),
+        "hyst_flips": changes(hyst_c) / max(changes(truth_c), 1),
     }
 
 
@@ -178,6 +181,10 @@ def main() -> None:
             f"  cell misassigned raw {m['raw_cell']:.1%}   filter {m['filter_cell']:.1%}   "
             f"filter+hysteresis {m['hyst_cell']:.1%}   ratio filter/raw "
             f"{m['filter_cell'] / max(m['raw_cell'], 1e-9):.2f}"
+        )
+        print(
+            f"  cell changes per true change: raw {m['raw_flips']:.2f}   filter "
+            f"{m['filter_flips']:.2f}   filter+hysteresis {m['hyst_flips']:.2f}  (ideal 1.00)"
         )
         print(
             f"  NEES mean {m['nees_mean']:.2f} (consistent: 2.00)   share inside chi2(2) 95 % "
