@@ -50,14 +50,15 @@ def main() -> None:
         label = (f"{args.episodes} episodes, seed {args.seed}, "
                  f"{'recurring foci' if args.foci else 'fresh fields'}, {result.seconds:.0f} s")
     table = Table(title=f"Training phases: ours ({label}) vs paper Table II")
-    for col in ("phase", "episodes", "detection % ours", "paper", "yield ours", "paper",
-                "AQR ours", "paper"):
+    for col in ("phase", "episodes", "detection % ours", "paper", "yield ours (phase)",
+                "ours (cumulative)", "paper", "AQR ours", "paper"):
         table.add_column(col, justify="right")
     for row in phase_table(records):
         (_, (pd, psd), pyield, (pa, pasd)) = PAPER_TABLE_II[row["phase"]]
         d, a = row["detection_pct"], row["aqr"]
         table.add_row(row["phase"], row["episodes"], f"{d[0]:.1f} ± {d[1]:.1f}",
-                      f"{pd} ± {psd}", f"{row['dataset_yield']:,}", f"{pyield:,}",
+                      f"{pd} ± {psd}", f"{row['dataset_yield']:,}",
+                      f"{row['cumulative_yield']:,}", f"{pyield:,}",
                       f"{a[0]:.2f} ± {a[1]:.2f}", f"{pa} ± {pasd}")
     Console(width=140).print(table)
 

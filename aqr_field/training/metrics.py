@@ -34,7 +34,8 @@ def phase_ranges(episodes: int) -> dict[str, tuple[int, int]]:
 
 
 def phase_table(records: Sequence[EpisodeRecord]) -> list[dict]:
-    """Per phase: episodes, detection % (mean, sd), yield (frames), mean AQR (mean, sd)."""
+    """Per phase: episodes, detection % (mean, sd), yield (frames in the phase and since
+    episode 1: Table II's yields read as cumulative counts), mean AQR (mean, sd)."""
     rows = []
     for name, (a, b) in phase_ranges(len(records)).items():
         sel = [r for r in records if a <= r.episode <= b]
@@ -46,6 +47,7 @@ def phase_table(records: Sequence[EpisodeRecord]) -> list[dict]:
                 "episodes": f"{a}-{b}",
                 "detection_pct": (float(det.mean()), float(det.std())),
                 "dataset_yield": int(sum(r.dataset_yield for r in sel)),
+                "cumulative_yield": int(sum(r.dataset_yield for r in records if r.episode <= b)),
                 "aqr": (float(aqr.mean()), float(aqr.std())),
                 "intrinsic": float(np.mean([r.mean_intrinsic for r in sel])),
             }
