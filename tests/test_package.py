@@ -285,3 +285,14 @@ def test_real_training_run_packages_and_inspects(tmp_path, capsys):
     assert main(["inspect", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "trained by" in printed and "2,949 parameters" in printed
+
+
+def test_shipped_demo_package_verifies_and_says_how_it_was_made():
+    demo = Path(__file__).resolve().parents[1] / "policies" / "demo.aqrpkg"
+    pkg = load_package(demo)
+    training = pkg.manifest["training"]
+    assert training["command"].startswith("aqr-fly train ")
+    assert pkg.manifest["packaging_command"].startswith("aqr-fly package ")
+    assert training["config"]["episodes"] == training["final_metrics"]["episodes"]
+    assert pkg.manifest["field"]["mission"] == "demo"
+    assert (pkg.qtable.cols, pkg.qtable.rows) == (10, 10)
