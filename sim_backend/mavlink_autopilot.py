@@ -27,8 +27,9 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
 GLOBAL_POSITION_INT carries the drone's GPS receiver fix horizontally (noise, bias,
 glitches): the sim has no onboard EKF, so the client's own filter sees what the
 receiver sees; its heights are the baro-aided estimate (true height), as PX4 reports.
-Link timers run on wall-clock time (a link is real time at any sim speed); flight
-and failsafe delays run on sim time.
+Stream rates are sim-time rates (as under PX4 SITL's speed factor), capped at 50 Hz
+of wall time; the heartbeat and the link-loss timer run on wall-clock time (MAVSDK
+times them so at any sim speed); flight and failsafe delays run on sim time.
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ CAPABILITIES = (
 )
 PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0, FIRMWARE_VERSION_TYPE_OFFICIAL
 
-# default stream intervals, wall seconds
+# default stream intervals, sim seconds (the heartbeat's is wall seconds: MAVSDK times it)
 DEFAULT_INTERVALS_S: dict[int, float] = {
     M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
@@ -114,6 +115,7 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     M.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS: 1.0,
 }
 
+MIN_WALL_INTERVAL_S = 0.02  # streams run at sim rate x speed, but at most 50 Hz of wall time
 GIMBAL_DEVICE_ID = 1  # a non-MAVLink gimbal driven by the autopilot's gimbal manager
 MAGIC_FORCE = 21196  # COMPONENT_ARM_DISARM param2 that forces arm/disarm
 
@@ -507,9 +509,12 @@ class AutopilotEndpoint:
         return None
 
     def _send_streams(self, now_wall: float) -> None:
+        speed = self.server.speed
         for msg_id, interval in self.intervals.items():
             if interval <= 0:
                 continue
+            if msg_id != M.MAVLINK_MSG_ID_HEARTBEAT:
+                interval = max(interval / speed, MIN_WALL_INTERVAL_S)
             if now_wall >= self.next_due.get(msg_id, 0.0):
                 self.next_due[msg_id] = now_wall + interval
                 msg = self._message(msg_id)

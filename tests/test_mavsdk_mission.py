@@ -28,29 +28,19 @@ from aqr_field.vehicles.factory import build_fleet
 from aqr_field.vehicles.mavlink_fleet import build_mavlink_sim_fleet
 from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
 
-SPEED = 10.0  # sim seconds per wall second: the mission takes ~25 s of wall time
+SPEED = 12.0  # sim seconds per wall second: the pair mission takes ~25 s of wall time
 
 
 @pytest.fixture(scope="module")
 def mavlink_run(tmp_path_factory):
+    diseased = []
+
+    def setup(fleet, mission):
+        diseased.extend(plant_disease_under_region(fleet, mission))
+
     folder = tmp_path_factory.mktemp("mavlink-pair")
-    mission = load_mission(write_small_mission(folder, scout_steps=14, capture_steps=2))
-    package = load_package(mission.policy_path)
-    fleet = build_mavlink_sim_fleet(mission, images=False, speed=SPEED)
-    diseased = plant_disease_under_region(fleet, mission)
-    run_dir = folder / "run"
-    run_dir.mkdir()
-    executor = MissionExecutor(
-        mission, package, fleet.vehicles, run_dir, plants=fleet.plants, camera=fleet.camera
-    )
-
-    async def main():
-        try:
-            return await executor.run()
-        finally:
-            await fleet.close()
-
-    summary = asyncio.run(main())
+    summary, fleet, executor, run_dir = fly_mavlink(folder, setup, scout_steps=14, capture_steps=1)
+    assert isinstance(summary, dict), summary
     return summary, fleet, executor, run_dir, diseased
 
 
@@ -79,7 +69,7 @@ def test_route_detections_frames_and_labels_as_in_process(mavlink_run):
     journal_frames = {e["frame_id"]: e for e in events if e["ev"] == "frame"}
     assert len(index) == summary["frames"] > 0
     assert {r["frame_id"] for r in index} == set(journal_frames)
-    assert summary["frames_by_source"]["capture"] == summary["capture_actions"] == 2
+    assert summary["frames_by_source"]["capture"] == summary["capture_actions"] == 1
     for r in index:
         assert r["projected"] is True  # no pixels over MAVLink: labels from the plant map
         assert journal_frames[r["frame_id"]]["aqr"] == pytest.approx(r["aqr"], abs=1e-4)
@@ -117,3 +107,73 @@ def test_factory_builds_mavsdk_vehicles_for_mavlink_sim_and_sitl(tmp_path):
     assert sitl.plants is not None and all(
         hasattr(v, "detect_positives") for v in sitl.vehicles.values()
     )
+
+
+def fly_mavlink(folder, setup, **mission_kw):
+    """The small mission through MAVSDK after ``setup(fleet, mission)``: (summary | error, ...)."""
+    mission = load_mission(write_small_mission(folder, **mission_kw))
+    package = load_package(mission.policy_path)
+    fleet = build_mavlink_sim_fleet(mission, images=False, speed=SPEED)
+    setup(fleet, mission)
+    run_dir = folder / "run"
+    run_dir.mkdir()
+    executor = MissionExecutor(
+        mission, package, fleet.vehicles, run_dir, plants=fleet.plants, camera=fleet.camera
+    )
+
+    async def main():
+        try:
+            return await executor.run()
+        except Exception as err:  # the test looks at what the user would be told
+            return err
+        finally:
+            await fleet.close()
+
+    return asyncio.run(main()), fleet, executor, run_dir
+
+
+def test_denied_arm_through_mavlink_is_a_clear_error_and_nothing_flies(tmp_path):
+    def deny(fleet, mission):
+        for endpoint in fleet.server.endpoints:
+            endpoint.deny_command("arm")
+
+    summary, fleet, _, run_dir = fly_mavlink(tmp_path, deny, scout_steps=4, capture_steps=1)
+    aborts = {
+        e["vehicle"]: e for e in read_journal(run_dir / "journal.jsonl") if e["ev"] == "abort"
+    }
+    assert set(aborts) == {"scout", "capture"}
+    for name, event in aborts.items():
+        # MAVSDK's result and PX4-style status text reach the journal, naming the vehicle
+        assert event["error"].startswith(
+            f"{name}: arm failed after 3 tries: {name}: arm refused "
+            "by the autopilot (COMMAND_DENIED)"
+        )
+        assert "denied (fault injection)" in event["error"]
+        assert summary["vehicles"][name]["phase"] == "aborted on the ground"
+    for drone in fleet.world.vehicles.values():
+        assert not drone.armed and drone.on_ground and drone.distance_m == 0.0
+    assert summary["frames"] == 0
+
+
+def test_link_loss_mid_route_through_mavlink_holds_then_returns(tmp_path):
+    def cut_capture_link(fleet, mission):
+        plant_disease_under_region(fleet, mission)
+        endpoint = fleet.server.endpoints[1]
+        assert endpoint.vehicle.name == "capture"
+        # 45 s into the flight, 6 s of wall time (60 sim s) without a link
+        fleet.server.at_sim_time(45.0, lambda: endpoint.lose_link(6.0))
+
+    summary, fleet, executor, run_dir = fly_mavlink(
+        tmp_path, cut_capture_link, scout_steps=8, capture_steps=1
+    )
+    assert isinstance(summary, dict), summary
+    assert inside_fence_and_landed(fleet, executor.mission) == {"scout": True, "capture": True}
+    events = read_journal(run_dir / "journal.jsonl")
+    assert [e["vehicle"] for e in events if e["ev"] == "link_lost"] == ["capture"]
+    assert [e for e in events if e["ev"] == "link_restored"]
+    # the autopilot side: PX4's NAV_DLL_ACT after COM_DL_LOSS_T, holding COM_FAIL_ACT_T first
+    failsafe = fleet.server.endpoints[1].failsafe
+    assert (failsafe.reason, failsafe.action, failsafe.done) == ("no GCS link", "RTL", True)
+    drone = fleet.world.vehicles["capture"]
+    assert horizontal(drone.true_enu(), drone.home) < 1.0  # it returned home
+    assert summary["vehicles"]["scout"]["failsafe"] is None

@@ -48,13 +48,18 @@ def _positives_near(plants: Any, position: Callable[[], tuple[float, float] | No
     return detect
 
 
-def _px4_params(mission: Any) -> dict[str, float]:
-    """The mission's speeds and safety limits as PX4 parameters of the sim autopilot."""
+def _px4_params(mission: Any, speed: float) -> dict[str, float]:
+    """The mission's speeds and safety limits as PX4 parameters of the sim autopilot.
+
+    COM_DL_LOSS_T is timed on the wall clock (GCS heartbeats come at 1 Hz of wall time),
+    so the mission's timeout is divided by ``speed``, but never below three heartbeats.
+    """
+    link_loss_wall_s = max(3, round(mission.safety.link_loss_timeout_s / speed))
     return {
         "MPC_XY_CRUISE": mission.speeds.cruise_m_s,
         "MPC_Z_VEL_MAX_UP": mission.speeds.climb_m_s,
         "RTL_RETURN_ALT": mission.altitudes.scout_m,
-        "COM_DL_LOSS_T": round(mission.safety.link_loss_timeout_s),
+        "COM_DL_LOSS_T": link_loss_wall_s,
         "NAV_DLL_ACT": 2,
         "GF_MAX_VER_DIST": mission.geofence.max_alt_m,
         "GF_ACTION": 3,
@@ -70,18 +75,19 @@ def build_mavlink_sim_fleet(mission: Any, images: bool = True, speed: float = DE
     server = MavlinkSimServer(world, speed=speed)
     origin = (grid.origin_lat, grid.origin_lon, grid.origin_alt)
     vehicles = {}
+    clock = ScaledWallClock(speed)  # one clock for the fleet, as the sim has one
     for sysid, spec in enumerate(mission.vehicles, start=1):
         drone = world.vehicles[spec.name]
         # PX4's link-loss failsafe lives in the endpoint (wall-clock link timer), not the drone
         drone.limits = dataclasses.replace(drone.limits, datalink_loss_s=None)
         port = free_udp_port()
-        server.add_vehicle(drone, sysid=sysid, port=port, params=_px4_params(mission))
+        server.add_vehicle(drone, sysid=sysid, port=port, params=_px4_params(mission, speed))
         vehicles[spec.name] = MavsdkVehicle(
             spec.name,
             f"udpin://127.0.0.1:{port}",
             origin=origin,
             detector=_positives_near(world.plants, lambda d=drone: d.true_enu()[:2]),
-            clock=ScaledWallClock(speed),
+            clock=clock,
         )
     server.start()
 

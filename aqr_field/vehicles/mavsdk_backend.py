@@ -64,9 +64,14 @@ class ScaledWallClock(Clock):
         if not speed > 0:
             raise ValueError(f"speed must be positive, got {speed}")
         self.speed = float(speed)
+        self._epoch: float | None = None
 
     def now(self) -> float:
-        return asyncio.get_running_loop().time() * self.speed
+        """Sim-rate seconds since this clock was first read."""
+        wall = asyncio.get_running_loop().time()
+        if self._epoch is None:
+            self._epoch = wall
+        return (wall - self._epoch) * self.speed
 
     async def sleep(self, seconds: float) -> None:
         await asyncio.sleep(max(0.0, seconds) / self.speed)
