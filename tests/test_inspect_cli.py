@@ -320,3 +320,19 @@ def test_random_byte_damage_is_refused_as_package_errors_only(good):
         np.testing.assert_array_equal(pkg.qtable.values, reference.qtable.values)
         assert pkg.manifest == reference.manifest
     assert refused > 450
+
+
+def test_fly_refuses_a_tampered_package_and_writes_nothing(good, tmp_path, capsys):
+    """Flying goes through the same verification: a changed Q-table never gets airborne."""
+    (tmp_path / "missions").mkdir()
+    (tmp_path / "policies").mkdir()
+    (tmp_path / "missions" / "demo.yaml").write_text(MISSION.read_text())
+    m = good["members"]
+    flipped = bytearray(m["qtable.json"])
+    flipped[300] ^= 0x01
+    (tmp_path / "policies" / "demo.aqrpkg").write_bytes(_zip({**m, "qtable.json": bytes(flipped)}))
+    before = tree(tmp_path)
+    assert main([str(tmp_path / "missions" / "demo.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "checksum mismatch in qtable.json" in err and err.count("\n") == 1
+    assert tree(tmp_path) == before and not (tmp_path / "runs").exists()
