@@ -1,8 +1,9 @@
 """Flight-time capture-network inference: numpy ``CaptureNet`` vs the torch network.
 
-Side by side in one process, on the same weights (the trainer's ``QNetwork``):
-one decision at a time (what the capture drone does each step) and a 10,000-state
-batch, plus the agreement of the two and the cost of verifying a package on load.
+Side by side in one process, on the same weights (the shipped demo policy's capture
+network loaded into the trainer's ``QNetwork``): one decision at a time (what the
+capture drone does each step) and a 10,000-state batch, plus the agreement of the two
+(with torch in float32, as trained, and in float64) and the cost of verifying a package.
 
     python benchmarks/bench_capture_net.py
 """
@@ -17,10 +18,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from aqr_field.policy.capture_net import CaptureNet
 from aqr_field.policy.package import build_package, load_package
 from aqr_field.policy.qtable import ScoutQTable
 from aqr_field.training.capture_dqn import QNetwork
+
+DEMO = Path(__file__).resolve().parents[1] / "policies" / "demo.aqrpkg"
 
 
 def _best_of(fn, repeat: int = 5, number: int = 1) -> float:
@@ -36,20 +38,24 @@ def _best_of(fn, repeat: int = 5, number: int = 1) -> float:
 
 def main() -> None:
     torch.set_num_threads(1)
-    torch.manual_seed(0)
+    demo = load_package(DEMO)
+    capture = demo.capture
     net = QNetwork()
-    state = net.state_dict()
-    arrays = {k: v.detach().numpy().astype(np.float32) for k, v in state.items()}
+    net.load_state_dict({k: torch.from_numpy(v) for k, v in capture.to_arrays().items()})
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    capture = CaptureNet.from_npz_bytes(buf.getvalue())
+    np.savez(buf, **capture.to_arrays())
 
     rng = np.random.default_rng(0)
     one = rng.random(10).astype(np.float32)
     batch = rng.random((10_000, 10)).astype(np.float32)
+    got = capture.q_values(batch)
     with torch.no_grad():
-        ref = net(torch.from_numpy(batch)).numpy()
-    diff = float(np.max(np.abs(capture.q_values(batch) - ref)))
+        ref32 = net(torch.from_numpy(batch)).numpy().astype(np.float64)
+        ref64 = net.double()(torch.from_numpy(batch).double()).numpy()
+        net.float()
+    diff32 = float(np.max(np.abs(got - ref32)))
+    diff64 = float(np.max(np.abs(got - ref64)))
+    same_action = int(np.sum(got.argmax(1) == ref32.argmax(1)))
 
     def torch_one():
         with torch.no_grad():
@@ -71,8 +77,10 @@ def main() -> None:
         build_package(tmp / "q.json", tmp / "c.npz", tmp / "p.aqrpkg")
         t_load = _best_of(lambda: load_package(tmp / "p.aqrpkg"), number=50)
 
-    print("capture network 10-64-32-5, one CPU thread")
-    print(f"max |numpy - torch| over 10,000 states: {diff:.2e}")
+    print(f"capture network of {DEMO.name} (10-64-32-5), one CPU thread")
+    print(f"max |Q| {np.max(np.abs(ref64)):.2f}; max |numpy - torch| over 10,000 states: "
+          f"{diff32:.2e} (torch float32), {diff64:.2e} (torch float64)")
+    print(f"greedy action equal to torch float32's on {same_action:,} of {len(batch):,} states")
     print(f"one decision   numpy {t_np1 * 1e6:8.1f} us   torch {t_th1 * 1e6:8.1f} us   "
           f"torch/numpy {t_th1 / t_np1:5.2f}x")
     print(f"10,000 states  numpy {t_npb * 1e3:8.2f} ms   torch {t_thb * 1e3:8.2f} ms   "
