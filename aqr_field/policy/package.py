@@ -212,8 +212,10 @@ def load_package_bytes(
 
     listed = set(manifest.members)
     if listed != set(PAYLOAD_MEMBERS):
-        odd = sorted(listed.symmetric_difference(PAYLOAD_MEMBERS))
-        raise PackageError(f"{label}: manifest lists members {sorted(listed)}, not {odd}")
+        raise PackageError(
+            f"{label}: {MANIFEST}: members lists {sorted(listed)}; a package pins exactly "
+            f"{sorted(PAYLOAD_MEMBERS)}"
+        )
     for name in PAYLOAD_MEMBERS:
         want, raw = manifest.members[name], members[name]
         if len(raw) != want.size or hashlib.sha256(raw).hexdigest() != want.sha256:
