@@ -189,6 +189,11 @@ def corpus(good) -> dict[str, tuple[bytes, str, bool]]:
             _zip({**m, "manifest.json": _manifest(good, format="something/else")}),
             "not 'aqr-field/policy-package'", False,
         ),
+        "manifest pins another member": (
+            _zip({**m, "manifest.json": _manifest(
+                good, members__extra={"sha256": "0" * 64, "size": 1})}),
+            "a package pins exactly", False,
+        ),
         "manifest not JSON": (_zip({**m, "manifest.json": b"{nope"}), "not valid JSON", False),
         "epsilon out of range": (
             _resealed(m, key, **{"manifest.json": _manifest(good, capture__deployment_epsilon=3)}),
