@@ -31,7 +31,7 @@ __all__ = ["CommandFailed", "FlightAgent"]
 
 MONITOR_PERIOD_S = 0.5
 TELEMETRY_ROW_PERIOD_S = 1.0
-SETTLE_SPEED_M_S = 0.15
+SETTLE_SPEED_M_S = 0.3  # above the autopilot velocity's own error (about 0.1 m/s per axis)
 SETTLE_FOR_S = 1.0
 ALT_TOLERANCE_M = 1.0
 
@@ -324,7 +324,7 @@ class FlightAgent:
         """Go to an ENU point and wait (bounded) until there; False if the wait timed out.
 
         Arrival: the filtered position within ``tol_m`` and the altitude close, or the
-        vehicle settled (speed under 0.15 m/s for 1 s) after the least time the leg
+        vehicle settled (speed under 0.3 m/s for 1 s) after the least time the leg
         can take: GPS bias can hold the filtered position a metre or two off a point
         the autopilot has reached, and the autopilot knows when it is there. With
         ``stop=False`` (the scout passing through cells) being close is enough.

@@ -148,7 +148,7 @@ def orbit_errors(wind_m_s: float, seed: int) -> np.ndarray:
         while world.clock.now() - t0 < 30.0:  # the executor's settle test, bounded
             world.step()
             ve, vn, vu = v.velocity_estimate()
-            slow = slow + world.dt_s if math.sqrt(ve * ve + vn * vn + vu * vu) < 0.15 else 0.0
+            slow = slow + world.dt_s if math.sqrt(ve * ve + vn * vn + vu * vu) < 0.3 else 0.0
             if slow >= 1.0 and world.clock.now() - t0 > 1.0:
                 break
         errs.append(math.hypot(v.pos[0] - wp.east, v.pos[1] - wp.north))

@@ -365,9 +365,13 @@ def run(args: argparse.Namespace) -> int:
     write_atomic(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     console.print(summary_table(summary))
     if not args.no_report:
+        from aqr_field.errors import AqrError
         from aqr_field.report import write_report
 
-        console.print(f"report: {write_report(run_dir, mission=mission)}")
+        try:  # the flight is over and recorded: a report problem must not fail the run
+            console.print(f"report: {write_report(run_dir, mission=mission)}")
+        except AqrError as err:
+            console.print(f"report not written: {err}")
     console.print(f"run folder: {run_dir}")
     if executor.interrupted:
         return 130

@@ -18,6 +18,7 @@ from aqr_field.vehicle import Vehicle
 __all__ = ["BACKENDS", "Fleet", "build_fleet", "sim_world_for"]
 
 BACKENDS = ("sim", "mavlink-sim", "sitl")
+SIM_DT_S = 0.1  # 10 Hz dynamics: stable for the controller gains, half the work of 20 Hz
 
 
 @dataclass
@@ -65,7 +66,14 @@ def sim_world_for(mission: Any, images: bool = True):
     sim = mission.sim
     plants = generate_plantation(sim.seed, width_m=grid.width_m, length_m=grid.length_m)
     plants = plants.in_enu(grid.heading_deg)
-    world = World(grid.origin_lat, grid.origin_lon, grid.origin_alt, plants=plants, seed=sim.seed)
+    world = World(
+        grid.origin_lat,
+        grid.origin_lon,
+        grid.origin_alt,
+        plants=plants,
+        seed=sim.seed,
+        dt_s=SIM_DT_S,
+    )
     w = sim.wind
     world.wind = Wind(w.mean_m_s, w.direction_deg, w.gust_sigma_m_s, w.gust_tau_s, rng=world.rng(0))
     limits = MultirotorLimits(

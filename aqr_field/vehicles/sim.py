@@ -40,7 +40,7 @@ from sim_backend.world import World
 
 COMMAND_LATENCY_S = 0.05  # simulated round trip of a COMMAND_LONG and its ACK
 COMMAND_TIMEOUT_S = 1.5  # MAVSDK: 0.5 s per try, three tries
-VELOCITY_PERIOD_S = 0.1
+VELOCITY_PERIOD_S = 0.2  # velocity and attitude at 5 Hz, with the GPS
 SLOW_PERIOD_S = 1.0  # battery, GPS info and the state heartbeat
 STREAM_QUEUE = 256  # a stream consumer that falls this far behind loses the oldest values
 BARO_SIGMA_M = 0.2
