@@ -68,6 +68,21 @@ def test_random_tables_keep_greedy_actions_and_stay_under_4kb(seed):
     assert np.array_equal(back.values.argmax(axis=1), values.argmax(axis=1))
 
 
+def test_near_tied_actions_keep_greedy_without_bloating_the_file():
+    # a trained-looking table (values 11..27) where one state's best two actions differ
+    # by 2e-4, far below the 3-digit step: the tie must not force 6 digits on all 500
+    rng = np.random.default_rng(7)
+    values = rng.uniform(11.0, 27.0, size=(100, 5))
+    values[42, 1] = values[42].max() + 1e-4
+    values[42, 3] = values[42, 1] + 2e-4
+    table = ScoutQTable(values)
+    text = table.to_json()
+    back = ScoutQTable.from_json(text)
+    assert len(text.encode()) <= 4096
+    assert np.array_equal(np.argmax(back.values, axis=1), np.argmax(values, axis=1))
+    assert np.max(np.abs(back.values - values)) < 0.2
+
+
 def test_save_replaces_atomically_and_never_half_writes(tmp_path, monkeypatch):
     path = tmp_path / "q.json"
     ScoutQTable(trained_like(1)).save(path)

@@ -328,17 +328,23 @@ def _kind(x: object) -> str:
 def _rounded(values: np.ndarray) -> np.ndarray:
     """Round to the coarsest common step that leaves the policy's decisions unchanged.
 
-    Tries 3, 4, ... significant digits of the largest magnitude; the first that keeps
-    every greedy action and the order of the ``_PRESERVED_TOP`` best cells is used.
+    Tries 3, 4, ... significant digits of the largest magnitude. A state whose best two
+    actions round to a tie keeps its greedy action by lifting that value one step (a
+    near-tie costs one step of precision, not a digit over the whole table); the first
+    step that also keeps the order of the ``_PRESERVED_TOP`` best cells is used.
     """
     peak = float(np.max(np.abs(values)))
     if peak == 0.0:
         return values + 0.0
     greedy = np.argmax(values, axis=1)
     top = np.argsort(-values.max(axis=1), kind="stable")[:_PRESERVED_TOP]
+    states = np.arange(len(values))
     for digits in range(_MIN_DIGITS, _MAX_DIGITS + 1):
         decimals = digits - 1 - math.floor(math.log10(peak))
         rounded = np.round(values, decimals) + 0.0  # + 0.0 turns -0.0 into 0.0
+        lost = np.argmax(rounded, axis=1) != greedy
+        lifted = rounded.max(axis=1) + 10.0**-decimals
+        rounded[states[lost], greedy[lost]] = np.round(lifted[lost], decimals)
         if np.array_equal(np.argmax(rounded, axis=1), greedy) and np.array_equal(
             np.argsort(-rounded.max(axis=1), kind="stable")[:_PRESERVED_TOP], top
         ):
