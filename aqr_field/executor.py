@@ -148,7 +148,14 @@ class MissionExecutor:
         if self.resume:
             if not path.exists():
                 raise ConfigError(f"--resume: {self.run_dir} has no {JOURNAL} to resume from")
-            state = ResumeState.from_events(read_journal(path))
+            events = read_journal(path)
+            state = ResumeState.from_events(events)
+            first = next((e for e in events if e["ev"] == "run_start"), {})
+            if first.get("mission") not in (None, self.mission.name):
+                raise ConfigError(
+                    f"--resume: {self.run_dir} is a run of mission "
+                    f"{first.get('mission')!r}, not {self.mission.name!r}"
+                )
             if state.finished:
                 raise ConfigError(f"--resume: the run in {self.run_dir} already finished")
         journal = Journal(path)
@@ -243,6 +250,15 @@ class MissionExecutor:
         await agent.return_and_land()
 
     async def _fly(self, agent: FlightAgent) -> None:
+        if self.interrupted:  # Ctrl-C came during preflight: nothing takes off
+            self.ctx.journal.write(
+                "not_flown",
+                vehicle=agent.name,
+                time_s=self._now(),
+                detail="interrupted before take-off",
+            )
+            agent.phase = "not flown"
+            return
         if not self._work_left(agent):
             self.ctx.journal.write(
                 "vehicle_done",
@@ -284,6 +300,8 @@ class MissionExecutor:
         for agent in self.agents.values():
             if agent.in_air:
                 agent.trigger("interrupt", "rtl", "Ctrl-C: return and land")
+            elif agent.state is not None and agent.state.armed:
+                agent.trigger("interrupt", "disarm", "Ctrl-C before the climb: disarm")
             elif agent.mission_task is not None and not agent.mission_task.done():
                 agent.failsafe = "interrupt"
                 agent.mission_task.cancel()

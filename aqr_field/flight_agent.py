@@ -377,6 +377,15 @@ class FlightAgent:
 
     async def takeoff(self, alt_rel_m: float) -> None:
         self.phase = "takeoff"
+        if self.in_air:  # a resumed run meets a vehicle still flying (loitering or returning)
+            self.journal.write(
+                "already_airborne",
+                vehicle=self.name,
+                time_s=self.clock.now(),
+                mode=self.state.flight_mode,
+                alt_rel_m=round(self.alt_rel_m, 2),
+            )
+            return
         await self.command("arm", self.vehicle.arm)
         self.journal.write("armed", vehicle=self.name, time_s=self.clock.now())
         await self.command("takeoff", lambda: self.vehicle.takeoff(alt_rel_m))
@@ -455,11 +464,14 @@ class FlightAgent:
         order = list(SAFE_ABORT_SEQUENCE)
         if action in order:
             order = order[order.index(action) :]
+        elif action == "disarm":  # still on the ground (interrupted before the climb)
+            order = ["disarm"]
         for name in order:
             call = {
                 "rtl": self.vehicle.return_to_launch,
                 "land": self.vehicle.land,
                 "hold": self.vehicle.hold,
+                "disarm": self.vehicle.disarm,
             }[name]
             try:
                 await self.command(name, call)
