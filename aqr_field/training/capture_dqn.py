@@ -99,7 +99,6 @@ class CaptureDQN:
         self._r = np.zeros(cap, np.float32)
         self._s2 = np.zeros((cap, state_dim), np.float32)
         self.size, self._next = 0, 0
-        self.last_loss = float("nan")
         self._policy = CaptureNet.from_arrays(self.arrays())
 
     def policy(self) -> CaptureNet:
@@ -135,7 +134,7 @@ class CaptureDQN:
         if self.size >= max(self.learning_starts, self.batch):
             chunks = np.array_split(np.arange(len(a)), self.updates)
             for chunk in chunks:
-                self.last_loss = self._train_step(s[chunk], a[chunk], s2[chunk])
+                self._train_step(s[chunk], a[chunk], s2[chunk])
             self._policy = CaptureNet.from_arrays(self.arrays())
         elif self.curiosity is not None:
             self.curiosity.learn(s, a, s2)
