@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,9 @@ sim:
   wind: {{mean_m_s: {wind}, direction_deg: 270, gust_sigma_m_s: 1.0, gust_tau_s: 5.0}}
   gps: {{sigma_m: 1.0, bias_sigma_m: 1.5, bias_tau_s: 30.0}}
 """
+
+# aqr-fly in a child process (for SIGKILL / SIGINT tests), the venv's own interpreter
+AQR_FLY = [sys.executable, "-c", "import sys; from aqr_field.cli import main; sys.exit(main())"]
 
 PAIR = (
     "  - {name: scout, role: scout, backend: sim}\n  - {name: capture, role: capture, backend: sim}"

@@ -6,10 +6,15 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import time
 
-from exec_support import fly, horizontal, inside_fence_and_landed, plant_disease_under_region
+from exec_support import (
+    AQR_FLY,
+    fly,
+    horizontal,
+    inside_fence_and_landed,
+    plant_disease_under_region,
+)
 from exec_support import write_small_mission as small
 
 from aqr_field.cli.fly import apply_faults, parse_faults
@@ -166,9 +171,7 @@ def test_killed_mid_mission_then_resumed_loses_and_duplicates_no_frame(tmp_path)
     path = small(tmp_path, capture_steps=8)
     run = tmp_path / "run"
     cmd = [
-        sys.executable,
-        "-c",
-        "import sys; from aqr_field.cli import main; sys.exit(main())",
+        *AQR_FLY,
         "rehearse",
         str(path),
         "--out",
@@ -194,7 +197,10 @@ def test_killed_mid_mission_then_resumed_loses_and_duplicates_no_frame(tmp_path)
     assert len(before) >= 3
 
     done = subprocess.run(
-        cmd[:5] + ["--resume", str(run), "--plain"], capture_output=True, env=env, timeout=300
+        cmd[:5] + ["--resume", str(run), "--plain", "--no-report"],
+        capture_output=True,
+        env=env,
+        timeout=300,
     )
     assert done.returncode == 0, done.stderr.decode()[-2000:]
     events = read_journal(journal)

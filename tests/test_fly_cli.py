@@ -6,11 +6,10 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
-from exec_support import write_small_mission
+from exec_support import AQR_FLY, write_small_mission
 
 from aqr_field.cli import main
 from aqr_field.journal import read_journal
@@ -125,9 +124,7 @@ def test_ctrl_c_returns_and_lands_every_vehicle(tmp_path):
     path = write_small_mission(tmp_path / "m", scout_steps=60, capture_steps=40)
     out = tmp_path / "run"
     cmd = [
-        sys.executable,
-        "-c",
-        "import sys; from aqr_field.cli import main; sys.exit(main())",
+        *AQR_FLY,
         "rehearse",
         str(path),
         "--out",
