@@ -137,3 +137,16 @@ def test_trains_on_a_surveyed_plant_map(tmp_path, capsys):
                  "--config", str(cfg), "--mission", "missions/demo.yaml"]) == 2
     assert "features[3].properties.status 'purple'" in _one_line_error(capsys)
     assert not (tmp_path / "r2").exists()
+
+
+def test_interrupted_training_keeps_what_it_learned():
+    from aqr_field.training.config import TrainConfig
+    from aqr_field.training.run import train
+
+    def stop_at_4(record):
+        if record.episode == 4:
+            raise KeyboardInterrupt
+
+    result = train(TrainConfig(episodes=50, capture_dqn=False), on_episode=stop_at_4)
+    assert result.interrupted and len(result.records) == 4
+    assert result.qtable.metadata["episodes"] == 4
