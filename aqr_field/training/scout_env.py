@@ -52,7 +52,35 @@ def _coverage(
     )
 
 
-class ScoutEnv(gym.Env[np.int64, np.int64]):
+class _ScoutTask:
+    """What the single and the vectorised scout env share: grid, budget, sensor, rewards."""
+
+    def _configure(
+        self,
+        plantation_factory: PlantationFactory | None,
+        cols: int,
+        rows: int,
+        max_steps: int,
+        start: tuple[int, int],
+        moving_radius_m: float,
+        inspect_radius_m: float,
+        rewards: ScoutRewards | None,
+    ) -> None:
+        self.plantation_factory = plantation_factory or generate_plantation
+        self.cols, self.rows, self.max_steps = int(cols), int(rows), int(max_steps)
+        if not (0 <= start[0] < cols and 0 <= start[1] < rows):
+            raise ValueError(f"start cell {start} is outside the {cols}x{rows} grid")
+        self.start = (int(start[0]), int(start[1]))
+        self.moving_radius_m, self.inspect_radius_m = moving_radius_m, inspect_radius_m
+        self.rewards = rewards or ScoutRewards()
+
+    def _coverage_of(self, plantation: Plantation) -> np.ndarray:
+        return _coverage(
+            plantation, self.cols, self.rows, self.moving_radius_m, self.inspect_radius_m
+        )
+
+
+class ScoutEnv(_ScoutTask, gym.Env[np.int64, np.int64]):
     """Scout drone over a coffee plantation, looking for diseased and dead plants.
 
     ## Description
@@ -91,13 +119,8 @@ class ScoutEnv(gym.Env[np.int64, np.int64]):
         inspect_radius_m: float = INSPECT_RADIUS_M,
         rewards: ScoutRewards | None = None,
     ):
-        self.plantation_factory = plantation_factory or generate_plantation
-        self.cols, self.rows, self.max_steps = int(cols), int(rows), int(max_steps)
-        if not (0 <= start[0] < cols and 0 <= start[1] < rows):
-            raise ValueError(f"start cell {start} is outside the {cols}x{rows} grid")
-        self.start = (int(start[0]), int(start[1]))
-        self.moving_radius_m, self.inspect_radius_m = moving_radius_m, inspect_radius_m
-        self.rewards = rewards or ScoutRewards()
+        self._configure(plantation_factory, cols, rows, max_steps, start, moving_radius_m,
+                        inspect_radius_m, rewards)
         self.observation_space = spaces.Discrete(cols * rows)
         self.action_space = spaces.Discrete(len(ACTIONS))
         self.plantation: Plantation | None = None
@@ -106,9 +129,7 @@ class ScoutEnv(gym.Env[np.int64, np.int64]):
         super().reset(seed=seed)
         plantation = (options or {}).get("plantation")
         self.plantation = plantation or self.plantation_factory(self.np_random)
-        self._cover = _coverage(
-            self.plantation, self.cols, self.rows, self.moving_radius_m, self.inspect_radius_m
-        )
+        self._cover = self._coverage_of(self.plantation)
         self.n_positive = self._cover.shape[2]
         self.col, self.row = self.start
         self.steps = 0
@@ -147,7 +168,7 @@ class ScoutEnv(gym.Env[np.int64, np.int64]):
         return np.int64(self._state()), float(reward), False, truncated, self._info()
 
 
-class VecScoutEnv(VectorEnv):
+class VecScoutEnv(_ScoutTask, VectorEnv):
     """``num_envs`` scout episodes over different plantations, stepped as numpy arrays.
 
     Same dynamics and rewards as :class:`ScoutEnv`. All episodes last ``max_steps`` and
@@ -170,11 +191,8 @@ class VecScoutEnv(VectorEnv):
         rewards: ScoutRewards | None = None,
     ):
         self.num_envs = int(num_envs)
-        self.plantation_factory = plantation_factory or generate_plantation
-        self.cols, self.rows, self.max_steps = int(cols), int(rows), int(max_steps)
-        self.start = start
-        self.moving_radius_m, self.inspect_radius_m = moving_radius_m, inspect_radius_m
-        self.rewards = rewards or ScoutRewards()
+        self._configure(plantation_factory, cols, rows, max_steps, start, moving_radius_m,
+                        inspect_radius_m, rewards)
         self.single_observation_space = spaces.Discrete(cols * rows)
         self.single_action_space = spaces.Discrete(len(ACTIONS))
         self.observation_space = spaces.MultiDiscrete(np.full(self.num_envs, cols * rows))
@@ -189,10 +207,7 @@ class VecScoutEnv(VectorEnv):
         if len(plantations) != self.num_envs:
             raise ValueError(f"need {self.num_envs} plantations, got {len(plantations)}")
         self.plantations = list(plantations)
-        covers = [
-            _coverage(p, self.cols, self.rows, self.moving_radius_m, self.inspect_radius_m)
-            for p in plantations
-        ]
+        covers = [self._coverage_of(p) for p in plantations]
         self.n_positive = np.array([c.shape[2] for c in covers])
         width = max(1, int(self.n_positive.max()))
         # (envs, 2, cells, max_positive), padded with False
