@@ -70,6 +70,7 @@ COMMAND_NAMES = {
     "rtl": M.MAV_CMD_NAV_RETURN_TO_LAUNCH,
     "set-mode": M.MAV_CMD_DO_SET_MODE,
     "goto": M.MAV_CMD_DO_REPOSITION,
+    "speed": M.MAV_CMD_DO_CHANGE_SPEED,
     "gimbal": M.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
 }
 
@@ -117,6 +118,7 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
 
 MIN_WALL_INTERVAL_S = 0.02  # streams run at sim rate x speed, but at most 50 Hz of wall time
 GIMBAL_DEVICE_ID = 1  # a non-MAVLink gimbal driven by the autopilot's gimbal manager
+SWALLOW_RETRIES_S = 2.0  # MAVSDK retries an unanswered command for 3 x 0.5 s
 MAGIC_FORCE = 21196  # COMPONENT_ARM_DISARM param2 that forces arm/disarm
 
 
@@ -148,9 +150,24 @@ class Faults:
     """Fault switches of one endpoint; set them through ``AutopilotEndpoint`` methods."""
 
     link_down_until_wall: float = 0.0
-    denied: dict[int, int | None] = field(
-        default_factory=dict
-    )  # command -> times left (None = always)
+    # command -> how many more to refuse / swallow (None = until allowed again)
+    denied: dict[int, int | None] = field(default_factory=dict)
+    ignored: dict[int, int | None] = field(default_factory=dict)
+    # a swallowed command's retries (MAVSDK resends for 1.5 s) are swallowed with it
+    swallowing_until_wall: dict[int, float] = field(default_factory=dict)
+
+    @staticmethod
+    def spend(table: dict[int, int | None], cmd: int) -> bool:
+        """Whether ``cmd`` is in ``table``; counts one use of a limited entry."""
+        if cmd not in table:
+            return False
+        left = table[cmd]
+        if left is not None:
+            if left <= 1:
+                del table[cmd]
+            else:
+                table[cmd] = left - 1
+        return True
 
 
 class AutopilotEndpoint:
@@ -226,9 +243,20 @@ class AutopilotEndpoint:
         cmd = COMMAND_NAMES[command] if isinstance(command, str) else int(command)
         self.server.call_soon(lambda: self.faults.denied.__setitem__(cmd, times))
 
-    def allow_command(self, command: int | str) -> None:
+    def ignore_command(self, command: int | str, times: int | None = None) -> None:
+        """Swallow ``command`` without an ACK (the client times out); ``times`` as for deny."""
         cmd = COMMAND_NAMES[command] if isinstance(command, str) else int(command)
-        self.server.call_soon(lambda: self.faults.denied.pop(cmd, None))
+        self.server.call_soon(lambda: self.faults.ignored.__setitem__(cmd, times))
+
+    def allow_command(self, command: int | str) -> None:
+        """Undo ``deny_command`` and ``ignore_command``."""
+        cmd = COMMAND_NAMES[command] if isinstance(command, str) else int(command)
+
+        def allow() -> None:
+            self.faults.denied.pop(cmd, None)
+            self.faults.ignored.pop(cmd, None)
+
+        self.server.call_soon(allow)
 
     def gps_glitch(
         self, jump_m: float, duration_s: float = 10.0, bearing_deg: float = 90.0
@@ -538,7 +566,9 @@ class AutopilotEndpoint:
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             if target_comp not in (0, M.MAV_COMP_ID_AUTOPILOT1):
                 return  # for a component we do not have (camera, ...): no answer, as on a real bus
-            result = self._command(msg)
+            result = self._command(msg, now_wall)
+            if result is None:
+                return
             self.send(
                 self.mav.command_ack_encode(
                     msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
@@ -588,15 +618,15 @@ class AutopilotEndpoint:
             )
         )
 
-    def _command(self, msg) -> int:
-        cmd = msg.command
-        if cmd in self.faults.denied:
-            left = self.faults.denied[cmd]
-            if left is not None:
-                if left <= 1:
-                    del self.faults.denied[cmd]
-                else:
-                    self.faults.denied[cmd] = left - 1
+    def _command(self, msg, now_wall: float) -> int | None:
+        """The MAV_RESULT for a command, or None to send no ACK at all."""
+        cmd, faults = msg.command, self.faults
+        if now_wall < faults.swallowing_until_wall.get(cmd, 0.0):
+            return None
+        if faults.spend(faults.ignored, cmd):
+            faults.swallowing_until_wall[cmd] = now_wall + SWALLOW_RETRIES_S
+            return None
+        if faults.spend(faults.denied, cmd):
             self.statustext(f"Command {cmd} denied (fault injection)")
             return M.MAV_RESULT_DENIED
         try:
@@ -855,6 +885,7 @@ class MavlinkSimServer:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
+        self.drain_calls()  # switches queued at the end still apply to the stopped sim
         for endpoint in self.endpoints:
             endpoint.close()
 

@@ -150,6 +150,13 @@ def test_denied_arm_gives_a_clear_error_and_nothing_flies():
             await asyncio.sleep(0.5)
             drone = server.world.vehicles["d1"]
             assert not drone.armed and drone.on_ground and drone.true_enu()[2] == 0.0
+            # a swallowed command (no ACK at all, retries included) is a timeout, not a refusal
+            server.endpoints[0].allow_command("arm")
+            server.endpoints[0].ignore_command("arm", times=1)
+            with pytest.raises(CommandTimeout, match=r"scout: arm: no answer \(TIMEOUT\)"):
+                await v.arm()
+            await v.arm()  # the fault is spent: the next arm is answered
+            await first(v.state_stream(), lambda s: s.armed)
         finally:
             await v.close()
 

@@ -19,13 +19,15 @@ from exec_support import (
     write_small_mission,
 )
 
+from aqr_field.cli.fly import parse_faults
 from aqr_field.dataset.layout import read_index
+from aqr_field.errors import ConfigError
 from aqr_field.executor import MissionExecutor
 from aqr_field.journal import read_journal
 from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.factory import build_fleet
-from aqr_field.vehicles.mavlink_fleet import build_mavlink_sim_fleet
+from aqr_field.vehicles.mavlink_fleet import apply_mavlink_faults, build_mavlink_sim_fleet
 from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
 
 SPEED = 12.0  # sim seconds per wall second: the pair mission takes ~25 s of wall time
@@ -177,3 +179,27 @@ def test_link_loss_mid_route_through_mavlink_holds_then_returns(tmp_path):
     drone = fleet.world.vehicles["capture"]
     assert horizontal(drone.true_enu(), drone.home) < 1.0  # it returned home
     assert summary["vehicles"]["scout"]["failsafe"] is None
+
+
+def test_rehearse_faults_land_on_the_mavlink_endpoints(tmp_path):
+    mission = load_mission(write_small_mission(tmp_path))
+    fleet = build_mavlink_sim_fleet(mission, images=False, speed=SPEED)
+    try:
+        specs = [
+            "reject:armx2:scout",
+            "timeout:rtl:capture",
+            "link-loss@30+24:capture",
+            "gps-jump@20:scout",
+        ]
+        apply_mavlink_faults(fleet, parse_faults(specs, mission), mission)
+        scout, capture = fleet.server.endpoints
+        fleet.server.stop()  # the switches are applied in the server thread: let it finish
+        assert scout.faults.denied == {400: 2}  # MAV_CMD_COMPONENT_ARM_DISARM, twice
+        assert capture.faults.ignored == {176: mission.safety.command_retries + 1}  # DO_SET_MODE
+        assert [(g.start_s, g.offset_enu_m) for g in scout.vehicle.gps.glitches] == [
+            (20.0, (50.0, 0.0, 0.0))
+        ]
+        with pytest.raises(ConfigError, match="reject:capture: that command does not travel"):
+            apply_mavlink_faults(fleet, parse_faults(["reject:capture"], mission), mission)
+    finally:
+        asyncio.run(fleet.close())

@@ -27,6 +27,7 @@ from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle, ScaledWallClock
 __all__ = [
     "DEFAULT_SIM_SPEED",
     "PX4_SITL_BASE_PORT",
+    "apply_mavlink_faults",
     "build_mavlink_sim_fleet",
     "build_mavsdk_fleet",
 ]
@@ -123,3 +124,57 @@ def build_mavsdk_fleet(mission: Any, backend: str):
             vehicle.detect_positives = _positives_near(plants, vehicle.last_enu)
         vehicles[spec.name] = vehicle
     return Fleet(vehicles, backend, plants=plants, camera=Camera() if plants is not None else None)
+
+
+# ``aqr-fly rehearse --fault`` command names -> the MAVLink command MAVSDK sends for them
+# (MAVSDK's hold and return-to-launch are both DO_SET_MODE to PX4)
+_FAULT_COMMANDS = {
+    "arm": "arm",
+    "takeoff": "takeoff",
+    "goto": "goto",
+    "speed": "speed",
+    "gimbal": "gimbal",
+    "hold": "set-mode",
+    "rtl": "set-mode",
+    "land": "land",
+}
+
+
+def apply_mavlink_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
+    """Schedule ``rehearse --fault`` records on a ``mavlink-sim`` fleet's MAVLink endpoints.
+
+    The same faults as the in-process sim, injected where a real one would strike: the
+    link drops datagrams both ways, refused commands get MAV_RESULT_DENIED, timed-out
+    ones no COMMAND_ACK at all; GPS jumps, gusts and battery drops happen in the world.
+    """
+    from aqr_field.errors import ConfigError
+
+    server = fleet.server
+    endpoints = {e.vehicle.name: e for e in server.endpoints}
+    for f in faults:
+        kind = f["kind"]
+        if kind == "gust":
+            fleet.world.wind.add_gust(
+                f["t"], f["duration"] or 8.0, 10.0, mission.sim.wind.direction_deg
+            )
+            continue
+        if kind in ("reject", "timeout") and f["command"] not in _FAULT_COMMANDS:
+            raise ConfigError(
+                f"--fault {kind}:{f['command']}: that command does not travel "
+                "over MAVLink to the sim autopilot"
+            )
+        for name in f["vehicles"]:
+            endpoint = endpoints[name]
+            drone = endpoint.vehicle
+            if kind == "gps-jump":
+                drone.gps.add_glitch(f["t"], f["duration"] or 3.0, (50.0, 0.0, 0.0))
+            elif kind == "link-loss":
+                wall_s = (f["duration"] or 15.0) / server.speed
+                server.at_sim_time(f["t"], lambda e=endpoint, s=wall_s: e.lose_link(s))
+            elif kind == "low-battery":
+                to = mission.battery.reserve_frac
+                server.at_sim_time(f["t"], lambda d=drone, to=to: d.battery.inject_drop(to))
+            elif kind == "reject":
+                endpoint.deny_command(_FAULT_COMMANDS[f["command"]], f["n"])
+            elif kind == "timeout":
+                endpoint.ignore_command(_FAULT_COMMANDS[f["command"]], f["n"])
