@@ -41,10 +41,14 @@ __all__ = [
     "GateResult",
     "DragWindEstimator",
     "CellTracker",
+    "CELL_MARGIN_M",
 ]
 
 PX4_GPS_P_GATE = 5.0  # EKF2_GPS_P_GATE, standard deviations
 GRAVITY = 9.81
+# cell hysteresis: above the filtered position's jitter (about 0.1-0.4 m), small enough that
+# the lag at a border stays short (bench_estimation: flicker 0.99 changes per true change)
+CELL_MARGIN_M = 0.3
 
 
 @dataclass(frozen=True)
@@ -269,7 +273,7 @@ class CellTracker:
     than the margin the cell is ``None``.
     """
 
-    def __init__(self, grid, margin_m: float = 1.0):
+    def __init__(self, grid, margin_m: float = CELL_MARGIN_M):
         self.grid = grid
         self.margin_m = float(margin_m)
         self.cell: tuple[int, int] | None = None

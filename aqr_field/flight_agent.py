@@ -76,7 +76,7 @@ class FlightAgent:
         self.clock = vehicle.clock
         gps = mission.sim.gps
         self.filter = PositionFilter(gps.sigma_m or 1.0, gps.bias_sigma_m, gps.bias_tau_s)
-        self.cells = CellTracker(grid, margin_m=min(1.0, 0.1 * grid.cell_width_m))
+        self.cells = CellTracker(grid)
         self.wind = DragWindEstimator()
         self.link = LinkWatch(lost_after_s=2.0, timeout_s=mission.safety.link_loss_timeout_s)
         self.retries = mission.safety.command_retries

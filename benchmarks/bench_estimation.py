@@ -57,7 +57,7 @@ def scout_run(grid, sigma: float, bias: float, seed: int, minutes: float) -> dic
     v.takeoff(15.0)
     world.run_until(10.0)
     f = PositionFilter(sigma, bias, 30.0)
-    tracker = CellTracker(grid, margin_m=1.0)
+    tracker = CellTracker(grid)
     rng = np.random.default_rng([seed, 99])
     route = lawnmower_cells(grid.cols, grid.rows)
     k, seq, next_vel = 0, -1, 0.0
