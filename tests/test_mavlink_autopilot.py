@@ -208,3 +208,19 @@ def test_link_loss_silences_the_endpoint_then_it_comes_back(link):
     while time.monotonic() < silent_until:
         assert gcs.recv_match(blocking=True, timeout=0.1) is None
     recv(gcs, "HEARTBEAT", timeout=3)
+
+
+def test_sim_serve_prints_where_mavsdk_connects_and_refuses_bad_flags(capsys):
+    from aqr_field.cli import main
+
+    port = free_udp_port()
+    assert main(["sim", "serve", "--port", str(port), "--count", "2", "--duration", "0.3"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert f"connect MAVSDK with udpin://0.0.0.0:{port}" in out[0]
+    assert "sysid 2" in out[1] and f"udpin://0.0.0.0:{port + 1}" in out[1]
+    with pytest.raises(SystemExit) as exit_:
+        main(["sim", "serve", "--sysid", "300"])
+    assert exit_.value.code == 2
+    assert "--sysid: must be 1-254, got 300" in capsys.readouterr().err
+    assert main(["sim", "serve", "--deny", "launch"]) == 2
+    assert "--deny: unknown command 'launch'" in capsys.readouterr().err

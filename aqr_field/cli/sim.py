@@ -13,6 +13,11 @@ import math
 import time
 
 DEFAULT_LAT, DEFAULT_LON, DEFAULT_ALT = -20.5400, -47.4010, 1000.0  # the demo field's corner
+FAULT_FLAGS = (  # scheduled faults, AT in simulated seconds since start
+    ("--link-loss", "AT:SECONDS", "drop the link for SECONDS (wall clock) at sim time AT"),
+    ("--gps-glitch", "AT:METRES", "GPS fixes jump METRES east for 10 s from sim time AT"),
+    ("--battery-drop", "AT:PERCENT", "battery falls to PERCENT at sim time AT"),
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -57,36 +62,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="PX4 parameter, e.g. COM_DL_LOSS_T=5 (repeatable)",
     )
     p.add_argument("--duration", type=_float_range(0, 1e6), default=None, help="stop after S s")
-    p.add_argument(
-        "--link-loss",
-        type=_fault,
-        action="append",
-        default=[],
-        metavar="AT:SECONDS",
-        help="drop the link for SECONDS (wall clock) at sim time AT",
-    )
-    p.add_argument(
-        "--gps-glitch",
-        type=_fault,
-        action="append",
-        default=[],
-        metavar="AT:METRES",
-        help="GPS fixes jump METRES east for 10 s from sim time AT",
-    )
-    p.add_argument(
-        "--battery-drop",
-        type=_fault,
-        action="append",
-        default=[],
-        metavar="AT:PERCENT",
-        help="battery falls to PERCENT at sim time AT",
-    )
+    for flag, metavar, meaning in FAULT_FLAGS:
+        p.add_argument(
+            flag, type=_fault, action="append", default=[], metavar=metavar, help=meaning
+        )
     p.add_argument(
         "--deny",
         action="append",
         default=[],
         metavar="COMMAND",
-        help="answer COMMAND (arm, takeoff, land, rtl, set-mode, goto, gimbal) with DENIED",
+        help="answer COMMAND (arm, takeoff, land, rtl, set-mode, goto, speed, gimbal) with DENIED",
     )
     p.set_defaults(func=run)
     sim.set_defaults(func=lambda args: sim.print_help() or 2)
