@@ -72,6 +72,11 @@ def summarise(executor: Any) -> dict:
         "route": executor.route or executor.mission.scout.route,
         "resumed": executor.resume,
         "interrupted": executor.interrupted,
+        "scout_detector": any(
+            hasattr(a.vehicle, "detect_positives")
+            for a in executor.agents.values()
+            if a.role in ("scout", "both")
+        ),
         "detections": detected,
         "positives": positives,
         "detection_rate": None if not positives else round(detected / positives, 4),
@@ -106,10 +111,13 @@ def summary_table(summary: dict):
     table.add_column("figure")
     table.add_column("value", justify="right")
     det = summary["detection_rate"]
-    table.add_row(
-        "detection rate",
-        "-" if det is None else f"{det:.1%} ({summary['detections']}/{summary['positives']})",
-    )
+    if not summary.get("scout_detector", True):
+        table.add_row("detection rate", "- (the scout has no detector on a real vehicle yet)")
+    else:
+        table.add_row(
+            "detection rate",
+            "-" if det is None else f"{det:.1%} ({summary['detections']}/{summary['positives']})",
+        )
     by = ", ".join(f"{k} {v}" for k, v in sorted(summary["frames_by_source"].items()))
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")
     table.add_row("mean AQR (capture actions)", _fmt(summary["mean_aqr"]))
