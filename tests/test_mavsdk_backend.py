@@ -127,6 +127,17 @@ def test_no_autopilot_on_the_url_is_a_clear_error_naming_it():
     asyncio.run(scenario())
 
 
+def test_a_serial_port_that_does_not_exist_is_a_clear_error():
+    async def scenario() -> None:
+        v = MavsdkVehicle("px4", "serial:///dev/ttyNOSUCH0:57600")
+        with pytest.raises(
+            VehicleError, match="px4: cannot open connection 'serial:///dev/ttyNOSUCH0"
+        ):
+            await v.connect(timeout_s=1.0)
+
+    asyncio.run(scenario())
+
+
 def test_a_command_before_connect_is_refused():
     async def scenario() -> None:
         with pytest.raises(VehicleError, match="not connected"):
