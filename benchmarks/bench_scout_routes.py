@@ -8,7 +8,7 @@ and ``random`` fly the same held-out plantations in one run. Two cases:
 - foci: a field whose disease foci recur (3 foci drawn per seed); the table is trained
   on that field, the held-out plantations are new draws around the same foci.
 
-Prints mean +- sd over seeds of detection at 200 steps and of the normalised area
+Prints mean +- sd over seeds of detection at 50 and 200 steps and of the normalised area
 under the detection-vs-step curve (AUC, 1.0 = everything found at step 1), the AUC
 ratio to the lawnmower, beside the paper's 98.1 %.
 
@@ -71,8 +71,8 @@ def main() -> None:
     table = Table(title=f"Scout routes, 200-step budget, {args.seeds} seeds x "
                         f"{args.held_out} held-out fields, tables trained {args.episodes} "
                         f"episodes ({time.perf_counter() - t0:.0f} s)")
-    for col in ("fields", "route", "detection @200 %", "AUC", "AUC / lawnmower",
-                "steps to 90 %", "paper"):
+    for col in ("fields", "route", "detection @50 %", "detection @200 %", "AUC",
+                "AUC / lawnmower", "steps to 90 %", "paper @200"):
         table.add_column(col, justify="right")
     for case, res in results.items():
         lawn_auc = curve_auc(res["lawnmower"])
@@ -83,7 +83,9 @@ def main() -> None:
             reach = [int(np.argmax(c >= 0.9)) if c[-1] >= 0.9 else None for c in curves]
             reach_txt = (f"{np.mean([r for r in reach if r is not None]):.0f}"
                          if all(r is not None for r in reach) else "never (some seeds)")
-            table.add_row(case, kind, f"{det.mean():.1f} ± {det.std():.1f}",
+            early = curves[:, 50] * 100
+            table.add_row(case, kind, f"{early.mean():.1f} ± {early.std():.1f}",
+                          f"{det.mean():.1f} ± {det.std():.1f}",
                           f"{auc.mean():.3f} ± {auc.std():.3f}",
                           f"{(auc / lawn_auc).mean():.2f}", reach_txt,
                           f"{PAPER_DETECTION}" if kind == "greedy" else "")
