@@ -5,7 +5,7 @@ The capture region is the bounding box of the top-K cells (SPEC: K = 5). Two sou
 - the *prior*: the package's Q-table, ranked by ``max_a Q[s, a]`` (the paper's
   coordinator; available before take-off);
 - the *observed* ranking: cells ranked by the positives this flight's scout detected
-  in them, the table's value breaking ties.
+  in and around them (3x3 cells), the table's value breaking ties.
 
 We chose: the capture drone waits (holding, bounded by ``wait_s`` of its own clock)
 for the scout to *produce* a region, which it does once it has visited every cell of
@@ -68,10 +68,23 @@ class Coordinator:
             self._produce("observed")
 
     def observed_region(self) -> Region:
-        """Top-K cells by detections this flight; the prior's value breaks ties."""
+        """Top-K cells by detections this flight around each cell; the prior breaks ties.
+
+        A cell scores the positives detected in it and its eight neighbours (a 3x3
+        box sum), so the K best cells gather around the densest cluster and their
+        bounding box stays compact: ranked by their own counts, K cells of a
+        scattered outbreak span most of the field, and a 4 m capture camera seeing
+        4.6 m x 2.6 m finds little in a 5x5 subgrid that wide.
+        """
+        counts = np.pad(self.cell_counts, 1)
+        rows, cols = self.cell_counts.shape
+        clustered = sum(
+            counts[dr : dr + rows, dc : dc + cols] for dr in range(3) for dc in range(3)
+        )
         q = self.qtable.values.max(axis=1)
         span = float(q.max() - q.min()) or 1.0
-        score = self.cell_counts.ravel() + 0.5 * (q - q.min()) / span  # < 1 detection
+        # own detections count a little more than a neighbour's; the table's value < 0.5
+        score = clustered.ravel() + 0.5 * self.cell_counts.ravel() + 0.4 * (q - q.min()) / span
         # a table whose every action in cell s is worth score[s] ranks cells by score
         ranked = ScoutQTable(
             np.repeat(score[:, None], 5, axis=1), self.qtable.cols, self.qtable.rows
