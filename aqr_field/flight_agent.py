@@ -100,6 +100,7 @@ class FlightAgent:
         self._slow_since: float | None = None
         self._speed: float | None = None
         self.attitude: Any = None
+        self._next_row = 0.0
 
     # ------------------------------------------------------------- lifecycle
     async def start(self, timeout_s: float = 30.0) -> None:
@@ -504,62 +505,72 @@ class FlightAgent:
         return landed
 
     async def _monitor(self) -> None:
-        safety, battery = self.mission.safety, self.mission.battery
-        next_row = 0.0
+        """Failsafe checks every 0.5 s; a check that raises is journalled, never fatal."""
         while True:
             await self.clock.sleep(MONITOR_PERIOD_S)
-            now = self.clock.now()
-            verdict = self.link.check(now)
-            if verdict == "lost" and not self._link_lost:
-                self._link_lost = True
+            try:
+                self._check(self.clock.now())
+            except Exception as err:  # the watchdog must outlive any one bad sample
                 self.journal.write(
-                    "link_lost",
+                    "monitor_error",
                     vehicle=self.name,
-                    time_s=now,
-                    last_heard_s=self.link.last_heard_s,
-                    timeout_s=safety.link_loss_timeout_s,
+                    time_s=self.clock.now(),
+                    error=f"{type(err).__name__}: {err}",
                 )
-                self._fault("link_lost")
-            elif verdict == "timeout" and self.in_air and self.failsafe is None:
+
+    def _check(self, now: float) -> None:
+        safety, battery = self.mission.safety, self.mission.battery
+        verdict = self.link.check(now)
+        if verdict == "lost" and not self._link_lost:
+            self._link_lost = True
+            self.journal.write(
+                "link_lost",
+                vehicle=self.name,
+                time_s=now,
+                last_heard_s=self.link.last_heard_s,
+                timeout_s=safety.link_loss_timeout_s,
+            )
+            self._fault("link_lost")
+        elif verdict == "timeout" and self.in_air and self.failsafe is None:
+            self.trigger(
+                "link_loss",
+                "autopilot",
+                f"no telemetry for {safety.link_loss_timeout_s:g} s: the vehicle "
+                f"returns on its own (NAV_DLL_ACT = {NAV_DLL_ACT})",
+            )
+        if self.telemetry is not None and now >= self._next_row:
+            self._next_row = now + TELEMETRY_ROW_PERIOD_S
+            self._telemetry_row(now)
+        if self._link_lost or not self.in_air or self.failsafe is not None:
+            return
+        if self.phase in ("takeoff", "return", "landed"):
+            return
+        e, n = self.position
+        if not self.fence.contains_enu(e, n, self.alt_rel_m):
+            self.trigger(
+                "geofence",
+                GF_ACTION.lower(),
+                f"filtered position ({e:.1f}, {n:.1f}) m, {self.alt_rel_m:.1f} m "
+                f"is outside the fence (GF_ACTION = {GF_ACTION})",
+            )
+            return
+        if self.battery is not None:
+            need = return_energy_frac(
+                self.distance_home_m(),
+                self.alt_rel_m,
+                self.mission.speeds.cruise_m_s,
+                0.7,
+                battery.capacity_min,
+                rtl_alt_m=self.mission.altitudes.scout_m,
+            )
+            if low_battery(self.battery.remaining_frac, battery.reserve_frac, need):
                 self.trigger(
-                    "link_loss",
-                    "autopilot",
-                    f"no telemetry for {safety.link_loss_timeout_s:g} s: the vehicle "
-                    f"returns on its own (NAV_DLL_ACT = {NAV_DLL_ACT})",
+                    "low_battery",
+                    COM_LOW_BAT_ACT.lower(),
+                    f"{self.battery.remaining_frac:.0%} left, the return needs "
+                    f"{need:.0%} and the reserve is {battery.reserve_frac:.0%} "
+                    f"(COM_LOW_BAT_ACT = {COM_LOW_BAT_ACT})",
                 )
-            if self.telemetry is not None and now >= next_row:
-                next_row = now + TELEMETRY_ROW_PERIOD_S
-                self._telemetry_row(now)
-            if self._link_lost or not self.in_air or self.failsafe is not None:
-                continue
-            if self.phase in ("takeoff", "return", "landed"):
-                continue
-            e, n = self.position
-            if not self.fence.contains_enu(e, n, self.alt_rel_m):
-                self.trigger(
-                    "geofence",
-                    GF_ACTION.lower(),
-                    f"filtered position ({e:.1f}, {n:.1f}) m, {self.alt_rel_m:.1f} m "
-                    f"is outside the fence (GF_ACTION = {GF_ACTION})",
-                )
-                continue
-            if self.battery is not None:
-                need = return_energy_frac(
-                    self.distance_home_m(),
-                    self.alt_rel_m,
-                    self.mission.speeds.cruise_m_s,
-                    0.7,
-                    battery.capacity_min,
-                    rtl_alt_m=self.mission.altitudes.scout_m,
-                )
-                if low_battery(self.battery.remaining_frac, battery.reserve_frac, need):
-                    self.trigger(
-                        "low_battery",
-                        COM_LOW_BAT_ACT.lower(),
-                        f"{self.battery.remaining_frac:.0%} left, the return needs "
-                        f"{need:.0%} and the reserve is {battery.reserve_frac:.0%} "
-                        f"(COM_LOW_BAT_ACT = {COM_LOW_BAT_ACT})",
-                    )
 
     def _telemetry_row(self, now: float) -> None:
         fix = self.last_fix
