@@ -218,3 +218,14 @@ def test_killed_mid_mission_then_resumed_loses_and_duplicates_no_frame(tmp_path)
     for r in index:  # every frame has its label and image on disk
         assert (run / "dataset" / r["label"]).is_file()
         assert (run / "dataset" / r["image"]).is_file()
+
+
+def test_blown_out_of_the_fence_triggers_gf_action_and_returns(tmp_path):
+    # 15 m/s mean wind + a 10 m/s gust for 20 s: beyond what 35 deg of tilt can hold, so
+    # the wind carries the drones out of the fence; GF_ACTION brings them back once it eases
+    path = small(tmp_path, capture_steps=3, wind=15.0)
+    run = tmp_path / "run"
+    summary, fleet, ex = fly(path, run, setup=with_faults("gust@30+20"))
+    fs = events_of(run, "failsafe")
+    assert {e["failsafe"] for e in fs} == {"geofence"} and fs[0]["action"] == "rtl"
+    assert inside_fence_and_landed(fleet, ex.mission) == {"scout": True, "capture": True}
