@@ -156,6 +156,18 @@ class MissionExecutor:
                     f"--resume: {self.run_dir} is a run of mission "
                     f"{first.get('mission')!r}, not {self.mission.name!r}"
                 )
+            recorded = first.get("sim")
+            if recorded is not None and recorded != self._sim_settings():
+                raise ConfigError(
+                    f"--resume: {self.run_dir} was flown with sim settings {recorded}, not "
+                    f"{self._sim_settings()}; resume with the same --seed/--wind/--gps-sigma"
+                )
+            recorded_route = first.get("route")
+            if self.route is not None and recorded_route not in (None, self.route):
+                raise ConfigError(
+                    f"--resume: the run flew the {recorded_route} route, not --route {self.route}"
+                )
+            self.route = self.route or recorded_route
             if state.finished:
                 raise ConfigError(f"--resume: the run in {self.run_dir} already finished")
         journal = Journal(path)
@@ -224,6 +236,11 @@ class MissionExecutor:
                 for a in self.agents.values()
             },
         )
+
+    def _sim_settings(self) -> dict:
+        """The simulator settings a resumed run must share (the same field and noise)."""
+        sim = self.mission.sim
+        return {"seed": sim.seed, "wind_m_s": sim.wind.mean_m_s, "gps_sigma_m": sim.gps.sigma_m}
 
     def _now(self) -> float:
         first = next(iter(self.vehicles.values()))
@@ -319,6 +336,7 @@ class MissionExecutor:
             wall=time.time(),
             recovered_frames=self.recovered_frames,
             route=self.route or self.mission.scout.route,
+            sim=self._sim_settings(),
         )
         coordinator = Coordinator(
             self.package.qtable,

@@ -159,3 +159,13 @@ def test_ctrl_c_returns_and_lands_every_vehicle(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"]
     assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
+
+
+def test_resume_needs_the_same_sim_settings(mission, tmp_path, capsys):
+    out = tmp_path / "run"
+    flags = ["--no-images", "--no-report"]
+    assert main(["rehearse", str(mission), "--out", str(out), "--seed", "4", *flags]) == 0
+    capsys.readouterr()
+    assert main(["rehearse", str(mission), "--resume", str(out), "--seed", "5", *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--seed" in err[0]
