@@ -95,6 +95,17 @@ def test_gate_rejects_a_50_m_jump_and_resets_after_too_many():
     assert f.rejected == 24
 
 
+def estimate_wind(world, v, until_s: float):
+    """Feed the drone's velocity and tilt to a fresh estimator until ``until_s``."""
+    est = DragWindEstimator(drag_per_s=v.limits.drag_per_s)
+    w = None
+    while world.clock.now() < until_s:
+        world.step()
+        roll, pitch = v.attitude_deg()
+        w = est.update(world.clock.now(), v.vel[0], v.vel[1], roll, pitch, v.yaw_deg)
+    return w
+
+
 def test_drag_wind_estimate_matches_the_sim_wind():
     wind = Wind(4.0, 270.0, gust_sigma_m_s=0.3, gust_tau_s=5.0, rng=1)
     world = World(-20.54, -47.40, 1000.0, wind=wind, seed=1)
@@ -102,21 +113,13 @@ def test_drag_wind_estimate_matches_the_sim_wind():
     v.arm()
     v.takeoff(10.0)
     world.run_until(15.0)
-    est = DragWindEstimator(drag_per_s=v.limits.drag_per_s)
-    while world.clock.now() < 60.0:
-        world.step()
-        roll, pitch = v.attitude_deg()
-        w = est.update(world.clock.now(), v.vel[0], v.vel[1], roll, pitch, v.yaw_deg)
+    w = estimate_wind(world, v, 60.0)
     assert w is not None
     assert w[0] == pytest.approx(4.0, abs=0.7) and w[1] == pytest.approx(0.0, abs=0.7)
     # the same with the drone yawed 90 deg: the body-to-ENU rotation is right
     v.goto(0.0, 0.0, 10.0, yaw_deg=90.0)
     world.run_until(90.0)
-    est = DragWindEstimator(drag_per_s=v.limits.drag_per_s)
-    while world.clock.now() < 130.0:
-        world.step()
-        roll, pitch = v.attitude_deg()
-        w = est.update(world.clock.now(), v.vel[0], v.vel[1], roll, pitch, v.yaw_deg)
+    w = estimate_wind(world, v, 130.0)
     assert w[0] == pytest.approx(4.0, abs=0.7) and w[1] == pytest.approx(0.0, abs=0.7)
 
 
