@@ -41,6 +41,13 @@ class Journal:
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
+        if self.path.exists():
+            raw = self.path.read_bytes()
+            if raw and not raw.endswith(b"\n"):  # torn by a kill mid-write: cut it off,
+                with open(self.path, "r+b") as fh:  # or the next event would join it
+                    fh.truncate(raw.rfind(b"\n") + 1)
+                    fh.flush()
+                    os.fsync(fh.fileno())
         self._fh = open(self.path, "ab")  # noqa: SIM115 - held open for the run
         self.count = 0
 

@@ -229,3 +229,19 @@ def test_blown_out_of_the_fence_triggers_gf_action_and_returns(tmp_path):
     fs = events_of(run, "failsafe")
     assert {e["failsafe"] for e in fs} == {"geofence"} and fs[0]["action"] == "rtl"
     assert inside_fence_and_landed(fleet, ex.mission) == {"scout": True, "capture": True}
+
+
+def test_a_journal_torn_by_a_kill_is_cut_before_appending(tmp_path):
+    from aqr_field.journal import Journal
+
+    path = tmp_path / "journal.jsonl"
+    j = Journal(path)
+    j.write("run_start", mission="m")
+    j.write("frame", frame_id="capture-s000")
+    j.close()
+    with open(path, "ab") as fh:
+        fh.write(b'{"ev":"frame","frame_id":"capt')  # the kill hit mid-line
+    j = Journal(path)
+    j.write("resume", mission="m")
+    j.close()
+    assert [e["ev"] for e in read_journal(path)] == ["run_start", "frame", "resume"]
