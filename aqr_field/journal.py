@@ -36,18 +36,24 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def _cut_torn_tail(path: Path) -> None:
+    """Drop a last line a kill left half written, or the next append would join it."""
+    if not path.exists():
+        return
+    raw = path.read_bytes()
+    if raw and not raw.endswith(b"\n"):
+        with open(path, "r+b") as fh:
+            fh.truncate(raw.rfind(b"\n") + 1)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
 class Journal:
     """Append events to ``path``; every ``write`` is durable when it returns."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
-        if self.path.exists():
-            raw = self.path.read_bytes()
-            if raw and not raw.endswith(b"\n"):  # torn by a kill mid-write: cut it off,
-                with open(self.path, "r+b") as fh:  # or the next event would join it
-                    fh.truncate(raw.rfind(b"\n") + 1)
-                    fh.flush()
-                    os.fsync(fh.fileno())
+        _cut_torn_tail(self.path)
         self._fh = open(self.path, "ab")  # noqa: SIM115 - held open for the run
         self.count = 0
 
@@ -153,6 +159,7 @@ class TelemetryCsv:
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
+        _cut_torn_tail(self.path)
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._fh = open(self.path, "a", newline="")  # noqa: SIM115 - held open for the run
         self._w = csv.writer(self._fh)
