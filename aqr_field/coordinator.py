@@ -38,14 +38,13 @@ class Coordinator:
         journal: Any,
         clock: Any,
         wait_s: float = HANDOVER_WAIT_S,
-        detected: set[int] | None = None,
     ):
         self.qtable = qtable
         self.k = k
         self.journal = journal
         self.clock = clock
         self.wait_s = wait_s
-        self.detected: set[int] = set(detected or ())
+        self.detected: set[int] = set()
         self.cell_counts = np.zeros((qtable.rows, qtable.cols))
         self.prior = qtable.top_k_region(k)
         self._prior_cells = set(self.prior.cells)

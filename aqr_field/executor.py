@@ -344,8 +344,9 @@ class MissionExecutor:
             journal,
             next(iter(self.vehicles.values())).clock,
             wait_s=self.handover_wait_s,
-            detected=state.detected,
         )
+        for cell, plants in state.detections:  # the scout's tally so far, for the ranking
+            coordinator.add_detections(plants, None if cell is None else tuple(cell))
         self.ctx = RunContext(
             self.mission,
             self.package,

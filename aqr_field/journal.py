@@ -92,6 +92,7 @@ class ResumeState:
     scout_steps_done: int = 0
     route_start: tuple[int, int] | None = None
     detected: set[int] = field(default_factory=set)
+    detections: list[tuple[list | None, list[int]]] = field(default_factory=list)
     capture_steps_done: int = 0
     capture_sub_cell: tuple[int, int] | None = None
     region: dict | None = None
@@ -112,6 +113,7 @@ class ResumeState:
                 s.scout_steps_done = max(s.scout_steps_done, int(e["index"]) + 1)
             elif ev == "detection":
                 s.detected.update(int(p) for p in e["plants"])
+                s.detections.append((e.get("cell"), [int(p) for p in e["plants"]]))
             elif ev == "capture_step":
                 s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
                 s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
