@@ -2,7 +2,7 @@
 
 Mirrors the training environment (``training.capture_env``): the subgrid's cell
 centres over the region at capture altitude, start in the centre cell, camera at
-nadir, yaw north; N/S/E/W move one subcell (a move off the subgrid stays), CAPTURE
+nadir, yaw along the rows (north for a north-aligned field, as in training); N/S/E/W move one subcell (a move off the subgrid stays), CAPTURE
 takes a frame. The state (Eq. 2) uses the scout cell under the *filtered* position.
 A positive plant framed for the first time gets the orbital inspection
 (``planning.plan_orbit``, 12 frames) once; frames are committed through the
@@ -158,7 +158,12 @@ async def orbit_plant(agent: Any, ctx: Any, plant: int, return_to: tuple[float, 
         await agent.fly_to(last.east, last.north, m.altitudes.capture_m, tol_m=1.0, speed_m_s=speed)
     await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
     await agent.fly_to(
-        return_to[0], return_to[1], m.altitudes.capture_m, yaw_deg=0.0, tol_m=1.0, speed_m_s=speed
+        return_to[0],
+        return_to[1],
+        m.altitudes.capture_m,
+        yaw_deg=agent.grid.heading_deg,
+        tol_m=1.0,
+        speed_m_s=speed,
     )
     agent.phase = "capture"
 
@@ -189,7 +194,9 @@ async def run_capture(agent: Any, ctx: Any) -> None:
         return float(e), float(n)
 
     alt, speed = m.altitudes.capture_m, m.speeds.capture_m_s
-    await agent.fly_to(*centre(sub), alt, yaw_deg=0.0, tol_m=1.0, speed_m_s=speed)
+    await agent.fly_to(
+        *centre(sub), alt, yaw_deg=agent.grid.heading_deg, tol_m=1.0, speed_m_s=speed
+    )
     await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
     for step in range(ctx.resume.capture_steps_done, m.capture.steps):
         cell = agent.cell
@@ -232,7 +239,9 @@ async def run_capture(agent: Any, ctx: Any) -> None:
             nxt = (sub[0] + _MOVES[action][0], sub[1] + _MOVES[action][1])
             if 0 <= nxt[0] < nc and 0 <= nxt[1] < nr:
                 sub = nxt
-                await agent.fly_to(*centre(sub), alt, yaw_deg=0.0, tol_m=1.0, speed_m_s=speed)
+                await agent.fly_to(
+                    *centre(sub), alt, yaw_deg=agent.grid.heading_deg, tol_m=1.0, speed_m_s=speed
+                )
         journal.write(
             "capture_step",
             vehicle=agent.name,
