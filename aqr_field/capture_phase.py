@@ -2,11 +2,12 @@
 
 Mirrors the training environment (``training.capture_env``): the subgrid's cell
 centres over the region at capture altitude, start in the centre cell, camera at
-nadir, yaw along the rows (north for a north-aligned field, as in training); N/S/E/W move one subcell (a move off the subgrid stays), CAPTURE
-takes a frame. The state (Eq. 2) uses the scout cell under the *filtered* position.
-A positive plant framed for the first time gets the orbital inspection
-(``planning.plan_orbit``, 12 frames) once; frames are committed through the
-``DatasetWriter`` and journalled, so a resumed run skips what is already done.
+nadir, yaw along the rows (north for a north-aligned field, as in training);
+N/S/E/W move one subcell (a move off the subgrid stays), CAPTURE takes a frame.
+The state (Eq. 2) uses the scout cell under the *filtered* position. A positive
+plant framed for the first time gets the orbital inspection (``planning.plan_orbit``,
+12 frames) once; frames are committed through the ``DatasetWriter`` and journalled,
+so a resumed run skips what is already done.
 """
 
 from __future__ import annotations
