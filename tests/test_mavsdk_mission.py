@@ -38,7 +38,9 @@ def mavlink_run(tmp_path_factory):
     diseased = []
 
     def setup(fleet, mission):
-        diseased.extend(plant_disease_under_region(fleet, mission))
+        # a diseased patch wide enough that the region the coordinator picks around it
+        # (wall-clock handover timing varies) has positives under its centre
+        diseased.extend(plant_disease_under_region(fleet, mission, radius_m=9.0))
 
     folder = tmp_path_factory.mktemp("mavlink-pair")
     summary, fleet, executor, run_dir = fly_mavlink(folder, setup, scout_steps=14, capture_steps=1)
