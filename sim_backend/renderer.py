@@ -32,7 +32,7 @@ import functools
 import cv2
 import numpy as np
 
-__all__ = ["render", "NEAR_M", "CANOPY_RING", "canopy_volume_points"]
+__all__ = ["render", "visible_fractions", "NEAR_M", "CANOPY_RING", "canopy_volume_points"]
 
 NEAR_M = 0.01  # near clipping plane, metres in front of the lens (as aqr_field.camera)
 CANOPY_RING = 24  # samples around the cylinder's top and bottom circles
@@ -44,6 +44,12 @@ _SHIFT = 4  # sub-pixel bits for cv2 polygon drawing
 _SCALE = 1 << _SHIFT
 _PLAIN_GREY = (128, 128, 128)
 _TINY_PX = 6  # plants smaller than this on screen are drawn as a flat silhouette
+# The ground (texture, sky, haze, shadows) is drawn at no more than this many pixels and
+# scaled up: its texture (1 cm a pixel) is coarser than a 1080p pixel at capture height
+# (2.4 mm at 4 m), so half-resolution ground loses nothing there, at a quarter of the
+# cost of the warp that dominates a frame. Plants are always drawn at full resolution.
+_GROUND_MAX_PX = 1_100_000
+_GRAIN_PAD = 32  # the cached sensor grain is this much larger; each frame takes a window
 
 # base BGR colours per stage code (seedling .. dead), before lighting
 _STAGE_BASE = np.array(
@@ -222,34 +228,37 @@ def _visible(K, R, t, plants, width, height) -> np.ndarray:
     return np.flatnonzero(inside)
 
 
+def _hull_roi(hull: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
+    """The pixel rectangle ``(x0, y0, x1, y1)`` a sub-pixel hull covers in the image."""
+    bx, by, bw, bh = cv2.boundingRect(hull)
+    x0, y0 = max(bx >> _SHIFT, 0), max(by >> _SHIFT, 0)
+    x1, y1 = min(((bx + bw) >> _SHIFT) + 2, width), min(((by + bh) >> _SHIFT) + 2, height)
+    return None if x1 <= x0 or y1 <= y0 else (x0, y0, x1, y1)
+
+
 def _plant_rng(x: float, y: float) -> np.random.Generator:
     """Same leaves for the same plant in every frame: seeded by its position (cm)."""
     return np.random.default_rng([int(round(v * 100)) & 0xFFFFFFFF for v in (x, y)])
 
 
 def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
-    """Draw one plant; return its silhouette (pixel hull, 4 sub-pixel bits) and its area in
-    the image (pixels), or None when nothing of it is in the image."""
+    """Draw one plant (nothing when none of it is in the image)."""
     hull = _clipped_hull(K, R, t, canopy_volume_points(x, y, hgt, rad))
-    if hull is None:
-        return None
-    height, width = img.shape[:2]
-    bx, by, bw, bh = cv2.boundingRect(hull)
-    x0, y0 = max(bx >> _SHIFT, 0), max(by >> _SHIFT, 0)
-    x1, y1 = min(((bx + bw) >> _SHIFT) + 2, width), min(((by + bh) >> _SHIFT) + 2, height)
-    if x1 <= x0 or y1 <= y0:
-        return None
+    box = None if hull is None else _hull_roi(hull, img.shape[1], img.shape[0])
+    if box is None:
+        return
+    x0, y0, x1, y1 = box
+    bw, bh = cv2.boundingRect(hull)[2:]
     base = _STAGE_BASE[stage]
     dead = stage == 6
     if max(bw, bh) < _TINY_PX * _SCALE:  # a few pixels: leaves would not show
         colour = base * ambient * (1.0 if dead else 0.9)
         cv2.fillPoly(img, [hull], tuple(colour), cv2.LINE_AA, _SHIFT)
-        return hull, max(1.0, cv2.contourArea(hull) / _SCALE**2)
+        return
     local = hull - np.array([[x0 * _SCALE, y0 * _SCALE]], np.int32)
     roi = img[y0:y1, x0:x1]
     mask = np.zeros(roi.shape[:2], np.uint8)
     cv2.fillPoly(mask, [local], 255, cv2.LINE_8, _SHIFT)
-    area = cv2.countNonZero(mask)
     if dead:  # leafless: ground shows through a thin veil
         veil = roi.copy()
         cv2.fillPoly(veil, [local], tuple(base * ambient), cv2.LINE_AA, _SHIFT)
@@ -316,11 +325,10 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
         cv2.polylines(canvas, [local], True, _TWIG, thick, cv2.LINE_AA, _SHIFT)
     if not dead:
         cv2.copyTo(canvas, mask, roi)
-    return hull, area
 
 
-def _draw_shadows(img, K, R, t, plants, idx, sun) -> None:
-    """Darken the ground where each plant's cylinder blocks the sun."""
+def _draw_shadows(img, K, R, t, plants, idx, sun, blur_px: float = 2.0) -> None:
+    """Darken the ground where each plant's cylinder blocks the sun (edges ``blur_px`` soft)."""
     if sun[2] <= 0.05 or len(idx) == 0:
         return
     mask = np.zeros(img.shape[:2], np.uint8)
@@ -334,7 +342,7 @@ def _draw_shadows(img, K, R, t, plants, idx, sun) -> None:
         hull = _clipped_hull(K, R, t, np.vstack([pts, top]))
         if hull is not None:
             cv2.fillPoly(mask, [hull], 255, cv2.LINE_8, _SHIFT)
-    mask = cv2.GaussianBlur(mask, (0, 0), 2.0)
+    mask = cv2.GaussianBlur(mask, (0, 0), blur_px)
     keep = cv2.cvtColor(255 - (mask * 0.45).astype(np.uint8), cv2.COLOR_GRAY2BGR)
     cv2.multiply(img, keep, dst=img, scale=1.0 / 255.0)
 
@@ -353,10 +361,10 @@ def _colour_jitter(img, rng, noise: bool) -> None:
     lut = np.stack([np.clip(255.0 * (levels**gamma) * g, 0, 255) for g in gains], axis=-1)
     cv2.LUT(img, lut.astype(np.uint8).reshape(256, 1, 3), dst=img)
     if noise:
-        grain = _grain(img.shape)
-        flip = int(rng.integers(-1, 3))  # one of four mirror images of the cached grain
-        grain = grain if flip == 2 else cv2.flip(grain, flip)
-        cv2.add(img, grain, dst=img, dtype=cv2.CV_8U)
+        h, w = img.shape[:2]
+        grain = _grain((h + _GRAIN_PAD, w + _GRAIN_PAD) + img.shape[2:])
+        dy, dx = (int(v) for v in rng.integers(0, _GRAIN_PAD + 1, 2))  # a window per frame
+        cv2.add(img, grain[dy : dy + h, dx : dx + w], dst=img, dtype=cv2.CV_8U)
 
 
 def render(
@@ -425,8 +433,20 @@ def render(
         img[:] = _PLAIN_GREY
     else:
         haze = (200, 205, 210)
-        _draw_ground(img, K, R, t, row_heading_deg, _row_phase(plants, row_heading_deg), haze)
-        _draw_shadows(img, K, R, t, plants, idx, sun)
+        phase = _row_phase(plants, row_heading_deg)
+        scale = min(1.0, float(np.sqrt(_GROUND_MAX_PX / (width * height))))
+        if scale > 0.99:
+            _draw_ground(img, K, R, t, row_heading_deg, phase, haze)
+            _draw_shadows(img, K, R, t, plants, idx, sun)
+        else:
+            gw, gh = max(1, round(width * scale)), max(1, round(height * scale))
+            sx, sy = gw / width, gh / height
+            # pixel centres map as cv2.resize maps them: u' + 0.5 = s (u + 0.5)
+            S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+            ground = np.empty((gh, gw, 3), np.uint8)
+            _draw_ground(ground, S @ K, R, t, row_heading_deg, phase, haze)
+            _draw_shadows(ground, S @ K, R, t, plants, idx, sun, blur_px=2.0 * sx)
+            cv2.resize(ground, (width, height), dst=img, interpolation=cv2.INTER_LINEAR)
     if len(idx):
         x = np.asarray(plants.x_m, float)[idx]
         y = np.asarray(plants.y_m, float)[idx]
@@ -434,20 +454,57 @@ def render(
         rad = np.asarray(plants.canopy_radius_m, float)[idx]
         stage = np.asarray(plants.stage)[idx].astype(int)
         depth = (np.column_stack([x, y, hgt / 2]) @ R.T + t)[:, 2]
-        owner = np.zeros((height, width), np.int32) if visibility else None
-        area = np.zeros(len(idx))
         for j in np.argsort(-depth):  # painter's order: far to near
-            drawn = _draw_plant(
-                img, K, R, t, cam_pos, x[j], y[j], hgt[j], rad[j], stage[j], sun, ambient
-            )
-            if drawn is not None and owner is not None:
-                cv2.fillPoly(owner, [drawn[0]], int(j) + 1, cv2.LINE_8, _SHIFT)
-                area[j] = drawn[1]
+            _draw_plant(img, K, R, t, cam_pos, x[j], y[j], hgt[j], rad[j], stage[j], sun, ambient)
     _colour_jitter(img, rng, noise=background == "field")
     if not visibility:
         return img
+    return img, visible_fractions(K, R, t, width, height, plants)
+
+
+def visible_fractions(
+    camera_K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int, plants
+) -> np.ndarray:
+    """Per plant, the share of its in-image silhouette that no nearer plant covers.
+
+    The silhouettes ``render`` draws, filled far to near into an owner buffer without
+    any pixels: cheap enough to run for every frame, drawn or not, so labels of plants
+    hidden behind others can be dropped the same way with or without images.
+
+    Parameters
+    ----------
+    camera_K, R, t, width, height, plants
+        As for ``render`` (pixels; world ENU -> camera, metres; plant map).
+
+    Returns
+    -------
+    (n,) float
+        In [0, 1]; 0 for plants with nothing in the image.
+    """
+    K = np.asarray(camera_K, float)
+    R = np.asarray(R, float)
+    t = np.asarray(t, float).reshape(3)
     visible = np.zeros(len(np.asarray(plants.x_m)))
-    if len(idx):
-        seen = np.bincount(owner.ravel(), minlength=len(idx) + 1)[1:]
-        visible[idx] = np.where(area > 0, seen / np.maximum(area, 1), 0.0)
-    return img, np.clip(visible, 0.0, 1.0)
+    idx = _visible(K, R, t, plants, width, height)
+    if not len(idx):
+        return visible
+    x = np.asarray(plants.x_m, float)[idx]
+    y = np.asarray(plants.y_m, float)[idx]
+    hgt = np.asarray(plants.height_m, float)[idx]
+    rad = np.asarray(plants.canopy_radius_m, float)[idx]
+    depth = (np.column_stack([x, y, hgt / 2]) @ R.T + t)[:, 2]
+    owner = np.zeros((height, width), np.int32)
+    area = np.zeros(len(idx))
+    for j in np.argsort(-depth):  # painter's order: far to near, as drawn
+        hull = _clipped_hull(K, R, t, canopy_volume_points(x[j], y[j], hgt[j], rad[j]))
+        box = None if hull is None else _hull_roi(hull, width, height)
+        if box is None:
+            continue
+        x0, y0, x1, y1 = box
+        roi = owner[y0:y1, x0:x1]
+        local = hull - np.array([[x0 * _SCALE, y0 * _SCALE]], np.int32)
+        cv2.fillPoly(roi, [local], int(j) + 1, cv2.LINE_8, _SHIFT)
+        area[j] = np.count_nonzero(roi == j + 1)  # its whole in-image silhouette, before cover
+    seen = np.bincount(owner.ravel(), minlength=len(idx) + 1)[1:]
+    visible[idx] = np.where(area > 0, seen / np.maximum(area, 1), 0.0)
+    return np.clip(visible, 0.0, 1.0)

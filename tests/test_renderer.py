@@ -11,7 +11,7 @@ import pytest
 from aqr_field.camera import Camera, camera_extrinsics, project_plants
 from aqr_field.vehicle import CameraPoseStamp
 from sim_backend.plantation import STAGE_SIZE_M, STAGES, generate_plantation
-from sim_backend.renderer import render
+from sim_backend.renderer import render, visible_fractions
 
 CAMERA = Camera(960, 540)  # half of 1080p keeps the test fast; same 60 deg FoV
 
@@ -158,3 +158,49 @@ def test_visibility_says_which_plants_are_hidden_behind_others():
     R, t = camera_extrinsics(CameraPoseStamp(1.75, 3.0, 12.0, 0.0, -90.0))
     _, visible = render(K, R, t, 480, 270, plants, 0, background="plain", visibility=True)
     assert np.all(visible > 0.99)
+
+
+def test_visible_fractions_need_no_pixels_and_hold_at_any_grid_size():
+    mature = STAGES.index("mature")
+    h, r = STAGE_SIZE_M[mature]
+    plants = SimpleNamespace(
+        x_m=np.array([0.0, 0.0, 1.2, 3.5]),
+        y_m=np.array([1.5, 3.0, 4.5, 3.0]),
+        height_m=np.full(4, h),
+        canopy_radius_m=np.full(4, r),
+        stage=np.full(4, mature, dtype=np.int8),
+    )
+    pose = CameraPoseStamp(0.0, -2.0, 0.9, 0.0, 0.0)  # low, behind the row, level
+    R, t = camera_extrinsics(pose)
+    shares = []
+    for w, hgt in ((1920, 1080), (960, 540)):
+        shares.append(visible_fractions(Camera(w, hgt).intrinsics(), R, t, w, hgt, plants))
+    _, drawn = render(
+        Camera(960, 540).intrinsics(),
+        R,
+        t,
+        960,
+        540,
+        plants,
+        0,
+        background="plain",
+        visibility=True,
+    )
+    assert np.array_equal(drawn, shares[1])  # the same silhouettes render draws
+    assert np.allclose(shares[0], shares[1], atol=0.02)
+    assert shares[1][0] == pytest.approx(1.0) and shares[1][3] == pytest.approx(1.0)
+    assert shares[1][1] == 0.0  # straight behind the first: hidden
+    assert 0.3 < shares[1][2] < 0.6  # off to one side behind it: partly in sight
+
+
+def test_half_resolution_ground_looks_like_the_full_resolution_one(monkeypatch):
+    import sim_backend.renderer as renderer
+
+    cam = Camera()
+    plants = generate_plantation(0, rows=3, plants_per_row=6)
+    R, t = camera_extrinsics(CameraPoseStamp(3.5, 4.0, 4.0, 0.0, -90.0))
+    fast = render(cam.intrinsics(), R, t, 1920, 1080, plants, 5)
+    monkeypatch.setattr(renderer, "_GROUND_MAX_PX", 10**9)
+    full = render(cam.intrinsics(), R, t, 1920, 1080, plants, 5)
+    diff = np.abs(fast.astype(int) - full.astype(int))
+    assert diff.mean() < 4.0  # grain is sigma 3 levels: the ground is the same picture
