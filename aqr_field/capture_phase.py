@@ -8,11 +8,18 @@ The state (Eq. 2) uses the scout cell under the *filtered* position. A positive
 plant framed for the first time gets the orbital inspection (``planning.plan_orbit``,
 12 frames) once; frames are committed through the ``DatasetWriter`` and journalled,
 so a resumed run skips what is already done.
+
+Frames are committed off the flight loop (``FrameCommits``): the simulator's pixels are
+drawn, encoded and written on a worker thread while both drones fly on, and the
+phase's journal entries keep their order behind the frames they follow.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -20,12 +27,98 @@ import numpy as np
 from aqr_field.aqr import frame_aqr
 from aqr_field.policy.capture_state import capture_state_at
 
-__all__ = ["run_capture", "ORBIT_TRIGGER_M"]
+__all__ = ["run_capture", "FrameCommits", "ORBIT_TRIGGER_M", "MAX_PENDING_FRAMES"]
 
 _MOVES = ((0, 1), (0, -1), (1, 0), (-1, 0))  # N, S, E, W
 CAPTURE = 4
 ORBIT_TRIGGER_M = 4.0  # a framed positive this close (filtered position) gets its orbit
 YAW_SETTLE_DEG = 5.0
+MAX_PENDING_FRAMES = 16  # frames waiting to be drawn and written before the flight waits
+
+
+async def _wait_still(agent: Any, work: Any) -> Any:
+    """Await wall-clock work; a simulated clock stands still meanwhile (real time does not)."""
+    pause = getattr(agent.clock, "pause_while", None)
+    return await (pause(work) if pause is not None else work)
+
+
+class FrameCommits:
+    """The capture phase's frames, committed on a worker thread, journal entries in order.
+
+    A frame is journalled only once its label, image and index line are on disk, and
+    every journal entry the phase makes after a frame is written after that frame's
+    entry, so the journal never says a step is done before its frame is (a run killed
+    with frames in the queue re-takes them on ``--resume``; the dataset's own commit
+    protocol drops their half-written files). When more than ``max_pending`` frames
+    wait, and when the phase ends or is cancelled, the flight waits for the queue on
+    ``_wait_still``: in the simulator the world stands still meanwhile, so the flight
+    does not depend on how fast frames are drawn. OpenCV releases the GIL while it
+    draws and encodes, so the simulation mostly runs beside the worker.
+    """
+
+    def __init__(self, agent: Any, ctx: Any, max_pending: int = MAX_PENDING_FRAMES):
+        self.agent, self.ctx, self.max_pending = agent, ctx, max_pending
+        self._queue: asyncio.Queue = asyncio.Queue()
+        self._frames: deque[asyncio.Future] = deque()
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"{agent.name}-frames")
+        self._error: BaseException | None = None
+        self._task = asyncio.get_running_loop().create_task(
+            self._drain(), name=f"{agent.name}-frames"
+        )
+
+    def journal(self, ev: str, **fields: Any) -> None:
+        """A journal entry, written after every frame queued before it."""
+        self._raise()
+        self._queue.put_nowait(("event", ev, fields))
+
+    async def frame(self, write: Any, fields: dict) -> None:
+        """Queue ``write()`` (draws and commits one frame to the dataset, returns whether it
+        holds an image), then its journal entry ``frame`` with ``fields``."""
+        self._raise()
+        while self._frames and self._frames[0].done():
+            self._frames.popleft()
+        if len(self._frames) >= self.max_pending:
+            await _wait_still(self.agent, asyncio.shield(self._frames[0]))
+            self._raise()
+        done = asyncio.get_running_loop().create_future()
+        self._frames.append(done)
+        self._queue.put_nowait(("frame", (write, done), fields))
+
+    async def close(self) -> None:
+        """Wait until everything queued is on disk and journalled; re-raise a failed write."""
+        try:
+            if not self._task.done():
+                await _wait_still(self.agent, asyncio.shield(self._queue.join()))
+        finally:
+            self._task.cancel()
+            self._pool.shutdown(wait=False)
+        self._raise()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    async def _drain(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            kind, payload, fields = await self._queue.get()
+            try:
+                if self._error is not None:  # after a failed frame nothing more is journalled
+                    continue
+                if kind == "event":
+                    self.ctx.journal.write(payload, **fields)
+                    continue
+                write, done = payload
+                try:
+                    image = await loop.run_in_executor(self._pool, write)
+                    record = self.ctx.journal.write("frame", image=image, **fields)
+                    self.ctx.frames[fields["frame_id"]] = record
+                except Exception as err:
+                    self._error = err
+                finally:
+                    done.set_result(None)
+            finally:
+                self._queue.task_done()
 
 
 def subgrid_centres(grid: Any, region: Any, n_cols: int, n_rows: int) -> tuple[np.ndarray, ...]:
@@ -52,9 +145,9 @@ async def _settle_yaw(agent: Any, yaw_deg: float, timeout_s: float = 4.0) -> Non
 
 
 async def take_frame(
-    agent: Any, ctx: Any, frame_id: str, source: str, **meta: Any
+    agent: Any, ctx: Any, commits: FrameCommits, frame_id: str, source: str, **meta: Any
 ) -> tuple[float, list[int]]:
-    """Capture, label, commit and journal one frame; returns (AQR, positive plant ids).
+    """Capture and label one frame and queue its commit; returns (AQR, positive plant ids).
 
     A frame already committed (a resumed run) is not taken again: its AQR and
     positives come from the journal.
@@ -66,23 +159,28 @@ async def take_frame(
     projected = frame.ground_truth_boxes is None
     boxes = frame.ground_truth_boxes if not projected else ctx.project(agent, frame)
     aqr = frame_aqr(boxes)
-    ctx.writer.write_frame(
-        frame.image,
-        boxes,
-        source=source,
-        pose=frame.pose,
-        lat=frame.lat_deg,
-        lon=frame.lon_deg,
-        alt_rel=frame.alt_rel_m,
-        time_s=frame.time_s,
-        aqr=aqr,
-        mission=ctx.mission.name,
-        projected=projected,
-        frame_id=frame_id,
-    )
+    render = frame.meta.get("render")
+
+    def write() -> bool:
+        image = render() if frame.image is None and render is not None else frame.image
+        ctx.writer.write_frame(
+            image,
+            boxes,
+            source=source,
+            pose=frame.pose,
+            lat=frame.lat_deg,
+            lon=frame.lon_deg,
+            alt_rel=frame.alt_rel_m,
+            time_s=frame.time_s,
+            aqr=aqr,
+            mission=ctx.mission.name,
+            projected=projected,
+            frame_id=frame_id,
+        )
+        return image is not None
+
     positives = [int(b.plant_id) for b in boxes if b.positive]
-    record = ctx.journal.write(
-        "frame",
+    fields = dict(
         vehicle=agent.name,
         frame_id=frame_id,
         source=source,
@@ -97,15 +195,18 @@ async def take_frame(
             frame.pose.pitch_deg,
         ],
         filtered=list(agent.position),
-        image=frame.image is not None,
         time_s=frame.time_s,
         **meta,
     )
-    ctx.frames[frame_id] = record
+    if "hidden_plants" in frame.meta:  # in view but covered by nearer plants: not labelled
+        fields["hidden"] = frame.meta["hidden_plants"]
+    await commits.frame(write, fields)
     return aqr, positives
 
 
-async def orbit_plant(agent: Any, ctx: Any, plant: int, return_to: tuple[float, float]) -> None:
+async def orbit_plant(
+    agent: Any, ctx: Any, commits: FrameCommits, plant: int, return_to: tuple[float, float]
+) -> None:
     """The 12-frame orbital inspection around ``plant`` (once per plant)."""
     from aqr_field.planning import plan_orbit
 
@@ -124,7 +225,7 @@ async def orbit_plant(agent: Any, ctx: Any, plant: int, return_to: tuple[float, 
         grid=agent.grid,
     )
     agent.phase = "orbit"
-    ctx.journal.write(
+    commits.journal(
         "orbit_start",
         vehicle=agent.name,
         plant=plant,
@@ -144,6 +245,7 @@ async def orbit_plant(agent: Any, ctx: Any, plant: int, return_to: tuple[float, 
         await take_frame(
             agent,
             ctx,
+            commits,
             fid,
             "orbit",
             plant=plant,
@@ -152,7 +254,7 @@ async def orbit_plant(agent: Any, ctx: Any, plant: int, return_to: tuple[float, 
             azimuth_deg=wp.azimuth_deg,
         )
     ctx.orbited.add(plant)
-    ctx.journal.write("orbit_done", vehicle=agent.name, plant=plant, time_s=agent.clock.now())
+    commits.journal("orbit_done", vehicle=agent.name, plant=plant, time_s=agent.clock.now())
     # climb back to capture altitude above the orbit before going on
     last = plan.waypoints[-1] if plan.waypoints else None
     if last is not None:
@@ -171,7 +273,7 @@ async def orbit_plant(agent: Any, ctx: Any, plant: int, return_to: tuple[float, 
 
 async def run_capture(agent: Any, ctx: Any) -> None:
     """Fly the capture episode (``capture.steps`` steps) over the coordinator's region."""
-    m, journal, g = ctx.mission, ctx.journal, agent.grid
+    m, g = ctx.mission, agent.grid
     agent.phase = "handover"
     # wait at scout altitude over the prior region (clear of everything) for the handover
     prior = ctx.coordinator.prior
@@ -181,76 +283,88 @@ async def run_capture(agent: Any, ctx: Any) -> None:
         await agent.fly_to(pe, pn, m.altitudes.scout_m, tol_m=2.0, speed_m_s=m.speeds.cruise_m_s)
     source, region = await ctx.coordinator.region_for_capture(ctx.resume.region)
     agent.phase = "capture"
-    journal.write(
-        "phase", vehicle=agent.name, phase="capture", region_source=source, time_s=agent.clock.now()
-    )
-    nc, nr = m.capture_grid.cols, m.capture_grid.rows
-    us, vs = subgrid_centres(g, region, nc, nr)
-    q = ctx.package.qtable
-    net = ctx.package.capture
-    sub = ctx.resume.capture_sub_cell or (nc // 2, nr // 2)
-
-    def centre(s: tuple[int, int]) -> tuple[float, float]:
-        e, n = g.field_to_enu(us[s[0]], vs[s[1]])
-        return float(e), float(n)
-
-    alt, speed = m.altitudes.capture_m, m.speeds.capture_m_s
-    await agent.fly_to(
-        *centre(sub), alt, yaw_deg=agent.grid.heading_deg, tol_m=1.0, speed_m_s=speed
-    )
-    await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
-    for step in range(ctx.resume.capture_steps_done, m.capture.steps):
-        cell = agent.cell
-        if cell is None:  # filtered position off the grid: the subcell's own scout cell
-            cell = (
-                min(int(us[sub[0]] / g.cell_width_m), g.cols - 1),
-                min(int(vs[sub[1]] / g.cell_length_m), g.rows - 1),
-            )
-        state = capture_state_at(
-            sub[0],
-            sub[1],
-            cell[0],
-            cell[1],
-            q.neighbour_max_q(*cell),
-            step,
-            sub_cols=nc,
-            sub_rows=nr,
-            cols=q.cols,
-            rows=q.rows,
-            max_steps=m.capture.steps,
-            eps=net.epsilon,
-        )
-        action = net.act(state, np.random.default_rng([m.sim.seed, 7, step]))
-        aqr = None
-        if action == CAPTURE:
-            aqr, positives = await take_frame(
-                agent, ctx, f"capture-s{step:03d}", "capture", step=step
-            )
-            here = agent.position
-            for p in positives:
-                if p in ctx.orbited or ctx.plants is None:
-                    continue
-                if (
-                    math.hypot(ctx.plants.x_m[p] - here[0], ctx.plants.y_m[p] - here[1])
-                    > ORBIT_TRIGGER_M
-                ):
-                    continue
-                await orbit_plant(agent, ctx, p, centre(sub))
-        else:
-            nxt = (sub[0] + _MOVES[action][0], sub[1] + _MOVES[action][1])
-            if 0 <= nxt[0] < nc and 0 <= nxt[1] < nr:
-                sub = nxt
-                await agent.fly_to(
-                    *centre(sub), alt, yaw_deg=agent.grid.heading_deg, tol_m=1.0, speed_m_s=speed
-                )
-        journal.write(
-            "capture_step",
+    commits = FrameCommits(agent, ctx)
+    try:
+        commits.journal(
+            "phase",
             vehicle=agent.name,
-            step=step,
-            action=int(action),
-            sub_cell=list(sub),
-            cell=list(cell),
-            aqr=aqr,
+            phase="capture",
+            region_source=source,
             time_s=agent.clock.now(),
         )
-    journal.write("phase_done", vehicle=agent.name, phase="capture", time_s=agent.clock.now())
+        nc, nr = m.capture_grid.cols, m.capture_grid.rows
+        us, vs = subgrid_centres(g, region, nc, nr)
+        q = ctx.package.qtable
+        net = ctx.package.capture
+        sub = ctx.resume.capture_sub_cell or (nc // 2, nr // 2)
+
+        def centre(s: tuple[int, int]) -> tuple[float, float]:
+            e, n = g.field_to_enu(us[s[0]], vs[s[1]])
+            return float(e), float(n)
+
+        alt, speed = m.altitudes.capture_m, m.speeds.capture_m_s
+        await agent.fly_to(
+            *centre(sub), alt, yaw_deg=agent.grid.heading_deg, tol_m=1.0, speed_m_s=speed
+        )
+        await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
+        for step in range(ctx.resume.capture_steps_done, m.capture.steps):
+            cell = agent.cell
+            if cell is None:  # filtered position off the grid: the subcell's own scout cell
+                cell = (
+                    min(int(us[sub[0]] / g.cell_width_m), g.cols - 1),
+                    min(int(vs[sub[1]] / g.cell_length_m), g.rows - 1),
+                )
+            state = capture_state_at(
+                sub[0],
+                sub[1],
+                cell[0],
+                cell[1],
+                q.neighbour_max_q(*cell),
+                step,
+                sub_cols=nc,
+                sub_rows=nr,
+                cols=q.cols,
+                rows=q.rows,
+                max_steps=m.capture.steps,
+                eps=net.epsilon,
+            )
+            action = net.act(state, np.random.default_rng([m.sim.seed, 7, step]))
+            aqr = None
+            if action == CAPTURE:
+                aqr, positives = await take_frame(
+                    agent, ctx, commits, f"capture-s{step:03d}", "capture", step=step
+                )
+                here = agent.position
+                for p in positives:
+                    if p in ctx.orbited or ctx.plants is None:
+                        continue
+                    if (
+                        math.hypot(ctx.plants.x_m[p] - here[0], ctx.plants.y_m[p] - here[1])
+                        > ORBIT_TRIGGER_M
+                    ):
+                        continue
+                    await orbit_plant(agent, ctx, commits, p, centre(sub))
+            else:
+                nxt = (sub[0] + _MOVES[action][0], sub[1] + _MOVES[action][1])
+                if 0 <= nxt[0] < nc and 0 <= nxt[1] < nr:
+                    sub = nxt
+                    await agent.fly_to(
+                        *centre(sub),
+                        alt,
+                        yaw_deg=agent.grid.heading_deg,
+                        tol_m=1.0,
+                        speed_m_s=speed,
+                    )
+            commits.journal(
+                "capture_step",
+                vehicle=agent.name,
+                step=step,
+                action=int(action),
+                sub_cell=list(sub),
+                cell=list(cell),
+                aqr=aqr,
+                time_s=agent.clock.now(),
+            )
+        commits.journal("phase_done", vehicle=agent.name, phase="capture", time_s=agent.clock.now())
+    finally:
+        await commits.close()  # every frame on disk and journalled before the phase ends

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 import numpy as np
@@ -15,8 +16,12 @@ from exec_support import (
     write_small_mission,
 )
 
+from aqr_field.camera import Camera, project_plants
 from aqr_field.dataset.layout import read_index
 from aqr_field.journal import read_journal
+from aqr_field.vehicles.sim import MIN_VISIBLE_FRAC, SimWorldRunner
+from sim_backend.plantation import STAGE_SIZE_M, STAGES, Plantation
+from sim_backend.world import World
 
 
 @pytest.fixture(scope="module")
@@ -27,6 +32,8 @@ def pair_run(tmp_path_factory):
 
     def setup(fleet, mission):
         diseased["plants"] = plant_disease_under_region(fleet, mission)
+        for v in fleet.vehicles.values():
+            v.defer_render = True  # as aqr-fly flies: frames drawn on the frame thread
 
     summary, fleet, executor = fly(path, folder / "run", setup=setup, images=True)
     return summary, fleet, executor, folder / "run", diseased["plants"]
@@ -148,3 +155,127 @@ def test_capture_drone_flies_the_prior_when_the_scout_is_late(tmp_path):
     # the scout was never blocked by the capture drone: it flew its whole route
     assert len(scout_steps) == 24
     assert all(inside_fence_and_landed(fleet, executor.mission).values())
+
+
+def test_journal_never_says_a_step_is_done_before_its_frame(pair_run):
+    # frames are written on a worker thread; the phase's journal entries keep their order
+    _, _, _, run_dir, _ = pair_run
+    events = read_journal(run_dir / "journal.jsonl")
+    where = {e["frame_id"]: i for i, e in enumerate(events) if e["ev"] == "frame"}
+    steps = [(i, e) for i, e in enumerate(events) if e["ev"] == "capture_step"]
+    assert [e["step"] for _, e in steps] == [0, 1, 2]
+    for i, e in steps:
+        if e["action"] == 4:  # CAPTURE: its frame is journalled before the step
+            assert where[f"capture-s{e['step']:03d}"] < i
+    for i, e in enumerate(events):
+        if e["ev"] == "orbit_done":
+            orbit = [
+                j
+                for j, f in enumerate(events)
+                if f["ev"] == "frame" and f.get("plant") == e["plant"]
+            ]
+            assert orbit and max(orbit) < i
+    done = next(
+        i for i, e in enumerate(events) if e["ev"] == "phase_done" and e["phase"] == "capture"
+    )
+    assert max(where.values()) < done
+    assert all(events[i]["image"] for i in where.values())
+
+
+def _row_world(stage_of_target: int = STAGES.index("diseased")):
+    """A row of five plants along y (north) and one in the next row, and a drone low
+    behind the row's first plant looking north along it, level."""
+    h, r = STAGE_SIZE_M[STAGES.index("mature")]
+    n = 6
+    plants = Plantation(
+        x_m=np.array([0.0, 0.0, 0.0, 0.0, 0.0, 3.5]),
+        y_m=np.array([6.0, 7.5, 9.0, 10.5, 12.0, 9.0]),
+        stage=np.array([stage_of_target] + [STAGES.index("mature")] * 5, dtype=np.int8),
+        height_m=np.full(n, h),
+        canopy_radius_m=np.full(n, r),
+        row_index=np.array([0, 0, 0, 0, 0, 1], dtype=np.int32),
+        plant_index=np.array([0, 1, 2, 3, 4, 2], dtype=np.int32),
+        width_m=7.0,
+        length_m=15.0,
+    )
+    world = World(-20.54, -47.40, 1000.0, plants=plants, seed=1, dt_s=0.1)
+    drone = world.add_vehicle("cam", (0.0, 3.6, 0.9))
+    drone.yaw_deg, drone.gimbal_pitch_deg = 0.0, 0.0
+    return world
+
+
+def _capture(world, image_size=None, **kwargs):
+    async def main():
+        runner = SimWorldRunner(world)
+        v = runner.vehicle("cam", camera=Camera(), **kwargs)
+        if image_size is not None:
+            v.set_image_size(*image_size)
+        await v.connect(5.0)
+        try:
+            return v, await v.capture_frame()
+        finally:
+            await runner.stop()
+
+    return asyncio.run(main())
+
+
+def test_plants_hidden_behind_the_target_are_not_labelled():
+    world = _row_world()
+    vehicle, frame = _capture(world, render_images=True, image_scale=0.25)
+    labelled = {b.plant_id for b in frame.ground_truth_boxes}
+    # the camera alone boxes the whole row: every plant is in the frustum
+    everything = {b.plant_id for b in project_plants(Camera(), frame.pose, world.plants)}
+    assert {0, 1, 2, 5} <= everything
+    assert 0 in labelled and 5 in labelled  # the target in front, the next row beside
+    assert not labelled & {1, 2, 3, 4}  # the row behind the target
+    assert set(frame.meta["hidden_plants"]) == everything - labelled
+    target = next(b for b in frame.ground_truth_boxes if b.plant_id == 0)
+    assert target.class_id == 1 and target.positive
+    assert frame.image.shape == (270, 480, 3)
+    assert 0 < MIN_VISIBLE_FRAC < 0.5
+
+
+def test_labels_do_not_depend_on_pixels_size_or_deferral():
+    ref_vehicle, ref = _capture(_row_world(), render_images=False)
+    _, small = _capture(_row_world(), render_images=True, image_scale=0.25)
+    _, deferred = _capture(_row_world(), render_images=True, image_scale=0.25, defer_render=True)
+
+    def key(frame):
+        return [
+            (b.plant_id, round(b.cx, 9), round(b.cy, 9), round(b.w, 9))
+            for b in frame.ground_truth_boxes
+        ]
+
+    assert ref.image is None and "render" not in ref.meta
+    assert key(ref) == key(small) == key(deferred)
+    # a deferred frame has no pixels yet; drawing them later gives the same picture
+    assert deferred.image is None
+    assert np.array_equal(deferred.meta["render"](), small.image)
+    # any 16:9 size gives the same normalised labels; the image has the size asked for
+    _, sized = _capture(_row_world(), image_size=(640, 360), render_images=True)
+    assert sized.image.shape == (360, 640, 3)
+    assert len(sized.ground_truth_boxes) == len(ref.ground_truth_boxes)
+    for a, b in zip(sized.ground_truth_boxes, ref.ground_truth_boxes, strict=True):
+        assert a.plant_id == b.plant_id
+        assert (a.cx, a.cy, a.w, a.h) == pytest.approx((b.cx, b.cy, b.w, b.h), abs=1e-9)
+
+
+def test_frames_drawn_off_the_flight_loop_do_not_change_the_flight(pair_run, tmp_path):
+    # the pair run drew its frames on the frame thread; fly it again drawing them in the
+    # flight loop: simulated time stands still while the flight waits on the thread, so
+    # every frame is taken at the same simulated time and pose
+    summary, _, _, run_dir, _ = pair_run
+    path = write_small_mission(tmp_path / "m", capture_steps=3)
+    inline, _, _ = fly(
+        path, tmp_path / "run", setup=lambda f, m: plant_disease_under_region(f, m), images=True
+    )
+
+    def frames(folder):
+        return [
+            (e["frame_id"], e["time_s"], e["pose"], e["boxes"], e["aqr"])
+            for e in read_journal(folder / "journal.jsonl")
+            if e["ev"] == "frame"
+        ]
+
+    assert frames(run_dir) == frames(tmp_path / "run") and frames(run_dir)
+    assert summary["sim_time_s"] == inline["sim_time_s"]

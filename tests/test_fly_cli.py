@@ -8,10 +8,13 @@ import signal
 import subprocess
 import time
 
+import cv2
+import numpy as np
 import pytest
 from exec_support import AQR_FLY, write_small_mission
 
 from aqr_field.cli import main
+from aqr_field.dataset.layout import read_index
 from aqr_field.journal import read_journal
 
 
@@ -33,6 +36,25 @@ def test_fly_shorthand_flies_and_leaves_a_run_folder(mission, tmp_path, capsys):
     assert summary["backend"] == "sim" and summary["capture_actions"] == 2
     assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
     assert read_journal(out / "journal.jsonl")[-1]["ev"] == "run_end"
+
+
+def test_image_size_sets_the_rendered_pixels_not_the_labels(mission, tmp_path):
+    runs = {}
+    for size in ("320x180", "480x270"):
+        out = tmp_path / size
+        assert (
+            main(["rehearse", str(mission), "--out", str(out), "--image-size", size, "--no-report"])
+            == 0
+        )
+        runs[size] = read_index(out / "dataset")
+    w, h = 320, 180
+    assert runs["320x180"] and all((r["width"], r["height"]) == (w, h) for r in runs["320x180"])
+    assert all((r["width"], r["height"]) == (480, 270) for r in runs["480x270"])
+    for a, b in zip(runs["320x180"], runs["480x270"], strict=True):  # same flight, same labels
+        assert a["frame_id"] == b["frame_id"]
+        assert np.allclose([x[1:5] for x in a["boxes"]], [x[1:5] for x in b["boxes"]], atol=1e-6)
+        image = cv2.imread(str(tmp_path / "320x180" / "dataset" / a["image"]))
+        assert image.shape == (h, w, 3)
 
 
 def test_default_run_folder_is_the_missions_output(mission, capsys):
@@ -88,6 +110,9 @@ def test_existing_run_folder_is_never_overwritten(mission, tmp_path, capsys):
         (["rehearse", "--fault", "reject:selfdestruct"], "command"),
         (["rehearse", "--backend", "sitl", "--fault", "gust@5"], "--fault"),
         (["fly", "--resume", "NOWHERE"], "--resume"),
+        (["rehearse", "--image-size", "abc"], "--image-size: expected WIDTHxHEIGHT like 1920x1080"),
+        (["fly", "--image-size", "1920x0"], "--image-size"),
+        (["fly", "--image-size", "100000x100"], "--image-size"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(mission, tmp_path, capsys, extra, needle):

@@ -19,12 +19,32 @@ import sys
 from typing import Any
 
 ROUTES = ("value-coverage", "greedy", "lawnmower")
+DEFAULT_IMAGE_SIZE = (1920, 1080)  # SPEC camera
+MIN_IMAGE_SIDE_PX, MAX_IMAGE_SIDE_PX = 32, 8192
 FAULT_HELP = (
     "inject a fault (repeatable): gps-jump@T (a 50 m jump for 3 s), link-loss@T[+S] "
     "(S s, default 15), low-battery@T (charge drops to the reserve), gust@T (10 m/s for "
     "8 s), reject:COMMAND[xN] (the next N, default retries+1, COMMANDs refused), "
     "timeout:COMMAND[xN]; add :VEHICLE to aim at one vehicle (default all)"
 )
+
+
+def parse_image_size(text: str) -> tuple[int, int]:
+    """``--image-size WIDTHxHEIGHT`` -> (width, height), pixels; ``ConfigError`` otherwise."""
+    from aqr_field.errors import ConfigError
+
+    m = re.fullmatch(r"(\d+)[xX](\d+)", text.strip())
+    if not m:
+        raise ConfigError(f"--image-size: expected WIDTHxHEIGHT like 1920x1080, got {text!r}")
+    w, h = int(m.group(1)), int(m.group(2))
+    if not (
+        MIN_IMAGE_SIDE_PX <= w <= MAX_IMAGE_SIDE_PX and MIN_IMAGE_SIDE_PX <= h <= MAX_IMAGE_SIDE_PX
+    ):
+        raise ConfigError(
+            f"--image-size: {w}x{h} is outside {MIN_IMAGE_SIDE_PX}-{MAX_IMAGE_SIDE_PX} "
+            "pixels a side"
+        )
+    return w, h
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -39,10 +59,11 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="simulator: labels and poses only, no rendered pixels (fastest)",
     )
     p.add_argument(
-        "--full-res",
-        action="store_true",
-        help="simulator: render 1920x1080 pixels (default 960x540; the labels "
-        "are the same, normalised)",
+        "--image-size",
+        default="x".join(map(str, DEFAULT_IMAGE_SIZE)),
+        metavar="WxH",
+        help="simulator: rendered image size in pixels (default 1920x1080, the mission "
+        "camera; HFOV stays 60 deg, so 16:9 sizes give the same normalised labels)",
     )
     p.add_argument("--no-report", action="store_true", help="skip report.html")
     p.add_argument("--plain", action="store_true", help="plain progress lines, no live view")
@@ -300,8 +321,10 @@ def run(args: argparse.Namespace) -> int:
     from aqr_field.policy.package import load_package
     from aqr_field.run_summary import summary_table
     from aqr_field.vehicles.factory import build_fleet
+    from aqr_field.vehicles.sim import SimVehicle
 
     # everything a user can get wrong is checked here, before any vehicle is built
+    size = parse_image_size(args.image_size)
     mission = load_mission(args.mission)
     if args.rehearse:
         mission = _overridden(mission, args)
@@ -317,9 +340,11 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--fault: only the in-process simulator (--backend sim) takes faults")
     run_dir = _run_folder(args, mission)
 
-    fleet = build_fleet(
-        mission, backend, images=not args.no_images, image_scale=1.0 if args.full_res else 0.5
-    )
+    fleet = build_fleet(mission, backend, images=not args.no_images)
+    for vehicle in fleet.vehicles.values():
+        if isinstance(vehicle, SimVehicle):
+            vehicle.set_image_size(*size)
+            vehicle.defer_render = True  # drawn on the capture phase's frame thread
     apply_faults(fleet, faults, mission)
     run_dir.mkdir(parents=True, exist_ok=True)
     if mission.source is not None and not (run_dir / "mission.yaml").exists():

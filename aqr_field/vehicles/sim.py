@@ -15,7 +15,7 @@ import asyncio
 import dataclasses
 import heapq
 import math
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,6 +45,15 @@ SLOW_PERIOD_S = 1.0  # battery, GPS info and the state heartbeat
 STREAM_QUEUE = 256  # a stream consumer that falls this far behind loses the oldest values
 BARO_SIGMA_M = 0.2
 MAX_SIM_S = 6 * 3600.0  # a runaway guard: no mission flies six simulated hours
+# A plant is labelled when at least this share of its silhouette is in sight (not covered
+# by a nearer plant): a quarter of a bush is still a clear patch of canopy a detector
+# can be asked to find, less is a sliver behind the target, and labelling it would teach
+# the detector to fire on the plant in front (YOLO sets label what is visible).
+MIN_VISIBLE_FRAC = 0.25
+# Visibility is measured on a grid this wide (the camera's aspect), whatever the image
+# size, so labels do not change with --image-size: a box over the 0.5 % area floor
+# covers at least ~1,400 cells, so the share is good to well under 1 %.
+VISIBILITY_WIDTH_PX = 960
 
 
 @dataclass
@@ -72,6 +81,7 @@ class SimTimeClock(Clock):
         self.world = world
         self._sleepers: list[tuple[float, int, asyncio.Future]] = []
         self._n = 0
+        self.pauses: set[asyncio.Future] = set()
 
     def now(self) -> float:
         return self.world.clock.now()
@@ -82,6 +92,16 @@ class SimTimeClock(Clock):
         self._n += 1
         heapq.heappush(self._sleepers, (self.now() + max(0.0, seconds), self._n, fut))
         await fut
+
+    async def pause_while(self, work: Awaitable[Any]) -> Any:
+        """Await wall-clock work (frames being rendered and written) with simulated time
+        standing still, so what the flight does next does not depend on the machine's speed."""
+        fut = asyncio.ensure_future(work)
+        self.pauses.add(fut)
+        try:
+            return await fut
+        finally:
+            self.pauses.discard(fut)
 
     def wake_due(self) -> None:
         t = self.now() + 1e-9
@@ -136,6 +156,10 @@ class SimWorldRunner:
     async def _run(self) -> None:
         dt = self.world.dt_s
         while self.world.clock.now() < MAX_SIM_S:
+            paused = {f for f in self.clock.pauses if not f.done()}
+            if paused:  # the flight waits on wall-clock work: the world waits with it
+                await asyncio.wait(paused)
+                continue
             t = self.world.step()
             self.steps += 1
             for v in self.vehicles.values():
@@ -155,7 +179,15 @@ class SimWorldRunner:
 
 
 class SimVehicle(Vehicle):
-    """One simulated drone behind the common vehicle interface."""
+    """One simulated drone behind the common vehicle interface.
+
+    Its frames carry true labels: the camera's boxes of the plants in view, less those
+    mostly hidden behind nearer plants (``MIN_VISIBLE_FRAC``; their ids are in
+    ``meta["hidden_plants"]``), identical with or without pixels. With
+    ``render_images`` the frame is drawn at the camera's size (``image_scale`` of it, or
+    ``set_image_size``); with ``defer_render`` it is not drawn yet: ``meta["render"]``
+    is a zero-argument callable, safe on another thread, that returns the pixels.
+    """
 
     def __init__(
         self,
@@ -166,6 +198,7 @@ class SimVehicle(Vehicle):
         render_images: bool = False,
         row_heading_deg: float = 0.0,
         image_scale: float = 1.0,
+        defer_render: bool = False,
     ):
         self.runner = runner
         self.world = runner.world
@@ -176,7 +209,11 @@ class SimVehicle(Vehicle):
         self.camera = camera
         self.render_images = render_images
         self.row_heading_deg = row_heading_deg
-        self.image_scale = image_scale
+        if camera is not None and image_scale != 1.0:
+            self.set_image_size(
+                round(camera.width_px * image_scale), round(camera.height_px * image_scale)
+            )
+        self.defer_render = defer_render
         self._connected = False
         self._streams = {
             k: _Stream() for k in ("position", "velocity", "battery", "state", "gps", "attitude")
@@ -303,38 +340,79 @@ class SimVehicle(Vehicle):
         e, n, u = d.true_enu()
         pose = CameraPoseStamp(e, n, u, d.yaw_deg, d.gimbal_pitch_deg)
         lat, lon, _ = self.world.to_geodetic(e, n, u)
-        boxes, image = None, None
+        boxes, image, meta = None, None, {"truth": True}
         plants = self.world.plants
         if self.camera is not None and plants is not None:
-            from aqr_field.camera import camera_extrinsics, project_plants
+            boxes, meta["hidden_plants"], job = self._label_and_render(pose, plants)
+            if job is not None and self.defer_render:
+                meta["render"] = job
+            elif job is not None:
+                image = job()
+        return CapturedFrame(self.clock.now(), lat, lon, u - d.home[2], pose, image, boxes, meta)
 
-            near = self._plants_in_view(e, n, u, d.gimbal_pitch_deg)
-            view = plants.subset(near)
-            boxes = [
-                dataclasses.replace(b, plant_id=int(near[b.plant_id]))
-                for b in project_plants(self.camera, pose, view)
-            ]
-            if self.render_images:
-                from sim_backend.renderer import render
+    def set_image_size(self, width_px: int, height_px: int) -> None:
+        """Render at this size: a camera of the same horizontal FoV, square pixels.
 
-                R, t = camera_extrinsics(pose)
-                # pixels at image_scale of the camera (same FoV, so the normalised labels
-                # of the full camera hold unchanged)
-                K = self.camera.intrinsics().copy()
-                K[:2] *= self.image_scale
-                w = round(self.camera.width_px * self.image_scale)
-                h = round(self.camera.height_px * self.image_scale)
-                image = render(K, R, t, w, h, view, self._rng, row_heading_deg=self.row_heading_deg)
-        return CapturedFrame(
-            self.clock.now(), lat, lon, u - d.home[2], pose, image, boxes, meta={"truth": True}
+        At the camera's 16:9 the labels are the same at every size (they are normalised);
+        another aspect ratio is another vertical FoV, and the labels follow the image.
+        """
+        from aqr_field.camera import Camera
+
+        self.camera = Camera(int(width_px), int(height_px), self.camera.hfov_deg)
+
+    def _label_and_render(self, pose: CameraPoseStamp, plants: Any):
+        """Labels of the plants in sight, ids of those hidden, and the frame's render job.
+
+        Labels are the camera's boxes of plants at least ``MIN_VISIBLE_FRAC`` visible,
+        the same whether pixels are drawn or not; the render job (None without images)
+        is a zero-argument callable that draws the frame from copies, so it can run on
+        another thread while the world flies on.
+        """
+        from aqr_field.camera import camera_extrinsics, project_plants
+        from sim_backend.renderer import render, visible_fractions
+
+        near = self._plants_in_view(pose)
+        view = plants.subset(near)
+        R, t = camera_extrinsics(pose)
+        cam = self.camera
+        scale = VISIBILITY_WIDTH_PX / cam.width_px
+        K = cam.intrinsics()
+        K_vis = K.copy()
+        K_vis[:2] *= scale
+        share = visible_fractions(
+            K_vis, R, t, VISIBILITY_WIDTH_PX, max(1, round(cam.height_px * scale)), view
         )
+        boxes, hidden = [], []
+        for b in project_plants(cam, pose, view):
+            if share[b.plant_id] >= MIN_VISIBLE_FRAC:
+                boxes.append(dataclasses.replace(b, plant_id=int(near[b.plant_id])))
+            else:
+                hidden.append(int(near[b.plant_id]))
+        # one draw from the vehicle's stream per frame, drawn or not: the same pixels now
+        # or later, and the same flight (telemetry noise) with or without images
+        seed = int(self._rng.integers(2**63))
+        if not self.render_images:
+            return boxes, hidden, None
+        w, h = cam.width_px, cam.height_px
+        heading = self.row_heading_deg
 
-    def _plants_in_view(self, e: float, n: float, up: float, pitch_deg: float) -> np.ndarray:
+        def job() -> np.ndarray:
+            return render(K, R, t, w, h, view, np.random.default_rng(seed), row_heading_deg=heading)
+
+        return boxes, hidden, job
+
+    def _plants_in_view(self, pose: CameraPoseStamp) -> np.ndarray:
         """Plants close enough to appear in the frame (a cull before projection)."""
-        half_diag = 32.0  # degrees off the optical axis to the 1920x1080 corners at 60 deg HFOV
-        off_vertical = min(89.0, 90.0 - abs(pitch_deg) + half_diag)
+        cam = self.camera
+        half_diag = math.degrees(
+            math.atan(math.hypot(cam.width_px, cam.height_px) / 2 / cam.focal_px)
+        )
+        off_vertical = min(89.0, 90.0 - abs(pose.pitch_deg) + half_diag)
+        up = pose.up_m
         reach = min(60.0, max(6.0, up * math.tan(math.radians(off_vertical)) + 1.5))
-        return np.asarray(self.world.plants.query_radius(e, n, reach), dtype=int)
+        return np.asarray(
+            self.world.plants.query_radius(pose.east_m, pose.north_m, reach), dtype=int
+        )
 
     async def close(self) -> None:
         self._connected = False
