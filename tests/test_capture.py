@@ -170,3 +170,24 @@ def test_spiral_baseline_photographs_every_subcell_once():
         _, r, *_ = env.step(a)
         assert r != -1.0  # never leaves the subgrid
     assert len(spots) == 25 == len(set(spots)) and env.steps == 49
+
+
+def test_per_transition_updates_act_with_the_network_just_updated():
+    """The paper's online loop: each transition is stored (r_ex + beta r_in, r_in from the
+    forward model before it learns) and the acting snapshot moves after one step."""
+    torch.manual_seed(0)
+    icm = Curiosity()
+    dqn = CaptureDQN(learning_starts=0, batch=1, curiosity=icm, beta=0.1)
+    rng = np.random.default_rng(2)
+    s, s2 = rng.random(10, dtype=np.float32), rng.random(10, dtype=np.float32)
+    before = dqn.policy().q_values(s[None])
+    expected_r_in = float(icm.rewards(s[None], np.array([CAPTURE]), s2[None])[0])
+    r_in = dqn.observe(s, CAPTURE, 2.5, s2)
+    assert r_in == pytest.approx(expected_r_in)
+    assert dqn.size == 1 and dqn._r[0] == pytest.approx(2.5 + 0.1 * expected_r_in)
+    after = dqn.policy().q_values(s[None])
+    assert not np.allclose(before, after)
+    with torch.no_grad():
+        ref = dqn.online(torch.from_numpy(s[None])).numpy()
+    assert np.allclose(after, ref, atol=1e-5)  # acting uses the updated online network
+    assert icm.rewards(s[None], np.array([CAPTURE]), s2[None])[0] < expected_r_in

@@ -31,7 +31,9 @@ def test_train_writes_the_run_folder(tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["episodes"] == 20 and metrics["seed"] == 3 and metrics["seconds"] > 0
     assert 0 < metrics["detection_rate"] <= 1 and "mean_aqr_early" in metrics
-    assert (out / "command.txt").read_text().startswith("aqr-fly")
+    assert (out / "command.txt").read_text().strip() == (
+        f"aqr-fly train --episodes 20 --seed 3 --out {out} --config {cfg} --quiet"
+    )
     rows = list(csv.DictReader((out / "episodes.csv").open()))
     assert len(rows) == 20 and [int(r["episode"]) for r in rows] == list(range(1, 21))
     for key in ("detection_rate", "positives_found", "dataset_yield", "mean_aqr",

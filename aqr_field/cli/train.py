@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -40,6 +39,21 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be 1 or more, got {value}")
     return value
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """The ``aqr-fly train ...`` line that reproduces this run, from the parsed arguments.
+
+    Built from what was parsed, not ``sys.argv``: called through ``aqr_field.cli.main``
+    (tests, notebooks) the process's argv is someone else's.
+    """
+    words = ["aqr-fly", "train"]
+    for flag in ("episodes", "seed", "out", "config", "mission"):
+        value = getattr(args, flag)
+        if value is not None:
+            words += [f"--{flag}", str(value)]
+    words += [f"--{flag}" for flag in ("force", "quiet") if getattr(args, flag)]
+    return shlex.join(words)
 
 
 def _mission_overrides(mission) -> dict:
@@ -124,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
 
     factory = _factory(config, mission, Path(args.config).parent if args.config else Path.cwd())
     folder = RunFolder(args.out, force=args.force)
-    folder.write_start(config, shlex.join(["aqr-fly", *sys.argv[1:]]))
+    folder.write_start(config, command_line(args))
 
     progress = None if args.quiet else _Progress(config.episodes)
     try:

@@ -140,6 +140,27 @@ class CaptureDQN:
             self.curiosity.learn(s, a, s2)
         return r_in
 
+    def observe(self, s: np.ndarray, a: int, r_ex: float, s2: np.ndarray) -> float:
+        """Learn from one transition as it happens (the paper's online loop); returns ``r_in``.
+
+        Stores ``r_ex + beta * r_in`` and, once the buffer holds ``learning_starts``
+        transitions, takes one gradient step (DQN minibatch + the ICM on this transition)
+        and refreshes the acting snapshot, so the next action already uses it.
+        """
+        s1 = np.asarray(s, np.float32)[None]
+        s21 = np.asarray(s2, np.float32)[None]
+        a1 = np.array([int(a)], np.int64)
+        r_in = np.zeros(1, np.float32)
+        if self.curiosity is not None:
+            r_in = self.curiosity.rewards(s1, a1, s21)
+        self._store(s1, a1, np.array([r_ex], np.float32) + self.beta * r_in, s21)
+        if self.size >= max(self.learning_starts, self.batch):
+            self._train_step(s1, a1, s21)
+            self._policy = CaptureNet.from_arrays(self.arrays())
+        elif self.curiosity is not None:
+            self.curiosity.learn(s1, a1, s21)
+        return float(r_in[0])
+
     def targets(self, r: torch.Tensor, s2: torch.Tensor, q_online_s2: torch.Tensor) -> torch.Tensor:
         """TD targets ``y`` (Eq. 3, or Double DQN) from rewards and next states."""
         with torch.no_grad():
@@ -170,7 +191,7 @@ class CaptureDQN:
         else:
             loss.backward()
         self.optimizer.step()
-        return float(loss.detach())
+        return loss.detach().item()
 
     def sync_target(self) -> None:
         self.target.load_state_dict(self.online.state_dict())

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from aqr_field.errors import ConfigError
 
-__all__ = ["TrainConfig", "load_config", "ABLATIONS", "SPIRAL_BASELINE"]
+__all__ = ["TrainConfig", "load_config", "ABLATIONS", "PAPER_LITERAL", "SPIRAL_BASELINE"]
 
 
 class TrainConfig(BaseModel):
@@ -137,6 +137,9 @@ class TrainConfig(BaseModel):
     """Transitions collected before the first gradient step."""
     dqn_updates: int = Field(8, ge=1)
     """Gradient steps per capture episode, taken at its end (8 x 64 samples per 50 steps)."""
+    dqn_update: Literal["episode", "transition"] = "episode"
+    """When the capture DQN learns: ``dqn_updates`` steps at each episode end, or one step
+    after every transition (the paper's online loop; acting uses the updated network)."""
     target_sync_episodes: int = Field(10, ge=1)
     """Copy the online network into the target network every this many episodes."""
     capture_eps_start: float = Field(1.0, ge=0, le=1)
@@ -187,6 +190,15 @@ ABLATIONS = {
     "+DQN": {"capture_dqn": True, "icm": False, "aqr": False},
     "+ICM": {"capture_dqn": True, "icm": True, "aqr": False},
     "+AQR": {"capture_dqn": True, "icm": True, "aqr": True},
+}
+# the paper read literally where our defaults differ (docs/training.md, deviations 6, 11):
+# Eq. 4 is the whole capture reward, paid for every positive frame, learning online
+PAPER_LITERAL = {
+    "capture_repeat_reward": True,
+    "capture_reward_miss": 0.0,
+    "capture_reward_move": 0.0,
+    "capture_reward_offgrid": 0.0,
+    "dqn_update": "transition",
 }
 # a blind scripted reference, not an arm of the paper's study
 SPIRAL_BASELINE = {"capture_dqn": False, "capture_baseline": "spiral", "icm": False}

@@ -199,6 +199,7 @@ def train(
     capture_env.reset(seed=config.seed)
     dqn = _make_dqn(config) if config.capture_dqn else None
     spiral = capture_spiral(config.capture_grid)
+    online = dqn is not None and config.dqn_update == "transition"
 
     result = TrainResult(ScoutQTable(scout.q, cols, rows), None, 1.0)
     try:
@@ -213,7 +214,7 @@ def train(
             eps_c = capture_epsilon(config, episode - 1) if dqn else 1.0
             capture_env.epsilon = eps_c
             c, cinfo = capture_env.reset(options={"plantation": plantation, "qtable": table})
-            states, actions, rewards, nexts = [], [], [], []
+            states, actions, rewards, nexts, r_in_online = [], [], [], [], []
             for t in range(config.capture_steps):
                 if dqn:
                     a = dqn.act(c, eps_c, capture_rng)
@@ -222,17 +223,19 @@ def train(
                 else:
                     a = int(capture_rng.integers(5))
                 c2, r, _, _, cinfo = capture_env.step(a)
+                if online:
+                    r_in_online.append(dqn.observe(c, a, r, c2))
                 states.append(c)
                 actions.append(a)
                 rewards.append(r)
                 nexts.append(c2)
                 c = c2
-            r_in = np.zeros(1)
-            if dqn:
+            r_in = np.array(r_in_online or [0.0])
+            if dqn and not online:
                 r_in = dqn.end_episode(np.stack(states), np.array(actions), np.array(rewards),
                                        np.stack(nexts))
-                if episode % config.target_sync_episodes == 0:
-                    dqn.sync_target()
+            if dqn and episode % config.target_sync_episodes == 0:
+                dqn.sync_target()
 
             aqrs = cinfo["capture_aqr"]
             record = EpisodeRecord(
