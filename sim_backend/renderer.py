@@ -49,6 +49,9 @@ _TINY_PX = 6  # plants smaller than this on screen are drawn as a flat silhouett
 # (2.4 mm at 4 m), so half-resolution ground loses nothing there, at a quarter of the
 # cost of the warp that dominates a frame. Plants are always drawn at full resolution.
 _GROUND_MAX_PX = 1_100_000
+_LEAF_SIDES = 12  # polygon sides of a leaf ellipse (a few pixels to a few tens wide)
+_DOT_SIDES = 8
+_COLOUR_STEP = 6.0  # leaf colours are grouped to this many levels per channel
 _GRAIN_PAD = 32  # the cached sensor grain is this much larger; each frame takes a window
 
 # base BGR colours per stage code (seedling .. dead), before lighting
@@ -296,17 +299,15 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
     colours = np.clip(colours, 0, 255)
     leaf_m = rad * (0.06 if dead else 0.11)
     r_px = np.clip(K[0, 0] * leaf_m / np.maximum(depth, NEAR_M), 0.7, 500.0) * _SCALE
-    cu = ((uv[:, 0] - x0) * _SCALE).astype(np.int64)
-    cv = ((uv[:, 1] - y0) * _SCALE).astype(np.int64)
-    for i in np.flatnonzero(keep):
-        centre = (int(cu[i]), int(cv[i]))
-        axes = (int(r_px[i]), int(r_px[i] * 0.6))
-        colour = tuple(colours[i].tolist())
-        cv2.ellipse(canvas, centre, axes, tilt[i], 0, 360, colour, -1, cv2.LINE_AA, _SHIFT)
-        if stage == 3 and kinds[i] > 0.7:  # blossom
-            cv2.circle(canvas, centre, axes[1] // 2, _BLOSSOM, -1, cv2.LINE_AA, _SHIFT)
-        elif stage == 4 and kinds[i] > 0.65:  # cherries
-            cv2.circle(canvas, centre, axes[1] // 2, _CHERRY, -1, cv2.LINE_AA, _SHIFT)
+    centre = np.clip((uv - np.array([x0, y0])) * _SCALE, -1e6, 1e6)
+    on = np.flatnonzero(keep)
+    _fill_grouped(canvas, _ellipses(centre[on], r_px[on], 0.6 * r_px[on], tilt[on]), colours[on])
+    extra = {3: (0.7, _BLOSSOM), 4: (0.65, _CHERRY)}.get(int(stage))  # blossom, cherries
+    if extra is not None:
+        dots = on[kinds[on] > extra[0]]
+        rim = 0.3 * r_px[dots]
+        polys = _ellipses(centre[dots], rim, rim, np.zeros(dots.size), _DOT_SIDES)
+        _fill_grouped(canvas, polys, np.tile(np.array(extra[1], float), (dots.size, 1)))
     if dead:
         # twigs from the stem to the rim of the volume, so the sparse plant spans its box
         n_twig = int(np.clip(size_px / 6.0, 6, 40))
@@ -325,6 +326,30 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
         cv2.polylines(canvas, [local], True, _TWIG, thick, cv2.LINE_AA, _SHIFT)
     if not dead:
         cv2.copyTo(canvas, mask, roi)
+
+
+def _ellipses(centre, a, b, tilt_deg, sides: int | None = None) -> np.ndarray:
+    """(n, sides, 2) int32 polygons of filled ellipses (sub-pixel units, as ``cv2.ellipse``
+    draws them: semi-axes ``a, b``, rotated ``tilt_deg`` clockwise on screen)."""
+    sides = _LEAF_SIDES if sides is None else sides
+    th = np.linspace(0.0, 2.0 * np.pi, sides, endpoint=False)
+    c, s = np.cos(np.radians(tilt_deg))[:, None], np.sin(np.radians(tilt_deg))[:, None]
+    ex, ey = a[:, None] * np.cos(th), b[:, None] * np.sin(th)
+    x = centre[:, :1] + ex * c - ey * s
+    y = centre[:, 1:2] + ex * s + ey * c
+    return np.stack([x, y], axis=-1).astype(np.int32)
+
+
+def _fill_grouped(canvas, polys: np.ndarray, colours: np.ndarray) -> None:
+    """Fill polygons in their colours, one ``fillPoly`` per colour (quantised to
+    ``_COLOUR_STEP`` levels, under the sensor noise): hundreds of leaves in a few calls."""
+    if len(polys) == 0:
+        return
+    q = np.clip(np.round(colours / _COLOUR_STEP) * _COLOUR_STEP, 0, 255)
+    groups, which = np.unique(q, axis=0, return_inverse=True)
+    which = which.ravel()
+    for g, colour in enumerate(groups):
+        cv2.fillPoly(canvas, list(polys[which == g]), tuple(colour.tolist()), cv2.LINE_AA, _SHIFT)
 
 
 def _draw_shadows(img, K, R, t, plants, idx, sun, blur_px: float = 2.0) -> None:
