@@ -43,7 +43,7 @@ async def _wait_still(agent: Any, work: Any) -> Any:
 
 
 class FrameCommits:
-    """The capture phase's frames, committed on a worker thread, journal entries in order.
+    """The capture phase's frames, drawn and written off the flight loop, journal in order.
 
     A frame is journalled only once its label, image and index line are on disk, and
     every journal entry the phase makes after a frame is written after that frame's
@@ -52,8 +52,8 @@ class FrameCommits:
     protocol drops their half-written files). When more than ``max_pending`` frames
     wait, and when the phase ends or is cancelled, the flight waits for the queue on
     ``_wait_still``: in the simulator the world stands still meanwhile, so the flight
-    does not depend on how fast frames are drawn. OpenCV releases the GIL while it
-    draws and encodes, so the simulation mostly runs beside the worker.
+    does not depend on how fast frames are drawn. The simulator's pixels are drawn,
+    encoded and written on one worker thread (OpenCV and fsync release the GIL).
     """
 
     def __init__(self, agent: Any, ctx: Any, max_pending: int = MAX_PENDING_FRAMES):
@@ -71,18 +71,20 @@ class FrameCommits:
         self._raise()
         self._queue.put_nowait(("event", ev, fields))
 
-    async def frame(self, write: Any, fields: dict) -> None:
-        """Queue ``write()`` (draws and commits one frame to the dataset, returns whether it
-        holds an image), then its journal entry ``frame`` with ``fields``."""
+    async def frame(self, write: Any, fields: dict, render: Any = None) -> None:
+        """Queue ``render()`` (the simulator's pixels, or None), then ``write(image)``
+        (commits the frame to the dataset), then its journal entry ``frame``."""
         self._raise()
         while self._frames and self._frames[0].done():
             self._frames.popleft()
         if len(self._frames) >= self.max_pending:
             await _wait_still(self.agent, asyncio.shield(self._frames[0]))
             self._raise()
-        done = asyncio.get_running_loop().create_future()
+        loop = asyncio.get_running_loop()
+        done = loop.create_future()
         self._frames.append(done)
-        self._queue.put_nowait(("frame", (write, done), fields))
+        drawn = None if render is None else loop.run_in_executor(self._pool, render)
+        self._queue.put_nowait(("frame", (write, drawn, done), fields))
 
     async def close(self) -> None:
         """Wait until everything queued is on disk and journalled; re-raise a failed write."""
@@ -103,16 +105,17 @@ class FrameCommits:
         while True:
             kind, payload, fields = await self._queue.get()
             try:
-                if self._error is not None:  # after a failed frame nothing more is journalled
-                    continue
                 if kind == "event":
-                    self.ctx.journal.write(payload, **fields)
+                    if self._error is None:  # after a failed frame nothing more is journalled
+                        self.ctx.journal.write(payload, **fields)
                     continue
-                write, done = payload
+                write, drawn, done = payload
                 try:
-                    image = await loop.run_in_executor(self._pool, write)
-                    record = self.ctx.journal.write("frame", image=image, **fields)
-                    self.ctx.frames[fields["frame_id"]] = record
+                    if self._error is None:
+                        pixels = None if drawn is None else await drawn
+                        image = await loop.run_in_executor(self._pool, write, pixels)
+                        record = self.ctx.journal.write("frame", image=image, **fields)
+                        self.ctx.frames[fields["frame_id"]] = record
                 except Exception as err:
                     self._error = err
                 finally:
@@ -159,10 +162,10 @@ async def take_frame(
     projected = frame.ground_truth_boxes is None
     boxes = frame.ground_truth_boxes if not projected else ctx.project(agent, frame)
     aqr = frame_aqr(boxes)
-    render = frame.meta.get("render")
+    render = frame.meta.get("render") if frame.image is None else None
 
-    def write() -> bool:
-        image = render() if frame.image is None and render is not None else frame.image
+    def write(drawn: Any) -> bool:
+        image = frame.image if drawn is None else drawn
         ctx.writer.write_frame(
             image,
             boxes,
@@ -200,7 +203,7 @@ async def take_frame(
     )
     if "hidden_plants" in frame.meta:  # in view but covered by nearer plants: not labelled
         fields["hidden"] = frame.meta["hidden_plants"]
-    await commits.frame(write, fields)
+    await commits.frame(write, fields, render)
     return aqr, positives
 
 

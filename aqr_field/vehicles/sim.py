@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import heapq
 import math
 from collections.abc import AsyncIterator, Awaitable
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -186,7 +188,8 @@ class SimVehicle(Vehicle):
     ``meta["hidden_plants"]``), identical with or without pixels. With
     ``render_images`` the frame is drawn at the camera's size (``image_scale`` of it, or
     ``set_image_size``); with ``defer_render`` it is not drawn yet: ``meta["render"]``
-    is a zero-argument callable, safe on another thread, that returns the pixels.
+    is a picklable zero-argument callable (run it in any thread or process) that
+    returns the pixels.
     """
 
     def __init__(
@@ -365,8 +368,8 @@ class SimVehicle(Vehicle):
 
         Labels are the camera's boxes of plants at least ``MIN_VISIBLE_FRAC`` visible,
         the same whether pixels are drawn or not; the render job (None without images)
-        is a zero-argument callable that draws the frame from copies, so it can run on
-        another thread while the world flies on.
+        is a picklable zero-argument callable that draws the frame from copies, so it
+        can run in another thread or process while the world flies on.
         """
         from aqr_field.camera import camera_extrinsics, project_plants
         from sim_backend.renderer import render, visible_fractions
@@ -393,12 +396,24 @@ class SimVehicle(Vehicle):
         seed = int(self._rng.integers(2**63))
         if not self.render_images:
             return boxes, hidden, None
-        w, h = cam.width_px, cam.height_px
-        heading = self.row_heading_deg
-
-        def job() -> np.ndarray:
-            return render(K, R, t, w, h, view, np.random.default_rng(seed), row_heading_deg=heading)
-
+        # plain arrays (no spatial index), so the job pickles small for a drawing process
+        arrays = SimpleNamespace(
+            **{
+                k: np.asarray(getattr(view, k))
+                for k in ("x_m", "y_m", "height_m", "canopy_radius_m", "stage")
+            }
+        )
+        job = functools.partial(
+            render,
+            K,
+            R,
+            t,
+            cam.width_px,
+            cam.height_px,
+            arrays,
+            seed,
+            row_heading_deg=self.row_heading_deg,
+        )
         return boxes, hidden, job
 
     def _plants_in_view(self, pose: CameraPoseStamp) -> np.ndarray:
