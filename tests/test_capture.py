@@ -191,3 +191,16 @@ def test_per_transition_updates_act_with_the_network_just_updated():
         ref = dqn.online(torch.from_numpy(s[None])).numpy()
     assert np.allclose(after, ref, atol=1e-5)  # acting uses the updated online network
     assert icm.rewards(s[None], np.array([CAPTURE]), s2[None])[0] < expected_r_in
+
+
+def test_training_loop_learns_per_transition_when_asked():
+    from aqr_field.training.config import TrainConfig
+    from aqr_field.training.run import train
+
+    cfg = TrainConfig(episodes=3, seed=4, dqn_update="transition", dqn_learning_starts=20,
+                      checkpoint_every=100)
+    online, episodic = train(cfg), train(cfg.with_overrides(dqn_update="episode"))
+    assert all(r.mean_intrinsic > 0 for r in online.records)
+    # same fields and exploration draws until the first update, then the policies part
+    w_on, w_ep = online.capture_arrays["fc3.weight"], episodic.capture_arrays["fc3.weight"]
+    assert w_on.shape == (5, 32) and not np.allclose(w_on, w_ep)
