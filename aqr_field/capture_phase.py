@@ -9,9 +9,9 @@ plant framed for the first time gets the orbital inspection (``planning.plan_orb
 12 frames) once; frames are committed through the ``DatasetWriter`` and journalled,
 so a resumed run skips what is already done.
 
-Frames are committed off the flight loop (``FrameCommits``): the simulator's pixels are
-drawn, encoded and written on a worker thread while both drones fly on, and the
-phase's journal entries keep their order behind the frames they follow.
+Frames are committed off the flight loop (``FrameCommits``): encoded and written on a
+worker thread while both drones fly on, the phase's journal entries kept in order
+behind the frames they follow.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ async def _wait_still(agent: Any, work: Any) -> Any:
 
 
 class FrameCommits:
-    """The capture phase's frames, drawn and written off the flight loop, journal in order.
+    """The capture phase's frames, written off the flight loop, journal entries in order.
 
     A frame is journalled only once its label, image and index line are on disk, and
     every journal entry the phase makes after a frame is written after that frame's
@@ -52,8 +52,10 @@ class FrameCommits:
     protocol drops their half-written files). When more than ``max_pending`` frames
     wait, and when the phase ends or is cancelled, the flight waits for the queue on
     ``_wait_still``: in the simulator the world stands still meanwhile, so the flight
-    does not depend on how fast frames are drawn. The simulator's pixels are drawn,
-    encoded and written on one worker thread (OpenCV and fsync release the GIL).
+    does not depend on how fast frames are written. JPEG encoding and the fsyncs run
+    on one worker thread (both release the GIL). Drawing the simulator's pixels stays
+    in the flight loop: the renderer is Python-heavy, and on a thread it only contends
+    for the GIL (tried: the demo at 1080p flew at 81x real time that way, 90x in-loop).
     """
 
     def __init__(self, agent: Any, ctx: Any, max_pending: int = MAX_PENDING_FRAMES):
@@ -71,20 +73,18 @@ class FrameCommits:
         self._raise()
         self._queue.put_nowait(("event", ev, fields))
 
-    async def frame(self, write: Any, fields: dict, render: Any = None) -> None:
-        """Queue ``render()`` (the simulator's pixels, or None), then ``write(image)``
-        (commits the frame to the dataset), then its journal entry ``frame``."""
+    async def frame(self, write: Any, fields: dict) -> None:
+        """Queue ``write()`` (commits one frame to the dataset, returns whether it holds
+        an image), then its journal entry ``frame`` with ``fields``."""
         self._raise()
         while self._frames and self._frames[0].done():
             self._frames.popleft()
         if len(self._frames) >= self.max_pending:
             await _wait_still(self.agent, asyncio.shield(self._frames[0]))
             self._raise()
-        loop = asyncio.get_running_loop()
-        done = loop.create_future()
+        done = asyncio.get_running_loop().create_future()
         self._frames.append(done)
-        drawn = None if render is None else loop.run_in_executor(self._pool, render)
-        self._queue.put_nowait(("frame", (write, drawn, done), fields))
+        self._queue.put_nowait(("frame", (write, done), fields))
 
     async def close(self) -> None:
         """Wait until everything queued is on disk and journalled; re-raise a failed write."""
@@ -109,11 +109,10 @@ class FrameCommits:
                     if self._error is None:  # after a failed frame nothing more is journalled
                         self.ctx.journal.write(payload, **fields)
                     continue
-                write, drawn, done = payload
+                write, done = payload
                 try:
                     if self._error is None:
-                        pixels = None if drawn is None else await drawn
-                        image = await loop.run_in_executor(self._pool, write, pixels)
+                        image = await loop.run_in_executor(self._pool, write)
                         record = self.ctx.journal.write("frame", image=image, **fields)
                         self.ctx.frames[fields["frame_id"]] = record
                 except Exception as err:
@@ -162,12 +161,10 @@ async def take_frame(
     projected = frame.ground_truth_boxes is None
     boxes = frame.ground_truth_boxes if not projected else ctx.project(agent, frame)
     aqr = frame_aqr(boxes)
-    render = frame.meta.get("render") if frame.image is None else None
 
-    def write(drawn: Any) -> bool:
-        image = frame.image if drawn is None else drawn
+    def write() -> bool:
         ctx.writer.write_frame(
-            image,
+            frame.image,
             boxes,
             source=source,
             pose=frame.pose,
@@ -180,7 +177,7 @@ async def take_frame(
             projected=projected,
             frame_id=frame_id,
         )
-        return image is not None
+        return frame.image is not None
 
     positives = [int(b.plant_id) for b in boxes if b.positive]
     fields = dict(
@@ -203,7 +200,7 @@ async def take_frame(
     )
     if "hidden_plants" in frame.meta:  # in view but covered by nearer plants: not labelled
         fields["hidden"] = frame.meta["hidden_plants"]
-    await commits.frame(write, fields, render)
+    await commits.frame(write, fields)
     return aqr, positives
 
 

@@ -1,11 +1,10 @@
-"""The demo's simulated / wall time ratio with 1080p frames drawn in the flight loop
-versus on the capture phase's frame thread, and without pixels, side by side.
+"""The demo's simulated / wall time ratio with 1080p frames versus without pixels.
 
 Issue #4 asks ``aqr-fly missions/demo.yaml`` to fly at least 50x real time. Each mode
 flies the whole demo mission (two drones, ~60 frames) in the in-process simulator, in
 turn, ``--repeats`` times interleaved; the median per mode is printed with its ratio
-to the in-loop baseline. The flights are identical in simulated time (the frame thread
-never changes what the drones do), so only the wall time differs.
+to the image-less baseline. The flights are identical in simulated time (labels and
+flight do not depend on pixels), so only the wall time differs.
 
     python benchmarks/bench_frames.py [--repeats 3] [--image-size 1920x1080]
 """
@@ -25,7 +24,7 @@ from aqr_field.policy.package import load_package
 from aqr_field.vehicles.factory import build_fleet
 
 DEMO = Path(__file__).resolve().parent.parent / "missions" / "demo.yaml"
-MODES = ("in-loop", "frame-thread", "no-images")
+MODES = ("images", "no-images")
 
 
 def fly_demo(mode: str, size: tuple[int, int], run_dir: Path) -> dict:
@@ -34,7 +33,6 @@ def fly_demo(mode: str, size: tuple[int, int], run_dir: Path) -> dict:
     fleet = build_fleet(mission, "sim", images=mode != "no-images")
     for vehicle in fleet.vehicles.values():
         vehicle.set_image_size(*size)
-        vehicle.defer_render = mode == "frame-thread"
     run_dir.mkdir(parents=True)
     executor = MissionExecutor(
         mission, package, fleet.vehicles, run_dir, plants=fleet.plants, camera=fleet.camera
@@ -64,13 +62,13 @@ def main() -> None:
                 ratios[mode].append(summary["sim_wall_ratio"])
                 sim_s[mode].add(round(summary["sim_time_s"], 3))
                 print(f"  {mode:>12} run {k + 1}: {summary['sim_wall_ratio']:.0f}x", flush=True)
-    base = statistics.median(ratios["in-loop"])
+    base = statistics.median(ratios["no-images"])
     print(f"\ndemo mission, {size[0]}x{size[1]} frames, median of {args.repeats}:")
-    print(f"{'mode':>14} {'sim/wall':>9} {'vs in-loop':>11} {'sim time s':>11}")
+    print(f"{'mode':>14} {'sim/wall':>9} {'vs no-images':>13} {'sim time s':>11}")
     for mode in MODES:
         med = statistics.median(ratios[mode])
         sims = ", ".join(f"{s:.1f}" for s in sorted(sim_s[mode]))
-        print(f"{mode:>14} {med:8.0f}x {med / base:10.2f}x {sims:>11}")
+        print(f"{mode:>14} {med:8.0f}x {med / base:12.2f}x {sims:>11}")
 
 
 if __name__ == "__main__":

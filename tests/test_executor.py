@@ -32,8 +32,6 @@ def pair_run(tmp_path_factory):
 
     def setup(fleet, mission):
         diseased["plants"] = plant_disease_under_region(fleet, mission)
-        for v in fleet.vehicles.values():
-            v.defer_render = True  # as aqr-fly flies: frames drawn on the frame thread
 
     summary, fleet, executor = fly(path, folder / "run", setup=setup, images=True)
     return summary, fleet, executor, folder / "run", diseased["plants"]
@@ -158,7 +156,7 @@ def test_capture_drone_flies_the_prior_when_the_scout_is_late(tmp_path):
 
 
 def test_journal_never_says_a_step_is_done_before_its_frame(pair_run):
-    # frames are written on a worker thread; the phase's journal entries keep their order
+    # frames are written on the frame thread; the phase's journal entries keep their order
     _, _, _, run_dir, _ = pair_run
     events = read_journal(run_dir / "journal.jsonl")
     where = {e["frame_id"]: i for i, e in enumerate(events) if e["ev"] == "frame"}
@@ -235,10 +233,9 @@ def test_plants_hidden_behind_the_target_are_not_labelled():
     assert 0 < MIN_VISIBLE_FRAC < 0.5
 
 
-def test_labels_do_not_depend_on_pixels_size_or_deferral():
+def test_labels_do_not_depend_on_pixels_or_image_size():
     ref_vehicle, ref = _capture(_row_world(), render_images=False)
     _, small = _capture(_row_world(), render_images=True, image_scale=0.25)
-    _, deferred = _capture(_row_world(), render_images=True, image_scale=0.25, defer_render=True)
 
     def key(frame):
         return [
@@ -246,11 +243,8 @@ def test_labels_do_not_depend_on_pixels_size_or_deferral():
             for b in frame.ground_truth_boxes
         ]
 
-    assert ref.image is None and "render" not in ref.meta
-    assert key(ref) == key(small) == key(deferred)
-    # a deferred frame has no pixels yet; drawing them later gives the same picture
-    assert deferred.image is None
-    assert np.array_equal(deferred.meta["render"](), small.image)
+    assert ref.image is None and small.image.shape == (270, 480, 3)
+    assert key(ref) == key(small)
     # any 16:9 size gives the same normalised labels; the image has the size asked for
     _, sized = _capture(_row_world(), image_size=(640, 360), render_images=True)
     assert sized.image.shape == (360, 640, 3)
@@ -260,14 +254,14 @@ def test_labels_do_not_depend_on_pixels_size_or_deferral():
         assert (a.cx, a.cy, a.w, a.h) == pytest.approx((b.cx, b.cy, b.w, b.h), abs=1e-9)
 
 
-def test_frames_drawn_off_the_flight_loop_do_not_change_the_flight(pair_run, tmp_path):
-    # the pair run drew its frames on the frame thread; fly it again drawing them in the
-    # flight loop: simulated time stands still while the flight waits on the thread, so
-    # every frame is taken at the same simulated time and pose
+def test_frames_written_off_the_flight_loop_do_not_change_the_flight(pair_run, tmp_path):
+    # the pair run wrote 480x270 JPEGs on the frame thread; fly it again without pixels
+    # (index lines only, far quicker): simulated time stands still while the flight
+    # waits on the thread, so every frame is taken at the same simulated time and pose
     summary, _, _, run_dir, _ = pair_run
     path = write_small_mission(tmp_path / "m", capture_steps=3)
-    inline, _, _ = fly(
-        path, tmp_path / "run", setup=lambda f, m: plant_disease_under_region(f, m), images=True
+    bare, _, _ = fly(
+        path, tmp_path / "run", setup=lambda f, m: plant_disease_under_region(f, m), images=False
     )
 
     def frames(folder):
@@ -278,4 +272,4 @@ def test_frames_drawn_off_the_flight_loop_do_not_change_the_flight(pair_run, tmp
         ]
 
     assert frames(run_dir) == frames(tmp_path / "run") and frames(run_dir)
-    assert summary["sim_time_s"] == inline["sim_time_s"]
+    assert summary["sim_time_s"] == bare["sim_time_s"]

@@ -344,7 +344,6 @@ def run(args: argparse.Namespace) -> int:
     for vehicle in fleet.vehicles.values():
         if isinstance(vehicle, SimVehicle):
             vehicle.set_image_size(*size)
-            vehicle.defer_render = True  # drawn on the capture phase's frame thread
     apply_faults(fleet, faults, mission)
     run_dir.mkdir(parents=True, exist_ok=True)
     if mission.source is not None and not (run_dir / "mission.yaml").exists():

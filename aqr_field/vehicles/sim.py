@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import functools
 import heapq
 import math
 from collections.abc import AsyncIterator, Awaitable
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -96,7 +94,7 @@ class SimTimeClock(Clock):
         await fut
 
     async def pause_while(self, work: Awaitable[Any]) -> Any:
-        """Await wall-clock work (frames being rendered and written) with simulated time
+        """Await wall-clock work (frames being written) with simulated time
         standing still, so what the flight does next does not depend on the machine's speed."""
         fut = asyncio.ensure_future(work)
         self.pauses.add(fut)
@@ -187,9 +185,7 @@ class SimVehicle(Vehicle):
     mostly hidden behind nearer plants (``MIN_VISIBLE_FRAC``; their ids are in
     ``meta["hidden_plants"]``), identical with or without pixels. With
     ``render_images`` the frame is drawn at the camera's size (``image_scale`` of it, or
-    ``set_image_size``); with ``defer_render`` it is not drawn yet: ``meta["render"]``
-    is a picklable zero-argument callable (run it in any thread or process) that
-    returns the pixels.
+    ``set_image_size``).
     """
 
     def __init__(
@@ -201,7 +197,6 @@ class SimVehicle(Vehicle):
         render_images: bool = False,
         row_heading_deg: float = 0.0,
         image_scale: float = 1.0,
-        defer_render: bool = False,
     ):
         self.runner = runner
         self.world = runner.world
@@ -216,7 +211,6 @@ class SimVehicle(Vehicle):
             self.set_image_size(
                 round(camera.width_px * image_scale), round(camera.height_px * image_scale)
             )
-        self.defer_render = defer_render
         self._connected = False
         self._streams = {
             k: _Stream() for k in ("position", "velocity", "battery", "state", "gps", "attitude")
@@ -346,11 +340,7 @@ class SimVehicle(Vehicle):
         boxes, image, meta = None, None, {"truth": True}
         plants = self.world.plants
         if self.camera is not None and plants is not None:
-            boxes, meta["hidden_plants"], job = self._label_and_render(pose, plants)
-            if job is not None and self.defer_render:
-                meta["render"] = job
-            elif job is not None:
-                image = job()
+            boxes, meta["hidden_plants"], image = self._label_and_render(pose, plants)
         return CapturedFrame(self.clock.now(), lat, lon, u - d.home[2], pose, image, boxes, meta)
 
     def set_image_size(self, width_px: int, height_px: int) -> None:
@@ -364,12 +354,10 @@ class SimVehicle(Vehicle):
         self.camera = Camera(int(width_px), int(height_px), self.camera.hfov_deg)
 
     def _label_and_render(self, pose: CameraPoseStamp, plants: Any):
-        """Labels of the plants in sight, ids of those hidden, and the frame's render job.
+        """Labels of the plants in sight, ids of those hidden, and the image (or None).
 
         Labels are the camera's boxes of plants at least ``MIN_VISIBLE_FRAC`` visible,
-        the same whether pixels are drawn or not; the render job (None without images)
-        is a picklable zero-argument callable that draws the frame from copies, so it
-        can run in another thread or process while the world flies on.
+        the same whether pixels are drawn or not.
         """
         from aqr_field.camera import camera_extrinsics, project_plants
         from sim_backend.renderer import render, visible_fractions
@@ -391,30 +379,15 @@ class SimVehicle(Vehicle):
                 boxes.append(dataclasses.replace(b, plant_id=int(near[b.plant_id])))
             else:
                 hidden.append(int(near[b.plant_id]))
-        # one draw from the vehicle's stream per frame, drawn or not: the same pixels now
-        # or later, and the same flight (telemetry noise) with or without images
+        # one draw from the vehicle's stream per frame, drawn or not: the same flight
+        # (telemetry noise) with or without images
         seed = int(self._rng.integers(2**63))
         if not self.render_images:
             return boxes, hidden, None
-        # plain arrays (no spatial index), so the job pickles small for a drawing process
-        arrays = SimpleNamespace(
-            **{
-                k: np.asarray(getattr(view, k))
-                for k in ("x_m", "y_m", "height_m", "canopy_radius_m", "stage")
-            }
+        image = render(
+            K, R, t, cam.width_px, cam.height_px, view, seed, row_heading_deg=self.row_heading_deg
         )
-        job = functools.partial(
-            render,
-            K,
-            R,
-            t,
-            cam.width_px,
-            cam.height_px,
-            arrays,
-            seed,
-            row_heading_deg=self.row_heading_deg,
-        )
-        return boxes, hidden, job
+        return boxes, hidden, image
 
     def _plants_in_view(self, pose: CameraPoseStamp) -> np.ndarray:
         """Plants close enough to appear in the frame (a cull before projection)."""
