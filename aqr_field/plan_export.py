@@ -9,13 +9,12 @@ file is not there, from a lawnmower over the grid, and the plan says which.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from aqr_field import __version__
+from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import MissionError, PolicyError
 from aqr_field.mission import Mission
 from aqr_field.scout_phase import INSPECT_HOVER_S  # the plan hovers as long as the executor
@@ -263,16 +262,6 @@ def write_json_atomic(path: str | Path, document: dict[str, Any]) -> Path:
     """Write ``document`` as JSON to ``path`` through a temp file and ``os.replace``, so a
     reader never sees half a file."""
     path = Path(path)
-    text = json.dumps(document, indent=2, allow_nan=False) + "\n"
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    write_atomic(path, (json.dumps(document, indent=2, allow_nan=False) + "\n").encode())
     return path

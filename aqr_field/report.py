@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aqr_field.dataset.atomic import write_atomic
+from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import AqrError
 from aqr_field.journal import read_journal
 

@@ -314,7 +314,7 @@ def run(args: argparse.Namespace) -> int:
 
     from rich.console import Console
 
-    from aqr_field.dataset.atomic import write_atomic
+    from aqr_field.atomic_io import write_atomic
     from aqr_field.errors import ConfigError, MissionError
     from aqr_field.executor import MissionExecutor, preflight_plan
     from aqr_field.mission import load_mission

@@ -201,8 +201,7 @@ def _field_text(fld: dict | None) -> str:
 
 def write_png(package, path: str, top_k: int = 5) -> None:
     """Heatmap of max_a Q with greedy arrows and the top-K region (matplotlib, Agg)."""
-    import os
-    import tempfile
+    import io
     from pathlib import Path
 
     import matplotlib
@@ -211,6 +210,7 @@ def write_png(package, path: str, top_k: int = 5) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
+    from aqr_field.atomic_io import write_atomic
     from aqr_field.errors import ConfigError
 
     out = Path(path)
@@ -258,11 +258,9 @@ def write_png(package, path: str, top_k: int = 5) -> None:
     ax.set_title(f"{Path(package.source).name}: scout greedy policy")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=8, frameon=False)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    png = io.BytesIO()
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png")
-        os.replace(tmp, out)
+        fig.savefig(png, format="png")
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
+    write_atomic(out, png.getvalue())

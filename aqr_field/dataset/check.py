@@ -14,8 +14,8 @@ from pathlib import Path
 
 from PIL import Image, UnidentifiedImageError
 
+from aqr_field.atomic_io import TMP_SUFFIX
 from aqr_field.camera import CLASS_NAMES
-from aqr_field.dataset.atomic import TMP_SUFFIX
 from aqr_field.dataset.layout import (
     DATA_YAML,
     INDEX,

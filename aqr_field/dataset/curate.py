@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from aqr_field.dataset.atomic import fsync_dir, write_atomic
+from aqr_field.atomic_io import fsync_dir, write_atomic
 from aqr_field.dataset.layout import (
     DATA_YAML,
     INDEX,

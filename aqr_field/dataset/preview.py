@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from aqr_field.dataset.atomic import write_atomic
+from aqr_field.atomic_io import write_atomic
 from aqr_field.dataset.layout import read_index
 from aqr_field.errors import DatasetError
 

@@ -29,8 +29,8 @@ import numpy as np
 import yaml
 
 from aqr_field.aqr import frame_aqr
+from aqr_field.atomic_io import TMP_SUFFIX, fsync_dir, write_atomic
 from aqr_field.camera import CLASS_NAMES
-from aqr_field.dataset.atomic import TMP_SUFFIX, fsync_dir, write_atomic
 from aqr_field.dataset.layout import (
     DATA_YAML,
     FRAME_ID_PATTERN,

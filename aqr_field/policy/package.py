@@ -27,7 +27,6 @@ import os
 import platform
 import shlex
 import sys
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -39,7 +38,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from aqr_field import __version__
-from aqr_field.errors import AqrError, PackageError, PolicyError
+from aqr_field.atomic_io import write_atomic
+from aqr_field.errors import PackageError, PolicyError
 from aqr_field.policy import signing
 from aqr_field.policy.archive import read_limited, read_members
 from aqr_field.policy.capture_net import STATE_FEATURES, CaptureNet
@@ -558,36 +558,11 @@ def _zip(entries: list[tuple[str, bytes]], created_utc: str) -> bytes:
 
 
 def _write_atomic(out: Path, data: bytes, overwrite: bool) -> None:
-    """Temp file in the target folder, fsync, then link (no overwrite) or replace."""
+    """Never half a package at ``out``; without ``overwrite`` never over an existing file."""
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+        write_atomic(out, data, overwrite=overwrite)
+    except FileExistsError:
+        raise PackageError(f"--out {out}: already exists (pass --force to overwrite)") from None
     except OSError as err:
         raise PackageError(f"--out {out}: cannot write ({err.strerror or err})") from None
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        if overwrite:
-            os.replace(tmp, out)
-        else:
-            try:
-                os.link(tmp, out)  # atomic, and fails if out appeared meanwhile
-            except FileExistsError:
-                raise PackageError(
-                    f"--out {out}: already exists (pass --force to overwrite)"
-                ) from None
-            except OSError:  # filesystems without hard links (FAT sticks)
-                if out.exists():
-                    raise PackageError(
-                        f"--out {out}: already exists (pass --force to overwrite)"
-                    ) from None
-                os.replace(tmp, out)
-    except AqrError:
-        raise
-    except OSError as err:
-        raise PackageError(f"--out {out}: cannot write ({err.strerror or err})") from None
-    finally:
-        Path(tmp).unlink(missing_ok=True)

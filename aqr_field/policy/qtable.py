@@ -29,12 +29,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import ConfigError, PolicyError
 
 __all__ = [
@@ -231,20 +231,8 @@ class ScoutQTable:
         return cls.from_json(text, source=str(path))
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the document atomically: a temp file in the same folder, then ``os.replace``."""
-        path = Path(path)
-        text = self.to_json()
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            os.chmod(tmp, 0o644)  # mkstemp makes 0600; a policy file is not a secret
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        """Write the document atomically (``atomic_io``): never half a Q-table on disk."""
+        write_atomic(path, self.to_json().encode("utf-8"))
 
     @classmethod
     def _from_document(cls, doc: object, source: str) -> ScoutQTable:

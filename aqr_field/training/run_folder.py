@@ -21,38 +21,16 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import ConfigError
 from aqr_field.training.config import TrainConfig
 from aqr_field.training.run import CSV_FIELDS, EpisodeRecord, TrainResult, record_dict
 
 __all__ = ["RunFolder"]
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_FILE_MODE = 0o666 & ~_umask()  # what open() would give; mkstemp alone makes 0600
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, _FILE_MODE)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
@@ -82,9 +60,9 @@ class RunFolder:
         self._csv.writeheader()
 
     def write_start(self, config: TrainConfig, command: str) -> None:
-        _atomic_write(self.path / "command.txt", (command + "\n").encode())
+        write_atomic(self.path / "command.txt", (command + "\n").encode())
         text = json.dumps(config.model_dump(mode="json"), indent=2) + "\n"
-        _atomic_write(self.path / "config.json", text.encode())
+        write_atomic(self.path / "config.json", text.encode())
 
     def append_episode(self, record: EpisodeRecord) -> None:
         row = record_dict(record)
@@ -99,7 +77,7 @@ class RunFolder:
         folder.mkdir(parents=True, exist_ok=True)
         result.qtable.save(folder / "qtable.json")
         if result.capture_arrays is not None:
-            _atomic_write(folder / "capture.npz", _npz_bytes(result.capture_arrays))
+            write_atomic(folder / "capture.npz", _npz_bytes(result.capture_arrays))
 
     def write_checkpoint(self, episode: int, result: TrainResult) -> None:
         self.write_policies(self.path / "checkpoints" / f"ep{episode:05d}", result)
@@ -109,4 +87,4 @@ class RunFolder:
         self._csv_file.close()
         self.write_policies(self.path, result)
         text = json.dumps(metrics, indent=2) + "\n"
-        _atomic_write(self.path / "metrics.json", text.encode())
+        write_atomic(self.path / "metrics.json", text.encode())
