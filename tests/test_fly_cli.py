@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import time
+from datetime import datetime, timezone
 
 import cv2
 import numpy as np
@@ -57,9 +58,26 @@ def test_image_size_sets_the_rendered_pixels_not_the_labels(mission, tmp_path):
         assert image.shape == (h, w, 3)
 
 
-def test_default_run_folder_is_the_missions_output(mission, capsys):
-    assert main(["rehearse", str(mission), "--no-images", "--no-report"]) == 0
-    assert (mission.parent / "runs" / "small-rehearsal" / "summary.json").is_file()
+def test_each_run_gets_a_fresh_folder_under_the_missions_output(mission, capsys):
+    flags = ["--no-images", "--no-report"]
+    for cmd in ("rehearse", "rehearse", "fly"):  # the same mission again is a new run
+        assert main([cmd, str(mission), *flags]) == 0
+    runs = sorted((mission.parent / "runs" / "small").iterdir())
+    assert len(runs) == 3 and all((r / "summary.json").is_file() for r in runs)
+    printed = {
+        line.split(": ", 1)[1]
+        for line in capsys.readouterr().out.splitlines()
+        if line.startswith("run folder: ")
+    }
+    assert printed == {str(r) for r in runs}
+    rehearsals = [r.name for r in runs if r.name.endswith("-rehearsal")]
+    assert len(rehearsals) == 2
+    now = datetime.now(timezone.utc)
+    for r in runs:  # UTC stamps of this minute (or the one before), -2 when a second repeats
+        stamp = datetime.strptime(r.name[:15], "%Y%m%d-%H%M%S").replace(tzinfo=timezone.utc)
+        assert 0 <= (now - stamp).total_seconds() < 120
+    # a run folder from the default place resumes like any other (a finished one refuses)
+    assert main(["fly", str(mission), "--resume", str(runs[0]), *flags]) == 2
 
 
 def test_rehearse_overrides_wind_gps_and_seed(mission, tmp_path):

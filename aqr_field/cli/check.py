@@ -257,7 +257,7 @@ def _print_tables(s: dict[str, Any]) -> None:
     r = s["scout_route"]
     t.add_row("scout route", f"{r['route']}: {r['steps']} steps, {r['waypoints']} waypoints, "
                              f"{r['distance_m']:.0f} m")
-    t.add_row("output", s["output"])
+    t.add_row("runs under", s["output"])
     console = Console()
     console.print(t)
 

@@ -6,7 +6,9 @@ the mission's own field, wind and GPS noise, which ``--wind``, ``--gps-sigma`` a
 ``--seed`` override, and ``--fault`` injects faults. Both show a live view (rich when
 stdout is a terminal, plain progress lines otherwise), end with a summary table and
 leave a run folder: ``journal.jsonl``, ``telemetry.csv``, ``dataset/``,
-``summary.json``, ``mission.yaml`` (and ``report.html``).
+``summary.json``, ``mission.yaml`` (and ``report.html``). Each run gets a new folder
+under the mission's ``output`` (``runs/demo/20261213-141502/``, UTC), so a mission can
+be flown again; ``--out DIR`` names the folder exactly.
 
 Cheap to import: everything heavy is imported inside ``run``.
 """
@@ -49,7 +51,11 @@ def parse_image_size(text: str) -> tuple[int, int]:
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("mission", help="mission YAML file")
-    p.add_argument("--out", metavar="DIR", help="run folder (default: the mission's output)")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="run folder (default: a new UTC-timestamped folder under the mission's output)",
+    )
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a killed run in RUN_DIR")
     p.add_argument("--force", action="store_true", help="replace an existing run folder")
     p.add_argument("--route", choices=ROUTES, help="scout route (default: the mission's)")
@@ -196,8 +202,35 @@ def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
                 v.faults.time_out[f["command"]] = f["n"]
 
 
+def _fresh_run_folder(output: Any, rehearse: bool):
+    """A new folder per run under the mission's ``output``: ``20261213-141502`` (UTC),
+    ``-rehearsal`` for a rehearsal, ``-2``, ``-3``... when that second is taken.
+
+    Created here (``mkdir`` without ``exist_ok``), so two runs started in the same
+    second never share one.
+    """
+    from datetime import datetime, timezone
+
+    from aqr_field.errors import ConfigError
+
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    stamp += "-rehearsal" if rehearse else ""
+    output.mkdir(parents=True, exist_ok=True)
+    for n in range(1, 1000):
+        run_dir = output / (stamp if n == 1 else f"{stamp}-{n}")
+        try:
+            run_dir.mkdir()
+        except FileExistsError:
+            continue
+        return run_dir
+    raise ConfigError(f"{output}: a thousand runs started this second; pass --out DIR")
+
+
 def _run_folder(args: argparse.Namespace, mission: Any):
-    """The run folder, checked: never overwrite a run without --resume or --force."""
+    """The run folder, checked: never overwrite a run without --resume or --force.
+
+    Without ``--out`` every run gets a fresh folder under the mission's ``output``.
+    """
     import shutil
     from pathlib import Path
 
@@ -211,12 +244,9 @@ def _run_folder(args: argparse.Namespace, mission: Any):
         if args.force:
             raise ConfigError("--resume and --force: pick one (continue the run, or replace it)")
         return run_dir
-    if args.out:
-        run_dir = Path(args.out)
-    else:
-        run_dir = mission.resolve(mission.output)
-        if args.rehearse:
-            run_dir = run_dir.with_name(run_dir.name + "-rehearsal")
+    if not args.out:
+        return _fresh_run_folder(mission.resolve(mission.output), args.rehearse)
+    run_dir = Path(args.out)
     if run_dir.exists() and (run_dir.is_file() or any(run_dir.iterdir())):
         if not args.force:
             raise ConfigError(
@@ -360,6 +390,7 @@ def run(args: argparse.Namespace) -> int:
     )
     live = sys.stdout.isatty() and not args.plain
     console = Console()
+    console.print(f"run folder: {run_dir}", soft_wrap=True)
 
     async def main() -> dict:
         display = asyncio.create_task(_Display(executor, live).run())
@@ -396,7 +427,7 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"report: {write_report(run_dir, mission=mission)}")
         except AqrError as err:
             console.print(f"report not written: {err}")
-    console.print(f"run folder: {run_dir}")
+    console.print(f"run folder: {run_dir}", soft_wrap=True)
     if executor.interrupted:
         return 130
     safe = all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
