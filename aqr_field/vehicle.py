@@ -13,8 +13,11 @@ import abc
 import asyncio
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+
+TELEMETRY_QUEUE = 256  # values a stream subscriber may fall behind before losing the oldest
 
 
 class Clock(abc.ABC):
@@ -208,6 +211,66 @@ class Vehicle(abc.ABC):
         """Attitude as it arrives (feeds the wind estimate). Not abstract: a backend
         without it yields nothing and the wind stays unknown."""
         return _no_values()
+
+
+class TelemetryStream:
+    """One telemetry channel fanned out to every subscriber, each through its own queue.
+
+    Bounded: a subscriber that falls ``maxsize`` values behind loses the oldest (the
+    newest position matters, and a slow consumer must not grow memory or stall the
+    publisher, which runs in the backend's receive path).
+    """
+
+    def __init__(self, maxsize: int = TELEMETRY_QUEUE) -> None:
+        self.maxsize = maxsize
+        self.queues: list[asyncio.Queue] = []
+
+    def publish(self, value: Any) -> None:
+        for q in self.queues:
+            if q.full():
+                q.get_nowait()
+            q.put_nowait(value)
+
+    async def subscribe(self) -> AsyncIterator[Any]:
+        q: asyncio.Queue = asyncio.Queue(self.maxsize)
+        self.queues.append(q)
+        try:
+            while True:
+                yield await q.get()
+        finally:
+            self.queues.remove(q)
+
+
+class StreamingVehicle(Vehicle):
+    """A backend that publishes its telemetry into ``TelemetryStream`` channels.
+
+    Subclasses set ``self._streams`` (channel name -> stream); a channel they do not
+    have yields nothing, as ``Vehicle.attitude_stream`` does.
+    """
+
+    _streams: dict[str, TelemetryStream]
+
+    def _subscribe(self, channel: str) -> AsyncIterator[Any]:
+        stream = self._streams.get(channel)
+        return _no_values() if stream is None else stream.subscribe()
+
+    def position_stream(self) -> AsyncIterator[PositionFix]:
+        return self._subscribe("position")
+
+    def velocity_stream(self) -> AsyncIterator[Velocity]:
+        return self._subscribe("velocity")
+
+    def battery_stream(self) -> AsyncIterator[BatteryState]:
+        return self._subscribe("battery")
+
+    def state_stream(self) -> AsyncIterator[VehicleState]:
+        return self._subscribe("state")
+
+    def gps_stream(self) -> AsyncIterator[GpsInfo]:
+        return self._subscribe("gps")
+
+    def attitude_stream(self) -> AsyncIterator[Attitude]:
+        return self._subscribe("attitude")
 
 
 async def _no_values() -> AsyncIterator:

@@ -19,6 +19,7 @@ from exec_support import (
 from aqr_field.camera import Camera, project_plants
 from aqr_field.dataset.layout import read_index
 from aqr_field.journal import read_journal
+from aqr_field.vehicle import TelemetryStream
 from aqr_field.vehicles.sim import MIN_VISIBLE_FRAC, SimWorldRunner
 from sim_backend.plantation import STAGE_SIZE_M, STAGES, Plantation
 from sim_backend.world import World
@@ -273,3 +274,25 @@ def test_frames_written_off_the_flight_loop_do_not_change_the_flight(pair_run, t
 
     assert frames(run_dir) == frames(tmp_path / "run") and frames(run_dir)
     assert summary["sim_time_s"] == bare["sim_time_s"]
+
+
+def test_telemetry_stream_drops_the_oldest_for_a_slow_subscriber_only():
+    async def scenario():
+        stream = TelemetryStream(maxsize=3)
+        fast, slow = stream.subscribe(), stream.subscribe()
+        first = asyncio.ensure_future(anext(fast))
+        second = asyncio.ensure_future(anext(slow))
+        await asyncio.sleep(0)  # both subscribed
+        stream.publish(0)
+        got = [await first, await second]
+        for v in range(1, 6):
+            stream.publish(v)
+            got.append(await anext(fast))  # keeps up: sees every value
+        lagging = [await anext(slow) for _ in range(3)]  # fell 5 behind a queue of 3
+        await fast.aclose()
+        await slow.aclose()
+        return got, lagging, len(stream.queues)
+
+    got, lagging, left = asyncio.run(scenario())
+    assert got == [0, 0, 1, 2, 3, 4, 5]
+    assert lagging == [3, 4, 5] and left == 0

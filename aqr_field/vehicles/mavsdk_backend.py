@@ -29,12 +29,12 @@ from aqr_field.vehicle import (
     GpsInfo,
     Home,
     PositionFix,
-    Vehicle,
+    StreamingVehicle,
+    TelemetryStream,
     VehicleState,
     Velocity,
     WallClock,
 )
-from aqr_field.vehicles.sim import _Stream
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ def route_mavsdk_logs() -> None:
     _log_routed = True
 
 
-class MavsdkVehicle(Vehicle):
+class MavsdkVehicle(StreamingVehicle):
     """A PX4 autopilot (real, SITL, or ``aqr-fly sim serve``) reached through MAVSDK.
 
     Parameters
@@ -144,7 +144,10 @@ class MavsdkVehicle(Vehicle):
         self._mavsdk: Any = None
         self._system: Any = None
         self._tasks: list[asyncio.Task] = []
-        self._streams = {k: _Stream() for k in ("position", "velocity", "battery", "state", "gps")}
+        # no attitude channel: the yaw is kept for the camera, the wind stays unknown
+        self._streams = {
+            k: TelemetryStream() for k in ("position", "velocity", "battery", "state", "gps")
+        }
         self.home: Home | None = None
         self.health: Any = None
         self.sysid: int | None = None
@@ -554,19 +557,3 @@ class MavsdkVehicle(Vehicle):
             self._mavsdk.destroy()
             self._mavsdk = None
         self._system = None
-
-    # ------------------------------------------------------------- streams
-    def position_stream(self) -> AsyncIterator[PositionFix]:
-        return self._streams["position"].subscribe()
-
-    def velocity_stream(self) -> AsyncIterator[Velocity]:
-        return self._streams["velocity"].subscribe()
-
-    def battery_stream(self) -> AsyncIterator[BatteryState]:
-        return self._streams["battery"].subscribe()
-
-    def state_stream(self) -> AsyncIterator[VehicleState]:
-        return self._streams["state"].subscribe()
-
-    def gps_stream(self) -> AsyncIterator[GpsInfo]:
-        return self._streams["gps"].subscribe()

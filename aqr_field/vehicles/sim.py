@@ -15,7 +15,7 @@ import asyncio
 import dataclasses
 import heapq
 import math
-from collections.abc import AsyncIterator, Awaitable
+from collections.abc import Awaitable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,7 +31,8 @@ from aqr_field.vehicle import (
     GpsInfo,
     Home,
     PositionFix,
-    Vehicle,
+    StreamingVehicle,
+    TelemetryStream,
     VehicleState,
     Velocity,
 )
@@ -42,7 +43,6 @@ COMMAND_LATENCY_S = 0.05  # simulated round trip of a COMMAND_LONG and its ACK
 COMMAND_TIMEOUT_S = 1.5  # MAVSDK: 0.5 s per try, three tries
 VELOCITY_PERIOD_S = 0.2  # velocity and attitude at 5 Hz, with the GPS
 SLOW_PERIOD_S = 1.0  # battery, GPS info and the state heartbeat
-STREAM_QUEUE = 256  # a stream consumer that falls this far behind loses the oldest values
 BARO_SIGMA_M = 0.2
 MAX_SIM_S = 6 * 3600.0  # a runaway guard: no mission flies six simulated hours
 # A plant is labelled when at least this share of its silhouette is in sight (not covered
@@ -111,28 +111,6 @@ class SimTimeClock(Clock):
                 fut.set_result(None)
 
 
-class _Stream:
-    """A fan-out of one telemetry channel to every subscriber's queue."""
-
-    def __init__(self) -> None:
-        self.queues: list[asyncio.Queue] = []
-
-    def publish(self, value: Any) -> None:
-        for q in self.queues:
-            if q.full():
-                q.get_nowait()
-            q.put_nowait(value)
-
-    async def subscribe(self) -> AsyncIterator[Any]:
-        q: asyncio.Queue = asyncio.Queue(STREAM_QUEUE)
-        self.queues.append(q)
-        try:
-            while True:
-                yield await q.get()
-        finally:
-            self.queues.remove(q)
-
-
 class SimWorldRunner:
     """Steps one world on the event loop and feeds every ``SimVehicle`` of it."""
 
@@ -178,7 +156,7 @@ class SimWorldRunner:
             self._task = None
 
 
-class SimVehicle(Vehicle):
+class SimVehicle(StreamingVehicle):
     """One simulated drone behind the common vehicle interface.
 
     Its frames carry true labels: the camera's boxes of the plants in view, less those
@@ -213,7 +191,8 @@ class SimVehicle(Vehicle):
             )
         self._connected = False
         self._streams = {
-            k: _Stream() for k in ("position", "velocity", "battery", "state", "gps", "attitude")
+            k: TelemetryStream()
+            for k in ("position", "velocity", "battery", "state", "gps", "attitude")
         }
         self._last_seq = -1
         self._next_velocity = 0.0
@@ -404,24 +383,6 @@ class SimVehicle(Vehicle):
 
     async def close(self) -> None:
         self._connected = False
-
-    def position_stream(self) -> AsyncIterator[PositionFix]:
-        return self._streams["position"].subscribe()
-
-    def velocity_stream(self) -> AsyncIterator[Velocity]:
-        return self._streams["velocity"].subscribe()
-
-    def battery_stream(self) -> AsyncIterator[BatteryState]:
-        return self._streams["battery"].subscribe()
-
-    def state_stream(self) -> AsyncIterator[VehicleState]:
-        return self._streams["state"].subscribe()
-
-    def gps_stream(self) -> AsyncIterator[GpsInfo]:
-        return self._streams["gps"].subscribe()
-
-    def attitude_stream(self) -> AsyncIterator[Attitude]:
-        return self._streams["attitude"].subscribe()
 
     # ------------------------------------------------------------- sim-only truth
     def truth(self) -> dict:
