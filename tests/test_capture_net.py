@@ -97,6 +97,22 @@ def test_act_uses_the_deployment_epsilon():
     assert set(actions.tolist()) == {0, 1, 2, 3, 4}
 
 
+def test_masked_actions_are_never_taken_greedy_or_exploring():
+    arrays = _export(_torch_net(4))
+    state = np.full(10, 0.5)
+    net = CaptureNet.from_arrays(arrays, epsilon=0.3)
+    q = net.q_values(state)
+    allowed = np.ones(5, dtype=bool)
+    allowed[int(np.argmax(q))] = False  # the greedy choice is masked: the runner-up wins
+    runner_up = int(np.argsort(q)[-2])
+    assert net.greedy_action(state, allowed) == runner_up
+    rng = np.random.default_rng(2)
+    taken = {net.act(state, rng, allowed) for _ in range(2_000)}
+    assert taken == set(np.flatnonzero(allowed).tolist())
+    with pytest.raises(ValueError, match="at least one True"):
+        net.act(state, rng, np.zeros(5, dtype=bool))
+
+
 @pytest.mark.parametrize(
     "mutate, message",
     [

@@ -171,14 +171,27 @@ class CaptureNet:
                 x = np.maximum(x, 0.0)  # ReLU
         return x[0] if single else x
 
-    def greedy_action(self, state: np.ndarray) -> int:
-        return int(np.argmax(self.q_values(state)))
+    def greedy_action(self, state: np.ndarray, allowed: np.ndarray | None = None) -> int:
+        """The best action, or the best among ``allowed`` (a boolean mask over the 5)."""
+        q = self.q_values(state)
+        if allowed is not None:
+            q = np.where(_check_mask(allowed), q, -np.inf)
+        return int(np.argmax(q))
 
-    def act(self, state: np.ndarray, rng: np.random.Generator) -> int:
-        """Epsilon-greedy with the deployment epsilon: a random action with probability eps."""
+    def act(
+        self, state: np.ndarray, rng: np.random.Generator, allowed: np.ndarray | None = None
+    ) -> int:
+        """Epsilon-greedy with the deployment epsilon: a random action with probability eps.
+
+        ``allowed`` masks actions that would waste a step in flight (a second frame of the
+        same subcell, a move off the subgrid); exploration draws among the allowed too.
+        """
         if self.epsilon > 0.0 and rng.random() < self.epsilon:
-            return int(rng.integers(N_ACTIONS))
-        return self.greedy_action(state)
+            choices = np.arange(N_ACTIONS) if allowed is None else np.flatnonzero(
+                _check_mask(allowed)
+            )
+            return int(rng.choice(choices))
+        return self.greedy_action(state, allowed)
 
     # -- description --------------------------------------------------------------------
 
@@ -239,3 +252,10 @@ def _checked(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
         raise PolicyError(f"capture network: {name} holds non-finite values (NaN or inf)")
     arr.setflags(write=False)
     return arr
+
+
+def _check_mask(allowed: np.ndarray) -> np.ndarray:
+    mask = np.asarray(allowed, dtype=bool)
+    if mask.shape != (N_ACTIONS,) or not mask.any():
+        raise ValueError(f"allowed must be {N_ACTIONS} booleans with at least one True")
+    return mask
