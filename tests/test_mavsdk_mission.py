@@ -10,6 +10,7 @@ the MAVLink camera delivers no pixels.
 from __future__ import annotations
 
 import asyncio
+import json
 
 import pytest
 from exec_support import (
@@ -19,6 +20,7 @@ from exec_support import (
     write_small_mission,
 )
 
+from aqr_field.cli import main
 from aqr_field.cli.fly import parse_faults
 from aqr_field.dataset.layout import read_index
 from aqr_field.errors import ConfigError
@@ -205,3 +207,20 @@ def test_rehearse_faults_land_on_the_mavlink_endpoints(tmp_path):
             apply_mavlink_faults(fleet, parse_faults(["reject:capture"], mission), mission)
     finally:
         asyncio.run(fleet.close())
+
+
+def test_rehearse_cli_flies_mavlink_sim_with_a_fault_and_a_speed(tmp_path, capsys):
+    """``aqr-fly rehearse --backend mavlink-sim --fault link-loss@T+S:capture --speed K``."""
+    path = write_small_mission(tmp_path / "m", scout_steps=8, capture_steps=1)
+    out = tmp_path / "run"
+    args = ["rehearse", str(path), "--backend", "mavlink-sim", "--out", str(out)]
+    flags = ["--fault", "link-loss@45+72:capture", "--speed", f"{SPEED:g}", "--no-report"]
+    assert main([*args, *flags, "--plain"]) == 0, capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["backend"] == "mavlink-sim" and summary["sim"]["speed"] == SPEED
+    assert summary["sim"]["faults"] == ["link-loss@45+72:capture"]
+    assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
+    events = read_journal(out / "journal.jsonl")
+    lost = [e for e in events if e["ev"] == "link_lost"]
+    assert [e["vehicle"] for e in lost] == ["capture"]
+    assert [e for e in events if e["ev"] == "link_restored"]

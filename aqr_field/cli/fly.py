@@ -3,7 +3,8 @@
 ``fly`` flies with the backends the mission file names (the demo's are the built-in
 simulator). ``rehearse`` forces a simulator (``--backend sim|mavlink-sim|sitl``) with
 the mission's own field, wind and GPS noise, which ``--wind``, ``--gps-sigma`` and
-``--seed`` override, and ``--fault`` injects faults. Both show a live view (rich when
+``--seed`` override, ``--fault`` injects faults (in either simulator) and ``--speed``
+sets the mavlink-sim's physics speed-up. Both show a live view (rich when
 stdout is a terminal, plain progress lines otherwise), end with a summary table and
 leave a run folder: ``journal.jsonl``, ``telemetry.csv``, ``dataset/``,
 ``summary.json``, ``mission.yaml`` (and ``report.html``). Each run gets a new folder
@@ -98,6 +99,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     reh.add_argument("--gps-sigma", type=float, metavar="M", help="GPS white noise, m per axis")
     reh.add_argument("--seed", type=int, metavar="N", help="simulation seed")
     reh.add_argument("--fault", action="append", default=[], metavar="SPEC", help=FAULT_HELP)
+    reh.add_argument(
+        "--speed",
+        type=float,
+        metavar="K",
+        help="mavlink-sim: sim seconds per wall second (default 4; 0.1-20); the in-process "
+        "sim runs as fast as the CPU allows",
+    )
     reh.set_defaults(func=run, rehearse=True)
 
 
@@ -173,12 +181,50 @@ def parse_faults(specs: list[str], mission: Any) -> list[dict]:
     return out
 
 
-def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
-    """Schedule parsed faults in an in-process sim world."""
+def _sim_speed(args: argparse.Namespace, backend: str | None) -> float | None:
+    """``rehearse --speed``, checked: mavlink-sim only, within the sim's range."""
     from aqr_field.errors import ConfigError
 
-    if faults and fleet.world is None:
-        raise ConfigError("--fault: only the in-process simulator (--backend sim) takes faults")
+    speed = getattr(args, "speed", None)
+    if speed is None:
+        return None
+    from aqr_field.vehicles.mavlink_fleet import MAX_SIM_SPEED, MIN_SIM_SPEED
+
+    if backend != "mavlink-sim":
+        raise ConfigError(
+            "--speed: only --backend mavlink-sim runs at a set speed (the in-process sim "
+            "runs as fast as it can; PX4 SITL takes PX4_SIM_SPEED_FACTOR)"
+        )
+    if not MIN_SIM_SPEED <= speed <= MAX_SIM_SPEED:
+        raise ConfigError(f"--speed: {speed:g} is outside {MIN_SIM_SPEED:g}-{MAX_SIM_SPEED:g}")
+    return speed
+
+
+def _check_faults_fit(faults: list[dict], backend: str | None) -> None:
+    """Refuse faults the chosen backend cannot show, before anything is started."""
+    from aqr_field.errors import ConfigError
+
+    if not faults:
+        return
+    if backend not in ("sim", "mavlink-sim"):
+        raise ConfigError("--fault: only the simulators (--backend sim or mavlink-sim) take faults")
+    if backend == "mavlink-sim":
+        from aqr_field.vehicles.mavlink_fleet import check_mavlink_faults
+
+        check_mavlink_faults(faults)
+
+
+def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
+    """Schedule parsed faults in the fleet's simulator (in-process, or behind MAVLink)."""
+    from aqr_field.errors import ConfigError
+
+    if faults and fleet.server is not None:
+        from aqr_field.vehicles.mavlink_fleet import apply_mavlink_faults
+
+        apply_mavlink_faults(fleet, faults, mission)
+        return
+    if faults and fleet.runner is None:
+        raise ConfigError("--fault: only the simulators (--backend sim or mavlink-sim) take faults")
     for f in faults:
         if f["kind"] == "gust":  # one wind field for the whole world
             fleet.world.wind.add_gust(
@@ -229,7 +275,7 @@ def _fresh_run_folder(output: Any, rehearse: bool):
 def _run_folder(args: argparse.Namespace, mission: Any):
     """The run folder, checked: never overwrite a run without --resume or --force.
 
-    Without ``--out`` every run gets a fresh folder under the mission's ``output``.
+    ``None`` without ``--out``: that run gets a fresh folder under the mission's ``output``.
     """
     import shutil
     from pathlib import Path
@@ -245,7 +291,7 @@ def _run_folder(args: argparse.Namespace, mission: Any):
             raise ConfigError("--resume and --force: pick one (continue the run, or replace it)")
         return run_dir
     if not args.out:
-        return _fresh_run_folder(mission.resolve(mission.output), args.rehearse)
+        return None  # a fresh folder, made once the fleet is built (bad input writes nothing)
     run_dir = Path(args.out)
     if run_dir.exists() and (run_dir.is_file() or any(run_dir.iterdir())):
         if not args.force:
@@ -345,7 +391,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from aqr_field.atomic_io import write_atomic
-    from aqr_field.errors import ConfigError, MissionError
+    from aqr_field.errors import MissionError
     from aqr_field.executor import MissionExecutor, preflight_plan
     from aqr_field.mission import load_mission
     from aqr_field.policy.package import load_package
@@ -366,15 +412,17 @@ def run(args: argparse.Namespace) -> int:
     if problems:
         raise MissionError([f"{args.mission}: {p}" for p in problems])
     backend = args.backend if args.rehearse else None
-    if faults and backend != "sim":
-        raise ConfigError("--fault: only the in-process simulator (--backend sim) takes faults")
+    _check_faults_fit(faults, backend)
+    speed = _sim_speed(args, backend)
     run_dir = _run_folder(args, mission)
 
-    fleet = build_fleet(mission, backend, images=not args.no_images)
+    fleet = build_fleet(mission, backend, images=not args.no_images, sim_speed=speed)
     for vehicle in fleet.vehicles.values():
         if isinstance(vehicle, SimVehicle):
             vehicle.set_image_size(*size)
     apply_faults(fleet, faults, mission)
+    if run_dir is None:
+        run_dir = _fresh_run_folder(mission.resolve(mission.output), args.rehearse)
     run_dir.mkdir(parents=True, exist_ok=True)
     if mission.source is not None and not (run_dir / "mission.yaml").exists():
         write_atomic(run_dir / "mission.yaml", mission.source.read_bytes())
@@ -412,6 +460,7 @@ def run(args: argparse.Namespace) -> int:
             "gps_sigma_m": g.sigma_m,
             "gps_bias_sigma_m": g.bias_sigma_m,
             "faults": args.fault if args.rehearse else [],
+            "speed": fleet.server.speed if fleet.server is not None else None,
         }
         if fleet.world is not None
         else None

@@ -30,7 +30,8 @@ class Fleet:
     plants: Any = None  # ENU plant map the executor may use (sim truth, or a survey)
     camera: Any = None
     world: Any = None
-    runner: Any = None
+    runner: Any = None  # the in-process sim's SimWorldRunner
+    server: Any = None  # mavlink-sim: the MavlinkSimServer behind the vehicles' MAVLink
     closers: list[Callable[[], Awaitable[None]]] = field(default_factory=list)
 
     async def close(self) -> None:
@@ -110,10 +111,12 @@ def build_fleet(
     images: bool = True,
     image_scale: float = 0.5,
     faults: dict | None = None,
+    sim_speed: float | None = None,
 ) -> Fleet:
     """The vehicles for ``mission``: ``backend`` None = as the mission file says.
 
     ``faults`` maps a vehicle name to its ``SimFaults`` (in-process sim only).
+    ``sim_speed`` is the mavlink-sim physics speed-up (default ``DEFAULT_SIM_SPEED``).
     ``image_scale`` sizes the simulator's rendered pixels against the 1920x1080 camera
     (0.5: 960x540, four times cheaper; labels are normalised, so they are the same).
     """
@@ -143,9 +146,9 @@ def build_fleet(
             closers=[runner.stop],
         )
     if kinds == {"mavlink-sim"}:
-        from aqr_field.vehicles.mavlink_fleet import build_mavlink_sim_fleet
+        from aqr_field.vehicles.mavlink_fleet import DEFAULT_SIM_SPEED, build_mavlink_sim_fleet
 
-        return build_mavlink_sim_fleet(mission, images)
+        return build_mavlink_sim_fleet(mission, images, sim_speed or DEFAULT_SIM_SPEED)
     if kinds in ({"mavsdk"}, {"sitl"}):
         from aqr_field.vehicles.mavlink_fleet import build_mavsdk_fleet
 

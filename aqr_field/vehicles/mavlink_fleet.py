@@ -27,12 +27,19 @@ from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle, ScaledWallClock
 __all__ = [
     "DEFAULT_SIM_SPEED",
     "PX4_SITL_BASE_PORT",
+    "MAX_SIM_SPEED",
+    "MIN_SIM_SPEED",
     "apply_mavlink_faults",
     "build_mavlink_sim_fleet",
+    "check_mavlink_faults",
     "build_mavsdk_fleet",
 ]
 
 DEFAULT_SIM_SPEED = 4.0  # sim seconds per wall second; MAVSDK's timeouts stay wall-clock
+# Above ~20x, telemetry (capped at 50 Hz of wall time) drops under ~2.5 Hz of vehicle
+# time and a command's wall-clock round trip costs metres of flight; below 0.1x a
+# rehearsal of a 10-minute mission takes hours.
+MIN_SIM_SPEED, MAX_SIM_SPEED = 0.1, 20.0
 PX4_SITL_BASE_PORT = 14540  # PX4 SITL instance i sends to 14540 + i
 
 
@@ -95,11 +102,15 @@ def build_mavlink_sim_fleet(mission: Any, images: bool = True, speed: float = DE
     async def stop() -> None:
         server.stop()
 
-    fleet = Fleet(
-        vehicles, "mavlink-sim", plants=world.plants, camera=camera, world=world, closers=[stop]
+    return Fleet(
+        vehicles,
+        "mavlink-sim",
+        plants=world.plants,
+        camera=camera,
+        world=world,
+        server=server,
+        closers=[stop],
     )
-    fleet.server = server
-    return fleet
 
 
 def build_mavsdk_fleet(mission: Any, backend: str):
@@ -140,6 +151,19 @@ _FAULT_COMMANDS = {
 }
 
 
+def check_mavlink_faults(faults: list[dict]) -> None:
+    """``ConfigError`` for a command fault a MAVLink sim autopilot cannot show (before
+    anything is started)."""
+    from aqr_field.errors import ConfigError
+
+    for f in faults:
+        if f["kind"] in ("reject", "timeout") and f["command"] not in _FAULT_COMMANDS:
+            raise ConfigError(
+                f"--fault {f['kind']}:{f['command']}: that command does not travel "
+                "over MAVLink to the sim autopilot"
+            )
+
+
 def apply_mavlink_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
     """Schedule ``rehearse --fault`` records on a ``mavlink-sim`` fleet's MAVLink endpoints.
 
@@ -147,8 +171,7 @@ def apply_mavlink_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
     link drops datagrams both ways, refused commands get MAV_RESULT_DENIED, timed-out
     ones no COMMAND_ACK at all; GPS jumps, gusts and battery drops happen in the world.
     """
-    from aqr_field.errors import ConfigError
-
+    check_mavlink_faults(faults)
     server = fleet.server
     endpoints = {e.vehicle.name: e for e in server.endpoints}
     for f in faults:
@@ -158,11 +181,6 @@ def apply_mavlink_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
                 f["t"], f["duration"] or 8.0, 10.0, mission.sim.wind.direction_deg
             )
             continue
-        if kind in ("reject", "timeout") and f["command"] not in _FAULT_COMMANDS:
-            raise ConfigError(
-                f"--fault {kind}:{f['command']}: that command does not travel "
-                "over MAVLink to the sim autopilot"
-            )
         for name in f["vehicles"]:
             endpoint = endpoints[name]
             drone = endpoint.vehicle
