@@ -19,7 +19,9 @@ from exec_support import (
 from aqr_field.camera import Camera, project_plants
 from aqr_field.dataset.layout import read_index
 from aqr_field.journal import read_journal
+from aqr_field.mission import load_mission
 from aqr_field.vehicle import TelemetryStream
+from aqr_field.vehicles.factory import build_fleet
 from aqr_field.vehicles.sim import MIN_VISIBLE_FRAC, SimWorldRunner
 from sim_backend.plantation import STAGE_SIZE_M, STAGES, Plantation
 from sim_backend.world import World
@@ -296,3 +298,14 @@ def test_telemetry_stream_drops_the_oldest_for_a_slow_subscriber_only():
     got, lagging, left = asyncio.run(scenario())
     assert got == [0, 0, 1, 2, 3, 4, 5]
     assert lagging == [3, 4, 5] and left == 0
+
+
+def test_sim_fleet_renders_at_the_mission_camera_size_by_default(tmp_path):
+    mission = load_mission(write_small_mission(tmp_path))
+
+    def sizes(**kw):
+        fleet = build_fleet(mission, "sim", **kw)
+        return {(v.camera.width_px, v.camera.height_px) for v in fleet.vehicles.values()}
+
+    assert sizes() == {(1920, 1080)}
+    assert sizes(image_scale=0.25) == {(480, 270)}

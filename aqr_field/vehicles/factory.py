@@ -109,7 +109,7 @@ def build_fleet(
     backend: str | None = None,
     *,
     images: bool = True,
-    image_scale: float = 0.5,
+    image_scale: float = 1.0,
     faults: dict | None = None,
     sim_speed: float | None = None,
 ) -> Fleet:
@@ -117,8 +117,9 @@ def build_fleet(
 
     ``faults`` maps a vehicle name to its ``SimFaults`` (in-process sim only).
     ``sim_speed`` is the mavlink-sim physics speed-up (default ``DEFAULT_SIM_SPEED``).
-    ``image_scale`` sizes the simulator's rendered pixels against the 1920x1080 camera
-    (0.5: 960x540, four times cheaper; labels are normalised, so they are the same).
+    ``image_scale`` sizes the simulator's rendered pixels against the mission camera,
+    1920x1080 by default as ``aqr-fly --image-size`` (0.25: 480x270, for cheap tests;
+    labels are normalised, so they are the same at any scale).
     """
     kinds = {spec.backend for spec in mission.vehicles} if backend is None else {backend}
     if kinds == {"sim"}:
