@@ -36,12 +36,6 @@ YAW_SETTLE_DEG = 5.0
 MAX_PENDING_FRAMES = 16  # frames waiting to be drawn and written before the flight waits
 
 
-async def _wait_still(agent: Any, work: Any) -> Any:
-    """Await wall-clock work; a simulated clock stands still meanwhile (real time does not)."""
-    pause = getattr(agent.clock, "pause_while", None)
-    return await (pause(work) if pause is not None else work)
-
-
 class FrameCommits:
     """The capture phase's frames, written off the flight loop, journal entries in order.
 
@@ -51,7 +45,7 @@ class FrameCommits:
     with frames in the queue re-takes them on ``--resume``; the dataset's own commit
     protocol drops their half-written files). When more than ``max_pending`` frames
     wait, and when the phase ends or is cancelled, the flight waits for the queue on
-    ``_wait_still``: in the simulator the world stands still meanwhile, so the flight
+    ``Clock.pause_while``: in the simulator the world stands still meanwhile, so the flight
     does not depend on how fast frames are written. JPEG encoding and the fsyncs run
     on one worker thread (both release the GIL). Drawing the simulator's pixels stays
     in the flight loop: the renderer is Python-heavy, and on a thread it only contends
@@ -80,7 +74,7 @@ class FrameCommits:
         while self._frames and self._frames[0].done():
             self._frames.popleft()
         if len(self._frames) >= self.max_pending:
-            await _wait_still(self.agent, asyncio.shield(self._frames[0]))
+            await self.agent.clock.pause_while(asyncio.shield(self._frames[0]))
             self._raise()
         done = asyncio.get_running_loop().create_future()
         self._frames.append(done)
@@ -90,7 +84,7 @@ class FrameCommits:
         """Wait until everything queued is on disk and journalled; re-raise a failed write."""
         try:
             if not self._task.done():
-                await _wait_still(self.agent, asyncio.shield(self._queue.join()))
+                await self.agent.clock.pause_while(asyncio.shield(self._queue.join()))
         finally:
             self._task.cancel()
             self._pool.shutdown(wait=False)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import abc
 import asyncio
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,6 +30,14 @@ class Clock(abc.ABC):
     @abc.abstractmethod
     async def sleep(self, seconds: float) -> None:
         """Wait ``seconds`` of this clock's time."""
+
+    async def pause_while(self, work: Awaitable[Any]) -> Any:
+        """Await wall-clock work (frames being written) and return its result.
+
+        A simulated clock stands still meanwhile, so the flight does not depend on the
+        machine's speed; real time does not stop, so a wall clock just awaits.
+        """
+        return await work
 
 
 class WallClock(Clock):

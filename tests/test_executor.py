@@ -20,7 +20,7 @@ from aqr_field.camera import Camera, project_plants
 from aqr_field.dataset.layout import read_index
 from aqr_field.journal import read_journal
 from aqr_field.mission import load_mission
-from aqr_field.vehicle import TelemetryStream
+from aqr_field.vehicle import TelemetryStream, WallClock
 from aqr_field.vehicles.factory import build_fleet
 from aqr_field.vehicles.sim import MIN_VISIBLE_FRAC, SimWorldRunner
 from sim_backend.plantation import STAGE_SIZE_M, STAGES, Plantation
@@ -309,3 +309,8 @@ def test_sim_fleet_renders_at_the_mission_camera_size_by_default(tmp_path):
 
     assert sizes() == {(1920, 1080)}
     assert sizes(image_scale=0.25) == {(480, 270)}
+
+
+def test_a_wall_clock_pauses_by_just_awaiting_the_work():
+    work = asyncio.sleep(0, result="written")
+    assert asyncio.run(WallClock().pause_while(work)) == "written"
