@@ -5,7 +5,9 @@ single ``both`` vehicle): take-off, the phase(s), return and land. The coordinat
 hands the capture drone its region through a queue, so neither drone waits on the
 other for longer than the coordinator's bound. A failsafe (``flight_agent``) cancels
 the vehicle's phase task and takes over; Ctrl-C (SIGINT) triggers the return of every
-airborne vehicle. Every event goes to the journal first; frames go through the
+airborne vehicle. Every wait is bounded: a wait past its bound is journalled
+(``wait_stuck``) and the vehicle returns and lands, and no flight outlasts its battery
+(``_flight_time_guard``). Every event goes to the journal first; frames go through the
 ``DatasetWriter`` (atomic) and are journalled after they are committed, so a resumed
 run (``resume=True``) reconciles the two and skips what is done.
 """
@@ -23,7 +25,7 @@ from typing import Any
 
 from aqr_field.coordinator import HANDOVER_WAIT_S, Coordinator
 from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
-from aqr_field.flight_agent import CommandFailed, FlightAgent
+from aqr_field.flight_agent import CommandFailed, FlightAgent, FlightStuck
 from aqr_field.journal import JOURNAL, TELEMETRY, Journal, ResumeState, TelemetryCsv, read_journal
 from aqr_field.vehicle import Vehicle
 
@@ -121,6 +123,7 @@ class MissionExecutor:
         resume: bool = False,
         camera: Any = None,
         handover_wait_s: float = HANDOVER_WAIT_S,
+        max_flight_s: float | None = None,
     ):
         self.mission = mission
         self.package = package
@@ -131,6 +134,7 @@ class MissionExecutor:
         self.resume = resume
         self.camera = camera
         self.handover_wait_s = handover_wait_s
+        self.max_flight_s = max_flight_s  # None: the battery's capacity (flight-time guard)
         self.agents: dict[str, FlightAgent] = {}
         self.ctx: RunContext | None = None
         self.interrupted = False
@@ -288,6 +292,7 @@ class MissionExecutor:
             agent.phase = "done"
             return
         agent.mission_task = asyncio.create_task(self._flow(agent), name=f"{agent.name}-flow")
+        guard = asyncio.create_task(self._flight_time_guard(agent), name=f"{agent.name}-guard")
         try:
             await agent.mission_task
         except asyncio.CancelledError:
@@ -298,16 +303,42 @@ class MissionExecutor:
                 "abort", vehicle=agent.name, error=str(err), time_s=self._now(), phase=agent.phase
             )
             if agent.in_air:
-                agent.trigger("command", "rtl", str(err))
+                name = "stuck" if isinstance(err, FlightStuck) else "command"
+                agent.trigger(name, "rtl", str(err))
             else:
                 with contextlib.suppress(AqrError):
                     await agent.vehicle.disarm()
                 agent.phase = "aborted on the ground"
         finally:
+            guard.cancel()
             if agent.role in ("scout", "both"):
                 self.ctx.coordinator.scout_done()
         if agent.failsafe is not None:
             await agent.finish_failsafe()
+
+    async def _flight_time_guard(self, agent: FlightAgent) -> None:
+        """The last bound on every wait of a flight: no flight outlasts its battery.
+
+        The low-battery failsafe normally ends a long flight first; this fires only if
+        something kept the mission waiting past the battery's whole capacity (in the
+        vehicle's clock) with the battery failsafe silent, and returns and lands it.
+        """
+        limit_s = self.max_flight_s or self.mission.battery.capacity_min * 60.0
+        await agent.clock.sleep(limit_s)
+        self.ctx.journal.write(
+            "wait_stuck",
+            vehicle=agent.name,
+            wait="mission",
+            phase=agent.phase,
+            held_s=limit_s,
+            time_s=self._now(),
+        )
+        agent.trigger(
+            "flight_time",
+            "rtl" if agent.in_air else "disarm",
+            f"still flying the mission after {limit_s:g} s (the battery's capacity): "
+            "a wait is stuck; return and land",
+        )
 
     def interrupt(self) -> None:
         """Ctrl-C: every airborne vehicle returns and lands; the run then ends normally."""

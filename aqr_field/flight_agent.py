@@ -27,7 +27,7 @@ from aqr_field.failsafe import (
 )
 from aqr_field.vehicle import BatteryState, GpsInfo, PositionFix, Vehicle, VehicleState, Velocity
 
-__all__ = ["CommandFailed", "FlightAgent"]
+__all__ = ["CommandFailed", "FlightAgent", "FlightStuck"]
 
 MONITOR_PERIOD_S = 0.5
 TELEMETRY_ROW_PERIOD_S = 1.0
@@ -38,6 +38,10 @@ ALT_TOLERANCE_M = 1.0
 
 class CommandFailed(VehicleError):
     """A command failed every retry."""
+
+
+class FlightStuck(VehicleError):
+    """A wait passed its bound with nothing else ending it; the vehicle returns and lands."""
 
 
 class FlightAgent:
@@ -164,10 +168,19 @@ class FlightAgent:
                     time_s=self.clock.now(),
                 )
 
-    def _on_fix(self, fix: PositionFix) -> None:
-        if self.link.heard(fix.time_s):
-            self.journal.write("link_restored", vehicle=self.name, time_s=fix.time_s)
+    def _heard(self, t_s: float) -> None:
+        """Telemetry arrived: whichever stream is first after an outage ends it.
+
+        (Position and velocity arrive in their own tasks, in no fixed order; an outage
+        ended by a velocity sample once left the agent believing the link was still
+        down, frozen in a link-loss hold that nothing ended.)
+        """
+        if self.link.heard(t_s) or self._link_lost:
+            self.journal.write("link_restored", vehicle=self.name, time_s=t_s)
             self._link_lost = False
+
+    def _on_fix(self, fix: PositionFix) -> None:
+        self._heard(fix.time_s)
         e, n, _ = self.grid.geodetic_to_enu(fix.lat_deg, fix.lon_deg)
         e, n = float(e), float(n)
         before = self.filter.position()
@@ -198,7 +211,7 @@ class FlightAgent:
         self.cells.update(*self.filter.position())
 
     def _on_velocity(self, vel: Velocity) -> None:
-        self.link.heard(vel.time_s)
+        self._heard(vel.time_s)
         self.velocity = vel
         self.filter.update_velocity(vel.time_s, vel.east_m_s, vel.north_m_s)
 
@@ -348,12 +361,29 @@ class FlightAgent:
         timeout = max(d / speed, dz / climb) * 2.5 + 20.0
         t0 = self.clock.now()
         outage = 0.0
+        hold_limit = self.link_hold_limit_s()
         self._slow_since = None
         while True:
             await self.clock.sleep(0.1)
             now = self.clock.now()
             if self._link_lost:
-                outage += 0.1  # the vehicle holds at its setpoint; the link watch decides
+                # the vehicle holds at its setpoint; the link watch decides (its failsafe
+                # cancels this wait after the mission's link-loss timeout), but never
+                # for longer than the hold limit
+                outage += 0.1
+                if outage > hold_limit:
+                    self.journal.write(
+                        "wait_stuck",
+                        vehicle=self.name,
+                        wait="link-loss hold",
+                        target=[e, n, alt_rel_m],
+                        held_s=round(outage, 1),
+                        time_s=now,
+                    )
+                    raise FlightStuck(
+                        f"{self.name}: link lost for {outage:.0f} s on the way to "
+                        f"({e:.1f}, {n:.1f}) m and no failsafe ended the hold; aborting"
+                    )
                 continue
             pe, pn = self.position
             close = (
@@ -417,6 +447,11 @@ class FlightAgent:
                 return True
             await self.clock.sleep(0.5)
         return False
+
+    def link_hold_limit_s(self) -> float:
+        """Longest a wait may hold for a lost link: the mission's link-loss timeout, the
+        watch's own detection delay and two monitor periods (then something is stuck)."""
+        return self.link.timeout_s + self.link.lost_after_s + 2 * MONITOR_PERIOD_S
 
     def return_timeout_s(self) -> float:
         sp = self.mission.speeds

@@ -118,6 +118,7 @@ def fly(
     route: str | None = None,
     resume: bool = False,
     handover_wait_s: float = 60.0,
+    **executor_kw,
 ):
     """Fly a mission in the in-process sim; returns (summary, fleet, executor)."""
     from aqr_field.executor import MissionExecutor
@@ -139,6 +140,7 @@ def fly(
         route=route,
         resume=resume,
         handover_wait_s=handover_wait_s,
+        **executor_kw,
     )
 
     async def main():

@@ -18,9 +18,10 @@ from exec_support import (
 
 from aqr_field.camera import Camera, project_plants
 from aqr_field.dataset.layout import read_index
-from aqr_field.journal import read_journal
+from aqr_field.flight_agent import FlightAgent
+from aqr_field.journal import Journal, read_journal
 from aqr_field.mission import load_mission
-from aqr_field.vehicle import TelemetryStream, WallClock
+from aqr_field.vehicle import PositionFix, TelemetryStream, Velocity, WallClock
 from aqr_field.vehicles.factory import build_fleet
 from aqr_field.vehicles.sim import MIN_VISIBLE_FRAC, SimWorldRunner
 from sim_backend.plantation import STAGE_SIZE_M, STAGES, Plantation
@@ -314,3 +315,39 @@ def test_sim_fleet_renders_at_the_mission_camera_size_by_default(tmp_path):
 def test_a_wall_clock_pauses_by_just_awaiting_the_work():
     work = asyncio.sleep(0, result="written")
     assert asyncio.run(WallClock().pause_while(work)) == "written"
+
+
+def test_an_outage_ends_with_whichever_telemetry_comes_first(tmp_path):
+    """Velocity before position after an outage once left the agent holding forever."""
+    mission = load_mission(write_small_mission(tmp_path))
+    vehicle = build_fleet(mission, "sim", images=False).vehicles["scout"]
+    journal = Journal(tmp_path / "journal.jsonl")
+    agent = FlightAgent(
+        vehicle, "scout", mission, mission.grid_map(), mission.geofence_area(), journal
+    )
+    grid = mission.grid_map()
+    agent._on_fix(PositionFix(0.0, grid.origin_lat, grid.origin_lon, grid.origin_alt, 0.0))
+    agent._check(agent.link.lost_after_s + 1.0)  # silence: the watch calls the link lost
+    assert agent.link_lost
+    agent._on_velocity(Velocity(agent.link.lost_after_s + 1.5, 0.0, 0.0, 0.0))
+    assert not agent.link_lost
+    agent._on_fix(PositionFix(4.0, grid.origin_lat, grid.origin_lon, grid.origin_alt, 0.0))
+    journal.close()
+    assert [e["ev"] for e in read_journal(tmp_path / "journal.jsonl")] == [
+        "link_lost",
+        "link_restored",
+    ]
+
+
+def test_a_flight_past_its_time_bound_is_journalled_and_returns_and_lands(tmp_path):
+    path = write_small_mission(tmp_path / "m", scout_steps=10, capture_steps=2)
+    run = tmp_path / "run"
+    summary, fleet, _ = fly(path, run, max_flight_s=25.0)
+    events = read_journal(run / "journal.jsonl")
+    stuck = {e["vehicle"] for e in events if e["ev"] == "wait_stuck" and e["wait"] == "mission"}
+    assert stuck == {"scout", "capture"}
+    fs = [e for e in events if e["ev"] == "failsafe"]
+    failsafes = {(e["vehicle"], e["failsafe"], e["action"]) for e in fs}
+    assert failsafes == {("scout", "flight_time", "rtl"), ("capture", "flight_time", "rtl")}
+    assert inside_fence_and_landed(fleet, load_mission(path)) == {"scout": True, "capture": True}
+    assert all(v["landed"] for v in summary["vehicles"].values())
