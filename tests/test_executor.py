@@ -18,7 +18,7 @@ from exec_support import (
 
 from aqr_field.camera import Camera, project_plants
 from aqr_field.dataset.layout import read_index
-from aqr_field.flight_agent import FlightAgent
+from aqr_field.flight_agent import FlightAgent, FlightStuck
 from aqr_field.journal import Journal, read_journal
 from aqr_field.mission import load_mission
 from aqr_field.vehicle import PositionFix, TelemetryStream, Velocity, WallClock
@@ -351,3 +351,38 @@ def test_a_flight_past_its_time_bound_is_journalled_and_returns_and_lands(tmp_pa
     assert failsafes == {("scout", "flight_time", "rtl"), ("capture", "flight_time", "rtl")}
     assert inside_fence_and_landed(fleet, load_mission(path)) == {"scout": True, "capture": True}
     assert all(v["landed"] for v in summary["vehicles"].values())
+
+
+def test_a_link_loss_hold_is_bounded_when_no_failsafe_ends_it(tmp_path):
+    """fly_to holds through an outage, but not past its bound, even if nothing cancels it."""
+    mission = load_mission(write_small_mission(tmp_path))
+    fleet = build_fleet(mission, "sim", images=False)
+    vehicle = fleet.vehicles["scout"]
+    journal = Journal(tmp_path / "journal.jsonl")
+    agent = FlightAgent(
+        vehicle, "scout", mission, mission.grid_map(), mission.geofence_area(), journal
+    )
+
+    async def scenario():
+        try:
+            await agent.start()
+            await agent.takeoff(mission.altitudes.scout_m)
+            vehicle.faults.link_loss.append((agent.clock.now() + 1.0, 10_000.0))
+            e, n = (float(v) for v in mission.grid_map().cell_center_enu(4, 4))
+            with pytest.raises(FlightStuck, match="link lost for"):
+                await agent.fly_to(e, n, mission.altitudes.scout_m)
+            return agent.clock.now()
+        finally:
+            await agent.stop()
+            await fleet.close()
+
+    t_end = asyncio.run(scenario())
+    journal.close()
+    events = read_journal(tmp_path / "journal.jsonl")
+    (stuck,) = [e for e in events if e["ev"] == "wait_stuck"]
+    assert stuck["wait"] == "link-loss hold"
+    assert mission.safety.link_loss_timeout_s < stuck["held_s"] <= agent.link_hold_limit_s() + 0.2
+    # the link-loss failsafe fired (the vehicle's own return) but had no task to end
+    (fs,) = [e for e in events if e["ev"] == "failsafe"]
+    assert (fs["failsafe"], fs["action"]) == ("link_loss", "autopilot")
+    assert fs["time_s"] < stuck["time_s"] <= t_end
