@@ -147,6 +147,14 @@ def test_bad_input_is_one_line_and_exit_2(mission, tmp_path, capsys, extra, need
     assert not out.exists()  # nothing written (and nothing was built or armed)
 
 
+def test_an_output_that_is_a_file_is_one_line_and_exit_2(mission, capsys):
+    (mission.parent / "runs").mkdir()
+    (mission.parent / "runs" / "small").write_text("not a folder")
+    assert main(["rehearse", str(mission), "--no-images"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].count("output: cannot make a run folder under") == 1
+
+
 def test_bad_mission_and_missing_policy(tmp_path, capsys, mission):
     assert main([str(tmp_path / "absent.yaml")]) == 2
     assert "no such mission file" in capsys.readouterr().err

@@ -261,14 +261,17 @@ def _fresh_run_folder(output: Any, rehearse: bool):
 
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     stamp += "-rehearsal" if rehearse else ""
-    output.mkdir(parents=True, exist_ok=True)
-    for n in range(1, 1000):
-        run_dir = output / (stamp if n == 1 else f"{stamp}-{n}")
-        try:
-            run_dir.mkdir()
-        except FileExistsError:
-            continue
-        return run_dir
+    try:
+        output.mkdir(parents=True, exist_ok=True)
+        for n in range(1, 1000):
+            run_dir = output / (stamp if n == 1 else f"{stamp}-{n}")
+            try:
+                run_dir.mkdir()
+            except FileExistsError:
+                continue
+            return run_dir
+    except OSError as err:
+        raise ConfigError(f"output: cannot make a run folder under {output}: {err}") from None
     raise ConfigError(f"{output}: a thousand runs started this second; pass --out DIR")
 
 
@@ -420,9 +423,13 @@ def run(args: argparse.Namespace) -> int:
     for vehicle in fleet.vehicles.values():
         if isinstance(vehicle, SimVehicle):
             vehicle.set_image_size(*size)
-    apply_faults(fleet, faults, mission)
-    if run_dir is None:
-        run_dir = _fresh_run_folder(mission.resolve(mission.output), args.rehearse)
+    try:
+        apply_faults(fleet, faults, mission)
+        if run_dir is None:
+            run_dir = _fresh_run_folder(mission.resolve(mission.output), args.rehearse)
+    except BaseException:  # nothing has flown: stop the sim autopilots before reporting
+        asyncio.run(fleet.close())
+        raise
     run_dir.mkdir(parents=True, exist_ok=True)
     if mission.source is not None and not (run_dir / "mission.yaml").exists():
         write_atomic(run_dir / "mission.yaml", mission.source.read_bytes())
