@@ -3,7 +3,9 @@
 Mirrors the training environment (``training.capture_env``): the subgrid's cell
 centres over the region at capture altitude, start in the centre cell, camera at
 nadir, yaw along the rows (north for a north-aligned field, as in training);
-N/S/E/W move one subcell (a move off the subgrid stays), CAPTURE takes a frame.
+N/S/E/W move one subcell, CAPTURE takes a frame. In flight the policy chooses among the
+actions that do not waste a step (``allowed_actions``): no move off the subgrid, no
+second frame of a subcell; the phase ends early once every subcell has its frame.
 The state (Eq. 2) uses the scout cell under the *filtered* position. A positive
 plant framed for the first time gets the orbital inspection (``planning.plan_orbit``,
 12 frames) once; frames are committed through the ``DatasetWriter`` and journalled,
@@ -25,12 +27,28 @@ from typing import Any
 import numpy as np
 
 from aqr_field.aqr import frame_aqr
+from aqr_field.policy.capture_net import CAPTURE
 from aqr_field.policy.capture_state import capture_state_at
 
 __all__ = ["run_capture", "FrameCommits", "ORBIT_TRIGGER_M", "MAX_PENDING_FRAMES"]
 
 _MOVES = ((0, 1), (0, -1), (1, 0), (-1, 0))  # N, S, E, W
-CAPTURE = 4
+
+
+def allowed_actions(
+    sub: tuple[int, int], captured: set[tuple[int, int]], n_cols: int, n_rows: int
+) -> np.ndarray:
+    """The actions that do not waste a step in flight: moves that stay on the subgrid, and
+    CAPTURE where this subcell has no frame yet.
+
+    The paper's 10-d state cannot tell a first frame from a repeat (``docs/training.md``),
+    so an unmasked policy photographs one spot over and over; a drone should not.
+    """
+    allowed = np.zeros(len(_MOVES) + 1, dtype=bool)
+    for a, (dc, dr) in enumerate(_MOVES):
+        allowed[a] = 0 <= sub[0] + dc < n_cols and 0 <= sub[1] + dr < n_rows
+    allowed[CAPTURE] = sub not in captured
+    return allowed
 ORBIT_TRIGGER_M = 4.0  # a framed positive this close (filtered position) gets its orbit
 YAW_SETTLE_DEG = 5.0
 MAX_PENDING_FRAMES = 16  # frames waiting to be drawn and written before the flight waits
@@ -301,7 +319,10 @@ async def run_capture(agent: Any, ctx: Any) -> None:
             *centre(sub), alt, yaw_deg=agent.grid.heading_deg, tol_m=1.0, speed_m_s=speed
         )
         await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
+        captured = set(ctx.resume.captured_sub_cells)
         for step in range(ctx.resume.capture_steps_done, m.capture.steps):
+            if len(captured) == nc * nr:
+                break  # every subcell has its frame: the rest of the budget buys nothing
             cell = agent.cell
             if cell is None:  # filtered position off the grid: the subcell's own scout cell
                 cell = (
@@ -322,9 +343,14 @@ async def run_capture(agent: Any, ctx: Any) -> None:
                 max_steps=m.capture.steps,
                 eps=net.epsilon,
             )
-            action = net.act(state, np.random.default_rng([m.sim.seed, 7, step]))
+            action = net.act(
+                state,
+                np.random.default_rng([m.sim.seed, 7, step]),
+                allowed_actions(sub, captured, nc, nr),
+            )
             aqr = None
             if action == CAPTURE:
+                captured.add(sub)
                 aqr, positives = await take_frame(
                     agent, ctx, commits, f"capture-s{step:03d}", "capture", step=step
                 )

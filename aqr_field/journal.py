@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from aqr_field.policy.capture_net import CAPTURE
+
 __all__ = ["JOURNAL", "TELEMETRY", "Journal", "ResumeState", "TelemetryCsv", "read_journal"]
 
 JOURNAL = "journal.jsonl"
@@ -95,6 +97,7 @@ class ResumeState:
     detections: list[tuple[list | None, list[int]]] = field(default_factory=list)
     capture_steps_done: int = 0
     capture_sub_cell: tuple[int, int] | None = None
+    captured_sub_cells: set[tuple[int, int]] = field(default_factory=set)
     region: dict | None = None
     orbited: set[int] = field(default_factory=set)
     frames: dict[str, dict] = field(default_factory=dict)
@@ -117,6 +120,8 @@ class ResumeState:
             elif ev == "capture_step":
                 s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
                 s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
+                if e.get("action") == CAPTURE:
+                    s.captured_sub_cells.add(s.capture_sub_cell)
             elif ev == "region":
                 s.region = e
             elif ev == "orbit_done":

@@ -114,12 +114,16 @@ def test_orbit_flown_around_a_detected_plant(pair_run):
 
 def test_summary_and_run_records(pair_run):
     summary, _, _, run_dir, _ = pair_run
-    assert summary["frames_by_source"]["capture"] == summary["capture_actions"] == 3
     assert summary["frames_by_source"].get("orbit", 0) >= 1
     assert summary["sim_time_s"] > 0 and summary["sim_wall_ratio"] > 0
     header = (run_dir / "telemetry.csv").read_text().splitlines()[0].split(",")
     assert {"time_s", "vehicle", "filt_e_m", "true_e_m", "battery_frac"} <= set(header)
     events = read_journal(run_dir / "journal.jsonl")
+    # 3 capture steps: frame, move, frame -- never a second frame of one subcell
+    steps = [e for e in events if e["ev"] == "capture_step"]
+    framed = [tuple(e["sub_cell"]) for e in steps if e["action"] == 4]
+    assert len(steps) == 3 and len(framed) == len(set(framed)) == 2
+    assert summary["frames_by_source"]["capture"] == summary["capture_actions"] == 2
     assert events[0]["ev"] == "run_start" and events[-1]["ev"] == "run_end"
     regions = [e for e in events if e["ev"] == "region"]
     # the scout produced the region once it had seen the prior's cell (2, 2); the
@@ -142,7 +146,7 @@ def test_one_vehicle_flies_both_phases_in_turn(tmp_path):
     assert phases == ["scout", "capture", "return"]
     region = next(e for e in events if e["ev"] == "region")
     assert region["source"].startswith(("observed", "prior (the scout detected nothing)"))
-    assert summary["capture_actions"] == 2
+    assert summary["capture_actions"] == 1  # frame, then a move: never the same subcell twice
 
 
 def test_capture_drone_flies_the_prior_when_the_scout_is_late(tmp_path):
@@ -386,3 +390,12 @@ def test_a_link_loss_hold_is_bounded_when_no_failsafe_ends_it(tmp_path):
     (fs,) = [e for e in events if e["ev"] == "failsafe"]
     assert (fs["failsafe"], fs["action"]) == ("link_loss", "autopilot")
     assert fs["time_s"] < stuck["time_s"] <= t_end
+
+
+def test_flight_never_wastes_a_capture_step():
+    from aqr_field.capture_phase import allowed_actions
+
+    # N, S, E, W, CAPTURE at the south-west corner subcell of a 5x5 subgrid
+    assert allowed_actions((0, 0), set(), 5, 5).tolist() == [True, False, True, False, True]
+    assert allowed_actions((0, 0), {(0, 0)}, 5, 5).tolist() == [True, False, True, False, False]
+    assert allowed_actions((4, 4), {(0, 0)}, 5, 5).tolist() == [False, True, False, True, True]

@@ -211,10 +211,12 @@ def test_killed_mid_mission_then_resumed_loses_and_duplicates_no_frame(tmp_path)
     assert before <= set(ids)  # nothing lost
     journalled = [e["frame_id"] for e in events if e["ev"] == "frame"]
     assert sorted(journalled) == sorted(ids)  # one journal entry per frame on disk
+    steps = [e for e in events if e["ev"] == "capture_step"]
+    assert sorted(e["step"] for e in steps) == list(range(8))  # every capture step once
     captures = sorted(i for i in ids if i.startswith("capture-"))
-    assert captures == [f"capture-s{s:03d}" for s in range(8)]  # every capture step once
-    steps = [e["step"] for e in events if e["ev"] == "capture_step"]
-    assert sorted(steps) == list(range(8))
+    framing = [e for e in steps if e["action"] == 4]
+    assert captures == [f"capture-s{e['step']:03d}" for e in framing]  # one frame per CAPTURE
+    assert len({tuple(e["sub_cell"]) for e in framing}) == len(framing)  # no subcell twice
     for r in index:  # every frame has its label and image on disk
         assert (run / "dataset" / r["label"]).is_file()
         assert (run / "dataset" / r["image"]).is_file()

@@ -34,7 +34,8 @@ def test_fly_shorthand_flies_and_leaves_a_run_folder(mission, tmp_path, capsys):
     for name in ("journal.jsonl", "telemetry.csv", "summary.json", "mission.yaml", "dataset"):
         assert (out / name).exists(), name
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["backend"] == "sim" and summary["capture_actions"] == 2
+    # 2 capture steps: a frame, then a move (never a second frame of the same subcell)
+    assert summary["backend"] == "sim" and summary["capture_actions"] == 1
     assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
     assert read_journal(out / "journal.jsonl")[-1]["ev"] == "run_end"
 

@@ -32,6 +32,7 @@ __all__ = [
 ]
 
 ACTIONS = ("N", "S", "E", "W", "CAPTURE")
+CAPTURE = ACTIONS.index("CAPTURE")
 HIDDEN = (64, 32)
 N_ACTIONS = len(ACTIONS)
 LAYER_NAMES = ("fc1", "fc2", "fc3")
