@@ -165,3 +165,19 @@ def inside_fence_and_landed(fleet, mission) -> dict[str, bool]:
 
 def horizontal(a, b) -> float:
     return math.hypot(a[0] - b[0], a[1] - b[1])
+
+
+def orbits_flown(events: list[dict], plants) -> list[tuple[dict, list[dict]]]:
+    """Each orbit's start event and its frames, checked: around a positive plant, once
+    per plant, one frame per planned waypoint (at most the paper's 12)."""
+    starts = [e for e in events if e["ev"] == "orbit_start"]
+    assert starts, "no orbit was flown"
+    assert len({s["plant"] for s in starts}) == len(starts)  # once per plant
+    flown = []
+    for start in starts:
+        p = start["plant"]
+        assert plants.positive[p]
+        frames = [e for e in events if e["ev"] == "frame" and e.get("plant") == p]
+        assert 1 <= len(frames) == start["waypoints"] <= 12
+        flown.append((start, frames))
+    return flown

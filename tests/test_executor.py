@@ -12,6 +12,7 @@ from exec_support import (
     fly,
     horizontal,
     inside_fence_and_landed,
+    orbits_flown,
     plant_disease_under_region,
     write_small_mission,
 )
@@ -90,16 +91,9 @@ def test_every_frame_on_disk_has_label_and_journal_entry(pair_run):
 
 def test_orbit_flown_around_a_detected_plant(pair_run):
     _, fleet, executor, run_dir, diseased = pair_run
-    events = read_journal(run_dir / "journal.jsonl")
-    starts = [e for e in events if e["ev"] == "orbit_start"]
-    assert starts, "no orbit was flown"
     plants = fleet.world.plants
-    for start in starts:
-        p = start["plant"]
-        assert plants.positive[p]
-        centre = (plants.x_m[p], plants.y_m[p])
-        frames = [e for e in events if e["ev"] == "frame" and e.get("plant") == p]
-        assert 1 <= len(frames) <= 12 and len(frames) == start["waypoints"]
+    for start, frames in orbits_flown(read_journal(run_dir / "journal.jsonl"), plants):
+        centre = (plants.x_m[start["plant"]], plants.y_m[start["plant"]])
         for f in frames:
             planned_r = horizontal(f["planned"], centre)
             true_r = horizontal(f["pose"], centre)
@@ -108,8 +102,6 @@ def test_orbit_flown_around_a_detected_plant(pair_run):
             assert planned_r >= 1.2 - 1e-6
             assert abs(true_r - planned_r) < 0.5
             assert abs(true_r - 1.2) < 1.2  # and never far from the paper's 1.2 m circle
-    # once per plant
-    assert len({s["plant"] for s in starts}) == len(starts)
 
 
 def test_summary_and_run_records(pair_run):

@@ -16,6 +16,7 @@ import pytest
 from exec_support import (
     horizontal,
     inside_fence_and_landed,
+    orbits_flown,
     plant_disease_under_region,
     write_small_mission,
 )
@@ -84,15 +85,7 @@ def test_route_detections_frames_and_labels_as_in_process(mavlink_run):
 
 def test_orbit_flown_around_a_diseased_plant(mavlink_run):
     _, fleet, _, run_dir, diseased = mavlink_run
-    events = read_journal(run_dir / "journal.jsonl")
-    starts = [e for e in events if e["ev"] == "orbit_start"]
-    assert starts, "no orbit was flown"
-    plants = fleet.world.plants
-    for start in starts:
-        p = start["plant"]
-        assert plants.positive[p]
-        frames = [e for e in events if e["ev"] == "frame" and e.get("plant") == p]
-        assert 1 <= len(frames) == start["waypoints"] <= 12
+    orbits_flown(read_journal(run_dir / "journal.jsonl"), fleet.world.plants)
 
 
 def test_factory_builds_mavsdk_vehicles_for_mavlink_sim_and_sitl(tmp_path):
