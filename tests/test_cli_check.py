@@ -248,6 +248,15 @@ def test_shipped_missions_check_ok(capsys, name):
     assert "scout grid" in out and "geofence" in out
 
 
+def test_a_policy_trained_for_another_field_is_flagged(capsys):
+    # the shipped package was trained for the demo field (its manifest says so)
+    assert main(["check", str(MISSIONS / "demo.yaml")]) == 0
+    assert "trained for" not in capsys.readouterr().err
+    assert main(["check", str(MISSIONS / "rotated_field.yaml")]) == 0
+    err = capsys.readouterr().err
+    assert "demo.aqrpkg was trained for mission 'demo''s field, not this one" in err
+
+
 def test_json_summary_has_the_numbers(capsys):
     from aqr_field.mission import load_mission
 

@@ -85,6 +85,8 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
 
             package = load_package(mission.policy_path)  # a broken package fails the check
             policy["status"] = f"ok ({package.signature})"
+            if note := package.other_field_warning(mission):
+                warnings.append(note)
         else:
             policy["status"] = "not found"
             warnings.append(f"policy: {mission.policy_path} does not exist yet; flying needs "

@@ -414,6 +414,8 @@ def run(args: argparse.Namespace) -> int:
     problems = preflight_plan(mission, package)
     if problems:
         raise MissionError([f"{args.mission}: {p}" for p in problems])
+    if note := package.other_field_warning(mission):
+        print(f"warning: {note}", file=sys.stderr)
     backend = args.backend if args.rehearse else None
     _check_faults_fit(faults, backend)
     speed = _sim_speed(args, backend)

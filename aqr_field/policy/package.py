@@ -146,6 +146,25 @@ class PolicyPackage:
         sig = self.manifest.get("signature")
         return sig["public_key_sha256"] if sig else None
 
+    def other_field_warning(self, mission: Any) -> str | None:
+        """A line for the operator when the table was trained for another field.
+
+        Its values then describe that field's disease pattern, not this one's: the default
+        value-coverage route still visits every cell, only the order is uninformed.
+        """
+        trained = (self.manifest.get("field") or {}).get("field")
+        if trained is None:
+            return None
+        here = _plain(mission.field.model_dump(mode="json", exclude_none=True))
+        if trained == here:
+            return None
+        name = self.manifest["field"].get("mission", "another mission")
+        return (
+            f"policy: {Path(self.source).name} was trained for mission {name!r}'s field, not "
+            "this one: the route still covers every cell, in that field's order of value "
+            "(aqr-fly train --mission for a table of this field)"
+        )
+
 
 def load_package(
     path: str | os.PathLike,
