@@ -420,8 +420,9 @@ class FlightAgent:
         await self.command("arm", self.vehicle.arm)
         self.journal.write("armed", vehicle=self.name, time_s=self.clock.now())
         await self.command("takeoff", lambda: self.vehicle.takeoff(alt_rel_m))
-        deadline = self.clock.now() + alt_rel_m / self.mission.speeds.climb_m_s * 3 + 20.0
-        while self.clock.now() < deadline:
+        bound_s = alt_rel_m / self.mission.speeds.climb_m_s * 3 + 20.0
+        deadline = self.clock.now() + bound_s
+        while True:
             await self.clock.sleep(0.2)
             s = self.state
             if (
@@ -431,6 +432,13 @@ class FlightAgent:
                 and (self.alt_rel_m > alt_rel_m - ALT_TOLERANCE_M)
             ):
                 break
+            if self.clock.now() >= deadline:
+                # e.g. PX4 climbing only to its own MIS_TAKEOFF_ALT: never start a mission
+                # below the altitude it was planned for
+                raise FlightStuck(
+                    f"{self.name}: takeoff did not reach {alt_rel_m:g} m within {bound_s:.0f} s "
+                    f"(at {self.alt_rel_m:.1f} m, mode {s.flight_mode if s else 'unknown'})"
+                )
         self.journal.write(
             "takeoff_done",
             vehicle=self.name,

@@ -247,3 +247,21 @@ def test_a_journal_torn_by_a_kill_is_cut_before_appending(tmp_path):
     j.write("resume", mission="m")
     j.close()
     assert [e["ev"] for e in read_journal(path)] == ["run_start", "frame", "resume"]
+
+
+def test_a_takeoff_that_stops_short_aborts_and_lands(tmp_path):
+    # an autopilot that climbs to its own takeoff altitude (PX4's MIS_TAKEOFF_ALT, 2.5 m)
+    # instead of the one asked for: the mission must not start low among the plants
+    def short_takeoff(fleet, mission):
+        drone = fleet.world.vehicles["scout"]
+        asked = drone.takeoff
+        drone.takeoff = lambda alt_rel_m: asked(2.5)
+
+    summary, fleet, ex = fly(small(tmp_path), tmp_path / "run", setup=short_takeoff)
+    events = read_journal(tmp_path / "run" / "journal.jsonl")
+    abort = next(e for e in events if e["ev"] == "abort" and e["vehicle"] == "scout")
+    scout_m = ex.mission.altitudes.scout_m
+    assert abort["error"].startswith(f"scout: takeoff did not reach {scout_m:g} m within")
+    assert "(at 2.5 m" in abort["error"]
+    assert not any(e["ev"] == "scout_step" for e in events)  # no route flown at 2.5 m
+    assert all(inside_fence_and_landed(fleet, ex.mission).values())
