@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 from exec_support import (
     SINGLE,
     fly,
@@ -391,3 +392,28 @@ def test_flight_never_wastes_a_capture_step():
     assert allowed_actions((0, 0), set(), 5, 5).tolist() == [True, False, True, False, True]
     assert allowed_actions((0, 0), {(0, 0)}, 5, 5).tolist() == [True, False, True, False, False]
     assert allowed_actions((4, 4), {(0, 0)}, 5, 5).tolist() == [False, True, False, True, True]
+
+
+def test_a_rotated_field_is_flown_in_its_own_grid(tmp_path):
+    # rows running 30 deg east of north: the route, cells and fence follow the field
+    path = write_small_mission(tmp_path, scout_steps=12, capture_steps=2)
+    doc = yaml.safe_load(path.read_text())
+    doc["field"] = {
+        "corner": {"lat": -20.54, "lon": -47.401},
+        "heading_deg": 30.0,
+        "width_m": 50.0,
+        "length_m": 40.0,
+        "ground_alt_amsl_m": 1000,
+    }
+    path.write_text(yaml.safe_dump(doc))
+    summary, fleet, executor = fly(path, tmp_path / "run")[:3]
+    assert inside_fence_and_landed(fleet, executor.mission) == {"scout": True, "capture": True}
+    grid = executor.mission.grid_map()
+    assert grid.heading_deg == 30.0
+    steps = [e for e in read_journal(tmp_path / "run" / "journal.jsonl") if e["ev"] == "scout_step"]
+    assert len(steps) == 12
+    # the filtered position's cell is the planned one on (nearly) every step
+    assert sum(e["cell"] == e["planned"] for e in steps) >= 10
+    for e in steps:  # and that cell is where the drone was, in the rotated grid
+        cols, rows = grid.field_cell_of_enu(*e["enu"])
+        assert abs(int(cols) - e["cell"][0]) <= 1 and abs(int(rows) - e["cell"][1]) <= 1
