@@ -12,6 +12,8 @@ import math
 import sys
 from typing import Any
 
+from aqr_field.cli.argtypes import whole_number
+
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
 CAPTURE_DWELL_S = 1.0
 ORBIT_FRAME_DWELL_S = 1.0
@@ -29,22 +31,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument(
         "--orbits",
-        type=_non_negative_int,
+        type=whole_number(0),
         default=None,
         metavar="N",
         help="orbital inspections to budget for (default: the mission's capture.top_k)",
     )
     p.set_defaults(func=run)
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
 
 
 def run(args: argparse.Namespace) -> int:

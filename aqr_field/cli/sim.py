@@ -9,8 +9,9 @@ Several drones: ``--count N`` (sysids and ports counting up from ``--sysid`` and
 from __future__ import annotations
 
 import argparse
-import math
 import time
+
+from aqr_field.cli.argtypes import number_between, whole_number
 
 DEFAULT_LAT, DEFAULT_LON, DEFAULT_ALT = -20.5400, -47.4010, 1000.0  # the demo field's corner
 FAULT_FLAGS = (  # scheduled faults, AT in simulated seconds since start
@@ -32,26 +33,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "to HOST:PORT; connect MAVSDK with udpin://0.0.0.0:PORT. Fault options take "
         "AT (simulated seconds since start) and a value.",
     )
-    p.add_argument("--sysid", type=_int_range(1, 254), default=1, help="MAVLink system ID (1)")
-    p.add_argument("--port", type=_int_range(1, 65535), default=14540, help="client UDP port")
+    p.add_argument("--sysid", type=whole_number(1, 254), default=1, help="MAVLink system ID (1)")
+    p.add_argument("--port", type=whole_number(1, 65535), default=14540, help="client UDP port")
     p.add_argument("--host", default="127.0.0.1", help="client address (127.0.0.1)")
-    p.add_argument("--count", type=_int_range(1, 16), default=1, help="drones to serve (1)")
-    p.add_argument("--lat", type=_float_range(-90, 90), default=DEFAULT_LAT, help="home latitude")
+    p.add_argument("--count", type=whole_number(1, 16), default=1, help="drones to serve (1)")
+    p.add_argument("--lat", type=number_between(-90, 90), default=DEFAULT_LAT, help="home latitude")
     p.add_argument(
-        "--lon", type=_float_range(-180, 180), default=DEFAULT_LON, help="home longitude"
-    )
-    p.add_argument("--alt", type=_float_range(-500, 9000), default=DEFAULT_ALT, help="ground AMSL")
-    p.add_argument(
-        "--spacing", type=_float_range(0, 1000), default=5.0, help="metres between homes (5)"
+        "--lon", type=number_between(-180, 180), default=DEFAULT_LON, help="home longitude"
     )
     p.add_argument(
-        "--speed", type=_float_range(0.01, 100), default=1.0, help="sim speed x wall clock (1)"
+        "--alt", type=number_between(-500, 9000), default=DEFAULT_ALT, help="ground AMSL"
+    )
+    p.add_argument(
+        "--spacing", type=number_between(0, 1000), default=5.0, help="metres between homes (5)"
+    )
+    p.add_argument(
+        "--speed", type=number_between(0.01, 100), default=1.0, help="sim speed x wall clock (1)"
     )
     p.add_argument("--seed", type=int, default=0, help="random seed of wind and GPS noise")
-    p.add_argument("--wind", type=_float_range(0, 30), default=0.0, help="mean wind, m/s (0)")
+    p.add_argument("--wind", type=number_between(0, 30), default=0.0, help="mean wind, m/s (0)")
     p.add_argument("--wind-from", type=float, default=270.0, help="wind from bearing, deg (270)")
-    p.add_argument("--gusts", type=_float_range(0, 10), default=0.0, help="gust sigma, m/s (0)")
-    p.add_argument("--gps-sigma", type=_float_range(0, 50), default=1.0, help="GPS noise, m (1)")
+    p.add_argument("--gusts", type=number_between(0, 10), default=0.0, help="gust sigma, m/s (0)")
+    p.add_argument("--gps-sigma", type=number_between(0, 50), default=1.0, help="GPS noise, m (1)")
     p.add_argument("--no-gimbal", action="store_true", help="drones without a pitch gimbal")
     p.add_argument(
         "--param",
@@ -61,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=_param,
         help="PX4 parameter, e.g. COM_DL_LOSS_T=5 (repeatable)",
     )
-    p.add_argument("--duration", type=_float_range(0, 1e6), default=None, help="stop after S s")
+    p.add_argument("--duration", type=number_between(0, 1e6), default=None, help="stop after S s")
     for flag, metavar, meaning in FAULT_FLAGS:
         p.add_argument(
             flag, type=_fault, action="append", default=[], metavar=metavar, help=meaning
@@ -77,30 +80,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sim.set_defaults(func=lambda args: sim.print_help() or 2)
 
 
-def _int_range(lo: int, hi: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"must be {lo}-{hi}, got {value}")
-        return value
-
-    return parse
-
-
-def _float_range(lo: float, hi: float):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
-        if not (math.isfinite(value) and lo <= value <= hi):
-            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}, got {text}")
-        return value
-
-    return parse
 
 
 def _fault(text: str) -> tuple[float, float]:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import shlex
 
+from aqr_field.cli.argtypes import whole_number
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -18,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(+ ICM curiosity, + AQR reward) on freshly generated plantations, and write "
         "qtable.json, capture.npz, episodes.csv, metrics.json and plots to --out.",
     )
-    p.add_argument("--episodes", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--episodes", type=whole_number(1), default=None, metavar="N",
                    help="training episodes (default 3030, the paper's)")
     p.add_argument("--seed", type=int, default=None, help="master seed (default 0)")
     p.add_argument("--out", required=True, metavar="DIR", help="run folder to create")
@@ -29,16 +31,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got '{text}'") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be 1 or more, got {value}")
-    return value
 
 
 def command_line(args: argparse.Namespace) -> str:
