@@ -16,6 +16,7 @@ from typing import Any
 from aqr_field import __version__
 from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import MissionError, PolicyError
+from aqr_field.geo import GridMap
 from aqr_field.mission import Mission
 from aqr_field.scout_phase import INSPECT_HOVER_S  # the plan hovers as long as the executor
 
@@ -120,14 +121,12 @@ def plan_scout(
         fallback=fallback,
         steps=len(steps),
         inspects=sum(1 for s in steps if s.action == "INSPECT"),
-        waypoints=_waypoints(mission, steps, start),
+        waypoints=_waypoints(grid, mission.altitudes.scout_m, steps, start),
     )
 
 
-def _waypoints(mission: Mission, steps: list, start: tuple[int, int]) -> list[Waypoint]:
+def _waypoints(grid: GridMap, alt: float, steps: list, start: tuple[int, int]) -> list[Waypoint]:
     """Cell centres in visiting order, one per change of cell; INSPECTs add hover time."""
-    grid = mission.grid_map()
-    alt = mission.altitudes.scout_m
     cells: list[tuple[int, int, float, int]] = [(start[0], start[1], 0.0, 0)]
     for i, step in enumerate(steps, start=1):
         col, row = int(step.col), int(step.row)
