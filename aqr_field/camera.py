@@ -46,6 +46,9 @@ _SIDES = 16
 # prism vertex angles: halfway between the tangent directions 0, 22.5, 45, ... deg
 _VERTEX_ANGLES = (np.arange(_SIDES) + 0.5) * (2 * np.pi / _SIDES)
 _CIRCUMSCRIBE = 1.0 / np.cos(np.pi / _SIDES)
+# the prism's vertex ring for a unit canopy radius (east, north offsets from the stem)
+_RING_E = np.cos(_VERTEX_ANGLES) * _CIRCUMSCRIBE
+_RING_N = np.sin(_VERTEX_ANGLES) * _CIRCUMSCRIBE
 
 
 class Pose(Protocol):
@@ -187,11 +190,9 @@ def project_plants(
         return []
 
     # -- prism vertices in the camera frame: (n, 2 * _SIDES, 3) -----------------------
-    ring_e = np.cos(_VERTEX_ANGLES) * _CIRCUMSCRIBE
-    ring_n = np.sin(_VERTEX_ANGLES) * _CIRCUMSCRIBE
     r = radius[ids, None]
-    e = np.concatenate([x[ids, None] + r * ring_e] * 2, axis=1)
-    n = np.concatenate([y[ids, None] + r * ring_n] * 2, axis=1)
+    e = np.concatenate([x[ids, None] + r * _RING_E] * 2, axis=1)
+    n = np.concatenate([y[ids, None] + r * _RING_N] * 2, axis=1)
     u = np.concatenate(
         [np.zeros((ids.size, _SIDES)), np.repeat(height[ids, None], _SIDES, axis=1)], axis=1
     )
