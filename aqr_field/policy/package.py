@@ -226,7 +226,7 @@ def load_package_bytes(
             raise PackageError(f"{label}: missing member {name!r}; refusing")
 
     manifest_bytes = members[MANIFEST]
-    manifest = _parse_manifest(manifest_bytes, label)
+    manifest_doc, manifest = _parse_manifest(manifest_bytes, label)
     status = _check_signature(manifest, manifest_bytes, members.get(SIGNATURE), key, label)
 
     listed = set(manifest.members)
@@ -269,7 +269,7 @@ def load_package_bytes(
     return PolicyPackage(
         qtable=qtable,
         capture=capture,
-        manifest=json.loads(manifest_bytes),
+        manifest=manifest_doc,
         source=label,
         signature=status,
         members={name: len(raw) for name, raw in members.items()},
@@ -285,7 +285,8 @@ def _refuse_pickles(members: Mapping[str, bytes], label: str) -> None:
             raise PackageError(f"{label}: member {name!r} holds pickled data; refusing")
 
 
-def _parse_manifest(raw: bytes, label: str) -> _Manifest:
+def _parse_manifest(raw: bytes, label: str) -> tuple[dict, _Manifest]:
+    """The manifest as parsed JSON and as its validated schema."""
     where = f"{label}: {MANIFEST}"
     try:
         doc = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
@@ -302,7 +303,7 @@ def _parse_manifest(raw: bytes, label: str) -> _Manifest:
             f"version {FORMAT_VERSION})"
         )
     try:
-        return _Manifest.model_validate(doc)
+        return doc, _Manifest.model_validate(doc)
     except ValidationError as err:
         first = err.errors()[0]
         loc = ".".join(str(part) for part in first["loc"])
