@@ -36,7 +36,6 @@ CAPTURE = ACTIONS.index("CAPTURE")
 HIDDEN = (64, 32)
 N_ACTIONS = len(ACTIONS)
 LAYER_NAMES = ("fc1", "fc2", "fc3")
-# Eq. 2: the 10-d capture state, each feature already normalised to [0, 1].
 # Eq. 2 as ``policy.capture_state`` builds it; every feature is already in [0, 1].
 STATE_FEATURES = (
     ("x_n", "capture-subgrid column / (sub_cols - 1); 0 = the region's west edge cell"),
