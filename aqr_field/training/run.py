@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
@@ -32,27 +32,10 @@ __all__ = [
     "capture_settings",
 ]
 
-CSV_FIELDS = (
-    "episode",
-    "detection_rate",
-    "positives_found",
-    "n_positive",
-    "dataset_yield",
-    "mean_aqr",
-    "mean_intrinsic",
-    "epsilon",
-    "capture_epsilon",
-    "steps",
-    "scout_reward",
-    "captures",
-    "orbits",
-    "frames",
-)
-
 
 @dataclass
 class EpisodeRecord:
-    """One row of ``episodes.csv``."""
+    """One row of ``episodes.csv`` (its fields are ``CSV_FIELDS``, in order)."""
 
     episode: int
     detection_rate: float
@@ -68,6 +51,9 @@ class EpisodeRecord:
     captures: int
     orbits: int
     frames: int
+
+
+CSV_FIELDS = tuple(f.name for f in fields(EpisodeRecord))
 
 
 @dataclass
