@@ -73,6 +73,8 @@ class _ScoutTask:
         self.start = (int(start[0]), int(start[1]))
         self.moving_radius_m, self.inspect_radius_m = moving_radius_m, inspect_radius_m
         self.rewards = rewards or ScoutRewards()
+        self._cell_space = spaces.Discrete(self.cols * self.rows)
+        self._action_space = spaces.Discrete(len(ACTIONS))
 
     def _coverage_of(self, plantation: Plantation) -> np.ndarray:
         return _coverage(
@@ -121,8 +123,7 @@ class ScoutEnv(_ScoutTask, gym.Env[np.int64, np.int64]):
     ):
         self._configure(plantation_factory, cols, rows, max_steps, start, moving_radius_m,
                         inspect_radius_m, rewards)
-        self.observation_space = spaces.Discrete(cols * rows)
-        self.action_space = spaces.Discrete(len(ACTIONS))
+        self.observation_space, self.action_space = self._cell_space, self._action_space
         self.plantation: Plantation | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -193,8 +194,8 @@ class VecScoutEnv(_ScoutTask, VectorEnv):
         self.num_envs = int(num_envs)
         self._configure(plantation_factory, cols, rows, max_steps, start, moving_radius_m,
                         inspect_radius_m, rewards)
-        self.single_observation_space = spaces.Discrete(cols * rows)
-        self.single_action_space = spaces.Discrete(len(ACTIONS))
+        self.single_observation_space = self._cell_space
+        self.single_action_space = self._action_space
         self.observation_space = spaces.MultiDiscrete(np.full(self.num_envs, cols * rows))
         self.action_space = spaces.MultiDiscrete(np.full(self.num_envs, len(ACTIONS)))
         self._idx = np.arange(self.num_envs)
