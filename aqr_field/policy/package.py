@@ -29,7 +29,7 @@ import shlex
 import sys
 import zipfile
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -387,7 +387,7 @@ def build_package(
         deployment_epsilon = _run_epsilon(run.get("config"))
     if not (isinstance(deployment_epsilon, (int, float)) and 0.0 <= deployment_epsilon <= 1.0):
         raise PackageError(f"--epsilon: {deployment_epsilon!r} must be a number in [0, 1]")
-    capture = CaptureNet.from_arrays(capture.to_arrays(), epsilon=float(deployment_epsilon))
+    capture = replace(capture, epsilon=float(deployment_epsilon))
 
     manifest = _manifest(
         qtable=qtable,
