@@ -372,7 +372,7 @@ class Mission(_Section):
                                     f"than {MAX_FIELD_SIZE_M / 1000:.0f} km; check the "
                                     "coordinates")
         if self.geofence.polygon is not None:
-            fence = self.geofence_area()
+            fence = self._geofence_over(grid)
             corners = [grid.geodetic_to_enu(lat, lon) for lat, lon in grid.field_corners()]
             outside = [i for i, (e, n, _) in enumerate(corners)
                        if fence.distance_inside_m(float(e), float(n)) < 0]
@@ -396,7 +396,9 @@ class Mission(_Section):
 
     def geofence_area(self) -> Geofence:
         """The fence: the explicit polygon, or the field grown by ``margin_m`` (default 15)."""
-        grid = self.grid_map()
+        return self._geofence_over(self.grid_map())
+
+    def _geofence_over(self, grid: GridMap) -> Geofence:
         g = self.geofence
         if g.polygon is not None:
             return Geofence.from_polygon(grid, [(p[0], p[1]) for p in g.polygon], g.max_alt_m)
