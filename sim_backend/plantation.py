@@ -139,10 +139,6 @@ class Plantation:
         idx = self.tree.query_ball_point((x, y), r)
         return np.sort(np.asarray(idx, dtype=np.intp))
 
-    def query_radius_many(self, xy: np.ndarray, r: float) -> list[np.ndarray]:
-        """:meth:`query_radius` for each row of ``xy`` (m, shape (k, 2)); one index array each."""
-        return [np.sort(np.asarray(i, dtype=np.intp)) for i in self.tree.query_ball_point(xy, r)]
-
     def subset(self, indices: np.ndarray) -> Plantation:
         """The plants at ``indices`` (same field extent), e.g. those near a camera."""
         return Plantation(
