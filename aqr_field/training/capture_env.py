@@ -189,15 +189,16 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
         boxes, near = self._frames[key]
         self.info["frames"] += 1
         self.info["capture_aqr"].append(frame_aqr(boxes))
-        if any(b.positive for b in boxes):
+        positives = [b for b in boxes if b.positive]
+        if positives:
             self.info["dataset_yield"] += 1
-        new = [b for b in boxes if b.positive and int(near[b.plant_id]) not in self.captured]
+        new = [b for b in positives if int(near[b.plant_id]) not in self.captured]
         for b in new:
             plant = int(near[b.plant_id])
             self.captured.add(plant)
             if s.orbit:
                 self._orbit(plant)
-        paid = [b for b in boxes if b.positive] if s.repeat_reward else new
+        paid = positives if s.repeat_reward else new
         if not paid:
             return s.reward_miss
         return frame_aqr(paid) if s.aqr else 1.0
