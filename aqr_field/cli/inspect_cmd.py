@@ -168,15 +168,16 @@ def _print_rich(package, summary: dict) -> None:
             cells.append(f"[{style}] {arrow}{v:>{width}.1f}{mark}[/]")
         table.add_row(f"{r}", *cells)
     console.print(table)
-    region = q.top_k_region(summary["scout"]["top_k"])
+    region = summary["scout"]["top_k_region"]
     console.print(
         f"greedy action ↑ N  ↓ S  → E  ← W  ● INSPECT; * top-{summary['scout']['top_k']} cell\n"
         f"colour: max_a Q from {lo:.2f} (dark) to {hi:.2f} (bright)"
     )
     console.print(
-        f"top-{summary['scout']['top_k']} region: cols {region.col_min}..{region.col_max}, "
-        f"rows {region.row_min}..{region.row_max} (normalised u {region.u0:.2f}-{region.u1:.2f}, "
-        f"v {region.v0:.2f}-{region.v1:.2f})"
+        f"top-{summary['scout']['top_k']} region: cols {region['col_min']}..{region['col_max']}, "
+        f"rows {region['row_min']}..{region['row_max']} "
+        f"(normalised u {region['u0']:.2f}-{region['u1']:.2f}, "
+        f"v {region['v0']:.2f}-{region['v1']:.2f})"
     )
 
 
