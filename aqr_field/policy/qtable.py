@@ -111,9 +111,10 @@ class ScoutQTable:
         self.value_grid.setflags(write=False)
         lo, hi = self.value_grid.min(), self.value_grid.max()
         span = hi - lo
-        self._normalised = (
+        self.normalised_grid = (
             (self.value_grid - lo) / span if span > 0 else np.zeros_like(self.value_grid)
         )
+        self.normalised_grid.setflags(write=False)
 
     # -- lookups ---------------------------------------------------------------------
 
@@ -143,7 +144,7 @@ class ScoutQTable:
         for i, (dc, dr) in enumerate(((0, 1), (0, -1), (1, 0), (-1, 0))):
             c, r = col + dc, row + dr
             if 0 <= c < self.cols and 0 <= r < self.rows:
-                out[i] = self._normalised[r, c]
+                out[i] = self.normalised_grid[r, c]
         return out
 
     def top_k_region(self, k: int = 5) -> Region:

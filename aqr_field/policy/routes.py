@@ -205,8 +205,7 @@ def _value_coverage(
     qtable: ScoutQTable, start: tuple[int, int], steps: int, penalty: float
 ) -> list[Step]:
     cols, rows = qtable.cols, qtable.rows
-    lo, hi = qtable.value_grid.min(), qtable.value_grid.max()
-    value = (qtable.value_grid - lo) / (hi - lo) if hi > lo else np.zeros((rows, cols))
+    value = qtable.normalised_grid
 
     # 1. the coverage tour: the value-first one that fits, else the most cells within budget
     candidates = [_coverage_tour(value, start, p) for p in (penalty, *_PENALTY_FALLBACKS)]
