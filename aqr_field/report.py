@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import base64
 import csv
+import functools
 import html
 import io
 import json
@@ -213,6 +214,15 @@ class _Run:
                 self.missing.append(f"policy {package} could not be read ({err})")
         return None
 
+    @functools.cached_property
+    def records(self) -> list[dict]:
+        """The dataset's index records (read on first use; empty without a dataset)."""
+        if self.dataset is None:
+            return []
+        from aqr_field.dataset.layout import read_index
+
+        return read_index(self.dataset)
+
     def events(self, ev: str) -> list[dict]:
         return [e for e in self.journal if e.get("ev") == ev]
 
@@ -338,9 +348,7 @@ def _section_field(run: _Run) -> str:
             zorder=4,
         )
     if run.dataset is not None:
-        from aqr_field.dataset.layout import read_index
-
-        records = read_index(run.dataset)
+        records = run.records
         for source, (marker, colour) in _SOURCE_MARKERS.items():
             pts = [r["pose"] for r in records if r.get("source") == source and r.get("pose")]
             if pts and source != "scout":
@@ -427,11 +435,10 @@ def _section_dataset(run: _Run) -> str:
         return (
             _missing("no dataset/ folder (or its index.jsonl) in the run") if run.is_mission else ""
         )
-    from aqr_field.dataset.layout import read_index
     from aqr_field.dataset.preview import contact_sheet, pick_frames
     from aqr_field.dataset.stats import dataset_stats
 
-    s = dataset_stats(run.dataset)
+    s = dataset_stats(run.dataset, run.records)
     parts = [
         _table(
             [
@@ -461,7 +468,7 @@ def _section_dataset(run: _Run) -> str:
         ax.set_ylabel("frames")
         ax.set_title(f"{s['no_positive']} frames with no positive (AQR 0) not shown", fontsize=9)
         parts.append(_png_tag(fig, "AQR histogram of the frames with a diseased or dead plant."))
-    records = pick_frames(read_index(run.dataset), 12, "positives")
+    records = pick_frames(run.records, 12, "positives")
     if records:
         import cv2
 

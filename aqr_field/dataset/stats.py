@@ -15,15 +15,17 @@ __all__ = ["dataset_stats", "AQR_BIN_EDGES"]
 AQR_BIN_EDGES = np.linspace(1.0, 4.0, 13)  # a positive frame scores 1..4; 0.25 wide bins
 
 
-def dataset_stats(root: str | Path) -> dict:
+def dataset_stats(root: str | Path, records: list[dict] | None = None) -> dict:
     """Counts and the AQR histogram of the dataset at ``root``, JSON-ready.
 
     ``aqr_hist`` counts frames with a positive in view (AQR >= 1) in 0.25-wide bins from
     1 to 4; frames with no positive (AQR 0) are counted apart as ``no_positive``.
     ``aqr_mean_all`` averages over every frame, zeros included (the paper's per-episode
     mean over capture actions); ``aqr_mean_positive`` over frames with a positive.
+    ``records``: the index, when the caller has already read it (``read_index(root)``).
     """
-    records = read_index(Path(root))
+    if records is None:
+        records = read_index(Path(root))
     boxes = Counter()
     by_source = Counter()
     by_split = Counter()
