@@ -231,6 +231,18 @@ def _visible(K, R, t, plants, width, height) -> np.ndarray:
     return np.flatnonzero(inside)
 
 
+def _in_view(K, R, t, plants, width, height):
+    """Plants meeting the frustum: indices, their ``x, y, height, radius`` and painter's
+    order (far to near), as ``render`` draws them and ``visible_fractions`` fills them."""
+    idx = _visible(K, R, t, plants, width, height)
+    x = np.asarray(plants.x_m, float)[idx]
+    y = np.asarray(plants.y_m, float)[idx]
+    hgt = np.asarray(plants.height_m, float)[idx]
+    rad = np.asarray(plants.canopy_radius_m, float)[idx]
+    depth = (np.column_stack([x, y, hgt / 2]) @ R.T + t)[:, 2]
+    return idx, x, y, hgt, rad, np.argsort(-depth)
+
+
 def _hull_roi(hull: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
     """The pixel rectangle ``(x0, y0, x1, y1)`` a sub-pixel hull covers in the image."""
     bx, by, bw, bh = cv2.boundingRect(hull)
@@ -453,7 +465,7 @@ def render(
     ambient = rng.uniform(0.45, 0.6)
 
     img = np.empty((height, width, 3), np.uint8)
-    idx = _visible(K, R, t, plants, width, height)
+    idx, x, y, hgt, rad, order = _in_view(K, R, t, plants, width, height)
     if background == "plain":
         img[:] = _PLAIN_GREY
     else:
@@ -473,13 +485,8 @@ def render(
             _draw_shadows(ground, S @ K, R, t, plants, idx, sun, blur_px=2.0 * sx)
             cv2.resize(ground, (width, height), dst=img, interpolation=cv2.INTER_LINEAR)
     if len(idx):
-        x = np.asarray(plants.x_m, float)[idx]
-        y = np.asarray(plants.y_m, float)[idx]
-        hgt = np.asarray(plants.height_m, float)[idx]
-        rad = np.asarray(plants.canopy_radius_m, float)[idx]
         stage = np.asarray(plants.stage)[idx].astype(int)
-        depth = (np.column_stack([x, y, hgt / 2]) @ R.T + t)[:, 2]
-        for j in np.argsort(-depth):  # painter's order: far to near
+        for j in order:  # painter's order: far to near
             _draw_plant(img, K, R, t, cam_pos, x[j], y[j], hgt[j], rad[j], stage[j], sun, ambient)
     _colour_jitter(img, rng, noise=background == "field")
     if not visibility:
@@ -510,17 +517,12 @@ def visible_fractions(
     R = np.asarray(R, float)
     t = np.asarray(t, float).reshape(3)
     visible = np.zeros(len(np.asarray(plants.x_m)))
-    idx = _visible(K, R, t, plants, width, height)
+    idx, x, y, hgt, rad, order = _in_view(K, R, t, plants, width, height)
     if not len(idx):
         return visible
-    x = np.asarray(plants.x_m, float)[idx]
-    y = np.asarray(plants.y_m, float)[idx]
-    hgt = np.asarray(plants.height_m, float)[idx]
-    rad = np.asarray(plants.canopy_radius_m, float)[idx]
-    depth = (np.column_stack([x, y, hgt / 2]) @ R.T + t)[:, 2]
     owner = np.zeros((height, width), np.int32)
     area = np.zeros(len(idx))
-    for j in np.argsort(-depth):  # painter's order: far to near, as drawn
+    for j in order:  # painter's order: far to near, as drawn
         hull = _clipped_hull(K, R, t, canopy_volume_points(x[j], y[j], hgt[j], rad[j]))
         box = None if hull is None else _hull_roi(hull, width, height)
         if box is None:
