@@ -492,15 +492,10 @@ def _section_qtable(run: _Run) -> str:
         return ""  # the trainer's own heatmap is on the page under "Training plots"
     if q is None:
         return _missing("no qtable.json in the run: no Q-table heatmap") if run.is_training else ""
-    import tempfile
-
-    from aqr_field.training.plots import plot_qtable_heatmap
+    from aqr_field.training.plots import qtable_heatmap_png
 
     g = run.grid
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "qtable.png"
-        plot_qtable_heatmap(q, path, *((g.width_m, g.length_m) if g is not None else ()))
-        png = path.read_bytes()
+    png = qtable_heatmap_png(q, *((g.width_m, g.length_m) if g is not None else ()))
     return _png_tag(
         png,
         "Scout Q-table: max over actions per cell, greedy actions, and the top-5 capture region.",

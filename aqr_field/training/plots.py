@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -11,10 +12,19 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from aqr_field.atomic_io import write_atomic  # noqa: E402
 from aqr_field.policy.qtable import ScoutQTable  # noqa: E402
 from aqr_field.training.run import EpisodeRecord  # noqa: E402
 
-__all__ = ["plot_learning_curves", "plot_qtable_heatmap", "rolling_mean"]
+__all__ = ["plot_learning_curves", "plot_qtable_heatmap", "qtable_heatmap_png", "rolling_mean"]
+
+
+def _png(fig) -> bytes:
+    """The figure as PNG bytes (110 dpi); the figure is closed."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
 
 
 def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
@@ -51,13 +61,19 @@ def plot_learning_curves(records: Sequence[EpisodeRecord], path: Path, window: i
     axes[-1].legend(fontsize=8)
     axes[-1].grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    write_atomic(path, _png(fig))
 
 
 def plot_qtable_heatmap(
     qtable: ScoutQTable, path: Path, width_m: float | None = None, length_m: float | None = None
 ) -> None:
+    """Write :func:`qtable_heatmap_png` to ``path`` (atomically)."""
+    write_atomic(path, qtable_heatmap_png(qtable, width_m, length_m))
+
+
+def qtable_heatmap_png(
+    qtable: ScoutQTable, width_m: float | None = None, length_m: float | None = None
+) -> bytes:
     """``max_a Q`` per cell over the field (col 0 west, row 0 south), greedy action marked."""
     grid = qtable.value_grid
     extent = (0, width_m or qtable.cols, 0, length_m or qtable.rows)
@@ -85,5 +101,4 @@ def plot_qtable_heatmap(
     ax.legend(loc="upper right", fontsize=8)
     fig.colorbar(im, ax=ax, label="max_a Q")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _png(fig)
