@@ -280,14 +280,13 @@ class Multirotor:
             ax += lim.drag_per_s * (wind_en[0] - self.vel[0])
             ay += lim.drag_per_s * (wind_en[1] - self.vel[1])
             # vertical
-            descend = (
-                lim.land_m_s
-                if (self.mode == "LAND" or self._rtl_phase == "land")
-                else lim.descend_m_s
-            )
-            vz_sp = max(-descend, min(lim.climb_m_s, lim.k_pz * (self.target[2] - self.pos[2])))
             if self.mode == "LAND" or self._rtl_phase == "land":
                 vz_sp = -lim.land_m_s if self.pos[2] - self.home[2] > 0.5 else -0.5 * lim.land_m_s
+            else:
+                vz_sp = max(
+                    -lim.descend_m_s,
+                    min(lim.climb_m_s, lim.k_pz * (self.target[2] - self.pos[2])),
+                )
             az = max(-lim.accel_z_m_s2, min(lim.accel_z_m_s2, lim.k_vz * (vz_sp - self.vel[2])))
         else:
             ax = ay = az = 0.0
