@@ -200,15 +200,15 @@ class FlightAgent:
                 time_s=fix.time_s,
                 reason="GPS rejected for too long (EKF2-style reset to GPS)",
             )
+        after = self.filter.position()
         if self.last_fix is not None and self.state is not None and self.state.in_air:
-            after = self.filter.position()
             self.distance_m += math.hypot(after[0] - before[0], after[1] - before[1])
         # altitude: a short low-pass of the GPS relative altitude
         k = 0.3 if self.last_fix is not None else 1.0
         self.alt_rel_m += k * (fix.alt_rel_m - self.alt_rel_m)
         self.last_fix = fix
         self.last_gps_enu = (e, n)
-        self.cells.update(*self.filter.position())
+        self.cells.update(*after)
 
     def _on_velocity(self, vel: Velocity) -> None:
         self._heard(vel.time_s)
