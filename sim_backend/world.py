@@ -8,6 +8,7 @@ does not reshuffle the others' noise.
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -62,6 +63,7 @@ class World:
         self.wind = wind or Wind(0.0, 0.0, gust_sigma_m_s=0.0, rng=self.rng(0))
         self.vehicles: dict[str, Multirotor] = {}
         self._scheduled: list[tuple[float, int, Callable[[], None]]] = []
+        self._schedule_seq = itertools.count()  # tie-break: equal times run in schedule order
 
     def rng(self, stream: int) -> np.random.Generator:
         """The generator of random stream ``stream`` (0 = wind, 1.. = vehicles, 100.. = free)."""
@@ -97,7 +99,7 @@ class World:
 
     def schedule(self, t_s: float, action: Callable[[], None]) -> None:
         """Run ``action()`` at the first step at or after simulated ``t_s`` (fault injection)."""
-        heapq.heappush(self._scheduled, (t_s, len(self._scheduled), action))
+        heapq.heappush(self._scheduled, (t_s, next(self._schedule_seq), action))
 
     def step(self, dt_s: float | None = None) -> float:
         """Advance wind and every vehicle by one step; return the new simulated time."""
