@@ -19,7 +19,8 @@ __all__ = ["summarise", "summary_table"]
 
 
 def _mean(values: list[float]) -> float | None:
-    return float(np.mean(values)) if values else None
+    """The mean to 4 places, or None for no values."""
+    return round(float(np.mean(values)), 4) if values else None
 
 
 def summarise(executor: Any) -> dict:
@@ -83,8 +84,8 @@ def summarise(executor: Any) -> dict:
         "frames": len(frames),
         "frames_by_source": dict(by_source),
         "capture_actions": len(capture_aqr),
-        "mean_aqr": None if not capture_aqr else round(_mean(capture_aqr), 4),
-        "mean_orbit_aqr": None if not orbit_aqr else round(_mean(orbit_aqr), 4),
+        "mean_aqr": _mean(capture_aqr),
+        "mean_orbit_aqr": _mean(orbit_aqr),
         "orbits": len(ctx.orbited),
         "recovered_frames": executor.recovered_frames,
         "faults": dict(faults),
