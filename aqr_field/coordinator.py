@@ -19,6 +19,7 @@ drone, and the capture drone never waits longer than ``wait_s``.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -92,9 +93,10 @@ class Coordinator:
 
     def _produce(self, source: str) -> None:
         self._produced = True
-        region = self.observed_region() if self.cell_counts.sum() > 0 else self.prior
-        if self.cell_counts.sum() == 0:
-            source = "prior (the scout detected nothing)"
+        if self.cell_counts.sum() > 0:
+            region = self.observed_region()
+        else:
+            source, region = "prior (the scout detected nothing)", self.prior
         self._queue.put_nowait((source, region))
 
     async def region_for_capture(self, resumed: dict | None = None) -> tuple[str, Region]:
@@ -118,16 +120,6 @@ class Coordinator:
             "region",
             source=source,
             time_s=self.clock.now(),
-            region={
-                "col_min": region.col_min,
-                "col_max": region.col_max,
-                "row_min": region.row_min,
-                "row_max": region.row_max,
-                "u0": region.u0,
-                "v0": region.v0,
-                "u1": region.u1,
-                "v1": region.v1,
-                "cells": [list(c) for c in region.cells],
-            },
+            region=dataclasses.asdict(region),
         )
         return source, region
