@@ -30,9 +30,18 @@ from aqr_field.aqr import frame_aqr
 from aqr_field.policy.capture_net import CAPTURE
 from aqr_field.policy.capture_state import capture_state_at
 
-__all__ = ["run_capture", "FrameCommits", "ORBIT_TRIGGER_M", "MAX_PENDING_FRAMES"]
+__all__ = [
+    "run_capture",
+    "allowed_actions",
+    "FrameCommits",
+    "ORBIT_TRIGGER_M",
+    "MAX_PENDING_FRAMES",
+]
 
 _MOVES = ((0, 1), (0, -1), (1, 0), (-1, 0))  # N, S, E, W
+ORBIT_TRIGGER_M = 4.0  # a framed positive this close (filtered position) gets its orbit
+YAW_SETTLE_DEG = 5.0
+MAX_PENDING_FRAMES = 16  # frames waiting to be drawn and written before the flight waits
 
 
 def allowed_actions(
@@ -49,9 +58,6 @@ def allowed_actions(
         allowed[a] = 0 <= sub[0] + dc < n_cols and 0 <= sub[1] + dr < n_rows
     allowed[CAPTURE] = sub not in captured
     return allowed
-ORBIT_TRIGGER_M = 4.0  # a framed positive this close (filtered position) gets its orbit
-YAW_SETTLE_DEG = 5.0
-MAX_PENDING_FRAMES = 16  # frames waiting to be drawn and written before the flight waits
 
 
 class FrameCommits:
