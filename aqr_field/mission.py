@@ -30,7 +30,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from aqr_field.errors import MissionError
-from aqr_field.geo import Geofence, GridMap
+from aqr_field.field.geo import Geofence, GridMap
 
 __all__ = [
     "Altitudes",

@@ -26,11 +26,17 @@ import math
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from aqr_field.atomic_io import write_atomic
+from aqr_field.dataset.layout import read_index
+from aqr_field.dataset.preview import contact_sheet, pick_frames
+from aqr_field.dataset.stats import dataset_stats
 from aqr_field.errors import AqrError
-from aqr_field.journal import read_journal
+from aqr_field.flight.journal import read_journal
+from aqr_field.mission import load_mission
+from aqr_field.policy.qtable import ScoutQTable
 
 __all__ = ["write_report", "build_report", "REPORT_NAME"]
 
@@ -185,7 +191,6 @@ class _Run:
         path = Path(mission) if mission is not None else self._mission_file()
         if path is None:
             return None
-        from aqr_field.mission import load_mission
 
         try:
             return load_mission(path)
@@ -195,7 +200,6 @@ class _Run:
 
     def _qtable(self):
         """The scout Q-table: the run's qtable.json, else the mission's policy package's."""
-        from aqr_field.policy.qtable import ScoutQTable
 
         path = self.root / "qtable.json"
         if path.exists():
@@ -219,7 +223,6 @@ class _Run:
         """The dataset's index records (read on first use; empty without a dataset)."""
         if self.dataset is None:
             return []
-        from aqr_field.dataset.layout import read_index
 
         return read_index(self.dataset)
 
@@ -435,8 +438,6 @@ def _section_dataset(run: _Run) -> str:
         return (
             _missing("no dataset/ folder (or its index.jsonl) in the run") if run.is_mission else ""
         )
-    from aqr_field.dataset.preview import contact_sheet, pick_frames
-    from aqr_field.dataset.stats import dataset_stats
 
     s = dataset_stats(run.dataset, run.records)
     parts = [
@@ -470,7 +471,6 @@ def _section_dataset(run: _Run) -> str:
         parts.append(_png_tag(fig, "AQR histogram of the frames with a diseased or dead plant."))
     records = pick_frames(run.records, 12, "positives")
     if records:
-        import cv2
 
         sheet = contact_sheet(run.dataset, records, cols=4)
         ok, png = cv2.imencode(".png", sheet)

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
-from aqr_field.estimation import CellTracker, PositionFilter
+from aqr_field.flight.estimation import CellTracker, PositionFilter
 from aqr_field.mission import load_mission
-from aqr_field.planning import plan_orbit
+from aqr_field.planning.orbit import plan_orbit
 from sim_backend.wind import Wind
 from sim_backend.world import World
 

@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 
 from aqr_field.cli.fly import parse_image_size
-from aqr_field.executor import MissionExecutor
+from aqr_field.flight.executor import MissionExecutor
 from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.factory import build_fleet

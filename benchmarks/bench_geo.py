@@ -23,7 +23,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import pymap3d  # noqa: E402
 
-from aqr_field.geo import GridMap  # noqa: E402
+from aqr_field.field.geo import GridMap  # noqa: E402
 
 BOX = (-20.5400, -47.4010, -20.5393, -47.4000)
 

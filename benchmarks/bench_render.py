@@ -23,8 +23,8 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from aqr_field.camera import Camera, camera_extrinsics, project_plants  # noqa: E402
-from aqr_field.vehicle import CameraPoseStamp  # noqa: E402
+from aqr_field.field.camera import Camera, camera_extrinsics, project_plants  # noqa: E402
+from aqr_field.vehicles.base import CameraPoseStamp  # noqa: E402
 from sim_backend.plantation import generate_plantation  # noqa: E402
 from sim_backend.renderer import render  # noqa: E402
 

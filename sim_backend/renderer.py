@@ -10,7 +10,7 @@ What the camera sees, far to near (painter's order):
 * plant shadows, cast away from a sun whose direction changes per frame;
 * plants, each drawn as the projection of its canopy volume: a vertical cylinder of
   the plant's canopy radius from the ground to its height, the same volume
-  ``aqr_field.camera`` boxes, so the labels fit what is drawn. The silhouette is the
+  ``aqr_field.field.camera`` boxes, so the labels fit what is drawn. The silhouette is the
   convex hull of the projected volume (clipped at the near plane), filled in a
   shaded base colour, with leaf clusters lit by the sun inside it. Colours by stage:
   healthy stages green (flowering with white blossom, fruiting with red cherries),
@@ -34,7 +34,7 @@ import numpy as np
 
 __all__ = ["render", "visible_fractions", "NEAR_M", "CANOPY_RING", "canopy_volume_points"]
 
-NEAR_M = 0.01  # near clipping plane, metres in front of the lens (as aqr_field.camera)
+NEAR_M = 0.01  # near clipping plane, metres in front of the lens (as aqr_field.field.camera)
 CANOPY_RING = 24  # samples around the cylinder's top and bottom circles
 
 _ROW_SPACING_M = 3.5

@@ -121,7 +121,7 @@ def fly(
     **executor_kw,
 ):
     """Fly a mission in the in-process sim; returns (summary, fleet, executor)."""
-    from aqr_field.executor import MissionExecutor
+    from aqr_field.flight.executor import MissionExecutor
     from aqr_field.vehicles.factory import build_fleet
 
     mission = load_mission(mission_path)

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from aqr_field.aqr import AQR_MAX, aqr_score, frame_aqr
+from aqr_field.field.aqr import AQR_MAX, aqr_score, frame_aqr
 
 
 def _box(cx, cy, w, h, positive=True):
@@ -75,8 +75,8 @@ def test_frame_aqr_takes_best_positive_and_ignores_healthy():
 
 def test_frame_aqr_of_a_projected_nadir_frame():
     """A diseased plant straight below a nadir camera: centred, its area set by the height."""
-    from aqr_field.camera import Camera, project_plants
-    from aqr_field.vehicle import CameraPoseStamp
+    from aqr_field.field.camera import Camera, project_plants
+    from aqr_field.vehicles.base import CameraPoseStamp
 
     field = SimpleNamespace(
         x_m=np.array([0.0, 2.0]),

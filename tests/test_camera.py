@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from aqr_field.camera import (
+from aqr_field.field.camera import (
     CLASS_NAMES,
     NEAR_PLANE_M,
     Box,
@@ -19,7 +19,7 @@ from aqr_field.camera import (
     project_plants,
     project_points,
 )
-from aqr_field.vehicle import CameraPoseStamp
+from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import STAGES, generate_plantation
 
 CAM = Camera()

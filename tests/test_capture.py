@@ -7,15 +7,15 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from aqr_field.aqr import aqr_score, frame_aqr
-from aqr_field.camera import Camera, project_plants
+from aqr_field.field.aqr import aqr_score, frame_aqr
+from aqr_field.field.camera import Camera, project_plants
 from aqr_field.policy.capture_net import CaptureNet
 from aqr_field.policy.capture_state import capture_state, capture_state_at
 from aqr_field.policy.qtable import ScoutQTable
 from aqr_field.training.capture_dqn import CaptureDQN
 from aqr_field.training.capture_env import CAPTURE, CaptureEnv, CaptureSettings
 from aqr_field.training.icm import Curiosity
-from aqr_field.vehicle import CameraPoseStamp
+from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import generate_plantation
 
 

@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 import yaml
 
-from aqr_field.aqr import aqr_score, frame_aqr
-from aqr_field.camera import CLASS_NAMES, Box, Camera, camera_extrinsics, project_plants
 from aqr_field.cli import main
 from aqr_field.dataset.check import check_dataset
 from aqr_field.dataset.curate import select_train
 from aqr_field.dataset.layout import read_index, split_of
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.errors import DatasetError
-from aqr_field.vehicle import CameraPoseStamp
+from aqr_field.field.aqr import aqr_score, frame_aqr
+from aqr_field.field.camera import CLASS_NAMES, Box, Camera, camera_extrinsics, project_plants
+from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import generate_plantation
 from sim_backend.renderer import render
 
@@ -332,7 +332,7 @@ def test_preview_draws_a_sheet_with_boxes(dataset, tmp_path):
 WRITER_LOOP = """
 import sys
 import numpy as np
-from aqr_field.camera import Box
+from aqr_field.field.camera import Box
 from aqr_field.dataset.writer import DatasetWriter
 
 w = DatasetWriter(sys.argv[1], seed=0, val_frac=0.3)

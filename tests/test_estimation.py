@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from aqr_field.estimation import CellTracker, DragWindEstimator, PositionFilter
-from aqr_field.geo import GridMap
+from aqr_field.field.geo import GridMap
+from aqr_field.flight.estimation import CellTracker, DragWindEstimator, PositionFilter
 from sim_backend.wind import Wind
 from sim_backend.world import World
 

@@ -18,12 +18,12 @@ from exec_support import (
     write_small_mission,
 )
 
-from aqr_field.camera import Camera, project_plants
 from aqr_field.dataset.layout import read_index
-from aqr_field.flight_agent import FlightAgent, FlightStuck
-from aqr_field.journal import Journal, read_journal
+from aqr_field.field.camera import Camera, project_plants
+from aqr_field.flight.flight_agent import FlightAgent, FlightStuck
+from aqr_field.flight.journal import Journal, read_journal
 from aqr_field.mission import load_mission
-from aqr_field.vehicle import PositionFix, TelemetryStream, Velocity, WallClock
+from aqr_field.vehicles.base import PositionFix, TelemetryStream, Velocity, WallClock
 from aqr_field.vehicles.factory import build_fleet
 from aqr_field.vehicles.sim import MIN_VISIBLE_FRAC, SimWorldRunner
 from sim_backend.plantation import STAGE_SIZE_M, STAGES, Plantation
@@ -386,7 +386,7 @@ def test_a_link_loss_hold_is_bounded_when_no_failsafe_ends_it(tmp_path):
 
 
 def test_flight_never_wastes_a_capture_step():
-    from aqr_field.capture_phase import allowed_actions
+    from aqr_field.flight.capture_phase import allowed_actions
 
     # N, S, E, W, CAPTURE at the south-west corner subcell of a 5x5 subgrid
     assert allowed_actions((0, 0), set(), 5, 5).tolist() == [True, False, True, False, True]

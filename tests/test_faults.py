@@ -19,7 +19,7 @@ from exec_support import write_small_mission as small
 
 from aqr_field.cli.fly import apply_faults, parse_faults
 from aqr_field.dataset.layout import read_index
-from aqr_field.journal import read_journal
+from aqr_field.flight.journal import read_journal
 
 
 def with_faults(*specs):
@@ -234,7 +234,7 @@ def test_blown_out_of_the_fence_triggers_gf_action_and_returns(tmp_path):
 
 
 def test_a_journal_torn_by_a_kill_is_cut_before_appending(tmp_path):
-    from aqr_field.journal import Journal
+    from aqr_field.flight.journal import Journal
 
     path = tmp_path / "journal.jsonl"
     j = Journal(path)

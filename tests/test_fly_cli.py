@@ -16,7 +16,7 @@ from exec_support import AQR_FLY, write_small_mission
 
 from aqr_field.cli import main
 from aqr_field.dataset.layout import read_index
-from aqr_field.journal import read_journal
+from aqr_field.flight.journal import read_journal
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from pymap3d.vincenty import vdist, vreckon
 
-from aqr_field.geo import GridMap
+from aqr_field.field.geo import GridMap
 
 # the demo field near Franca, SP: about 104 m x 77 m
 BOX = (-20.5400, -47.4010, -20.5393, -47.4000)

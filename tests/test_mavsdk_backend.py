@@ -10,7 +10,7 @@ import pymap3d
 import pytest
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
-from aqr_field.estimation import PositionFilter
+from aqr_field.flight.estimation import PositionFilter
 from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle, ScaledWallClock
 from sim_backend.mavlink_autopilot import MavlinkSimServer, free_udp_port
 from sim_backend.world import World

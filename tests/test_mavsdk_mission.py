@@ -25,8 +25,8 @@ from aqr_field.cli import main
 from aqr_field.cli.fly import parse_faults
 from aqr_field.dataset.layout import read_index
 from aqr_field.errors import ConfigError
-from aqr_field.executor import MissionExecutor
-from aqr_field.journal import read_journal
+from aqr_field.flight.executor import MissionExecutor
+from aqr_field.flight.journal import read_journal
 from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.factory import build_fleet

@@ -15,9 +15,8 @@ from pymap3d.vincenty import vdist
 from test_package import make_run_folder
 
 from aqr_field.cli import main
-from aqr_field.geo import Geofence
-from aqr_field.mission import load_mission
-from aqr_field.plan_export import (
+from aqr_field.field.geo import Geofence
+from aqr_field.field.plan_export import (
     MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_NAV_RETURN_TO_LAUNCH,
     MAV_CMD_NAV_TAKEOFF,
@@ -25,6 +24,7 @@ from aqr_field.plan_export import (
     build_qgc_plan,
     plan_scout,
 )
+from aqr_field.mission import load_mission
 from aqr_field.policy.package import build_package
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"

@@ -10,11 +10,11 @@ import pymap3d
 import pytest
 from pymap3d.vincenty import vdist
 
-from aqr_field.camera import Camera, project_points
 from aqr_field.errors import ConfigError
-from aqr_field.geo import GridMap
-from aqr_field.planning import plan_orbit
-from aqr_field.vehicle import CameraPoseStamp
+from aqr_field.field.camera import Camera, project_points
+from aqr_field.field.geo import GridMap
+from aqr_field.planning.orbit import plan_orbit
+from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import DISEASED, generate_plantation
 
 

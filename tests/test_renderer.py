@@ -1,4 +1,4 @@
-"""The renderer draws what the labels say: boxes from aqr_field.camera fit the drawn plants."""
+"""The renderer draws what the labels say: boxes from field.camera fit the drawn plants."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from aqr_field.camera import Camera, camera_extrinsics, project_plants
-from aqr_field.vehicle import CameraPoseStamp
+from aqr_field.field.camera import Camera, camera_extrinsics, project_plants
+from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import STAGE_SIZE_M, STAGES, generate_plantation
 from sim_backend.renderer import render, visible_fractions
 

@@ -14,14 +14,14 @@ import cv2
 import numpy as np
 import pytest
 
-from aqr_field.aqr import frame_aqr
-from aqr_field.camera import Camera, camera_extrinsics, project_plants
 from aqr_field.cli import main
 from aqr_field.dataset.writer import DatasetWriter
-from aqr_field.journal import Journal, TelemetryCsv
+from aqr_field.field.aqr import frame_aqr
+from aqr_field.field.camera import Camera, camera_extrinsics, project_plants
+from aqr_field.flight.journal import Journal, TelemetryCsv
 from aqr_field.policy.qtable import ScoutQTable
 from aqr_field.report import build_report, write_report
-from aqr_field.vehicle import CameraPoseStamp
+from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import generate_plantation
 from sim_backend.renderer import render
 

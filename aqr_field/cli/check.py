@@ -12,7 +12,14 @@ import math
 import sys
 from typing import Any
 
+from rich.console import Console
+from rich.table import Table
+
 from aqr_field.cli.argtypes import whole_number
+from aqr_field.errors import MissionError
+from aqr_field.field.plan_export import plan_scout
+from aqr_field.mission import load_mission
+from aqr_field.policy.package import load_package
 
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
 CAPTURE_DWELL_S = 1.0
@@ -40,8 +47,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aqr_field.errors import MissionError
-    from aqr_field.mission import load_mission
 
     try:
         mission = load_mission(args.mission)
@@ -62,7 +67,6 @@ def run(args: argparse.Namespace) -> int:
 
 def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
     """Everything ``check`` reports, as plain JSON-ready data."""
-    from aqr_field.plan_export import plan_scout
 
     grid = mission.grid_map()
     fence = mission.geofence_area()
@@ -73,7 +77,6 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
         policy["path"] = str(mission.policy_path)
         policy["exists"] = mission.policy_path.exists()
         if policy["exists"]:
-            from aqr_field.policy.package import load_package
 
             package = load_package(mission.policy_path)  # a broken package fails the check
             policy["status"] = f"ok ({package.signature})"
@@ -213,8 +216,6 @@ def _orbit_time_s(mission) -> float:
 
 
 def _print_tables(s: dict[str, Any]) -> None:
-    from rich.console import Console
-    from rich.table import Table
 
     f, g, a, sp = s["field"], s["grid"], s["altitudes"], s["speeds"]
     t = Table(title=f"mission {s['mission']}  ({s['file']})", show_header=False,

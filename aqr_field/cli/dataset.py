@@ -6,6 +6,16 @@ import argparse
 import json
 import sys
 
+from rich.console import Console
+from rich.table import Table
+
+from aqr_field.dataset.check import check_dataset
+from aqr_field.dataset.curate import curate
+from aqr_field.dataset.layout import read_data_yaml
+from aqr_field.dataset.preview import write_contact_sheet
+from aqr_field.dataset.stats import dataset_stats
+from aqr_field.errors import DatasetError
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -62,7 +72,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    from aqr_field.dataset.check import check_dataset
 
     problems, summary = check_dataset(args.dir)
     for line in problems:
@@ -80,7 +89,6 @@ def run_check(args: argparse.Namespace) -> int:
 
 
 def run_curate(args: argparse.Namespace) -> int:
-    from aqr_field.dataset.curate import curate
 
     s = curate(args.dir, args.out, args.split, seed=args.seed)
     print(
@@ -92,16 +100,12 @@ def run_curate(args: argparse.Namespace) -> int:
 
 
 def run_stats(args: argparse.Namespace) -> int:
-    from aqr_field.dataset.layout import read_data_yaml
-    from aqr_field.dataset.stats import dataset_stats
 
     read_data_yaml(args.dir)  # a clear error when DIR is not a dataset
     s = dataset_stats(args.dir)
     if args.json:
         print(json.dumps(s, indent=2))
         return 0
-    from rich.console import Console
-    from rich.table import Table
 
     console = Console()
     console.print(
@@ -140,9 +144,6 @@ def run_stats(args: argparse.Namespace) -> int:
 
 
 def run_preview(args: argparse.Namespace) -> int:
-    from aqr_field.dataset.layout import read_data_yaml
-    from aqr_field.dataset.preview import write_contact_sheet
-    from aqr_field.errors import DatasetError
 
     if args.n < 1 or args.cols < 1:
         raise DatasetError("-n and --cols must be at least 1")

@@ -17,9 +17,28 @@ Cheap to import: everything heavy is imported inside ``run``.
 from __future__ import annotations
 
 import argparse
+import asyncio
+import json
 import re
+import shutil
 import sys
+from datetime import datetime, timezone
+from pathlib import Path
 from typing import Any
+
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from aqr_field.atomic_io import write_atomic
+from aqr_field.errors import ConfigError, MissionError
+from aqr_field.flight.executor import MissionExecutor, preflight_plan
+from aqr_field.flight.journal import JOURNAL
+from aqr_field.flight.run_summary import summary_table
+from aqr_field.mission import load_mission
+from aqr_field.policy.package import load_package
+from aqr_field.vehicles.factory import build_fleet
+from aqr_field.vehicles.sim import SimVehicle
 
 ROUTES = ("value-coverage", "greedy", "lawnmower")
 DEFAULT_IMAGE_SIZE = (1920, 1080)  # SPEC camera
@@ -34,7 +53,6 @@ FAULT_HELP = (
 
 def parse_image_size(text: str) -> tuple[int, int]:
     """``--image-size WIDTHxHEIGHT`` -> (width, height), pixels; ``ConfigError`` otherwise."""
-    from aqr_field.errors import ConfigError
 
     m = re.fullmatch(r"(\d+)[xX](\d+)", text.strip())
     if not m:
@@ -112,7 +130,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 # ----------------------------------------------------------------------------- input
 def _overridden(mission: Any, args: argparse.Namespace) -> Any:
     """The mission with ``rehearse``'s --wind / --gps-sigma / --seed applied."""
-    from aqr_field.errors import ConfigError
 
     sim = mission.sim
     if args.wind is not None:
@@ -142,7 +159,6 @@ COMMANDS = ("arm", "takeoff", "goto", "speed", "gimbal", "capture", "hold", "rtl
 
 def parse_faults(specs: list[str], mission: Any) -> list[dict]:
     """``--fault`` strings to fault records; ``ConfigError`` names a bad one."""
-    from aqr_field.errors import ConfigError
 
     names = [v.name for v in mission.vehicles]
     out = []
@@ -183,7 +199,6 @@ def parse_faults(specs: list[str], mission: Any) -> list[dict]:
 
 def _sim_speed(args: argparse.Namespace, backend: str | None) -> float | None:
     """``rehearse --speed``, checked: mavlink-sim only, within the sim's range."""
-    from aqr_field.errors import ConfigError
 
     speed = getattr(args, "speed", None)
     if speed is None:
@@ -202,7 +217,6 @@ def _sim_speed(args: argparse.Namespace, backend: str | None) -> float | None:
 
 def _check_faults_fit(faults: list[dict], backend: str | None) -> None:
     """Refuse faults the chosen backend cannot show, before anything is started."""
-    from aqr_field.errors import ConfigError
 
     if not faults:
         return
@@ -216,7 +230,6 @@ def _check_faults_fit(faults: list[dict], backend: str | None) -> None:
 
 def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
     """Schedule parsed faults in the fleet's simulator (in-process, or behind MAVLink)."""
-    from aqr_field.errors import ConfigError
 
     if faults and fleet.server is not None:
         from aqr_field.vehicles.mavlink_fleet import apply_mavlink_faults
@@ -255,9 +268,7 @@ def _fresh_run_folder(output: Any, rehearse: bool):
     Created here (``mkdir`` without ``exist_ok``), so two runs started in the same
     second never share one.
     """
-    from datetime import datetime, timezone
 
-    from aqr_field.errors import ConfigError
 
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     stamp += "-rehearsal" if rehearse else ""
@@ -280,11 +291,7 @@ def _run_folder(args: argparse.Namespace, mission: Any):
 
     ``None`` without ``--out``: that run gets a fresh folder under the mission's ``output``.
     """
-    import shutil
-    from pathlib import Path
 
-    from aqr_field.errors import ConfigError
-    from aqr_field.journal import JOURNAL
 
     if args.resume:
         run_dir = Path(args.resume)
@@ -321,7 +328,6 @@ class _Display:
         self._next_line = 0.0
 
     def _table(self):
-        from rich.table import Table
 
         t = Table(title="aqr-fly", expand=False)
         for col in (
@@ -371,14 +377,12 @@ class _Display:
             self._next_line = max(times) + 60.0
 
     async def run(self) -> None:
-        import asyncio
 
         if not self.live:
             while True:
                 if self.executor.agents:
                     self._lines()
                 await asyncio.sleep(0.5)
-        from rich.live import Live
 
         with Live(self._table(), refresh_per_second=4, transient=False) as live:
             while True:
@@ -388,19 +392,8 @@ class _Display:
 
 # ----------------------------------------------------------------------------- run
 def run(args: argparse.Namespace) -> int:
-    import asyncio
-    import json
 
-    from rich.console import Console
 
-    from aqr_field.atomic_io import write_atomic
-    from aqr_field.errors import MissionError
-    from aqr_field.executor import MissionExecutor, preflight_plan
-    from aqr_field.mission import load_mission
-    from aqr_field.policy.package import load_package
-    from aqr_field.run_summary import summary_table
-    from aqr_field.vehicles.factory import build_fleet
-    from aqr_field.vehicles.sim import SimVehicle
 
     # everything a user can get wrong is checked here, before any vehicle is built
     size = parse_image_size(args.image_size)

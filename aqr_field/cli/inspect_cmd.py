@@ -9,6 +9,18 @@ figure. Verification is ``load_package``'s: a tampered package is refused, exit 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from aqr_field.atomic_io import write_atomic
+from aqr_field.errors import ConfigError
+from aqr_field.policy.package import load_package
 
 ARROWS = ("↑", "↓", "→", "←", "●")  # N, S, E, W, INSPECT
 
@@ -28,8 +40,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aqr_field.errors import ConfigError
-    from aqr_field.policy.package import load_package
 
     package = load_package(args.package, public_key=args.public_key)
     n_cells = package.qtable.cols * package.qtable.rows
@@ -39,7 +49,6 @@ def run(args: argparse.Namespace) -> int:
     if args.png:
         write_png(package, args.png, args.top_k)
     if args.json:
-        import json
 
         print(json.dumps(summary, indent=2))
     else:
@@ -51,7 +60,6 @@ def run(args: argparse.Namespace) -> int:
 
 def summarise(package, top_k: int = 5) -> dict:
     """A JSON-ready description of a verified package (what ``--json`` prints)."""
-    import dataclasses
 
     q = package.qtable
     region = q.top_k_region(top_k)
@@ -95,9 +103,6 @@ def _colour(t: float) -> str:
 
 
 def _print_rich(package, summary: dict) -> None:
-    import numpy as np
-    from rich.console import Console
-    from rich.table import Table
 
     console = Console(highlight=False)
     m = package.manifest
@@ -202,8 +207,6 @@ def _field_text(fld: dict | None) -> str:
 
 def write_png(package, path: str, top_k: int = 5) -> None:
     """Heatmap of max_a Q with greedy arrows and the top-K region (matplotlib, Agg)."""
-    import io
-    from pathlib import Path
 
     import matplotlib
 
@@ -211,8 +214,6 @@ def write_png(package, path: str, top_k: int = 5) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    from aqr_field.atomic_io import write_atomic
-    from aqr_field.errors import ConfigError
 
     out = Path(path)
     if out.suffix.lower() != ".png":

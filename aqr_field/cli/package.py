@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import argparse
 import shlex
+from pathlib import Path
+
+from aqr_field.errors import ConfigError
+from aqr_field.policy import signing
+from aqr_field.policy.package import build_package
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -55,10 +60,7 @@ def _command(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
-    from aqr_field.errors import ConfigError
-    from aqr_field.policy.package import build_package
 
     if args.from_run:
         if args.qtable or args.capture:
@@ -106,7 +108,6 @@ def _run_folder_of(qtable, capture):
 
 
 def run_keygen(args: argparse.Namespace) -> int:
-    from aqr_field.policy import signing
 
     private, public = signing.generate_keypair(args.out)
     key = signing.load_public_key(public)

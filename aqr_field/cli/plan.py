@@ -7,6 +7,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from aqr_field.errors import ConfigError
+from aqr_field.field.plan_export import build_geojson, build_qgc_plan, plan_scout, write_json_atomic
+from aqr_field.mission import load_mission
+
 ROUTES = ("value-coverage", "greedy", "lawnmower")
 
 
@@ -30,9 +34,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aqr_field.errors import ConfigError
-    from aqr_field.mission import load_mission
-    from aqr_field.plan_export import build_geojson, build_qgc_plan, plan_scout, write_json_atomic
 
     outputs = [(flag, path) for flag, path in (("--qgc", args.qgc), ("--geojson", args.geojson))
                if path is not None]

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from aqr_field.report import write_report
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -21,7 +23,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aqr_field.report import write_report
 
     print(f"wrote {write_report(args.run_dir, args.out)}")
     return 0

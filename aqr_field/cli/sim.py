@@ -12,6 +12,11 @@ import argparse
 import time
 
 from aqr_field.cli.argtypes import number_between, whole_number
+from aqr_field.errors import ConfigError
+from sim_backend.mavlink_autopilot import COMMAND_NAMES, MavlinkSimServer
+from sim_backend.mavlink_params import PX4_PARAMS
+from sim_backend.wind import Wind
+from sim_backend.world import World
 
 DEFAULT_LAT, DEFAULT_LON, DEFAULT_ALT = -20.5400, -47.4010, 1000.0  # the demo field's corner
 FAULT_FLAGS = (  # scheduled faults, AT in simulated seconds since start
@@ -94,7 +99,6 @@ def _fault(text: str) -> tuple[float, float]:
 
 
 def _param(text: str) -> tuple[str, float]:
-    from sim_backend.mavlink_params import PX4_PARAMS
 
     name, _, value = text.partition("=")
     known = {spec.name for spec in PX4_PARAMS}
@@ -109,10 +113,6 @@ def _param(text: str) -> tuple[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aqr_field.errors import ConfigError
-    from sim_backend.mavlink_autopilot import COMMAND_NAMES, MavlinkSimServer
-    from sim_backend.wind import Wind
-    from sim_backend.world import World
 
     for name in args.deny:
         if name not in COMMAND_NAMES:

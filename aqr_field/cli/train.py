@@ -8,8 +8,17 @@ from __future__ import annotations
 
 import argparse
 import shlex
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+from rich.table import Table
 
 from aqr_field.cli.argtypes import whole_number
+from aqr_field.errors import ConfigError
+from sim_backend.plantation import PlantMapError, from_geojson
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -50,7 +59,6 @@ def command_line(args: argparse.Namespace) -> str:
 
 def _mission_overrides(mission) -> dict:
     """The training-relevant parts of a mission: field, grids, altitudes, budgets."""
-    from aqr_field.errors import ConfigError
 
     grid = mission.grid_map()
     if mission.capture_grid.cols != mission.capture_grid.rows:
@@ -80,16 +88,13 @@ def _factory(config, mission, base_dir):
 
     A relative ``plant_map`` is read from ``base_dir`` (the config file's folder).
     """
-    from pathlib import Path
 
-    from aqr_field.errors import ConfigError
     from aqr_field.training.run import plantation_factory
 
     if config.plant_map is None:
         return plantation_factory(config)
     if mission is None:
         raise ConfigError("plant_map: needs --mission (the map's points are placed by its field)")
-    from sim_backend.plantation import PlantMapError, from_geojson
 
     grid = mission.grid_map()
     path = Path(base_dir) / config.plant_map
@@ -104,7 +109,6 @@ def _factory(config, mission, base_dir):
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
 
     from aqr_field.training.config import TrainConfig, load_config
     from aqr_field.training.metrics import final_metrics
@@ -126,7 +130,6 @@ def run(args: argparse.Namespace) -> int:
         overrides["seed"] = args.seed
     if overrides:
         config = config.with_overrides(**overrides)
-    from pathlib import Path
 
     factory = _factory(config, mission, Path(args.config).parent if args.config else Path.cwd())
     folder = RunFolder(args.out, force=args.force)
@@ -164,8 +167,6 @@ class _Progress:
     """rich progress bar: episode, detection rate, AQR, epsilon, episodes/s."""
 
     def __init__(self, total: int):
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
         self.bar = Progress(
             TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
@@ -178,13 +179,11 @@ class _Progress:
         self._aqr: list[float] = []
 
     def start(self) -> None:
-        import time
 
         self._t0 = time.perf_counter()
         self.bar.start()
 
     def update(self, record) -> None:
-        import time
 
         self._det = (self._det + [record.detection_rate])[-50:]
         self._aqr = (self._aqr + [record.mean_aqr])[-50:]
@@ -199,8 +198,6 @@ class _Progress:
 
 
 def _summary(metrics: dict, out) -> None:
-    from rich.console import Console
-    from rich.table import Table
 
     table = Table(title=f"{metrics['episodes']} episodes in {metrics['seconds']:.1f} s -> {out}")
     for col in ("phase", "episodes", "detection %", "yield (frames)", "mean AQR"):

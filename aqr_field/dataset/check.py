@@ -15,7 +15,6 @@ from pathlib import Path
 from PIL import Image, UnidentifiedImageError
 
 from aqr_field.atomic_io import TMP_SUFFIX
-from aqr_field.camera import CLASS_NAMES
 from aqr_field.dataset.layout import (
     DATA_YAML,
     INDEX,
@@ -25,6 +24,7 @@ from aqr_field.dataset.layout import (
     read_index,
 )
 from aqr_field.errors import DatasetError
+from aqr_field.field.camera import CLASS_NAMES
 
 __all__ = ["check_dataset", "check_label_text", "IMAGE_SUFFIXES"]
 

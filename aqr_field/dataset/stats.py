@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from aqr_field.camera import CLASS_NAMES
 from aqr_field.dataset.layout import SOURCES, SPLITS, read_index
+from aqr_field.field.camera import CLASS_NAMES
 
 __all__ = ["dataset_stats", "AQR_BIN_EDGES"]
 

@@ -28,9 +28,7 @@ import cv2
 import numpy as np
 import yaml
 
-from aqr_field.aqr import frame_aqr
 from aqr_field.atomic_io import TMP_SUFFIX, fsync_dir, write_atomic
-from aqr_field.camera import CLASS_NAMES
 from aqr_field.dataset.layout import (
     DATA_YAML,
     FRAME_ID_PATTERN,
@@ -46,6 +44,8 @@ from aqr_field.dataset.layout import (
     split_of,
 )
 from aqr_field.errors import DatasetError
+from aqr_field.field.aqr import frame_aqr
+from aqr_field.field.camera import CLASS_NAMES
 
 __all__ = ["DatasetWriter", "SOURCES", "IMAGE_FORMATS"]
 
@@ -205,7 +205,7 @@ class DatasetWriter:
         ----------
         image : (H, W, 3) or (H, W) uint8 array, or None
             BGR pixels; None records the frame in the index only.
-        boxes : sequence of ``aqr_field.camera.Box``
+        boxes : sequence of ``aqr_field.field.camera.Box``
             The frame's labels (normalised ``cx, cy, w, h``).
         source : {"scout", "capture", "orbit"}
             Which flight phase took the frame.

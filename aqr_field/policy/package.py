@@ -40,6 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from aqr_field import __version__
 from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import PackageError, PolicyError
+from aqr_field.mission import load_mission
 from aqr_field.policy import signing
 from aqr_field.policy.archive import read_limited, read_members
 from aqr_field.policy.capture_net import STATE_FEATURES, CaptureNet
@@ -456,7 +457,6 @@ def _run_epsilon(config: object) -> float:
 
 def _field_of(mission_path: str | os.PathLike, qtable: ScoutQTable) -> dict[str, Any]:
     """The field a package is trained for, from a mission file (bounds or corner, grid)."""
-    from aqr_field.mission import load_mission  # only when --field is given
 
     mission = load_mission(mission_path)
     grid = mission.grid

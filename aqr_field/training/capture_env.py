@@ -2,8 +2,8 @@
 
 The region is the bounding box of the scout table's top-K cells (``ScoutQTable.
 top_k_region``); a 5x5 subgrid is laid over it and the drone flies at 4 m between subcell
-centres. CAPTURE renders the camera's boxes (``aqr_field.camera.project_plants``) and
-scores the frame by Eq. 4 (``aqr_field.aqr``); a positive plant framed for the first time
+centres. CAPTURE renders the camera's boxes (``aqr_field.field.camera.project_plants``) and
+scores the frame by Eq. 4 (``aqr_field.field.aqr``); a positive plant framed for the first time
 triggers the 12-frame orbital inspection (``aqr_field.planning.plan_orbit``), whose frames
 add to the dataset yield.
 """
@@ -18,11 +18,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from aqr_field.aqr import frame_aqr
-from aqr_field.camera import Box, Camera, project_plants
+from aqr_field.field.aqr import frame_aqr
+from aqr_field.field.camera import Box, Camera, project_plants
 from aqr_field.policy.capture_state import STATE_DIM, capture_state_at
 from aqr_field.policy.qtable import ScoutQTable
-from aqr_field.vehicle import CameraPoseStamp
+from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import Plantation, generate_plantation
 
 __all__ = ["ACTIONS", "CAPTURE", "CaptureEnv", "CaptureSettings"]
@@ -210,7 +210,7 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
         camera aims at the plant's centroid from 1.2 m, so its box is always in frame
         (``tests/test_capture.py`` renders orbits to check this).
         """
-        from aqr_field.planning import plan_orbit
+        from aqr_field.planning.orbit import plan_orbit
 
         s, p = self.settings, self.plantation
         centre = (float(p.x_m[plant]), float(p.y_m[plant]))

@@ -1,4 +1,4 @@
-"""Vehicle backends behind ``aqr_field.vehicle.Vehicle``: the in-process sim and MAVSDK.
+"""Vehicle backends behind ``aqr_field.vehicles.base.Vehicle``: the in-process sim and MAVSDK.
 
 ``factory.build_vehicles`` picks the backend a mission (or ``rehearse``) names.
 """

@@ -18,11 +18,16 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
+from aqr_field.errors import ConfigError
+from aqr_field.field.camera import Camera
+from aqr_field.mission import Mission
+from aqr_field.vehicles.fleet import Fleet, sim_world_for
 from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle, ScaledWallClock
+from sim_backend.mavlink_autopilot import MavlinkSimServer, free_udp_port
+from sim_backend.plantation import Plantation, generate_plantation
 
 __all__ = [
     "DEFAULT_SIM_SPEED",
@@ -43,7 +48,7 @@ MIN_SIM_SPEED, MAX_SIM_SPEED = 0.1, 20.0
 PX4_SITL_BASE_PORT = 14540  # PX4 SITL instance i sends to 14540 + i
 
 
-def _positives_near(plants: Any, position: Callable[[], tuple[float, float] | None]):
+def _positives_near(plants: Plantation, position: Callable[[], tuple[float, float] | None]):
     """A scout sensor over a plant map: positive plants within a ground radius of ``position()``."""
 
     def detect(radius_m: float) -> np.ndarray:
@@ -56,7 +61,7 @@ def _positives_near(plants: Any, position: Callable[[], tuple[float, float] | No
     return detect
 
 
-def _px4_params(mission: Any, speed: float) -> dict[str, float]:
+def _px4_params(mission: Mission, speed: float) -> dict[str, float]:
     """The mission's speeds and safety limits as PX4 parameters of the sim autopilot.
 
     COM_DL_LOSS_T is timed on the wall clock (GCS heartbeats come at 1 Hz of wall time),
@@ -74,10 +79,10 @@ def _px4_params(mission: Any, speed: float) -> dict[str, float]:
     }
 
 
-def build_mavlink_sim_fleet(mission: Any, images: bool = True, speed: float = DEFAULT_SIM_SPEED):
+def build_mavlink_sim_fleet(
+    mission: Mission, images: bool = True, speed: float = DEFAULT_SIM_SPEED
+) -> Fleet:
     """Start one sim autopilot per mission vehicle on loopback; vehicles are ``MavsdkVehicle``."""
-    from aqr_field.vehicles.factory import Fleet, sim_world_for
-    from sim_backend.mavlink_autopilot import MavlinkSimServer, free_udp_port
 
     world, _runner, camera, grid = sim_world_for(mission, images)
     server = MavlinkSimServer(world, speed=speed)
@@ -113,16 +118,13 @@ def build_mavlink_sim_fleet(mission: Any, images: bool = True, speed: float = DE
     )
 
 
-def build_mavsdk_fleet(mission: Any, backend: str):
+def build_mavsdk_fleet(mission: Mission, backend: str) -> Fleet:
     """``sitl``: PX4 SITL per vehicle with the mission's plantation; ``mavsdk``: real drones."""
-    from aqr_field.camera import Camera
-    from aqr_field.vehicles.factory import Fleet
 
     grid = mission.grid_map()
     origin = (grid.origin_lat, grid.origin_lon, grid.origin_alt)
     plants = None
     if backend == "sitl":
-        from sim_backend.plantation import generate_plantation
 
         plants = generate_plantation(
             mission.sim.seed, width_m=grid.width_m, length_m=grid.length_m
@@ -154,7 +156,6 @@ _FAULT_COMMANDS = {
 def check_mavlink_faults(faults: list[dict]) -> None:
     """``ConfigError`` for a command fault a MAVLink sim autopilot cannot show (before
     anything is started)."""
-    from aqr_field.errors import ConfigError
 
     for f in faults:
         if f["kind"] in ("reject", "timeout") and f["command"] not in _FAULT_COMMANDS:
@@ -164,7 +165,7 @@ def check_mavlink_faults(faults: list[dict]) -> None:
             )
 
 
-def apply_mavlink_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
+def apply_mavlink_faults(fleet: Fleet, faults: list[dict], mission: Mission) -> None:
     """Schedule ``rehearse --fault`` records on a ``mavlink-sim`` fleet's MAVLink endpoints.
 
     The same faults as the in-process sim, injected where a real one would strike: the

@@ -19,9 +19,17 @@ from typing import Any
 
 import numpy as np
 import pymap3d
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.camera import CameraAsync
+from mavsdk.asyncio.plugins.gimbal import GimbalAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.exceptions import MavsdkError
+from mavsdk.logging import LogLevel, log_subscribe
+from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
-from aqr_field.vehicle import (
+from aqr_field.vehicles.base import (
     BatteryState,
     CameraPoseStamp,
     CapturedFrame,
@@ -82,7 +90,6 @@ def route_mavsdk_logs() -> None:
     global _log_routed
     if _log_routed:
         return
-    from mavsdk.logging import LogLevel, log_subscribe
 
     levels = {
         LogLevel.DEBUG: logging.DEBUG,
@@ -171,10 +178,6 @@ class MavsdkVehicle(StreamingVehicle):
 
     # ------------------------------------------------------------- connection
     async def connect(self, timeout_s: float) -> None:
-        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
-        from mavsdk.asyncio.plugins.action import ActionAsync
-        from mavsdk.asyncio.plugins.gimbal import GimbalAsync
-        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
         route_mavsdk_logs()
         self._mavsdk = Mavsdk(
@@ -371,7 +374,6 @@ class MavsdkVehicle(StreamingVehicle):
 
     async def _command(self, action_name: str, call: Callable[[], Any]) -> Any:
         """Run one MAVSDK call, bounded in time, with MAVSDK's errors turned into ours."""
-        from mavsdk.exceptions import MavsdkError
 
         self._require_connection()
         try:
@@ -426,7 +428,6 @@ class MavsdkVehicle(StreamingVehicle):
         await self._command("land", lambda: self.action.land())
 
     async def set_gimbal_pitch(self, pitch_deg: float) -> None:
-        from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
 
         self._require_connection()
         if self._gimbal_id is None:
@@ -499,7 +500,6 @@ class MavsdkVehicle(StreamingVehicle):
 
     async def enable_camera(self, timeout_s: float = 5.0) -> bool:
         """Look for a MAVLink camera (component 100+) and use it for ``capture_frame``."""
-        from mavsdk.asyncio.plugins.camera import CameraAsync
 
         self._require_connection()
         self.camera = CameraAsync(self._system)

@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
-from aqr_field.vehicle import (
+from aqr_field.field.camera import Camera, camera_extrinsics, project_plants
+from aqr_field.vehicles.base import (
     Attitude,
     BatteryState,
     CameraPoseStamp,
@@ -37,6 +38,7 @@ from aqr_field.vehicle import (
     Velocity,
 )
 from sim_backend.multirotor import CommandDenied, Multirotor
+from sim_backend.renderer import render, visible_fractions
 from sim_backend.world import World
 
 COMMAND_LATENCY_S = 0.05  # simulated round trip of a COMMAND_LONG and its ACK
@@ -328,7 +330,6 @@ class SimVehicle(StreamingVehicle):
         At the camera's 16:9 the labels are the same at every size (they are normalised);
         another aspect ratio is another vertical FoV, and the labels follow the image.
         """
-        from aqr_field.camera import Camera
 
         self.camera = Camera(int(width_px), int(height_px), self.camera.hfov_deg)
 
@@ -338,8 +339,6 @@ class SimVehicle(StreamingVehicle):
         Labels are the camera's boxes of plants at least ``MIN_VISIBLE_FRAC`` visible,
         the same whether pixels are drawn or not.
         """
-        from aqr_field.camera import camera_extrinsics, project_plants
-        from sim_backend.renderer import render, visible_fractions
 
         near = self._plants_in_view(pose)
         view = plants.subset(near)

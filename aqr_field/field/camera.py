@@ -52,7 +52,7 @@ _RING_N = np.sin(_VERTEX_ANGLES) * _CIRCUMSCRIBE
 
 
 class Pose(Protocol):
-    """Camera pose: ``aqr_field.vehicle.CameraPoseStamp`` is one."""
+    """Camera pose: ``aqr_field.vehicles.base.CameraPoseStamp`` is one."""
 
     east_m: float
     north_m: float

@@ -40,7 +40,7 @@ class PlantMap(Protocol):
 
 
 class GeodeticFrame(Protocol):
-    """What the planner needs of ``aqr_field.geo.GridMap``."""
+    """What the planner needs of ``aqr_field.field.geo.GridMap``."""
 
     def enu_to_geodetic(self, e, n, u=0.0): ...
 

@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-from typing import Any
 
 import numpy as np
 
+from aqr_field.flight.journal import Journal
 from aqr_field.policy.qtable import Region, ScoutQTable
+from aqr_field.vehicles.base import Clock
 
 __all__ = ["Coordinator", "HANDOVER_WAIT_S"]
 
@@ -36,8 +37,8 @@ class Coordinator:
         self,
         qtable: ScoutQTable,
         k: int,
-        journal: Any,
-        clock: Any,
+        journal: Journal,
+        clock: Clock,
         wait_s: float = HANDOVER_WAIT_S,
     ):
         self.qtable = qtable

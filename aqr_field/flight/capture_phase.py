@@ -26,9 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from aqr_field.aqr import frame_aqr
+from aqr_field.field.aqr import frame_aqr
+from aqr_field.field.geo import GridMap
+from aqr_field.flight.context import RunContext
+from aqr_field.flight.flight_agent import FlightAgent
+from aqr_field.planning.orbit import plan_orbit
 from aqr_field.policy.capture_net import CAPTURE
 from aqr_field.policy.capture_state import capture_state_at
+from aqr_field.policy.qtable import Region
 
 __all__ = [
     "run_capture",
@@ -76,7 +81,7 @@ class FrameCommits:
     for the GIL (tried: the demo at 1080p flew at 81x real time that way, 90x in-loop).
     """
 
-    def __init__(self, agent: Any, ctx: Any, max_pending: int = MAX_PENDING_FRAMES):
+    def __init__(self, agent: FlightAgent, ctx: RunContext, max_pending: int = MAX_PENDING_FRAMES):
         self.agent, self.ctx, self.max_pending = agent, ctx, max_pending
         self._queue: asyncio.Queue = asyncio.Queue()
         self._frames: deque[asyncio.Future] = deque()
@@ -141,7 +146,9 @@ class FrameCommits:
                 self._queue.task_done()
 
 
-def subgrid_centres(grid: Any, region: Any, n_cols: int, n_rows: int) -> tuple[np.ndarray, ...]:
+def subgrid_centres(
+    grid: GridMap, region: Region, n_cols: int, n_rows: int
+) -> tuple[np.ndarray, ...]:
     """Field-frame centres (u along columns, v along rows), metres, of the subgrid cells."""
     u0, u1 = region.u0 * grid.width_m, region.u1 * grid.width_m
     v0, v1 = region.v0 * grid.length_m, region.v1 * grid.length_m
@@ -151,7 +158,7 @@ def subgrid_centres(grid: Any, region: Any, n_cols: int, n_rows: int) -> tuple[n
     )
 
 
-async def _settle_yaw(agent: Any, yaw_deg: float, timeout_s: float = 4.0) -> None:
+async def _settle_yaw(agent: FlightAgent, yaw_deg: float, timeout_s: float = 4.0) -> None:
     """Wait until the reported yaw is within 5 deg of ``yaw_deg`` (if yaw is reported)."""
     deadline = agent.clock.now() + timeout_s
     while agent.clock.now() < deadline:
@@ -165,7 +172,12 @@ async def _settle_yaw(agent: Any, yaw_deg: float, timeout_s: float = 4.0) -> Non
 
 
 async def take_frame(
-    agent: Any, ctx: Any, commits: FrameCommits, frame_id: str, source: str, **meta: Any
+    agent: FlightAgent,
+    ctx: RunContext,
+    commits: FrameCommits,
+    frame_id: str,
+    source: str,
+    **meta: Any,
 ) -> tuple[float, list[int]]:
     """Capture and label one frame and queue its commit; returns (AQR, positive plant ids).
 
@@ -223,10 +235,13 @@ async def take_frame(
 
 
 async def orbit_plant(
-    agent: Any, ctx: Any, commits: FrameCommits, plant: int, return_to: tuple[float, float]
+    agent: FlightAgent,
+    ctx: RunContext,
+    commits: FrameCommits,
+    plant: int,
+    return_to: tuple[float, float],
 ) -> None:
     """The 12-frame orbital inspection around ``plant`` (once per plant)."""
-    from aqr_field.planning import plan_orbit
 
     m, plants = ctx.mission, ctx.plants
     centre = (float(plants.x_m[plant]), float(plants.y_m[plant]))
@@ -289,7 +304,7 @@ async def orbit_plant(
     agent.phase = "capture"
 
 
-async def run_capture(agent: Any, ctx: Any) -> None:
+async def run_capture(agent: FlightAgent, ctx: RunContext) -> None:
     """Fly the capture episode (``capture.steps`` steps) over the coordinator's region."""
     m, g = ctx.mission, agent.grid
     agent.phase = "handover"

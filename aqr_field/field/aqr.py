@@ -29,7 +29,7 @@ _HALF_DIAGONAL = np.sqrt(0.5)  # distance from the image centre to a corner, nor
 
 
 class ScoredBox(Protocol):
-    """What ``frame_aqr`` reads from a box (``aqr_field.camera.Box`` is one)."""
+    """What ``frame_aqr`` reads from a box (``aqr_field.field.camera.Box`` is one)."""
 
     cx: float
     cy: float

@@ -13,9 +13,12 @@ from __future__ import annotations
 
 import asyncio
 import math
-from typing import Any
 
 import numpy as np
+
+from aqr_field.flight.context import RunContext
+from aqr_field.flight.flight_agent import FlightAgent
+from aqr_field.policy.routes import plan_route
 
 __all__ = ["MOVING_RADIUS_M", "INSPECT_RADIUS_M", "SENSE_PERIOD_S", "run_scout"]
 
@@ -25,7 +28,7 @@ SENSE_PERIOD_S = 0.5
 INSPECT_HOVER_S = 2.0
 
 
-def _start_cell(agent: Any) -> tuple[int, int]:
+def _start_cell(agent: FlightAgent) -> tuple[int, int]:
     """The grid cell nearest the scout's position (the route starts there)."""
     g = agent.grid
     u, v = g.enu_to_field(*agent.position)
@@ -34,9 +37,8 @@ def _start_cell(agent: Any) -> tuple[int, int]:
     return col, row
 
 
-async def run_scout(agent: Any, ctx: Any) -> None:
+async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
     """Fly the route, journal each step and each detection, tell the coordinator."""
-    from aqr_field.policy.routes import plan_route
 
     mission, journal, coord = ctx.mission, ctx.journal, ctx.coordinator
     agent.phase = "scout"

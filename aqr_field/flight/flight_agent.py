@@ -15,8 +15,9 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
-from aqr_field.estimation import CellTracker, DragWindEstimator, PositionFilter
-from aqr_field.failsafe import (
+from aqr_field.field.geo import Geofence, GridMap
+from aqr_field.flight.estimation import CellTracker, DragWindEstimator, PositionFilter
+from aqr_field.flight.failsafe import (
     COM_LOW_BAT_ACT,
     GF_ACTION,
     NAV_DLL_ACT,
@@ -25,7 +26,16 @@ from aqr_field.failsafe import (
     low_battery,
     return_energy_frac,
 )
-from aqr_field.vehicle import BatteryState, GpsInfo, PositionFix, Vehicle, VehicleState, Velocity
+from aqr_field.flight.journal import Journal, TelemetryCsv
+from aqr_field.mission import Mission
+from aqr_field.vehicles.base import (
+    BatteryState,
+    GpsInfo,
+    PositionFix,
+    Vehicle,
+    VehicleState,
+    Velocity,
+)
 
 __all__ = ["CommandFailed", "FlightAgent", "FlightStuck"]
 
@@ -63,11 +73,11 @@ class FlightAgent:
         self,
         vehicle: Vehicle,
         role: str,
-        mission: Any,
-        grid: Any,
-        fence: Any,
-        journal: Any,
-        telemetry: Any = None,
+        mission: Mission,
+        grid: GridMap,
+        fence: Geofence,
+        journal: Journal,
+        telemetry: TelemetryCsv | None = None,
     ):
         self.vehicle = vehicle
         self.name = vehicle.name

@@ -11,9 +11,14 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
+from rich.table import Table
+
+from aqr_field.flight.context import RunContext
+from aqr_field.flight.flight_agent import FlightAgent
+from aqr_field.mission import Mission
 
 __all__ = ["summarise", "summary_table"]
 
@@ -23,7 +28,23 @@ def _mean(values: list[float]) -> float | None:
     return round(float(np.mean(values)), 4) if values else None
 
 
-def summarise(executor: Any) -> dict:
+class SummarySource(Protocol):
+    """What the summary reads of a finished (or interrupted) run: ``MissionExecutor`` is one."""
+
+    mission: Mission
+    ctx: RunContext | None
+    agents: dict[str, FlightAgent]
+    interrupted: bool
+    recovered_frames: int
+    resume: bool
+    route: str | None
+    sim_start: float
+    wall_start: float
+
+    def _now(self) -> float: ...
+
+
+def summarise(executor: SummarySource) -> dict:
     """The run's figures (JSON-ready)."""
     ctx = executor.ctx
     frames = list(ctx.frames.values())
@@ -106,7 +127,6 @@ def _fmt(v: Any, pct: bool = False) -> str:
 
 def summary_table(summary: dict):
     """A rich ``Table`` of the summary, for the end of ``fly`` / ``rehearse``."""
-    from rich.table import Table
 
     table = Table(title=f"aqr-fly: {summary['mission']} ({summary['route']} route)")
     table.add_column("figure")

@@ -19,54 +19,38 @@ import contextlib
 import math
 import signal
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-from aqr_field.coordinator import HANDOVER_WAIT_S, Coordinator
+from aqr_field.dataset.layout import read_index
+from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
-from aqr_field.flight_agent import CommandFailed, FlightAgent, FlightStuck
-from aqr_field.journal import JOURNAL, TELEMETRY, Journal, ResumeState, TelemetryCsv, read_journal
-from aqr_field.vehicle import Vehicle
+from aqr_field.field.camera import Camera
+from aqr_field.flight.capture_phase import run_capture
+from aqr_field.flight.context import RunContext
+from aqr_field.flight.coordinator import HANDOVER_WAIT_S, Coordinator
+from aqr_field.flight.flight_agent import CommandFailed, FlightAgent, FlightStuck
+from aqr_field.flight.journal import (
+    JOURNAL,
+    TELEMETRY,
+    Journal,
+    ResumeState,
+    TelemetryCsv,
+    read_journal,
+)
+from aqr_field.flight.run_summary import summarise
+from aqr_field.flight.scout_phase import run_scout
+from aqr_field.mission import Mission
+from aqr_field.planning.orbit import PlantMap
+from aqr_field.policy.package import PolicyPackage
+from aqr_field.vehicles.base import Vehicle
 
-__all__ = ["MissionExecutor", "RunContext", "preflight_plan"]
+__all__ = ["MissionExecutor", "preflight_plan"]
 
 MIN_ARM_BATTERY_MARGIN = 0.10  # above the reserve, or the vehicle does not take off
 CONNECT_TIMEOUT_S = 30.0
 
 
-@dataclass
-class RunContext:
-    """What every phase shares: the mission, the policy, the records and what is done."""
-
-    mission: Any
-    package: Any
-    journal: Journal
-    writer: Any
-    coordinator: Coordinator
-    resume: ResumeState
-    route: str | None = None
-    plants: Any = None
-    camera: Any = None
-    frames: dict[str, dict] = field(default_factory=dict)
-    orbited: set[int] = field(default_factory=set)
-
-    def subset(self, idx: Any) -> Any:
-        return self.plants.subset(idx) if hasattr(self.plants, "subset") else self.plants
-
-    def project(self, agent: FlightAgent, frame: Any) -> list:
-        """Labels for a real frame: the plant map seen from the *filtered* pose (projected)."""
-        if self.plants is None or self.camera is None:
-            return []
-        from aqr_field.camera import project_plants
-        from aqr_field.vehicle import CameraPoseStamp
-
-        e, n = agent.position
-        pose = CameraPoseStamp(e, n, frame.alt_rel_m, frame.pose.yaw_deg, frame.pose.pitch_deg)
-        return project_plants(self.camera, pose, self.plants)
-
-
-def preflight_plan(mission: Any, package: Any) -> list[str]:
+def preflight_plan(mission: Mission, package: PolicyPackage) -> list[str]:
     """Problems with flying ``mission`` with ``package``, before anything connects or arms."""
     problems = []
     grid, fence = mission.grid_map(), mission.geofence_area()
@@ -113,15 +97,15 @@ class MissionExecutor:
 
     def __init__(
         self,
-        mission: Any,
-        package: Any,
+        mission: Mission,
+        package: PolicyPackage,
         vehicles: dict[str, Vehicle],
         run_dir: str | Path,
         *,
-        plants: Any = None,
+        plants: PlantMap | None = None,
         route: str | None = None,
         resume: bool = False,
-        camera: Any = None,
+        camera: Camera | None = None,
         handover_wait_s: float = HANDOVER_WAIT_S,
         max_flight_s: float | None = None,
     ):
@@ -143,9 +127,7 @@ class MissionExecutor:
         self.recovered_frames = 0
 
     # ------------------------------------------------------------- set-up
-    def _open_records(self) -> tuple[Journal, Any, ResumeState]:
-        from aqr_field.dataset.layout import read_index
-        from aqr_field.dataset.writer import DatasetWriter
+    def _open_records(self) -> tuple[Journal, DatasetWriter, ResumeState]:
 
         path = self.run_dir / JOURNAL
         state = ResumeState()
@@ -258,8 +240,6 @@ class MissionExecutor:
         return scout or capture
 
     async def _flow(self, agent: FlightAgent) -> None:
-        from aqr_field.capture_phase import run_capture
-        from aqr_field.scout_phase import run_scout
 
         m = self.mission
         await agent.takeoff(m.altitudes.scout_m)
@@ -356,7 +336,6 @@ class MissionExecutor:
 
     async def run(self) -> dict:
         """Fly the mission; returns the run summary (also written to ``summary.json``)."""
-        from aqr_field.run_summary import summarise
 
         journal, writer, state = self._open_records()
         self.sim_start = self._now()

@@ -16,9 +16,11 @@ from typing import Any
 from aqr_field import __version__
 from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import MissionError, PolicyError
-from aqr_field.geo import GridMap
+from aqr_field.field.geo import GridMap
+from aqr_field.flight.scout_phase import INSPECT_HOVER_S  # the plan hovers as long as the executor
 from aqr_field.mission import Mission
-from aqr_field.scout_phase import INSPECT_HOVER_S  # the plan hovers as long as the executor
+from aqr_field.policy.package import load_package
+from aqr_field.policy.routes import plan_route
 
 __all__ = [
     "ScoutPlan",
@@ -83,7 +85,6 @@ def plan_scout(
     package that exists but is broken raises (``PackageError``/``PolicyError``); only a
     missing one falls back to a lawnmower.
     """
-    from aqr_field.policy.routes import plan_route
 
     kind = route or mission.scout.route
     grid = mission.grid_map()
@@ -100,7 +101,6 @@ def plan_scout(
             source = f"lawnmower: policy package {path} not found (no '{kind}' route)"
             fallback = True
         else:
-            from aqr_field.policy.package import load_package
 
             qtable = load_package(path).qtable
             if (qtable.cols, qtable.rows) != (grid.cols, grid.rows):

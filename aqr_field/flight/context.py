@@ -1,0 +1,47 @@
+"""What every flight phase shares in one run, typed, so a reader sees what a phase may touch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from aqr_field.dataset.writer import DatasetWriter
+from aqr_field.field.camera import Box, Camera, project_plants
+from aqr_field.flight.coordinator import Coordinator
+from aqr_field.flight.flight_agent import FlightAgent
+from aqr_field.flight.journal import Journal, ResumeState
+from aqr_field.mission import Mission
+from aqr_field.planning.orbit import PlantMap
+from aqr_field.policy.package import PolicyPackage
+from aqr_field.vehicles.base import CameraPoseStamp, CapturedFrame
+
+__all__ = ["RunContext"]
+
+
+@dataclass
+class RunContext:
+    """What every phase shares: the mission, the policy, the records and what is done."""
+
+    mission: Mission
+    package: PolicyPackage
+    journal: Journal
+    writer: DatasetWriter
+    coordinator: Coordinator
+    resume: ResumeState
+    route: str | None = None
+    plants: PlantMap | None = None
+    camera: Camera | None = None
+    frames: dict[str, dict] = field(default_factory=dict)
+    orbited: set[int] = field(default_factory=set)
+
+    def subset(self, idx: np.ndarray) -> PlantMap | None:
+        return self.plants.subset(idx) if hasattr(self.plants, "subset") else self.plants
+
+    def project(self, agent: FlightAgent, frame: CapturedFrame) -> list[Box]:
+        """Labels for a real frame: the plant map seen from the *filtered* pose (projected)."""
+        if self.plants is None or self.camera is None:
+            return []
+        e, n = agent.position
+        pose = CameraPoseStamp(e, n, frame.alt_rel_m, frame.pose.yaw_deg, frame.pose.pitch_deg)
+        return project_plants(self.camera, pose, self.plants)

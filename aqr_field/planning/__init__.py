@@ -1,0 +1,5 @@
+"""Flight planning over the plant map: orbital inspections (and capture tours)."""
+
+from aqr_field.planning.orbit import DroppedWaypoint, OrbitPlan, OrbitWaypoint, plan_orbit
+
+__all__ = ["DroppedWaypoint", "OrbitPlan", "OrbitWaypoint", "plan_orbit"]

@@ -1,0 +1,102 @@
+"""One run's vehicles and the simulated world behind them, shared by every backend's builder."""
+
+from __future__ import annotations
+
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+
+from aqr_field.field.camera import Camera
+from aqr_field.field.geo import GridMap
+from aqr_field.mission import Mission
+from aqr_field.vehicles.base import Vehicle
+from aqr_field.vehicles.sim import SimWorldRunner
+from sim_backend.battery import Battery
+from sim_backend.mavlink_autopilot import MavlinkSimServer
+from sim_backend.multirotor import MultirotorLimits
+from sim_backend.plantation import Plantation, generate_plantation
+from sim_backend.wind import Wind
+from sim_backend.world import World
+
+__all__ = ["Fleet", "SIM_DT_S", "sim_world_for"]
+
+SIM_DT_S = 0.1  # 10 Hz dynamics: stable for the controller gains, half the work of 20 Hz
+
+
+@dataclass
+class Fleet:
+    """The vehicles of one run, what the run may know as truth, and how to shut it down."""
+
+    vehicles: dict[str, Vehicle]
+    backend: str
+    plants: Plantation | None = None  # ENU plant map the executor may use (sim truth, or a survey)
+    camera: Camera | None = None
+    world: World | None = None
+    runner: SimWorldRunner | None = None  # the in-process sim's
+    server: MavlinkSimServer | None = None  # mavlink-sim: the autopilots behind the vehicles
+    closers: list[Callable[[], Awaitable[None]]] = field(default_factory=list)
+
+    async def close(self) -> None:
+        for close in self.closers:
+            await close()
+
+
+def _home_positions(mission: Mission, n: int) -> list[tuple[float, float]]:
+    """Take-off spots: off the origin corner, inside the fence, 4 m apart (ENU metres)."""
+    grid, fence = mission.grid_map(), mission.geofence_area()
+    margin = mission.geofence.margin_m if mission.geofence.margin_m is not None else 15.0
+    d = min(5.0, margin / 2.0) if margin >= 4.0 else -2.0
+    homes = []
+    for i in range(n):
+        e, n_ = grid.field_to_enu(-d + 4.0 * i, -d)
+        if not fence.contains_enu(float(e), float(n_)):
+            e, n_ = grid.field_to_enu(2.0 + 4.0 * i, 2.0)
+        homes.append((float(e), float(n_)))
+    return homes
+
+
+def sim_world_for(
+    mission: Mission, images: bool = True
+) -> tuple[World, SimWorldRunner, Camera, GridMap]:
+    """The simulated world of a mission: its field's plantation, wind, GPS and drones."""
+
+    grid = mission.grid_map()
+    sim = mission.sim
+    plants = generate_plantation(sim.seed, width_m=grid.width_m, length_m=grid.length_m)
+    plants = plants.in_enu(grid.heading_deg)
+    world = World(
+        grid.origin_lat,
+        grid.origin_lon,
+        grid.origin_alt,
+        plants=plants,
+        seed=sim.seed,
+        dt_s=SIM_DT_S,
+    )
+    w = sim.wind
+    world.wind = Wind(w.mean_m_s, w.direction_deg, w.gust_sigma_m_s, w.gust_tau_s, rng=world.rng(0))
+    limits = MultirotorLimits(
+        climb_m_s=mission.speeds.climb_m_s,
+        rtl_alt_m=mission.altitudes.scout_m,
+        datalink_loss_s=mission.safety.link_loss_timeout_s,
+    )
+    g = sim.gps
+    for spec, home in zip(
+        mission.vehicles, _home_positions(mission, len(mission.vehicles)), strict=True
+    ):
+        drone = world.add_vehicle(
+            spec.name,
+            (home[0], home[1], 0.0),
+            limits=limits,
+            battery=Battery(mission.battery.capacity_min),
+            gps_sigma_m=g.sigma_m,
+            gps_bias_sigma_m=g.bias_sigma_m,
+            gps_bias_tau_s=g.bias_tau_s,
+        )
+        if g.glitch is not None:
+            drone.gps.add_glitch(
+                g.glitch.start_s, g.glitch.duration_s, tuple(g.glitch.offset_enu_m)
+            )
+    runner = SimWorldRunner(world)
+    camera = Camera()
+    return world, runner, camera, grid
+
+
