@@ -36,6 +36,7 @@ from aqr_field.dataset.stats import dataset_stats
 from aqr_field.errors import AqrError
 from aqr_field.flight.journal import read_journal
 from aqr_field.mission import load_mission
+from aqr_field.policy.package import load_package
 from aqr_field.policy.qtable import ScoutQTable
 
 __all__ = ["write_report", "build_report", "REPORT_NAME"]
@@ -88,6 +89,7 @@ def _read_csv(path: Path) -> dict[str, np.ndarray | list[str]]:
 
 
 def _figure(width=7.5, height=4.2):
+    # lazy: matplotlib costs every command half a second; only plotting needs it
     from matplotlib.figure import Figure
 
     return Figure(figsize=(width, height), dpi=110, layout="constrained")
@@ -210,7 +212,6 @@ class _Run:
                 return None
         package = self.mission.policy_path if self.mission is not None else None
         if package is not None and package.exists():
-            from aqr_field.policy.package import load_package
 
             try:
                 return load_package(package).qtable
@@ -492,6 +493,7 @@ def _section_qtable(run: _Run) -> str:
         return ""  # the trainer's own heatmap is on the page under "Training plots"
     if q is None:
         return _missing("no qtable.json in the run: no Q-table heatmap") if run.is_training else ""
+    # lazy: training.plots loads matplotlib; only a training run's report draws the heatmap
     from aqr_field.training.plots import qtable_heatmap_png
 
     g = run.grid

@@ -31,12 +31,13 @@ from rich.live import Live
 from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
-from aqr_field.errors import ConfigError, MissionError
+from aqr_field.errors import AqrError, ConfigError, MissionError
 from aqr_field.flight.executor import MissionExecutor, preflight_plan
 from aqr_field.flight.journal import JOURNAL
 from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
+from aqr_field.report import write_report
 from aqr_field.vehicles.factory import build_fleet
 from aqr_field.vehicles.sim import SimVehicle
 
@@ -203,6 +204,7 @@ def _sim_speed(args: argparse.Namespace, backend: str | None) -> float | None:
     speed = getattr(args, "speed", None)
     if speed is None:
         return None
+    # lazy: mavlink_fleet loads the mavsdk native binding, which only MAVLink flights need
     from aqr_field.vehicles.mavlink_fleet import MAX_SIM_SPEED, MIN_SIM_SPEED
 
     if backend != "mavlink-sim":
@@ -223,6 +225,7 @@ def _check_faults_fit(faults: list[dict], backend: str | None) -> None:
     if backend not in ("sim", "mavlink-sim"):
         raise ConfigError("--fault: only the simulators (--backend sim or mavlink-sim) take faults")
     if backend == "mavlink-sim":
+        # lazy: mavlink_fleet loads the mavsdk native binding, which only MAVLink flights need
         from aqr_field.vehicles.mavlink_fleet import check_mavlink_faults
 
         check_mavlink_faults(faults)
@@ -232,6 +235,7 @@ def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
     """Schedule parsed faults in the fleet's simulator (in-process, or behind MAVLink)."""
 
     if faults and fleet.server is not None:
+        # lazy: mavlink_fleet loads the mavsdk native binding, which only MAVLink flights need
         from aqr_field.vehicles.mavlink_fleet import apply_mavlink_faults
 
         apply_mavlink_faults(fleet, faults, mission)
@@ -471,8 +475,6 @@ def run(args: argparse.Namespace) -> int:
     write_atomic(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     console.print(summary_table(summary))
     if not args.no_report:
-        from aqr_field.errors import AqrError
-        from aqr_field.report import write_report
 
         try:  # the flight is over and recorded: a report problem must not fail the run
             console.print(f"report: {write_report(run_dir, mission=mission)}")

@@ -96,6 +96,7 @@ def summarise(package, top_k: int = 5) -> dict:
 
 
 def _colour(t: float) -> str:
+    # lazy: matplotlib costs every command half a second; only plotting needs it
     from matplotlib import colormaps
 
     r, g, b, _ = colormaps["viridis"](t)
@@ -208,6 +209,7 @@ def _field_text(fld: dict | None) -> str:
 def write_png(package, path: str, top_k: int = 5) -> None:
     """Heatmap of max_a Q with greedy arrows and the top-K region (matplotlib, Agg)."""
 
+    # lazy: matplotlib costs every command half a second; only plotting needs it
     import matplotlib
 
     matplotlib.use("Agg")

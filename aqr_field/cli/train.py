@@ -18,6 +18,12 @@ from rich.table import Table
 
 from aqr_field.cli.argtypes import whole_number
 from aqr_field.errors import ConfigError
+from aqr_field.mission import load_mission
+from aqr_field.training.config import TrainConfig, load_config
+from aqr_field.training.metrics import final_metrics
+from aqr_field.training.plots import plot_learning_curves, plot_qtable_heatmap
+from aqr_field.training.run import plantation_factory, train
+from aqr_field.training.run_folder import RunFolder
 from sim_backend.plantation import PlantMapError, from_geojson
 
 
@@ -89,7 +95,6 @@ def _factory(config, mission, base_dir):
     A relative ``plant_map`` is read from ``base_dir`` (the config file's folder).
     """
 
-    from aqr_field.training.run import plantation_factory
 
     if config.plant_map is None:
         return plantation_factory(config)
@@ -110,17 +115,11 @@ def _factory(config, mission, base_dir):
 
 def run(args: argparse.Namespace) -> int:
 
-    from aqr_field.training.config import TrainConfig, load_config
-    from aqr_field.training.metrics import final_metrics
-    from aqr_field.training.plots import plot_learning_curves, plot_qtable_heatmap
-    from aqr_field.training.run import train
-    from aqr_field.training.run_folder import RunFolder
 
     config = load_config(args.config) if args.config else TrainConfig()
     overrides: dict = {}
     mission = None
     if args.mission:
-        from aqr_field.mission import load_mission
 
         mission = load_mission(args.mission)
         overrides.update(_mission_overrides(mission))

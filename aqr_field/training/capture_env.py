@@ -20,6 +20,7 @@ from gymnasium import spaces
 
 from aqr_field.field.aqr import frame_aqr
 from aqr_field.field.camera import Box, Camera, project_plants
+from aqr_field.planning.orbit import plan_orbit
 from aqr_field.policy.capture_state import STATE_DIM, capture_state_at
 from aqr_field.policy.qtable import ScoutQTable
 from aqr_field.vehicles.base import CameraPoseStamp
@@ -210,7 +211,6 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
         camera aims at the plant's centroid from 1.2 m, so its box is always in frame
         (``tests/test_capture.py`` renders orbits to check this).
         """
-        from aqr_field.planning.orbit import plan_orbit
 
         s, p = self.settings, self.plantation
         centre = (float(p.x_m[plant]), float(p.y_m[plant]))

@@ -60,10 +60,12 @@ def build_fleet(
             closers=[runner.stop],
         )
     if kinds == {"mavlink-sim"}:
+        # lazy: mavlink_fleet loads the mavsdk native binding, which only MAVLink flights need
         from aqr_field.vehicles.mavlink_fleet import DEFAULT_SIM_SPEED, build_mavlink_sim_fleet
 
         return build_mavlink_sim_fleet(mission, images, sim_speed or DEFAULT_SIM_SPEED)
     if kinds in ({"mavsdk"}, {"sitl"}):
+        # lazy: mavlink_fleet loads the mavsdk native binding, which only MAVLink flights need
         from aqr_field.vehicles.mavlink_fleet import build_mavsdk_fleet
 
         return build_mavsdk_fleet(mission, kinds.pop())

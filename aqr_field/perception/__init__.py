@@ -1,0 +1,1 @@
+"""What the scout sees: frame sources, the ONNX detector, georeferencing, the detection map."""

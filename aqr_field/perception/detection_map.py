@@ -1,0 +1,105 @@
+"""The plant-level detection map: detections from many frames merged into one point per plant.
+
+Each ground point (from georeferencing, ENU metres, with a 1-sigma radius) joins the
+nearest mapped plant within the association gate or starts a new one. A plant keeps the
+inverse-variance weighted position of its views, the class by confidence-weighted vote,
+its best confidence, the number of views and when it was first and last seen.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from aqr_field.perception.detections import CLASS_NAMES, POSITIVE_CLASSES
+
+__all__ = ["DetectionMap", "MappedPlant", "GATE_M"]
+
+# plants stand 1.5 m apart along a row and 3.5 m between rows: a view farther than
+# this from a mapped plant is another plant
+GATE_M = 0.7
+
+
+@dataclass
+class MappedPlant:
+    """One plant on the map (ENU metres)."""
+
+    id: int
+    east: float
+    north: float
+    sigma_m: float
+    class_id: int
+    confidence: float
+    views: int
+    first_seen_s: float
+    last_seen_s: float
+    votes: np.ndarray = field(default_factory=lambda: np.zeros(len(CLASS_NAMES)))
+    _weight: float = 0.0
+
+    @property
+    def class_name(self) -> str:
+        return CLASS_NAMES[self.class_id]
+
+    @property
+    def positive(self) -> bool:
+        return self.class_id in POSITIVE_CLASSES
+
+
+class DetectionMap:
+    """Detections merged per plant; ``version`` counts changes so readers can tell news."""
+
+    def __init__(self, gate_m: float = GATE_M):
+        self.gate_m = gate_m
+        self.plants: list[MappedPlant] = []
+        self.version = 0
+
+    def add(
+        self,
+        east: float,
+        north: float,
+        class_id: int,
+        confidence: float,
+        sigma_m: float,
+        time_s: float,
+    ) -> MappedPlant:
+        """Merge one georeferenced detection; returns the plant it joined or started."""
+        if not all(math.isfinite(v) for v in (east, north, confidence, sigma_m, time_s)):
+            raise ValueError("detection map: a non-finite detection")
+        plant = self._nearest(east, north)
+        w = 1.0 / max(sigma_m, 1e-3) ** 2
+        if plant is None:
+            plant = MappedPlant(
+                len(self.plants), east, north, sigma_m, class_id, confidence, 1, time_s, time_s
+            )
+            plant._weight = w
+            plant.votes[class_id] += confidence
+            self.plants.append(plant)
+        else:
+            total = plant._weight + w
+            plant.east = (plant.east * plant._weight + east * w) / total
+            plant.north = (plant.north * plant._weight + north * w) / total
+            plant._weight = total
+            plant.sigma_m = 1.0 / math.sqrt(total)
+            plant.votes[class_id] += confidence
+            plant.class_id = int(np.argmax(plant.votes))
+            plant.confidence = max(plant.confidence, confidence)
+            plant.views += 1
+            plant.last_seen_s = max(plant.last_seen_s, time_s)
+        self.version += 1
+        return plant
+
+    def _nearest(self, east: float, north: float) -> MappedPlant | None:
+        best, best_d = None, self.gate_m
+        for plant in self.plants:
+            d = math.hypot(plant.east - east, plant.north - north)
+            if d <= best_d:
+                best, best_d = plant, d
+        return best
+
+    def positives(self) -> list[MappedPlant]:
+        return [p for p in self.plants if p.positive]
+
+    def __len__(self) -> int:
+        return len(self.plants)
