@@ -26,7 +26,9 @@ from mavsdk.asyncio.plugins.gimbal import GimbalAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.exceptions import MavsdkError
 from mavsdk.logging import LogLevel, log_subscribe
+from mavsdk.plugins import camera, gimbal, telemetry
 from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
+from mavsdk.system import System
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
 from aqr_field.vehicles.base import (
@@ -148,15 +150,15 @@ class MavsdkVehicle(StreamingVehicle):
         if detector is not None:
             # the executor senses through ``detect_positives`` only where the vehicle has it
             self.detect_positives = detector
-        self._mavsdk: Any = None
-        self._system: Any = None
+        self._mavsdk: Mavsdk | None = None
+        self._system: System | None = None
         self._tasks: list[asyncio.Task] = []
         # no attitude channel: the yaw is kept for the camera, the wind stays unknown
         self._streams = {
             k: TelemetryStream() for k in ("position", "velocity", "battery", "state", "gps")
         }
         self.home: Home | None = None
-        self.health: Any = None
+        self.health: telemetry.Health | None = None
         self.sysid: int | None = None
         self._armed = False
         self._in_air = False
@@ -243,7 +245,7 @@ class MavsdkVehicle(StreamingVehicle):
         )
 
     # ------------------------------------------------------------- telemetry handlers
-    def _on_position(self, p: Any) -> None:
+    def _on_position(self, p: telemetry.Position) -> None:
         if not math.isfinite(p.latitude_deg):
             return
         last = self._last_fix
@@ -263,22 +265,22 @@ class MavsdkVehicle(StreamingVehicle):
         self._last_fix = fix
         self._streams["position"].publish(fix)
 
-    def _on_velocity(self, v: Any) -> None:
+    def _on_velocity(self, v: telemetry.VelocityNed) -> None:
         self._streams["velocity"].publish(
             Velocity(self.clock.now(), v.east_m_s, v.north_m_s, -v.down_m_s)
         )
 
-    def _on_battery(self, b: Any) -> None:
+    def _on_battery(self, b: telemetry.Battery) -> None:
         frac = b.remaining_percent / 100.0 if math.isfinite(b.remaining_percent) else math.nan
         self._streams["battery"].publish(BatteryState(self.clock.now(), frac, b.voltage_v))
 
-    def _on_gps_info(self, g: Any) -> None:
+    def _on_gps_info(self, g: telemetry.GpsInfo) -> None:
         self._fix_type, self._satellites = int(g.fix_type), int(g.num_satellites)
         self._streams["gps"].publish(
             GpsInfo(self.clock.now(), self._fix_type, self._satellites, self._hdop)
         )
 
-    def _on_raw_gps(self, raw: Any) -> None:
+    def _on_raw_gps(self, raw: telemetry.RawGps) -> None:
         self._hdop = float(raw.hdop)
 
     def _publish_state(self) -> None:
@@ -296,31 +298,31 @@ class MavsdkVehicle(StreamingVehicle):
             self._in_air = bool(in_air)
             self._publish_state()
 
-    def _on_flight_mode(self, mode: Any) -> None:
+    def _on_flight_mode(self, mode: telemetry.FlightMode) -> None:
         name = _MODE_NAMES.get(mode.name, mode.name)
         if name != self._mode:
             self._mode = name
             self._publish_state()
 
-    def _on_attitude(self, euler: Any) -> None:
+    def _on_attitude(self, euler: telemetry.EulerAngle) -> None:
         self._yaw_deg = float(euler.yaw_deg) % 360.0
 
-    def _on_home(self, h: Any) -> None:
+    def _on_home(self, h: telemetry.Position) -> None:
         if math.isfinite(h.latitude_deg) and not (h.latitude_deg == 0 and h.longitude_deg == 0):
             self.home = Home(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
 
-    def _on_health(self, health: Any) -> None:
+    def _on_health(self, health: telemetry.Health) -> None:
         self.health = health
 
-    def _on_status_text(self, st: Any) -> None:
+    def _on_status_text(self, st: telemetry.StatusText) -> None:
         self.status_texts.append((self.clock.now(), st.text))
         log.info("%s: autopilot says [%s] %s", self.name, st.type.name, st.text)
 
-    def _on_gimbal_list(self, gimbals: Any) -> None:
+    def _on_gimbal_list(self, gimbals: gimbal.GimbalList) -> None:
         if gimbals.gimbals and self._gimbal_id is None:
             self._gimbal_id = int(gimbals.gimbals[0].gimbal_id)
 
-    def _on_gimbal_attitude(self, att: Any) -> None:
+    def _on_gimbal_attitude(self, att: gimbal.Attitude) -> None:
         if self._gimbal_id is not None and att.gimbal_id == self._gimbal_id:
             self._gimbal_pitch = (self.clock.now(), float(att.euler_angle_forward.pitch_deg))
 
@@ -520,7 +522,7 @@ class MavsdkVehicle(StreamingVehicle):
         self._spawn("capture-info", self.camera.subscribe_capture_info(), self._on_capture_info)
         return True
 
-    def _on_capture_info(self, info: Any) -> None:
+    def _on_capture_info(self, info: camera.CaptureInfo) -> None:
         if self._captures.full():
             self._captures.get_nowait()
         self._captures.put_nowait(info)
