@@ -119,6 +119,17 @@ class FrameCommits:
             self._pool.shutdown(wait=False)
         self._raise()
 
+    def _drop(self, fields: dict, err: OSError) -> None:
+        """Journal and count a frame the disk could not hold (ENOSPC, EIO...)."""
+        self.ctx.frames_dropped += 1
+        self.ctx.journal.write(
+            "frame_dropped",
+            vehicle=fields["vehicle"],
+            frame_id=fields["frame_id"],
+            error=f"{type(err).__name__}: {err}",
+            time_s=self.agent.clock.now(),
+        )
+
     def _raise(self) -> None:
         if self._error is not None:
             raise self._error
@@ -138,6 +149,8 @@ class FrameCommits:
                         image = await loop.run_in_executor(self._pool, write)
                         record = self.ctx.journal.write("frame", image=image, **fields)
                         self.ctx.frames[fields["frame_id"]] = record
+                except OSError as err:  # a full disk: the frame is dropped, the flight goes on
+                    self._drop(fields, err)
                 except Exception as err:
                     self._error = err
                 finally:

@@ -34,6 +34,7 @@ class RunContext:
     camera: Camera | None = None
     frames: dict[str, dict] = field(default_factory=dict)
     orbited: set[int] = field(default_factory=set)
+    frames_dropped: int = 0  # frames the disk could not hold (journalled ``frame_dropped``)
 
     def subset(self, idx: np.ndarray) -> PlantMap | None:
         return self.plants.subset(idx) if hasattr(self.plants, "subset") else self.plants

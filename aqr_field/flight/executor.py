@@ -23,7 +23,7 @@ from pathlib import Path
 
 from aqr_field.dataset.layout import read_index
 from aqr_field.dataset.writer import DatasetWriter
-from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
+from aqr_field.errors import ConfigError, MissionError, VehicleError
 from aqr_field.field.camera import Camera
 from aqr_field.flight.capture_phase import run_capture
 from aqr_field.flight.context import RunContext
@@ -278,23 +278,42 @@ class MissionExecutor:
         except asyncio.CancelledError:
             if agent.failsafe is None:
                 raise
-        except (CommandFailed, VehicleError) as err:
-            self.ctx.journal.write(
-                "abort", vehicle=agent.name, error=str(err), time_s=self._now(), phase=agent.phase
-            )
-            if agent.in_air:
-                name = "stuck" if isinstance(err, FlightStuck) else "command"
-                agent.trigger(name, "rtl", str(err))
-            else:
-                with contextlib.suppress(AqrError):
-                    await agent.vehicle.disarm()
-                agent.phase = "aborted on the ground"
+        except Exception as err:  # noqa: BLE001 - every way out ends in return and land
+            self._abort(agent, err)
         finally:
             guard.cancel()
             if agent.role in ("scout", "both"):
-                self.ctx.coordinator.scout_done()
+                with contextlib.suppress(Exception):  # the abort above already covers it
+                    self.ctx.coordinator.scout_done()
         if agent.failsafe is not None:
             await agent.finish_failsafe()
+
+    def _abort(self, agent: FlightAgent, err: Exception) -> None:
+        """A vehicle's mission task ended with ``err``: journal it, return and land it.
+
+        A command that failed every retry, or a stuck wait, ends this vehicle's flight
+        only; anything else (a defect, a full disk outside the frame writer, a policy
+        producing non-finite values) is unexpected, and every other drone returns too.
+        """
+        expected = isinstance(err, (CommandFailed, VehicleError))
+        detail = str(err) if expected else f"{type(err).__name__}: {err}"
+        self.ctx.journal.write(
+            "abort",
+            vehicle=agent.name,
+            error=detail,
+            unexpected=not expected,
+            time_s=self._now(),
+            phase=agent.phase,
+        )
+        name = "stuck" if isinstance(err, FlightStuck) else "command" if expected else "error"
+        if agent.in_air:
+            agent.trigger(name, "rtl", detail)
+        elif agent.state is not None and agent.state.armed:
+            agent.trigger(name, "disarm", detail)
+        else:
+            agent.phase = "aborted on the ground"
+        if not expected:
+            self._return_all("peer_error", f"{agent.name} aborted ({detail}): return and land")
 
     async def _flight_time_guard(self, agent: FlightAgent) -> None:
         """The last bound on every wait of a flight: no flight outlasts its battery.
@@ -325,13 +344,20 @@ class MissionExecutor:
         if self.interrupted:
             return
         self.interrupted = True
+        self._return_all("interrupt", "Ctrl-C: return and land")
+
+    def _return_all(self, name: str, detail: str) -> None:
+        """Failsafe ``name`` on every vehicle still flying its mission: return and land
+        the airborne, disarm the armed, stop the rest before they take off."""
         for agent in self.agents.values():
+            if agent.failsafe is not None:
+                continue
             if agent.in_air:
-                agent.trigger("interrupt", "rtl", "Ctrl-C: return and land")
+                agent.trigger(name, "rtl", detail)
             elif agent.state is not None and agent.state.armed:
-                agent.trigger("interrupt", "disarm", "Ctrl-C before the climb: disarm")
+                agent.trigger(name, "disarm", f"{detail} (before the climb: disarm)")
             elif agent.mission_task is not None and not agent.mission_task.done():
-                agent.failsafe = "interrupt"
+                agent.failsafe = name
                 agent.mission_task.cancel()
 
     async def run(self) -> dict:
@@ -377,9 +403,18 @@ class MissionExecutor:
             installed = True
         try:
             await self._preflight(journal)
-            await asyncio.gather(*(self._fly(a) for a in self.agents.values()))
+            outcomes = await asyncio.gather(
+                *(self._fly(a) for a in self.agents.values()), return_exceptions=True
+            )
+            errors = [
+                f"{name}: {type(o).__name__}: {o}"
+                for name, o in zip(self.agents, outcomes, strict=True)
+                if isinstance(o, BaseException)
+            ]
+            for error in errors:  # past every failsafe: recorded, the run still ends
+                journal.write("flight_error", error=error, time_s=self._now())
             summary = summarise(self)
-            journal.write("run_end", time_s=self._now(), summary=summary)
+            journal.write("run_end", time_s=self._now(), summary=summary, errors=errors)
             return summary
         finally:
             if installed:

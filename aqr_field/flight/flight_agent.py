@@ -518,8 +518,8 @@ class FlightAgent:
         order = list(SAFE_ABORT_SEQUENCE)
         if action in order:
             order = order[order.index(action) :]
-        elif action == "disarm":  # still on the ground (interrupted before the climb)
-            order = ["disarm"]
+        elif action == "disarm":  # still on the ground; if it lifted meanwhile, land
+            order = ["disarm", "land"]
         for name in order:
             call = {
                 "rtl": self.vehicle.return_to_launch,
@@ -533,12 +533,12 @@ class FlightAgent:
                     "safe_action", vehicle=self.name, action=name, time_s=self.clock.now()
                 )
                 return
-            except CommandFailed as err:
+            except Exception as err:  # noqa: BLE001 - the next, gentler action still runs
                 self.journal.write(
                     "safe_action_failed",
                     vehicle=self.name,
                     action=name,
-                    error=str(err),
+                    error=f"{type(err).__name__}: {err}",
                     time_s=self.clock.now(),
                 )
 

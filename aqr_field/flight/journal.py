@@ -9,6 +9,7 @@ frames are already done.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -51,26 +52,46 @@ def _cut_torn_tail(path: Path) -> None:
 
 
 class Journal:
-    """Append events to ``path``; every ``write`` is durable when it returns."""
+    """Append events to ``path``; every ``write`` is durable when it returns.
+
+    A write the disk refuses (full, failing) never raises into the flight: the
+    journal cuts the half-written line back off, counts the event in ``failed`` and
+    keeps ``last_error``, and the flight's failsafes go on (a journal must not be
+    the reason a drone stays in the air).
+    """
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         _cut_torn_tail(self.path)
-        self._fh = open(self.path, "ab")  # noqa: SIM115 - held open for the run
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self._size = os.fstat(self._fd).st_size
         self.count = 0
+        self.failed = 0
+        self.last_error: str | None = None
 
     def write(self, ev: str, **data: Any) -> dict:
-        """Record event ``ev`` with its fields; returns the record written."""
+        """Record event ``ev`` with its fields; returns the record (written or counted failed)."""
         record = {"ev": ev, **_plain(data)}
-        self._fh.write((json.dumps(record, separators=(",", ":")) + "\n").encode())
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+        line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
+        try:
+            view = memoryview(line)
+            while view:
+                view = view[os.write(self._fd, view) :]
+            os.fsync(self._fd)
+        except OSError as err:
+            self.failed += 1
+            self.last_error = f"{type(err).__name__}: {err}"
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self._size)
+            return record
+        self._size += len(line)
         self.count += 1
         return record
 
     def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def read_journal(path: str | os.PathLike) -> list[dict]:

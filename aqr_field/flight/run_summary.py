@@ -104,6 +104,8 @@ def summarise(executor: SummarySource) -> dict:
         "detection_rate": None if not positives else round(detected / positives, 4),
         "frames": len(frames),
         "frames_by_source": dict(by_source),
+        "frames_dropped": ctx.frames_dropped,
+        "journal_write_failures": ctx.journal.failed,
         "capture_actions": len(capture_aqr),
         "mean_aqr": _mean(capture_aqr),
         "mean_orbit_aqr": _mean(orbit_aqr),
@@ -141,6 +143,8 @@ def summary_table(summary: dict):
         )
     by = ", ".join(f"{k} {v}" for k, v in sorted(summary["frames_by_source"].items()))
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")
+    if summary.get("frames_dropped"):
+        table.add_row("frames dropped (disk full)", f"[red]{summary['frames_dropped']}[/]")
     table.add_row("mean AQR (capture actions)", _fmt(summary["mean_aqr"]))
     table.add_row("mean AQR (orbit frames)", _fmt(summary["mean_orbit_aqr"]))
     table.add_row("orbits", str(summary["orbits"]))

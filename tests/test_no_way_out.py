@@ -1,0 +1,87 @@
+"""Every way out of a flight ends with the drones landed: defects, a full disk, winds."""
+
+from __future__ import annotations
+
+import errno
+
+import numpy as np
+from exec_support import fly, inside_fence_and_landed, plant_disease_under_region
+from exec_support import write_small_mission as small
+
+from aqr_field.dataset.writer import DatasetWriter
+from aqr_field.flight.journal import read_journal
+from aqr_field.policy.package import build_package
+from aqr_field.policy.qtable import ScoutQTable
+
+
+def _events(run_dir):
+    return read_journal(run_dir / "journal.jsonl")
+
+
+def test_a_policy_whose_values_overflow_ends_in_return_and_land_for_every_drone(tmp_path):
+    # +-1e308 passes the table's finiteness check, but its value range overflows in flight
+    path = small(tmp_path, capture_steps=3)
+    values = np.zeros((25, 5))
+    values[::2], values[1::2] = 1e308, -1e308
+    ScoutQTable(values, cols=5, rows=5).save(tmp_path / "q.json")
+    (tmp_path / "policy.aqrpkg").unlink()
+    build_package(tmp_path / "q.json", tmp_path / "c.npz", tmp_path / "policy.aqrpkg")
+    run = tmp_path / "run"
+    summary, fleet, ex = fly(path, run, setup=plant_disease_under_region)
+    events = _events(run)
+    abort = next(e for e in events if e["ev"] == "abort")
+    assert abort["unexpected"] and "not a finite number" in abort["error"]
+    failsafes = {e["vehicle"]: e for e in events if e["ev"] == "failsafe"}
+    assert set(failsafes) == {"scout", "capture"}  # the other drone returns too
+    assert failsafes[abort["vehicle"]]["failsafe"] == "error"
+    assert all(f["action"] == "rtl" for f in failsafes.values())
+    assert inside_fence_and_landed(fleet, ex.mission) == {"scout": True, "capture": True}
+    assert events[-1]["ev"] == "run_end"
+
+
+class FullDiskWriter(DatasetWriter):
+    """The dataset's disk fills after ``room`` frames (a 4 MB tmpfs cannot be had here)."""
+
+    room = 2
+
+    def write_frame(self, *args, **kwargs):
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        self.room -= 1
+        return super().write_frame(*args, **kwargs)
+
+
+def test_a_full_disk_drops_and_counts_frames_and_the_flight_lands(tmp_path, monkeypatch):
+    monkeypatch.setattr("aqr_field.flight.executor.DatasetWriter", FullDiskWriter)
+    path = small(tmp_path, capture_steps=6)
+    run = tmp_path / "run"
+    summary, fleet, ex = fly(path, run, setup=plant_disease_under_region)
+    events = _events(run)
+    dropped = [e for e in events if e["ev"] == "frame_dropped"]
+    assert dropped and all("No space left" in e["error"] for e in dropped)
+    assert summary["frames"] == 2 and summary["frames_dropped"] == len(dropped)
+    journalled = {e["frame_id"] for e in events if e["ev"] == "frame"}
+    assert journalled.isdisjoint(e["frame_id"] for e in dropped)
+    assert not any(e["ev"] == "abort" for e in events)
+    assert inside_fence_and_landed(fleet, ex.mission) == {"scout": True, "capture": True}
+    assert events[-1]["ev"] == "run_end"
+
+
+def test_a_journal_on_a_full_disk_counts_what_it_lost_and_never_raises(tmp_path, monkeypatch):
+    from aqr_field.flight import journal as journal_mod
+
+    j = journal_mod.Journal(tmp_path / "journal.jsonl")
+    j.write("run_start", mission="m")
+    real = journal_mod.os.write
+
+    def full(fd, data):
+        real(fd, bytes(data[:7]))  # part of the line lands, then the disk is full
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(journal_mod.os, "write", full)
+    j.write("frame", frame_id="capture-s000")
+    monkeypatch.setattr(journal_mod.os, "write", real)
+    j.write("run_end")
+    j.close()
+    assert (j.count, j.failed) == (2, 1) and "No space left" in j.last_error
+    assert [e["ev"] for e in read_journal(tmp_path / "journal.jsonl")] == ["run_start", "run_end"]
