@@ -205,6 +205,8 @@ class BatterySpec(_Section):
 
 class SafetySpec(_Section):
     min_clearance_m: NonNegativeFloat = 0.5
+    # the highest any flight altitude may be, above the field's ground (the usual legal limit)
+    ceiling_agl_m: PositiveFloat = 120.0
     link_loss_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     command_retries: Annotated[int, Field(ge=0, le=20)] = 3
 
@@ -359,6 +361,12 @@ class Mission(_Section):
             raise _problem("altitudes.scout_m", f"{self.altitudes.scout_m:g} m is above the "
                                                 f"geofence ceiling geofence.max_alt_m "
                                                 f"({self.geofence.max_alt_m:g} m)")
+        top = max([self.altitudes.scout_m, self.altitudes.capture_m,
+                   *self.altitudes.orbit_passes_m])
+        if top > self.safety.ceiling_agl_m:
+            raise _problem("altitudes.scout_m", f"{top:g} m is above the ceiling "
+                                                f"safety.ceiling_agl_m "
+                                                f"({self.safety.ceiling_agl_m:g} m above ground)")
         cells = self.grid.cols * self.grid.rows
         if self.capture.top_k > cells:
             raise _problem("capture.top_k", f"{self.capture.top_k} is more than the grid's "

@@ -97,6 +97,13 @@ BAD_MISSIONS: list[tuple[str, Callable[[], str], list[str]]] = [
      ["altitudes.capture_m: must be below scout_m"]),
     ("scout-above-fence", _set("altitudes.scout_m", 50),
      ["altitudes.scout_m: 50 m is above the geofence ceiling"]),
+    ("scout-above-the-legal-ceiling", _edit(lambda d: (d["altitudes"].update(scout_m=9000),
+                                                       d["geofence"].update(max_alt_m=10000))),
+     ["altitudes.scout_m: 9000 m is above the ceiling safety.ceiling_agl_m (120 m above "
+      "ground)"]),
+    ("scout-above-a-lower-ceiling", _edit(lambda d: d.setdefault("safety", {}).update(
+        ceiling_agl_m=10)),
+     ["altitudes.scout_m: 15 m is above the ceiling safety.ceiling_agl_m (10 m above ground)"]),
     ("empty-orbit-passes", _set("altitudes.orbit_passes_m", []),
      ["altitudes.orbit_passes_m: list should have at least 1 item"]),
     ("unknown-backend", _set("vehicles.1.backend", "px4"),

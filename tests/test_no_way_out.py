@@ -85,3 +85,22 @@ def test_a_journal_on_a_full_disk_counts_what_it_lost_and_never_raises(tmp_path,
     j.close()
     assert (j.count, j.failed) == (2, 1) and "No space left" in j.last_error
     assert [e["ev"] for e in read_journal(tmp_path / "journal.jsonl")] == ["run_start", "run_end"]
+
+
+def test_failsafes_run_during_the_takeoff_climb(tmp_path):
+    # an autopilot that keeps climbing past what it was asked (a bad MIS_TAKEOFF_ALT):
+    # the geofence ceiling (30 m) must catch it in the climb, not after it
+    def runaway_takeoff(fleet, mission):
+        drone = fleet.world.vehicles["scout"]
+        asked = drone.takeoff
+        drone.takeoff = lambda alt_rel_m: asked(90.0)
+
+    run = tmp_path / "run"
+    summary, fleet, ex = fly(small(tmp_path), run, setup=runaway_takeoff)
+    events = _events(run)
+    fs = next(e for e in events if e["ev"] == "failsafe" and e["vehicle"] == "scout")
+    assert (fs["failsafe"], fs["phase"], fs["action"]) == ("geofence", "takeoff", "rtl")
+    top = max(float(r.split(",")[7] or 0) for r in (run / "telemetry.csv").read_text().split()[1:]
+              if r.split(",")[1] == "scout")
+    assert top < ex.mission.geofence.max_alt_m + 5.0
+    assert inside_fence_and_landed(fleet, ex.mission) == {"scout": True, "capture": True}

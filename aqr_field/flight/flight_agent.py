@@ -596,7 +596,7 @@ class FlightAgent:
             self._telemetry_row(now)
         if self._link_lost or not self.in_air or self.failsafe is not None:
             return
-        if self.phase in ("takeoff", "return", "landed"):
+        if self.phase in ("return", "landed"):  # from arming on, the climb included
             return
         e, n = self.position
         if not self.fence.contains_enu(e, n, self.alt_rel_m):
