@@ -57,6 +57,12 @@ class MultirotorLimits:
     datalink_loss_s: float | None = None  # COM_DL_LOSS_T; None = NAV_DLL_ACT disabled
     datalink_action: str = "RTL"  # NAV_DLL_ACT: "HOLD", "RTL" or "LAND"
 
+    @property
+    def max_airspeed_m_s(self) -> float:
+        """The steady airspeed the full tilt holds against the drag (about 19.6 m/s): in a
+        wind this strong the vehicle can hold its ground at best, never fly upwind."""
+        return GRAVITY * math.tan(math.radians(self.tilt_max_deg)) / self.drag_per_s
+
 
 def _sat(x: float, y: float, limit: float) -> tuple[float, float]:
     n = math.hypot(x, y)

@@ -97,6 +97,9 @@ BAD_MISSIONS: list[tuple[str, Callable[[], str], list[str]]] = [
      ["altitudes.capture_m: must be below scout_m"]),
     ("scout-above-fence", _set("altitudes.scout_m", 50),
      ["altitudes.scout_m: 50 m is above the geofence ceiling"]),
+    ("wind-beyond-the-airframe", _edit(lambda d: d["sim"]["wind"].update(mean_m_s=20)),
+     ["sim.wind.mean_m_s: 20 m/s mean + 2 x 1 m/s gusts = 22.0 m/s is at or above the "
+      "vehicle's maximum airspeed (19.6 m/s)"]),
     ("scout-above-the-legal-ceiling", _edit(lambda d: (d["altitudes"].update(scout_m=9000),
                                                        d["geofence"].update(max_alt_m=10000))),
      ["altitudes.scout_m: 9000 m is above the ceiling safety.ceiling_agl_m (120 m above "
@@ -319,3 +322,11 @@ def test_more_orbits_cost_more_time(capsys):
         times.append(est["capture"]["time_s"])
         orbit_s = est["capture"]["orbit_s"]
     assert times[1] - times[0] == pytest.approx(10 * orbit_s, abs=0.5)
+
+
+def test_a_wind_near_the_airframes_limit_is_a_warning(tmp_path, capsys):
+    path = tmp_path / "m.yaml"
+    path.write_text(_edit(lambda d: d["sim"]["wind"].update(mean_m_s=15))())
+    assert main(["check", str(path)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: sim.wind: 15 m/s mean + 2 x 1 m/s gusts = 17.0 m/s is near the " in err

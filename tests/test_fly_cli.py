@@ -124,6 +124,8 @@ def test_existing_run_folder_is_never_overwritten(mission, tmp_path, capsys):
     [
         (["rehearse", "--wind", "-3"], "--wind"),
         (["rehearse", "--gps-sigma", "99"], "--gps-sigma"),
+        (["rehearse", "--wind", "20"], "sim.wind.mean_m_s: 20 m/s mean + 2 x 1 m/s gusts"),
+        (["rehearse", "--wind", "25"], "at or above the vehicle's maximum airspeed (19.6 m/s)"),
         (["rehearse", "--fault", "meteor@10"], "--fault"),
         (["rehearse", "--fault", "gps-jump@10:nobody"], "nobody"),
         (["rehearse", "--fault", "reject:selfdestruct"], "command"),

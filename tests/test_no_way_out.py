@@ -8,6 +8,7 @@ import numpy as np
 from exec_support import fly, inside_fence_and_landed, plant_disease_under_region
 from exec_support import write_small_mission as small
 
+from aqr_field.cli.fly import apply_faults, parse_faults
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.flight.journal import read_journal
 from aqr_field.policy.package import build_package
@@ -104,3 +105,34 @@ def test_failsafes_run_during_the_takeoff_climb(tmp_path):
               if r.split(",")[1] == "scout")
     assert top < ex.mission.geofence.max_alt_m + 5.0
     assert inside_fence_and_landed(fleet, ex.mission) == {"scout": True, "capture": True}
+
+
+def test_a_return_against_a_wind_beyond_the_airframe_lands_in_place(tmp_path):
+    # 22 m/s is past the airframe's 19.6 m/s: blown out of the fence, GF_ACTION returns,
+    # the return makes no headway, and the escalation lands it where it is
+    run = tmp_path / "run"
+    summary, fleet, ex = fly(small(tmp_path, capture_steps=3, wind=22.0), run)
+    events = _events(run)
+    esc = {e["vehicle"]: e for e in events if e["ev"] == "failsafe_escalation"}
+    assert set(esc) == {"scout", "capture"}
+    assert all(e["reason"] == "no_progress" and e["action"] == "land" for e in esc.values())
+    for name, drone in fleet.world.vehicles.items():
+        assert drone.on_ground and not drone.armed, name  # landed, outside the fence
+        assert summary["vehicles"][name]["escalation"] == "no_progress"
+    assert events[-1]["ev"] == "run_end"
+
+
+def test_a_return_that_the_wind_carries_out_of_its_fence_lands_in_place(tmp_path):
+    # the scout turns home on low battery inside the fence; a gust carries it out
+    def setup(fleet, mission):
+        apply_faults(fleet, parse_faults(["low-battery@20:scout", "gust@24+40"], mission), mission)
+
+    run = tmp_path / "run"
+    summary, fleet, ex = fly(small(tmp_path, capture_steps=3, wind=13.0), run, setup=setup)
+    events = _events(run)
+    esc = next(e for e in events if e["ev"] == "failsafe_escalation" and e["vehicle"] == "scout")
+    assert esc["reason"] == "left_fence"
+    fs = next(e for e in events if e["ev"] == "failsafe" and e["vehicle"] == "scout")
+    assert fs["failsafe"] == "low_battery" and fs["time_s"] < esc["time_s"]
+    assert all(d.on_ground and not d.armed for d in fleet.world.vehicles.values())
+    assert events[-1]["ev"] == "run_end"

@@ -20,6 +20,7 @@ from aqr_field.errors import MissionError
 from aqr_field.field.plan_export import plan_scout
 from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
+from aqr_field.vehicles.fleet import sim_wind_verdict
 
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
 CAPTURE_DWELL_S = 1.0
@@ -50,6 +51,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         mission = load_mission(args.mission)
+        problem, _ = sim_wind_verdict(mission)
+        if problem:
+            raise MissionError([f"{args.mission}: {problem}"])
     except MissionError as err:
         if args.json:  # scripts get JSON on stdout too; the dispatcher prints the lines
             print(json.dumps({"file": str(args.mission), "valid": False,
@@ -87,6 +91,8 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
             warnings.append(f"policy: {mission.policy_path} does not exist yet; flying needs "
                             "it (build one with `aqr-fly train` + `aqr-fly package`)")
 
+    if note := sim_wind_verdict(mission)[1]:
+        warnings.append(note)
     plan = plan_scout(mission)
     if plan.fallback:
         warnings.append(f"scout route: {plan.source}")

@@ -39,6 +39,7 @@ from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
 from aqr_field.report import write_report
 from aqr_field.vehicles.factory import build_fleet
+from aqr_field.vehicles.fleet import sim_wind_verdict
 from aqr_field.vehicles.sim import SimVehicle
 
 ROUTES = ("value-coverage", "greedy", "lawnmower")
@@ -405,6 +406,12 @@ def run(args: argparse.Namespace) -> int:
     if args.rehearse:
         mission = _overridden(mission, args)
     faults = parse_faults(args.fault, mission) if args.rehearse else []
+    if args.rehearse or any(v.backend == "sim" for v in mission.vehicles):
+        problem, warning = sim_wind_verdict(mission)
+        if problem:
+            raise MissionError(f"{args.mission}: {problem}")
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
     if mission.policy_path is None:
         raise MissionError(f"{args.mission}: policy: a mission needs a policy package to fly")
     package = load_package(mission.policy_path)

@@ -44,6 +44,12 @@ TELEMETRY_ROW_PERIOD_S = 1.0
 SETTLE_SPEED_M_S = 0.3  # above the autopilot velocity's own error (about 0.1 m/s per axis)
 SETTLE_FOR_S = 1.0
 ALT_TOLERANCE_M = 1.0
+# a return that has not come PROGRESS_M closer to home for NO_PROGRESS_S lands in place
+NO_PROGRESS_S = 30.0
+PROGRESS_M = 1.0
+HOME_RADIUS_M = 3.0  # over home: the landing, not the return
+LAND_BOUND_S = 60.0  # beyond the descent at the landing speed
+LAND_SPEED_M_S = 0.7  # MPC_LAND_SPEED
 
 
 class CommandFailed(VehicleError):
@@ -115,6 +121,10 @@ class FlightAgent:
         self._speed: float | None = None
         self.attitude: Any = None
         self._next_row = 0.0
+        self.returning = False  # an RTL was accepted: the return watch runs
+        self.escalation: str | None = None
+        self._progress: tuple[float, float] | None = None  # (best distance home, since)
+        self._left_fence_from_inside = False
 
     # ------------------------------------------------------------- lifecycle
     async def start(self, timeout_s: float = 30.0) -> None:
@@ -471,6 +481,17 @@ class FlightAgent:
         watch's own detection delay and two monitor periods (then something is stuck)."""
         return self.link.timeout_s + self.link.lost_after_s + 2 * MONITOR_PERIOD_S
 
+    def _returning(self) -> None:
+        """An RTL was accepted: from here the return watch decides (``_watch_return``)."""
+        self.returning = True
+        self._progress = None
+        self._left_fence_from_inside = self.fence.contains_enu(*self.position)
+
+    async def _land_after_timeout(self) -> bool:
+        """The return outlasted its bound: land in place (GF_ACTION land), bounded."""
+        self.escalate("return_timeout", f"not landed after {self.return_timeout_s():.0f} s")
+        return await self.wait_landed(self.alt_rel_m / LAND_SPEED_M_S + LAND_BOUND_S)
+
     def return_timeout_s(self) -> float:
         sp = self.mission.speeds
         return 2.5 * (self.distance_home_m() / sp.cruise_m_s + 30.0 / 0.7) + 60.0
@@ -479,7 +500,10 @@ class FlightAgent:
         self.phase = "return"
         self.journal.write("phase", vehicle=self.name, phase="return", time_s=self.clock.now())
         await self.command("rtl", self.vehicle.return_to_launch)
+        self._returning()
         landed = await self.wait_landed(self.return_timeout_s())
+        if not landed:
+            landed = await self._land_after_timeout()
         self.phase = "landed" if landed else "return"
         self.journal.write(
             "landed" if landed else "landing_timeout",
@@ -532,6 +556,8 @@ class FlightAgent:
                 self.journal.write(
                     "safe_action", vehicle=self.name, action=name, time_s=self.clock.now()
                 )
+                if name == "rtl":
+                    self._returning()
                 return
             except Exception as err:  # noqa: BLE001 - the next, gentler action still runs
                 self.journal.write(
@@ -547,6 +573,8 @@ class FlightAgent:
         if self._safe_task is not None:
             await self._safe_task
         landed = await self.wait_landed(self.return_timeout_s() + self.link.timeout_s)
+        if not landed and not self._link_lost:
+            landed = await self._land_after_timeout()
         self.phase = "landed" if landed else f"failsafe:{self.failsafe}"
         self.journal.write(
             "landed" if landed else "landing_timeout",
@@ -594,10 +622,13 @@ class FlightAgent:
         if self.telemetry is not None and now >= self._next_row:
             self._next_row = now + TELEMETRY_ROW_PERIOD_S
             self._telemetry_row(now)
-        if self._link_lost or not self.in_air or self.failsafe is not None:
+        if self._link_lost or not self.in_air:
             return
-        if self.phase in ("return", "landed"):  # from arming on, the climb included
+        if self.returning:
+            self._watch_return(now)
             return
+        if self.failsafe is not None or self.phase in ("return", "landed"):
+            return  # (from arming on, the take-off climb included)
         e, n = self.position
         if not self.fence.contains_enu(e, n, self.alt_rel_m):
             self.trigger(
@@ -624,6 +655,49 @@ class FlightAgent:
                     f"{need:.0%} and the reserve is {battery.reserve_frac:.0%} "
                     f"(COM_LOW_BAT_ACT = {COM_LOW_BAT_ACT})",
                 )
+
+    def _watch_return(self, now: float) -> None:
+        """GF_ACTION land: a return that cannot make progress home, or that leaves the
+        fence it started inside, lands where it is (the wind is beyond the airframe)."""
+        if self.escalation is not None:
+            return
+        d = self.distance_home_m()
+        v = self.velocity
+        if d < HOME_RADIUS_M or self._progress is None or d < self._progress[0] - PROGRESS_M:
+            self._progress = (d, now)
+            return
+        if v is not None and abs(v.up_m_s) > 0.3:  # the RTL climb (or a descent) is progress
+            self._progress = (self._progress[0], now)
+            return
+        e, n = self.position
+        if self._left_fence_from_inside and not self.fence.contains_enu(e, n):
+            self.escalate(
+                "left_fence", f"left the fence at ({e:.1f}, {n:.1f}) m on the way home"
+            )
+        elif now - self._progress[1] > NO_PROGRESS_S:
+            self.escalate(
+                "no_progress",
+                f"{d:.0f} m from home, no closer by {PROGRESS_M:g} m in {NO_PROGRESS_S:g} s",
+            )
+
+    def escalate(self, reason: str, detail: str) -> None:
+        """From return to landing in place (PX4 ``GF_ACTION`` = land), journalled, once."""
+        if self.escalation is not None:
+            return
+        self.escalation = reason
+        self.journal.write(
+            "failsafe_escalation",
+            vehicle=self.name,
+            reason=reason,
+            action="land",
+            detail=f"{detail}: landing in place (GF_ACTION = land)",
+            enu=list(self.position),
+            time_s=self.clock.now(),
+        )
+        self._fault(f"escalation_{reason}", action="land")
+        self._tasks.append(
+            asyncio.create_task(self._safe_action("land"), name=f"{self.name}-land")
+        )
 
     def _telemetry_row(self, now: float) -> None:
         fix = self.last_fix

@@ -75,6 +75,7 @@ def summarise(executor: SummarySource) -> dict:
             "role": a.role,
             "phase": a.phase,
             "failsafe": a.failsafe,
+            "escalation": a.escalation,
             "landed": landed,
             "inside_fence": bool(fence.contains_enu(end[0], end[1])),
             "end_enu_m": [round(float(v), 2) for v in end],
@@ -152,6 +153,7 @@ def summary_table(summary: dict):
         state = "landed" if v["landed"] else "NOT LANDED"
         fence = "inside fence" if v["inside_fence"] else "OUTSIDE FENCE"
         fs = f", failsafe {v['failsafe']}" if v["failsafe"] else ""
+        fs += f", landed in place ({v['escalation']})" if v.get("escalation") else ""
         table.add_row(
             f"{name} ({v['role']})",
             f"{state}, {fence}{fs}; {v['distance_m']:.0f} m flown, battery used "

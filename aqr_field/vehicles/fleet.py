@@ -17,9 +17,10 @@ from sim_backend.plantation import Plantation, generate_plantation
 from sim_backend.wind import Wind
 from sim_backend.world import World
 
-__all__ = ["Fleet", "SIM_DT_S", "sim_world_for"]
+__all__ = ["Fleet", "SIM_DT_S", "sim_limits", "sim_wind_verdict", "sim_world_for"]
 
 SIM_DT_S = 0.1  # 10 Hz dynamics: stable for the controller gains, half the work of 20 Hz
+WIND_WARN_FRAC = 0.6
 
 
 @dataclass
@@ -54,6 +55,41 @@ def _home_positions(mission: Mission, n: int) -> list[tuple[float, float]]:
     return homes
 
 
+def sim_limits(mission: Mission) -> MultirotorLimits:
+    """The simulated airframe a mission flies: PX4 defaults with the mission's climb,
+    return altitude and link-loss timeout."""
+    return MultirotorLimits(
+        climb_m_s=mission.speeds.climb_m_s,
+        rtl_alt_m=mission.altitudes.scout_m,
+        datalink_loss_s=mission.safety.link_loss_timeout_s,
+    )
+
+
+def sim_wind_verdict(mission: Mission) -> tuple[str | None, str | None]:
+    """(problem, warning) for the mission's simulated wind against the airframe's limit.
+
+    The wind a gust can reach (mean + 2 sigma) at or past the vehicle's maximum
+    airspeed is refused: the drone would be blown away and could never fly home.
+    Past 60 % of it, a warning: gusts eat the margin left for the way home.
+    """
+    w = mission.sim.wind
+    limit = sim_limits(mission).max_airspeed_m_s
+    gusty = w.mean_m_s + 2.0 * w.gust_sigma_m_s
+    said = f"{w.mean_m_s:g} m/s mean + 2 x {w.gust_sigma_m_s:g} m/s gusts = {gusty:.1f} m/s"
+    if gusty >= limit:
+        return (
+            f"sim.wind.mean_m_s: {said} is at or above the vehicle's maximum airspeed "
+            f"({limit:.1f} m/s); it could not fly home against it",
+            None,
+        )
+    if gusty >= WIND_WARN_FRAC * limit:
+        return None, (
+            f"sim.wind: {said} is near the vehicle's maximum airspeed ({limit:.1f} m/s); "
+            "gusts can carry it outside the fence"
+        )
+    return None, None
+
+
 def sim_world_for(
     mission: Mission, images: bool = True
 ) -> tuple[World, SimWorldRunner, Camera, GridMap]:
@@ -73,11 +109,7 @@ def sim_world_for(
     )
     w = sim.wind
     world.wind = Wind(w.mean_m_s, w.direction_deg, w.gust_sigma_m_s, w.gust_tau_s, rng=world.rng(0))
-    limits = MultirotorLimits(
-        climb_m_s=mission.speeds.climb_m_s,
-        rtl_alt_m=mission.altitudes.scout_m,
-        datalink_loss_s=mission.safety.link_loss_timeout_s,
-    )
+    limits = sim_limits(mission)
     g = sim.gps
     for spec, home in zip(
         mission.vehicles, _home_positions(mission, len(mission.vehicles)), strict=True
