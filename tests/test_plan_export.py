@@ -145,7 +145,7 @@ def test_qgc_plan_items_are_cell_centres_at_scout_altitude(tmp_path):
     assert home == [grid.origin_lat, grid.origin_lon, 1000.0]
     fence = doc["geoFence"]["polygons"][0]
     assert fence["inclusion"] is True and len(fence["polygon"]) == 4
-    assert doc["rallyPoints"]["points"] == [home]
+    assert doc["rallyPoints"]["points"] == [[home[0], home[1], 15.0]]  # relative, not AMSL
 
 
 async def _import_and_upload_with_mavsdk(plan_path: Path):
@@ -201,6 +201,8 @@ def test_mavsdk_imports_the_plan_and_an_autopilot_accepts_it(tmp_path):
         assert it.x == round(want["params"][4] * 1e7) and it.y == round(want["params"][5] * 1e7)
     assert len(data.geofence_items) == len(doc["geoFence"]["polygons"][0]["polygon"])
     assert len(data.rally_items) == 1
+    rally = data.rally_items[0]  # relative altitude, as QGC and MAVSDK read it: not AMSL
+    assert rally.frame == 3 and rally.z == pytest.approx(doc["mission"]["items"][0]["params"][6])
     assert result.name == "SUCCESS"
     assert [(it.command, it.x, it.y) for it in received.mission_items] == \
         [(it.command, it.x, it.y) for it in items]

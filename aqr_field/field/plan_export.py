@@ -162,7 +162,8 @@ def build_qgc_plan(mission: Mission, plan: ScoutPlan) -> dict[str, Any]:
     """A QGroundControl ``.plan`` document: takeoff above home, the cruise speed, one
     NAV_WAYPOINT per route cell at the scout altitude (relative to home), return to
     launch; the geofence polygon, and the field's origin corner (where the simulator
-    places the drones) as planned home and rally point.
+    places the drones) as planned home and as rally point at the scout altitude (the
+    return altitude) above home.
     """
     grid = mission.grid_map()
     home = [grid.origin_lat, grid.origin_lon, grid.origin_alt]
@@ -202,7 +203,9 @@ def build_qgc_plan(mission: Mission, plan: ScoutPlan) -> dict[str, Any]:
             "polygons": [{"inclusion": True, "version": 1,
                           "polygon": [[lat, lon] for lat, lon in fence.polygon]}],
         },
-        "rallyPoints": {"version": 2, "points": [home]},
+        # QGC and MAVSDK read rally points as relative altitude (frame 3): the return's
+        # altitude above home, never the ground's AMSL altitude
+        "rallyPoints": {"version": 2, "points": [[home[0], home[1], alt]]},
     }
 
 
