@@ -1,4 +1,4 @@
-"""`aqr-fly dataset check|curate|stats|preview`: look after the YOLO datasets missions write."""
+"""`aqr-fly dataset check|curate|stats|preview|generate`: look after the YOLO datasets."""
 
 from __future__ import annotations
 
@@ -7,12 +7,15 @@ import json
 import sys
 
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from aqr_field.cli.argtypes import number_between, whole_number
 from aqr_field.dataset.check import check_dataset
 from aqr_field.dataset.curate import curate
 from aqr_field.dataset.layout import read_data_yaml
 from aqr_field.dataset.preview import write_contact_sheet
+from aqr_field.dataset.scout_frames import SCOUT_MIN_AREA_FRAC, generate_scout_frames
 from aqr_field.dataset.stats import dataset_stats
 from aqr_field.errors import DatasetError
 
@@ -69,6 +72,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "diseased or dead plant; best: highest AQR; index: first written",
     )
     preview.set_defaults(func=run_preview)
+
+    generate = sub.add_parser(
+        "generate",
+        help="render scout-altitude frames of fresh simulated plantations (detector training)",
+        description="Render labelled scout frames of N fresh plantations into a new YOLO "
+        "dataset, split by field (no field in both train and val). Labels keep boxes down "
+        f"to {SCOUT_MIN_AREA_FRAC:.1%} of the frame (a dead plant at 15 m is ~0.5 %%).",
+    )
+    generate.add_argument("--fields", type=whole_number(1), required=True, metavar="N",
+                          help="plantations to draw")
+    generate.add_argument("--altitude", type=number_between(2.0, 120.0), default=15.0,
+                          metavar="M", help="scout altitude above ground, m (default 15)")
+    generate.add_argument("--out", required=True, metavar="DIR", help="new dataset folder")
+    generate.add_argument("--seed", type=int, default=0,
+                          help="field i is plantation (seed, i) (default 0)")
+    generate.add_argument("--imgsz", type=whole_number(64, 4096), default=640, metavar="W",
+                          help="frame width, px; height is 9/16 of it (default 640 -> 640x360)")
+    generate.add_argument("--frames-per-field", type=whole_number(1), default=30, metavar="K",
+                          help="frames per plantation (default 30)")
+    generate.add_argument("--pitch", type=number_between(-90.0, 0.0), default=-90.0,
+                          metavar="DEG", help="gimbal pitch, deg (default -90, nadir)")
+    generate.add_argument("--val-frac", type=number_between(0.0, 0.9), default=0.2,
+                          help="share of the fields held out for val (default 0.2)")
+    generate.add_argument("--quiet", action="store_true", help="no progress bar")
+    generate.set_defaults(func=run_generate)
 
 
 def run_check(args: argparse.Namespace) -> int:
@@ -150,4 +178,26 @@ def run_preview(args: argparse.Namespace) -> int:
     read_data_yaml(args.dir)  # a clear error when DIR is not a dataset
     out = write_contact_sheet(args.dir, args.out, n=args.n, cols=args.cols, order=args.order)
     print(f"wrote {out}")
+    return 0
+
+
+def run_generate(args: argparse.Namespace) -> int:
+
+    total = args.fields * args.frames_per_field
+    bar = Progress(TextColumn("[bold]generate"), BarColumn(), MofNCompleteColumn(),
+                   TimeRemainingColumn(), console=Console(stderr=True), disable=args.quiet)
+    task = bar.add_task("generate", total=total)
+    with bar:
+        s = generate_scout_frames(
+            args.out, args.fields, altitude_m=args.altitude, frames_per_field=args.frames_per_field,
+            seed=args.seed, width_px=args.imgsz, height_px=round(args.imgsz * 9 / 16),
+            pitch_deg=args.pitch, val_frac=args.val_frac,
+            on_frame=lambda n: bar.update(task, completed=n),
+        )
+    boxes = {split: sum(v.values()) for split, v in s["boxes"].items()}
+    print(
+        f"wrote {args.out}: {s['frames']['train']} train frames ({boxes['train']} boxes) from "
+        f"{args.fields - len(s['val_fields'])} fields, {s['frames']['val']} val frames "
+        f"({boxes['val']} boxes) from {len(s['val_fields'])} fields"
+    )
     return 0

@@ -141,7 +141,7 @@ class DatasetWriter:
         for record in records:
             frame_id = record["frame_id"]
             expected = split_of(frame_id, self.seed, self.val_frac)
-            if record.get("split") != expected:
+            if record.get("split_by") != "caller" and record.get("split") != expected:
                 raise DatasetError(
                     f"{index_path}: frame {frame_id} is in split {record.get('split')!r}, but "
                     f"seed={self.seed}, val_frac={self.val_frac} put it in {expected!r}; "
@@ -198,6 +198,7 @@ class DatasetWriter:
         mission: str,
         projected: bool = False,
         frame_id: str | None = None,
+        split: str | None = None,
     ) -> str:
         """Commit one frame; return its id.
 
@@ -222,9 +223,14 @@ class DatasetWriter:
             (real flights) rather than taken from the simulator's true pose.
         frame_id : str, optional
             Letters, digits, ``.``, ``_``, ``-``; default ``{source}-{n:06d}``.
+        split : {"train", "val"}, optional
+            The caller's split (e.g. by field, so no field is in both); default a hash
+            of the seed and frame id.
         """
         if source not in SOURCES:
             raise DatasetError(f"source: {source!r} is not one of {', '.join(SOURCES)}")
+        if split is not None and split not in SPLITS:
+            raise DatasetError(f"split: {split!r} is not one of {', '.join(SPLITS)}")
         if image is not None:
             image = np.asarray(image)
             if image.dtype != np.uint8 or not (
@@ -243,7 +249,8 @@ class DatasetWriter:
                 )
             if frame_id in self._ids:
                 raise DatasetError(f"frame_id: {frame_id!r} is already in {self.root / INDEX}")
-            split = split_of(frame_id, self.seed, self.val_frac)
+            split_by = "hash" if split is None else "caller"
+            split = split_of(frame_id, self.seed, self.val_frac) if split is None else split
             image_rel = label_rel = None
             if image is not None:
                 label_rel = label_relpath(split, frame_id)
@@ -263,6 +270,7 @@ class DatasetWriter:
                 "v": INDEX_VERSION,
                 "frame_id": frame_id,
                 "split": split,
+                "split_by": split_by,
                 "image": image_rel,
                 "label": label_rel,
                 "width": None if image is None else int(image.shape[1]),

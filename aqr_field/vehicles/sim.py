@@ -58,6 +58,38 @@ MIN_VISIBLE_FRAC = 0.25
 VISIBILITY_WIDTH_PX = 960
 
 
+def view_reach_m(camera: Camera, pose: CameraPoseStamp) -> float:
+    """Ground distance (m) from below the camera beyond which no plant can be in the frame."""
+    half_diag = math.degrees(
+        math.atan(math.hypot(camera.width_px, camera.height_px) / 2 / camera.focal_px)
+    )
+    off_vertical = min(89.0, 90.0 - abs(pose.pitch_deg) + half_diag)
+    return min(60.0, max(6.0, pose.up_m * math.tan(math.radians(off_vertical)) + 1.5))
+
+
+def label_view(
+    camera: Camera, pose: CameraPoseStamp, plants: Any, min_area_frac: float = 0.005
+) -> tuple[list, list[int]]:
+    """The simulator's labels of one view: boxes of the plants in sight, and the hidden ones.
+
+    A plant is labelled when its box is over ``min_area_frac`` of the frame and at least
+    ``MIN_VISIBLE_FRAC`` of its silhouette is not covered by nearer plants (measured at
+    ``VISIBILITY_WIDTH_PX``, so labels do not change with the image size). The boxes'
+    ``plant_id`` and the hidden ids index ``plants``.
+    """
+    R, t = camera_extrinsics(pose)
+    scale = VISIBILITY_WIDTH_PX / camera.width_px
+    K_vis = camera.intrinsics()
+    K_vis[:2] *= scale
+    share = visible_fractions(
+        K_vis, R, t, VISIBILITY_WIDTH_PX, max(1, round(camera.height_px * scale)), plants
+    )
+    boxes, hidden = [], []
+    for b in project_plants(camera, pose, plants, min_area_frac):
+        (boxes if share[b.plant_id] >= MIN_VISIBLE_FRAC else hidden).append(b)
+    return boxes, [b.plant_id for b in hidden]
+
+
 @dataclass
 class SimFaults:
     """What the simulated link does wrong.
@@ -334,48 +366,29 @@ class SimVehicle(StreamingVehicle):
         self.camera = Camera(int(width_px), int(height_px), self.camera.hfov_deg)
 
     def _label_and_render(self, pose: CameraPoseStamp, plants: Any):
-        """Labels of the plants in sight, ids of those hidden, and the image (or None).
-
-        Labels are the camera's boxes of plants at least ``MIN_VISIBLE_FRAC`` visible,
-        the same whether pixels are drawn or not.
-        """
+        """Labels of the plants in sight, ids of those hidden, and the image (or None)."""
 
         near = self._plants_in_view(pose)
         view = plants.subset(near)
-        R, t = camera_extrinsics(pose)
-        cam = self.camera
-        scale = VISIBILITY_WIDTH_PX / cam.width_px
-        K = cam.intrinsics()
-        K_vis = K.copy()
-        K_vis[:2] *= scale
-        share = visible_fractions(
-            K_vis, R, t, VISIBILITY_WIDTH_PX, max(1, round(cam.height_px * scale)), view
-        )
-        boxes, hidden = [], []
-        for b in project_plants(cam, pose, view):
-            if share[b.plant_id] >= MIN_VISIBLE_FRAC:
-                boxes.append(dataclasses.replace(b, plant_id=int(near[b.plant_id])))
-            else:
-                hidden.append(int(near[b.plant_id]))
+        boxes, hidden = label_view(self.camera, pose, view)
+        boxes = [dataclasses.replace(b, plant_id=int(near[b.plant_id])) for b in boxes]
+        hidden = [int(near[i]) for i in hidden]
         # one draw from the vehicle's stream per frame, drawn or not: the same flight
         # (telemetry noise) with or without images
         seed = int(self._rng.integers(2**63))
         if not self.render_images:
             return boxes, hidden, None
+        R, t = camera_extrinsics(pose)
+        cam = self.camera
         image = render(
-            K, R, t, cam.width_px, cam.height_px, view, seed, row_heading_deg=self.row_heading_deg
+            cam.intrinsics(), R, t, cam.width_px, cam.height_px, view, seed,
+            row_heading_deg=self.row_heading_deg,
         )
         return boxes, hidden, image
 
     def _plants_in_view(self, pose: CameraPoseStamp) -> np.ndarray:
         """Plants close enough to appear in the frame (a cull before projection)."""
-        cam = self.camera
-        half_diag = math.degrees(
-            math.atan(math.hypot(cam.width_px, cam.height_px) / 2 / cam.focal_px)
-        )
-        off_vertical = min(89.0, 90.0 - abs(pose.pitch_deg) + half_diag)
-        up = pose.up_m
-        reach = min(60.0, max(6.0, up * math.tan(math.radians(off_vertical)) + 1.5))
+        reach = view_reach_m(self.camera, pose)
         return np.asarray(
             self.world.plants.query_radius(pose.east_m, pose.north_m, reach), dtype=int
         )
