@@ -8,7 +8,8 @@ caller) and are mapped onto the project's healthy / diseased / dead. No torch he
 flight loads this module.
 
 The pure steps mirror Ultralytics ``utils/ops.py`` one job each: :func:`letterbox`,
-:func:`decode`, :func:`nms`, :func:`scale_boxes`; :class:`OnnxDetector` chains them.
+:func:`decode`, :func:`nms`, :func:`scale_boxes` (:func:`postprocess` chains the last
+three, for any runtime); :class:`OnnxDetector` runs the model between them.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ __all__ = [
     "decode",
     "letterbox",
     "nms",
+    "postprocess",
     "scale_boxes",
     "PAD_VALUE",
     "MAX_DETECTIONS",
@@ -187,6 +189,28 @@ def scale_boxes(
     return out
 
 
+def postprocess(
+    output: np.ndarray, scale: float, pad: tuple[int, int], source_shape: tuple[int, ...],
+    conf: float, iou: float, class_columns: Sequence[int] | None = None,
+    project_ids: np.ndarray | None = None,
+) -> Detections:
+    """A raw ``[1, 4 + nc, N]`` output to source-pixel detections: decode, NMS, scale.
+
+    ``class_columns`` as for :func:`decode`; ``project_ids`` (nc,) maps the model's
+    classes onto the project's (default: the same ids).
+    """
+    xyxy, scores, classes = decode(output, conf, class_columns)
+    keep = nms(xyxy, scores, classes, iou)
+    if keep.size == 0:
+        return Detections.empty()
+    ids = classes[keep] if project_ids is None else np.asarray(project_ids)[classes[keep]]
+    return Detections(
+        scale_boxes(xyxy[keep], scale, pad, source_shape),
+        scores[keep].astype(np.float64),
+        ids.astype(int),
+    )
+
+
 def _names_from(
     session: ort.InferenceSession, class_names: Mapping[int, str] | Sequence[str] | None
 ) -> dict[int, str] | None:
@@ -317,13 +341,5 @@ class OnnxDetector:
     def detect(self, image_bgr: np.ndarray) -> Detections:
         """Boxes of one BGR frame, in its own pixels, with project class ids."""
         tensor, scale, pad = letterbox(image_bgr, self.input_size)
-        output = self._run(tensor)
-        xyxy, scores, classes = decode(output, self.conf, self._columns)
-        keep = nms(xyxy, scores, classes, self.iou)
-        if keep.size == 0:
-            return Detections.empty()
-        return Detections(
-            scale_boxes(xyxy[keep], scale, pad, image_bgr.shape),
-            scores[keep].astype(np.float64),
-            self._project_id[classes[keep]],
-        )
+        return postprocess(self._run(tensor), scale, pad, image_bgr.shape, self.conf, self.iou,
+                           self._columns, self._project_id)
