@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "inspect_cmd",
     "sim",
     "dataset",
+    "detector",
     "report",
 ]
 

@@ -1,4 +1,4 @@
-"""PNG plots of a run: learning curves and the scout Q-table's value over the field."""
+"""PNG plots of a run: learning curves, the scout Q-table's value, detector training curves."""
 
 from __future__ import annotations
 
@@ -16,7 +16,13 @@ from aqr_field.atomic_io import write_atomic  # noqa: E402
 from aqr_field.policy.qtable import ScoutQTable  # noqa: E402
 from aqr_field.training.run import EpisodeRecord  # noqa: E402
 
-__all__ = ["plot_learning_curves", "plot_qtable_heatmap", "qtable_heatmap_png", "rolling_mean"]
+__all__ = [
+    "plot_detector_curves",
+    "plot_learning_curves",
+    "plot_qtable_heatmap",
+    "qtable_heatmap_png",
+    "rolling_mean",
+]
 
 
 def _png(fig) -> bytes:
@@ -102,3 +108,30 @@ def qtable_heatmap_png(
     fig.colorbar(im, ax=ax, label="max_a Q")
     fig.tight_layout()
     return _png(fig)
+
+
+def plot_detector_curves(records: Sequence, path: Path) -> None:
+    """Training losses and val mAP / precision / recall per epoch.
+
+    ``records`` are ``aqr_field.training.detector_train.EpochRecord`` (read by field, so
+    this module does not import torch).
+    """
+    ep = [r.epoch for r in records]
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    top.plot(ep, [r.loss for r in records], label="total")
+    top.plot(ep, [r.heat_loss for r in records], label="heatmap (focal)")
+    top.plot(ep, [r.box_loss for r in records], label="box (L1)")
+    top.set_ylabel("train loss")
+    top.set_yscale("log")
+    top.legend(fontsize=8)
+    top.grid(alpha=0.3)
+    for name, label in (("val_map50", "mAP@0.5"), ("val_map50_95", "mAP@0.5:0.95"),
+                        ("val_precision", "precision @ conf"), ("val_recall", "recall @ conf")):
+        bottom.plot(ep, [getattr(r, name) for r in records], marker=".", label=label)
+    bottom.set_ylim(0, 1)
+    bottom.set_ylabel("val")
+    bottom.set_xlabel("epoch")
+    bottom.legend(fontsize=8, loc="lower right")
+    bottom.grid(alpha=0.3)
+    fig.tight_layout()
+    write_atomic(path, _png(fig))
