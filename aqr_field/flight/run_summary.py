@@ -75,6 +75,7 @@ def summarise(executor: SummarySource) -> dict:
             "role": a.role,
             "phase": a.phase,
             "failsafe": a.failsafe,
+            "escalation": a.escalation,
             "landed": landed,
             "inside_fence": bool(fence.contains_enu(end[0], end[1])),
             "end_enu_m": [round(float(v), 2) for v in end],
@@ -104,6 +105,8 @@ def summarise(executor: SummarySource) -> dict:
         "detection_rate": None if not positives else round(detected / positives, 4),
         "frames": len(frames),
         "frames_by_source": dict(by_source),
+        "frames_dropped": ctx.frames_dropped,
+        "journal_write_failures": ctx.journal.failed,
         "capture_actions": len(capture_aqr),
         "mean_aqr": _mean(capture_aqr),
         "mean_orbit_aqr": _mean(orbit_aqr),
@@ -141,6 +144,8 @@ def summary_table(summary: dict):
         )
     by = ", ".join(f"{k} {v}" for k, v in sorted(summary["frames_by_source"].items()))
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")
+    if summary.get("frames_dropped"):
+        table.add_row("frames dropped (disk full)", f"[red]{summary['frames_dropped']}[/]")
     table.add_row("mean AQR (capture actions)", _fmt(summary["mean_aqr"]))
     table.add_row("mean AQR (orbit frames)", _fmt(summary["mean_orbit_aqr"]))
     table.add_row("orbits", str(summary["orbits"]))
@@ -148,6 +153,7 @@ def summary_table(summary: dict):
         state = "landed" if v["landed"] else "NOT LANDED"
         fence = "inside fence" if v["inside_fence"] else "OUTSIDE FENCE"
         fs = f", failsafe {v['failsafe']}" if v["failsafe"] else ""
+        fs += f", landed in place ({v['escalation']})" if v.get("escalation") else ""
         table.add_row(
             f"{name} ({v['role']})",
             f"{state}, {fence}{fs}; {v['distance_m']:.0f} m flown, battery used "
