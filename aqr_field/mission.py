@@ -11,7 +11,9 @@ from __future__ import annotations
 import difflib
 import ipaddress
 import math
+import os
 import re
+import stat
 import types
 import typing
 from pathlib import Path
@@ -28,9 +30,10 @@ from pydantic import (
     model_validator,
 )
 from pydantic_core import PydanticCustomError
+from shapely.geometry import Polygon
 
 from aqr_field.errors import MissionError
-from aqr_field.field.geo import Geofence, GridMap
+from aqr_field.field.geo import Geofence, GridMap, fence_polygon_problem
 
 __all__ = [
     "Altitudes",
@@ -373,12 +376,17 @@ class Mission(_Section):
                                     "coordinates")
         if self.geofence.polygon is not None:
             fence = self._geofence_over(grid)
-            corners = [grid.geodetic_to_enu(lat, lon) for lat, lon in grid.field_corners()]
-            outside = [i for i, (e, n, _) in enumerate(corners)
-                       if fence.distance_inside_m(float(e), float(n)) < 0]
-            if outside:
-                raise _problem("geofence.polygon", f"does not contain the field (corner "
-                                                   f"{outside[0]} of the field is outside)")
+            problem = fence_polygon_problem(fence.polygon_enu)
+            if problem is not None:
+                raise _problem("geofence.polygon", problem)
+            corners = [grid.geodetic_to_enu(lat, lon)[:2] for lat, lon in grid.field_corners()]
+            outside = fence.outside_part(Polygon([(float(e), float(n)) for e, n in corners]))
+            if outside is not None:
+                p = outside.representative_point()
+                raise _problem("geofence.polygon", f"does not contain the field "
+                                                   f"({outside.area:.0f} m^2 of it is outside, "
+                                                   f"e.g. at {p.x:.1f} m east, {p.y:.1f} m "
+                                                   "north of the field's origin)")
         return self
 
     # ------------------------------------------------------------------ derived
@@ -456,18 +464,7 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission file; ``MissionError`` lists every problem found."""
     path = Path(path)
-    try:
-        if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
-            raise MissionError(f"{path}: {path.stat().st_size} bytes is too big for a mission "
-                               f"file (limit {MAX_FILE_BYTES}); refusing to parse it")
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MissionError(f"{path}: no such mission file") from None
-    except IsADirectoryError:
-        raise MissionError(f"{path}: is a folder, not a mission file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
-        raise MissionError(f"{path}: cannot read the mission file: {reason}") from None
+    text = _read_mission_text(path)
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as err:
@@ -484,6 +481,49 @@ def load_mission(path: str | Path) -> Mission:
         raise MissionError([f"{path}: {line}" for line in _problem_lines(err)]) from None
     mission._source = path.resolve()
     return mission
+
+
+def _read_mission_text(path: Path) -> str:
+    """The file's text, read only when it is a regular file under ``MAX_FILE_BYTES``.
+
+    ``/dev/zero`` would grow without end and a FIFO would block forever, so anything but
+    a regular file is refused before it is opened for reading, and the read itself is
+    capped (the file may grow between the check and the read).
+    """
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise MissionError(f"{path}: no such mission file") from None
+    except OSError as err:
+        raise MissionError(f"{path}: cannot read the mission file: {_reason(err)}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise MissionError(f"{path}: is a folder, not a mission file")
+    if not stat.S_ISREG(st.st_mode):
+        raise MissionError(f"{path}: not a regular file (a device, FIFO or socket); a mission "
+                           "is a YAML file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise MissionError(f"{path}: {st.st_size} bytes is too big for a mission file (limit "
+                           f"{MAX_FILE_BYTES}); refusing to parse it")
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        with os.fdopen(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise MissionError(f"{path}: not a regular file; a mission is a YAML file")
+            raw = f.read(MAX_FILE_BYTES + 1)
+    except OSError as err:
+        raise MissionError(f"{path}: cannot read the mission file: {_reason(err)}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise MissionError(f"{path}: more than {MAX_FILE_BYTES} bytes is too big for a mission "
+                           "file; refusing to parse it")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise MissionError(f"{path}: cannot read the mission file: not UTF-8 text "
+                           f"(byte {err.start})") from None
+
+
+def _reason(err: OSError) -> str:
+    return err.strerror or str(err)
 
 
 def _yaml_problem(err: yaml.YAMLError) -> str:

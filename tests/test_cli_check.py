@@ -18,6 +18,8 @@ from aqr_field.cli import main
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 DEMO = yaml.safe_load((MISSIONS / "demo.yaml").read_text())
+# edited copies are written elsewhere: they fly the shipped package, named absolutely
+DEMO["policy"] = str(MISSIONS.parent / "policies" / "demo.aqrpkg")
 
 
 def _edit(fn: Callable[[dict], None]) -> Callable[[], str]:

@@ -225,3 +225,23 @@ def test_resume_needs_the_same_sim_settings(mission, tmp_path, capsys):
     assert main(["rehearse", str(mission), "--resume", str(out), "--seed", "5", *flags]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--seed" in err[0]
+
+
+@pytest.mark.parametrize("edit,needle", [
+    (("policy: policy.aqrpkg", "policy: gone.aqrpkg"), "gone.aqrpkg does not exist"),
+    (("policy: policy.aqrpkg\n", ""), "policy: a mission needs a policy package to fly"),
+    # a fence 0.5 m outside the field: the scout route fits, orbits of edge plants do not
+    (("geofence: {margin_m: 15", "geofence: {margin_m: 0.5"), "orbits (1.2 m around plants"),
+])
+def test_check_and_fly_refuse_the_same_missions(mission, tmp_path, capsys, edit, needle):
+    broken = mission.with_name("broken.yaml")
+    broken.write_text(mission.read_text().replace(*edit))
+    assert main(["check", str(broken)]) == 2
+    check_err = capsys.readouterr().err.strip().splitlines()
+    assert main(["fly", str(broken), "--out", str(tmp_path / "run")]) == 2
+    fly_err = capsys.readouterr().err.strip().splitlines()
+    assert len(check_err) == 1 and needle in check_err[0]
+    assert fly_err == check_err
+    assert not (tmp_path / "run").exists()
+    # and the unedited mission passes both
+    assert main(["check", str(mission)]) == 0

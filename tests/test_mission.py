@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -131,3 +132,80 @@ def test_connection_urls_accepted(url, expected):
 def test_connection_urls_refused(url):
     with pytest.raises(ValueError):
         parse_connection_url(url)
+
+
+# ---------------------------------------------------------------- fence polygons (shapely)
+def _fence_case(tmp_path, polygon) -> Path:
+    data = _demo()
+    data["geofence"] = {"max_alt_m": 30, "polygon": polygon}
+    return _write(tmp_path, data)
+
+
+def _box(d: float = 0.0005) -> list[list[float]]:
+    b = _demo()["field"]["bounds"]
+    return [[b["lat_min"] - d, b["lon_min"] - d], [b["lat_min"] - d, b["lon_max"] + d],
+            [b["lat_max"] + d, b["lon_max"] + d], [b["lat_max"] + d, b["lon_min"] - d]]
+
+
+def test_a_repeated_fence_vertex_is_refused_by_name(tmp_path):
+    box = _box()
+    polygon = [box[0], box[1], box[1], box[2], box[3]]
+    with pytest.raises(MissionError, match=r"geofence\.polygon: vertices \[1\] and \[2\] are "
+                                           r"the same point"):
+        load_mission(_fence_case(tmp_path, polygon))
+
+
+def test_a_self_intersecting_fence_is_refused(tmp_path):
+    box = _box()
+    bowtie = [box[0], box[2], box[1], box[3]]  # diagonals: the edges cross at the centre
+    with pytest.raises(MissionError) as info:
+        load_mission(_fence_case(tmp_path, bowtie))
+    (line,) = info.value.problems
+    assert "geofence.polygon: the fence's edges cross each other at" in line
+    # the crossing is the field's centre: 104 m x 78 m field, 0.0005 deg margins alike
+    mission = load_mission(_fence_case(tmp_path, _box()))
+    grid = mission.grid_map()
+    east, north = map(float, re.search(r"at ([\d.]+) m east, ([\d.]+) m north", line).groups())
+    assert east == pytest.approx(grid.width_m / 2, abs=0.2)
+    assert north == pytest.approx(grid.length_m / 2, abs=0.2)
+
+
+def test_a_fence_notched_into_the_field_is_refused(tmp_path):
+    b = _demo()["field"]["bounds"]
+    box = _box()
+    mid_lon = (b["lon_min"] + b["lon_max"]) / 2
+    notch = [box[0], box[1], box[2], [box[2][0], mid_lon + 0.0001],
+             [(b["lat_min"] + b["lat_max"]) / 2, mid_lon],  # reaches into the field
+             [box[3][0], mid_lon - 0.0001], box[3]]
+    with pytest.raises(MissionError, match=r"geofence\.polygon: does not contain the field "
+                                           r"\(\d+ m\^2 of it is outside"):
+        load_mission(_fence_case(tmp_path, notch))
+
+
+def test_a_flat_fence_is_refused(tmp_path):
+    b = _demo()["field"]["bounds"]
+    line = [[b["lat_min"], b["lon_min"]], [b["lat_max"], b["lon_max"]],
+            [(b["lat_min"] + b["lat_max"]) / 2, (b["lon_min"] + b["lon_max"]) / 2]]
+    with pytest.raises(MissionError, match=r"geofence\.polygon: "):
+        load_mission(_fence_case(tmp_path, line))
+
+
+# ---------------------------------------------------------------- what the loader reads
+def test_the_loader_refuses_devices_and_fifos_without_reading(tmp_path):
+    import os
+
+    with pytest.raises(MissionError, match=r"/dev/zero: not a regular file"):
+        load_mission("/dev/zero")
+    fifo = tmp_path / "m.yaml"
+    os.mkfifo(fifo)  # opening it for reading would block until a writer came
+    with pytest.raises(MissionError, match=r"m\.yaml: not a regular file"):
+        load_mission(fifo)
+
+
+def test_the_loader_refuses_a_file_over_the_cap(tmp_path):
+    from aqr_field.mission import MAX_FILE_BYTES
+
+    path = tmp_path / "big.yaml"
+    path.write_bytes(b"#" * (MAX_FILE_BYTES + 1))
+    with pytest.raises(MissionError, match=r"too big for a mission file \(limit 1048576\)"):
+        load_mission(path)

@@ -1,7 +1,9 @@
 """``aqr-fly check MISSION.yaml [--json]``: validate a mission and summarise what it will fly.
 
-Exit 0 when the mission is valid (warnings, e.g. a policy package not built yet, are
-printed but do not fail it), 2 when it is not, with one line per problem.
+Exit 0 when the mission can fly as written (warnings, e.g. a battery estimate short of
+the reserve, are printed but do not fail it), 2 when it cannot, with one line per
+problem. The validation is ``fly``'s own (``aqr_field.readiness``): a mission ``check``
+passes is one ``fly`` takes off with.
 """
 
 from __future__ import annotations
@@ -16,10 +18,9 @@ from rich.console import Console
 from rich.table import Table
 
 from aqr_field.cli.argtypes import whole_number
-from aqr_field.errors import MissionError
-from aqr_field.field.plan_export import plan_scout
-from aqr_field.mission import load_mission
-from aqr_field.policy.package import load_package
+from aqr_field.errors import AqrError, MissionError
+from aqr_field.mission import Mission, load_mission
+from aqr_field.readiness import Readiness, check_ready
 
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
 CAPTURE_DWELL_S = 1.0
@@ -50,12 +51,14 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         mission = load_mission(args.mission)
-    except MissionError as err:
+        ready = check_ready(mission)
+    except AqrError as err:
         if args.json:  # scripts get JSON on stdout too; the dispatcher prints the lines
+            problems = err.problems if isinstance(err, MissionError) else [str(err)]
             print(json.dumps({"file": str(args.mission), "valid": False,
-                              "problems": err.problems}, indent=2))
+                              "problems": problems}, indent=2))
         raise
-    summary = summarise(mission, orbits=args.orbits)
+    summary = summarise(mission, ready, orbits=args.orbits)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -65,31 +68,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
+def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> dict[str, Any]:
     """Everything ``check`` reports, as plain JSON-ready data."""
 
     grid = mission.grid_map()
     fence = mission.geofence_area()
-    warnings: list[str] = []
-
-    policy: dict[str, Any] = {"path": None, "exists": False, "status": "none given"}
-    if mission.policy_path is not None:
-        policy["path"] = str(mission.policy_path)
-        policy["exists"] = mission.policy_path.exists()
-        if policy["exists"]:
-
-            package = load_package(mission.policy_path)  # a broken package fails the check
-            policy["status"] = f"ok ({package.signature})"
-            if note := package.other_field_warning(mission):
-                warnings.append(note)
-        else:
-            policy["status"] = "not found"
-            warnings.append(f"policy: {mission.policy_path} does not exist yet; flying needs "
-                            "it (build one with `aqr-fly train` + `aqr-fly package`)")
-
-    plan = plan_scout(mission)
-    if plan.fallback:
-        warnings.append(f"scout route: {plan.source}")
+    warnings = list(ready.warnings)
+    policy = {"path": str(mission.policy_path), "exists": True,
+              "status": f"ok ({ready.package.signature})"}
+    plan = ready.plan
     estimate = estimate_flight(mission, plan, orbits=orbits)
     for v in estimate["vehicles"]:
         if not v["fits_reserve"]:

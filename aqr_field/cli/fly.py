@@ -31,12 +31,12 @@ from rich.live import Live
 from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
-from aqr_field.errors import AqrError, ConfigError, MissionError
-from aqr_field.flight.executor import MissionExecutor, preflight_plan
+from aqr_field.errors import AqrError, ConfigError
+from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import JOURNAL
 from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
-from aqr_field.policy.package import load_package
+from aqr_field.readiness import check_ready
 from aqr_field.report import write_report
 from aqr_field.vehicles.factory import build_fleet
 from aqr_field.vehicles.sim import SimVehicle
@@ -405,13 +405,9 @@ def run(args: argparse.Namespace) -> int:
     if args.rehearse:
         mission = _overridden(mission, args)
     faults = parse_faults(args.fault, mission) if args.rehearse else []
-    if mission.policy_path is None:
-        raise MissionError(f"{args.mission}: policy: a mission needs a policy package to fly")
-    package = load_package(mission.policy_path)
-    problems = preflight_plan(mission, package)
-    if problems:
-        raise MissionError([f"{args.mission}: {p}" for p in problems])
-    if note := package.other_field_warning(mission):
+    ready = check_ready(mission, route=args.route)  # the validation `check` runs
+    package = ready.package
+    for note in ready.warnings:
         print(f"warning: {note}", file=sys.stderr)
     backend = args.backend if args.rehearse else None
     _check_faults_fit(faults, backend)

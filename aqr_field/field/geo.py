@@ -24,8 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import pymap3d
+import shapely
+from shapely.geometry import Polygon
+from shapely.validation import explain_validity
 
-__all__ = ["Geofence", "GridMap"]
+__all__ = ["Geofence", "GridMap", "MIN_VERTEX_SPACING_M", "fence_polygon_problem"]
+
+MIN_VERTEX_SPACING_M = 0.01  # fence vertices closer than this are the same point
 
 ArrayLike = float | np.ndarray
 
@@ -427,6 +432,17 @@ class Geofence:
         return cls([(float(a), float(b)) for a, b in zip(lat, lon, strict=True)],
                    np.column_stack([e, n]), float(max_alt_m))
 
+    @property
+    def shape(self) -> Polygon:
+        """The fence as a shapely polygon in ENU metres (for containment of routes, areas)."""
+        return Polygon(self.polygon_enu)
+
+    def outside_part(self, geometry: shapely.Geometry) -> shapely.Geometry | None:
+        """The part of an ENU ``geometry`` (metres) outside the fence, or None when it is
+        all inside (boundary included, with a millimetre's tolerance for rounding)."""
+        rest = geometry.difference(self.shape.buffer(1e-3))
+        return None if rest.is_empty else rest
+
     def contains_enu(
         self, e: ArrayLike, n: ArrayLike, up: ArrayLike | None = None
     ) -> bool | np.ndarray:
@@ -455,6 +471,37 @@ class Geofence:
         nearest = a + t[:, None] * ab
         d = float(np.min(np.hypot(*(nearest - p).T)))
         return d if self.contains_enu(e, n) else -d
+
+
+def fence_polygon_problem(polygon_enu: np.ndarray) -> str | None:
+    """What is wrong with a fence polygon (ENU metres, not closed), or None.
+
+    A repeated vertex makes a zero-length edge (its distance is 0/0), a self-intersecting
+    ring has no inside, and a sliver has no area: each is refused with the vertex or
+    the point where it goes wrong. Validity is GEOS's (shapely), not hand-written.
+    """
+    xy = np.asarray(polygon_enu, dtype=float)
+    if not np.isfinite(xy).all():
+        return "vertices are not finite numbers"
+    for i in range(len(xy)):
+        for j in range(i + 1, len(xy)):
+            if math.dist(xy[i], xy[j]) < MIN_VERTEX_SPACING_M:
+                return f"vertices [{i}] and [{j}] are the same point; list each corner once"
+    ring = Polygon(xy)
+    if not ring.is_valid:
+        reason = explain_validity(ring)
+        where = ""
+        if "[" in reason:
+            name, _, rest = reason.partition("[")
+            x, y = (float(v) for v in rest.rstrip("]").split()[:2])
+            reason, where = name, f" at {x:.1f} m east, {y:.1f} m north of the field's origin"
+        if reason.lower().startswith(("self-intersection", "ring self-intersection")):
+            return f"the fence's edges cross each other{where}; list the corners in order " \
+                   "around the fence"
+        return f"not a simple polygon ({reason}{where})"
+    if ring.area < 1.0:
+        return f"encloses {ring.area:.2g} m^2; the vertices are (nearly) on one line"
+    return None
 
 
 def _check_grid(cols: int, rows: int) -> None:

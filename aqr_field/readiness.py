@@ -1,0 +1,82 @@
+"""Is a mission ready to fly? The one validation ``aqr-fly check`` and ``aqr-fly fly`` share.
+
+``check`` used to pass a mission that ``fly`` then refused (no policy package), and a
+fence that left part of the route outside passed both until the geofence failsafe cut
+the flight short. Both commands now call :func:`check_ready`, so what ``check`` passes
+is what ``fly`` will take off with: the package loads and fits the grid, the scout
+route, the capture area and every orbit lie inside the fence, under its ceiling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from shapely.geometry import Polygon
+
+from aqr_field.errors import MissionError
+from aqr_field.field.plan_export import ScoutPlan, plan_scout
+from aqr_field.flight.executor import preflight_plan
+from aqr_field.mission import Mission
+from aqr_field.policy.package import PolicyPackage, load_package
+
+__all__ = ["Readiness", "check_ready", "fence_problems"]
+
+
+@dataclass(frozen=True)
+class Readiness:
+    """What a ready mission flies: its package and scout plan, and notes for the operator."""
+
+    package: PolicyPackage
+    plan: ScoutPlan
+    warnings: list[str] = field(default_factory=list)
+
+
+def check_ready(mission: Mission, route: str | None = None) -> Readiness:
+    """The package, scout plan and warnings of ``mission``; ``MissionError`` (one line per
+    problem, each naming the mission file) when it cannot fly as written.
+
+    ``route`` overrides the mission's scout route kind (``fly --route``).
+    """
+    label = str(mission.source) if mission.source is not None else mission.name
+    path = mission.policy_path
+    if path is None:
+        raise MissionError(f"{label}: policy: a mission needs a policy package to fly "
+                           "(build one with `aqr-fly train` + `aqr-fly package`)")
+    if not path.exists():
+        raise MissionError(f"{label}: policy: {path} does not exist; flying needs it (build "
+                           "one with `aqr-fly train` + `aqr-fly package`)")
+    package = load_package(path)  # PackageError: tampered, truncated, not a package
+    problems = preflight_plan(mission, package)
+    if problems:
+        raise MissionError([f"{label}: {p}" for p in problems])
+    plan = plan_scout(mission, route=route)
+    problems = fence_problems(mission)
+    if problems:
+        raise MissionError([f"{label}: {p}" for p in problems])
+    warnings = []
+    if note := package.other_field_warning(mission):
+        warnings.append(note)
+    return Readiness(package, plan, warnings)
+
+
+def fence_problems(mission: Mission) -> list[str]:
+    """Where the flight would leave the fence, which the mission loader cannot see.
+
+    The scout route (cell centres, from and back to the origin corner) and the capture
+    area lie in the field, which the loader already requires the fence to contain. An
+    orbit reaches ``orbit.radius_m`` beyond a plant, so around plants at the field's
+    edge it leaves the field: the fence must contain the field grown by that radius.
+    """
+    grid, fence = mission.grid_map(), mission.geofence_area()
+    corners = [grid.geodetic_to_enu(lat, lon)[:2] for lat, lon in grid.field_corners()]
+    field_shape = Polygon([(float(e), float(n)) for e, n in corners])
+    radius = mission.orbit.radius_m
+    rest = fence.outside_part(field_shape.buffer(radius))
+    if rest is None:
+        return []
+    p = rest.representative_point()
+    return [
+        f"geofence: orbits ({radius:g} m around plants at the field's edge) would leave the "
+        f"fence (e.g. at {p.x:.1f} m east, {p.y:.1f} m north of the field's origin); keep "
+        f"the fence at least {radius:g} m outside the field"
+    ]
