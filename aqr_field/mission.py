@@ -11,9 +11,7 @@ from __future__ import annotations
 import difflib
 import ipaddress
 import math
-import os
 import re
-import stat
 import types
 import typing
 from pathlib import Path
@@ -32,6 +30,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 from shapely.geometry import Polygon
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import MissionError
 from aqr_field.field.geo import Geofence, GridMap, fence_polygon_problem
 
@@ -484,46 +483,24 @@ def load_mission(path: str | Path) -> Mission:
 
 
 def _read_mission_text(path: Path) -> str:
-    """The file's text, read only when it is a regular file under ``MAX_FILE_BYTES``.
-
-    ``/dev/zero`` would grow without end and a FIFO would block forever, so anything but
-    a regular file is refused before it is opened for reading, and the read itself is
-    capped (the file may grow between the check and the read).
-    """
+    """The file's text: a regular file of at most ``MAX_FILE_BYTES``, UTF-8."""
     try:
-        st = path.stat()
+        raw = read_bounded(path, MAX_FILE_BYTES)
     except FileNotFoundError:
         raise MissionError(f"{path}: no such mission file") from None
+    except IsADirectoryError:
+        raise MissionError(f"{path}: is a folder, not a mission file") from None
+    except FileRefused as err:
+        raise MissionError(f"{path}: {err}; a mission file is a small YAML file (limit "
+                           f"{MAX_FILE_BYTES} bytes); refusing to read it") from None
     except OSError as err:
-        raise MissionError(f"{path}: cannot read the mission file: {_reason(err)}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise MissionError(f"{path}: is a folder, not a mission file")
-    if not stat.S_ISREG(st.st_mode):
-        raise MissionError(f"{path}: not a regular file (a device, FIFO or socket); a mission "
-                           "is a YAML file")
-    if st.st_size > MAX_FILE_BYTES:
-        raise MissionError(f"{path}: {st.st_size} bytes is too big for a mission file (limit "
-                           f"{MAX_FILE_BYTES}); refusing to parse it")
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-        with os.fdopen(fd, "rb") as f:
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                raise MissionError(f"{path}: not a regular file; a mission is a YAML file")
-            raw = f.read(MAX_FILE_BYTES + 1)
-    except OSError as err:
-        raise MissionError(f"{path}: cannot read the mission file: {_reason(err)}") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise MissionError(f"{path}: more than {MAX_FILE_BYTES} bytes is too big for a mission "
-                           "file; refusing to parse it")
+        raise MissionError(f"{path}: cannot read the mission file: "
+                           f"{err.strerror or err}") from None
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as err:
         raise MissionError(f"{path}: cannot read the mission file: not UTF-8 text "
                            f"(byte {err.start})") from None
-
-
-def _reason(err: OSError) -> str:
-    return err.strerror or str(err)
 
 
 def _yaml_problem(err: yaml.YAMLError) -> str:

@@ -214,7 +214,7 @@ def test_unreadable_inputs(tmp_path, capsys):
     huge = tmp_path / "huge.yaml"
     huge.write_text(DEMO_TEXT + "#" * (2 << 20) + "\n")
     assert main(["check", str(huge)]) == 2
-    assert "too big for a mission file" in capsys.readouterr().err
+    assert "over the 1048576-byte limit" in capsys.readouterr().err
     binary = tmp_path / "bin.yaml"
     binary.write_bytes(b"\xff\xfe\x00garbage")
     assert main(["check", str(binary)]) == 2

@@ -16,6 +16,8 @@ from aqr_field.dataset.preview import write_contact_sheet
 from aqr_field.dataset.stats import dataset_stats
 from aqr_field.errors import DatasetError
 
+MAX_PRINTED_PROBLEMS = 50  # the first problems and a count: a broken folder is not a flood
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -74,8 +76,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_check(args: argparse.Namespace) -> int:
 
     problems, summary = check_dataset(args.dir)
-    for line in problems:
+    for line in problems[:MAX_PRINTED_PROBLEMS]:
         print(f"{args.dir}: {line}", file=sys.stderr)
+    if len(problems) > MAX_PRINTED_PROBLEMS:
+        print(f"... and {len(problems) - MAX_PRINTED_PROBLEMS} more", file=sys.stderr)
     if problems:
         print(f"{len(problems)} problem(s) in {args.dir}", file=sys.stderr)
         return 2

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Iterable
 from pathlib import Path
 
 from PIL import Image, UnidentifiedImageError
@@ -18,10 +19,10 @@ from aqr_field.atomic_io import TMP_SUFFIX
 from aqr_field.dataset.layout import (
     DATA_YAML,
     INDEX,
-    SOURCES,
     SPLITS,
     read_data_yaml,
     read_index,
+    record_problems,
 )
 from aqr_field.errors import DatasetError
 from aqr_field.field.camera import CLASS_NAMES
@@ -31,53 +32,84 @@ __all__ = ["check_dataset", "check_label_text", "IMAGE_SUFFIXES"]
 # the image formats Ultralytics lists (IMG_FORMATS) that OpenCV and Pillow both read
 IMAGE_SUFFIXES = {".bmp", ".jpeg", ".jpg", ".png", ".tif", ".tiff", ".webp"}
 EDGE_TOL = 1e-5  # labels carry six decimals: allow their rounding, nothing more
+MAX_PROBLEMS_PER_FILE = 10  # then one line counting the rest
+MAX_LABEL_BYTES = 1 << 20  # ~26,000 boxes; a frame holds at most a few hundred plants
+
+
+def _few(values: list[int], n: int = 20) -> str:
+    return str(values) if len(values) <= n else f"{values[:n]}... ({len(values)} in all)"
 
 
 def check_label_text(text: str, where: str, n_classes: int = len(CLASS_NAMES)) -> list[str]:
     """Problems in the text of one YOLO label file (detection format), one line each."""
-    problems = []
+    return _check_label_lines(text.splitlines(), where, n_classes)[0]
+
+
+def _check_label_lines(
+    lines: Iterable[str], where: str, n_classes: int = len(CLASS_NAMES)
+) -> tuple[list[str], list[int]]:
+    """Problems (the first ``MAX_PROBLEMS_PER_FILE``, then one line counting the rest) and
+    the class ids of the well-formed lines."""
+    problems: list[str] = []
+    classes: list[int] = []
+    more = 0
     seen: set[tuple] = set()
-    for number, line in enumerate(text.splitlines(), start=1):
+    for number, line in enumerate(lines, start=1):
         if not line.strip():
             continue
-        at = f"{where}:{number}"
-        fields = line.split()
-        if len(fields) != 5:
-            problems.append(f"{at}: expected 5 fields 'class cx cy w h', found {len(fields)}")
-            continue
-        try:
-            cls = int(fields[0])
-        except ValueError:
-            problems.append(f"{at}: class {fields[0]!r} is not an integer")
-            continue
-        if not 0 <= cls < n_classes:
-            problems.append(f"{at}: class {cls} is not one of 0..{n_classes - 1}")
-        try:
-            cx, cy, w, h = (float(v) for v in fields[1:])
-        except ValueError:
-            problems.append(f"{at}: coordinates {' '.join(fields[1:])!r} are not numbers")
-            continue
-        values = {"cx": cx, "cy": cy, "w": w, "h": h}
-        bad = [k for k, v in values.items() if not (math.isfinite(v) and 0.0 <= v <= 1.0)]
-        if bad:
-            problems.append(f"{at}: {', '.join(bad)} outside [0, 1]")
-            continue
-        if w <= 0 or h <= 0:
-            problems.append(f"{at}: box has zero size (w={w}, h={h})")
-            continue
-        if cx - w / 2 < -EDGE_TOL or cx + w / 2 > 1 + EDGE_TOL:
-            problems.append(
-                f"{at}: box spans x {cx - w / 2:.6f}..{cx + w / 2:.6f}, outside the image"
-            )
-        if cy - h / 2 < -EDGE_TOL or cy + h / 2 > 1 + EDGE_TOL:
-            problems.append(
-                f"{at}: box spans y {cy - h / 2:.6f}..{cy + h / 2:.6f}, outside the image"
-            )
-        key = (cls, *fields[1:])
-        if key in seen:
-            problems.append(f"{at}: duplicate of an earlier line")
-        seen.add(key)
-    return problems
+        found = _label_line_problem(line, n_classes, seen)
+        if isinstance(found, int):
+            classes.append(found)
+        elif len(problems) < MAX_PROBLEMS_PER_FILE:
+            problems.append(f"{where}:{number}: {found}")
+        else:
+            more += 1
+    if more:
+        problems.append(f"{where}: {more} more problem line(s) not listed")
+    return problems, classes
+
+
+def _label_line_problem(line: str, n_classes: int, seen: set[tuple]) -> int | str:
+    """The class id of a valid label line, or what is wrong with it."""
+    fields = line.split()
+    if len(fields) != 5:
+        return f"expected 5 fields 'class cx cy w h', found {len(fields)}"
+    try:
+        cls = int(fields[0])
+    except ValueError:
+        return f"class {fields[0][:20]!r} is not an integer"
+    if not 0 <= cls < n_classes:
+        return f"class {cls} is not one of 0..{n_classes - 1}"
+    try:
+        cx, cy, w, h = (float(v) for v in fields[1:])
+    except ValueError:
+        return f"coordinates {' '.join(fields[1:])[:60]!r} are not numbers"
+    values = {"cx": cx, "cy": cy, "w": w, "h": h}
+    bad = [k for k, v in values.items() if not (math.isfinite(v) and 0.0 <= v <= 1.0)]
+    if bad:
+        return f"{', '.join(bad)} outside [0, 1]"
+    if w <= 0 or h <= 0:
+        return f"box has zero size (w={w}, h={h})"
+    if cx - w / 2 < -EDGE_TOL or cx + w / 2 > 1 + EDGE_TOL:
+        return f"box spans x {cx - w / 2:.6f}..{cx + w / 2:.6f}, outside the image"
+    if cy - h / 2 < -EDGE_TOL or cy + h / 2 > 1 + EDGE_TOL:
+        return f"box spans y {cy - h / 2:.6f}..{cy + h / 2:.6f}, outside the image"
+    key = (cls, *fields[1:])
+    if key in seen:
+        return "duplicate of an earlier line"
+    seen.add(key)
+    return cls
+
+
+def _check_label_file(path: Path, rel: str) -> tuple[list[str], list[int]]:
+    """A label file's problems and classes, read line by line; an absurdly large file is
+    one problem, not millions of lines of output or gigabytes of memory."""
+    size = path.stat().st_size
+    if size > MAX_LABEL_BYTES:
+        return [f"{rel}: {size} bytes, over the {MAX_LABEL_BYTES} a label file can hold "
+                f"(about {MAX_LABEL_BYTES // 40} boxes); not read"], []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        return _check_label_lines(f, rel)
 
 
 def _check_image(path: Path, rel: str) -> tuple[list[str], tuple[int, int] | None]:
@@ -135,25 +167,6 @@ def _check_data_yaml(root: Path) -> list[str]:
     return problems
 
 
-def _check_record(record: dict, number: int) -> list[str]:
-    at = f"{INDEX}:{number}"
-    problems = []
-    if record.get("split") not in SPLITS:
-        problems.append(f"{at}: split {record.get('split')!r} is not train or val")
-    if record.get("source") not in SOURCES:
-        problems.append(f"{at}: source {record.get('source')!r} is not one of {', '.join(SOURCES)}")
-    aqr = record.get("aqr")
-    if not isinstance(aqr, (int, float)) or isinstance(aqr, bool) or not 0.0 <= aqr <= 4.0:
-        problems.append(f"{at}: aqr {aqr!r} is not a number in [0, 4]")
-    if not isinstance(record.get("projected"), bool):
-        problems.append(f"{at}: projected {record.get('projected')!r} is not true/false")
-    if not isinstance(record.get("boxes"), list):
-        problems.append(f"{at}: boxes is not a list")
-    if (record.get("image") is None) != (record.get("label") is None):
-        problems.append(f"{at}: image and label must both be set or both be null")
-    return problems
-
-
 def check_dataset(root: str | Path) -> tuple[list[str], dict]:
     """All problems of the dataset at ``root`` (one line each) and a count summary.
 
@@ -189,43 +202,44 @@ def check_dataset(root: str | Path) -> tuple[list[str], dict]:
             problems.append(f"{rel}: no label file {label_of[rel]}")
         problems += _check_image(path, rel)[0]
     paired = set(label_of.values())
-    label_text = {}
+    label_classes = {}
     for rel, path in labels.items():
         if rel not in paired:
             problems.append(f"{rel}: label without an image")
-        label_text[rel] = path.read_text(encoding="utf-8", errors="replace")
-        problems += check_label_text(label_text[rel], rel)
+        found, label_classes[rel] = _check_label_file(path, rel)
+        problems += found
 
     try:
-        records = read_index(root, drop_torn_tail=False)
+        records = read_index(root, drop_torn_tail=False, strict=False)
     except DatasetError as err:
         problems.append(str(err))
-        records = read_index(root) if "incomplete" in str(err) else []
+        torn = "incomplete" in str(err)
+        records = read_index(root, strict=False) if torn else []
     if not (root / INDEX).exists():
         problems.append(f"{INDEX}: missing")
-    ids = Counter(r["frame_id"] for r in records)
-    problems += [f"{INDEX}: frame {fid} appears {n} times" for fid, n in ids.items() if n > 1]
-    indexed = set()
+    good = []
     for number, record in enumerate(records, start=1):
-        problems += _check_record(record, number)
+        found = record_problems(record)
+        problems += [f"{INDEX}:{number}: {p}" for p in found]
+        if not found:
+            good.append((number, record))
+    ids = Counter(r["frame_id"] for _, r in good)
+    problems += [f"{INDEX}: frame {fid} appears {n} times" for fid, n in ids.items() if n > 1]
+    # a malformed record's paths are still the index's claim on those files
+    indexed = {r.get(k) for r in records for k in ("image", "label") if isinstance(r.get(k), str)}
+    for number, record in good:
         at = f"{INDEX}:{number}"
         for key in ("image", "label"):
             rel = record.get(key)
-            if rel is None:
-                continue
-            indexed.add(rel)
-            if rel not in files:
+            if rel is not None and rel not in files:
                 problems.append(f"{at}: {key} {rel} does not exist")
-            elif not rel.startswith(f"{key}s/{record.get('split')}/"):
-                problems.append(f"{at}: {key} {rel} is not in split {record.get('split')!r}")
         label = record.get("label")
-        if label in label_text and isinstance(record.get("boxes"), list):
-            in_file = sorted(
-                int(line.split()[0]) for line in label_text[label].split("\n") if line.strip()
-            )
-            in_index = sorted(int(b[0]) for b in record["boxes"])
+        if label in label_classes:
+            in_file = sorted(label_classes[label])
+            in_index = sorted(b[0] for b in record["boxes"])
             if in_file != in_index:
-                problems.append(f"{at}: {label} holds classes {in_file}, the index {in_index}")
+                problems.append(f"{at}: {label} holds classes {_few(in_file)}, the index "
+                                f"{_few(in_index)}")
     problems += [f"{rel}: not in {INDEX}" for rel in sorted(files) if rel not in indexed]
     per_split = Counter(rel.split("/")[1] for rel in images)
     if images:
@@ -237,7 +251,7 @@ def check_dataset(root: str | Path) -> tuple[list[str], dict]:
     summary = {
         "frames": len(records),
         "images": {split: per_split[split] for split in SPLITS},
-        "index_only": sum(1 for r in records if r.get("image") is None),
-        "boxes": sum(len(r.get("boxes") or ()) for r in records),
+        "index_only": sum(1 for _, r in good if r.get("image") is None),
+        "boxes": sum(len(r["boxes"]) for _, r in good),
     }
     return problems, summary

@@ -26,10 +26,13 @@ from aqr_field.dataset.layout import (
     INDEX,
     SPLITS,
     data_yaml_document,
+    member_path,
     read_data_yaml,
     read_index,
+    short_repr,
 )
 from aqr_field.errors import DatasetError
+from aqr_field.field.camera import CLASS_NAMES
 
 __all__ = ["CURATED_SPLITS", "CURATION", "curate", "select_train"]
 
@@ -78,6 +81,11 @@ def curate(src: str | Path, out: str | Path, split: str, seed: int = 0) -> dict:
     """
     src, out = Path(src), Path(out)
     names = read_data_yaml(src).get("names")
+    if isinstance(names, list):
+        names = dict(enumerate(names))
+    if names != dict(enumerate(CLASS_NAMES)):
+        raise DatasetError(f"{src / DATA_YAML}: names {short_repr(names)} are not "
+                           f"{dict(enumerate(CLASS_NAMES))}; not a dataset of this tool")
     records = read_index(src)
     if not records:
         raise DatasetError(f"{src / INDEX}: no frames to curate")
@@ -89,6 +97,15 @@ def curate(src: str | Path, out: str | Path, split: str, seed: int = 0) -> dict:
         raise DatasetError(
             f"{src}: split {split} is empty (no training frames with an image and AQR > 0)"
         )
+    sources = {}  # every file to copy, checked before anything is written
+    for record in [*train, *val]:
+        for key in ("image", "label"):
+            path = member_path(src, record[key])
+            if not path.is_file():
+                raise DatasetError(f"{src / INDEX}: frame {record['frame_id']}: {key} "
+                                   f"{record[key]} does not exist; run `aqr-fly dataset check "
+                                   f"{src}`")
+            sources[record[key]] = path
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.curating")
     if tmp.exists():
@@ -99,10 +116,10 @@ def curate(src: str | Path, out: str | Path, split: str, seed: int = 0) -> dict:
     lines = []
     for record in [*train, *val]:
         for key in ("image", "label"):
-            _copy(src / record[key], tmp / record[key])
+            _copy(sources[record[key]], tmp / record[key])  # record_problems: a plain name
         lines.append(json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n")
     write_atomic(tmp / INDEX, "".join(lines).encode())
-    doc = data_yaml_document(out, {int(k): v for k, v in dict(names).items()})
+    doc = data_yaml_document(out, names)
     write_atomic(tmp / DATA_YAML, yaml.safe_dump(doc, sort_keys=False).encode())
     aqr = np.array([r["aqr"] for r in train], float)
     summary = {

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 from pathlib import Path
 
 import yaml
 
 from aqr_field.errors import DatasetError
+from aqr_field.field.camera import CLASS_NAMES
 
 __all__ = [
     "DATA_YAML",
@@ -26,6 +28,9 @@ __all__ = [
     "image_relpath",
     "label_relpath",
     "read_index",
+    "record_problems",
+    "member_path",
+    "short_repr",
     "read_data_yaml",
     "data_yaml_document",
 ]
@@ -35,6 +40,8 @@ INDEX = "index.jsonl"
 SPLITS = ("train", "val")
 SOURCES = ("scout", "capture", "orbit")  # flight phase that took a frame
 FRAME_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+# the only paths an index may name: a file directly in one split folder, no "..", not absolute
+_MEMBER = re.compile(r"^(images|labels)/(train|val)/[A-Za-z0-9][A-Za-z0-9._-]{0,140}$")
 INDEX_VERSION = 1
 
 
@@ -56,32 +63,128 @@ def label_relpath(split: str, frame_id: str) -> str:
     return f"labels/{split}/{frame_id}.txt"
 
 
-def read_index(root: Path, *, drop_torn_tail: bool = True) -> list[dict]:
+def record_problems(record: dict) -> list[str]:
+    """What is wrong with one index record's fields, one phrase each (empty: none).
+
+    Every reader relies on these types (a string ``aqr`` broke ``stats``, a list
+    ``frame_id`` broke ``check``), so they are checked once, here, for all of them.
+    """
+    problems = []
+    frame_id = record.get("frame_id")
+    if not isinstance(frame_id, str) or not FRAME_ID_PATTERN.match(frame_id):
+        problems.append(f"frame_id {frame_id!r} is not 1-128 letters, digits, '.', '_' or '-'")
+    split = record.get("split")
+    if split not in SPLITS:
+        problems.append(f"split {split!r} is not train or val")
+    if record.get("source") not in SOURCES:
+        problems.append(f"source {record.get('source')!r} is not one of {', '.join(SOURCES)}")
+    aqr = record.get("aqr")
+    if not _is_number(aqr) or not 0.0 <= aqr <= 4.0:
+        problems.append(f"aqr {aqr!r} is not a number in [0, 4]")
+    if not isinstance(record.get("projected"), bool):
+        problems.append(f"projected {record.get('projected')!r} is not true/false")
+    boxes = record.get("boxes")
+    if not isinstance(boxes, list):
+        problems.append("boxes is not a list")
+    else:
+        for k, box in enumerate(boxes):
+            if not (isinstance(box, list) and len(box) >= 5 and isinstance(box[0], int)
+                    and not isinstance(box[0], bool) and 0 <= box[0] < len(CLASS_NAMES)
+                    and all(_is_number(v) for v in box[1:5])):
+                top = len(CLASS_NAMES) - 1
+                problems.append(f"boxes[{k}] {short_repr(box)} is not [class 0-{top}, cx, cy, "
+                                "w, h, ...]")
+                break
+    counts = record.get("class_counts")
+    if counts is not None and not (
+        isinstance(counts, dict) and all(isinstance(n, int) for n in counts.values())
+    ):
+        problems.append(f"class_counts {short_repr(counts)} is not a mapping of counts")
+    image, label = record.get("image"), record.get("label")
+    if (image is None) != (label is None):
+        problems.append("image and label must both be set or both be null")
+    for key, rel in (("image", image), ("label", label)):
+        if rel is not None and (problem := _member_problem(key, rel, split)):
+            problems.append(problem)
+    return problems
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def short_repr(value: object) -> str:
+    """``repr`` cut to 60 characters: a bad value shown in one line, however large."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _member_problem(key: str, rel: object, split: object) -> str | None:
+    """Why an index path cannot be a file of this dataset (None when it can)."""
+    m = _MEMBER.match(rel) if isinstance(rel, str) else None
+    if m is None:
+        return (f"{key} {short_repr(rel)} is not a path {key}s/{{train,val}}/NAME inside the "
+                "dataset")
+    if m.group(1) != f"{key}s":
+        return f"{key} {rel!r} is not under {key}s/"
+    if m.group(2) != split:
+        return f"{key} {rel} is not in split {split!r}"
+    if key == "label" and not rel.endswith(".txt"):
+        return f"label {rel!r} is not a .txt file"
+    return None
+
+
+def member_path(root: Path, rel: str) -> Path:
+    """``root / rel`` for a path an index names, refused unless it stays inside ``root``.
+
+    The index's paths are checked by :func:`record_problems` (no ``..``, not absolute);
+    this also refuses a symlinked folder or file that leads out of the dataset.
+    """
+    root = Path(root).resolve()
+    path = (root / rel).resolve()
+    if not path.is_relative_to(root):
+        raise DatasetError(f"{root / INDEX}: {rel} leads outside the dataset (to {path}); "
+                           "refusing to read it")
+    return path
+
+
+def read_index(root: Path, *, drop_torn_tail: bool = True, strict: bool = True) -> list[dict]:
     """Every frame record of ``root/index.jsonl``, in the order written.
 
     A last line without its newline is the torn tail of a write a crash interrupted (its
     files may exist, but the frame was never committed); it is skipped when
-    ``drop_torn_tail``. Any other unreadable line is a ``DatasetError`` naming its number.
+    ``drop_torn_tail``. A line that is not a JSON object with a ``frame_id`` is a
+    ``DatasetError`` naming its number; with ``strict`` so is a record whose fields are
+    malformed (:func:`record_problems`; ``dataset check`` lists them all instead).
+    The file is read line by line, so its size costs only the records it holds.
     """
     path = Path(root) / INDEX
     if not path.exists():
         return []
-    text = path.read_text(encoding="utf-8")
-    lines = text.split("\n")
-    torn = lines.pop()  # "" when the file ends with a newline
     records = []
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise DatasetError(f"{path}: line {number} is not JSON ({err.msg})") from None
-        if not isinstance(record, dict) or "frame_id" not in record:
-            raise DatasetError(f"{path}: line {number} has no frame_id")
-        records.append(record)
-    if torn.strip() and not drop_torn_tail:
-        raise DatasetError(f"{path}: last line {len(lines) + 1} is incomplete (torn write)")
+    torn = False
+    with open(path, "rb") as f:
+        for number, raw in enumerate(f, start=1):
+            if not raw.endswith(b"\n"):
+                torn = bool(raw.strip())
+                break
+            if not raw.strip():
+                continue
+            try:
+                record = json.loads(raw)
+            except (json.JSONDecodeError, UnicodeDecodeError) as err:
+                reason = getattr(err, "msg", None) or "not UTF-8"
+                raise DatasetError(f"{path}: line {number} is not JSON ({reason})") from None
+            except RecursionError:
+                raise DatasetError(f"{path}: line {number} is nested too deeply") from None
+            if not isinstance(record, dict) or "frame_id" not in record:
+                raise DatasetError(f"{path}: line {number} has no frame_id")
+            if strict and (problems := record_problems(record)):
+                raise DatasetError(f"{path}: line {number}: {problems[0]} (`aqr-fly dataset "
+                                   f"check {root}` lists every problem)")
+            records.append(record)
+    if torn and not drop_torn_tail:
+        raise DatasetError(f"{path}: last line {number} is incomplete (torn write)")
     return records
 
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from aqr_field.atomic_io import write_atomic
-from aqr_field.dataset.layout import read_index
+from aqr_field.dataset.layout import member_path, read_index
 from aqr_field.errors import DatasetError
 
 __all__ = [
@@ -67,7 +67,7 @@ def contact_sheet(root: Path, records: list[dict], cols: int = 6, thumb_w: int =
     rows = -(-len(records) // cols)
     sheet = np.full((rows * cell_h, min(cols, len(records)) * thumb_w, 3), 32, np.uint8)
     for k, record in enumerate(records):
-        image = cv2.imread(str(Path(root) / record["image"]), cv2.IMREAD_COLOR)
+        image = cv2.imread(str(member_path(root, record["image"])), cv2.IMREAD_COLOR)
         if image is None:
             raise DatasetError(f"{record['image']}: unreadable image")
         scale = min(thumb_w / image.shape[1], thumb_h / image.shape[0])

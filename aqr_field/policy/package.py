@@ -39,6 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from aqr_field import __version__
 from aqr_field.atomic_io import write_atomic
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import PackageError, PolicyError
 from aqr_field.mission import load_mission
 from aqr_field.policy import signing
@@ -180,15 +181,11 @@ def load_package(
     """
     p = Path(path)
     try:
-        if p.is_dir():
-            raise PackageError(f"{p}: is a folder, expected a {PACKAGE_SUFFIX} file")
-        size = p.stat().st_size
-        if size > MAX_PACKAGE_BYTES:
-            raise PackageError(
-                f"{p}: {size} bytes, over the {MAX_PACKAGE_BYTES}-byte package limit; refusing"
-            )
-        with open(p, "rb") as fh:
-            data = fh.read(MAX_PACKAGE_BYTES + 1)
+        data = read_bounded(p, MAX_PACKAGE_BYTES)
+    except IsADirectoryError:
+        raise PackageError(f"{p}: is a folder, expected a {PACKAGE_SUFFIX} file") from None
+    except FileRefused as err:
+        raise PackageError(f"{p}: {err}; refusing to read it as a policy package") from None
     except OSError as err:
         raise PackageError(f"{p}: cannot read policy package ({err.strerror or err})") from None
     return load_package_bytes(data, str(p), public_key, require_signature)

@@ -19,9 +19,9 @@ Values are written rounded to a common step at the table's scale: three signific
 digits of its largest magnitude, or more when needed so that every state's greedy
 action and the ten best cells' order survive the rounding. Trained tables hold far
 less real precision than that (alpha = 0.1 updates), and it keeps 500 values near
-3.5 KB. The loader accepts any finite numbers. Loading never trusts the file: every problem raises
-``PolicyError`` with one line naming the file and the field (``q.json: values[3][2]:
-not a finite number``).
+3.5 KB. The loader accepts finite numbers within +-``MAX_ABS_VALUE`` (1e6). Loading
+never trusts the file: every problem raises ``PolicyError`` with one line naming the
+file and the field (``q.json: values[3][2]: not a finite number``).
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from aqr_field.atomic_io import write_atomic
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import ConfigError, PolicyError
 
 __all__ = [
@@ -51,6 +52,10 @@ FORMAT_VERSION = 1
 ACTIONS = ("N", "S", "E", "W", "INSPECT")
 INDEX_RULE = "s = row * cols + col"
 MAX_FILE_BYTES = 1 << 20  # a 10x10 table is ~3 KB; refuse to parse anything absurd
+# |Q| <= max |reward| / (1 - gamma): rewards are +1 per positive found (a few hundred at
+# most in one step) and -1 at worst, gamma 0.9, so trained values stay within a few
+# thousand; +-1e308 overflows the value range (max - min) the routes normalise by
+MAX_ABS_VALUE = 1e6
 _MIN_DIGITS, _MAX_DIGITS = 3, 8  # significant digits at the table's scale when writing
 _PRESERVED_TOP = 10  # this many best cells keep their order through rounding
 
@@ -101,6 +106,12 @@ class ScoutQTable:
         if not np.all(np.isfinite(values)):
             s, a = np.argwhere(~np.isfinite(values))[0]
             raise PolicyError(f"values[{s}][{a}]: not a finite number")
+        if np.any(np.abs(values) > MAX_ABS_VALUE):
+            s, a = np.argwhere(np.abs(values) > MAX_ABS_VALUE)[0]
+            raise PolicyError(
+                f"values[{s}][{a}]: {values[s, a]:.3g} is beyond the +-{MAX_ABS_VALUE:g} a scout "
+                "Q-value can reach; not a trained table"
+            )
         values.setflags(write=False)
         self.values = values
         self.cols = int(cols)
@@ -216,13 +227,9 @@ class ScoutQTable:
         """Read and validate a Q-table file; any problem raises ``PolicyError``."""
         path = Path(path)
         try:
-            size = path.stat().st_size
-            if size > MAX_FILE_BYTES:
-                raise PolicyError(
-                    f"{path}: {size} bytes is too large for a scout Q-table (limit "
-                    f"{MAX_FILE_BYTES})"
-                )
-            data = path.read_bytes()
+            data = read_bounded(path, MAX_FILE_BYTES)
+        except FileRefused as err:
+            raise PolicyError(f"{path}: {err}; refusing to read it as a scout Q-table") from None
         except OSError as err:
             raise PolicyError(f"{path}: cannot read ({err.strerror or err})") from None
         try:
