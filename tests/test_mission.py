@@ -207,5 +207,5 @@ def test_the_loader_refuses_a_file_over_the_cap(tmp_path):
 
     path = tmp_path / "big.yaml"
     path.write_bytes(b"#" * (MAX_FILE_BYTES + 1))
-    with pytest.raises(MissionError, match=r"over the 1048576-byte limit; a mission file is a small YAML file"):
+    with pytest.raises(MissionError, match=r"over the 1048576-byte limit; a mission file is a"):
         load_mission(path)

@@ -7,10 +7,20 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import aqr_field.training  # noqa: F401  (registers aqr_field/Scout-v0)
 from aqr_field.training.scout_env import ScoutEnv, VecScoutEnv, cell_centres
 from sim_backend.plantation import generate_plantation
 from sim_backend.sensor import ScoutSensor
+
+
+def test_import_aqr_field_registers_the_env_without_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, gymnasium, aqr_field; env = gymnasium.make('aqr_field/Scout-v0'); "
+            "env.reset(seed=0); print(env.action_space.n, 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True).stdout
+    assert out.split() == ["5", "False"]
 
 
 def test_check_env_passes_on_the_registered_env():

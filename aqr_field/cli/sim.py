@@ -9,12 +9,13 @@ Several drones: ``--count N`` (sysids and ports counting up from ``--sysid`` and
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 from aqr_field.cli.argtypes import number_between, whole_number
 from aqr_field.errors import ConfigError
 from sim_backend.mavlink_autopilot import COMMAND_NAMES, MavlinkSimServer
-from sim_backend.mavlink_params import PX4_PARAMS
+from sim_backend.mavlink_params import INT32, PX4_PARAMS
 from sim_backend.wind import Wind
 from sim_backend.world import World
 
@@ -55,9 +56,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--speed", type=number_between(0.01, 100), default=1.0, help="sim speed x wall clock (1)"
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed of wind and GPS noise")
+    p.add_argument(
+        "--seed", type=whole_number(0), default=0, help="random seed of wind and GPS noise"
+    )
     p.add_argument("--wind", type=number_between(0, 30), default=0.0, help="mean wind, m/s (0)")
-    p.add_argument("--wind-from", type=float, default=270.0, help="wind from bearing, deg (270)")
+    p.add_argument(
+        "--wind-from", type=number_between(0, 360), default=270.0, help="wind from bearing, deg"
+    )
     p.add_argument("--gusts", type=number_between(0, 10), default=0.0, help="gust sigma, m/s (0)")
     p.add_argument("--gps-sigma", type=number_between(0, 50), default=1.0, help="GPS noise, m (1)")
     p.add_argument("--no-gimbal", action="store_true", help="drones without a pitch gimbal")
@@ -93,6 +98,8 @@ def _fault(text: str) -> tuple[float, float]:
         at, value = (float(x) for x in parts)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected AT:VALUE (two numbers), got '{text}'") from None
+    if not (math.isfinite(at) and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"AT and VALUE must be finite numbers, got '{text}'")
     if at < 0 or value < 0:
         raise argparse.ArgumentTypeError(f"AT and VALUE must not be negative, got '{text}'")
     return at, value
@@ -107,9 +114,16 @@ def _param(text: str) -> tuple[str, float]:
             f"unknown parameter '{name}' (known: {', '.join(sorted(known))})"
         )
     try:
-        return name, float(value)
+        number = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{name}: expected a number, got '{value}'") from None
+    if not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"{name}: expected a finite number, got '{value}'")
+    spec = next(s for s in PX4_PARAMS if s.name == name)
+    if spec.kind == INT32 and not (number.is_integer() and -(2**31) <= number < 2**31):
+        raise argparse.ArgumentTypeError(f"{name}: an INT32 parameter, expected a whole "
+                                         f"number, got '{value}'")
+    return name, number
 
 
 def run(args: argparse.Namespace) -> int:

@@ -88,12 +88,13 @@ def record_problems(record: dict) -> list[str]:
         problems.append("boxes is not a list")
     else:
         for k, box in enumerate(boxes):
-            if not (isinstance(box, list) and len(box) >= 5 and isinstance(box[0], int)
-                    and not isinstance(box[0], bool) and 0 <= box[0] < len(CLASS_NAMES)
-                    and all(_is_number(v) for v in box[1:5])):
+            if not (isinstance(box, list) and len(box) == 6 and _is_int(box[0])
+                    and 0 <= box[0] < len(CLASS_NAMES)
+                    and all(_is_number(v) for v in box[1:5])
+                    and (box[5] is None or _is_int(box[5]))):
                 top = len(CLASS_NAMES) - 1
                 problems.append(f"boxes[{k}] {short_repr(box)} is not [class 0-{top}, cx, cy, "
-                                "w, h, ...]")
+                                "w, h, plant id or null]")
                 break
     counts = record.get("class_counts")
     if counts is not None and not (
@@ -107,6 +108,10 @@ def record_problems(record: dict) -> list[str]:
         if rel is not None and (problem := _member_problem(key, rel, split)):
             problems.append(problem)
     return problems
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def _is_number(value: object) -> bool:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from aqr_field.errors import ConfigError
 from aqr_field.policy.capture_net import CAPTURE
 
 __all__ = ["JOURNAL", "TELEMETRY", "Journal", "ResumeState", "TelemetryCsv", "read_journal"]
@@ -107,34 +108,48 @@ class ResumeState:
 
     @classmethod
     def from_events(cls, events: Iterable[dict]) -> ResumeState:
+        """The state after ``events``; ``ConfigError`` names the first malformed one (a
+        journal edited or written by something else cannot be resumed from)."""
         s = cls()
-        for e in events:
-            ev = e.get("ev")
-            if ev == "route":
-                s.route_start = (int(e["start"][0]), int(e["start"][1]))
-            elif ev == "scout_step":
-                s.scout_steps_done = max(s.scout_steps_done, int(e["index"]) + 1)
-            elif ev == "detection":
-                s.detected.update(int(p) for p in e["plants"])
-                s.detections.append((e.get("cell"), [int(p) for p in e["plants"]]))
-            elif ev == "capture_step":
-                s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
-                s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
-                if e.get("action") == CAPTURE:
-                    s.captured_sub_cells.add(s.capture_sub_cell)
-            elif ev == "region":
-                s.region = e
-            elif ev == "orbit_done":
-                s.orbited.add(int(e["plant"]))
-            elif ev == "frame":
-                s.frames[str(e["frame_id"])] = e
-            elif ev == "phase_done":
-                s.phases_done.add(str(e["phase"]))
-            elif ev == "run_end":
-                s.finished = True
-            elif ev == "resume":
-                s.resumes += 1
+        for number, e in enumerate(events, start=1):
+            if not isinstance(e, dict) or not isinstance(e.get("ev"), str):
+                raise ConfigError(f"{JOURNAL}: event {number} is not an object with an 'ev' "
+                                  "name; this run cannot be resumed")
+            try:
+                s._apply(e)
+            except (KeyError, TypeError, ValueError, IndexError, OverflowError) as err:
+                why = f"{err.args[0]!r} missing" if isinstance(err, KeyError) else str(err)
+                raise ConfigError(f"{JOURNAL}: event {number} ({e['ev']}) is malformed: "
+                                  f"{why[:120]}; this run cannot be resumed") from None
         return s
+
+    def _apply(self, e: dict) -> None:
+        """Fold one event into the state."""
+        s, ev = self, e["ev"]
+        if ev == "route":
+            s.route_start = (int(e["start"][0]), int(e["start"][1]))
+        elif ev == "scout_step":
+            s.scout_steps_done = max(s.scout_steps_done, int(e["index"]) + 1)
+        elif ev == "detection":
+            s.detected.update(int(p) for p in e["plants"])
+            s.detections.append((e.get("cell"), [int(p) for p in e["plants"]]))
+        elif ev == "capture_step":
+            s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
+            s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
+            if e.get("action") == CAPTURE:
+                s.captured_sub_cells.add(s.capture_sub_cell)
+        elif ev == "region":
+            s.region = e
+        elif ev == "orbit_done":
+            s.orbited.add(int(e["plant"]))
+        elif ev == "frame":
+            s.frames[str(e["frame_id"])] = e
+        elif ev == "phase_done":
+            s.phases_done.add(str(e["phase"]))
+        elif ev == "run_end":
+            s.finished = True
+        elif ev == "resume":
+            s.resumes += 1
 
 
 TELEMETRY_COLUMNS = (
