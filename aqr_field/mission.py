@@ -28,9 +28,11 @@ from pydantic import (
     model_validator,
 )
 from pydantic_core import PydanticCustomError
+from shapely.geometry import Polygon
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import MissionError
-from aqr_field.field.geo import Geofence, GridMap
+from aqr_field.field.geo import Geofence, GridMap, fence_polygon_problem
 
 __all__ = [
     "Altitudes",
@@ -381,12 +383,17 @@ class Mission(_Section):
                                     "coordinates")
         if self.geofence.polygon is not None:
             fence = self._geofence_over(grid)
-            corners = [grid.geodetic_to_enu(lat, lon) for lat, lon in grid.field_corners()]
-            outside = [i for i, (e, n, _) in enumerate(corners)
-                       if fence.distance_inside_m(float(e), float(n)) < 0]
-            if outside:
-                raise _problem("geofence.polygon", f"does not contain the field (corner "
-                                                   f"{outside[0]} of the field is outside)")
+            problem = fence_polygon_problem(fence.polygon_enu)
+            if problem is not None:
+                raise _problem("geofence.polygon", problem)
+            corners = [grid.geodetic_to_enu(lat, lon)[:2] for lat, lon in grid.field_corners()]
+            outside = fence.outside_part(Polygon([(float(e), float(n)) for e, n in corners]))
+            if outside is not None:
+                p = outside.representative_point()
+                raise _problem("geofence.polygon", f"does not contain the field "
+                                                   f"({outside.area:.0f} m^2 of it is outside, "
+                                                   f"e.g. at {p.x:.1f} m east, {p.y:.1f} m "
+                                                   "north of the field's origin)")
         return self
 
     # ------------------------------------------------------------------ derived
@@ -464,18 +471,7 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission file; ``MissionError`` lists every problem found."""
     path = Path(path)
-    try:
-        if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
-            raise MissionError(f"{path}: {path.stat().st_size} bytes is too big for a mission "
-                               f"file (limit {MAX_FILE_BYTES}); refusing to parse it")
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MissionError(f"{path}: no such mission file") from None
-    except IsADirectoryError:
-        raise MissionError(f"{path}: is a folder, not a mission file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
-        raise MissionError(f"{path}: cannot read the mission file: {reason}") from None
+    text = _read_mission_text(path)
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as err:
@@ -492,6 +488,27 @@ def load_mission(path: str | Path) -> Mission:
         raise MissionError([f"{path}: {line}" for line in _problem_lines(err)]) from None
     mission._source = path.resolve()
     return mission
+
+
+def _read_mission_text(path: Path) -> str:
+    """The file's text: a regular file of at most ``MAX_FILE_BYTES``, UTF-8."""
+    try:
+        raw = read_bounded(path, MAX_FILE_BYTES)
+    except FileNotFoundError:
+        raise MissionError(f"{path}: no such mission file") from None
+    except IsADirectoryError:
+        raise MissionError(f"{path}: is a folder, not a mission file") from None
+    except FileRefused as err:
+        raise MissionError(f"{path}: {err}; a mission file is a small YAML file (limit "
+                           f"{MAX_FILE_BYTES} bytes); refusing to read it") from None
+    except OSError as err:
+        raise MissionError(f"{path}: cannot read the mission file: "
+                           f"{err.strerror or err}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise MissionError(f"{path}: cannot read the mission file: not UTF-8 text "
+                           f"(byte {err.start})") from None
 
 
 def _yaml_problem(err: yaml.YAMLError) -> str:
