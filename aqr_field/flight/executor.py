@@ -208,6 +208,13 @@ class MissionExecutor:
                 )
             if agent.gps_info is not None and agent.gps_info.fix_type < 3:
                 raise VehicleError(f"{agent.name}: no 3-D GPS fix")
+            s = agent.state
+            if not self.resume and (s.armed or s.in_air):
+                raise VehicleError(
+                    f"{agent.name}: the vehicle is already {'flying' if s.in_air else 'armed'} "
+                    f"(mode {s.flight_mode}); another program may be flying it. Not taking "
+                    "it over (land and disarm it first, or --resume the run that flew it)"
+                )
         journal.write(
             "preflight_ok",
             time_s=self._now(),

@@ -148,14 +148,23 @@ class FlightAgent:
                 )
             )
         self._tasks.append(asyncio.create_task(self._monitor(), name=f"{self.name}-monitor"))
-        # the first fix and battery reading, bounded
+        # the first fix, battery reading and armed / in-air / mode state, bounded: no
+        # command goes out before the vehicle has said whether it is already flying
         deadline = self.clock.now() + timeout_s
-        while (self.last_fix is None or self.battery is None) and self.clock.now() < deadline:
+        while self._missing_telemetry() and self.clock.now() < deadline:
             await self.clock.sleep(0.1)
-        if self.last_fix is None or self.battery is None:
+        if missing := self._missing_telemetry():
             raise VehicleError(
-                f"{self.name}: no position or battery telemetry within {timeout_s:g} s"
+                f"{self.name}: no {' or '.join(missing)} telemetry within {timeout_s:g} s"
             )
+
+    def _missing_telemetry(self) -> list[str]:
+        wanted = {
+            "position": self.last_fix,
+            "battery": self.battery,
+            "armed/in-air/mode": self.state,
+        }
+        return [name for name, value in wanted.items() if value is None]
 
     async def stop(self) -> None:
         for t in self._tasks:

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from aqr_field.errors import VehicleError
+
 TELEMETRY_QUEUE = 256  # values a stream subscriber may fall behind before losing the oldest
 
 
@@ -179,6 +181,19 @@ class Vehicle(abc.ABC):
         Not abstract: a backend that cannot set it keeps the autopilot's own cruise speed.
         """
         return None
+
+    has_params = False  # whether get_param / set_param reach an autopilot (PX4 names)
+
+    async def get_param(self, name: str, integer: bool) -> float:
+        """An autopilot parameter's value (INT32 when ``integer``, else REAL32)."""
+        raise VehicleError(f"{self.name}: this backend has no autopilot parameters")
+
+    async def set_param(self, name: str, value: float, integer: bool) -> None:
+        raise VehicleError(f"{self.name}: this backend has no autopilot parameters")
+
+    def library_log(self) -> list[dict]:
+        """The flight library's own log lines, counted by kind (``mavsdk_log``); none here."""
+        return []
 
     @abc.abstractmethod
     async def set_gimbal_pitch(self, pitch_deg: float) -> None: ...

@@ -23,9 +23,9 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectio
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.camera import CameraAsync
 from mavsdk.asyncio.plugins.gimbal import GimbalAsync
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.exceptions import MavsdkError
-from mavsdk.logging import LogLevel, log_subscribe
 from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
@@ -43,6 +43,8 @@ from aqr_field.vehicles.base import (
     Velocity,
     WallClock,
 )
+from aqr_field.vehicles.connection_lock import ConnectionLock, lock_connection
+from aqr_field.vehicles.mavsdk_log import TALLY, route_mavsdk_logs
 
 log = logging.getLogger(__name__)
 
@@ -56,9 +58,6 @@ STATUS_TEXT_FRESH_S = 2.0
 _SILENT_RESULTS = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
 # MAVSDK flight-mode names -> the names every backend reports (PX4's short names)
 _MODE_NAMES = {"RETURN_TO_LAUNCH": "RTL"}
-
-_log_routed = False
-
 
 class ScaledWallClock(Clock):
     """Wall time times ``speed``: the clock of a simulator running ``speed`` x real time.
@@ -85,28 +84,6 @@ class ScaledWallClock(Clock):
         await asyncio.sleep(max(0.0, seconds) / self.speed)
 
 
-def route_mavsdk_logs() -> None:
-    """Send the C++ library's log lines to Python logging (``mavsdk`` logger), not stdout."""
-    global _log_routed
-    if _log_routed:
-        return
-
-    levels = {
-        LogLevel.DEBUG: logging.DEBUG,
-        LogLevel.INFO: logging.INFO,
-        LogLevel.WARN: logging.WARNING,
-        LogLevel.ERROR: logging.ERROR,
-    }
-    mavsdk_log = logging.getLogger("mavsdk")
-
-    def handler(level, message, _file, _line) -> bool:
-        mavsdk_log.log(levels.get(level, logging.INFO), "%s", message)
-        return True  # suppress MAVSDK's own printing
-
-    log_subscribe(handler)
-    _log_routed = True
-
-
 class MavsdkVehicle(StreamingVehicle):
     """A PX4 autopilot (real, SITL, or ``aqr-fly sim serve``) reached through MAVSDK.
 
@@ -129,6 +106,8 @@ class MavsdkVehicle(StreamingVehicle):
         ``WallClock`` (default; real vehicles, PX4 SITL at real time) or
         ``ScaledWallClock(speed)`` for a sim autopilot running faster than real time.
     """
+
+    has_params = True
 
     def __init__(
         self,
@@ -175,11 +154,14 @@ class MavsdkVehicle(StreamingVehicle):
         self._captures: asyncio.Queue | None = None
         self._noted: set[str] = set()
         self.status_texts: collections.deque[tuple[float, str]] = collections.deque(maxlen=50)
+        self._state_heard: set[str] = set()  # armed, in-air, mode: each reported at least once
+        self._lock: ConnectionLock | None = None
 
     # ------------------------------------------------------------- connection
     async def connect(self, timeout_s: float) -> None:
-
         route_mavsdk_logs()
+        # before binding the port: a second aqr-fly on it would silently take the vehicle
+        self._lock = lock_connection(self.connection_url, self.name)
         self._mavsdk = Mavsdk(
             Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         )
@@ -202,6 +184,7 @@ class MavsdkVehicle(StreamingVehicle):
         self.action = ActionAsync(system)
         self.telemetry = TelemetryAsync(system)
         self.gimbal = GimbalAsync(system)
+        self.param = ParamAsync(system)
         t = self.telemetry
         self._spawn("position", t.subscribe_position(), self._on_position)
         self._spawn("velocity", t.subscribe_velocity_ned(), self._on_velocity)
@@ -282,23 +265,30 @@ class MavsdkVehicle(StreamingVehicle):
         self._hdop = float(raw.hdop)
 
     def _publish_state(self) -> None:
+        # nothing until armed, in-air and mode have each been reported: a default
+        # "disarmed, on the ground" would let a run command a vehicle already flying
+        if len(self._state_heard) < 3:
+            return
         self._streams["state"].publish(
             VehicleState(self.clock.now(), self._armed, self._in_air, self._mode)
         )
 
     def _on_armed(self, armed: bool) -> None:
-        if armed != self._armed:
+        if armed != self._armed or "armed" not in self._state_heard:
+            self._state_heard.add("armed")
             self._armed = bool(armed)
             self._publish_state()
 
     def _on_in_air(self, in_air: bool) -> None:
-        if in_air != self._in_air:
+        if in_air != self._in_air or "in-air" not in self._state_heard:
+            self._state_heard.add("in-air")
             self._in_air = bool(in_air)
             self._publish_state()
 
     def _on_flight_mode(self, mode: Any) -> None:
         name = _MODE_NAMES.get(mode.name, mode.name)
-        if name != self._mode:
+        if name != self._mode or "mode" not in self._state_heard:
+            self._state_heard.add("mode")
             self._mode = name
             self._publish_state()
 
@@ -417,6 +407,20 @@ class MavsdkVehicle(StreamingVehicle):
     async def set_speed(self, ground_speed_m_s: float) -> None:
         """Cruise speed of the following gotos (MAV_CMD_DO_CHANGE_SPEED)."""
         await self._command("set speed", lambda: self.action.set_current_speed(ground_speed_m_s))
+
+    async def get_param(self, name: str, integer: bool) -> float:
+        get = self.param.get_param_int if integer else self.param.get_param_float
+        return float(await self._command(f"read {name}", lambda: get(name)))
+
+    async def set_param(self, name: str, value: float, integer: bool) -> None:
+        if integer:
+            await self._command(f"set {name}", lambda: self.param.set_param_int(name, int(value)))
+        else:
+            await self._command(f"set {name}", lambda: self.param.set_param_float(name, value))
+
+    def library_log(self) -> list[dict]:
+        """MAVSDK's log lines so far, counted by kind (one tally for the process)."""
+        return TALLY.snapshot()
 
     async def hold(self) -> None:
         await self._command("hold", lambda: self.action.hold())
@@ -557,3 +561,6 @@ class MavsdkVehicle(StreamingVehicle):
             self._mavsdk.destroy()
             self._mavsdk = None
         self._system = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
