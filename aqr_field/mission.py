@@ -207,6 +207,9 @@ class SafetySpec(_Section):
     min_clearance_m: NonNegativeFloat = 0.5
     link_loss_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     command_retries: Annotated[int, Field(ge=0, le=20)] = 3
+    # the autopilot's own failsafe parameters (NAV_DLL_ACT, GF_ACTION, ...): ``set`` them
+    # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
+    autopilot_failsafes: Literal["set", "check"] = "set"
 
 
 # ---------------------------------------------------------------------------- vehicles

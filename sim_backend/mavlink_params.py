@@ -37,7 +37,8 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_LAND_SPEED", REAL32, 0.7, "landing descent rate, m/s"),
     ParamSpec("RTL_RETURN_ALT", REAL32, 20.0, "return altitude above home, m"),
     ParamSpec("COM_DISARM_LAND", REAL32, 2.0, "auto-disarm this long after landing, s"),
-    ParamSpec("NAV_DLL_ACT", INT32, 2, "link-loss action: 0 off, 1 hold, 2 return, 3 land"),
+    # PX4's default, as PX4 SITL showed: no link-loss action until a client sets one
+    ParamSpec("NAV_DLL_ACT", INT32, 0, "link-loss action: 0 off, 1 hold, 2 return, 3 land"),
     ParamSpec("COM_DL_LOSS_T", INT32, 10, "link-loss timeout (no GCS heartbeat), s"),
     ParamSpec("COM_FAIL_ACT_T", REAL32, 5.0, "hold this long before a failsafe action, s"),
     ParamSpec("COM_LOW_BAT_ACT", INT32, 3, "battery action: 0 warn, 2 land, 3 return then land"),

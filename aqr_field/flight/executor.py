@@ -18,13 +18,16 @@ import asyncio
 import contextlib
 import math
 import signal
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from aqr_field.dataset.layout import read_index
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
 from aqr_field.field.camera import Camera
+from aqr_field.flight.autopilot_params import AutopilotParam, apply_params, failsafe_params
 from aqr_field.flight.capture_phase import run_capture
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.coordinator import HANDOVER_WAIT_S, Coordinator
@@ -48,6 +51,10 @@ __all__ = ["MissionExecutor", "preflight_plan"]
 
 MIN_ARM_BATTERY_MARGIN = 0.10  # above the reserve, or the vehicle does not take off
 CONNECT_TIMEOUT_S = 30.0
+
+
+def _to_stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 def preflight_plan(mission: Mission, package: PolicyPackage) -> list[str]:
@@ -108,6 +115,8 @@ class MissionExecutor:
         camera: Camera | None = None,
         handover_wait_s: float = HANDOVER_WAIT_S,
         max_flight_s: float | None = None,
+        extra_params: list[AutopilotParam] | None = None,
+        notify: Callable[[str], None] | None = None,
     ):
         self.mission = mission
         self.package = package
@@ -119,6 +128,8 @@ class MissionExecutor:
         self.camera = camera
         self.handover_wait_s = handover_wait_s
         self.max_flight_s = max_flight_s  # None: the battery's capacity (flight-time guard)
+        self.extra_params = list(extra_params or [])  # e.g. PX4 SITL's battery simulation
+        self.notify = notify or _to_stderr  # what the operator must see, one line each
         self.agents: dict[str, FlightAgent] = {}
         self.ctx: RunContext | None = None
         self.interrupted = False
@@ -190,8 +201,11 @@ class MissionExecutor:
         for spec in self.mission.vehicles:
             vehicle = self.vehicles[spec.name]
             agent = FlightAgent(vehicle, spec.role, self.mission, grid, fence, journal, telemetry)
+            agent.notify = self.notify
             self.agents[spec.name] = agent
         await asyncio.gather(*(a.start(CONNECT_TIMEOUT_S) for a in self.agents.values()))
+        for agent in self.agents.values():
+            await self._autopilot_params(agent)
         reserve = self.mission.battery.reserve_frac
         for agent in self.agents.values():
             e, n = agent.home_enu
@@ -229,6 +243,24 @@ class MissionExecutor:
                 for a in self.agents.values()
             },
         )
+
+    async def _autopilot_params(self, agent: FlightAgent) -> None:
+        """Read (and with ``safety.autopilot_failsafes: set``, set) the autopilot's failsafe
+        parameters, journal them and show them, before anything arms; or refuse."""
+        vehicle = agent.vehicle
+        if not vehicle.has_params:
+            return  # the in-process sim: its failsafes are built from the mission itself
+        mode = self.mission.safety.autopilot_failsafes
+        wanted = failsafe_params(self.mission, getattr(vehicle.clock, "speed", 1.0))
+        records = await apply_params(vehicle, wanted + self.extra_params, mode == "set")
+        self.ctx.journal.write(
+            "autopilot_params", vehicle=agent.name, mode=mode, params=records, time_s=self._now()
+        )
+        shown = ", ".join(
+            f"{r['name']} {r['was']:g} -> {r['now']:g}" if r["set"] else f"{r['name']} {r['now']:g}"
+            for r in records
+        )
+        self.notify(f"{agent.name}: autopilot parameters ({mode}): {shown}")
 
     def _sim_settings(self) -> dict:
         """The simulator settings a resumed run must share (the same field and noise)."""
@@ -302,6 +334,8 @@ class MissionExecutor:
                 self.ctx.coordinator.scout_done()
         if agent.failsafe is not None:
             await agent.finish_failsafe()
+        if agent.airborne:
+            await agent.last_landing_attempt()
 
     async def _flight_time_guard(self, agent: FlightAgent) -> None:
         """The last bound on every wait of a flight: no flight outlasts its battery.
@@ -392,6 +426,10 @@ class MissionExecutor:
             if installed:
                 loop.remove_signal_handler(signal.SIGINT)
             for agent in self.agents.values():
+                # the run is ending on an error: nothing is left in the air without a try
+                if agent.airborne and not agent.landing_attempted:
+                    with contextlib.suppress(Exception):
+                        await agent.last_landing_attempt()
                 await agent.stop()
             if getattr(self, "_telemetry", None) is not None:
                 self._telemetry.close()

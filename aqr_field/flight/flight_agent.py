@@ -44,6 +44,12 @@ TELEMETRY_ROW_PERIOD_S = 1.0
 SETTLE_SPEED_M_S = 0.3  # above the autopilot velocity's own error (about 0.1 m/s per axis)
 SETTLE_FOR_S = 1.0
 ALT_TOLERANCE_M = 1.0
+LAND_SPEED_M_S = 0.7  # PX4's MPC_LAND_SPEED
+# after an outage, how long to wait for a state sent since (MAVSDK republishes it each
+# wall second: 10 s of a 10x sim)
+FRESH_STATE_WAIT_S = 15.0
+# modes an autopilot enters on its own failsafes (NAV_DLL_ACT, COM_LOW_BAT_ACT, GF_ACTION)
+AUTOPILOT_FAILSAFE_MODES = ("RTL", "LAND")
 
 
 class CommandFailed(VehicleError):
@@ -115,6 +121,8 @@ class FlightAgent:
         self._speed: float | None = None
         self.attitude: Any = None
         self._next_row = 0.0
+        self.notify: Callable[[str], None] = print  # the executor's operator channel
+        self.landing_attempted = False
 
     # ------------------------------------------------------------- lifecycle
     async def start(self, timeout_s: float = 30.0) -> None:
@@ -287,6 +295,11 @@ class FlightAgent:
     @property
     def in_air(self) -> bool:
         return bool(self.state and self.state.in_air)
+
+    @property
+    def airborne(self) -> bool:
+        """Armed, or in the air: not yet safely down and disarmed."""
+        return bool(self.state and (self.state.in_air or self.state.armed))
 
     @property
     def link_lost(self) -> bool:
@@ -522,13 +535,47 @@ class FlightAgent:
         self._safe_task = asyncio.create_task(self._safe_action(action), name=f"{self.name}-safe")
 
     async def _safe_action(self, action: str) -> None:
-        if action == "autopilot":  # link lost: the vehicle acts on its own (NAV_DLL_ACT)
+        """Run a failsafe's action. Link lost (``autopilot``): the vehicle acts on its own
+        (NAV_DLL_ACT, set at preflight) until the link is back, then the return is
+        commanded from here (a frozen or misconfigured autopilot may have done nothing).
+        An action whose every command failed (the link down meanwhile, most often) is
+        tried once more when the link is up."""
+        if action == "autopilot":
+            if not await self._recommand_after_outage():
+                return
+            action = "rtl"
+        if action == "follow":  # the autopilot's own failsafe (RTL or LAND) is under way
             return
         order = list(SAFE_ABORT_SEQUENCE)
         if action in order:
             order = order[order.index(action) :]
         elif action == "disarm":  # still on the ground (interrupted before the climb)
             order = ["disarm"]
+        # none obeyed: most often the link dropped meanwhile; once more when it is back
+        if not await self._first_obeyed(order) and action != "disarm":
+            if await self._recommand_after_outage():
+                await self._first_obeyed(order)
+
+    async def _recommand_after_outage(self) -> bool:
+        """Wait for the link; True (journalled) if the vehicle is still up and not landing."""
+        if not await self._link_back(self.return_timeout_s() + self.link.timeout_s):
+            return False
+        s = self.state
+        if not s.in_air or s.flight_mode == "LAND":
+            return False  # down already, or landing: nothing to add
+        self.journal.write(
+            "failsafe_recommand",
+            vehicle=self.name,
+            failsafe=self.failsafe,
+            action="rtl",
+            mode=s.flight_mode,
+            alt_rel_m=round(self.alt_rel_m, 2),
+            time_s=self.clock.now(),
+        )
+        return True
+
+    async def _first_obeyed(self, order: list[str]) -> bool:
+        """Command each action of ``order`` in turn until one is accepted; False if none."""
         for name in order:
             call = {
                 "rtl": self.vehicle.return_to_launch,
@@ -541,7 +588,7 @@ class FlightAgent:
                 self.journal.write(
                     "safe_action", vehicle=self.name, action=name, time_s=self.clock.now()
                 )
-                return
+                return True
             except CommandFailed as err:
                 self.journal.write(
                     "safe_action_failed",
@@ -550,6 +597,74 @@ class FlightAgent:
                     error=str(err),
                     time_s=self.clock.now(),
                 )
+        return False
+
+    async def _link_back(self, bound_s: float) -> bool:
+        """Wait (bounded) for the link, then for a vehicle state sent after it came back."""
+        deadline = self.clock.now() + bound_s
+        while self._link_lost and self.clock.now() < deadline:
+            await self.clock.sleep(0.5)
+        if self._link_lost:
+            return False
+        back = self.clock.now()
+        fresh_by = back + FRESH_STATE_WAIT_S
+        while self.state.time_s <= back and self.clock.now() < fresh_by:
+            await self.clock.sleep(0.2)
+        return True
+
+    async def last_landing_attempt(self) -> bool:
+        """The flight is over but the vehicle is still up: land it where it is, and if even
+        that fails, say so loudly (journal and operator), never silently."""
+        self.landing_attempted = True
+        s = self.state
+        self.journal.write(
+            "last_landing_attempt",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            mode=s.flight_mode if s else None,
+            in_air=bool(s and s.in_air),
+            alt_rel_m=round(self.alt_rel_m, 2),
+        )
+        in_air = bool(s and s.in_air)
+        name, call = ("land", self.vehicle.land) if in_air else ("disarm", self.vehicle.disarm)
+        try:
+            await self.command(name, call)
+        except CommandFailed as err:
+            self.journal.write(
+                "safe_action_failed",
+                vehicle=self.name,
+                action=name,
+                error=str(err),
+                time_s=self.clock.now(),
+            )
+        if await self.wait_landed(max(self.alt_rel_m, 0.0) / LAND_SPEED_M_S + 30.0):
+            self.phase = "landed"
+            self.journal.write(
+                "landed",
+                vehicle=self.name,
+                time_s=self.clock.now(),
+                enu=list(self.position),
+                after="last landing attempt",
+            )
+            return True
+        s = self.state
+        where = (
+            f"{'IN THE AIR' if s and s.in_air else 'ARMED'} at {self.alt_rel_m:.1f} m, "
+            f"mode {s.flight_mode if s else 'unknown'}"
+            + (", link lost" if self._link_lost else "")
+        )
+        self.journal.write(
+            "left_airborne",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            detail=where,
+            enu=list(self.position),
+        )
+        self.notify(
+            f"!!! {self.name} is STILL {where}: aqr-fly could not land it. "
+            "Take control now (RC or QGroundControl) !!!"
+        )
+        return False
 
     async def finish_failsafe(self) -> bool:
         """After a failsafe: wait for its action, then for the landing (bounded)."""
@@ -598,7 +713,8 @@ class FlightAgent:
                 "link_loss",
                 "autopilot",
                 f"no telemetry for {safety.link_loss_timeout_s:g} s: the vehicle "
-                f"returns on its own (NAV_DLL_ACT = {NAV_DLL_ACT})",
+                f"returns on its own (NAV_DLL_ACT = {NAV_DLL_ACT}, set at preflight); "
+                "the return is commanded again when the link is back",
             )
         if self.telemetry is not None and now >= self._next_row:
             self._next_row = now + TELEMETRY_ROW_PERIOD_S
@@ -606,6 +722,16 @@ class FlightAgent:
         if self._link_lost or not self.in_air or self.failsafe is not None:
             return
         if self.phase in ("takeoff", "return", "landed"):
+            return
+        mode = self.state.flight_mode
+        if mode in AUTOPILOT_FAILSAFE_MODES:
+            # not commanded by us (our own returns set a failsafe or the return phase first):
+            # the autopilot's own failsafe; follow it to the ground, do not fight it
+            self.trigger(
+                "autopilot_failsafe",
+                "follow",
+                f"the autopilot switched to {mode} on its own during the {self.phase} phase",
+            )
             return
         e, n = self.position
         if not self.fence.contains_enu(e, n, self.alt_rel_m):

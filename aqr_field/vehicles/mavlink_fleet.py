@@ -61,21 +61,17 @@ def _positives_near(plants: Plantation, position: Callable[[], tuple[float, floa
     return detect
 
 
-def _px4_params(mission: Mission, speed: float) -> dict[str, float]:
-    """The mission's speeds and safety limits as PX4 parameters of the sim autopilot.
+def _px4_params(mission: Mission) -> dict[str, float]:
+    """The mission's speeds and altitude ceiling as PX4 parameters of the sim autopilot.
 
-    COM_DL_LOSS_T is timed on the wall clock (GCS heartbeats come at 1 Hz of wall time),
-    so the mission's timeout is divided by ``speed``, but never below three heartbeats.
+    The failsafe parameters (NAV_DLL_ACT, COM_DL_LOSS_T, GF_ACTION, COM_LOW_BAT_ACT,
+    RTL_RETURN_ALT) are not set here: the executor's preflight sets them through MAVSDK,
+    as on a real PX4 (``flight.autopilot_params``), starting from PX4's defaults.
     """
-    link_loss_wall_s = max(3, round(mission.safety.link_loss_timeout_s / speed))
     return {
         "MPC_XY_CRUISE": mission.speeds.cruise_m_s,
         "MPC_Z_VEL_MAX_UP": mission.speeds.climb_m_s,
-        "RTL_RETURN_ALT": mission.altitudes.scout_m,
-        "COM_DL_LOSS_T": link_loss_wall_s,
-        "NAV_DLL_ACT": 2,
         "GF_MAX_VER_DIST": mission.geofence.max_alt_m,
-        "GF_ACTION": 3,
     }
 
 
@@ -94,7 +90,7 @@ def build_mavlink_sim_fleet(
         # PX4's link-loss failsafe lives in the endpoint (wall-clock link timer), not the drone
         drone.limits = dataclasses.replace(drone.limits, datalink_loss_s=None)
         port = free_udp_port()
-        server.add_vehicle(drone, sysid=sysid, port=port, params=_px4_params(mission, speed))
+        server.add_vehicle(drone, sysid=sysid, port=port, params=_px4_params(mission))
         vehicles[spec.name] = MavsdkVehicle(
             spec.name,
             f"udpin://127.0.0.1:{port}",

@@ -1,0 +1,93 @@
+"""The PX4 parameters a mission relies on: what they must be, read, set where asked, journalled.
+
+The executor's failsafes assume the autopilot acts on its own when it must (the link
+is gone, the battery is critical, the fence is crossed), so preflight reads PX4's
+failsafe parameters and, with ``safety.autopilot_failsafes: set`` (the default),
+sets those that differ; with ``check`` it refuses a vehicle whose values differ.
+PX4's defaults are not what a mission needs: ``NAV_DLL_ACT = 0`` (link loss: no
+action) and ``COM_LOW_BAT_ACT = 0`` (warn only), ``RTL_RETURN_ALT = 60`` m (above
+most fences). Under ``--backend sitl`` PX4's battery simulation is also set to drain
+over the mission's capacity (``SIM_BAT_DRAIN``) down to empty (``SIM_BAT_MIN_PCT``),
+so a rehearsal meets the low-battery failsafe where the flight would.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from aqr_field.errors import VehicleError
+
+__all__ = ["AutopilotParam", "apply_params", "failsafe_params", "sitl_battery_params"]
+
+MIN_LINK_LOSS_T_S = 3  # PX4 counts GCS heartbeats (1 Hz): fewer than three is a hair trigger
+
+
+@dataclass(frozen=True)
+class AutopilotParam:
+    """One parameter the run needs: PX4 name, INT32 or REAL32, value, and why."""
+
+    name: str
+    value: float
+    integer: bool
+    meaning: str
+
+
+def failsafe_params(mission: Any, time_scale: float = 1.0) -> list[AutopilotParam]:
+    """PX4's failsafes as the mission's own: return on link loss, low battery and fence breach.
+
+    ``time_scale`` is the vehicle's sim seconds per wall second (a sped-up MAVLink sim):
+    PX4 times the link loss on the wall clock, so the mission's timeout is divided by it.
+    """
+    link_s = max(MIN_LINK_LOSS_T_S, round(mission.safety.link_loss_timeout_s / time_scale))
+    return [
+        AutopilotParam("NAV_DLL_ACT", 2, True, "link loss: return (PX4 default 0: no action)"),
+        AutopilotParam("COM_DL_LOSS_T", link_s, True, "link-loss timeout, s"),
+        AutopilotParam("GF_ACTION", 3, True, "geofence breach: return"),
+        AutopilotParam("COM_LOW_BAT_ACT", 3, True, "battery: return when critical, land at empty"),
+        AutopilotParam(
+            "RTL_RETURN_ALT", mission.altitudes.scout_m, False, "return altitude: the scout's, m"
+        ),
+    ]
+
+
+def sitl_battery_params(mission: Any) -> list[AutopilotParam]:
+    """PX4 SITL's simulated battery drained over the mission's capacity, down to empty."""
+    return [
+        AutopilotParam(
+            "SIM_BAT_DRAIN", mission.battery.capacity_min * 60.0, False, "full to empty armed, s"
+        ),
+        AutopilotParam("SIM_BAT_MIN_PCT", 0.0, False, "lowest simulated charge, %"),
+    ]
+
+
+def _same(param: AutopilotParam, value: float) -> bool:
+    if param.integer:
+        return int(round(value)) == int(round(param.value))
+    return math.isclose(value, param.value, rel_tol=1e-4, abs_tol=1e-3)
+
+
+async def apply_params(vehicle: Any, params: list[AutopilotParam], set_them: bool) -> list[dict]:
+    """Read each of ``params`` on ``vehicle``; set those that differ when ``set_them``.
+
+    Returns one record per parameter (``name, was, now, want, set``) for the journal;
+    ``VehicleError`` lists every parameter that does not hold the value it needs.
+    """
+    records, wrong = [], []
+    for p in params:
+        was = await vehicle.get_param(p.name, p.integer)
+        now, changed = was, False
+        if not _same(p, was) and set_them:
+            await vehicle.set_param(p.name, p.value, p.integer)
+            now, changed = await vehicle.get_param(p.name, p.integer), True
+        records.append(
+            {"name": p.name, "was": was, "now": now, "want": p.value, "set": changed,
+             "meaning": p.meaning}
+        )
+        if not _same(p, now):
+            wrong.append(f"{p.name} = {now:g}, needs {p.value:g} ({p.meaning})")
+    if wrong:
+        how = "could not be set" if set_them else "differ (safety.autopilot_failsafes: check)"
+        raise VehicleError(f"{vehicle.name}: autopilot parameters {how}: " + "; ".join(wrong))
+    return records
