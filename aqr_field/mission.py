@@ -211,6 +211,9 @@ class SafetySpec(_Section):
     ceiling_agl_m: PositiveFloat = 120.0
     link_loss_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     command_retries: Annotated[int, Field(ge=0, le=20)] = 3
+    # the autopilot's own failsafe parameters (NAV_DLL_ACT, GF_ACTION, ...): ``set`` them
+    # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
+    autopilot_failsafes: Literal["set", "check"] = "set"
 
 
 # ---------------------------------------------------------------------------- vehicles
