@@ -29,12 +29,12 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from aqr_field.cli.detector import print_scores  # noqa: E402
+from aqr_field.dataset.frames import list_frames, read_frame  # noqa: E402
 from aqr_field.dataset.scout_frames import generate_scout_frames  # noqa: E402
 from aqr_field.field.camera import Camera  # noqa: E402
 from aqr_field.mission import load_mission  # noqa: E402
 from aqr_field.perception.detector import OnnxDetector  # noqa: E402
 from aqr_field.perception.evaluation import coco_scores  # noqa: E402
-from aqr_field.training.detector_data import list_frames, read_frame  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 

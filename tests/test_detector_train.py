@@ -12,14 +12,10 @@ import pytest
 import torch
 
 from aqr_field.cli import main
+from aqr_field.dataset.frames import list_frames
 from aqr_field.dataset.scout_frames import generate_scout_frames
 from aqr_field.perception.detector import OnnxDetector, letterbox
-from aqr_field.training.detector_data import (
-    centernet_targets,
-    input_size_for,
-    list_frames,
-    load_frame,
-)
+from aqr_field.training.detector_data import centernet_targets, input_size_for, load_frame
 from aqr_field.training.detector_net import STRIDE, UltralyticsHead
 from aqr_field.training.detector_train import DetectorConfig, export_onnx, train_detector
 

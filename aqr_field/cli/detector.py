@@ -24,10 +24,11 @@ from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
 from aqr_field.cli.argtypes import number_between, whole_number
+from aqr_field.dataset.frames import list_frames, read_frame
 from aqr_field.errors import ConfigError, DatasetError
 from aqr_field.perception.detector import OnnxDetector
 from aqr_field.perception.evaluation import coco_scores
-from aqr_field.training.detector_data import input_size_for, list_frames, read_frame
+from aqr_field.training.detector_data import input_size_for
 
 OPERATING_CONF = 0.25
 EVAL_CONF = 0.001

@@ -22,16 +22,15 @@ import numpy as np
 import onnx
 import torch
 
+from aqr_field.dataset.frames import Frame, read_frame
 from aqr_field.perception.detections import CLASS_NAMES, Detections
 from aqr_field.perception.detector import letterbox, postprocess
 from aqr_field.perception.evaluation import coco_scores
 from aqr_field.training.detector_data import (
-    Frame,
     centernet_targets,
     load_frame,
     min_area_px,
     random_crop,
-    read_frame,
 )
 from aqr_field.training.detector_net import STRIDE, CenterNetTiny, UltralyticsHead, centernet_loss
 
