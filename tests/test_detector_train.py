@@ -91,3 +91,12 @@ def test_letterbox_is_shared_by_training_and_flight(tiny_set):
     np.testing.assert_array_equal(tensor, flight[0])
     assert pad == (0, 3) and scale == 1.0
     assert (xyxy[:, [1, 3]] >= 3 - 1e-3).all() and (xyxy[:, [1, 3]] <= 93 + 1e-3).all()
+
+
+def test_detector_eval_refuses_a_bad_model_with_one_line(tiny_set, tmp_path, capsys):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x08\x01garbage")
+    assert main(["detector", "eval", str(bad), str(tiny_set)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "not a readable ONNX model" in err
+    assert err.count("\n") == 1
