@@ -36,6 +36,8 @@ def test_coco_scores_match_a_hand_computed_case():
     assert s["classes"]["dead"]["ap50"] is None  # no labels of that class
     assert s["overall"]["ap50"] == pytest.approx(ap_low, abs=1e-9)
     assert s["overall"]["labels"] == 2
+    assert s["positives"]["ap50"] == s["overall"]["ap50"]  # diseased is the only labelled class
+    assert s["positives"]["precision"] == pytest.approx(0.5)
 
 
 def test_a_detector_that_finds_nothing_scores_zero():

@@ -113,7 +113,8 @@ def print_scores(scores: dict, console: Console | None = None) -> None:
                         f"{scores['frames']} frames, precision/recall at conf {scores['conf']})")
     for col in ("class", "labels", "mAP@0.5", "mAP@0.5:0.95", "precision", "recall"):
         table.add_column(col, justify="left" if col == "class" else "right")
-    rows = list(scores["classes"].items()) + [("[bold]all[/]", scores["overall"])]
+    rows = [*scores["classes"].items(), ("diseased + dead", scores["positives"]),
+            ("[bold]all[/]", scores["overall"])]
     for name, r in rows:
         table.add_row(name, str(r["labels"]), _fmt(r["ap50"]), _fmt(r["ap50_95"]),
                       _fmt(r["precision"]), _fmt(r["recall"]))

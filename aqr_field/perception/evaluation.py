@@ -18,7 +18,7 @@ import numpy as np
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
-from aqr_field.perception.detections import CLASS_NAMES, Detections
+from aqr_field.perception.detections import CLASS_NAMES, POSITIVE_CLASSES, Detections
 
 __all__ = ["FrameTruth", "coco_scores"]
 
@@ -79,8 +79,9 @@ def coco_scores(
     """COCO scores of ``detections`` (one per frame, scored down to a low threshold).
 
     Returns a dict: ``classes`` {name: {ap50, ap50_95, precision, recall, labels,
-    detections}} and ``overall`` (the same, AP averaged over classes with labels, P and R
-    pooled over classes), ``conf`` and ``frames``. AP of a class without labels is None.
+    detections}}, ``overall`` and ``positives`` (diseased and dead) with the same keys (AP
+    averaged over the classes with labels, P and R pooled over the classes), ``conf`` and
+    ``frames``. AP of a class without labels is None.
     """
     if len(frames) != len(detections):
         raise ValueError(f"{len(frames)} frames but {len(detections)} detection sets")
@@ -123,12 +124,17 @@ def coco_scores(
             "detections": int(tp_k + fp_k),
         }
 
-    has = labels > 0
-    overall = row(ap50[has].mean() if has.any() else np.nan,
-                  ap[has].mean() if has.any() else np.nan, tp.sum(), fp.sum(), labels.sum())
+    def pooled(members: np.ndarray) -> dict:
+        has = members & (labels > 0)
+        return row(ap50[has].mean() if has.any() else np.nan,
+                   ap[has].mean() if has.any() else np.nan,
+                   tp[members].sum(), fp[members].sum(), labels[members].sum())
+
+    every = np.ones(len(names), bool)
     return {
         "conf": float(conf),
         "frames": len(frames),
         "classes": {n: row(ap50[k], ap[k], tp[k], fp[k], labels[k]) for k, n in enumerate(names)},
-        "overall": overall,
+        "overall": pooled(every),
+        "positives": pooled(np.isin(np.arange(len(names)), POSITIVE_CLASSES)),
     }
