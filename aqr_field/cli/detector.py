@@ -24,10 +24,11 @@ from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
 from aqr_field.cli.argtypes import number_between, whole_number
+from aqr_field.dataset.frames import list_frames, read_frame
 from aqr_field.errors import ConfigError, DatasetError
 from aqr_field.perception.detector import OnnxDetector
 from aqr_field.perception.evaluation import coco_scores
-from aqr_field.training.detector_data import input_size_for, list_frames, read_frame
+from aqr_field.training.detector_data import input_size_for
 
 OPERATING_CONF = 0.25
 EVAL_CONF = 0.001
@@ -112,7 +113,8 @@ def print_scores(scores: dict, console: Console | None = None) -> None:
                         f"{scores['frames']} frames, precision/recall at conf {scores['conf']})")
     for col in ("class", "labels", "mAP@0.5", "mAP@0.5:0.95", "precision", "recall"):
         table.add_column(col, justify="left" if col == "class" else "right")
-    rows = list(scores["classes"].items()) + [("[bold]all[/]", scores["overall"])]
+    rows = [*scores["classes"].items(), ("diseased + dead", scores["positives"]),
+            ("[bold]all[/]", scores["overall"])]
     for name, r in rows:
         table.add_row(name, str(r["labels"]), _fmt(r["ap50"]), _fmt(r["ap50_95"]),
                       _fmt(r["precision"]), _fmt(r["recall"]))
