@@ -36,6 +36,7 @@ from aqr_field.flight.journal import (
     ResumeState,
     TelemetryCsv,
     read_journal,
+    segment_totals,
 )
 from aqr_field.flight.run_summary import summarise
 from aqr_field.flight.scout_phase import run_scout
@@ -125,6 +126,7 @@ class MissionExecutor:
         self.wall_start = time.monotonic()
         self.sim_start = 0.0
         self.recovered_frames = 0
+        self.earlier_segments: list[dict] = []  # a resumed run's killed flights (telemetry)
 
     # ------------------------------------------------------------- set-up
     def _open_records(self) -> tuple[Journal, DatasetWriter, ResumeState]:
@@ -185,7 +187,10 @@ class MissionExecutor:
         if problems:
             raise MissionError(problems)
         grid, fence = self.mission.grid_map(), self.mission.geofence_area()
-        telemetry = TelemetryCsv(self.run_dir / TELEMETRY)
+        telemetry = TelemetryCsv(
+            self.run_dir / TELEMETRY, segment=self.ctx.resume.resumes + int(self.resume)
+        )
+        self.earlier_segments = segment_totals(telemetry.path, before=telemetry.segment)
         self._telemetry = telemetry
         for spec in self.mission.vehicles:
             vehicle = self.vehicles[spec.name]
@@ -381,8 +386,12 @@ class MissionExecutor:
             next(iter(self.vehicles.values())).clock,
             wait_s=self.handover_wait_s,
         )
-        for cell, plants in state.detections:  # the scout's tally so far, for the ranking
-            coordinator.add_detections(plants, None if cell is None else tuple(cell))
+        for kind, cell, plants in state.scout_log:  # the coordinator as it was, in order
+            where = None if cell is None else (int(cell[0]), int(cell[1]))
+            if kind == "detection":
+                coordinator.add_detections(plants, where)
+            elif where is not None:
+                coordinator.scout_visited(where)
         self.ctx = RunContext(
             self.mission,
             self.package,

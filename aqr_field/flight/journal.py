@@ -21,7 +21,15 @@ from typing import Any
 
 from aqr_field.policy.capture_net import CAPTURE
 
-__all__ = ["JOURNAL", "TELEMETRY", "Journal", "ResumeState", "TelemetryCsv", "read_journal"]
+__all__ = [
+    "JOURNAL",
+    "TELEMETRY",
+    "Journal",
+    "ResumeState",
+    "TelemetryCsv",
+    "read_journal",
+    "segment_totals",
+]
 
 JOURNAL = "journal.jsonl"
 TELEMETRY = "telemetry.csv"
@@ -115,7 +123,9 @@ class ResumeState:
     scout_steps_done: int = 0
     route_start: tuple[int, int] | None = None
     detected: set[int] = field(default_factory=set)
-    detections: list[tuple[list | None, list[int]]] = field(default_factory=list)
+    # the scout's detections and visited cells in journal order: replayed, they give the
+    # coordinator the state (and the region) it had when the run was killed
+    scout_log: list[tuple[str, list | None, list[int]]] = field(default_factory=list)
     capture_steps_done: int = 0
     capture_sub_cell: tuple[int, int] | None = None
     captured_sub_cells: set[tuple[int, int]] = field(default_factory=set)
@@ -135,9 +145,10 @@ class ResumeState:
                 s.route_start = (int(e["start"][0]), int(e["start"][1]))
             elif ev == "scout_step":
                 s.scout_steps_done = max(s.scout_steps_done, int(e["index"]) + 1)
+                s.scout_log.append(("visit", e.get("planned"), []))
             elif ev == "detection":
                 s.detected.update(int(p) for p in e["plants"])
-                s.detections.append((e.get("cell"), [int(p) for p in e["plants"]]))
+                s.scout_log.append(("detection", e.get("cell"), [int(p) for p in e["plants"]]))
             elif ev == "capture_step":
                 s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
                 s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
@@ -179,14 +190,16 @@ TELEMETRY_COLUMNS = (
     "wind_e_m_s",
     "wind_n_m_s",
     "phase",
+    "segment",  # 0 for the first flight of a run, then 1, 2... for each --resume
 )
 
 
 class TelemetryCsv:
     """One row per vehicle per sample; flushed every row, fsynced at close."""
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, segment: int = 0):
         self.path = Path(path)
+        self.segment = segment
         _cut_torn_tail(self.path)
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._fh = open(self.path, "a", newline="")  # noqa: SIM115 - held open for the run
@@ -196,6 +209,7 @@ class TelemetryCsv:
 
     def row(self, **values: Any) -> None:
         out = []
+        values = {**values, "segment": self.segment}
         for c in TELEMETRY_COLUMNS:
             v = values.get(c, "")
             if isinstance(v, float):
@@ -215,3 +229,40 @@ class TelemetryCsv:
             self._fh.flush()
             os.fsync(self._fh.fileno())
             self._fh.close()
+
+
+def segment_totals(path: str | os.PathLike, before: int) -> list[dict]:
+    """Per earlier segment (``segment < before``) of a telemetry CSV: its simulated time
+    and, per vehicle, the distance flown (true track where known, else filtered;
+    airborne rows only) and the battery used, so a resumed run's summary covers them.
+    """
+    path = Path(path)
+    if before <= 0 or not path.exists():
+        return []
+    rows: dict[int, dict[str, list[dict]]] = {}
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            try:
+                seg = int(r.get("segment") or 0)
+            except ValueError:
+                continue
+            if seg < before:
+                rows.setdefault(seg, {}).setdefault(r["vehicle"], []).append(r)
+    out = []
+    for seg in sorted(rows):
+        times, vehicles = [], {}
+        for name, track in rows[seg].items():
+            times += [float(r["time_s"]) for r in track]
+            distance, last = 0.0, None
+            for r in track:
+                e = r["true_e_m"] or r["filt_e_m"]
+                n = r["true_n_m"] or r["filt_n_m"]
+                here = (float(e), float(n)) if e and n else None
+                if here and last and r["in_air"] == "True":
+                    distance += math.hypot(here[0] - last[0], here[1] - last[1])
+                last = here or last
+            charge = [float(r["battery_frac"]) for r in track if r["battery_frac"]]
+            used = max(charge[0] - charge[-1], 0.0) if charge else 0.0
+            vehicles[name] = {"distance_m": distance, "battery_used_frac": used}
+        out.append({"segment": seg, "sim_time_s": max(times) - min(times), "vehicles": vehicles})
+    return out

@@ -40,6 +40,7 @@ class SummarySource(Protocol):
     route: str | None
     sim_start: float
     wall_start: float
+    earlier_segments: list[dict]
 
     def _now(self) -> float: ...
 
@@ -64,7 +65,14 @@ def summarise(executor: SummarySource) -> dict:
         )
         used = None
         if a.battery is not None and a.battery_start is not None:
-            used = a.battery_start - a.battery.remaining_frac
+            # a reading that rose (voltage recovering, a swapped pack) is no negative use
+            used = max(a.battery_start - a.battery.remaining_frac, 0.0)
+        earlier = [seg["vehicles"].get(a.name, {}) for seg in executor.earlier_segments]
+        distance = (t["distance_m"] if t else a.distance_m) + sum(
+            e.get("distance_m", 0.0) for e in earlier
+        )
+        if used is not None:
+            used += sum(e.get("battery_used_frac", 0.0) for e in earlier)
         for f in a.faults:
             faults[f["kind"]] += 1
         if a.filter.rejected:
@@ -79,7 +87,7 @@ def summarise(executor: SummarySource) -> dict:
             "landed": landed,
             "inside_fence": bool(fence.contains_enu(end[0], end[1])),
             "end_enu_m": [round(float(v), 2) for v in end],
-            "distance_m": round(t["distance_m"] if t else a.distance_m, 1),
+            "distance_m": round(distance, 1),
             "battery_used_frac": None if used is None else round(used, 4),
             "gps_fixes_rejected": a.filter.rejected,
             "truth": t is not None,
@@ -88,7 +96,8 @@ def summarise(executor: SummarySource) -> dict:
     if ctx.plants is not None and hasattr(ctx.plants, "positive"):
         positives = int(np.asarray(ctx.plants.positive).sum())
     detected = len(ctx.coordinator.detected)
-    sim_s = executor._now() - executor.sim_start
+    segment_s = executor._now() - executor.sim_start
+    sim_s = segment_s + sum(seg["sim_time_s"] for seg in executor.earlier_segments)
     wall_s = time.monotonic() - executor.wall_start
     return {
         "mission": executor.mission.name,
@@ -114,9 +123,10 @@ def summarise(executor: SummarySource) -> dict:
         "recovered_frames": executor.recovered_frames,
         "faults": dict(faults),
         "vehicles": vehicles,
-        "sim_time_s": round(sim_s, 1),
-        "wall_time_s": round(wall_s, 2),
-        "sim_wall_ratio": round(sim_s / wall_s, 1) if wall_s > 0 else None,
+        "sim_time_s": round(sim_s, 1),  # every segment of a resumed run
+        "segments": len(executor.earlier_segments) + 1,
+        "wall_time_s": round(wall_s, 2),  # this segment only
+        "sim_wall_ratio": round(segment_s / wall_s, 1) if wall_s > 0 else None,
     }
 
 
@@ -162,9 +172,11 @@ def summary_table(summary: dict):
     faults = ", ".join(f"{k} x{n}" for k, n in sorted(summary["faults"].items())) or "none"
     table.add_row("faults met", faults)
     ratio = summary["sim_wall_ratio"]
+    segments = summary.get("segments", 1)
     table.add_row(
         "simulated / wall time",
         f"{summary['sim_time_s']:.0f} s / {summary['wall_time_s']:.1f} s"
-        + (f" = {ratio:.0f}x" if ratio else ""),
+        + (f" = {ratio:.0f}x" if ratio and segments == 1 else "")
+        + (f" ({segments} segments; wall time of the last)" if segments > 1 else ""),
     )
     return table
