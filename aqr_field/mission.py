@@ -207,6 +207,8 @@ class SafetySpec(_Section):
     min_clearance_m: NonNegativeFloat = 0.5
     # the highest any flight altitude may be, above the field's ground (the usual legal limit)
     ceiling_agl_m: PositiveFloat = 120.0
+    # a vehicle farther than this from the field is not this mission's: never armed
+    max_vehicle_distance_m: PositiveFloat = 500.0
     link_loss_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     command_retries: Annotated[int, Field(ge=0, le=20)] = 3
 

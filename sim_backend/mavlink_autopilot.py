@@ -209,6 +209,7 @@ class AutopilotEndpoint:
         self.sysid = sysid
         self.target = (host, int(port))
         self.gimbal = gimbal
+        self.mav_type = M.MAV_TYPE_QUADROTOR  # the heartbeat's vehicle type
         self.params = mavlink_params.ParamStore({"MAV_SYS_ID": sysid, **(params or {})})
         self.faults = Faults()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -350,7 +351,7 @@ class AutopilotEndpoint:
             if self.failsafe and not self.failsafe.done:
                 state = M.MAV_STATE_CRITICAL
             return mav.heartbeat_encode(
-                M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, px4_custom_mode(v.mode), state
+                self.mav_type, M.MAV_AUTOPILOT_PX4, base, px4_custom_mode(v.mode), state
             )
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             health = SENSORS

@@ -94,6 +94,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-report", action="store_true", help="skip report.html")
     p.add_argument("--plain", action="store_true", help="plain progress lines, no live view")
+    p.add_argument(
+        "--yes",
+        action="store_true",
+        help="real vehicles (backend: mavsdk): arm what is shown without asking",
+    )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -395,6 +400,35 @@ class _Display:
                 live.update(self._table())
 
 
+# ----------------------------------------------------------------------------- confirm
+def confirm_vehicles(rows: list[dict], *, yes: bool, console: Console) -> bool:
+    """Show what will fly; True to arm it: ``--yes``, or a "y" typed at a terminal.
+
+    Without ``--yes`` and without a terminal to ask on, nothing is armed.
+    """
+    table = Table(title="about to arm")
+    columns = ("vehicle", "role", "connection", "sysid", "autopilot", "type", "from field")
+    for col in (*columns, "battery"):
+        table.add_column(col)
+    for r in rows:
+        table.add_row(
+            r["vehicle"],
+            r["role"],
+            str(r["connection"]),
+            str(r.get("sysid", "-")),
+            str(r.get("autopilot", "-")),
+            str(r.get("vehicle_type", "-")),
+            f"{r['distance_from_field_m']:.0f} m",
+            f"{r['battery']:.0%}",
+        )
+    console.print(table)
+    if yes:
+        return True
+    if not sys.stdin.isatty():
+        raise ConfigError("real vehicles: pass --yes to arm them without a terminal to ask on")
+    return console.input("arm and fly these vehicles? [y/N] ").strip().lower() in ("y", "yes")
+
+
 # ----------------------------------------------------------------------------- run
 def run(args: argparse.Namespace) -> int:
 
@@ -451,6 +485,8 @@ def run(args: argparse.Namespace) -> int:
     )
     live = sys.stdout.isatty() and not args.plain
     console = Console()
+    if not args.rehearse and any(v.backend == "mavsdk" for v in mission.vehicles):
+        executor.confirm = lambda rows: confirm_vehicles(rows, yes=args.yes, console=console)
     console.print(f"run folder: {run_dir}", soft_wrap=True)
 
     async def main() -> dict:

@@ -19,12 +19,14 @@ import contextlib
 import math
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from aqr_field.dataset.layout import read_index
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.errors import ConfigError, MissionError, VehicleError
 from aqr_field.field.camera import Camera
+from aqr_field.field.geo import GridMap
 from aqr_field.flight.capture_phase import run_capture
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.coordinator import HANDOVER_WAIT_S, Coordinator
@@ -94,6 +96,9 @@ class MissionExecutor:
         Overrides ``mission.scout.route``.
     resume : bool
         Continue the run recorded in ``run_dir``.
+    confirm : callable, optional
+        Shown one row per vehicle (system id, autopilot, vehicle type, distance from
+        the field, battery) once connected and before arming; False arms nothing.
     """
 
     def __init__(
@@ -109,6 +114,7 @@ class MissionExecutor:
         camera: Camera | None = None,
         handover_wait_s: float = HANDOVER_WAIT_S,
         max_flight_s: float | None = None,
+        confirm: Callable[[list[dict]], bool] | None = None,
     ):
         self.mission = mission
         self.package = package
@@ -120,6 +126,7 @@ class MissionExecutor:
         self.camera = camera
         self.handover_wait_s = handover_wait_s
         self.max_flight_s = max_flight_s  # None: the battery's capacity (flight-time guard)
+        self.confirm = confirm  # shown what will fly before arming; False: nothing arms
         self.agents: dict[str, FlightAgent] = {}
         self.ctx: RunContext | None = None
         self.interrupted = False
@@ -197,6 +204,7 @@ class MissionExecutor:
             agent = FlightAgent(vehicle, spec.role, self.mission, grid, fence, journal, telemetry)
             self.agents[spec.name] = agent
         await asyncio.gather(*(a.start(CONNECT_TIMEOUT_S) for a in self.agents.values()))
+        await self._identify_and_confirm(grid)
         reserve = self.mission.battery.reserve_frac
         for agent in self.agents.values():
             e, n = agent.home_enu
@@ -227,6 +235,46 @@ class MissionExecutor:
                 for a in self.agents.values()
             },
         )
+
+    async def _identify_and_confirm(self, grid: GridMap) -> None:
+        """What answered each connection, checked, and (``confirm``) shown before arming.
+
+        A vehicle farther from the field than ``safety.max_vehicle_distance_m``, or that
+        reports another vehicle type than a multicopter, is not this mission's: refused.
+        """
+        limit = self.mission.safety.max_vehicle_distance_m
+        rows = []
+        for agent in self.agents.values():
+            u, v = grid.enu_to_field(*agent.home_enu)
+            off = math.hypot(
+                max(0.0, -float(u), float(u) - grid.width_m),
+                max(0.0, -float(v), float(v) - grid.length_m),
+            )
+            identity = getattr(agent.vehicle, "identity", None)
+            row = {
+                "vehicle": agent.name,
+                "role": agent.role,
+                "connection": getattr(agent.vehicle, "connection_url", "in-process sim"),
+                **(await identity() if identity is not None else {}),
+                "distance_from_field_m": round(off, 1),
+                "battery": agent.battery.remaining_frac,
+            }
+            if off > limit:
+                raise VehicleError(
+                    f"{agent.name}: the vehicle on {row['connection']} is {off:.0f} m from the "
+                    f"field (safety.max_vehicle_distance_m is {limit:g} m): not this "
+                    "mission's vehicle; not arming"
+                )
+            kind = row.get("vehicle_type", "MULTICOPTER")
+            if kind != "MULTICOPTER":
+                raise VehicleError(
+                    f"{agent.name}: the vehicle on {row['connection']} reports vehicle type "
+                    f"{kind}, the mission flies multicopters; not arming"
+                )
+            rows.append(row)
+        self.ctx.journal.write("vehicles_identified", time_s=self._now(), vehicles=rows)
+        if self.confirm is not None and not await asyncio.to_thread(self.confirm, rows):
+            raise ConfigError("not confirmed: nothing was armed")
 
     def _sim_settings(self) -> dict:
         """The simulator settings a resumed run must share (the same field and noise)."""

@@ -40,6 +40,7 @@ from aqr_field.vehicles.base import (
 __all__ = ["CommandFailed", "FlightAgent", "FlightStuck"]
 
 MONITOR_PERIOD_S = 0.5
+FAILSAFE_PHASES = {"rtl": "return", "autopilot": "return (autopilot)"}
 TELEMETRY_ROW_PERIOD_S = 1.0
 SETTLE_SPEED_M_S = 0.3  # above the autopilot velocity's own error (about 0.1 m/s per axis)
 SETTLE_FOR_S = 1.0
@@ -532,6 +533,8 @@ class FlightAgent:
             phase=self.phase,
         )
         self._fault(name, action=action)
+        # what the vehicle does now, for the live view and the telemetry's phase column
+        self.phase = FAILSAFE_PHASES.get(action, action)
         if self.mission_task is not None and not self.mission_task.done():
             self.mission_task.cancel()
         self._safe_task = asyncio.create_task(self._safe_action(action), name=f"{self.name}-safe")

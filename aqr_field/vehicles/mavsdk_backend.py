@@ -331,6 +331,13 @@ class MavsdkVehicle(StreamingVehicle):
             self._publish_state()
 
     # ------------------------------------------------------------- readiness
+    async def identity(self) -> dict[str, Any]:
+        """What answered the connection: system id, autopilot and vehicle type (heartbeat)."""
+        self._require_connection()
+        autopilot = await self._system.autopilot_type()
+        vehicle = await self._system.vehicle_type()
+        return {"sysid": self.sysid, "autopilot": autopilot.name, "vehicle_type": vehicle.name}
+
     async def wait_ready(self, timeout_s: float) -> Home:
         self._require_connection()
         loop = asyncio.get_running_loop()
