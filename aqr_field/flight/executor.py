@@ -27,6 +27,7 @@ from aqr_field.dataset.layout import read_index
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.errors import ConfigError, MissionError, VehicleError
 from aqr_field.field.camera import Camera
+from aqr_field.field.geo import GridMap
 from aqr_field.flight.autopilot_params import AutopilotParam, apply_params, failsafe_params
 from aqr_field.flight.capture_phase import run_capture
 from aqr_field.flight.context import RunContext
@@ -39,6 +40,7 @@ from aqr_field.flight.journal import (
     ResumeState,
     TelemetryCsv,
     read_journal,
+    segment_totals,
 )
 from aqr_field.flight.run_summary import summarise
 from aqr_field.flight.scout_phase import run_scout
@@ -100,6 +102,9 @@ class MissionExecutor:
         Overrides ``mission.scout.route``.
     resume : bool
         Continue the run recorded in ``run_dir``.
+    confirm : callable, optional
+        Shown one row per vehicle (system id, autopilot, vehicle type, distance from
+        the field, battery) once connected and before arming; False arms nothing.
     """
 
     def __init__(
@@ -117,6 +122,7 @@ class MissionExecutor:
         max_flight_s: float | None = None,
         extra_params: list[AutopilotParam] | None = None,
         notify: Callable[[str], None] | None = None,
+        confirm: Callable[[list[dict]], bool] | None = None,
     ):
         self.mission = mission
         self.package = package
@@ -130,12 +136,14 @@ class MissionExecutor:
         self.max_flight_s = max_flight_s  # None: the battery's capacity (flight-time guard)
         self.extra_params = list(extra_params or [])  # e.g. PX4 SITL's battery simulation
         self.notify = notify or _to_stderr  # what the operator must see, one line each
+        self.confirm = confirm  # shown what will fly before arming; False: nothing arms
         self.agents: dict[str, FlightAgent] = {}
         self.ctx: RunContext | None = None
         self.interrupted = False
         self.wall_start = time.monotonic()
         self.sim_start = 0.0
         self.recovered_frames = 0
+        self.earlier_segments: list[dict] = []  # a resumed run's killed flights (telemetry)
 
     # ------------------------------------------------------------- set-up
     def _open_records(self) -> tuple[Journal, DatasetWriter, ResumeState]:
@@ -196,7 +204,10 @@ class MissionExecutor:
         if problems:
             raise MissionError(problems)
         grid, fence = self.mission.grid_map(), self.mission.geofence_area()
-        telemetry = TelemetryCsv(self.run_dir / TELEMETRY)
+        telemetry = TelemetryCsv(
+            self.run_dir / TELEMETRY, segment=self.ctx.resume.resumes + int(self.resume)
+        )
+        self.earlier_segments = segment_totals(telemetry.path, before=telemetry.segment)
         self._telemetry = telemetry
         for spec in self.mission.vehicles:
             vehicle = self.vehicles[spec.name]
@@ -204,6 +215,7 @@ class MissionExecutor:
             agent.notify = self.notify
             self.agents[spec.name] = agent
         await asyncio.gather(*(a.start(CONNECT_TIMEOUT_S) for a in self.agents.values()))
+        await self._identify_and_confirm(grid)
         for agent in self.agents.values():
             await self._autopilot_params(agent)
         reserve = self.mission.battery.reserve_frac
@@ -261,6 +273,45 @@ class MissionExecutor:
             for r in records
         )
         self.notify(f"{agent.name}: autopilot parameters ({mode}): {shown}")
+    async def _identify_and_confirm(self, grid: GridMap) -> None:
+        """What answered each connection, checked, and (``confirm``) shown before arming.
+
+        A vehicle farther from the field than ``safety.max_vehicle_distance_m``, or that
+        reports another vehicle type than a multicopter, is not this mission's: refused.
+        """
+        limit = self.mission.safety.max_vehicle_distance_m
+        rows = []
+        for agent in self.agents.values():
+            u, v = grid.enu_to_field(*agent.home_enu)
+            off = math.hypot(
+                max(0.0, -float(u), float(u) - grid.width_m),
+                max(0.0, -float(v), float(v) - grid.length_m),
+            )
+            identity = getattr(agent.vehicle, "identity", None)
+            row = {
+                "vehicle": agent.name,
+                "role": agent.role,
+                "connection": getattr(agent.vehicle, "connection_url", "in-process sim"),
+                **(await identity() if identity is not None else {}),
+                "distance_from_field_m": round(off, 1),
+                "battery": agent.battery.remaining_frac,
+            }
+            if off > limit:
+                raise VehicleError(
+                    f"{agent.name}: the vehicle on {row['connection']} is {off:.0f} m from the "
+                    f"field (safety.max_vehicle_distance_m is {limit:g} m): not this "
+                    "mission's vehicle; not arming"
+                )
+            kind = row.get("vehicle_type", "MULTICOPTER")
+            if kind != "MULTICOPTER":
+                raise VehicleError(
+                    f"{agent.name}: the vehicle on {row['connection']} reports vehicle type "
+                    f"{kind}, the mission flies multicopters; not arming"
+                )
+            rows.append(row)
+        self.ctx.journal.write("vehicles_identified", time_s=self._now(), vehicles=rows)
+        if self.confirm is not None and not await asyncio.to_thread(self.confirm, rows):
+            raise ConfigError("not confirmed: nothing was armed")
 
     def _sim_settings(self) -> dict:
         """The simulator settings a resumed run must share (the same field and noise)."""
@@ -422,8 +473,12 @@ class MissionExecutor:
             next(iter(self.vehicles.values())).clock,
             wait_s=self.handover_wait_s,
         )
-        for cell, plants in state.detections:  # the scout's tally so far, for the ranking
-            coordinator.add_detections(plants, None if cell is None else tuple(cell))
+        for kind, cell, plants in state.scout_log:  # the coordinator as it was, in order
+            where = None if cell is None else (int(cell[0]), int(cell[1]))
+            if kind == "detection":
+                coordinator.add_detections(plants, where)
+            elif where is not None:
+                coordinator.scout_visited(where)
         self.ctx = RunContext(
             self.mission,
             self.package,
