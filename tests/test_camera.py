@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -140,9 +141,11 @@ def test_partly_behind_volume_is_clipped_at_the_near_plane():
     assert box_close(box, bf)
 
 
-def brute_force_box(field, i, pose, n=720, m=80):
-    """Image-clipped box of the true cylinder, from dense samples of its whole surface."""
-    x, y, h, r = field.x_m[i], field.y_m[i], field.height_m[i], field.canopy_radius_m[i]
+def brute_force_box(field, i, pose, n=720, m=80, scale=1.0):
+    """Box of the in-frame part of the true cylinder (radius times ``scale``), from dense
+    samples of its surface."""
+    x, y, h = field.x_m[i], field.y_m[i], field.height_m[i]
+    r = field.canopy_radius_m[i] * scale
     ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
     heights = np.linspace(0, h, m)
     side = np.stack(
@@ -160,11 +163,23 @@ def brute_force_box(field, i, pose, n=720, m=80):
         return None
     size = np.array([1920, 1080])
     full = np.minimum(np.ptp(uv, axis=0) / size, 1.0)  # unclipped extent, at most one frame
-    lo = np.clip(uv.min(axis=0), 0, size) / size
-    hi = np.clip(uv.max(axis=0), 0, size) / size
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    tol = 0.0
+    if np.any(lo < 0) or np.any(hi > size):
+        # cut by the frame edge: the box of the part in frame, from the samples' hull
+        # intersected with the frame by OpenCV (an implementation apart from shapely's)
+        hull = cv2.convexHull(np.clip(uv, -1e5, 1e5).astype(np.float32))
+        frame = np.array([[0, 0], [1920, 0], [1920, 1080], [0, 1080]], np.float32)
+        area, part = cv2.intersectConvexConvex(hull, frame)
+        if area <= 0 or part is None:
+            return None
+        part = part.reshape(-1, 2)
+        lo, hi = part.min(axis=0), part.max(axis=0)
+        tol = 0.05  # pixels: float32 corners
+    lo, hi = lo / size, hi / size
     if np.any(hi - lo <= 0):
         return None
-    return lo, hi, full
+    return lo, hi, full, tol / size
 
 
 def box_close(box: Box, bf, rel=0.03, px=2.0) -> bool:
@@ -172,15 +187,27 @@ def box_close(box: Box, bf, rel=0.03, px=2.0) -> bool:
 
     ``rel`` is of the unclipped silhouette: a plant cut by the image edge keeps its slack.
     """
-    lo, hi, full = bf
+    lo, hi, full, tol = bf
     ours_lo = np.array([box.cx - box.w / 2, box.cy - box.h / 2])
     ours_hi = np.array([box.cx + box.w / 2, box.cy + box.h / 2])
     slack = rel * full + px / np.array([1920, 1080])
     return bool(
-        np.all(ours_lo <= lo + 1e-9)
-        and np.all(ours_hi >= hi - 1e-9)
+        np.all(ours_lo <= lo + tol + 1e-9)
+        and np.all(ours_hi >= hi - tol - 1e-9)
         and np.all(lo - ours_lo <= slack)
         and np.all(ours_hi - hi <= slack)
+    )
+
+
+def sandwiched(box: Box, inner, outer) -> bool:
+    """The box lies between the in-frame boxes of the true cylinder and of the cylinder
+    through the 16-gon prism's corners (the prism is between the two)."""
+    ours_lo = np.array([box.cx - box.w / 2, box.cy - box.h / 2])
+    ours_hi = np.array([box.cx + box.w / 2, box.cy + box.h / 2])
+    tol = np.maximum(inner[3], outer[3])
+    return bool(
+        np.all(ours_lo <= inner[0] + tol) and np.all(ours_hi >= inner[1] - tol)
+        and np.all(ours_lo >= outer[0] - tol) and np.all(ours_hi <= outer[1] + tol)
     )
 
 
@@ -201,7 +228,11 @@ def test_whole_field_against_brute_force_silhouettes(seed):
         if bf is None or np.prod(bf[1] - bf[0]) < 1e-6:
             continue
         assert i in boxes, f"plant {i} visible but missing"
-        assert box_close(boxes[i], bf, rel=0.03, px=3.0), (i, boxes[i], bf)
+        if bf[3].any():  # cut by the frame edge: a shallow edge amplifies the prism's slack
+            outer = brute_force_box(field, i, pose, n=90, m=8, scale=1 / np.cos(np.pi / 16))
+            assert sandwiched(boxes[i], bf, outer), (i, boxes[i], bf, outer)
+        else:
+            assert box_close(boxes[i], bf, rel=0.03, px=3.0), (i, boxes[i], bf)
         del unmatched[i]
     assert all(b.area_frac < 1e-5 for b in unmatched.values())  # only specks the samples missed
     filtered = project_plants(CAM, pose, field)

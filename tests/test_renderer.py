@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from aqr_field.field.camera import Camera, camera_extrinsics, project_plants
+from aqr_field.field.camera import Camera, camera_extrinsics, project_plants, project_points
 from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import STAGE_SIZE_M, STAGES, generate_plantation
 from sim_backend.renderer import render, visible_fractions
@@ -204,3 +204,44 @@ def test_half_resolution_ground_looks_like_the_full_resolution_one(monkeypatch):
     full = render(cam.intrinsics(), R, t, 1920, 1080, plants, 5)
     diff = np.abs(fast.astype(int) - full.astype(int))
     assert diff.mean() < 4.0  # grain is sigma 3 levels: the ground is the same picture
+
+
+def test_plants_cut_by_the_frame_edge_get_the_box_of_what_is_drawn():
+    """Nadir frames at 4 m (the capture height): every plant the frame edge cuts is labelled
+    with the box of its drawn pixels, not its whole outline's box clipped to the frame
+    (which was more than 10 % too big for 4 in 10 such plants, up to 7x)."""
+    field = generate_plantation(0)
+    rng = np.random.default_rng(1)
+    w, h = CAMERA.width_px, CAMERA.height_px
+    checked = grown = 0
+    while checked < 24:
+        pose = CameraPoseStamp(
+            rng.uniform(5, field.width_m - 5), rng.uniform(5, field.length_m - 5), 4.0,
+            rng.uniform(0, 360), -90.0,
+        )
+        for b in project_plants(CAMERA, pose, field, min_area_frac=0.0):
+            x0, y0 = (b.cx - b.w / 2) * w, (b.cy - b.h / 2) * h
+            x1, y1 = (b.cx + b.w / 2) * w, (b.cy + b.h / 2) * h
+            at_edge = min(x0, y0) < 1e-6 or x1 > w - 1e-6 or y1 > h - 1e-6
+            if not at_edge or min(x1 - x0, y1 - y0) < 30 or checked >= 24:
+                continue
+            i = b.plant_id
+            alone = SimpleNamespace(**{k: getattr(field, k)[i : i + 1] for k in
+                                       ("x_m", "y_m", "height_m", "canopy_radius_m", "stage")})
+            dx0, dy0, dx1, dy1 = drawn_box(CAMERA, pose, alone)
+            # the whole outline's extent: how much the old clipped box would have grown
+            r, top = field.canopy_radius_m[i] * 1.02, field.height_m[i]
+            ring = [(field.x_m[i] + r * math.cos(a), field.y_m[i] + r * math.sin(a), z)
+                    for a in np.linspace(0, 2 * math.pi, 48) for z in (0.0, top)]
+            uv, _ = project_points(CAMERA, pose, np.array(ring))
+            full = uv.max(axis=0) - uv.min(axis=0)
+            old = np.clip(uv.min(axis=0), 0, [w, h]), np.clip(uv.max(axis=0), 0, [w, h])
+            old_area = float(np.prod(old[1] - old[0]))
+            grown += old_area > 1.1 * (dx1 - dx0) * (dy1 - dy0)
+            slack = 0.03 * full + 2.0
+            # contains what is drawn (two pixels for rasterisation, leaf edges) and hugs it
+            assert x0 <= dx0 + 2 and y0 <= dy0 + 2 and x1 >= dx1 - 2 and y1 >= dy1 - 2, i
+            assert dx0 - x0 <= slack[0] and dy0 - y0 <= slack[1], (i, (x0, y0), (dx0, dy0))
+            assert x1 - dx1 <= slack[0] and y1 - dy1 <= slack[1], (i, (x1, y1), (dx1, dy1))
+            checked += 1
+    assert grown >= 3  # the cases where the old clipped-outline box was too big are tested

@@ -15,7 +15,10 @@ prism *circumscribed* about it (edges tangent every 22.5 deg, starting at east),
 box contains the whole plant and is at most 2 % wider than the true silhouette. The
 visible part of the volume (in front of a near plane 1 cm ahead of the lens) is
 projected: a volume straddling the near plane is clipped against it, never projected
-through it, so a plant beside or under the drone gets the box of its visible part.
+through it, so a plant beside or under the drone gets the box of its visible part. A
+plant cut by the frame edge is boxed the same way: its projected outline is clipped to
+the image first and then boxed (SPEC), so the label covers the part that is in frame,
+not the image-clipped box of its whole outline (that was up to 7x too big).
 Occlusion between plants is not modelled: each label says where a plant *is* in the
 frame.
 """
@@ -26,6 +29,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import shapely
 
 __all__ = [
     "CLASS_NAMES",
@@ -164,7 +168,7 @@ def project_points(
 def project_plants(
     camera: Camera, pose: Pose, plants: PlantMap, min_area_frac: float = 0.005
 ) -> list[Box]:
-    """Image-clipped boxes of every plant in view, dropping boxes under ``min_area_frac``.
+    """Boxes of the in-image part of every plant in view, dropping those under ``min_area_frac``.
 
     Vectorised over the plant map (1,500 plants is one numpy pass): a bounding-sphere
     test against the view frustum culls most plants before their prisms are built.
@@ -219,10 +223,15 @@ def project_plants(
         cut_px = _pixels(camera, cut)
         lo[straddle] = np.fmin(lo[straddle], np.nanmin(cut_px, axis=1, initial=np.inf))
         hi[straddle] = np.fmax(hi[straddle], np.nanmax(cut_px, axis=1, initial=-np.inf))
+    else:
+        cut_px = np.empty((0, 0, 2))
 
+    # -- plants cut by the frame edge: box the part of the outline inside the image -------
     size = np.array([camera.width_px, camera.height_px], dtype=float)
-    lo = np.clip(lo, 0.0, size) / size
-    hi = np.clip(hi, 0.0, size) / size
+    edge = np.flatnonzero(front.any(axis=1) & ((lo < 0) | (hi > size)).any(axis=1))
+    if edge.size:
+        lo[edge], hi[edge] = _visible_extent(camera, px, cut_px, straddle, edge)
+    lo, hi = lo / size, hi / size
     wh = hi - lo
     visible = front.any(axis=1) & (wh[:, 0] > 0) & (wh[:, 1] > 0)
     visible &= wh[:, 0] * wh[:, 1] >= min_area_frac
@@ -240,6 +249,32 @@ def project_plants(
         )
         for i in np.flatnonzero(visible)
     ]
+
+
+def _visible_extent(
+    camera: Camera, px: np.ndarray, cut_px: np.ndarray, straddle: np.ndarray, edge: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel extent ``(lo, hi)``, each ``(len(edge), 2)``, of the part of each plant's
+    outline inside the image; NaN where none of it is.
+
+    The outline is the convex hull of the prism's projected vertices (in front of the
+    near plane) and, for a prism straddling that plane, of its crossings with it; the
+    hull is intersected with the image rectangle and that is boxed (shapely, vectorised
+    over the plants), so a plant cut by the frame edge gets the box of what is in frame
+    rather than its whole outline's box clipped to the frame.
+    """
+    row_of = {int(i): k for k, i in enumerate(straddle)}
+    points = []
+    for i in edge:
+        p = px[i]
+        if int(i) in row_of:
+            p = np.concatenate([p, cut_px[row_of[int(i)]]])
+        points.append(p[np.isfinite(p).all(axis=1)])
+    owner = np.repeat(np.arange(edge.size), [len(p) for p in points])
+    hulls = shapely.convex_hull(shapely.multipoints(np.concatenate(points), indices=owner))
+    frame = shapely.box(0.0, 0.0, float(camera.width_px), float(camera.height_px))
+    bounds = shapely.bounds(shapely.intersection(hulls, frame))  # NaN rows: nothing in frame
+    return bounds[:, :2], bounds[:, 2:]
 
 
 def _pixels(camera: Camera, p_cam: np.ndarray) -> np.ndarray:
