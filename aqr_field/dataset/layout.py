@@ -15,6 +15,7 @@ from pathlib import Path
 
 import yaml
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import DatasetError
 from aqr_field.field.camera import CLASS_NAMES
 
@@ -43,6 +44,7 @@ FRAME_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 # the only paths an index may name: a file directly in one split folder, no "..", not absolute
 _MEMBER = re.compile(r"^(images|labels)/(train|val)/[A-Za-z0-9][A-Za-z0-9._-]{0,140}$")
 INDEX_VERSION = 1
+MAX_DATA_YAML_BYTES = 1 << 20  # data.yaml is a few lines
 
 
 def split_of(frame_id: str, seed: int, val_frac: float) -> str:
@@ -207,12 +209,15 @@ def data_yaml_document(root: Path, names: dict[int, str]) -> dict:
 def read_data_yaml(root: Path) -> dict:
     """``root/data.yaml`` as a dict, or a ``DatasetError`` saying why it cannot be read."""
     path = Path(root) / DATA_YAML
-    if not path.is_file():
+    if not path.exists():
         raise DatasetError(f"{path}: missing (not a dataset folder?)")
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+        doc = yaml.safe_load(read_bounded(path, MAX_DATA_YAML_BYTES).decode("utf-8"))
+    except (OSError, FileRefused, UnicodeDecodeError) as err:
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else err
+        raise DatasetError(f"{path}: cannot read ({reason})") from None
     except yaml.YAMLError as err:
-        raise DatasetError(f"{path}: not valid YAML ({err})") from None
+        raise DatasetError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
     if not isinstance(doc, dict):
         raise DatasetError(f"{path}: expected a mapping, found {type(doc).__name__}")
     return doc

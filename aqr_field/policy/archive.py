@@ -14,6 +14,7 @@ import stat
 import zipfile
 import zlib
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import AqrError
 
 __all__ = ["check_member_name", "read_limited", "read_members"]
@@ -24,12 +25,12 @@ _ALLOWED_COMPRESSION = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED)
 def read_limited(
     path: str | os.PathLike, limit: int, label: str, error: type[AqrError]
 ) -> bytes:
-    """The bytes of a file no larger than ``limit``; ``error`` naming ``label`` otherwise."""
+    """The bytes of a regular file no larger than ``limit``; ``error`` naming ``label``
+    otherwise (a device or FIFO is refused, never read)."""
     try:
-        with open(path, "rb") as fh:
-            if os.fstat(fh.fileno()).st_size > limit:
-                raise error(f"{label}: larger than {limit} bytes; refusing")
-            return fh.read(limit + 1)
+        return read_bounded(path, limit)
+    except FileRefused as err:
+        raise error(f"{label}: {err}; refusing") from None
     except OSError as err:
         raise error(f"{label}: cannot read ({err.strerror or err})") from None
 

@@ -14,9 +14,12 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import ConfigError
 
 __all__ = ["TrainConfig", "load_config", "ABLATIONS", "PAPER_LITERAL", "SPIRAL_BASELINE"]
+
+MAX_CONFIG_BYTES = 1 << 20  # a config is a few hundred bytes
 
 
 class TrainConfig(BaseModel):
@@ -222,10 +225,10 @@ def load_config(path: str | Path) -> TrainConfig:
     """Read a YAML (or JSON) hyperparameter file; missing keys keep their defaults."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_bounded(path, MAX_CONFIG_BYTES).decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
+    except (OSError, UnicodeDecodeError, FileRefused) as err:
         raise ConfigError(f"{path}: cannot read ({err})") from None
     try:
         data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
