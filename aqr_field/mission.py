@@ -207,6 +207,10 @@ class SafetySpec(_Section):
     min_clearance_m: NonNegativeFloat = 0.5
     link_loss_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     command_retries: Annotated[int, Field(ge=0, le=20)] = 3
+    # the least height above the ground any orbit pass is flown at (passes below it are
+    # raised to it), measured from where the vehicle rests before take-off: a real
+    # autopilot's home can sit below the resting vehicle (PX4 SITL: 0.3-0.6 m)
+    min_agl_m: Annotated[float, Field(ge=0, le=10)] = 0.5
     # the autopilot's own failsafe parameters (NAV_DLL_ACT, GF_ACTION, ...): ``set`` them
     # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
     autopilot_failsafes: Literal["set", "check"] = "set"
@@ -362,6 +366,10 @@ class Mission(_Section):
             raise _problem("altitudes.scout_m", f"{self.altitudes.scout_m:g} m is above the "
                                                 f"geofence ceiling geofence.max_alt_m "
                                                 f"({self.geofence.max_alt_m:g} m)")
+        if self.safety.min_agl_m >= self.altitudes.capture_m:
+            raise _problem("safety.min_agl_m", f"{self.safety.min_agl_m:g} m must be below the "
+                                               f"capture altitude altitudes.capture_m "
+                                               f"({self.altitudes.capture_m:g} m)")
         cells = self.grid.cols * self.grid.rows
         if self.capture.top_k > cells:
             raise _problem("capture.top_k", f"{self.capture.top_k} is more than the grid's "
@@ -428,6 +436,10 @@ class Mission(_Section):
     @property
     def output_dir(self) -> Path:
         return self.resolve(self.output)
+
+    def orbit_pass_heights(self) -> list[float]:
+        """The orbit passes as flown: each at least ``safety.min_agl_m`` above the ground."""
+        return [max(h, self.safety.min_agl_m) for h in self.altitudes.orbit_passes_m]
 
     def vehicle_for(self, role: Literal["scout", "capture"]) -> VehicleSpec:
         """The vehicle flying ``role`` (validation guarantees exactly one)."""

@@ -173,6 +173,9 @@ class Faults:
 class AutopilotEndpoint:
     """One simulated drone as a MAVLink autopilot on UDP.
 
+    ``home_below_m``: how far the reported home (and so every relative altitude) sits
+    below the resting drone, as PX4 SITL's did (0.3-0.6 m); 0 by default.
+
     Parameters
     ----------
     server : MavlinkSimServer
@@ -190,6 +193,8 @@ class AutopilotEndpoint:
     params : dict, optional
         PX4 parameter overrides, e.g. ``{"COM_DL_LOSS_T": 2}``.
     """
+
+    home_below_m = 0.0
 
     def __init__(
         self,
@@ -320,7 +325,8 @@ class AutopilotEndpoint:
         lim.disarm_after_land_s = p["COM_DISARM_LAND"]
 
     def _home_geodetic(self) -> tuple[float, float, float]:
-        return self.world.to_geodetic(*self.vehicle.home)
+        east, north, up = self.vehicle.home
+        return self.world.to_geodetic(east, north, up - self.home_below_m)
 
     def _armable(self) -> bool:
         fix = self.vehicle.last_gps
@@ -407,7 +413,7 @@ class AutopilotEndpoint:
                 int(lat * 1e7),
                 int(lon * 1e7),
                 int(alt * 1000),
-                int((up - v.home[2]) * 1000),
+                int((up - v.home[2] + self.home_below_m) * 1000),
                 int(v.vel[1] * 100),
                 int(v.vel[0] * 100),
                 int(-v.vel[2] * 100),

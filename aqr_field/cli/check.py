@@ -87,6 +87,12 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
             warnings.append(f"policy: {mission.policy_path} does not exist yet; flying needs "
                             "it (build one with `aqr-fly train` + `aqr-fly package`)")
 
+    low = [h for h in mission.altitudes.orbit_passes_m if h < mission.safety.min_agl_m]
+    if low:
+        warnings.append(
+            f"orbit: pass(es) at {', '.join(f'{h:g}' for h in low)} m are flown at "
+            f"safety.min_agl_m ({mission.safety.min_agl_m:g} m above the ground)"
+        )
     plan = plan_scout(mission)
     if plan.fallback:
         warnings.append(f"scout route: {plan.source}")
@@ -210,7 +216,7 @@ def _orbit_time_s(mission) -> float:
     sp, alt = mission.speeds, mission.altitudes
     chord = 2 * r * math.sin(math.pi / n)
     per_pass = (r + (n - 1) * chord) / sp.capture_m_s + n * ORBIT_FRAME_DWELL_S
-    heights = [alt.capture_m, *alt.orbit_passes_m, alt.capture_m]
+    heights = [alt.capture_m, *mission.orbit_pass_heights(), alt.capture_m]
     vertical = sum(abs(b - a) for a, b in zip(heights, heights[1:], strict=False))
     return len(alt.orbit_passes_m) * per_pass + vertical / sp.climb_m_s
 

@@ -253,7 +253,7 @@ async def orbit_plant(
         ctx.subset(nbr),
         radius_m=m.orbit.radius_m,
         n_azimuths=m.orbit.azimuths,
-        pass_alts_m=tuple(m.altitudes.orbit_passes_m),
+        pass_alts_m=tuple(m.orbit_pass_heights()),
         min_clearance_m=m.safety.min_clearance_m,
         grid=agent.grid,
     )
@@ -273,7 +273,8 @@ async def orbit_plant(
         if fid in ctx.frames:
             continue
         await agent.command("gimbal", lambda wp=wp: agent.vehicle.set_gimbal_pitch(wp.pitch_deg))
-        await agent.fly_to(wp.east, wp.north, wp.up, yaw_deg=wp.yaw_deg, tol_m=0.3, speed_m_s=speed)
+        up = agent.rel_alt_for_agl(wp.up)  # above the ground where the vehicle rested
+        await agent.fly_to(wp.east, wp.north, up, yaw_deg=wp.yaw_deg, tol_m=0.3, speed_m_s=speed)
         await _settle_yaw(agent, wp.yaw_deg)
         await take_frame(
             agent,

@@ -43,5 +43,6 @@ class RunContext:
         if self.plants is None or self.camera is None:
             return []
         e, n = agent.position
-        pose = CameraPoseStamp(e, n, frame.alt_rel_m, frame.pose.yaw_deg, frame.pose.pitch_deg)
+        up = frame.alt_rel_m - agent.ground_rel_m  # above the ground, not above home
+        pose = CameraPoseStamp(e, n, up, frame.pose.yaw_deg, frame.pose.pitch_deg)
         return project_plants(self.camera, pose, self.plants)

@@ -10,7 +10,9 @@ Every wait is bounded in the vehicle's own clock (simulated seconds in the sim).
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
+import statistics
 from collections.abc import Awaitable, Callable
 from typing import Any
 
@@ -44,6 +46,7 @@ TELEMETRY_ROW_PERIOD_S = 1.0
 SETTLE_SPEED_M_S = 0.3  # above the autopilot velocity's own error (about 0.1 m/s per axis)
 SETTLE_FOR_S = 1.0
 ALT_TOLERANCE_M = 1.0
+RESTING_FIXES = 20  # fixes at rest the ground's height above home is the median of
 LAND_SPEED_M_S = 0.7  # PX4's MPC_LAND_SPEED
 # after an outage, how long to wait for a state sent since (MAVSDK republishes it each
 # wall second: 10 s of a 10x sim)
@@ -122,6 +125,9 @@ class FlightAgent:
         self.attitude: Any = None
         self._next_row = 0.0
         self.notify: Callable[[str], None] = print  # the executor's operator channel
+        # relative altitude the vehicle reports resting on the ground (home can sit below it)
+        self._resting_alts: collections.deque[float] = collections.deque(maxlen=RESTING_FIXES)
+        self.ground_rel_m = 0.0
         self.landing_attempted = False
 
     # ------------------------------------------------------------- lifecycle
@@ -233,6 +239,8 @@ class FlightAgent:
         # altitude: a short low-pass of the GPS relative altitude
         k = 0.3 if self.last_fix is not None else 1.0
         self.alt_rel_m += k * (fix.alt_rel_m - self.alt_rel_m)
+        if self.state is not None and not self.state.in_air:
+            self._resting_alts.append(fix.alt_rel_m)
         self.last_fix = fix
         self.last_gps_enu = (e, n)
         self.cells.update(*after)
@@ -451,6 +459,7 @@ class FlightAgent:
             return
         await self.command("arm", self.vehicle.arm)
         self.journal.write("armed", vehicle=self.name, time_s=self.clock.now())
+        self._measure_ground()
         await self.command("takeoff", lambda: self.vehicle.takeoff(alt_rel_m))
         bound_s = alt_rel_m / self.mission.speeds.climb_m_s * 3 + 20.0
         deadline = self.clock.now() + bound_s
@@ -477,6 +486,26 @@ class FlightAgent:
             time_s=self.clock.now(),
             alt_rel_m=round(self.alt_rel_m, 2),
         )
+
+    def _measure_ground(self) -> None:
+        """The ground's height above home, from the fixes at rest just before take-off.
+
+        Never below 0: a home above the ground only makes every pass higher, and GPS
+        height noise must not lower one.
+        """
+        samples = list(self._resting_alts)
+        self.ground_rel_m = max(0.0, statistics.median(samples)) if samples else 0.0
+        self.journal.write(
+            "ground_offset",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            ground_rel_m=round(self.ground_rel_m, 3),
+            samples=len(samples),
+        )
+
+    def rel_alt_for_agl(self, agl_m: float) -> float:
+        """The relative (above-home) altitude to command for ``agl_m`` above the ground."""
+        return self.ground_rel_m + agl_m
 
     async def wait_landed(self, timeout_s: float) -> bool:
         """Wait until disarmed on the ground (or ``timeout_s``); True if it landed."""

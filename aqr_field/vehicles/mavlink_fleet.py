@@ -46,6 +46,9 @@ DEFAULT_SIM_SPEED = 4.0  # sim seconds per wall second; MAVSDK's timeouts stay w
 # rehearsal of a 10-minute mission takes hours.
 MIN_SIM_SPEED, MAX_SIM_SPEED = 0.1, 20.0
 PX4_SITL_BASE_PORT = 14540  # PX4 SITL instance i sends to 14540 + i
+# PX4 SITL's home sat 0.3-0.6 m below the resting vehicle: rehearse with that, so a pass
+# flown relative to home instead of the ground shows up before a real flight
+PX4_HOME_BELOW_M = 0.4
 
 
 def _positives_near(plants: Plantation, position: Callable[[], tuple[float, float] | None]):
@@ -90,7 +93,8 @@ def build_mavlink_sim_fleet(
         # PX4's link-loss failsafe lives in the endpoint (wall-clock link timer), not the drone
         drone.limits = dataclasses.replace(drone.limits, datalink_loss_s=None)
         port = free_udp_port()
-        server.add_vehicle(drone, sysid=sysid, port=port, params=_px4_params(mission))
+        endpoint = server.add_vehicle(drone, sysid=sysid, port=port, params=_px4_params(mission))
+        endpoint.home_below_m = PX4_HOME_BELOW_M
         vehicles[spec.name] = MavsdkVehicle(
             spec.name,
             f"udpin://127.0.0.1:{port}",

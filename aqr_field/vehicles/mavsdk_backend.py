@@ -54,6 +54,7 @@ CAPTURE_WAIT_S = 5.0
 STATE_PERIOD_S = 1.0
 FIXED_CAMERA_PITCH_DEG = -90.0  # a vehicle without a gimbal: a nadir camera
 STATUS_TEXT_FRESH_S = 2.0
+PARAM_SETTLE_S = 1.0  # wall seconds for PX4's modules to pick up a parameter change
 # MAVSDK results that mean "nobody answered" rather than "the autopilot said no"
 _SILENT_RESULTS = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
 # MAVSDK flight-mode names -> the names every backend reports (PX4's short names)
@@ -392,8 +393,11 @@ class MavsdkVehicle(StreamingVehicle):
         await self._command("disarm", lambda: self.action.disarm())
 
     async def takeoff(self, alt_rel_m: float) -> None:
-        # PX4 climbs to MIS_TAKEOFF_ALT; MAVSDK sets that parameter for us
+        # PX4 climbs to MIS_TAKEOFF_ALT; MAVSDK sets that parameter for us. PX4's navigator
+        # takes a parameter change up asynchronously: a takeoff right after the set once
+        # climbed to the 2.5 m default on PX4 SITL, so give it a moment
         await self._command("takeoff altitude", lambda: self.action.set_takeoff_altitude(alt_rel_m))
+        await asyncio.sleep(PARAM_SETTLE_S)
         await self._command("takeoff", lambda: self.action.takeoff())
 
     async def goto(self, lat_deg: float, lon_deg: float, alt_rel_m: float, yaw_deg: float) -> None:
