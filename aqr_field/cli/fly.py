@@ -32,6 +32,7 @@ from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import ConfigError, MissionError
+from aqr_field.flight.autopilot_params import sitl_battery_params
 from aqr_field.flight.executor import MissionExecutor, preflight_plan
 from aqr_field.flight.journal import JOURNAL
 from aqr_field.flight.run_summary import summary_table
@@ -437,6 +438,8 @@ def run(args: argparse.Namespace) -> int:
         route=args.route,
         resume=bool(args.resume),
         camera=fleet.camera,
+        # PX4 SITL's battery drains over 60 s to 50 % and stays there unless told otherwise
+        extra_params=sitl_battery_params(mission) if fleet.backend == "sitl" else None,
     )
     live = sys.stdout.isatty() and not args.plain
     console = Console()

@@ -109,7 +109,8 @@ class FlightAgent:
         self.alt_rel_m = 0.0
         self.velocity: Velocity | None = None
         self.battery: BatteryState | None = None
-        self.battery_start: float | None = None
+        self.battery_start: float | None = None  # at take-off
+        self._battery_lowest = math.inf
         self.state: VehicleState | None = None
         self.gps_info: GpsInfo | None = None
         self.phase = "preflight"
@@ -252,8 +253,21 @@ class FlightAgent:
 
     def _on_battery(self, b: BatteryState) -> None:
         self.battery = b
+        if self.battery_start is not None and math.isfinite(b.remaining_frac) and self.airborne:
+            self._battery_lowest = min(self._battery_lowest, b.remaining_frac)
+
+    def _start_battery_count(self) -> None:
+        """Battery used counts from take-off (PX4 SITL refills its battery on disarm)."""
+        b = self.battery
+        if self.battery_start is None and b is not None and math.isfinite(b.remaining_frac):
+            self.battery_start = self._battery_lowest = b.remaining_frac
+
+    @property
+    def battery_used_frac(self) -> float | None:
+        """Charge used since take-off: start minus the lowest reading while up, never < 0."""
         if self.battery_start is None:
-            self.battery_start = b.remaining_frac
+            return None
+        return max(0.0, self.battery_start - self._battery_lowest)
 
     def _on_state(self, s: VehicleState) -> None:
         if self.state is None or (s.armed, s.in_air, s.flight_mode) != (
@@ -448,6 +462,7 @@ class FlightAgent:
 
     async def takeoff(self, alt_rel_m: float) -> None:
         self.phase = "takeoff"
+        self._start_battery_count()
         if self.in_air:  # a resumed run meets a vehicle still flying (loitering or returning)
             self.journal.write(
                 "already_airborne",

@@ -62,9 +62,7 @@ def summarise(executor: SummarySource) -> dict:
             if t
             else (a.state is not None and not a.state.in_air and not a.state.armed)
         )
-        used = None
-        if a.battery is not None and a.battery_start is not None:
-            used = a.battery_start - a.battery.remaining_frac
+        used = a.battery_used_frac
         for f in a.faults:
             faults[f["kind"]] += 1
         if a.filter.rejected:
