@@ -262,6 +262,15 @@ class MissionExecutor:
         )
         self.notify(f"{agent.name}: autopilot parameters ({mode}): {shown}")
 
+    def _journal_library_log(self, journal: Journal) -> None:
+        """The flight library's own log lines (MAVSDK's), counted by kind, into the journal
+        (the console showed the first line of each warning kind only)."""
+        kinds = {
+            (e["level"], e["kind"]): e for v in self.vehicles.values() for e in v.library_log()
+        }
+        if kinds:
+            journal.write("library_log", time_s=self._now(), kinds=list(kinds.values()))
+
     def _sim_settings(self) -> dict:
         """The simulator settings a resumed run must share (the same field and noise)."""
         sim = self.mission.sim
@@ -431,6 +440,7 @@ class MissionExecutor:
                     with contextlib.suppress(Exception):
                         await agent.last_landing_attempt()
                 await agent.stop()
+            self._journal_library_log(journal)
             if getattr(self, "_telemetry", None) is not None:
                 self._telemetry.close()
             writer.close()

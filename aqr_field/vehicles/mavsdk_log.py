@@ -17,7 +17,7 @@ from mavsdk.logging import LogLevel, log_subscribe
 
 __all__ = ["LogTally", "TALLY", "log_kind", "route_mavsdk_logs"]
 
-_NUMBER = re.compile(r"\d+(\.\d+)?")
+_NUMBER = re.compile(r"\d+(?:\.\d+)*")  # 12, 0.52 and 127.0.0.1 alike
 log = logging.getLogger("mavsdk")
 
 
