@@ -77,6 +77,13 @@ def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> 
     policy = {"path": str(mission.policy_path), "exists": True,
               "status": f"ok ({ready.package.signature})"}
     plan = ready.plan
+
+    low = [h for h in mission.altitudes.orbit_passes_m if h < mission.safety.min_agl_m]
+    if low:
+        warnings.append(
+            f"orbit: pass(es) at {', '.join(f'{h:g}' for h in low)} m are flown at "
+            f"safety.min_agl_m ({mission.safety.min_agl_m:g} m above the ground)"
+        )
     estimate = estimate_flight(mission, plan, orbits=orbits)
     for v in estimate["vehicles"]:
         if not v["fits_reserve"]:
@@ -197,7 +204,7 @@ def _orbit_time_s(mission) -> float:
     sp, alt = mission.speeds, mission.altitudes
     chord = 2 * r * math.sin(math.pi / n)
     per_pass = (r + (n - 1) * chord) / sp.capture_m_s + n * ORBIT_FRAME_DWELL_S
-    heights = [alt.capture_m, *alt.orbit_passes_m, alt.capture_m]
+    heights = [alt.capture_m, *mission.orbit_pass_heights(), alt.capture_m]
     vertical = sum(abs(b - a) for a, b in zip(heights, heights[1:], strict=False))
     return len(alt.orbit_passes_m) * per_pass + vertical / sp.climb_m_s
 

@@ -10,7 +10,9 @@ Every wait is bounded in the vehicle's own clock (simulated seconds in the sim).
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
+import statistics
 from collections.abc import Awaitable, Callable
 from typing import Any
 
@@ -50,6 +52,7 @@ NO_PROGRESS_S = 30.0
 PROGRESS_M = 1.0
 HOME_RADIUS_M = 3.0  # over home: the landing, not the return
 LAND_BOUND_S = 60.0  # beyond the descent at the landing speed
+RESTING_FIXES = 20  # fixes at rest the ground's height above home is the median of
 LAND_SPEED_M_S = 0.7  # PX4's MPC_LAND_SPEED
 # after an outage, how long to wait for a state sent since (MAVSDK republishes it each
 # wall second: 10 s of a 10x sim)
@@ -112,7 +115,8 @@ class FlightAgent:
         self.alt_rel_m = 0.0
         self.velocity: Velocity | None = None
         self.battery: BatteryState | None = None
-        self.battery_start: float | None = None
+        self.battery_start: float | None = None  # at take-off
+        self._battery_lowest = math.inf
         self.state: VehicleState | None = None
         self.gps_info: GpsInfo | None = None
         self.phase = "preflight"
@@ -132,6 +136,9 @@ class FlightAgent:
         self._progress: tuple[float, float] | None = None  # (best distance home, since)
         self._left_fence_from_inside = False
         self.notify: Callable[[str], None] = print  # the executor's operator channel
+        # relative altitude the vehicle reports resting on the ground (home can sit below it)
+        self._resting_alts: collections.deque[float] = collections.deque(maxlen=RESTING_FIXES)
+        self.ground_rel_m = 0.0
         self.landing_attempted = False
 
     # ------------------------------------------------------------- lifecycle
@@ -243,6 +250,8 @@ class FlightAgent:
         # altitude: a short low-pass of the GPS relative altitude
         k = 0.3 if self.last_fix is not None else 1.0
         self.alt_rel_m += k * (fix.alt_rel_m - self.alt_rel_m)
+        if self.state is not None and not self.state.in_air:
+            self._resting_alts.append(fix.alt_rel_m)
         self.last_fix = fix
         self.last_gps_enu = (e, n)
         self.cells.update(*after)
@@ -254,8 +263,21 @@ class FlightAgent:
 
     def _on_battery(self, b: BatteryState) -> None:
         self.battery = b
+        if self.battery_start is not None and math.isfinite(b.remaining_frac) and self.airborne:
+            self._battery_lowest = min(self._battery_lowest, b.remaining_frac)
+
+    def _start_battery_count(self) -> None:
+        """Battery used counts from take-off (PX4 SITL refills its battery on disarm)."""
+        b = self.battery
+        if self.battery_start is None and b is not None and math.isfinite(b.remaining_frac):
+            self.battery_start = self._battery_lowest = b.remaining_frac
+
+    @property
+    def battery_used_frac(self) -> float | None:
+        """Charge used since take-off: start minus the lowest reading while up, never < 0."""
         if self.battery_start is None:
-            self.battery_start = b.remaining_frac
+            return None
+        return max(0.0, self.battery_start - self._battery_lowest)
 
     def _on_state(self, s: VehicleState) -> None:
         if self.state is None or (s.armed, s.in_air, s.flight_mode) != (
@@ -450,6 +472,7 @@ class FlightAgent:
 
     async def takeoff(self, alt_rel_m: float) -> None:
         self.phase = "takeoff"
+        self._start_battery_count()
         if self.in_air:  # a resumed run meets a vehicle still flying (loitering or returning)
             self.journal.write(
                 "already_airborne",
@@ -461,6 +484,7 @@ class FlightAgent:
             return
         await self.command("arm", self.vehicle.arm)
         self.journal.write("armed", vehicle=self.name, time_s=self.clock.now())
+        self._measure_ground()
         await self.command("takeoff", lambda: self.vehicle.takeoff(alt_rel_m))
         bound_s = alt_rel_m / self.mission.speeds.climb_m_s * 3 + 20.0
         deadline = self.clock.now() + bound_s
@@ -487,6 +511,26 @@ class FlightAgent:
             time_s=self.clock.now(),
             alt_rel_m=round(self.alt_rel_m, 2),
         )
+
+    def _measure_ground(self) -> None:
+        """The ground's height above home, from the fixes at rest just before take-off.
+
+        Never below 0: a home above the ground only makes every pass higher, and GPS
+        height noise must not lower one.
+        """
+        samples = list(self._resting_alts)
+        self.ground_rel_m = max(0.0, statistics.median(samples)) if samples else 0.0
+        self.journal.write(
+            "ground_offset",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            ground_rel_m=round(self.ground_rel_m, 3),
+            samples=len(samples),
+        )
+
+    def rel_alt_for_agl(self, agl_m: float) -> float:
+        """The relative (above-home) altitude to command for ``agl_m`` above the ground."""
+        return self.ground_rel_m + agl_m
 
     async def wait_landed(self, timeout_s: float) -> bool:
         """Wait until disarmed on the ground (or ``timeout_s``); True if it landed."""

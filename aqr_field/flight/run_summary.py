@@ -63,10 +63,7 @@ def summarise(executor: SummarySource) -> dict:
             if t
             else (a.state is not None and not a.state.in_air and not a.state.armed)
         )
-        used = None
-        if a.battery is not None and a.battery_start is not None:
-            # a reading that rose (voltage recovering, a swapped pack) is no negative use
-            used = max(a.battery_start - a.battery.remaining_frac, 0.0)
+        used = a.battery_used_frac
         earlier = [seg["vehicles"].get(a.name, {}) for seg in executor.earlier_segments]
         distance = (t["distance_m"] if t else a.distance_m) + sum(
             e.get("distance_m", 0.0) for e in earlier
