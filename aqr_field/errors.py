@@ -27,6 +27,10 @@ class DatasetError(AqrError):
     """A dataset folder is inconsistent or malformed."""
 
 
+class CameraError(AqrError):
+    """A scout frame source could not be opened."""
+
+
 class ConfigError(AqrError):
     """A training configuration or CLI flag is invalid."""
 

@@ -156,9 +156,41 @@ class Speeds(_Section):
     climb_m_s: Annotated[float, Field(gt=0, le=10)] = 2.0
 
 
+class ScoutCameraSpec(_Section):
+    """The scout's camera: where frames come from, their size and FoV, pitch and timing.
+
+    ``source``: ``sim`` (the simulator renders the view), a device index (``0``), a
+    video file, an ``rtsp://``/``udp://``/``http://`` stream URL, or a GStreamer
+    pipeline ending in ``appsink``. ``latency_s`` is how long a frame takes from
+    exposure to receipt (it picks the pose a frame is georeferenced from).
+    """
+
+    source: str | Annotated[int, Field(ge=0, le=99)] = "sim"
+    width: Annotated[int, Field(ge=32, le=7680)] = 640
+    height: Annotated[int, Field(ge=32, le=4320)] = 360
+    hfov_deg: Annotated[float, Field(gt=1, lt=179)] = 60.0
+    pitch_deg: Annotated[float, Field(ge=-90, le=0)] = -90.0
+    period_s: Annotated[float, Field(ge=0.05, le=10)] = 1.0
+    latency_s: Annotated[float, Field(ge=0, le=5)] = 0.0
+
+    @field_validator("source")
+    @classmethod
+    def _source(cls, source: str | int) -> str | int:
+        if isinstance(source, str) and not source.strip():
+            raise _problem(None, "an empty source; use sim, a device index, a video file, "
+                                 "a stream URL or a GStreamer pipeline")
+        return source
+
+
 class ScoutSpec(_Section):
     route: Literal["value-coverage", "greedy", "lawnmower"] = "value-coverage"
     steps: Annotated[int, Field(ge=1, le=10_000)] = 200
+    # model: the package's ONNX detector on the camera's frames (flights); oracle: the
+    # paper's proximity sensor, which only a simulator has (training and comparison)
+    detector: Literal["model", "oracle"] = "model"
+    confidence: Annotated[float, Field(gt=0, lt=1)] = 0.25
+    iou: Annotated[float, Field(gt=0, le=1)] = 0.5
+    camera: ScoutCameraSpec = ScoutCameraSpec()
 
 
 class CaptureSpec(_Section):

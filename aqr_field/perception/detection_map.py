@@ -3,7 +3,9 @@
 Each ground point (from georeferencing, ENU metres, with a 1-sigma radius) joins the
 nearest mapped plant within the association gate or starts a new one. A plant keeps the
 inverse-variance weighted position of its views, the class by confidence-weighted vote,
-its best confidence, the number of views and when it was first and last seen.
+its best confidence, the number of views and when it was first and last seen. Plants are
+hashed into square buckets one gate wide, so a merge looks at nine buckets, not the
+whole map (a 1,500-plant field seen in hundreds of frames stays linear).
 """
 
 from __future__ import annotations
@@ -54,6 +56,10 @@ class DetectionMap:
         self.gate_m = gate_m
         self.plants: list[MappedPlant] = []
         self.version = 0
+        self._buckets: dict[tuple[int, int], list[MappedPlant]] = {}
+
+    def _key(self, east: float, north: float) -> tuple[int, int]:
+        return (math.floor(east / self.gate_m), math.floor(north / self.gate_m))
 
     def add(
         self,
@@ -76,7 +82,9 @@ class DetectionMap:
             plant._weight = w
             plant.votes[class_id] += confidence
             self.plants.append(plant)
+            self._buckets.setdefault(self._key(east, north), []).append(plant)
         else:
+            old_key = self._key(plant.east, plant.north)
             total = plant._weight + w
             plant.east = (plant.east * plant._weight + east * w) / total
             plant.north = (plant.north * plant._weight + north * w) / total
@@ -87,15 +95,22 @@ class DetectionMap:
             plant.confidence = max(plant.confidence, confidence)
             plant.views += 1
             plant.last_seen_s = max(plant.last_seen_s, time_s)
+            new_key = self._key(plant.east, plant.north)
+            if new_key != old_key:
+                self._buckets[old_key].remove(plant)
+                self._buckets.setdefault(new_key, []).append(plant)
         self.version += 1
         return plant
 
     def _nearest(self, east: float, north: float) -> MappedPlant | None:
         best, best_d = None, self.gate_m
-        for plant in self.plants:
-            d = math.hypot(plant.east - east, plant.north - north)
-            if d <= best_d:
-                best, best_d = plant, d
+        kx, ky = self._key(east, north)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for plant in self._buckets.get((kx + dx, ky + dy), ()):
+                    d = math.hypot(plant.east - east, plant.north - north)
+                    if d <= best_d:
+                        best, best_d = plant, d
         return best
 
     def positives(self) -> list[MappedPlant]:
@@ -103,3 +118,8 @@ class DetectionMap:
 
     def __len__(self) -> int:
         return len(self.plants)
+
+    def positions(self, positive_only: bool = False) -> np.ndarray:
+        """(n, 2) ENU east, north of the mapped plants (only positives if asked)."""
+        plants = self.positives() if positive_only else self.plants
+        return np.array([(p.east, p.north) for p in plants], dtype=float).reshape(-1, 2)

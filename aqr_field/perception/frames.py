@@ -1,0 +1,300 @@
+"""Scout frame sources behind one interface: the simulator's renderer, or OpenCV ``VideoCapture``.
+
+A source hands out ``RawFrame``s (a BGR image and the vehicle-clock time it was
+received); ``PoseHistory`` pairs each with the vehicle pose at exposure (receipt time
+minus the camera's latency), interpolated from telemetry. Sources:
+
+- ``SimFrameSource``: the renderer draws what the scout's camera sees from the drone's
+  *true* pose at the mission's camera size and FoV (the georeferencing then works from
+  the *estimated* pose, as on a real drone);
+- ``VideoFrameSource``: ``cv2.VideoCapture`` on a device index, a video file, an
+  RTSP/UDP/HTTP URL or a GStreamer pipeline string (``... ! appsink``). A live source
+  is drained by a reader thread that keeps only the newest frame (a stream read slower
+  than it arrives would lag ever more); a file is played one frame per request.
+
+A source that cannot open raises ``CameraError`` (one line); a frame that does not
+decode to an image is skipped and counted (``undecodable``); a source that delivers
+nothing new returns ``None`` and the caller decides when it has stopped.
+"""
+
+from __future__ import annotations
+
+import abc
+import bisect
+import math
+import threading
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from aqr_field.errors import CameraError
+from aqr_field.field.camera import Camera, camera_extrinsics
+from aqr_field.vehicles.base import CameraPoseStamp, Clock
+from sim_backend.renderer import render
+
+__all__ = [
+    "FrameSource",
+    "PoseHistory",
+    "RawFrame",
+    "SimFrameSource",
+    "VideoFrameSource",
+    "describe_source",
+    "is_live_source",
+]
+
+POSE_HISTORY_S = 30.0  # telemetry kept for pairing; far more than any camera latency
+MAX_EXTRAPOLATE_S = 1.0  # a pose asked for past the newest sample: predicted this far at most
+MAX_SKIPPED_FRAMES = 50  # undecodable frames skipped in one read of a file before giving up
+
+
+@dataclass(frozen=True)
+class RawFrame:
+    image: np.ndarray  # BGR uint8 (height, width, 3)
+    time_s: float  # vehicle clock at receipt
+
+
+class PoseHistory:
+    """Recent vehicle poses (ENU, relative altitude, yaw), interpolated at a past instant.
+
+    Positions and altitude interpolate linearly, yaw along the shorter arc; a time
+    between samples gets the blend of its neighbours, a time after the newest sample is
+    extrapolated from the last two (at most ``MAX_EXTRAPOLATE_S``), a time before the
+    oldest or further ahead gets ``None`` (no pose, so no georeferencing).
+    """
+
+    def __init__(self, keep_s: float = POSE_HISTORY_S):
+        self.keep_s = keep_s
+        self._t: deque[float] = deque()
+        self._pose: deque[tuple[float, float, float, float]] = deque()
+
+    def add(self, t_s: float, east: float, north: float, up: float, yaw_deg: float) -> None:
+        if self._t and t_s <= self._t[-1]:
+            return  # out of order or repeated: the history is monotonic in time
+        if not all(math.isfinite(v) for v in (t_s, east, north, up, yaw_deg)):
+            return
+        self._t.append(t_s)
+        self._pose.append((east, north, up, yaw_deg % 360.0))
+        while self._t and self._t[0] < t_s - self.keep_s:
+            self._t.popleft()
+            self._pose.popleft()
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def at(self, t_s: float, pitch_deg: float) -> CameraPoseStamp | None:
+        """The pose at ``t_s`` with the camera at ``pitch_deg``, or None outside the history."""
+        n = len(self._t)
+        if n == 0 or t_s < self._t[0]:
+            return None
+        if n == 1:
+            if t_s - self._t[0] > MAX_EXTRAPOLATE_S:
+                return None
+            e, no, u, y = self._pose[0]
+            return CameraPoseStamp(e, no, u, y, pitch_deg)
+        i = bisect.bisect_right(self._t, t_s)
+        if i >= n:
+            if t_s - self._t[-1] > MAX_EXTRAPOLATE_S:
+                return None
+            i = n - 1
+        t0, t1 = self._t[i - 1], self._t[i]
+        a, b = self._pose[i - 1], self._pose[i]
+        w = (t_s - t0) / (t1 - t0)
+        yaw = a[3] + w * ((b[3] - a[3] + 180.0) % 360.0 - 180.0)
+        return CameraPoseStamp(
+            a[0] + w * (b[0] - a[0]),
+            a[1] + w * (b[1] - a[1]),
+            a[2] + w * (b[2] - a[2]),
+            yaw % 360.0,
+            pitch_deg,
+        )
+
+
+class FrameSource(abc.ABC):
+    """Where the scout's frames come from."""
+
+    def __init__(self, camera: Camera):
+        self.camera = camera  # the frames' intrinsics (size and FoV)
+        self.delivered = 0
+        self.undecodable = 0
+
+    @abc.abstractmethod
+    def open(self) -> None:
+        """Start the source; ``CameraError`` (one line) when it cannot."""
+
+    @abc.abstractmethod
+    def read(self) -> RawFrame | None:
+        """The next frame, or None when nothing new arrived (blocking; call in a thread)."""
+
+    def close(self) -> None:  # noqa: B027 - optional: only devices hold something to release
+        """Release the device; the default has nothing to release."""
+
+    def _decoded(self, image: Any, time_s: float) -> RawFrame | None:
+        """A frame of the source's size, or None (counted) when it is not an image."""
+        ok = (
+            isinstance(image, np.ndarray)
+            and image.dtype == np.uint8
+            and image.ndim == 3
+            and image.shape[2] == 3
+            and image.shape[0] > 0
+            and image.shape[1] > 0
+        )
+        if not ok:
+            self.undecodable += 1
+            return None
+        h, w = image.shape[:2]
+        if (w, h) != (self.camera.width_px, self.camera.height_px):
+            image = cv2.resize(image, (self.camera.width_px, self.camera.height_px))
+        self.delivered += 1
+        return RawFrame(image, time_s)
+
+
+class SimFrameSource(FrameSource):
+    """The renderer's view from a simulated drone's true pose (``sim_backend.world``)."""
+
+    def __init__(
+        self,
+        world: Any,
+        drone_name: str,
+        camera: Camera,
+        clock: Clock,
+        *,
+        row_heading_deg: float = 0.0,
+        seed: int = 0,
+    ):
+        super().__init__(camera)
+        self.world = world
+        self.drone_name = drone_name
+        self.clock = clock
+        self.row_heading_deg = row_heading_deg
+        self._rng = np.random.default_rng(seed)
+
+    def open(self) -> None:
+        if self.drone_name not in self.world.vehicles:
+            raise CameraError(f"scout.camera: source sim: no simulated drone {self.drone_name!r}")
+
+    def read(self) -> RawFrame | None:
+        drone = self.world.vehicles[self.drone_name]
+        e, n, u = drone.true_enu()
+        t = self.clock.now()
+        pose = CameraPoseStamp(e, n, u - drone.home[2], drone.yaw_deg, drone.gimbal_pitch_deg)
+        cam = self.camera
+        R, tvec = camera_extrinsics(pose)
+        half_diag = math.atan(math.hypot(cam.width_px, cam.height_px) / 2 / cam.focal_px)
+        off = min(math.radians(89.0), math.radians(90.0 + pose.pitch_deg) + half_diag)
+        reach = min(80.0, max(6.0, pose.up_m * math.tan(off) + 2.0))
+        plants = self.world.plants
+        view = plants.subset(np.asarray(plants.query_radius(e, n, reach), dtype=int))
+        image = render(
+            cam.intrinsics(),
+            R,
+            tvec,
+            cam.width_px,
+            cam.height_px,
+            view,
+            int(self._rng.integers(2**63)),
+            row_heading_deg=self.row_heading_deg,
+        )
+        return self._decoded(image, t)
+
+
+def is_live_source(source: str | int) -> bool:
+    """A device, stream URL or pipeline (drained by a thread), not a file played on request."""
+    if isinstance(source, int):
+        return True
+    return "://" in source or "!" in source
+
+
+def describe_source(source: str | int) -> str:
+    if isinstance(source, int):
+        return f"camera device {source}"
+    if "!" in source:
+        return "GStreamer pipeline"
+    if "://" in source:
+        return f"stream {source.split('://')[0]}://..."
+    return f"video file {Path(source).name}"
+
+
+class VideoFrameSource(FrameSource):
+    """``cv2.VideoCapture`` on a device, file, stream URL or GStreamer pipeline."""
+
+    def __init__(self, source: str | int, camera: Camera, clock: Clock):
+        super().__init__(camera)
+        self.source = source
+        self.clock = clock
+        self.live = is_live_source(source)
+        self._cap: Any = None
+        self._latest: RawFrame | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._ended = False
+
+    def open(self) -> None:
+        what = describe_source(self.source)
+        if isinstance(self.source, str) and not self.live and not Path(self.source).is_file():
+            raise CameraError(f"scout.camera.source: {what}: no such file")
+        if isinstance(self.source, str) and "!" in self.source:
+            cap = cv2.VideoCapture(self.source, cv2.CAP_GSTREAMER)
+        else:
+            cap = cv2.VideoCapture(self.source)
+        if not cap.isOpened():
+            cap.release()
+            raise CameraError(f"scout.camera.source: {what}: OpenCV cannot open it")
+        self._cap = cap
+        if self.live:
+            self._thread = threading.Thread(target=self._drain, name="scout-camera", daemon=True)
+            self._thread.start()
+
+    def _grab(self) -> RawFrame | None:
+        """One frame from the capture; None when it failed (undecodable, or the end)."""
+        ok, image = self._cap.read()
+        t = self.clock.now()
+        if ok:
+            return self._decoded(image, t)
+        if not self.live:
+            pos = self._cap.get(cv2.CAP_PROP_POS_FRAMES)
+            count = self._cap.get(cv2.CAP_PROP_FRAME_COUNT)
+            if count > 0 and pos < count:
+                self.undecodable += 1  # a bad frame in the middle of a file
+                return None
+        self._ended = True
+        return None
+
+    def _drain(self) -> None:
+        while not self._stop.is_set() and not self._ended:
+            frame = self._grab()
+            if frame is not None:
+                with self._lock:
+                    self._latest = frame
+
+    def read(self) -> RawFrame | None:
+        if self._cap is None:
+            return None
+        if self.live:
+            with self._lock:
+                frame, self._latest = self._latest, None
+            return frame
+        for _ in range(MAX_SKIPPED_FRAMES):
+            if self._ended:
+                return None
+            frame = self._grab()
+            if frame is not None:
+                return frame
+        return None
+
+    @property
+    def ended(self) -> bool:
+        """The source said it has no more frames (end of file, stream closed)."""
+        return self._ended
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
