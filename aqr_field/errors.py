@@ -35,6 +35,10 @@ class ConfigError(AqrError):
     """A training configuration or CLI flag is invalid."""
 
 
+class DetectorError(AqrError):
+    """A detector model is unreadable, has the wrong output layout or no positive class."""
+
+
 class VehicleError(AqrError):
     """A vehicle could not be reached or refused what it was asked."""
 
