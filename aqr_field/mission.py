@@ -188,8 +188,8 @@ class ScoutSpec(_Section):
     # model: the package's ONNX detector on the camera's frames (flights); oracle: the
     # paper's proximity sensor, which only a simulator has (training and comparison)
     detector: Literal["model", "oracle"] = "model"
-    confidence: Annotated[float, Field(gt=0, lt=1)] = 0.25
-    iou: Annotated[float, Field(gt=0, le=1)] = 0.5
+    confidence: Annotated[float, Field(gt=0, lt=1)] = 0.25  # the detector's score threshold
+    iou: Annotated[float, Field(gt=0, lt=1)] = 0.5  # its class-wise NMS overlap
     camera: ScoutCameraSpec = ScoutCameraSpec()
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from aqr_field.mission import load_mission
+from aqr_field.perception.frames import scout_frame_source
 from aqr_field.policy.capture_net import CaptureNet
 from aqr_field.policy.package import build_package, load_package
 from aqr_field.policy.qtable import ScoutQTable
@@ -24,7 +25,7 @@ grid: {{cols: 5, rows: 5}}
 capture_grid: {{cols: 3, rows: 3}}
 altitudes: {{scout_m: 12, capture_m: 4, orbit_passes_m: [0.5, 2.0]}}
 speeds: {{cruise_m_s: 5.0, capture_m_s: 2.0, climb_m_s: 2.0}}
-scout: {{route: {route}, steps: {scout_steps}}}
+scout: {{route: {route}, steps: {scout_steps}, detector: {detector}, camera: {camera}}}
 capture: {{steps: {capture_steps}, top_k: 1}}
 orbit: {{radius_m: 1.2, azimuths: 6}}
 geofence: {{margin_m: 15, max_alt_m: 30}}
@@ -73,8 +74,15 @@ def write_small_mission(
     seed: int = 3,
     wind: float = 3.0,
     capacity_min: float = 20.0,
+    detector: str = "oracle",
+    camera: str = "{width: 160, height: 90, period_s: 1.0}",
+    detector_model: bytes | None = None,
 ) -> Path:
-    """A small mission and its test policy package (top-1 cell: the centre) in ``folder``."""
+    """A small mission and its test policy package (top-1 cell: the centre) in ``folder``.
+
+    The scout senses with the simulator's oracle unless ``detector="model"``; then
+    ``detector_model`` (ONNX bytes) goes into the package.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     values = np.zeros((25, 5))
     values[2 * 5 + 2] = 1.0  # cell (2, 2) is the table's best: the capture region
@@ -82,7 +90,13 @@ def write_small_mission(
     (folder / "c.npz").write_bytes(CaptureNet.from_arrays(always_capture_net()).to_npz_bytes())
     pkg = folder / "policy.aqrpkg"
     if not pkg.exists():
-        build_package(folder / "q.json", folder / "c.npz", pkg, deployment_epsilon=0.0)
+        model = None
+        if detector_model is not None:
+            model = folder / "detector.onnx"
+            model.write_bytes(detector_model)
+        build_package(
+            folder / "q.json", folder / "c.npz", pkg, deployment_epsilon=0.0, detector_path=model
+        )
     path = folder / "mission.yaml"
     path.write_text(
         SMALL_MISSION.format(
@@ -93,6 +107,8 @@ def write_small_mission(
             seed=seed,
             wind=wind,
             capacity_min=capacity_min,
+            detector=detector,
+            camera=camera,
         )
     )
     return path
@@ -129,6 +145,11 @@ def fly(
     fleet = build_fleet(mission, "sim", images=images, image_scale=0.25)
     if setup is not None:
         setup(fleet, mission)
+    if mission.scout.detector == "model" and "scout_frames" not in executor_kw:
+        scout = mission.vehicle_for("scout").name
+        executor_kw["scout_frames"] = scout_frame_source(
+            mission, world=fleet.world, clock=fleet.vehicles[scout].clock, drone_name=scout
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     executor = MissionExecutor(
         mission,

@@ -92,7 +92,46 @@ def summarise(package, top_k: int = 5) -> dict:
             "deployment_epsilon": package.capture.epsilon,
             "input": m["capture"].get("input"),
         },
+        "detector": _detector_summary(m),
     }
+
+
+def _detector_summary(manifest: dict) -> dict | None:
+    """The packaged detector: input size, classes, size and evaluation figures (or None)."""
+    det = manifest.get("detector")
+    if not det:
+        return None
+    member = manifest["members"].get(det["member"], {})
+    return {
+        "input_size": det["input_size"],
+        "classes": det["classes"],
+        "bytes": member.get("size"),
+        "eval": det.get("eval"),
+    }
+
+
+def _detector_text(det: dict | None) -> str:
+    if det is None:
+        return "none (a scout.detector: model mission cannot fly this package)"
+    w, h = det["input_size"]
+    text = f"ONNX, input {w}x{h}, classes {', '.join(det['classes'])}, {det['bytes']:,} B"
+    figures = det.get("eval")
+    if isinstance(figures, dict):
+        scalars = [(k, v) for k, v in _flat(figures) if isinstance(v, (int, float))]
+        if scalars:
+            text += "; eval " + ", ".join(f"{k}={_fmt(v)}" for k, v in scalars[:8])
+    else:
+        text += "; no evaluation figures packaged"
+    return text
+
+
+def _flat(d: dict, prefix: str = ""):
+    """(dotted key, value) pairs of a nested mapping, depth first."""
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flat(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
 
 
 def _colour(t: float) -> str:
@@ -139,6 +178,7 @@ def _print_rich(package, summary: dict) -> None:
         f"{layers} ReLU MLP, {cap['parameters']:,} parameters, deployment epsilon "
         f"{cap['deployment_epsilon']:g}",
     )
+    info.add_row("detector", _detector_text(summary["detector"]))
     members = ", ".join(
         f"{name} {meta['size']:,} B sha256:{meta['sha256'][:12]}"
         for name, meta in m["members"].items()

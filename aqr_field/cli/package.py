@@ -35,6 +35,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="deployment epsilon of the capture network (default: the run's capture_eps_end, "
         "else 0.05)",
     )
+    p.add_argument(
+        "--detector",
+        metavar="MODEL.onnx",
+        help="the scout's ONNX detector to ship (aqr-fly detector train, or your own "
+        "Ultralytics export)",
+    )
+    p.add_argument(
+        "--detector-eval",
+        metavar="EVAL.json",
+        help="`aqr-fly detector eval MODEL DATASET --json` output: its figures go into the "
+        "manifest",
+    )
     p.add_argument("--force", action="store_true", help="overwrite an existing --out")
     p.set_defaults(func=run)
 
@@ -50,7 +62,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _command(args: argparse.Namespace) -> str:
     """The canonical command line of this invocation, recorded in the manifest."""
     argv = ["aqr-fly", "package"]
-    for flag in ("from_run", "qtable", "capture", "field", "sign", "epsilon", "out"):
+    for flag in ("from_run", "qtable", "capture", "field", "sign", "epsilon", "detector",
+                 "detector_eval", "out"):
         value = getattr(args, flag)
         if value is not None:
             argv += [f"--{flag.replace('_', '-')}", str(value)]
@@ -87,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
         deployment_epsilon=args.epsilon,
         package_command=_command(args),
         overwrite=args.force,
+        detector_path=args.detector,
+        detector_eval=args.detector_eval,
     )
     metrics = package.manifest["training"].get("final_metrics")
     if isinstance(metrics, dict) and metrics.get("interrupted"):

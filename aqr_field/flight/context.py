@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -12,6 +13,8 @@ from aqr_field.flight.coordinator import Coordinator
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.flight.journal import Journal, ResumeState
 from aqr_field.mission import Mission
+from aqr_field.perception.detection_map import DetectionMap
+from aqr_field.perception.frames import FrameSource
 from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.package import PolicyPackage
 from aqr_field.vehicles.base import CameraPoseStamp, CapturedFrame
@@ -34,6 +37,12 @@ class RunContext:
     camera: Camera | None = None
     frames: dict[str, dict] = field(default_factory=dict)
     orbited: set[int] = field(default_factory=set)
+    # the plant-level map both scout detectors fill (the model's georeferenced boxes, or
+    # the oracle's true positions), so the capture side reads one source
+    detections: DetectionMap = field(default_factory=DetectionMap)
+    detector: Any = None  # the loaded OnnxDetector of a scout.detector: model mission
+    scout_frames: FrameSource | None = None
+    perception: dict = field(default_factory=dict)  # the scout camera's counts, for the summary
 
     def subset(self, idx: np.ndarray) -> PlantMap | None:
         return self.plants.subset(idx) if hasattr(self.plants, "subset") else self.plants

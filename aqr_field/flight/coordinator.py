@@ -23,6 +23,7 @@ import dataclasses
 
 import numpy as np
 
+from aqr_field.field.geo import GridMap
 from aqr_field.flight.journal import Journal
 from aqr_field.policy.qtable import Region, ScoutQTable
 from aqr_field.vehicles.base import Clock
@@ -47,6 +48,7 @@ class Coordinator:
         self.clock = clock
         self.wait_s = wait_s
         self.detected: set[int] = set()
+        self.positions: list[tuple[float, float]] = []  # ENU of each positive mapped so far
         self.cell_counts = np.zeros((qtable.rows, qtable.cols))
         self.prior = qtable.top_k_region(k)
         self._prior_cells = set(self.prior.cells)
@@ -54,10 +56,25 @@ class Coordinator:
         self._queue: asyncio.Queue[tuple[str, Region]] = asyncio.Queue()
         self._produced = False
 
-    def add_detections(self, plants: list[int], cell: tuple[int, int] | None) -> None:
+    def add_detections(
+        self,
+        plants: list[int],
+        cell: tuple[int, int] | None,
+        positions_enu: list[tuple[float, float]] | None = None,
+    ) -> None:
+        """The oracle's plants (ids) found from ``cell``, with their ENU positions if known."""
         self.detected.update(plants)
+        self.positions.extend(positions_enu or [])
         if cell is not None:
             self.cell_counts[cell[1], cell[0]] += len(plants)
+
+    def add_positions(self, positions_enu: list[tuple[float, float]], grid: GridMap) -> None:
+        """Positives mapped at ENU positions (the detection map's), counted in their cells."""
+        for e, n in positions_enu:
+            self.positions.append((float(e), float(n)))
+            cols, rows = grid.field_cell_of_enu(np.array([e]), np.array([n]))
+            if cols[0] >= 0:
+                self.cell_counts[rows[0], cols[0]] += 1
 
     def scout_visited(self, cell: tuple[int, int]) -> None:
         self._visited.add(cell)

@@ -40,6 +40,15 @@ from aqr_field.flight.journal import (
 from aqr_field.flight.run_summary import summarise
 from aqr_field.flight.scout_phase import run_scout
 from aqr_field.mission import Mission
+from aqr_field.perception.frames import FrameSource
+from aqr_field.perception.map_files import (
+    DETECTIONS_FILE,
+    TRUTH_FILE,
+    detections_geojson,
+    truth_geojson,
+    write_geojson,
+)
+from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.package import PolicyPackage
 from aqr_field.vehicles.base import Vehicle
@@ -93,6 +102,9 @@ class MissionExecutor:
         Overrides ``mission.scout.route``.
     resume : bool
         Continue the run recorded in ``run_dir``.
+    scout_frames : FrameSource, optional
+        The scout camera of a ``scout.detector: model`` mission
+        (``perception.frames.scout_frame_source``); without one the scout maps nothing.
     """
 
     def __init__(
@@ -108,6 +120,7 @@ class MissionExecutor:
         camera: Camera | None = None,
         handover_wait_s: float = HANDOVER_WAIT_S,
         max_flight_s: float | None = None,
+        scout_frames: FrameSource | None = None,
     ):
         self.mission = mission
         self.package = package
@@ -119,6 +132,7 @@ class MissionExecutor:
         self.camera = camera
         self.handover_wait_s = handover_wait_s
         self.max_flight_s = max_flight_s  # None: the battery's capacity (flight-time guard)
+        self.scout_frames = scout_frames
         self.agents: dict[str, FlightAgent] = {}
         self.ctx: RunContext | None = None
         self.interrupted = False
@@ -184,6 +198,8 @@ class MissionExecutor:
         problems = preflight_plan(self.mission, self.package)
         if problems:
             raise MissionError(problems)
+        # a model mission without a loadable detector stops here, before anything connects
+        self.ctx.detector = load_scout_detector(self.mission, self.package)
         grid, fence = self.mission.grid_map(), self.mission.geofence_area()
         telemetry = TelemetryCsv(self.run_dir / TELEMETRY)
         self._telemetry = telemetry
@@ -369,6 +385,7 @@ class MissionExecutor:
             camera=self.camera,
             frames=dict(state.frames),
             orbited=set(state.orbited),
+            scout_frames=self.scout_frames,
         )
         loop = asyncio.get_running_loop()
         installed = False
@@ -378,6 +395,7 @@ class MissionExecutor:
         try:
             await self._preflight(journal)
             await asyncio.gather(*(self._fly(a) for a in self.agents.values()))
+            self._write_maps()
             summary = summarise(self)
             journal.write("run_end", time_s=self._now(), summary=summary)
             return summary
@@ -390,6 +408,13 @@ class MissionExecutor:
                 self._telemetry.close()
             writer.close()
             journal.close()
+
+    def _write_maps(self) -> None:
+        """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth."""
+        grid = self.mission.grid_map()
+        write_geojson(self.run_dir / DETECTIONS_FILE, detections_geojson(self.ctx.detections, grid))
+        if self.plants is not None:
+            write_geojson(self.run_dir / TRUTH_FILE, truth_geojson(self.plants, grid))
 
     # ------------------------------------------------------------- live view
     def status(self) -> list[dict]:
@@ -409,7 +434,7 @@ class MissionExecutor:
                     "battery": a.battery.remaining_frac if a.battery else math.nan,
                     "wind_m_s": math.hypot(*w) if w else math.nan,
                     "failsafe": a.failsafe,
-                    "detections": len(ctx.coordinator.detected) if ctx else 0,
+                    "detections": len(ctx.detections.positives()) if ctx else 0,
                     "frames": len(ctx.frames) if ctx else 0,
                     "time_s": a.clock.now(),
                 }

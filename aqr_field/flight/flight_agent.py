@@ -28,6 +28,7 @@ from aqr_field.flight.failsafe import (
 )
 from aqr_field.flight.journal import Journal, TelemetryCsv
 from aqr_field.mission import Mission
+from aqr_field.perception.pose_history import PoseHistory
 from aqr_field.vehicles.base import (
     BatteryState,
     GpsInfo,
@@ -114,6 +115,7 @@ class FlightAgent:
         self._slow_since: float | None = None
         self._speed: float | None = None
         self.attitude: Any = None
+        self.poses = PoseHistory()  # filtered pose per fix, for pairing camera frames
         self._next_row = 0.0
 
     # ------------------------------------------------------------- lifecycle
@@ -219,6 +221,7 @@ class FlightAgent:
         self.last_fix = fix
         self.last_gps_enu = (e, n)
         self.cells.update(*after)
+        self.poses.add(fix.time_s, after[0], after[1], self.alt_rel_m, self.yaw_deg)
 
     def _on_velocity(self, vel: Velocity) -> None:
         self._heard(vel.time_s)
@@ -270,6 +273,13 @@ class FlightAgent:
     def position(self) -> tuple[float, float]:
         """Filtered ENU (east, north), metres, now."""
         return self.filter.position(self.clock.now())
+
+    @property
+    def yaw_deg(self) -> float:
+        """The vehicle's heading (deg, 0 north, clockwise), or NaN before any report."""
+        if self.attitude is not None:
+            return float(self.attitude.yaw_deg)
+        return float(getattr(self.vehicle, "yaw_deg", math.nan))
 
     @property
     def cell(self) -> tuple[int, int] | None:

@@ -19,6 +19,7 @@ from rich.table import Table
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.mission import Mission
+from aqr_field.perception.scoring import score_positions
 
 __all__ = ["summarise", "summary_table"]
 
@@ -84,9 +85,13 @@ def summarise(executor: SummarySource) -> dict:
             "truth": t is not None,
         }
     positives = None
+    perception = _perception(executor.mission, ctx)
     if ctx.plants is not None and hasattr(ctx.plants, "positive"):
         positives = int(np.asarray(ctx.plants.positive).sum())
-    detected = len(ctx.coordinator.detected)
+    if executor.mission.scout.detector == "oracle":
+        detected = len(ctx.coordinator.detected)
+    else:  # pixels: the mapped positives that match a true one (none known on a real field)
+        detected = (perception.get("truth") or {}).get("matched", 0)
     sim_s = executor._now() - executor.sim_start
     wall_s = time.monotonic() - executor.wall_start
     return {
@@ -94,7 +99,8 @@ def summarise(executor: SummarySource) -> dict:
         "route": executor.route or executor.mission.scout.route,
         "resumed": executor.resume,
         "interrupted": executor.interrupted,
-        "scout_detector": any(
+        "scout_detector": executor.mission.scout.detector == "model"
+        or any(
             hasattr(a.vehicle, "detect_positives")
             for a in executor.agents.values()
             if a.role in ("scout", "both")
@@ -102,6 +108,7 @@ def summarise(executor: SummarySource) -> dict:
         "detections": detected,
         "positives": positives,
         "detection_rate": None if not positives else round(detected / positives, 4),
+        "perception": perception,
         "frames": len(frames),
         "frames_by_source": dict(by_source),
         "capture_actions": len(capture_aqr),
@@ -115,6 +122,20 @@ def summarise(executor: SummarySource) -> dict:
         "wall_time_s": round(wall_s, 2),
         "sim_wall_ratio": round(sim_s / wall_s, 1) if wall_s > 0 else None,
     }
+
+
+def _perception(mission: Mission, ctx: RunContext) -> dict:
+    """What the scout mapped, and in simulation how it scores against the truth."""
+    out = {"detector": mission.scout.detector, **ctx.perception}
+    out["mapped_plants"] = len(ctx.detections)
+    out["mapped_positives"] = len(ctx.detections.positives())
+    plants = ctx.plants
+    if plants is not None and hasattr(plants, "positive"):
+        pos = np.asarray(plants.positive)
+        truth = np.column_stack([np.asarray(plants.x_m)[pos], np.asarray(plants.y_m)[pos]])
+        mapped = ctx.detections.positions(positive_only=True)
+        out["truth"] = score_positions(mapped, truth).as_dict()
+    return out
 
 
 def _fmt(v: Any, pct: bool = False) -> str:
@@ -138,6 +159,21 @@ def summary_table(summary: dict):
         table.add_row(
             "detection rate",
             "-" if det is None else f"{det:.1%} ({summary['detections']}/{summary['positives']})",
+        )
+    p = summary.get("perception") or {}
+    truth = p.get("truth")
+    if p.get("detector") == "model":
+        lost = f", camera lost: {p['camera_lost']}" if p.get("camera_lost") else ""
+        bad = f", {p['undecodable']} undecodable" if p.get("undecodable") else ""
+        table.add_row(
+            "scout camera",
+            f"{p.get('frames', 0)} frames{bad}, {p['mapped_positives']} positives mapped{lost}",
+        )
+    if truth and truth.get("true_positives"):
+        table.add_row(
+            "recall / precision (vs truth)",
+            f"{_fmt(truth['recall'], pct=True)} / {_fmt(truth['precision'], pct=True)}"
+            f" (median position error {_fmt(truth['error_median_m'])} m)",
         )
     by = ", ".join(f"{k} {v}" for k, v in sorted(summary["frames_by_source"].items()))
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")

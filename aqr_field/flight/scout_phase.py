@@ -1,12 +1,17 @@
-"""The scout phase: fly the Q-table's route at scout altitude and sense positives.
+"""The scout phase: fly the Q-table's route at scout altitude and map the positives it sees.
 
 The route comes from ``policy.routes.plan_route`` (``value-coverage`` by default,
 ``greedy`` or ``lawnmower`` on request). Moves pass through cell centres without
-stopping; INSPECT hovers and senses with the wider radius (SPEC: 8 m moving, 14 m on
-INSPECT, horizontal distance). Detections come from the vehicle's sensor: the
-simulator has one (``detect_positives``); a real vehicle has no on-board detector
-yet, so a real scout flies its route and records no detections (the capture drone
-then works on the prior table's region).
+stopping; INSPECT hovers. What the scout senses with (``scout.detector``):
+
+- ``model``: the package's ONNX detector on the scout camera's frames (one every
+  ``scout.camera.period_s``), each box georeferenced from the pose at exposure into
+  ``ctx.detections``. A camera that cannot open or stops delivering is journalled
+  once (``camera_lost``) and the scout flies its route on; the coordinator then
+  falls back to the prior region as with no detections.
+- ``oracle``: the paper's proximity sensor (8 m moving, 14 m on INSPECT, horizontal
+  distance), which only a simulator has (``detect_positives``); the plants it finds
+  go into the same ``ctx.detections`` at their true positions.
 """
 
 from __future__ import annotations
@@ -16,8 +21,12 @@ import math
 
 import numpy as np
 
+from aqr_field.errors import CameraError
+from aqr_field.field.camera import class_of_stage
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
+from aqr_field.perception.frames import describe_source
+from aqr_field.perception.scout_perception import FrameMapper
 from aqr_field.policy.routes import plan_route
 
 __all__ = ["MOVING_RADIUS_M", "INSPECT_RADIUS_M", "SENSE_PERIOD_S", "run_scout"]
@@ -26,6 +35,8 @@ MOVING_RADIUS_M = 8.0
 INSPECT_RADIUS_M = 14.0
 SENSE_PERIOD_S = 0.5
 INSPECT_HOVER_S = 2.0
+ORACLE_SIGMA_M = 0.01  # the oracle knows where a plant is
+CAMERA_STALL_S = 3.0  # no new frame for this long (or 5 periods) = the camera stopped
 
 
 def _start_cell(agent: FlightAgent) -> tuple[int, int]:
@@ -64,12 +75,14 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             steps=len(route),
             time_s=agent.clock.now(),
         )
-    sensor = getattr(agent.vehicle, "detect_positives", None)
-    if sensor is None:
+    oracle = mission.scout.detector == "oracle"
+    sensor = getattr(agent.vehicle, "detect_positives", None) if oracle else None
+    if oracle and sensor is None:
         journal.write(
             "no_detector",
             vehicle=agent.name,
-            detail="this vehicle has no disease detector; the scout records none",
+            detail="scout.detector: oracle, but only a simulator has that sensor; "
+            "the scout records no detections",
         )
     alt = mission.altitudes.scout_m
     # passing through: accept a cell well before its centre, so the scout keeps its speed
@@ -80,7 +93,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             return
         new = [int(p) for p in sensor(radius) if int(p) not in coord.detected]
         if new:
-            coord.add_detections(new, agent.cell)
+            coord.add_detections(new, agent.cell, _oracle_positions(ctx, new, agent))
             journal.write(
                 "detection",
                 vehicle=agent.name,
@@ -96,7 +109,12 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             sense(MOVING_RADIUS_M)
             await agent.clock.sleep(SENSE_PERIOD_S)
 
-    sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
+    if oracle:
+        sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
+    else:
+        cam = mission.scout.camera
+        await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(cam.pitch_deg))
+        sensing_task = asyncio.create_task(_looking(agent, ctx), name=f"{agent.name}-camera")
     try:
         prev = None
         for i, step in enumerate(route):
@@ -130,11 +148,98 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             )
     finally:
         sensing_task.cancel()
+        await asyncio.gather(sensing_task, return_exceptions=True)
     journal.write(
         "phase_done",
         vehicle=agent.name,
         phase="scout",
         time_s=agent.clock.now(),
-        detections=len(coord.detected),
+        detections=len(ctx.detections.positives()),
     )
     coord.scout_done()
+
+
+def _oracle_positions(ctx: RunContext, plants: list[int], agent: FlightAgent):
+    """The oracle's plants into the detection map at their true positions; their ENU."""
+    truth = ctx.plants
+    if truth is None:
+        return []
+    classes = class_of_stage(np.asarray(truth.stage)[plants])
+    now = agent.clock.now()
+    out = []
+    for p, c in zip(plants, classes, strict=True):
+        e, n = float(truth.x_m[p]), float(truth.y_m[p])
+        ctx.detections.add(e, n, int(c), 1.0, ORACLE_SIGMA_M, now)
+        out.append((e, n))
+    return out
+
+
+async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
+    """The camera loop of a ``model`` scout: a frame each period, detected and mapped.
+
+    Reading and detecting run in a worker thread with a simulated clock standing still
+    (``pause_while``), so a sim flight does not depend on the machine's speed and a real
+    one keeps its telemetry flowing while the detector works.
+    """
+    mission, journal, clock = ctx.mission, ctx.journal, agent.clock
+    cam = mission.scout.camera
+    source = ctx.scout_frames
+    stats = ctx.perception
+    stats.update(detector="model", camera=describe_source(cam.source), frames=0,
+                 undecodable=0, no_pose=0, boxes=0, camera_lost=None)
+    if source is None or ctx.detector is None:
+        stats["camera_lost"] = "no frame source"
+        journal.write("camera_lost", vehicle=agent.name, reason="no frame source",
+                      time_s=clock.now())
+        return
+    gps = mission.sim.gps
+    mapper = FrameMapper(ctx.detector, source.camera, ctx.detections,
+                         position_sigma_m=math.hypot(gps.sigma_m, gps.bias_sigma_m))
+    try:
+        await clock.pause_while(asyncio.to_thread(source.open))
+    except CameraError as err:
+        stats["camera_lost"] = str(err)
+        journal.write("camera_lost", vehicle=agent.name, reason=str(err), time_s=clock.now())
+        return
+    stall_s = max(5 * cam.period_s, CAMERA_STALL_S)
+    last = clock.now()
+    try:
+        while True:
+            frame = await clock.pause_while(asyncio.to_thread(source.read))
+            now = clock.now()
+            stats["undecodable"] = source.undecodable
+            if frame is None:
+                ended = getattr(source, "ended", False)
+                if ended or now - last > stall_s:
+                    reason = "the source ended" if ended else f"no frame for {now - last:.1f} s"
+                    stats["camera_lost"] = reason
+                    journal.write("camera_lost", vehicle=agent.name, reason=reason,
+                                  frames=source.delivered, undecodable=source.undecodable,
+                                  time_s=now)
+                    return
+            else:
+                last = now
+                pose = agent.poses.at(frame.time_s - cam.latency_s, cam.pitch_deg)
+                if pose is None:
+                    stats["no_pose"] += 1
+                else:
+                    dets = await clock.pause_while(asyncio.to_thread(mapper.detect, frame.image))
+                    new = mapper.merge(dets, pose, frame.time_s)
+                    stats["frames"], stats["boxes"] = mapper.frames, mapper.boxes
+                    if new:
+                        ctx.coordinator.add_positions([(p.east, p.north) for p in new], agent.grid)
+                        journal.write(
+                            "mapped",
+                            vehicle=agent.name,
+                            plants=[
+                                {"id": p.id, "enu": [round(p.east, 2), round(p.north, 2)],
+                                 "class": p.class_name, "confidence": round(p.confidence, 3)}
+                                for p in new
+                            ],
+                            cell=agent.cell,
+                            enu=list(agent.position),
+                            time_s=frame.time_s,
+                        )
+            await clock.sleep(cam.period_s)
+    finally:
+        source.close()

@@ -1,8 +1,8 @@
 """Scout frame sources behind one interface: the simulator's renderer, or OpenCV ``VideoCapture``.
 
 A source hands out ``RawFrame``s (a BGR image and the vehicle-clock time it was
-received); ``PoseHistory`` pairs each with the vehicle pose at exposure (receipt time
-minus the camera's latency), interpolated from telemetry. Sources:
+received); ``perception.pose_history.PoseHistory`` pairs each with the vehicle pose at
+exposure (receipt time minus the camera's latency), interpolated from telemetry. Sources:
 
 - ``SimFrameSource``: the renderer draws what the scout's camera sees from the drone's
   *true* pose at the mission's camera size and FoV (the georeferencing then works from
@@ -20,10 +20,8 @@ nothing new returns ``None`` and the caller decides when it has stopped.
 from __future__ import annotations
 
 import abc
-import bisect
 import math
 import threading
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,23 +29,22 @@ from typing import Any
 import cv2
 import numpy as np
 
-from aqr_field.errors import CameraError
+from aqr_field.errors import CameraError, ConfigError
 from aqr_field.field.camera import Camera, camera_extrinsics
+from aqr_field.mission import Mission
 from aqr_field.vehicles.base import CameraPoseStamp, Clock
 from sim_backend.renderer import render
 
 __all__ = [
     "FrameSource",
-    "PoseHistory",
     "RawFrame",
     "SimFrameSource",
     "VideoFrameSource",
     "describe_source",
     "is_live_source",
+    "scout_frame_source",
 ]
 
-POSE_HISTORY_S = 30.0  # telemetry kept for pairing; far more than any camera latency
-MAX_EXTRAPOLATE_S = 1.0  # a pose asked for past the newest sample: predicted this far at most
 MAX_SKIPPED_FRAMES = 50  # undecodable frames skipped in one read of a file before giving up
 
 
@@ -55,62 +52,6 @@ MAX_SKIPPED_FRAMES = 50  # undecodable frames skipped in one read of a file befo
 class RawFrame:
     image: np.ndarray  # BGR uint8 (height, width, 3)
     time_s: float  # vehicle clock at receipt
-
-
-class PoseHistory:
-    """Recent vehicle poses (ENU, relative altitude, yaw), interpolated at a past instant.
-
-    Positions and altitude interpolate linearly, yaw along the shorter arc; a time
-    between samples gets the blend of its neighbours, a time after the newest sample is
-    extrapolated from the last two (at most ``MAX_EXTRAPOLATE_S``), a time before the
-    oldest or further ahead gets ``None`` (no pose, so no georeferencing).
-    """
-
-    def __init__(self, keep_s: float = POSE_HISTORY_S):
-        self.keep_s = keep_s
-        self._t: deque[float] = deque()
-        self._pose: deque[tuple[float, float, float, float]] = deque()
-
-    def add(self, t_s: float, east: float, north: float, up: float, yaw_deg: float) -> None:
-        if self._t and t_s <= self._t[-1]:
-            return  # out of order or repeated: the history is monotonic in time
-        if not all(math.isfinite(v) for v in (t_s, east, north, up, yaw_deg)):
-            return
-        self._t.append(t_s)
-        self._pose.append((east, north, up, yaw_deg % 360.0))
-        while self._t and self._t[0] < t_s - self.keep_s:
-            self._t.popleft()
-            self._pose.popleft()
-
-    def __len__(self) -> int:
-        return len(self._t)
-
-    def at(self, t_s: float, pitch_deg: float) -> CameraPoseStamp | None:
-        """The pose at ``t_s`` with the camera at ``pitch_deg``, or None outside the history."""
-        n = len(self._t)
-        if n == 0 or t_s < self._t[0]:
-            return None
-        if n == 1:
-            if t_s - self._t[0] > MAX_EXTRAPOLATE_S:
-                return None
-            e, no, u, y = self._pose[0]
-            return CameraPoseStamp(e, no, u, y, pitch_deg)
-        i = bisect.bisect_right(self._t, t_s)
-        if i >= n:
-            if t_s - self._t[-1] > MAX_EXTRAPOLATE_S:
-                return None
-            i = n - 1
-        t0, t1 = self._t[i - 1], self._t[i]
-        a, b = self._pose[i - 1], self._pose[i]
-        w = (t_s - t0) / (t1 - t0)
-        yaw = a[3] + w * ((b[3] - a[3] + 180.0) % 360.0 - 180.0)
-        return CameraPoseStamp(
-            a[0] + w * (b[0] - a[0]),
-            a[1] + w * (b[1] - a[1]),
-            a[2] + w * (b[2] - a[2]),
-            yaw % 360.0,
-            pitch_deg,
-        )
 
 
 class FrameSource(abc.ABC):
@@ -209,6 +150,9 @@ def is_live_source(source: str | int) -> bool:
 
 
 def describe_source(source: str | int) -> str:
+    """A short name of a ``scout.camera.source`` for the journal and the summary."""
+    if source == "sim":
+        return "the simulator's renderer"
     if isinstance(source, int):
         return f"camera device {source}"
     if "!" in source:
@@ -298,3 +242,29 @@ class VideoFrameSource(FrameSource):
         if self._cap is not None:
             self._cap.release()
             self._cap = None
+
+
+def scout_frame_source(
+    mission: Mission,
+    *,
+    world: Any,
+    clock: Clock,
+    drone_name: str,
+    row_heading_deg: float = 0.0,
+) -> FrameSource:
+    """The frame source ``scout.camera`` names; ``ConfigError`` for ``sim`` without a simulator."""
+    c = mission.scout.camera
+    camera = Camera(c.width, c.height, c.hfov_deg)
+    if c.source == "sim":
+        if world is None:
+            raise ConfigError(
+                "scout.camera.source: sim needs the simulator; on a real vehicle give the "
+                "camera's device index, video file, stream URL or GStreamer pipeline"
+            )
+        return SimFrameSource(
+            world, drone_name, camera, clock, row_heading_deg=row_heading_deg, seed=mission.sim.seed
+        )
+    source = c.source
+    if isinstance(source, str) and not is_live_source(source):
+        source = str(mission.resolve(source))
+    return VideoFrameSource(source, camera, clock)

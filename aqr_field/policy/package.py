@@ -8,6 +8,8 @@ A package (``NAME.aqrpkg``) is a zip archive holding exactly
   and size of every other member;
 - ``qtable.json``: the scout's Q-table document (``aqr_field.policy.qtable``);
 - ``capture.npz``: the capture network's float32 weights (``aqr_field.policy.capture_net``);
+- ``detector.onnx`` (optional): the scout's ONNX detector (``aqr_field.perception.detector``),
+  with its input size, classes and evaluation figures in the manifest;
 - ``manifest.sig`` (optional): an Ed25519 signature over the exact bytes of
   ``manifest.json``, which pins everything else by hash.
 
@@ -39,7 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from aqr_field import __version__
 from aqr_field.atomic_io import write_atomic
-from aqr_field.errors import PackageError, PolicyError
+from aqr_field.errors import AqrError, PackageError, PolicyError
 from aqr_field.mission import load_mission
 from aqr_field.policy import signing
 from aqr_field.policy.archive import read_limited, read_members
@@ -61,15 +63,18 @@ FORMAT_NAME = "aqr-field/policy-package"
 FORMAT_VERSION = 1
 PACKAGE_SUFFIX = ".aqrpkg"
 MANIFEST, QTABLE, CAPTURE, SIGNATURE = "manifest.json", "qtable.json", "capture.npz", "manifest.sig"
-PAYLOAD_MEMBERS = (QTABLE, CAPTURE)
+DETECTOR = "detector.onnx"
+PAYLOAD_MEMBERS = (QTABLE, CAPTURE)  # every package; the detector is optional
 # Exploration the capture drone keeps at flight time when the run does not say: small
 # enough to follow the network, large enough not to dither forever between two cells.
 DEFAULT_DEPLOYMENT_EPSILON = 0.05
 
-# A real package is ~10 KB. These caps are checked before anything is decompressed.
-MAX_PACKAGE_BYTES = 16 * 1024 * 1024
+# A package without a detector is ~10 KB; the project's detector is under 1 MB, a user's
+# Ultralytics export (YOLOv8n/YOLO11n) about 10 MB. Checked before anything is decompressed.
+MAX_PACKAGE_BYTES = 80 * 1024 * 1024
 MAX_MEMBER_BYTES = 1024 * 1024
-MAX_TOTAL_BYTES = 4 * 1024 * 1024
+MAX_DETECTOR_BYTES = 64 * 1024 * 1024
+MAX_TOTAL_BYTES = MAX_DETECTOR_BYTES + 4 * 1024 * 1024
 _MAX_RUN_FILE_BYTES = 1024 * 1024
 _MAX_LIST_IN_MANIFEST = 64  # longer lists in config / metrics are summarised, not copied
 _PICKLE_SUFFIXES = (".pkl", ".pickle", ".pt", ".pth", ".joblib", ".ckpt")
@@ -83,7 +88,7 @@ _Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 class _Member(BaseModel):
     model_config = ConfigDict(extra="forbid")
     sha256: _Sha256
-    size: int = Field(ge=0, le=MAX_MEMBER_BYTES)
+    size: int = Field(ge=0, le=MAX_DETECTOR_BYTES)
 
 
 class _Grid(BaseModel):
@@ -106,6 +111,12 @@ class _Capture(BaseModel):
     deployment_epsilon: float = Field(ge=0.0, le=1.0, allow_inf_nan=False)
 
 
+class _Detector(BaseModel):
+    member: Literal["detector.onnx"]
+    input_size: list[int] = Field(min_length=2, max_length=2)
+    classes: list[str]
+
+
 class _Signature(BaseModel):
     model_config = ConfigDict(extra="forbid")
     algorithm: Literal["ed25519"]
@@ -120,6 +131,7 @@ class _Manifest(BaseModel):
     members: dict[str, _Member]
     scout: _Scout
     capture: _Capture
+    detector: _Detector | None = None
     signature: _Signature | None = None
 
 
@@ -131,7 +143,8 @@ class PolicyPackage:
     """A verified package: the scout table, the capture network and the manifest.
 
     ``signature`` is ``"verified"`` (checked against the given public key),
-    ``"unverified"`` (signed, but no key was given) or ``"unsigned"``.
+    ``"unverified"`` (signed, but no key was given) or ``"unsigned"``. ``detector`` is
+    the ONNX model's bytes (hash-checked like every member), or None.
     """
 
     qtable: ScoutQTable
@@ -140,6 +153,7 @@ class PolicyPackage:
     source: str = ""
     signature: str = "unsigned"
     members: dict[str, int] = field(default_factory=dict)
+    detector: bytes | None = None
 
     @property
     def signer(self) -> str | None:
@@ -211,11 +225,17 @@ def load_package_bytes(
         label=label,
         error=PackageError,
         max_members=8,
-        max_member_bytes=MAX_MEMBER_BYTES,
+        max_member_bytes=MAX_DETECTOR_BYTES,
         max_total_bytes=MAX_TOTAL_BYTES,
     )
     _refuse_pickles(members, label)
-    allowed = (MANIFEST, *PAYLOAD_MEMBERS, SIGNATURE)
+    for name, raw in members.items():
+        if name != DETECTOR and len(raw) > MAX_MEMBER_BYTES:
+            raise PackageError(
+                f"{label}: member {name!r} unpacks to {len(raw)} bytes, over the "
+                f"{MAX_MEMBER_BYTES}-byte limit; refusing"
+            )
+    allowed = (MANIFEST, *PAYLOAD_MEMBERS, DETECTOR, SIGNATURE)
     for name in members:
         if name not in allowed:
             raise PackageError(
@@ -231,12 +251,17 @@ def load_package_bytes(
     status = _check_signature(manifest, manifest_bytes, members.get(SIGNATURE), key, label)
 
     listed = set(manifest.members)
-    if listed != set(PAYLOAD_MEMBERS):
+    payload = (*PAYLOAD_MEMBERS, DETECTOR) if manifest.detector is not None else PAYLOAD_MEMBERS
+    if listed != set(payload):
         raise PackageError(
             f"{label}: {MANIFEST}: members lists {sorted(listed)}; a package pins exactly "
-            f"{sorted(PAYLOAD_MEMBERS)}"
+            f"{sorted(payload)}"
         )
-    for name in PAYLOAD_MEMBERS:
+    if manifest.detector is None and DETECTOR in members:
+        raise PackageError(f"{label}: {DETECTOR} present but the manifest names no detector")
+    if manifest.detector is not None and DETECTOR not in members:
+        raise PackageError(f"{label}: missing member {DETECTOR!r}; refusing")
+    for name in payload:
         want, raw = manifest.members[name], members[name]
         if len(raw) != want.size or hashlib.sha256(raw).hexdigest() != want.sha256:
             raise PackageError(
@@ -274,6 +299,7 @@ def load_package_bytes(
         source=label,
         signature=status,
         members={name: len(raw) for name, raw in members.items()},
+        detector=members.get(DETECTOR),
     )
 
 
@@ -358,12 +384,17 @@ def build_package(
     deployment_epsilon: float | None = None,
     package_command: str | None = None,
     overwrite: bool = False,
+    detector_path: str | os.PathLike | None = None,
+    detector_eval: str | os.PathLike | None = None,
 ) -> PolicyPackage:
     """Validate the inputs, write ``out_path`` atomically, and return it verified.
 
     ``run_dir`` is an ``aqr-fly train`` run folder whose ``command.txt``,
-    ``config.json`` and ``metrics.json`` go into the manifest. Nothing is written
-    unless every input is valid; an existing ``out_path`` is kept unless ``overwrite``.
+    ``config.json`` and ``metrics.json`` go into the manifest. ``detector_path`` is an
+    ONNX detector to ship (it must load), ``detector_eval`` the JSON of
+    ``aqr-fly detector eval --json`` for it (its figures go into the manifest).
+    Nothing is written unless every input is valid; an existing ``out_path`` is kept
+    unless ``overwrite``.
     """
     out = Path(out_path)
     if out.suffix != PACKAGE_SUFFIX:
@@ -389,11 +420,21 @@ def build_package(
     if not (isinstance(deployment_epsilon, (int, float)) and 0.0 <= deployment_epsilon <= 1.0):
         raise PackageError(f"--epsilon: {deployment_epsilon!r} must be a number in [0, 1]")
     capture = replace(capture, epsilon=float(deployment_epsilon))
+    payload = {QTABLE: qtable_bytes, CAPTURE: capture_bytes}
+    detector_info = None
+    if detector_path is not None:
+        payload[DETECTOR] = read_limited(
+            detector_path, MAX_DETECTOR_BYTES, f"--detector {detector_path}", PackageError
+        )
+        detector_info = _describe_detector(payload[DETECTOR], detector_path, detector_eval)
+    elif detector_eval is not None:
+        raise PackageError("--detector-eval: give the --detector it evaluates")
 
     manifest = _manifest(
         qtable=qtable,
         capture=capture,
-        members={QTABLE: qtable_bytes, CAPTURE: capture_bytes},
+        members=payload,
+        detector=detector_info,
         run=run,
         field_info=field_info,
         package_command=package_command,
@@ -408,13 +449,40 @@ def build_package(
     entries = [(MANIFEST, manifest_bytes)]
     if private_key is not None:
         entries.append((SIGNATURE, signing.sign(manifest_bytes, private_key)))
-    entries += [(QTABLE, qtable_bytes), (CAPTURE, capture_bytes)]
+    entries += list(payload.items())
     data = _zip(entries, manifest["created_utc"])
 
     public = private_key.public_key() if private_key is not None else None
     package = load_package_bytes(data, str(out), public_key=public)  # never ship unverifiable
     _write_atomic(out, data, overwrite)
     return package
+
+
+def _describe_detector(
+    model: bytes, path: str | os.PathLike, eval_path: str | os.PathLike | None
+) -> dict[str, Any]:
+    """The manifest's detector block; the model must load (``DetectorError`` otherwise)."""
+    # lazy: onnxruntime loads only when a detector is packaged or flown, not for every package
+    from aqr_field.perception.detector import OnnxDetector
+
+    try:
+        detector = OnnxDetector(model)
+    except AqrError as err:
+        raise PackageError(f"--detector {path}: {err}") from None
+    info: dict[str, Any] = {
+        "member": DETECTOR,
+        "input_size": [int(v) for v in detector.input_size],
+        "classes": [detector.names[i] for i in sorted(detector.names)],
+        "eval": None,
+    }
+    if eval_path is not None:
+        raw = read_limited(eval_path, _MAX_RUN_FILE_BYTES, f"--detector-eval {eval_path}",
+                           PackageError)
+        try:
+            info["eval"] = _plain(json.loads(raw.decode("utf-8")))
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise PackageError(f"--detector-eval {eval_path}: not valid JSON ({err})") from None
+    return info
 
 
 def _read_input(path: str | os.PathLike, flag: str) -> bytes:
@@ -477,6 +545,7 @@ def _manifest(
     qtable: ScoutQTable,
     capture: CaptureNet,
     members: Mapping[str, bytes],
+    detector: dict[str, Any] | None,
     run: Mapping[str, Any],
     field_info: dict | None,
     package_command: str | None,
@@ -522,6 +591,7 @@ def _manifest(
             },
             "deployment_epsilon": capture.epsilon,
         },
+        "detector": detector,
         "members": {
             name: {"sha256": hashlib.sha256(raw).hexdigest(), "size": len(raw)}
             for name, raw in members.items()

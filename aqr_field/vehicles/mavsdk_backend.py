@@ -525,6 +525,11 @@ class MavsdkVehicle(StreamingVehicle):
             self._captures.get_nowait()
         self._captures.put_nowait(info)
 
+    @property
+    def yaw_deg(self) -> float:
+        """The last reported heading (deg, 0 north, clockwise), NaN before any report."""
+        return self._yaw_deg
+
     def _enu(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
         origin = self.origin or (self.home.lat_deg, self.home.lon_deg, self.home.alt_amsl_m)
         e, n, _ = pymap3d.geodetic2enu(lat_deg, lon_deg, origin[2], *origin)

@@ -1,0 +1,103 @@
+"""The scout's perception: which detector a mission flies, and frames turned into the detection map.
+
+``load_scout_detector`` is called before anything connects or arms (``check`` and
+``fly``): a ``scout.detector: model`` mission needs a package with a detector that
+loads. ``FrameMapper`` runs the detector on one frame, georeferences each box centre
+from the pose at exposure and merges the ground points into the ``DetectionMap``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from aqr_field.errors import ConfigError
+from aqr_field.field.camera import Camera
+from aqr_field.mission import Mission
+from aqr_field.perception.detection_map import DetectionMap, MappedPlant
+from aqr_field.perception.detector import OnnxDetector
+from aqr_field.perception.georef import georeference
+from aqr_field.policy.package import PolicyPackage
+from aqr_field.vehicles.base import CameraPoseStamp
+
+__all__ = ["BOX_CENTRE_UP_M", "FrameMapper", "load_scout_detector", "scout_camera"]
+
+# A box centre is where the camera sees the middle of the plant's body, not its stem: a
+# positive plant stands 1.1-1.5 m (dead, diseased), so its box centre's ray is cut at
+# about half that height; the plane z = 0 would put off-nadir plants too far out.
+BOX_CENTRE_UP_M = 0.6
+ALTITUDE_SIGMA_M = 0.3  # barometer-aided relative altitude
+
+
+def scout_camera(mission: Mission) -> Camera:
+    """The scout camera's intrinsics from ``scout.camera`` (size and horizontal FoV)."""
+    c = mission.scout.camera
+    return Camera(c.width, c.height, c.hfov_deg)
+
+
+def load_scout_detector(mission: Mission, package: PolicyPackage) -> OnnxDetector | None:
+    """The detector a mission's scout flies, loaded; None for ``oracle``.
+
+    Raises ``ConfigError`` when a ``model`` mission's package holds no detector and
+    ``DetectorError`` (from the detector) when the model does not load: both one line,
+    before any vehicle is touched.
+    """
+    s = mission.scout
+    if s.detector == "oracle":
+        return None
+    if package.detector is None:
+        raise ConfigError(
+            f"scout.detector: model, but the package {package.source} holds no detector "
+            "(aqr-fly package ... --detector MODEL.onnx; or scout.detector: oracle, the "
+            "simulator's sensor)"
+        )
+    return OnnxDetector(package.detector, conf=s.confidence, iou=s.iou)
+
+
+@dataclass
+class FrameMapper:
+    """One frame at a time: detect, georeference the box centres, merge into the map."""
+
+    detector: OnnxDetector
+    camera: Camera
+    detections: DetectionMap
+    position_sigma_m: float = 1.0
+    altitude_sigma_m: float = ALTITUDE_SIGMA_M
+    plane_up_m: float = BOX_CENTRE_UP_M
+    frames: int = 0
+    boxes: int = 0
+    _reported: set[int] = field(default_factory=set)
+
+    def detect(self, image: np.ndarray):
+        """The detector's boxes on one BGR frame (pure: safe to run in a worker thread)."""
+        return self.detector.detect(image)
+
+    def merge(self, dets, pose: CameraPoseStamp, time_s: float) -> list[MappedPlant]:
+        """Merge one frame's boxes; returns the plants that became positive with it."""
+        self.frames += 1
+        if len(dets) == 0:
+            return []
+        self.boxes += len(dets)
+        points = georeference(
+            self.camera,
+            pose,
+            dets.centres,
+            position_sigma_m=self.position_sigma_m,
+            altitude_sigma_m=self.altitude_sigma_m,
+            plane_up_m=self.plane_up_m,
+        )
+        news = []
+        for i in np.flatnonzero(points.valid):
+            plant = self.detections.add(
+                float(points.east[i]),
+                float(points.north[i]),
+                int(dets.class_id[i]),
+                float(dets.confidence[i]),
+                float(points.sigma_m[i]),
+                time_s,
+            )
+            if plant.positive and plant.id not in self._reported:
+                self._reported.add(plant.id)
+                news.append(plant)
+        return news
