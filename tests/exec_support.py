@@ -148,7 +148,7 @@ def fly(
     if mission.scout.detector == "model" and "scout_frames" not in executor_kw:
         scout = mission.vehicle_for("scout").name
         executor_kw["scout_frames"] = scout_frame_source(
-            mission, world=fleet.world, clock=fleet.vehicles[scout].clock, drone_name=scout
+            mission, world=fleet.world, drone_name=scout
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     executor = MissionExecutor(

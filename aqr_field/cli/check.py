@@ -19,6 +19,8 @@ from aqr_field.cli.argtypes import whole_number
 from aqr_field.errors import MissionError
 from aqr_field.field.plan_export import plan_scout
 from aqr_field.mission import load_mission
+from aqr_field.perception.frames import describe_source
+from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.policy.package import load_package
 
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
@@ -73,6 +75,16 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
     warnings: list[str] = []
 
     policy: dict[str, Any] = {"path": None, "exists": False, "status": "none given"}
+    cam = mission.scout.camera
+    scout: dict[str, Any] = {
+        "detector": mission.scout.detector,
+        "camera": describe_source(cam.source) if mission.scout.detector == "model" else None,
+        "frame": f"{cam.width}x{cam.height}, HFOV {cam.hfov_deg:g} deg, pitch "
+        f"{cam.pitch_deg:g} deg, every {cam.period_s:g} s",
+    }
+    if mission.scout.detector == "oracle":
+        warnings.append("scout.detector: oracle is the simulator's proximity sensor "
+                        "(training and comparison); a real scout maps nothing with it")
     if mission.policy_path is not None:
         policy["path"] = str(mission.policy_path)
         policy["exists"] = mission.policy_path.exists()
@@ -80,6 +92,13 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
 
             package = load_package(mission.policy_path)  # a broken package fails the check
             policy["status"] = f"ok ({package.signature})"
+            detector = load_scout_detector(mission, package)  # refuses a model without one
+            if detector is not None:
+                scout["model"] = {
+                    "input_size": list(detector.input_size),
+                    "classes": [detector.names[i] for i in sorted(detector.names)],
+                    "bytes": detector.model_bytes,
+                }
             if note := package.other_field_warning(mission):
                 warnings.append(note)
         else:
@@ -134,6 +153,7 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
         "safety": mission.safety.model_dump(),
         "vehicles": [v.model_dump() for v in mission.vehicles],
         "policy": policy,
+        "scout_detector": scout,
         "output": str(mission.output_dir),
         "scout_route": {"route": plan.route, "source": plan.source, "steps": plan.steps,
                         "waypoints": len(plan.waypoints),
@@ -249,6 +269,15 @@ def _print_tables(s: dict[str, Any]) -> None:
         t.add_row(f"vehicle {v['name']}", f"{v['role']}, {v['backend']} ({link})")
     p = s["policy"]
     t.add_row("policy", f"{p['path'] or '-'}: {p['status']}")
+    d = s["scout_detector"]
+    if d["detector"] == "model":
+        model = d.get("model")
+        what = (f"ONNX {model['input_size'][0]}x{model['input_size'][1]}, classes "
+                f"{', '.join(model['classes'])}" if model else "the package's (not checked: "
+                "no package yet)")
+        t.add_row("scout detector", f"model: {what}; camera {d['camera']}, {d['frame']}")
+    else:
+        t.add_row("scout detector", "oracle: the simulator's proximity sensor (8 m / 14 m)")
     r = s["scout_route"]
     t.add_row("scout route", f"{r['route']}: {r['steps']} steps, {r['waypoints']} waypoints, "
                              f"{r['distance_m']:.0f} m")

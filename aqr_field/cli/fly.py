@@ -36,6 +36,8 @@ from aqr_field.flight.executor import MissionExecutor, preflight_plan
 from aqr_field.flight.journal import JOURNAL
 from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
+from aqr_field.perception.frames import FrameSource, scout_frame_source
+from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.policy.package import load_package
 from aqr_field.report import write_report
 from aqr_field.vehicles.factory import build_fleet
@@ -265,6 +267,20 @@ def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
                 v.faults.time_out[f["command"]] = f["n"]
 
 
+def _scout_frames(mission: Any, fleet: Any) -> FrameSource | None:
+    """The scout camera of a ``model`` mission (the sim's renderer, or OpenCV's capture)."""
+    if mission.scout.detector != "model":
+        return None
+    scout = mission.vehicle_for("scout").name
+    heading = mission.grid_map().heading_deg
+    return scout_frame_source(
+        mission,
+        world=fleet.world,
+        drone_name=scout,
+        row_heading_deg=heading,
+    )
+
+
 def _fresh_run_folder(output: Any, rehearse: bool):
     """A new folder per run under the mission's ``output``: ``20261213-141502`` (UTC),
     ``-rehearsal`` for a rehearsal, ``-2``, ``-3``... when that second is taken.
@@ -411,6 +427,7 @@ def run(args: argparse.Namespace) -> int:
     problems = preflight_plan(mission, package)
     if problems:
         raise MissionError([f"{args.mission}: {p}" for p in problems])
+    load_scout_detector(mission, package)  # a model mission without a working detector stops here
     if note := package.other_field_warning(mission):
         print(f"warning: {note}", file=sys.stderr)
     backend = args.backend if args.rehearse else None
@@ -424,6 +441,7 @@ def run(args: argparse.Namespace) -> int:
             vehicle.set_image_size(*size)
     try:
         apply_faults(fleet, faults, mission)
+        scout_frames = _scout_frames(mission, fleet)
         if run_dir is None:
             run_dir = _fresh_run_folder(mission.resolve(mission.output), args.rehearse)
     except BaseException:  # nothing has flown: stop the sim autopilots before reporting
@@ -441,6 +459,7 @@ def run(args: argparse.Namespace) -> int:
         route=args.route,
         resume=bool(args.resume),
         camera=fleet.camera,
+        scout_frames=scout_frames,
     )
     live = sys.stdout.isatty() and not args.plain
     console = Console()

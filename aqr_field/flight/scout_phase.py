@@ -219,12 +219,13 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                     return
             else:
                 last = now
-                pose = agent.poses.at(frame.time_s - cam.latency_s, cam.pitch_deg)
+                frame_time = clock.at_monotonic(frame.received_mono)
+                pose = agent.poses.at(frame_time - cam.latency_s, cam.pitch_deg)
                 if pose is None:
                     stats["no_pose"] += 1
                 else:
                     dets = await clock.pause_while(asyncio.to_thread(mapper.detect, frame.image))
-                    new = mapper.merge(dets, pose, frame.time_s)
+                    new = mapper.merge(dets, pose, frame_time)
                     stats["frames"], stats["boxes"] = mapper.frames, mapper.boxes
                     if new:
                         ctx.coordinator.add_positions([(p.east, p.north) for p in new], agent.grid)
@@ -238,7 +239,7 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                             ],
                             cell=agent.cell,
                             enu=list(agent.position),
-                            time_s=frame.time_s,
+                            time_s=frame_time,
                         )
             await clock.sleep(cam.period_s)
     finally:

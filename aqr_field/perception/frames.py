@@ -1,8 +1,9 @@
 """Scout frame sources behind one interface: the simulator's renderer, or OpenCV ``VideoCapture``.
 
-A source hands out ``RawFrame``s (a BGR image and the vehicle-clock time it was
-received); ``perception.pose_history.PoseHistory`` pairs each with the vehicle pose at
-exposure (receipt time minus the camera's latency), interpolated from telemetry. Sources:
+A source hands out ``RawFrame``s (a BGR image and the wall-clock instant it was
+received, which ``Clock.at_monotonic`` turns into vehicle time);
+``perception.pose_history.PoseHistory`` pairs each with the vehicle pose at exposure
+(receipt time minus the camera's latency), interpolated from telemetry. Sources:
 
 - ``SimFrameSource``: the renderer draws what the scout's camera sees from the drone's
   *true* pose at the mission's camera size and FoV (the georeferencing then works from
@@ -22,6 +23,7 @@ from __future__ import annotations
 import abc
 import math
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,7 +34,7 @@ import numpy as np
 from aqr_field.errors import CameraError, ConfigError
 from aqr_field.field.camera import Camera, camera_extrinsics
 from aqr_field.mission import Mission
-from aqr_field.vehicles.base import CameraPoseStamp, Clock
+from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.renderer import render
 
 __all__ = [
@@ -45,13 +47,13 @@ __all__ = [
     "scout_frame_source",
 ]
 
-MAX_SKIPPED_FRAMES = 50  # undecodable frames skipped in one read of a file before giving up
+MAX_SKIPPED_FRAMES = 25  # failed reads in a row that mean the source has ended
 
 
 @dataclass(frozen=True)
 class RawFrame:
     image: np.ndarray  # BGR uint8 (height, width, 3)
-    time_s: float  # vehicle clock at receipt
+    received_mono: float  # time.monotonic() at receipt; Clock.at_monotonic gives vehicle time
 
 
 class FrameSource(abc.ABC):
@@ -73,7 +75,7 @@ class FrameSource(abc.ABC):
     def close(self) -> None:  # noqa: B027 - optional: only devices hold something to release
         """Release the device; the default has nothing to release."""
 
-    def _decoded(self, image: Any, time_s: float) -> RawFrame | None:
+    def _decoded(self, image: Any, received_mono: float) -> RawFrame | None:
         """A frame of the source's size, or None (counted) when it is not an image."""
         ok = (
             isinstance(image, np.ndarray)
@@ -90,7 +92,7 @@ class FrameSource(abc.ABC):
         if (w, h) != (self.camera.width_px, self.camera.height_px):
             image = cv2.resize(image, (self.camera.width_px, self.camera.height_px))
         self.delivered += 1
-        return RawFrame(image, time_s)
+        return RawFrame(image, received_mono)
 
 
 class SimFrameSource(FrameSource):
@@ -101,7 +103,6 @@ class SimFrameSource(FrameSource):
         world: Any,
         drone_name: str,
         camera: Camera,
-        clock: Clock,
         *,
         row_heading_deg: float = 0.0,
         seed: int = 0,
@@ -109,7 +110,6 @@ class SimFrameSource(FrameSource):
         super().__init__(camera)
         self.world = world
         self.drone_name = drone_name
-        self.clock = clock
         self.row_heading_deg = row_heading_deg
         self._rng = np.random.default_rng(seed)
 
@@ -120,7 +120,7 @@ class SimFrameSource(FrameSource):
     def read(self) -> RawFrame | None:
         drone = self.world.vehicles[self.drone_name]
         e, n, u = drone.true_enu()
-        t = self.clock.now()
+        t = time.monotonic()
         pose = CameraPoseStamp(e, n, u - drone.home[2], drone.yaw_deg, drone.gimbal_pitch_deg)
         cam = self.camera
         R, tvec = camera_extrinsics(pose)
@@ -165,10 +165,9 @@ def describe_source(source: str | int) -> str:
 class VideoFrameSource(FrameSource):
     """``cv2.VideoCapture`` on a device, file, stream URL or GStreamer pipeline."""
 
-    def __init__(self, source: str | int, camera: Camera, clock: Clock):
+    def __init__(self, source: str | int, camera: Camera):
         super().__init__(camera)
         self.source = source
-        self.clock = clock
         self.live = is_live_source(source)
         self._cap: Any = None
         self._latest: RawFrame | None = None
@@ -194,17 +193,28 @@ class VideoFrameSource(FrameSource):
             self._thread.start()
 
     def _grab(self) -> RawFrame | None:
-        """One frame from the capture; None when it failed (undecodable, or the end)."""
-        ok, image = self._cap.read()
-        t = self.clock.now()
-        if ok:
-            return self._decoded(image, t)
-        if not self.live:
-            pos = self._cap.get(cv2.CAP_PROP_POS_FRAMES)
-            count = self._cap.get(cv2.CAP_PROP_FRAME_COUNT)
-            if count > 0 and pos < count:
-                self.undecodable += 1  # a bad frame in the middle of a file
-                return None
+        """The next decodable frame; None (and ``ended``) when the source has no more.
+
+        A failed read followed by a good one was a frame that did not decode (counted in
+        ``undecodable``); ``MAX_SKIPPED_FRAMES`` failures in a row, or a file read past
+        its frame count, is the end.
+        """
+        failures = 0
+        while failures < MAX_SKIPPED_FRAMES and not self._stop.is_set():
+            ok, image = self._cap.read()
+            t = time.monotonic()
+            if ok:
+                self.undecodable += failures
+                failures = 0
+                frame = self._decoded(image, t)
+                if frame is not None:
+                    return frame
+                continue
+            failures += 1
+            if not self.live:
+                count = self._cap.get(cv2.CAP_PROP_FRAME_COUNT)
+                if count > 0 and self.delivered + self.undecodable + failures >= count:
+                    break
         self._ended = True
         return None
 
@@ -222,13 +232,7 @@ class VideoFrameSource(FrameSource):
             with self._lock:
                 frame, self._latest = self._latest, None
             return frame
-        for _ in range(MAX_SKIPPED_FRAMES):
-            if self._ended:
-                return None
-            frame = self._grab()
-            if frame is not None:
-                return frame
-        return None
+        return None if self._ended else self._grab()
 
     @property
     def ended(self) -> bool:
@@ -248,7 +252,6 @@ def scout_frame_source(
     mission: Mission,
     *,
     world: Any,
-    clock: Clock,
     drone_name: str,
     row_heading_deg: float = 0.0,
 ) -> FrameSource:
@@ -262,9 +265,9 @@ def scout_frame_source(
                 "camera's device index, video file, stream URL or GStreamer pipeline"
             )
         return SimFrameSource(
-            world, drone_name, camera, clock, row_heading_deg=row_heading_deg, seed=mission.sim.seed
+            world, drone_name, camera, row_heading_deg=row_heading_deg, seed=mission.sim.seed
         )
     source = c.source
     if isinstance(source, str) and not is_live_source(source):
         source = str(mission.resolve(source))
-    return VideoFrameSource(source, camera, clock)
+    return VideoFrameSource(source, camera)

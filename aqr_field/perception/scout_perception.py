@@ -47,8 +47,9 @@ def load_scout_detector(mission: Mission, package: PolicyPackage) -> OnnxDetecto
     if s.detector == "oracle":
         return None
     if package.detector is None:
+        where = f"{mission.source}: " if mission.source is not None else ""
         raise ConfigError(
-            f"scout.detector: model, but the package {package.source} holds no detector "
+            f"{where}scout.detector: model, but the package {package.source} holds no detector "
             "(aqr-fly package ... --detector MODEL.onnx; or scout.detector: oracle, the "
             "simulator's sensor)"
         )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import abc
 import asyncio
+import time
 from collections.abc import AsyncIterator, Awaitable
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,6 +39,15 @@ class Clock(abc.ABC):
         machine's speed; real time does not stop, so a wall clock just awaits.
         """
         return await work
+
+    def at_monotonic(self, t_mono: float) -> float:
+        """This clock's time at the wall-clock instant ``t_mono`` (``time.monotonic()``).
+
+        For stamps taken off the event loop (a camera thread): wall clocks run at wall
+        rate; a simulated clock stands still while such work is awaited (``pause_while``),
+        so its override answers ``now()``.
+        """
+        return self.now() - (time.monotonic() - t_mono)
 
 
 class WallClock(Clock):

@@ -14,6 +14,7 @@ import asyncio
 import collections
 import logging
 import math
+import time
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -83,6 +84,9 @@ class ScaledWallClock(Clock):
 
     async def sleep(self, seconds: float) -> None:
         await asyncio.sleep(max(0.0, seconds) / self.speed)
+
+    def at_monotonic(self, t_mono: float) -> float:
+        return self.now() - (time.monotonic() - t_mono) * self.speed
 
 
 def route_mavsdk_logs() -> None:

@@ -88,6 +88,9 @@ class SimTimeClock(Clock):
     def now(self) -> float:
         return self.world.clock.now()
 
+    def at_monotonic(self, t_mono: float) -> float:
+        return self.now()  # off-loop work is awaited with the world paused
+
     async def sleep(self, seconds: float) -> None:
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
