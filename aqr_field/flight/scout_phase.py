@@ -37,6 +37,7 @@ SENSE_PERIOD_S = 0.5
 INSPECT_HOVER_S = 2.0
 ORACLE_SIGMA_M = 0.01  # the oracle knows where a plant is
 CAMERA_STALL_S = 3.0  # no new frame for this long (or 5 periods) = the camera stopped
+FRAME_MIN_MOVE_M = 1.0  # hovering (INSPECT, turns) shows no new ground: no frame until moved
 
 
 def _start_cell(agent: FlightAgent) -> tuple[int, int]:
@@ -203,8 +204,15 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
         return
     stall_s = max(5 * cam.period_s, CAMERA_STALL_S)
     last = clock.now()
+    last_at: tuple[float, float] | None = None
     try:
         while True:
+            here = agent.position
+            if last_at is not None and math.dist(here, last_at) < FRAME_MIN_MOVE_M:
+                last = clock.now()  # not stalled: not asked
+                await clock.sleep(cam.period_s)
+                continue
+            last_at = here
             frame = await clock.pause_while(asyncio.to_thread(source.read))
             now = clock.now()
             stats["undecodable"] = source.undecodable

@@ -73,7 +73,7 @@ class DetectionMap:
         """Merge one georeferenced detection; returns the plant it joined or started."""
         if not all(math.isfinite(v) for v in (east, north, confidence, sigma_m, time_s)):
             raise ValueError("detection map: a non-finite detection")
-        plant = self._nearest(east, north)
+        plant = self.nearest(east, north, self.gate_m)
         w = 1.0 / max(sigma_m, 1e-3) ** 2
         if plant is None:
             plant = MappedPlant(
@@ -102,11 +102,13 @@ class DetectionMap:
         self.version += 1
         return plant
 
-    def _nearest(self, east: float, north: float) -> MappedPlant | None:
-        best, best_d = None, self.gate_m
+    def nearest(self, east: float, north: float, within_m: float) -> MappedPlant | None:
+        """The mapped plant nearest ``(east, north)`` within ``within_m`` (<= 2 gates), or None."""
+        best, best_d = None, within_m
         kx, ky = self._key(east, north)
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
+        reach = max(1, math.ceil(within_m / self.gate_m))
+        for dx in range(-reach, reach + 1):
+            for dy in range(-reach, reach + 1):
                 for plant in self._buckets.get((kx + dx, ky + dy), ()):
                     d = math.hypot(plant.east - east, plant.north - north)
                     if d <= best_d:

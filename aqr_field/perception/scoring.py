@@ -1,10 +1,15 @@
 """Plant-level scoring of a detection map against the truth: recall, precision, position error.
 
-A mapped positive matches at most one true positive plant and the other way round
-(a minimum-distance assignment, ``scipy.optimize.linear_sum_assignment``) when the
-two are within ``match_m``; half the 1.5 m plant spacing, so a match is that plant and
-not its neighbour. Recall is matched true positives over all true positives, precision
-matched mapped positives over all mapped positives.
+A map from a GPS-positioned camera is off by the GPS error (the mission's noise, about
+2 m with a u-blox M8's bias), and a plant seen again minutes later may be mapped twice,
+the bias having moved. So, with a tolerance ``match_m``:
+
+- recall: the share of true positive plants with a mapped positive within ``match_m``;
+- precision: the share of mapped positives with a true positive within ``match_m``;
+- duplicates: mapped positives beyond a one-to-one pairing (a minimum-distance
+  assignment, ``scipy.optimize.linear_sum_assignment``) that still lie near a true
+  positive: the same plant mapped again;
+- position error: the distances of the one-to-one pairs.
 """
 
 from __future__ import annotations
@@ -17,30 +22,38 @@ from scipy.spatial.distance import cdist
 
 __all__ = ["MATCH_M", "MapScore", "score_positions"]
 
-MATCH_M = 0.75
+MATCH_M = 2.0  # the mission GPS's horizontal error (SPEC: ~2.5 m CEP), not the plant spacing
 
 
 @dataclass(frozen=True)
 class MapScore:
-    true_positives: int  # matched pairs
-    detected: int  # mapped positives
+    found: int  # true positives with a mapped positive near
     truth: int  # true positive plants
-    errors_m: np.ndarray  # position error of each matched pair
+    supported: int  # mapped positives with a true positive near
+    detected: int  # mapped positives
+    errors_m: np.ndarray  # one-to-one pairs' position errors
+    match_m: float
 
     @property
     def recall(self) -> float:
-        return self.true_positives / self.truth if self.truth else float("nan")
+        return self.found / self.truth if self.truth else float("nan")
 
     @property
     def precision(self) -> float:
-        return self.true_positives / self.detected if self.detected else float("nan")
+        return self.supported / self.detected if self.detected else float("nan")
+
+    @property
+    def duplicates(self) -> int:
+        return self.supported - int(self.errors_m.size)
 
     def as_dict(self) -> dict:
         err = self.errors_m
         return {
+            "match_m": self.match_m,
             "recall": round(self.recall, 4) if self.truth else None,
             "precision": round(self.precision, 4) if self.detected else None,
-            "matched": self.true_positives,
+            "matched": int(err.size),
+            "duplicates": self.duplicates,
             "detected_positives": self.detected,
             "true_positives": self.truth,
             "error_median_m": round(float(np.median(err)), 3) if err.size else None,
@@ -51,13 +64,20 @@ class MapScore:
 def score_positions(
     detected_en: np.ndarray, truth_en: np.ndarray, match_m: float = MATCH_M
 ) -> MapScore:
-    """Match (n, 2) mapped positives to (m, 2) true positives, ENU metres."""
+    """Score (n, 2) mapped positives against (m, 2) true positives, ENU metres."""
     det = np.asarray(detected_en, dtype=float).reshape(-1, 2)
     tru = np.asarray(truth_en, dtype=float).reshape(-1, 2)
     if len(det) == 0 or len(tru) == 0:
-        return MapScore(0, len(det), len(tru), np.zeros(0))
+        return MapScore(0, len(tru), 0, len(det), np.zeros(0), match_m)
     d = cdist(det, tru)
-    cost = np.where(d <= match_m, d, 1e6)
-    rows, cols = linear_sum_assignment(cost)
-    ok = d[rows, cols] <= match_m
-    return MapScore(int(ok.sum()), len(det), len(tru), d[rows, cols][ok])
+    near = d <= match_m
+    rows, cols = linear_sum_assignment(np.where(near, d, 1e6))
+    paired = near[rows, cols]
+    return MapScore(
+        found=int(near.any(axis=0).sum()),
+        truth=len(tru),
+        supported=int(near.any(axis=1).sum()),
+        detected=len(det),
+        errors_m=d[rows, cols][paired],
+        match_m=match_m,
+    )

@@ -4,6 +4,9 @@
 ``fly``): a ``scout.detector: model`` mission needs a package with a detector that
 loads. ``FrameMapper`` runs the detector on one frame, georeferences each box centre
 from the pose at exposure and merges the ground points into the ``DetectionMap``.
+
+A box touching the image edge is the box of the plant's visible part, its centre not
+the plant's: it is left out (frames overlap, so the plant is seen whole in another).
 """
 
 from __future__ import annotations
@@ -23,11 +26,13 @@ from aqr_field.vehicles.base import CameraPoseStamp
 
 __all__ = ["BOX_CENTRE_UP_M", "FrameMapper", "load_scout_detector", "scout_camera"]
 
-# A box centre is where the camera sees the middle of the plant's body, not its stem: a
-# positive plant stands 1.1-1.5 m (dead, diseased), so its box centre's ray is cut at
-# about half that height; the plane z = 0 would put off-nadir plants too far out.
-BOX_CENTRE_UP_M = 0.6
+# A box centre is where the camera sees the middle of the plant's body, not its stem: the
+# ray through it is cut at half the class's typical height (healthy bushes about 1.8 m,
+# diseased 1.5 m, dead 1.1 m); the plane z = 0 would put an off-nadir plant metres out
+# (its top is 1.8 m nearer the lens), and one height for all would still be 0.2 m off.
+BOX_CENTRE_UP_M = (0.9, 0.75, 0.55)  # per project class: healthy, diseased, dead
 ALTITUDE_SIGMA_M = 0.3  # barometer-aided relative altitude
+EDGE_PX = 2.0  # a box this close to the image edge is cut by it
 
 
 def scout_camera(mission: Mission) -> Camera:
@@ -65,7 +70,7 @@ class FrameMapper:
     detections: DetectionMap
     position_sigma_m: float = 1.0
     altitude_sigma_m: float = ALTITUDE_SIGMA_M
-    plane_up_m: float = BOX_CENTRE_UP_M
+    plane_up_m: tuple[float, float, float] = BOX_CENTRE_UP_M
     frames: int = 0
     boxes: int = 0
     _reported: set[int] = field(default_factory=set)
@@ -77,6 +82,15 @@ class FrameMapper:
     def merge(self, dets, pose: CameraPoseStamp, time_s: float) -> list[MappedPlant]:
         """Merge one frame's boxes; returns the plants that became positive with it."""
         self.frames += 1
+        w, h = self.camera.width_px, self.camera.height_px
+        xyxy = dets.xyxy
+        inside = (
+            (xyxy[:, 0] > EDGE_PX)
+            & (xyxy[:, 1] > EDGE_PX)
+            & (xyxy[:, 2] < w - EDGE_PX)
+            & (xyxy[:, 3] < h - EDGE_PX)
+        )
+        dets = dets[inside]
         if len(dets) == 0:
             return []
         self.boxes += len(dets)
@@ -86,7 +100,7 @@ class FrameMapper:
             dets.centres,
             position_sigma_m=self.position_sigma_m,
             altitude_sigma_m=self.altitude_sigma_m,
-            plane_up_m=self.plane_up_m,
+            plane_up_m=np.asarray(self.plane_up_m)[dets.class_id],
         )
         news = []
         for i in np.flatnonzero(points.valid):
