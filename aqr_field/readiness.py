@@ -17,6 +17,8 @@ from aqr_field.errors import MissionError
 from aqr_field.field.plan_export import ScoutPlan, plan_scout
 from aqr_field.flight.executor import preflight_plan
 from aqr_field.mission import Mission
+from aqr_field.perception.detector import OnnxDetector
+from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.policy.package import PolicyPackage, load_package
 from aqr_field.vehicles.fleet import sim_wind_verdict
 
@@ -29,6 +31,7 @@ class Readiness:
 
     package: PolicyPackage
     plan: ScoutPlan
+    detector: OnnxDetector | None = None  # the scout's, loaded (None: scout.detector oracle)
     warnings: list[str] = field(default_factory=list)
 
 
@@ -57,6 +60,7 @@ def check_ready(
     problems = preflight_plan(mission, package)
     if problems:
         raise MissionError([f"{label}: {p}" for p in problems])
+    detector = load_scout_detector(mission, package)  # a model without a working detector
     plan = plan_scout(mission, route=route)
     problems = fence_problems(mission)
     if problems:
@@ -64,7 +68,7 @@ def check_ready(
     warnings = [wind_warning] if wind_warning else []
     if note := package.other_field_warning(mission):
         warnings.append(note)
-    return Readiness(package, plan, warnings)
+    return Readiness(package, plan, detector, warnings)
 
 
 def fence_problems(mission: Mission) -> list[str]:

@@ -20,6 +20,7 @@ from rich.table import Table
 from aqr_field.cli.argtypes import whole_number
 from aqr_field.errors import AqrError, MissionError
 from aqr_field.mission import Mission, load_mission
+from aqr_field.perception.frames import describe_source
 from aqr_field.readiness import Readiness, check_ready
 
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
@@ -84,6 +85,23 @@ def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> 
             f"orbit: pass(es) at {', '.join(f'{h:g}' for h in low)} m are flown at "
             f"safety.min_agl_m ({mission.safety.min_agl_m:g} m above the ground)"
         )
+    cam = mission.scout.camera
+    scout: dict[str, Any] = {
+        "detector": mission.scout.detector,
+        "camera": describe_source(cam.source) if mission.scout.detector == "model" else None,
+        "frame": f"{cam.width}x{cam.height}, HFOV {cam.hfov_deg:g} deg, pitch "
+        f"{cam.pitch_deg:g} deg, every {cam.period_s:g} s",
+    }
+    if mission.scout.detector == "oracle":
+        warnings.append("scout.detector: oracle is the simulator's proximity sensor "
+                        "(training and comparison); a real scout maps nothing with it")
+    detector = ready.detector
+    if detector is not None:
+        scout["model"] = {
+            "input_size": list(detector.input_size),
+            "classes": [detector.names[i] for i in sorted(detector.names)],
+            "bytes": detector.model_bytes,
+        }
     estimate = estimate_flight(mission, plan, orbits=orbits)
     for v in estimate["vehicles"]:
         if not v["fits_reserve"]:
@@ -128,6 +146,7 @@ def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> 
         "safety": mission.safety.model_dump(),
         "vehicles": [v.model_dump() for v in mission.vehicles],
         "policy": policy,
+        "scout_detector": scout,
         "output": str(mission.output_dir),
         "scout_route": {"route": plan.route, "source": plan.source, "steps": plan.steps,
                         "waypoints": len(plan.waypoints),
@@ -243,6 +262,15 @@ def _print_tables(s: dict[str, Any]) -> None:
         t.add_row(f"vehicle {v['name']}", f"{v['role']}, {v['backend']} ({link})")
     p = s["policy"]
     t.add_row("policy", f"{p['path'] or '-'}: {p['status']}")
+    d = s["scout_detector"]
+    if d["detector"] == "model":
+        model = d.get("model")
+        what = (f"ONNX {model['input_size'][0]}x{model['input_size'][1]}, classes "
+                f"{', '.join(model['classes'])}" if model else "the package's (not checked: "
+                "no package yet)")
+        t.add_row("scout detector", f"model: {what}; camera {d['camera']}, {d['frame']}")
+    else:
+        t.add_row("scout detector", "oracle: the simulator's proximity sensor (8 m / 14 m)")
     r = s["scout_route"]
     t.add_row("scout route", f"{r['route']}: {r['steps']} steps, {r['waypoints']} waypoints, "
                              f"{r['distance_m']:.0f} m")

@@ -37,6 +37,7 @@ from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import JOURNAL
 from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
+from aqr_field.perception.frames import FrameSource, scout_frame_source
 from aqr_field.readiness import check_ready
 from aqr_field.report import write_report
 from aqr_field.vehicles.factory import build_fleet
@@ -271,6 +272,20 @@ def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
                 v.faults.time_out[f["command"]] = f["n"]
 
 
+def _scout_frames(mission: Any, fleet: Any) -> FrameSource | None:
+    """The scout camera of a ``model`` mission (the sim's renderer, or OpenCV's capture)."""
+    if mission.scout.detector != "model":
+        return None
+    scout = mission.vehicle_for("scout").name
+    heading = mission.grid_map().heading_deg
+    return scout_frame_source(
+        mission,
+        world=fleet.world,
+        drone_name=scout,
+        row_heading_deg=heading,
+    )
+
+
 def _fresh_run_folder(output: Any, rehearse: bool):
     """A new folder per run under the mission's ``output``: ``20261213-141502`` (UTC),
     ``-rehearsal`` for a rehearsal, ``-2``, ``-3``... when that second is taken.
@@ -456,6 +471,7 @@ def run(args: argparse.Namespace) -> int:
             vehicle.set_image_size(*size)
     try:
         apply_faults(fleet, faults, mission)
+        scout_frames = _scout_frames(mission, fleet)
         if run_dir is None:
             run_dir = _fresh_run_folder(mission.resolve(mission.output), args.rehearse)
     except BaseException:  # nothing has flown: stop the sim autopilots before reporting
@@ -475,6 +491,7 @@ def run(args: argparse.Namespace) -> int:
         camera=fleet.camera,
         # PX4 SITL's battery drains over 60 s to 50 % and stays there unless told otherwise
         extra_params=sitl_battery_params(mission) if fleet.backend == "sitl" else None,
+        scout_frames=scout_frames,
     )
     live = sys.stdout.isatty() and not args.plain
     console = Console()

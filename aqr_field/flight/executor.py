@@ -45,6 +45,15 @@ from aqr_field.flight.journal import (
 from aqr_field.flight.run_summary import summarise
 from aqr_field.flight.scout_phase import run_scout
 from aqr_field.mission import Mission
+from aqr_field.perception.frames import FrameSource
+from aqr_field.perception.map_files import (
+    DETECTIONS_FILE,
+    TRUTH_FILE,
+    detections_geojson,
+    truth_geojson,
+    write_geojson,
+)
+from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.package import PolicyPackage
 from aqr_field.vehicles.base import Vehicle
@@ -105,6 +114,9 @@ class MissionExecutor:
     confirm : callable, optional
         Shown one row per vehicle (system id, autopilot, vehicle type, distance from
         the field, battery) once connected and before arming; False arms nothing.
+    scout_frames : FrameSource, optional
+        The scout camera of a ``scout.detector: model`` mission
+        (``perception.frames.scout_frame_source``); without one the scout maps nothing.
     """
 
     def __init__(
@@ -123,6 +135,7 @@ class MissionExecutor:
         extra_params: list[AutopilotParam] | None = None,
         notify: Callable[[str], None] | None = None,
         confirm: Callable[[list[dict]], bool] | None = None,
+        scout_frames: FrameSource | None = None,
     ):
         self.mission = mission
         self.package = package
@@ -137,6 +150,7 @@ class MissionExecutor:
         self.extra_params = list(extra_params or [])  # e.g. PX4 SITL's battery simulation
         self.notify = notify or _to_stderr  # what the operator must see, one line each
         self.confirm = confirm  # shown what will fly before arming; False: nothing arms
+        self.scout_frames = scout_frames
         self.agents: dict[str, FlightAgent] = {}
         self.ctx: RunContext | None = None
         self.interrupted = False
@@ -203,6 +217,8 @@ class MissionExecutor:
         problems = preflight_plan(self.mission, self.package)
         if problems:
             raise MissionError(problems)
+        # a model mission without a loadable detector stops here, before anything connects
+        self.ctx.detector = load_scout_detector(self.mission, self.package)
         grid, fence = self.mission.grid_map(), self.mission.geofence_area()
         telemetry = TelemetryCsv(
             self.run_dir / TELEMETRY, segment=self.ctx.resume.resumes + int(self.resume)
@@ -500,6 +516,7 @@ class MissionExecutor:
             camera=self.camera,
             frames=dict(state.frames),
             orbited=set(state.orbited),
+            scout_frames=self.scout_frames,
         )
         loop = asyncio.get_running_loop()
         installed = False
@@ -518,6 +535,7 @@ class MissionExecutor:
             ]
             for error in errors:  # past every failsafe: recorded, the run still ends
                 journal.write("flight_error", error=error, time_s=self._now())
+            self._write_maps()
             summary = summarise(self)
             journal.write("run_end", time_s=self._now(), summary=summary, errors=errors)
             return summary
@@ -535,6 +553,13 @@ class MissionExecutor:
                 self._telemetry.close()
             writer.close()
             journal.close()
+
+    def _write_maps(self) -> None:
+        """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth."""
+        grid = self.mission.grid_map()
+        write_geojson(self.run_dir / DETECTIONS_FILE, detections_geojson(self.ctx.detections, grid))
+        if self.plants is not None:
+            write_geojson(self.run_dir / TRUTH_FILE, truth_geojson(self.plants, grid))
 
     # ------------------------------------------------------------- live view
     def status(self) -> list[dict]:
@@ -554,7 +579,7 @@ class MissionExecutor:
                     "battery": a.battery.remaining_frac if a.battery else math.nan,
                     "wind_m_s": math.hypot(*w) if w else math.nan,
                     "failsafe": a.failsafe,
-                    "detections": len(ctx.coordinator.detected) if ctx else 0,
+                    "detections": len(ctx.detections.positives()) if ctx else 0,
                     "frames": len(ctx.frames) if ctx else 0,
                     "time_s": a.clock.now(),
                 }

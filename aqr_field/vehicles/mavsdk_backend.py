@@ -14,6 +14,7 @@ import asyncio
 import collections
 import logging
 import math
+import time
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -85,6 +86,9 @@ class ScaledWallClock(Clock):
 
     async def sleep(self, seconds: float) -> None:
         await asyncio.sleep(max(0.0, seconds) / self.speed)
+
+    def at_monotonic(self, t_mono: float) -> float:
+        return self.now() - (time.monotonic() - t_mono) * self.speed
 
 
 class MavsdkVehicle(StreamingVehicle):
@@ -541,6 +545,11 @@ class MavsdkVehicle(StreamingVehicle):
         if self._captures.full():
             self._captures.get_nowait()
         self._captures.put_nowait(info)
+
+    @property
+    def yaw_deg(self) -> float:
+        """The last reported heading (deg, 0 north, clockwise), NaN before any report."""
+        return self._yaw_deg
 
     def _enu(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
         origin = self.origin or (self.home.lat_deg, self.home.lon_deg, self.home.alt_amsl_m)
