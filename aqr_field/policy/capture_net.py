@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib import format as npy_format
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import PolicyError
 from aqr_field.policy.archive import read_members
 from aqr_field.policy.capture_state import STATE_DIM
@@ -51,6 +52,7 @@ STATE_FEATURES = (
 )
 _LAYER_SHAPES = ((HIDDEN[0], STATE_DIM), (HIDDEN[1], HIDDEN[0]), (N_ACTIONS, HIDDEN[1]))
 _MAX_ARRAY_BYTES = 256 * 1024  # the largest real array (fc2.weight) is 8 KB
+MAX_NPZ_BYTES = 8 * _MAX_ARRAY_BYTES  # the arrays and the zip around them
 
 
 @dataclass(frozen=True)
@@ -135,8 +137,9 @@ class CaptureNet:
     def from_npz(cls, path: str | os.PathLike, epsilon: float = 0.0) -> CaptureNet:
         """Load ``capture.npz`` as written by ``aqr-fly train``."""
         try:
-            with open(path, "rb") as fh:
-                data = fh.read()
+            data = read_bounded(path, MAX_NPZ_BYTES)
+        except FileRefused as err:
+            raise PolicyError(f"{path}: {err}; refusing to read it as capture weights") from None
         except OSError as err:
             raise PolicyError(f"{path}: cannot read capture weights ({err.strerror})") from None
         return cls.from_npz_bytes(data, epsilon=epsilon, name=str(path))

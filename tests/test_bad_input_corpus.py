@@ -1,0 +1,726 @@
+"""A corpus of bad input (missions, Q-tables, packages, datasets, run folders, flags).
+
+Every case must give one line on stderr (``dataset check``: its problem lines and their
+count), exit status 2, no traceback, and write nothing at all: the whole case folder and
+the working directory are compared before and after. Cases run in-process through
+``aqr_field.cli.main`` (a traceback there is an exception escaping ``main``), each under
+a timeout and a traced-memory ceiling; a few run as real ``aqr-fly`` processes under an
+address-space limit for the exit-status and traceback contract.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import hashlib
+import io
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tracemalloc
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from exec_support import write_small_mission
+
+from aqr_field.cli import main
+from aqr_field.dataset.writer import DatasetWriter
+from aqr_field.field.camera import Box
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_PKG = ROOT / "policies" / "demo.aqrpkg"
+DEMO = yaml.safe_load((ROOT / "missions" / "demo.yaml").read_text())
+DEMO["policy"] = str(DEMO_PKG)
+MAX_TRACED_BYTES = 256 << 20  # a bad input must not cost more than this to refuse
+
+Setup = Callable[[Path], list[str]]
+CASES: list[tuple[str, Setup, str]] = []  # (id, writes inputs and returns argv, text in error)
+
+
+def case(name: str, needle: str) -> Callable[[Setup], Setup]:
+    def add(fn: Setup) -> Setup:
+        CASES.append((name, fn, needle))
+        return fn
+
+    return add
+
+
+def add(name: str, needle: str, fn: Setup) -> None:
+    CASES.append((name, fn, needle))
+
+
+# ------------------------------------------------------------------------ missions
+def _mission(tmp: Path, data: object, name: str = "m.yaml") -> Path:
+    path = tmp / name
+    path.write_text(data if isinstance(data, str) else yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def _edited(path: str, value: object) -> Callable[[Path], list[str]]:
+    def setup(tmp: Path) -> list[str]:
+        data = copy.deepcopy(DEMO)
+        *parents, last = path.split(".")
+        node = data
+        for key in parents:
+            node = node.setdefault(key, {})
+        node[last] = value
+        return ["check", str(_mission(tmp, data))]
+
+    return setup
+
+
+NUMERIC_FIELDS = [
+    "altitudes.scout_m", "altitudes.capture_m", "speeds.cruise_m_s", "speeds.capture_m_s",
+    "speeds.climb_m_s", "grid.cols", "grid.rows", "capture_grid.cols", "scout.steps",
+    "capture.steps", "capture.top_k", "orbit.radius_m", "orbit.azimuths", "geofence.max_alt_m",
+    "geofence.margin_m", "battery.reserve_frac", "battery.capacity_min",
+    "safety.link_loss_timeout_s", "safety.command_retries", "sim.seed", "sim.wind.mean_m_s",
+    "sim.wind.direction_deg", "sim.gps.sigma_m", "field.ground_alt_amsl_m",
+]
+for _field in NUMERIC_FIELDS:
+    for _label, _value in (("text", "abc"), ("nan", float("nan")), ("huge", 1e12),
+                           ("very-negative", -1e9)):
+        add(f"mission-{_field}-{_label}", _field.split(".")[-1], _edited(_field, _value))
+
+
+def _raw(name: str, text: str | bytes, needle: str) -> None:
+    def setup(tmp: Path) -> list[str]:
+        path = tmp / "m.yaml"
+        if isinstance(text, bytes):
+            path.write_bytes(text)
+        else:
+            path.write_text(text)
+        return ["check", str(path)]
+
+    add(name, needle, setup)
+
+
+DEMO_TEXT = yaml.safe_dump(DEMO, sort_keys=False)
+_raw("mission-empty", "", "the file is empty")
+_raw("mission-list", "- a\n- b\n", "got a list")
+_raw("mission-scalar", "42\n", "got a number")
+_raw("mission-syntax", "name: [unclosed\n", "YAML syntax error")
+_raw("mission-tabs", "name: x\n\tfield: 1\n", "YAML syntax error")
+_raw("mission-duplicate-key", DEMO_TEXT + "name: again\n", "duplicate key 'name'")
+_raw("mission-binary", b"\xff\xfe\x00\x01garbage", "not UTF-8")
+_raw("mission-too-big", DEMO_TEXT + "#" * (2 << 20) + "\n", "byte limit")
+_raw("mission-unknown-key", DEMO_TEXT + "scout_alt: 3\n", "unknown key")
+_raw("mission-yaml-python-tag", "name: !!python/object:os.system x\n", "YAML syntax error")
+add("mission-unknown-nested-key", "did you mean", _edited("altitudes.scout", 3))
+add("mission-missing", "no such mission file", lambda tmp: ["check", str(tmp / "nope.yaml")])
+add("mission-folder", "is a folder", lambda tmp: ["check", str(tmp)])
+add("mission-dev-zero", "not a regular file", lambda tmp: ["check", "/dev/zero"])
+
+
+@case("mission-fifo", "not a regular file")
+def _(tmp: Path) -> list[str]:
+    os.mkfifo(tmp / "m.yaml")
+    return ["check", str(tmp / "m.yaml")]
+
+
+B = DEMO["field"]["bounds"]
+
+
+def _fence(d: float = 0.0005) -> list[list[float]]:
+    return [[B["lat_min"] - d, B["lon_min"] - d], [B["lat_min"] - d, B["lon_max"] + d],
+            [B["lat_max"] + d, B["lon_max"] + d], [B["lat_max"] + d, B["lon_min"] - d]]
+
+
+def _polygon(polygon: object) -> Setup:
+    return _edited("geofence", {"max_alt_m": 40, "polygon": polygon})
+
+
+_f = _fence()
+_mid = [(B["lat_min"] + B["lat_max"]) / 2, (B["lon_min"] + B["lon_max"]) / 2]
+add("fence-repeated-vertex", "the same point", _polygon([_f[0], _f[1], _f[1], _f[2], _f[3]]))
+add("fence-bowtie", "edges cross each other", _polygon([_f[0], _f[2], _f[1], _f[3]]))
+add("fence-notch", "does not contain the field",
+    _polygon([_f[0], _f[1], _f[2], [_f[2][0], _mid[1] + 1e-4], _mid, [_f[3][0], _mid[1] - 1e-4],
+              _f[3]]))
+add("fence-flat", "geofence.polygon", _polygon([[B["lat_min"], B["lon_min"]], _mid,
+                                                 [B["lat_max"], B["lon_max"]]]))
+add("fence-two-vertices", "at least 3", _polygon(_f[:2]))
+add("fence-three-numbers", "a vertex is [lat, lon]", _polygon([[*_f[0], 1.0], _f[1], _f[2]]))
+add("fence-out-of-range", "out of range", _polygon([[-200, 0], _f[1], _f[2]]))
+add("fence-misses-field", "does not contain the field", _polygon(_fence(-0.0002)))
+add("fence-string-vertex", "geofence.polygon[0]", _polygon(["a", _f[1], _f[2]]))
+add("fence-and-margin", "not both",
+    _edited("geofence", {"max_alt_m": 40, "margin_m": 5, "polygon": _f}))
+add("fence-too-tight-for-orbits", "orbits (1.2 m",
+    _edited("geofence", {"max_alt_m": 40, "margin_m": 0.5}))
+add("fence-below-scout", "above the geofence ceiling", _edited("geofence.max_alt_m", 10))
+
+_VEH = DEMO["vehicles"]
+add("vehicle-backend", "vehicles[1].backend", _edited("vehicles", [_VEH[0], {**_VEH[1],
+                                                                             "backend": "px4"}]))
+add("vehicle-udp-url", "deprecated", _edited("vehicles", [
+    _VEH[0], {**_VEH[1], "backend": "mavsdk", "connection": "udp://:14540"}]))
+add("vehicle-no-connection", "required for backend mavsdk",
+    _edited("vehicles", [_VEH[0], {**_VEH[1], "backend": "mavsdk"}]))
+add("vehicle-duplicate-name", "already the name", _edited("vehicles", [_VEH[0], {
+    **_VEH[1], "name": _VEH[0]["name"]}]))
+add("vehicle-two-scouts", "already flies the scout role",
+    _edited("vehicles", [_VEH[0], {**_VEH[1], "role": "scout"}]))
+add("vehicle-empty", "vehicles", _edited("vehicles", []))
+add("vehicle-bad-name", "vehicles[0].name", _edited("vehicles", [{**_VEH[0], "name": "a b"},
+                                                                _VEH[1]]))
+add("vehicle-port", "out of range", _edited("vehicles", [_VEH[0], {
+    **_VEH[1], "backend": "mavsdk", "connection": "udpin://0.0.0.0:99999"}]))
+
+add("policy-missing-file", "does not exist", lambda tmp: ["check", str(_mission(
+    tmp, {**DEMO, "policy": "gone.aqrpkg"}))])
+add("policy-none", "needs a policy package", lambda tmp: ["check", str(_mission(
+    tmp, {k: v for k, v in DEMO.items() if k != "policy"}))])
+add("policy-folder", "is a folder", lambda tmp: ["check", str(_mission(
+    tmp, {**DEMO, "policy": str(tmp)}))])
+add("policy-dev-zero", "not a regular file", lambda tmp: ["check", str(_mission(
+    tmp, {**DEMO, "policy": "/dev/zero"}))])
+
+
+@case("policy-fifo", "not a regular file")
+def _(tmp: Path) -> list[str]:
+    os.mkfifo(tmp / "p.aqrpkg")
+    return ["check", str(_mission(tmp, {**DEMO, "policy": str(tmp / "p.aqrpkg")}))]
+
+
+@case("policy-grid-mismatch", "the Q-table is 10x10")
+def _(tmp: Path) -> list[str]:
+    return ["check", str(_mission(tmp, {**DEMO, "grid": {"cols": 5, "rows": 5},
+                                       "capture": {"steps": 50, "top_k": 5}}))]
+
+
+# ------------------------------------------------------------------------ Q-tables
+GOOD_Q = {
+    "format": "aqr-field/scout-qtable", "version": 1, "grid": {"cols": 5, "rows": 5},
+    "actions": ["N", "S", "E", "W", "INSPECT"], "values": [[0.0] * 5 for _ in range(25)],
+}
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory) -> Path:
+    """A good capture network and package, outside every case's folder."""
+    folder = tmp_path_factory.mktemp("good")
+    write_small_mission(folder)
+    # every command module imported and a mission checked once, before memory is traced
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["check", str(ROOT / "missions" / "demo.yaml")]) == 0
+    return folder
+
+
+def _qtable(name: str, doc: object, needle: str) -> None:
+    def setup(tmp: Path) -> list[str]:
+        q = tmp / "q.json"
+        q.write_text(doc if isinstance(doc, str) else json.dumps(doc))
+        return ["package", "--qtable", str(q), "--capture", "{good}/c.npz",
+                "--out", str(tmp / "out" / "p.aqrpkg")]
+
+    add(name, needle, setup)
+
+
+def _q(**changes) -> dict:
+    doc = copy.deepcopy(GOOD_Q)
+    doc.update(changes)
+    return doc
+
+
+def _q_value(value: object) -> dict:
+    doc = copy.deepcopy(GOOD_Q)
+    doc["values"][3][2] = value
+    return doc
+
+
+_qtable("qtable-not-json", "{nope", "not valid JSON")
+_qtable("qtable-list", "[]", "expected a JSON object")
+_qtable("qtable-format", _q(format="other"), "format")
+_qtable("qtable-version", _q(version=2), "unknown version")
+_qtable("qtable-version-text", _q(version="1"), "version")
+_qtable("qtable-grid-zero", _q(grid={"cols": 0, "rows": 5}), "grid.cols")
+_qtable("qtable-actions", _q(actions=["N", "S", "E", "W"]), "actions")
+_qtable("qtable-rows", _q(values=[[0.0] * 5] * 24), "values: 24 rows")
+_qtable("qtable-short-row", _q(values=[[0.0] * 4] * 25), "values[0]")
+_qtable("qtable-text-value", _q_value("x"), "values[3][2]")
+_qtable("qtable-bool-value", _q_value(True), "values[3][2]")
+_qtable("qtable-1e308", _q_value(1e308), "values[3][2]")
+_qtable("qtable-minus-1e308", _q_value(-1e308), "values[3][2]")
+_qtable("qtable-2e6", _q_value(2e6), "beyond the +-1e+06")
+_qtable("qtable-nan", json.dumps(GOOD_Q).replace("0.0", "NaN", 1), "not a finite number")
+_qtable("qtable-infinity", json.dumps(GOOD_Q).replace("0.0", "Infinity", 1), "not a finite")
+_qtable("qtable-duplicate-key", '{"format": 1, "format": 2}', "format")
+_qtable("qtable-deep", "[" * 100_000 + "]" * 100_000, "JSON")
+_qtable("qtable-missing-values", {k: v for k, v in GOOD_Q.items() if k != "values"},
+        "values: missing")
+add("qtable-missing-file", "cannot read", lambda tmp: [
+    "package", "--qtable", str(tmp / "no.json"), "--capture", "{good}/c.npz",
+    "--out", str(tmp / "out" / "p.aqrpkg")])
+add("qtable-dev-zero", "not a regular file", lambda tmp: [
+    "package", "--qtable", "/dev/zero", "--capture", "{good}/c.npz",
+    "--out", str(tmp / "out" / "p.aqrpkg")])
+
+
+@case("qtable-fifo", "not a regular file")
+def _(tmp: Path) -> list[str]:
+    os.mkfifo(tmp / "q.json")
+    return ["package", "--qtable", str(tmp / "q.json"), "--capture", "{good}/c.npz",
+            "--out", str(tmp / "out" / "p.aqrpkg")]
+
+
+# ------------------------------------------------------------------------ packages
+def _members(raw: bytes) -> dict[str, bytes]:
+    with zipfile.ZipFile(io.BytesIO(raw)) as zf:
+        return {name: zf.read(name) for name in zf.namelist()}
+
+
+def _zip(members: dict[str, bytes]) -> bytes:
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+    return out.getvalue()
+
+
+def _repacked(qtable_doc: dict) -> Callable[[bytes], bytes]:
+    """The package with its Q-table replaced and the manifest's checksums redone."""
+
+    def edit(raw: bytes) -> bytes:
+        members = _members(raw)
+        text = json.dumps(qtable_doc).encode()
+        manifest = json.loads(members["manifest.json"])
+        manifest["members"]["qtable.json"] = {"sha256": hashlib.sha256(text).hexdigest(),
+                                              "size": len(text)}
+        members["qtable.json"] = text
+        members["manifest.json"] = json.dumps(manifest).encode()
+        return _zip(members)
+
+    return edit
+
+
+def _package(name: str, edit: Callable[[bytes], bytes], needle: str, *extra: str) -> None:
+    def setup(tmp: Path) -> list[str]:
+        pkg = tmp / "p.aqrpkg"
+        pkg.write_bytes(edit(DEMO_PKG.read_bytes()))
+        return ["inspect", str(pkg), *extra]
+
+    add(name, needle, setup)
+
+
+def _flip(raw: bytes) -> bytes:
+    members = _members(raw)
+    q = bytearray(members["qtable.json"])
+    q[len(q) // 2] ^= 0x01
+    members["qtable.json"] = bytes(q)
+    return _zip(members)
+
+
+_package("pkg-empty", lambda raw: b"", "")
+_package("pkg-not-zip", lambda raw: b"hello, not a zip" * 10, "")
+_package("pkg-truncated", lambda raw: raw[: len(raw) // 2], "")
+_package("pkg-tampered-qtable", _flip, "checksum mismatch")
+_package("pkg-extra-member", lambda raw: _zip({**_members(raw), "extra.txt": b"x"}),
+         "unexpected member")
+_package("pkg-no-manifest", lambda raw: _zip({k: v for k, v in _members(raw).items()
+                                              if k != "manifest.json"}), "missing member")
+_package("pkg-zip-slip", lambda raw: _zip({**_members(raw), "../evil.txt": b"x"}), "")
+_package("pkg-pickle", lambda raw: _zip({**_members(raw), "weights.pt": b"\x80\x04"}), "pickle")
+_package("pkg-manifest-not-json", lambda raw: _zip({**_members(raw), "manifest.json": b"{"}),
+         "manifest")
+_package("pkg-qtable-1e308", _repacked({**GOOD_Q, "grid": {"cols": 10, "rows": 10},
+                                        "values": [[1e308] * 5] * 100}), "values[0][0]")
+_package("pkg-qtable-2e6", _repacked({**GOOD_Q, "grid": {"cols": 10, "rows": 10},
+                                      "values": [[2e6] * 5] * 100}), "beyond the")
+_package("pkg-top-k-zero", lambda raw: raw, "--top-k", "--top-k", "0")
+_package("pkg-top-k-huge", lambda raw: raw, "--top-k", "--top-k", "101")
+_package("pkg-public-key-missing", lambda raw: raw, "cannot read", "--public-key", "/nonexist")
+add("pkg-missing", "cannot read", lambda tmp: ["inspect", str(tmp / "none.aqrpkg")])
+add("pkg-folder", "is a folder", lambda tmp: ["inspect", str(tmp)])
+add("pkg-dev-zero", "not a regular file", lambda tmp: ["inspect", "/dev/zero"])
+
+
+@case("pkg-fifo", "not a regular file")
+def _(tmp: Path) -> list[str]:
+    os.mkfifo(tmp / "p.aqrpkg")
+    return ["inspect", str(tmp / "p.aqrpkg")]
+
+
+@case("pkg-png-in-missing-folder", "")
+def _(tmp: Path) -> list[str]:
+    return ["inspect", str(DEMO_PKG), "--png", str(tmp / "no" / "such" / "x.png") + "/"]
+
+
+add("package-no-inputs", "give --from-run", lambda tmp: [
+    "package", "--out", str(tmp / "out" / "p.aqrpkg")])
+add("package-from-missing-run", "is missing", lambda tmp: [
+    "package", "--from-run", str(tmp / "run"), "--out", str(tmp / "out" / "p.aqrpkg")])
+add("package-epsilon-nan", "--epsilon", lambda tmp: [
+    "package", "--qtable", "{good}/q.json", "--capture", "{good}/c.npz", "--epsilon", "nan",
+    "--out", str(tmp / "out" / "p.aqrpkg")])
+add("package-wrong-suffix", ".aqrpkg", lambda tmp: [
+    "package", "--qtable", "{good}/q.json", "--capture", "{good}/c.npz",
+    "--out", str(tmp / "out" / "p.zip")])
+add("package-capture-dev-zero", "not a regular file", lambda tmp: [
+    "package", "--qtable", "{good}/q.json", "--capture", "/dev/zero",
+    "--out", str(tmp / "out" / "p.aqrpkg")])
+add("package-capture-pickle", "pickle", lambda tmp: [
+    "package", "--qtable", "{good}/q.json", "--capture", str(_bytes(tmp, "w.pt", b"\x80\x04")),
+    "--out", str(tmp / "out" / "p.aqrpkg")])
+add("package-sign-with-qtable", "Ed25519", lambda tmp: [
+    "package", "--qtable", "{good}/q.json", "--capture", "{good}/c.npz", "--sign",
+    "{good}/q.json", "--out", str(tmp / "out" / "p.aqrpkg")])
+
+
+@case("package-existing-out", "already exists")
+def _(tmp: Path) -> list[str]:
+    (tmp / "p.aqrpkg").write_bytes(b"keep me")
+    return ["package", "--qtable", "{good}/q.json", "--capture", "{good}/c.npz",
+            "--out", str(tmp / "p.aqrpkg")]
+
+
+def _bytes(tmp: Path, name: str, data: bytes) -> Path:
+    (tmp / name).write_bytes(data)
+    return tmp / name
+
+
+# ------------------------------------------------------------------------ datasets
+def _dataset(tmp: Path, frames: int = 4) -> Path:
+    root = tmp / "ds"
+    image = np.full((40, 64, 3), 90, np.uint8)
+    with DatasetWriter(root, seed=0, val_frac=0.5) as writer:
+        for k in range(frames):
+            boxes = [Box(1, 0.5, 0.5, 0.2, 0.3, plant_id=k, positive=True)]
+            writer.write_frame(image, boxes, source="capture", pose={"e": 0}, lat=0.0, lon=0.0,
+                               alt_rel=4.0, time_s=float(k), aqr=None, mission="t")
+    return root
+
+
+def _index_edit(edit: Callable[[list[dict], Path], None]) -> Callable[[Path], Path]:
+    def make(tmp: Path) -> Path:
+        root = _dataset(tmp)
+        lines = [json.loads(x) for x in (root / "index.jsonl").read_text().splitlines()]
+        edit(lines, root)
+        (root / "index.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+        return root
+
+    return make
+
+
+def _set(key: str, value: object) -> Callable[[list[dict], Path], None]:
+    def edit(lines: list[dict], root: Path) -> None:
+        train = next(r for r in lines if r["split"] == "train")
+        train[key] = value
+
+    return edit
+
+
+def _box0(value: object) -> Callable[[list[dict], Path], None]:
+    def edit(lines: list[dict], root: Path) -> None:
+        lines[0]["boxes"][0][0] = value
+
+    return edit
+
+
+def _label_text(text: str) -> Callable[[list[dict], Path], None]:
+    def edit(lines: list[dict], root: Path) -> None:
+        (root / lines[0]["label"]).write_text(text)
+
+    return edit
+
+
+def _datasets(name: str, make: Callable[[Path], Path], needle: str,
+              commands: tuple[str, ...] = ("check", "stats", "curate", "preview")) -> None:
+    for command in commands:
+        def setup(tmp: Path, command=command) -> list[str]:
+            root = make(tmp)
+            out = {"curate": ["--split", "full", "--out", str(tmp / "out")],
+                   "preview": ["--out", str(tmp / "out.png")]}.get(command, [])
+            return ["dataset", command, str(root), *out]
+
+        add(f"dataset-{name}-{command}", needle, setup)
+
+
+def _traversal(lines: list[dict], root: Path) -> None:
+    train = next(r for r in lines if r["split"] == "train")
+    train["image"] = "images/train/../../../escaped.jpg"
+
+
+def _absolute(lines: list[dict], root: Path) -> None:
+    train = next(r for r in lines if r["split"] == "train")
+    train["label"] = str((root / train["label"]).resolve())
+
+
+def _symlink_out(lines: list[dict], root: Path) -> None:
+    train = next(r for r in lines if r["split"] == "train")
+    target = root.parent / "outside.jpg"
+    target.write_bytes((root / train["image"]).read_bytes())
+    (root / train["image"]).unlink()
+    (root / train["image"]).symlink_to(target)
+
+
+def _missing_image(lines: list[dict], root: Path) -> None:
+    train = next(r for r in lines if r["split"] == "train")
+    (root / train["image"]).unlink()
+
+
+_datasets("string-aqr", _index_edit(_set("aqr", "abc")), "aqr 'abc'")
+_datasets("list-frame-id", _index_edit(_set("frame_id", ["a"])), "frame_id ['a']")
+_datasets("box-class-text", _index_edit(_box0("a")), "boxes[0]")
+_datasets("box-class-9", _index_edit(_box0(9)), "boxes[0]")
+_datasets("traversal", _index_edit(_traversal), "is not a path images/")
+_datasets("absolute-path", _index_edit(_absolute), "is not a path labels/")
+_datasets("split-mismatch", _index_edit(_set("split", "test")), "split 'test'")
+_datasets("boxes-not-list", _index_edit(_set("boxes", "none")), "boxes is not a list")
+_datasets("not-json", lambda tmp: _append(_dataset(tmp), b"{oops\n"), "is not JSON")
+_datasets("no-frame-id", lambda tmp: _append(_dataset(tmp), b'{"a": 1}\n'), "has no frame_id")
+_datasets("no-data-yaml", lambda tmp: _unlink(_dataset(tmp), "data.yaml"), "data.yaml")
+_datasets("data-yaml-list", lambda tmp: _write(_dataset(tmp), "data.yaml", "- a\n"),
+          "expected a mapping")
+_datasets("data-yaml-binary", lambda tmp: _write(_dataset(tmp), "data.yaml", b"\xff\xfe"),
+          "data.yaml")
+_datasets("missing-folder", lambda tmp: tmp / "nothing-here", "", ("check", "stats", "curate",
+                                                                    "preview"))
+_datasets("label-class-x", _index_edit(_label_text("x 0.5 0.5 0.2 0.2\n")), "class 'x'",
+          ("check",))
+_datasets("label-fields", _index_edit(_label_text("1 0.5 0.5\n")), "expected 5 fields",
+          ("check",))
+_datasets("symlink-out", _index_edit(_symlink_out), "leads outside the dataset", ("curate",))
+_datasets("missing-image", _index_edit(_missing_image), "does not exist", ("curate",))
+_datasets("names", lambda tmp: _write(_dataset(tmp), "data.yaml", yaml.safe_dump({
+    "path": str(tmp / "ds"), "train": "images/train", "val": "images/val",
+    "names": {0: "cat"}})), "names", ("curate",))
+
+
+def _append(root: Path, line: bytes) -> Path:
+    with open(root / "index.jsonl", "ab") as f:
+        f.write(line)
+    return root
+
+
+def _unlink(root: Path, name: str) -> Path:
+    (root / name).unlink()
+    return root
+
+
+def _write(root: Path, name: str, data: str | bytes) -> Path:
+    if isinstance(data, bytes):
+        (root / name).write_bytes(data)
+    else:
+        (root / name).write_text(data)
+    return root
+
+
+@case("dataset-huge-label-check", "not read")
+def _(tmp: Path) -> list[str]:
+    root = _dataset(tmp)
+    label = sorted((root / "labels" / "train").iterdir())[0]
+    with open(label, "w") as f:  # 3 million bad lines, ~50 MB
+        f.write("x 0.5 0.5 0.2 0.2\n" * 3_000_000)
+    return ["dataset", "check", str(root)]
+
+
+add("dataset-curate-bad-split", "--split", lambda tmp: [
+    "dataset", "curate", str(_dataset(tmp)), "--split", "q5", "--out", str(tmp / "out")])
+add("dataset-curate-out-exists", "already exists", lambda tmp: [
+    "dataset", "curate", str(_dataset(tmp)), "--split", "full", "--out", str(tmp)])
+add("dataset-preview-n-zero", "at least 1", lambda tmp: [
+    "dataset", "preview", str(_dataset(tmp)), "--out", str(tmp / "x.png"), "-n", "0"])
+add("dataset-preview-order", "invalid choice", lambda tmp: [
+    "dataset", "preview", str(_dataset(tmp)), "--out", str(tmp / "x.png"), "--order", "worst"])
+add("dataset-curate-empty", "no frames to curate", lambda tmp: [
+    "dataset", "curate", str(_unlink(_dataset(tmp), "index.jsonl")), "--split", "full",
+    "--out", str(tmp / "out")])
+
+
+# ------------------------------------------------------------------------ run folders
+def _run_folder(tmp: Path, events: list[object]) -> list[str]:
+    mission = write_small_mission(tmp / "m")
+    run = tmp / "run"
+    run.mkdir()
+    (run / "mission.yaml").write_bytes(mission.read_bytes())
+    (run / "journal.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    return ["rehearse", str(mission), "--resume", str(run), "--no-images", "--no-report"]
+
+
+START = {"ev": "run_start", "mission": "small", "time_s": 0.0}
+_RESUMES = {
+    "index-text": ([START, {"ev": "scout_step", "index": "abc"}], "event 2 (scout_step)"),
+    "index-inf": ([START, {"ev": "scout_step", "index": 1e999}], "event 2 (scout_step)"),
+    "no-sub-cell": ([START, {"ev": "capture_step", "step": 0}], "'sub_cell' missing"),
+    "sub-cell-short": ([START, {"ev": "capture_step", "step": 0, "sub_cell": [1]}], "event 2"),
+    "event-list": ([START, [1, 2]], "event 2 is not an object"),
+    "event-no-name": ([START, {"index": 1}], "event 2 is not an object"),
+    "detection-text": ([START, {"ev": "detection", "plants": ["a"]}], "event 2 (detection)"),
+    "orbit-none": ([START, {"ev": "orbit_done", "plant": None}], "event 2 (orbit_done)"),
+    "finished": ([START, {"ev": "run_end"}], "already finished"),
+    "other-mission": ([{**START, "mission": "other"}], "is a run of mission 'other'"),
+}
+for _name, (_events, _needle) in _RESUMES.items():
+    add(f"resume-{_name}", _needle, lambda tmp, ev=_events: _run_folder(tmp, ev))
+
+
+@case("resume-no-journal", "nothing to resume")
+def _(tmp: Path) -> list[str]:
+    mission = write_small_mission(tmp / "m")
+    (tmp / "run").mkdir()
+    return ["rehearse", str(mission), "--resume", str(tmp / "run")]
+
+
+@case("resume-and-force", "pick one")
+def _(tmp: Path) -> list[str]:
+    return [*_run_folder(tmp, [START]), "--force"]
+
+
+@case("out-exists", "run folder exists")
+def _(tmp: Path) -> list[str]:
+    mission = write_small_mission(tmp / "m")
+    (tmp / "run").mkdir()
+    (tmp / "run" / "keep.txt").write_text("mine")
+    return ["rehearse", str(mission), "--out", str(tmp / "run")]
+
+
+@case("force-not-a-run", "not a run folder")
+def _(tmp: Path) -> list[str]:
+    mission = write_small_mission(tmp / "m")
+    (tmp / "thesis").mkdir()
+    (tmp / "thesis" / "ch1.tex").write_text("mine")
+    return ["rehearse", str(mission), "--out", str(tmp / "thesis"), "--force"]
+
+
+add("report-missing", "", lambda tmp: ["report", str(tmp / "nothing")])
+
+
+# ------------------------------------------------------------------------ flags
+def _rehearse(*flags: str) -> Setup:
+    return lambda tmp: ["rehearse", str(write_small_mission(tmp / "m")), *flags]
+
+
+for _name, _flags, _needle in [
+    ("wind-nan", ("--wind", "nan"), "--wind"),
+    ("wind-99", ("--wind", "99"), "--wind"),
+    ("gps-negative", ("--gps-sigma", "-1"), "--gps-sigma"),
+    ("seed-negative", ("--seed", "-1"), "--seed"),
+    ("seed-text", ("--seed", "x"), "--seed"),
+    ("fault-bogus", ("--fault", "bogus"), "not a fault spec"),
+    ("fault-time-text", ("--fault", "gps-jump@x"), "not a fault spec"),
+    ("fault-command", ("--fault", "reject:fly"), "command must be one of"),
+    ("fault-vehicle", ("--fault", "gust@3:nobody"), "no vehicle 'nobody'"),
+    ("image-size-small", ("--image-size", "10x10"), "--image-size"),
+    ("image-size-text", ("--image-size", "big"), "--image-size"),
+    ("speed-with-sim", ("--speed", "4"), "--speed"),
+    ("route-unknown", ("--route", "spiral"), "invalid choice"),
+    ("backend-unknown", ("--backend", "gazebo"), "invalid choice"),
+]:
+    add(f"rehearse-{_name}", _needle, _rehearse(*_flags))
+
+for _name, _argv, _needle in [
+    ("mistyped-check", ["chek", "missions/demo.yaml"], "did you mean 'check'"),
+    ("mistyped-rehearse", ["rehears", "missions/demo.yaml"], "did you mean 'rehearse'"),
+    ("unknown-word", ["frobnicate"], "not a command or a mission file"),
+    ("check-no-mission", ["check"], "required"),
+    ("check-extra-arg", ["check", "missions/demo.yaml", "extra"], "unrecognized arguments"),
+    ("check-orbits-negative", ["check", "missions/demo.yaml", "--orbits", "-1"], "--orbits"),
+    ("dataset-mistyped", ["dataset", "chek", "x"], "did you mean 'check'"),
+    ("dataset-no-action", ["dataset"], "required"),
+    ("sim-serve-seed", ["sim", "serve", "--seed", "-1"], "--seed"),
+    ("sim-serve-wind-from-nan", ["sim", "serve", "--wind-from", "nan"], "--wind-from"),
+    ("sim-serve-wind-from-400", ["sim", "serve", "--wind-from", "400"], "--wind-from"),
+    ("sim-serve-param-nan", ["sim", "serve", "--param", "MIS_TAKEOFF_ALT=nan"], "finite"),
+    ("sim-serve-param-inf", ["sim", "serve", "--param", "COM_DL_LOSS_T=inf"], "finite"),
+    ("sim-serve-param-int", ["sim", "serve", "--param", "COM_DL_LOSS_T=1.5"], "whole number"),
+    ("sim-serve-param-unknown", ["sim", "serve", "--param", "NOPE=1"], "unknown parameter"),
+    ("sim-serve-param-form", ["sim", "serve", "--param", "MIS_TAKEOFF_ALT"], "expected a number"),
+    ("sim-serve-port", ["sim", "serve", "--port", "0"], "--port"),
+    ("sim-serve-count", ["sim", "serve", "--count", "99"], "--count"),
+    ("sim-serve-fault-nan", ["sim", "serve", "--link-loss", "nan:3"], "finite"),
+    ("sim-serve-deny", ["sim", "serve", "--deny", "fly", "--duration", "0"], "--deny"),
+    ("train-episodes", ["train", "--episodes", "0", "--out", "{tmp}/t"], "--episodes"),
+    ("train-config-missing", ["train", "--config", "{tmp}/none.yaml", "--out", "{tmp}/t"],
+     "not found"),
+    ("train-config-dev-zero", ["train", "--config", "/dev/zero", "--out", "{tmp}/t"],
+     "not a regular file"),
+    ("inspect-mistyped-flag", ["inspect", str(DEMO_PKG), "--jsn"], "unrecognized arguments"),
+    ("keygen-no-out", ["keygen"], "required"),
+]:
+    add(f"flag-{_name}", _needle, lambda tmp, argv=_argv: [a.replace("{tmp}", str(tmp))
+                                                           for a in argv])
+
+
+# ------------------------------------------------------------------------ the runner
+def _snapshot(*roots: Path) -> dict[str, tuple[int, int]]:
+    files = {}
+    for root in roots:
+        for p in [root, *root.rglob("*")]:
+            st = p.lstat()
+            files[str(p)] = (st.st_size, st.st_mtime_ns)
+    return files
+
+
+def test_the_corpus_is_large_and_its_names_unique():
+    names = [name for name, _, _ in CASES]
+    assert len(names) >= 150, len(names)
+    assert len(set(names)) == len(names)
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("name,setup,needle", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(
+    name, setup, needle, tmp_path, inputs, capsys, monkeypatch
+):
+    case_dir = tmp_path / "case"
+    case_dir.mkdir()
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    argv = [a.replace("{good}", str(inputs)) for a in setup(case_dir)]
+    argv = [str(ROOT / a) if a.startswith("missions/") else a for a in argv]
+    monkeypatch.chdir(cwd)
+    before = _snapshot(case_dir, cwd)
+    capsys.readouterr()
+    tracemalloc.start()
+    try:
+        rc = main(argv)
+    except SystemExit as exit_:  # argparse
+        rc = exit_.code
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert rc == 2, (argv, out, err)
+    assert "Traceback" not in err and "Traceback" not in out
+    if argv[:2] == ["dataset", "check"] and lines and lines[-1].endswith(str(argv[2])):
+        assert lines[-1].split()[0].isdigit() and "problem(s) in" in lines[-1], lines
+        assert len(lines) <= 12, lines  # the problems found and a count, not a flood
+        lines = lines[:-1]
+        assert all(line.startswith(f"{argv[2]}: ") for line in lines), lines
+    else:
+        assert len(lines) == 1 and lines[0].startswith("error: "), (argv, err)
+    assert needle in err, (needle, err)
+    assert _snapshot(case_dir, cwd) == before, "a refused input wrote or changed files"
+    assert peak < MAX_TRACED_BYTES, f"{peak / 2**20:.0f} MB traced"
+
+
+# a few through the installed command in their own process: exit status, stderr, memory
+PROCESS_CASES = ["mission-dev-zero", "mission-fifo", "flag-mistyped-check",
+                 "dataset-huge-label-check", "flag-sim-serve-param-inf", "pkg-truncated"]
+
+
+def _limit_memory() -> None:
+    cap = 3 << 30  # address space: a reader that grows without bound dies, not the machine
+    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+
+
+@pytest.mark.parametrize("name", PROCESS_CASES)
+def test_bad_input_in_a_real_process(name, tmp_path):
+    _, setup, needle = next(c for c in CASES if c[0] == name)
+    (tmp_path / "case").mkdir()
+    argv = [str(ROOT / a) if a.startswith("missions/") else a for a in setup(tmp_path / "case")]
+    aqr_fly = shutil.which("aqr-fly") or str(Path(sys.executable).with_name("aqr-fly"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    proc = subprocess.run([aqr_fly, *argv], capture_output=True, text=True, timeout=120,
+                          preexec_fn=_limit_memory, env=env, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and needle in proc.stderr
