@@ -124,16 +124,36 @@ def _table(rows: list[tuple], header: tuple | None = None) -> str:
 
 
 def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if v is None:
+        return "-"
     if isinstance(v, float):
         return "-" if not math.isfinite(v) else f"{v:.4g}"
+    if isinstance(v, (dict, list)) and not v:
+        return "none"
     if isinstance(v, dict):
         return ", ".join(f"{k}: {_fmt(x)}" for k, x in v.items())
     if isinstance(v, list) and all(isinstance(x, (int, float)) for x in v):
         return ", ".join(_fmt(x) for x in v)
+    if isinstance(v, list) and all(isinstance(x, str) for x in v):
+        return ", ".join(v)
     if isinstance(v, list):
         text = json.dumps(v)
         return text if len(text) < 120 else text[:117] + "..."
     return str(v)
+
+
+# metrics the trainer stores as (mean, sd) pairs (training.metrics.phase_table)
+MEAN_SD_COLUMNS = ("detection_pct", "aqr")
+WIDE_COLUMNS = 6  # a per-entry table wider than this is shown turned, one row per field
+
+
+def _cell(column: str, value) -> object:
+    pair = isinstance(value, (list, tuple)) and len(value) == 2
+    if column in MEAN_SD_COLUMNS and pair and all(isinstance(x, (int, float)) for x in value):
+        return f"{value[0]:.2f} ± {value[1]:.2f}"
+    return value
 
 
 # -- the run ----------------------------------------------------------------------------
@@ -235,14 +255,25 @@ class _Run:
 
 
 def _document_tables(doc: dict, title: str) -> str:
-    """A key/value table of ``doc``; each dict-of-dicts value (per vehicle, per training
-    phase) becomes a table of its own with one row per entry."""
+    """A key/value table of ``doc``; each dict value becomes a table of its own: a plain
+    one (the sim settings) as key/value rows, a dict of dicts (per vehicle, per training
+    phase) with one row per entry, or one column per entry when it is wide."""
     rows, nested = [], []
     for key, value in doc.items():
         if isinstance(value, dict) and value and all(isinstance(v, dict) for v in value.values()):
             columns = list(dict.fromkeys(k for v in value.values() for k in v))
-            table_rows = [(name, *(v.get(c, "") for c in columns)) for name, v in value.items()]
-            nested.append(_table(table_rows, (key, *columns)))
+            # a column repeating the entry's own name (a phase's "phase") says nothing new
+            columns = [c for c in columns if any(v.get(c) != name for name, v in value.items())]
+            if len(columns) > WIDE_COLUMNS and len(value) < len(columns):
+                table_rows = [(c, *(_cell(c, v.get(c, "")) for v in value.values()))
+                              for c in columns]
+                nested.append(_table(table_rows, (key, *value)))
+            else:
+                table_rows = [(name, *(_cell(c, v.get(c, "")) for c in columns))
+                              for name, v in value.items()]
+                nested.append(_table(table_rows, (key, *columns)))
+        elif isinstance(value, dict) and value:
+            nested.append(_table(list(value.items()), (key, "value")))
         else:
             rows.append((key, value))
     return _table(rows, (title, "value")) + "".join(nested)

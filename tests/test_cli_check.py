@@ -256,7 +256,7 @@ def test_a_policy_trained_for_another_field_is_flagged(capsys):
     assert "trained for" not in capsys.readouterr().err
     assert main(["check", str(MISSIONS / "rotated_field.yaml")]) == 0
     err = capsys.readouterr().err
-    assert "demo.aqrpkg was trained for mission 'demo''s field, not this one" in err
+    assert "demo.aqrpkg was trained for the field of mission 'demo', not this one" in err
 
 
 def test_json_summary_has_the_numbers(capsys):

@@ -14,10 +14,10 @@ import math
 import sys
 from typing import Any
 
-from rich.console import Console
 from rich.table import Table
 
 from aqr_field.cli.argtypes import whole_number
+from aqr_field.cli.terminal import make_console
 from aqr_field.errors import AqrError, MissionError
 from aqr_field.mission import Mission, load_mission
 from aqr_field.readiness import Readiness, check_ready
@@ -240,7 +240,7 @@ def _print_tables(s: dict[str, Any]) -> None:
     t.add_row("scout route", f"{r['route']}: {r['steps']} steps, {r['waypoints']} waypoints, "
                              f"{r['distance_m']:.0f} m")
     t.add_row("runs under", s["output"])
-    console = Console()
+    console = make_console()
     console.print(t)
 
     e = s["estimate"]

@@ -6,9 +6,9 @@ import argparse
 import json
 import sys
 
-from rich.console import Console
 from rich.table import Table
 
+from aqr_field.cli.terminal import make_console
 from aqr_field.dataset.check import check_dataset
 from aqr_field.dataset.curate import curate
 from aqr_field.dataset.layout import read_data_yaml
@@ -111,7 +111,7 @@ def run_stats(args: argparse.Namespace) -> int:
         print(json.dumps(s, indent=2))
         return 0
 
-    console = Console()
+    console = make_console()
     console.print(
         f"[bold]{args.dir}[/]: {s['frames']} frames ({s['with_image']} with images, "
         f"{s['index_only']} index-only, {s['projected']} with projected labels); "

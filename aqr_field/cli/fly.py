@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import re
 import shutil
 import sys
@@ -26,11 +27,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
+from aqr_field.cli.terminal import make_console
 from aqr_field.errors import AqrError, ConfigError
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import JOURNAL
@@ -322,6 +323,11 @@ def _run_folder(args: argparse.Namespace, mission: Any):
 
 
 # ----------------------------------------------------------------------------- display
+def _percent(fraction: float) -> str:
+    """``47%``, or ``-`` before the first battery reading (NaN)."""
+    return f"{fraction:.0%}" if math.isfinite(fraction) else "-"
+
+
 class _Display:
     """Live rich table on a terminal; otherwise a line per phase change and per minute."""
 
@@ -358,7 +364,7 @@ class _Display:
                 f"{r['alt_m']:.1f}",
                 str(r["detections"]) if r["role"] != "capture" else "-",
                 str(r["frames"]) if r["role"] != "scout" else "-",
-                f"{r['battery']:.0%}" if r["battery"] == r["battery"] else "-",
+                _percent(r["battery"]),
                 f"{r['wind_m_s']:.1f}" if r["wind_m_s"] == r["wind_m_s"] else "-",
                 f"{r['time_s']:.0f}",
             )
@@ -373,7 +379,7 @@ class _Display:
                 print(
                     f"[{r['time_s']:7.1f} s] {r['vehicle']:>8}: {r['phase']:<9} cell {cell:<5} "
                     f"alt {r['alt_m']:5.1f} m  detections {r['detections']:4d}  frames "
-                    f"{r['frames']:4d}  battery {r['battery']:.0%}",
+                    f"{r['frames']:4d}  battery {_percent(r['battery'])}",
                     flush=True,
                 )
         times = [r["time_s"] for r in self.executor.status()]
@@ -439,7 +445,7 @@ def run(args: argparse.Namespace) -> int:
         camera=fleet.camera,
     )
     live = sys.stdout.isatty() and not args.plain
-    console = Console()
+    console = make_console()
     console.print(f"run folder: {run_dir}", soft_wrap=True)
 
     async def main() -> dict:

@@ -15,10 +15,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
 from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
+from aqr_field.cli.terminal import make_console
 from aqr_field.errors import ConfigError
 from aqr_field.policy.package import load_package
 
@@ -105,7 +105,7 @@ def _colour(t: float) -> str:
 
 def _print_rich(package, summary: dict) -> None:
 
-    console = Console(highlight=False)
+    console = make_console(highlight=False)
     m = package.manifest
     training = m.get("training") or {}
     info = Table.grid(padding=(0, 2))
@@ -157,7 +157,7 @@ def _print_rich(package, summary: dict) -> None:
         box=None,
         padding=(0, 0),
     )
-    table.add_column("row", justify="right", style="bold")
+    table.add_column("row \\ col", justify="right", style="bold")
     shown = np.where(np.abs(grid) < 0.05, 0.0, grid)  # no "-0.0"
     width = max(len(f"{v:.1f}") for v in shown.ravel())
     for c in range(q.cols):

@@ -12,11 +12,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from rich.table import Table
 
 from aqr_field.cli.argtypes import whole_number
+from aqr_field.cli.terminal import make_console
 from aqr_field.errors import ConfigError
 from aqr_field.mission import load_mission
 from aqr_field.training.config import TrainConfig, load_config
@@ -171,7 +171,7 @@ class _Progress:
             TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
             TextColumn("det {task.fields[det]:5.1%}  AQR {task.fields[aqr]:4.2f}  "
                        "eps {task.fields[eps]:.3f}  {task.fields[rate]:6.1f} ep/s"),
-            console=Console(stderr=True),
+            console=make_console(stderr=True),
         )
         self.task = self.bar.add_task("train", total=total, det=0.0, aqr=0.0, eps=1.0, rate=0.0)
         self._det: list[float] = []
@@ -205,4 +205,4 @@ def _summary(metrics: dict, out) -> None:
         det, aqr = row["detection_pct"], row["aqr"]
         table.add_row(name, row["episodes"], f"{det[0]:.1f} ± {det[1]:.1f}",
                       str(row["dataset_yield"]), f"{aqr[0]:.2f} ± {aqr[1]:.2f}")
-    Console().print(table)
+    make_console().print(table)

@@ -507,7 +507,8 @@ class FlightAgent:
             time_s=self.clock.now(),
             phase=self.phase,
         )
-        self._fault(name, action=action)
+        if name != "link_loss":  # a link loss was recorded when the link went
+            self._fault(name, action=action)
         if self.mission_task is not None and not self.mission_task.done():
             self.mission_task.cancel()
         self._safe_task = asyncio.create_task(self._safe_action(action), name=f"{self.name}-safe")
@@ -583,7 +584,7 @@ class FlightAgent:
                 last_heard_s=self.link.last_heard_s,
                 timeout_s=safety.link_loss_timeout_s,
             )
-            self._fault("link_lost")
+            self._fault("link_loss")  # the failsafe that may follow is the same fault
         elif verdict == "timeout" and self.in_air and self.failsafe is None:
             self.trigger(
                 "link_loss",

@@ -162,8 +162,8 @@ class PolicyPackage:
             return None
         name = self.manifest["field"].get("mission", "another mission")
         return (
-            f"policy: {Path(self.source).name} was trained for mission {name!r}'s field, not "
-            "this one: the route still covers every cell, in that field's order of value "
+            f"policy: {Path(self.source).name} was trained for the field of mission {name!r}, "
+            "not this one: the route still covers every cell, in that field's order of value "
             "(aqr-fly train --mission for a table of this field)"
         )
 
