@@ -677,7 +677,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
     argv = [a.replace("{good}", str(inputs)) for a in setup(case_dir)]
     argv = [str(ROOT / a) if a.startswith("missions/") else a for a in argv]
     monkeypatch.chdir(cwd)
-    before = _snapshot(case_dir, cwd)
+    before = _snapshot(tmp_path)  # the case's folder, the cwd, and what lies beside them
     capsys.readouterr()
     tracemalloc.start()
     try:
@@ -699,7 +699,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
     else:
         assert len(lines) == 1 and lines[0].startswith("error: "), (argv, err)
     assert needle in err, (needle, err)
-    assert _snapshot(case_dir, cwd) == before, "a refused input wrote or changed files"
+    assert _snapshot(tmp_path) == before, "a refused input wrote or changed files"
     assert peak < MAX_TRACED_BYTES, f"{peak / 2**20:.0f} MB traced"
 
 

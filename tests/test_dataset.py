@@ -372,3 +372,25 @@ def test_sigkill_mid_write_loses_nothing_committed(tmp_path):
         for r in read_index(root):
             assert cv2.imread(str(root / r["image"])) is not None
             assert (root / r["label"]).read_text() == "1 0.500000 0.500000 0.200000 0.200000\n"
+
+
+def test_curate_refuses_index_paths_that_leave_the_dataset(tmp_path, capsys):
+    """An index line naming ``../`` paths once made curate read, and write, outside both
+    folders; every index path must now resolve inside its dataset, or nothing is written."""
+    root = tmp_path / "work" / "ds"
+    rendered_dataset(root, n_frames=6).close()
+    lines = [json.loads(x) for x in (root / "index.jsonl").read_text().splitlines()]
+    train = next(r for r in lines if r["split"] == "train" and r["aqr"] > 0)
+    secret = tmp_path / "secret.jpg"  # a real file outside the dataset, where ../ leads
+    secret.write_bytes((root / train["image"]).read_bytes())
+    train["image"] = "images/train/../../../secret.jpg"
+    train["label"] = "labels/train/../../../../planted.txt"
+    (root / "index.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    before = sorted(str(p) for p in tmp_path.rglob("*"))
+    out = tmp_path / "work" / "curated"
+    assert main(["dataset", "curate", str(root), "--split", "full", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not a path images/{train,val}/NAME inside the dataset" in err[0]
+    assert sorted(str(p) for p in tmp_path.rglob("*")) == before  # nothing new anywhere
+    assert main(["dataset", "check", str(root)]) == 2
+    assert "images/train/../../../secret.jpg" in capsys.readouterr().err
