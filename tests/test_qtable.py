@@ -351,3 +351,15 @@ def test_good_qtable_through_aqr_fly_package(tmp_path, capture_weights):
                "--out", str(out)])  # fmt: skip
     assert rc == 0
     assert np.array_equal(load_package(out).qtable.values, ScoutQTable.load(good).values)
+
+
+@pytest.mark.parametrize("value", [1e308, -1e308, 1.0000001e6])
+def test_values_past_the_documented_bound_are_refused(value):
+    from aqr_field.policy.qtable import MAX_ABS_VALUE
+
+    values = np.zeros((100, 5))
+    values[7, 3] = value
+    with pytest.raises(PolicyError, match=r"values\[7\]\[3\]: .* beyond the \+-1e\+06"):
+        ScoutQTable(values)
+    values[7, 3] = MAX_ABS_VALUE  # the bound itself is a table's own business
+    assert ScoutQTable(values).values[7, 3] == MAX_ABS_VALUE
