@@ -27,8 +27,16 @@ class DatasetError(AqrError):
     """A dataset folder is inconsistent or malformed."""
 
 
+class CameraError(AqrError):
+    """A scout frame source could not be opened."""
+
+
 class ConfigError(AqrError):
     """A training configuration or CLI flag is invalid."""
+
+
+class DetectorError(AqrError):
+    """A detector model is unreadable, has the wrong output layout or no positive class."""
 
 
 class VehicleError(AqrError):

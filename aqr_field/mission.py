@@ -158,9 +158,41 @@ class Speeds(_Section):
     climb_m_s: Annotated[float, Field(gt=0, le=10)] = 2.0
 
 
+class ScoutCameraSpec(_Section):
+    """The scout's camera: where frames come from, their size and FoV, pitch and timing.
+
+    ``source``: ``sim`` (the simulator renders the view), a device index (``0``), a
+    video file, an ``rtsp://``/``udp://``/``http://`` stream URL, or a GStreamer
+    pipeline ending in ``appsink``. ``latency_s`` is how long a frame takes from
+    exposure to receipt (it picks the pose a frame is georeferenced from).
+    """
+
+    source: str | Annotated[int, Field(ge=0, le=99)] = "sim"
+    width: Annotated[int, Field(ge=32, le=7680)] = 640
+    height: Annotated[int, Field(ge=32, le=4320)] = 360
+    hfov_deg: Annotated[float, Field(gt=1, lt=179)] = 60.0
+    pitch_deg: Annotated[float, Field(ge=-90, le=0)] = -90.0
+    period_s: Annotated[float, Field(ge=0.05, le=10)] = 1.0
+    latency_s: Annotated[float, Field(ge=0, le=5)] = 0.0
+
+    @field_validator("source")
+    @classmethod
+    def _source(cls, source: str | int) -> str | int:
+        if isinstance(source, str) and not source.strip():
+            raise _problem(None, "an empty source; use sim, a device index, a video file, "
+                                 "a stream URL or a GStreamer pipeline")
+        return source
+
+
 class ScoutSpec(_Section):
     route: Literal["value-coverage", "greedy", "lawnmower"] = "value-coverage"
     steps: Annotated[int, Field(ge=1, le=10_000)] = 200
+    # model: the package's ONNX detector on the camera's frames (flights); oracle: the
+    # paper's proximity sensor, which only a simulator has (training and comparison)
+    detector: Literal["model", "oracle"] = "model"
+    confidence: Annotated[float, Field(gt=0, lt=1)] = 0.25  # the detector's score threshold
+    iou: Annotated[float, Field(gt=0, lt=1)] = 0.5  # its class-wise NMS overlap
+    camera: ScoutCameraSpec = ScoutCameraSpec()
 
 
 class CaptureSpec(_Section):
@@ -207,8 +239,19 @@ class BatterySpec(_Section):
 
 class SafetySpec(_Section):
     min_clearance_m: NonNegativeFloat = 0.5
+    # the highest any flight altitude may be, above the field's ground (the usual legal limit)
+    ceiling_agl_m: PositiveFloat = 120.0
+    # a vehicle farther than this from the field is not this mission's: never armed
+    max_vehicle_distance_m: PositiveFloat = 500.0
     link_loss_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     command_retries: Annotated[int, Field(ge=0, le=20)] = 3
+    # the least height above the ground any orbit pass is flown at (passes below it are
+    # raised to it), measured from where the vehicle rests before take-off: a real
+    # autopilot's home can sit below the resting vehicle (PX4 SITL: 0.3-0.6 m)
+    min_agl_m: Annotated[float, Field(ge=0, le=10)] = 0.5
+    # the autopilot's own failsafe parameters (NAV_DLL_ACT, GF_ACTION, ...): ``set`` them
+    # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
+    autopilot_failsafes: Literal["set", "check"] = "set"
 
 
 # ---------------------------------------------------------------------------- vehicles
@@ -361,6 +404,16 @@ class Mission(_Section):
             raise _problem("altitudes.scout_m", f"{self.altitudes.scout_m:g} m is above the "
                                                 f"geofence ceiling geofence.max_alt_m "
                                                 f"({self.geofence.max_alt_m:g} m)")
+        top = max([self.altitudes.scout_m, self.altitudes.capture_m,
+                   *self.altitudes.orbit_passes_m])
+        if top > self.safety.ceiling_agl_m:
+            raise _problem("altitudes.scout_m", f"{top:g} m is above the ceiling "
+                                                f"safety.ceiling_agl_m "
+                                                f"({self.safety.ceiling_agl_m:g} m above ground)")
+        if self.safety.min_agl_m >= self.altitudes.capture_m:
+            raise _problem("safety.min_agl_m", f"{self.safety.min_agl_m:g} m must be below the "
+                                               f"capture altitude altitudes.capture_m "
+                                               f"({self.altitudes.capture_m:g} m)")
         cells = self.grid.cols * self.grid.rows
         if self.capture.top_k > cells:
             raise _problem("capture.top_k", f"{self.capture.top_k} is more than the grid's "
@@ -432,6 +485,10 @@ class Mission(_Section):
     @property
     def output_dir(self) -> Path:
         return self.resolve(self.output)
+
+    def orbit_pass_heights(self) -> list[float]:
+        """The orbit passes as flown: each at least ``safety.min_agl_m`` above the ground."""
+        return [max(h, self.safety.min_agl_m) for h in self.altitudes.orbit_passes_m]
 
     def vehicle_for(self, role: Literal["scout", "capture"]) -> VehicleSpec:
         """The vehicle flying ``role`` (validation guarantees exactly one)."""

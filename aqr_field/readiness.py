@@ -17,7 +17,10 @@ from aqr_field.errors import MissionError
 from aqr_field.field.plan_export import ScoutPlan, plan_scout
 from aqr_field.flight.executor import preflight_plan
 from aqr_field.mission import Mission
+from aqr_field.perception.detector import OnnxDetector
+from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.policy.package import PolicyPackage, load_package
+from aqr_field.vehicles.fleet import sim_wind_verdict
 
 __all__ = ["Readiness", "check_ready", "fence_problems"]
 
@@ -28,16 +31,24 @@ class Readiness:
 
     package: PolicyPackage
     plan: ScoutPlan
+    detector: OnnxDetector | None = None  # the scout's, loaded (None: scout.detector oracle)
     warnings: list[str] = field(default_factory=list)
 
 
-def check_ready(mission: Mission, route: str | None = None) -> Readiness:
+def check_ready(
+    mission: Mission, route: str | None = None, simulated: bool = True
+) -> Readiness:
     """The package, scout plan and warnings of ``mission``; ``MissionError`` (one line per
     problem, each naming the mission file) when it cannot fly as written.
 
-    ``route`` overrides the mission's scout route kind (``fly --route``).
+    ``route`` overrides the mission's scout route kind (``fly --route``); ``simulated``
+    (a rehearsal, or a mission with simulated vehicles) also weighs the mission's
+    simulated wind against the airframe's limit.
     """
     label = str(mission.source) if mission.source is not None else mission.name
+    wind_problem, wind_warning = sim_wind_verdict(mission) if simulated else (None, None)
+    if wind_problem:
+        raise MissionError(f"{label}: {wind_problem}")
     path = mission.policy_path
     if path is None:
         raise MissionError(f"{label}: policy: a mission needs a policy package to fly "
@@ -49,14 +60,15 @@ def check_ready(mission: Mission, route: str | None = None) -> Readiness:
     problems = preflight_plan(mission, package)
     if problems:
         raise MissionError([f"{label}: {p}" for p in problems])
+    detector = load_scout_detector(mission, package)  # a model without a working detector
     plan = plan_scout(mission, route=route)
     problems = fence_problems(mission)
     if problems:
         raise MissionError([f"{label}: {p}" for p in problems])
-    warnings = []
+    warnings = [wind_warning] if wind_warning else []
     if note := package.other_field_warning(mission):
         warnings.append(note)
-    return Readiness(package, plan, warnings)
+    return Readiness(package, plan, detector, warnings)
 
 
 def fence_problems(mission: Mission) -> list[str]:

@@ -29,6 +29,7 @@ COMMAND_MODULES = [
     "inspect_cmd",
     "sim",
     "dataset",
+    "detector",
     "report",
 ]
 

@@ -119,6 +119,17 @@ class FrameCommits:
             self._pool.shutdown(wait=False)
         self._raise()
 
+    def _drop(self, fields: dict, err: OSError) -> None:
+        """Journal and count a frame the disk could not hold (ENOSPC, EIO...)."""
+        self.ctx.frames_dropped += 1
+        self.ctx.journal.write(
+            "frame_dropped",
+            vehicle=fields["vehicle"],
+            frame_id=fields["frame_id"],
+            error=f"{type(err).__name__}: {err}",
+            time_s=self.agent.clock.now(),
+        )
+
     def _raise(self) -> None:
         if self._error is not None:
             raise self._error
@@ -138,6 +149,8 @@ class FrameCommits:
                         image = await loop.run_in_executor(self._pool, write)
                         record = self.ctx.journal.write("frame", image=image, **fields)
                         self.ctx.frames[fields["frame_id"]] = record
+                except OSError as err:  # a full disk: the frame is dropped, the flight goes on
+                    self._drop(fields, err)
                 except Exception as err:
                     self._error = err
                 finally:
@@ -253,7 +266,7 @@ async def orbit_plant(
         ctx.subset(nbr),
         radius_m=m.orbit.radius_m,
         n_azimuths=m.orbit.azimuths,
-        pass_alts_m=tuple(m.altitudes.orbit_passes_m),
+        pass_alts_m=tuple(m.orbit_pass_heights()),
         min_clearance_m=m.safety.min_clearance_m,
         grid=agent.grid,
     )
@@ -273,7 +286,8 @@ async def orbit_plant(
         if fid in ctx.frames:
             continue
         await agent.command("gimbal", lambda wp=wp: agent.vehicle.set_gimbal_pitch(wp.pitch_deg))
-        await agent.fly_to(wp.east, wp.north, wp.up, yaw_deg=wp.yaw_deg, tol_m=0.3, speed_m_s=speed)
+        up = agent.rel_alt_for_agl(wp.up)  # above the ground where the vehicle rested
+        await agent.fly_to(wp.east, wp.north, up, yaw_deg=wp.yaw_deg, tol_m=0.3, speed_m_s=speed)
         await _settle_yaw(agent, wp.yaw_deg)
         await take_frame(
             agent,

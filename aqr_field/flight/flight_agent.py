@@ -10,7 +10,9 @@ Every wait is bounded in the vehicle's own clock (simulated seconds in the sim).
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
+import statistics
 from collections.abc import Awaitable, Callable
 from typing import Any
 
@@ -28,6 +30,7 @@ from aqr_field.flight.failsafe import (
 )
 from aqr_field.flight.journal import Journal, TelemetryCsv
 from aqr_field.mission import Mission
+from aqr_field.perception.pose_history import PoseHistory
 from aqr_field.vehicles.base import (
     BatteryState,
     GpsInfo,
@@ -40,10 +43,23 @@ from aqr_field.vehicles.base import (
 __all__ = ["CommandFailed", "FlightAgent", "FlightStuck"]
 
 MONITOR_PERIOD_S = 0.5
+FAILSAFE_PHASES = {"rtl": "return", "autopilot": "return (autopilot)"}
 TELEMETRY_ROW_PERIOD_S = 1.0
 SETTLE_SPEED_M_S = 0.3  # above the autopilot velocity's own error (about 0.1 m/s per axis)
 SETTLE_FOR_S = 1.0
 ALT_TOLERANCE_M = 1.0
+# a return that has not come PROGRESS_M closer to home for NO_PROGRESS_S lands in place
+NO_PROGRESS_S = 30.0
+PROGRESS_M = 1.0
+HOME_RADIUS_M = 3.0  # over home: the landing, not the return
+LAND_BOUND_S = 60.0  # beyond the descent at the landing speed
+RESTING_FIXES = 20  # fixes at rest the ground's height above home is the median of
+LAND_SPEED_M_S = 0.7  # PX4's MPC_LAND_SPEED
+# after an outage, how long to wait for a state sent since (MAVSDK republishes it each
+# wall second: 10 s of a 10x sim)
+FRESH_STATE_WAIT_S = 15.0
+# modes an autopilot enters on its own failsafes (NAV_DLL_ACT, COM_LOW_BAT_ACT, GF_ACTION)
+AUTOPILOT_FAILSAFE_MODES = ("RTL", "LAND")
 
 
 class CommandFailed(VehicleError):
@@ -100,7 +116,8 @@ class FlightAgent:
         self.alt_rel_m = 0.0
         self.velocity: Velocity | None = None
         self.battery: BatteryState | None = None
-        self.battery_start: float | None = None
+        self.battery_start: float | None = None  # at take-off
+        self._battery_lowest = math.inf
         self.state: VehicleState | None = None
         self.gps_info: GpsInfo | None = None
         self.phase = "preflight"
@@ -114,7 +131,17 @@ class FlightAgent:
         self._slow_since: float | None = None
         self._speed: float | None = None
         self.attitude: Any = None
+        self.poses = PoseHistory()  # filtered pose per fix, for pairing camera frames
         self._next_row = 0.0
+        self.returning = False  # an RTL was accepted: the return watch runs
+        self.escalation: str | None = None
+        self._progress: tuple[float, float] | None = None  # (best distance home, since)
+        self._left_fence_from_inside = False
+        self.notify: Callable[[str], None] = print  # the executor's operator channel
+        # relative altitude the vehicle reports resting on the ground (home can sit below it)
+        self._resting_alts: collections.deque[float] = collections.deque(maxlen=RESTING_FIXES)
+        self.ground_rel_m = 0.0
+        self.landing_attempted = False
 
     # ------------------------------------------------------------- lifecycle
     async def start(self, timeout_s: float = 30.0) -> None:
@@ -148,14 +175,23 @@ class FlightAgent:
                 )
             )
         self._tasks.append(asyncio.create_task(self._monitor(), name=f"{self.name}-monitor"))
-        # the first fix and battery reading, bounded
+        # the first fix, battery reading and armed / in-air / mode state, bounded: no
+        # command goes out before the vehicle has said whether it is already flying
         deadline = self.clock.now() + timeout_s
-        while (self.last_fix is None or self.battery is None) and self.clock.now() < deadline:
+        while self._missing_telemetry() and self.clock.now() < deadline:
             await self.clock.sleep(0.1)
-        if self.last_fix is None or self.battery is None:
+        if missing := self._missing_telemetry():
             raise VehicleError(
-                f"{self.name}: no position or battery telemetry within {timeout_s:g} s"
+                f"{self.name}: no {' or '.join(missing)} telemetry within {timeout_s:g} s"
             )
+
+    def _missing_telemetry(self) -> list[str]:
+        wanted = {
+            "position": self.last_fix,
+            "battery": self.battery,
+            "armed/in-air/mode": self.state,
+        }
+        return [name for name, value in wanted.items() if value is None]
 
     async def stop(self) -> None:
         for t in self._tasks:
@@ -216,9 +252,12 @@ class FlightAgent:
         # altitude: a short low-pass of the GPS relative altitude
         k = 0.3 if self.last_fix is not None else 1.0
         self.alt_rel_m += k * (fix.alt_rel_m - self.alt_rel_m)
+        if self.state is not None and not self.state.in_air:
+            self._resting_alts.append(fix.alt_rel_m)
         self.last_fix = fix
         self.last_gps_enu = (e, n)
         self.cells.update(*after)
+        self.poses.add(fix.time_s, after[0], after[1], self.alt_rel_m, self.yaw_deg)
 
     def _on_velocity(self, vel: Velocity) -> None:
         self._heard(vel.time_s)
@@ -227,8 +266,21 @@ class FlightAgent:
 
     def _on_battery(self, b: BatteryState) -> None:
         self.battery = b
+        if self.battery_start is not None and math.isfinite(b.remaining_frac) and self.airborne:
+            self._battery_lowest = min(self._battery_lowest, b.remaining_frac)
+
+    def _start_battery_count(self) -> None:
+        """Battery used counts from take-off (PX4 SITL refills its battery on disarm)."""
+        b = self.battery
+        if self.battery_start is None and b is not None and math.isfinite(b.remaining_frac):
+            self.battery_start = self._battery_lowest = b.remaining_frac
+
+    @property
+    def battery_used_frac(self) -> float | None:
+        """Charge used since take-off: start minus the lowest reading while up, never < 0."""
         if self.battery_start is None:
-            self.battery_start = b.remaining_frac
+            return None
+        return max(0.0, self.battery_start - self._battery_lowest)
 
     def _on_state(self, s: VehicleState) -> None:
         if self.state is None or (s.armed, s.in_air, s.flight_mode) != (
@@ -272,12 +324,24 @@ class FlightAgent:
         return self.filter.position(self.clock.now())
 
     @property
+    def yaw_deg(self) -> float:
+        """The vehicle's heading (deg, 0 north, clockwise), or NaN before any report."""
+        if self.attitude is not None:
+            return float(self.attitude.yaw_deg)
+        return float(getattr(self.vehicle, "yaw_deg", math.nan))
+
+    @property
     def cell(self) -> tuple[int, int] | None:
         return self.cells.cell
 
     @property
     def in_air(self) -> bool:
         return bool(self.state and self.state.in_air)
+
+    @property
+    def airborne(self) -> bool:
+        """Armed, or in the air: not yet safely down and disarmed."""
+        return bool(self.state and (self.state.in_air or self.state.armed))
 
     @property
     def link_lost(self) -> bool:
@@ -418,6 +482,7 @@ class FlightAgent:
 
     async def takeoff(self, alt_rel_m: float) -> None:
         self.phase = "takeoff"
+        self._start_battery_count()
         if self.in_air:  # a resumed run meets a vehicle still flying (loitering or returning)
             self.journal.write(
                 "already_airborne",
@@ -429,6 +494,7 @@ class FlightAgent:
             return
         await self.command("arm", self.vehicle.arm)
         self.journal.write("armed", vehicle=self.name, time_s=self.clock.now())
+        self._measure_ground()
         await self.command("takeoff", lambda: self.vehicle.takeoff(alt_rel_m))
         bound_s = alt_rel_m / self.mission.speeds.climb_m_s * 3 + 20.0
         deadline = self.clock.now() + bound_s
@@ -456,6 +522,26 @@ class FlightAgent:
             alt_rel_m=round(self.alt_rel_m, 2),
         )
 
+    def _measure_ground(self) -> None:
+        """The ground's height above home, from the fixes at rest just before take-off.
+
+        Never below 0: a home above the ground only makes every pass higher, and GPS
+        height noise must not lower one.
+        """
+        samples = list(self._resting_alts)
+        self.ground_rel_m = max(0.0, statistics.median(samples)) if samples else 0.0
+        self.journal.write(
+            "ground_offset",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            ground_rel_m=round(self.ground_rel_m, 3),
+            samples=len(samples),
+        )
+
+    def rel_alt_for_agl(self, agl_m: float) -> float:
+        """The relative (above-home) altitude to command for ``agl_m`` above the ground."""
+        return self.ground_rel_m + agl_m
+
     async def wait_landed(self, timeout_s: float) -> bool:
         """Wait until disarmed on the ground (or ``timeout_s``); True if it landed."""
         deadline = self.clock.now() + timeout_s
@@ -471,6 +557,17 @@ class FlightAgent:
         watch's own detection delay and two monitor periods (then something is stuck)."""
         return self.link.timeout_s + self.link.lost_after_s + 2 * MONITOR_PERIOD_S
 
+    def _returning(self) -> None:
+        """An RTL was accepted: from here the return watch decides (``_watch_return``)."""
+        self.returning = True
+        self._progress = None
+        self._left_fence_from_inside = self.fence.contains_enu(*self.position)
+
+    async def _land_after_timeout(self) -> bool:
+        """The return outlasted its bound: land in place (GF_ACTION land), bounded."""
+        self.escalate("return_timeout", f"not landed after {self.return_timeout_s():.0f} s")
+        return await self.wait_landed(self.alt_rel_m / LAND_SPEED_M_S + LAND_BOUND_S)
+
     def return_timeout_s(self) -> float:
         sp = self.mission.speeds
         return 2.5 * (self.distance_home_m() / sp.cruise_m_s + 30.0 / 0.7) + 60.0
@@ -479,7 +576,10 @@ class FlightAgent:
         self.phase = "return"
         self.journal.write("phase", vehicle=self.name, phase="return", time_s=self.clock.now())
         await self.command("rtl", self.vehicle.return_to_launch)
+        self._returning()
         landed = await self.wait_landed(self.return_timeout_s())
+        if not landed:
+            landed = await self._land_after_timeout()
         self.phase = "landed" if landed else "return"
         self.journal.write(
             "landed" if landed else "landing_timeout",
@@ -509,18 +609,54 @@ class FlightAgent:
         )
         if name != "link_loss":  # a link loss was recorded when the link went
             self._fault(name, action=action)
+        # what the vehicle does now, for the live view and the telemetry's phase column
+        self.phase = FAILSAFE_PHASES.get(action, action)
         if self.mission_task is not None and not self.mission_task.done():
             self.mission_task.cancel()
         self._safe_task = asyncio.create_task(self._safe_action(action), name=f"{self.name}-safe")
 
     async def _safe_action(self, action: str) -> None:
-        if action == "autopilot":  # link lost: the vehicle acts on its own (NAV_DLL_ACT)
+        """Run a failsafe's action. Link lost (``autopilot``): the vehicle acts on its own
+        (NAV_DLL_ACT, set at preflight) until the link is back, then the return is
+        commanded from here (a frozen or misconfigured autopilot may have done nothing).
+        An action whose every command failed (the link down meanwhile, most often) is
+        tried once more when the link is up."""
+        if action == "autopilot":
+            if not await self._recommand_after_outage():
+                return
+            action = "rtl"
+        if action == "follow":  # the autopilot's own failsafe (RTL or LAND) is under way
             return
         order = list(SAFE_ABORT_SEQUENCE)
         if action in order:
             order = order[order.index(action) :]
-        elif action == "disarm":  # still on the ground (interrupted before the climb)
-            order = ["disarm"]
+        elif action == "disarm":  # still on the ground; if it lifted meanwhile, land
+            order = ["disarm", "land"]
+        # none obeyed: most often the link dropped meanwhile; once more when it is back
+        if not await self._first_obeyed(order) and action != "disarm":
+            if await self._recommand_after_outage():
+                await self._first_obeyed(order)
+
+    async def _recommand_after_outage(self) -> bool:
+        """Wait for the link; True (journalled) if the vehicle is still up and not landing."""
+        if not await self._link_back(self.return_timeout_s() + self.link.timeout_s):
+            return False
+        s = self.state
+        if not s.in_air or s.flight_mode == "LAND":
+            return False  # down already, or landing: nothing to add
+        self.journal.write(
+            "failsafe_recommand",
+            vehicle=self.name,
+            failsafe=self.failsafe,
+            action="rtl",
+            mode=s.flight_mode,
+            alt_rel_m=round(self.alt_rel_m, 2),
+            time_s=self.clock.now(),
+        )
+        return True
+
+    async def _first_obeyed(self, order: list[str]) -> bool:
+        """Command each action of ``order`` in turn until one is accepted; False if none."""
         for name in order:
             call = {
                 "rtl": self.vehicle.return_to_launch,
@@ -533,21 +669,93 @@ class FlightAgent:
                 self.journal.write(
                     "safe_action", vehicle=self.name, action=name, time_s=self.clock.now()
                 )
-                return
-            except CommandFailed as err:
+                if name == "rtl":
+                    self._returning()
+                return True
+            except Exception as err:  # noqa: BLE001 - the next, gentler action still runs
                 self.journal.write(
                     "safe_action_failed",
                     vehicle=self.name,
                     action=name,
-                    error=str(err),
+                    error=f"{type(err).__name__}: {err}",
                     time_s=self.clock.now(),
                 )
+        return False
+
+    async def _link_back(self, bound_s: float) -> bool:
+        """Wait (bounded) for the link, then for a vehicle state sent after it came back."""
+        deadline = self.clock.now() + bound_s
+        while self._link_lost and self.clock.now() < deadline:
+            await self.clock.sleep(0.5)
+        if self._link_lost:
+            return False
+        back = self.clock.now()
+        fresh_by = back + FRESH_STATE_WAIT_S
+        while self.state.time_s <= back and self.clock.now() < fresh_by:
+            await self.clock.sleep(0.2)
+        return True
+
+    async def last_landing_attempt(self) -> bool:
+        """The flight is over but the vehicle is still up: land it where it is, and if even
+        that fails, say so loudly (journal and operator), never silently."""
+        self.landing_attempted = True
+        s = self.state
+        self.journal.write(
+            "last_landing_attempt",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            mode=s.flight_mode if s else None,
+            in_air=bool(s and s.in_air),
+            alt_rel_m=round(self.alt_rel_m, 2),
+        )
+        in_air = bool(s and s.in_air)
+        name, call = ("land", self.vehicle.land) if in_air else ("disarm", self.vehicle.disarm)
+        try:
+            await self.command(name, call)
+        except CommandFailed as err:
+            self.journal.write(
+                "safe_action_failed",
+                vehicle=self.name,
+                action=name,
+                error=str(err),
+                time_s=self.clock.now(),
+            )
+        if await self.wait_landed(max(self.alt_rel_m, 0.0) / LAND_SPEED_M_S + 30.0):
+            self.phase = "landed"
+            self.journal.write(
+                "landed",
+                vehicle=self.name,
+                time_s=self.clock.now(),
+                enu=list(self.position),
+                after="last landing attempt",
+            )
+            return True
+        s = self.state
+        where = (
+            f"{'IN THE AIR' if s and s.in_air else 'ARMED'} at {self.alt_rel_m:.1f} m, "
+            f"mode {s.flight_mode if s else 'unknown'}"
+            + (", link lost" if self._link_lost else "")
+        )
+        self.journal.write(
+            "left_airborne",
+            vehicle=self.name,
+            time_s=self.clock.now(),
+            detail=where,
+            enu=list(self.position),
+        )
+        self.notify(
+            f"!!! {self.name} is STILL {where}: aqr-fly could not land it. "
+            "Take control now (RC or QGroundControl) !!!"
+        )
+        return False
 
     async def finish_failsafe(self) -> bool:
         """After a failsafe: wait for its action, then for the landing (bounded)."""
         if self._safe_task is not None:
             await self._safe_task
         landed = await self.wait_landed(self.return_timeout_s() + self.link.timeout_s)
+        if not landed and not self._link_lost:
+            landed = await self._land_after_timeout()
         self.phase = "landed" if landed else f"failsafe:{self.failsafe}"
         self.journal.write(
             "landed" if landed else "landing_timeout",
@@ -590,14 +798,28 @@ class FlightAgent:
                 "link_loss",
                 "autopilot",
                 f"no telemetry for {safety.link_loss_timeout_s:g} s: the vehicle "
-                f"returns on its own (NAV_DLL_ACT = {NAV_DLL_ACT})",
+                f"returns on its own (NAV_DLL_ACT = {NAV_DLL_ACT}, set at preflight); "
+                "the return is commanded again when the link is back",
             )
         if self.telemetry is not None and now >= self._next_row:
             self._next_row = now + TELEMETRY_ROW_PERIOD_S
             self._telemetry_row(now)
-        if self._link_lost or not self.in_air or self.failsafe is not None:
+        if self._link_lost or not self.in_air:
             return
-        if self.phase in ("takeoff", "return", "landed"):
+        if self.returning:
+            self._watch_return(now)
+            return
+        if self.failsafe is not None or self.phase in ("return", "landed"):
+            return  # (from arming on, the take-off climb included)
+        mode = self.state.flight_mode
+        if mode in AUTOPILOT_FAILSAFE_MODES:
+            # not commanded by us (our own returns set a failsafe or the return phase first):
+            # the autopilot's own failsafe; follow it to the ground, do not fight it
+            self.trigger(
+                "autopilot_failsafe",
+                "follow",
+                f"the autopilot switched to {mode} on its own during the {self.phase} phase",
+            )
             return
         e, n = self.position
         if not self.fence.contains_enu(e, n, self.alt_rel_m):
@@ -625,6 +847,49 @@ class FlightAgent:
                     f"{need:.0%} and the reserve is {battery.reserve_frac:.0%} "
                     f"(COM_LOW_BAT_ACT = {COM_LOW_BAT_ACT})",
                 )
+
+    def _watch_return(self, now: float) -> None:
+        """GF_ACTION land: a return that cannot make progress home, or that leaves the
+        fence it started inside, lands where it is (the wind is beyond the airframe)."""
+        if self.escalation is not None:
+            return
+        d = self.distance_home_m()
+        v = self.velocity
+        if d < HOME_RADIUS_M or self._progress is None or d < self._progress[0] - PROGRESS_M:
+            self._progress = (d, now)
+            return
+        if v is not None and abs(v.up_m_s) > 0.3:  # the RTL climb (or a descent) is progress
+            self._progress = (self._progress[0], now)
+            return
+        e, n = self.position
+        if self._left_fence_from_inside and not self.fence.contains_enu(e, n):
+            self.escalate(
+                "left_fence", f"left the fence at ({e:.1f}, {n:.1f}) m on the way home"
+            )
+        elif now - self._progress[1] > NO_PROGRESS_S:
+            self.escalate(
+                "no_progress",
+                f"{d:.0f} m from home, no closer by {PROGRESS_M:g} m in {NO_PROGRESS_S:g} s",
+            )
+
+    def escalate(self, reason: str, detail: str) -> None:
+        """From return to landing in place (PX4 ``GF_ACTION`` = land), journalled, once."""
+        if self.escalation is not None:
+            return
+        self.escalation = reason
+        self.journal.write(
+            "failsafe_escalation",
+            vehicle=self.name,
+            reason=reason,
+            action="land",
+            detail=f"{detail}: landing in place (GF_ACTION = land)",
+            enu=list(self.position),
+            time_s=self.clock.now(),
+        )
+        self._fault(f"escalation_{reason}", action="land")
+        self._tasks.append(
+            asyncio.create_task(self._safe_action("land"), name=f"{self.name}-land")
+        )
 
     def _telemetry_row(self, now: float) -> None:
         fix = self.last_fix
