@@ -59,13 +59,15 @@ def readme_demo_block(readme: str) -> dict[str, str]:
 
 def fly_demo() -> dict:
     """The demo mission flown as the README says (``aqr-fly missions/demo.yaml``)."""
-    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
+    errors = io.StringIO()
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()), \
+            contextlib.redirect_stderr(errors):
         out = Path(tmp) / "run"
         rc = aqr_fly([str(ROOT / "missions" / "demo.yaml"), "--out", str(out), "--no-report",
                       "--plain"])
-        if rc != 0:
-            raise SystemExit(f"the demo flight exited {rc}")
-        return json.loads((out / "summary.json").read_text())
+        if rc == 0:
+            return json.loads((out / "summary.json").read_text())
+    raise SystemExit(f"the demo flight exited {rc}: {errors.getvalue().strip()}")
 
 
 def demo_drift(readme: str, summary: dict) -> list[str]:

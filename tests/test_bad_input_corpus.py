@@ -38,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEMO_PKG = ROOT / "policies" / "demo.aqrpkg"
 DEMO = yaml.safe_load((ROOT / "missions" / "demo.yaml").read_text())
 DEMO["policy"] = str(DEMO_PKG)
+DEMO["scout"]["detector"] = "oracle"  # the shipped package holds no detector model
 MAX_TRACED_BYTES = 256 << 20  # a bad input must not cost more than this to refuse
 
 Setup = Callable[[Path], list[str]]
@@ -210,7 +211,7 @@ def inputs(tmp_path_factory) -> Path:
     write_small_mission(folder)
     # every command module imported and a mission checked once, before memory is traced
     with contextlib.redirect_stdout(io.StringIO()):
-        assert main(["check", str(ROOT / "missions" / "demo.yaml")]) == 0
+        assert main(["check", str(folder / "mission.yaml")]) == 0
     return folder
 
 
