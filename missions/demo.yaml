@@ -10,7 +10,12 @@ grid: {cols: 10, rows: 10}    # the scout's Q-table grid
 capture_grid: {cols: 5, rows: 5}
 altitudes: {scout_m: 15, capture_m: 4, orbit_passes_m: [0.5, 2.0]}   # above the ground
 speeds: {cruise_m_s: 5.0, capture_m_s: 2.0, climb_m_s: 2.0}
-scout: {route: value-coverage, steps: 200}   # or greedy (the paper, literal) or lawnmower
+scout:
+  route: value-coverage       # or greedy (the paper, literal) or lawnmower
+  steps: 200
+  detector: model             # the package's ONNX detector on the camera; oracle: the sim's sensor
+  confidence: 0.25
+  camera: {source: sim, width: 640, height: 360, hfov_deg: 60, pitch_deg: -90, period_s: 1.5}
 capture: {steps: 50, top_k: 5}
 orbit: {radius_m: 1.2, azimuths: 6}
 geofence: {margin_m: 15, max_alt_m: 40}      # or polygon: [[lat, lon], ...]
