@@ -36,6 +36,7 @@ from aqr_field.dataset.stats import dataset_stats
 from aqr_field.errors import AqrError
 from aqr_field.flight.journal import read_journal
 from aqr_field.mission import load_mission
+from aqr_field.perception.map_files import DETECTIONS_FILE, TRUTH_FILE, read_points
 from aqr_field.policy.package import load_package
 from aqr_field.policy.qtable import ScoutQTable
 
@@ -379,6 +380,49 @@ def _section_field(run: _Run) -> str:
     return body + "".join(_missing(n) for n in notes)
 
 
+_CLASS_STYLE = {  # class -> (colour, marker size) on the detection map
+    "healthy": ("#6aa84f", 4),
+    "diseased": ("#e69138", 22),
+    "dead": ("#7f6000", 22),
+}
+
+
+def _section_detection_map(run: _Run) -> str:
+    """``detections.geojson`` drawn over the field, the truth (``plants.geojson``) beside it."""
+    det_path, truth_path = run.root / DETECTIONS_FILE, run.root / TRUTH_FILE
+    if not run.is_mission or not det_path.exists():
+        return ""
+    if run.grid is None:
+        return _missing(f"no mission file in the run folder: {DETECTIONS_FILE} is not drawn")
+    panels = [("mapped by the scout", det_path)]
+    if truth_path.exists():
+        panels.append(("truth (simulation)", truth_path))
+    fig = _figure(5.0 * len(panels) + 1.5, 5.0)
+    for k, (title, path) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1)
+        _draw_grid(ax, run.grid)
+        try:
+            enu, classes = read_points(path, run.grid)
+        except AqrError as err:
+            return _missing(str(err))
+        names = np.asarray(classes)
+        for cls, (colour, size) in _CLASS_STYLE.items():
+            sel = names == cls
+            if sel.any():
+                ax.scatter(enu[sel, 0], enu[sel, 1], s=size, color=colour,
+                           label=f"{cls} ({int(sel.sum())})", zorder=3)
+        ax.set_title(title, fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("east (m)")
+        ax.legend(fontsize=7, loc="upper right")
+    fig.axes[0].set_ylabel("north (m)")
+    caption = (f"The scout's plant map ({DETECTIONS_FILE}: one point per plant, class by "
+               "vote over its views)")
+    if len(panels) == 2:
+        caption += f" beside the simulated truth ({TRUTH_FILE})"
+    return _png_tag(fig, caption + "; both open in QGIS.")
+
+
 def _section_detection_curve(run: _Run) -> str:
     steps = run.events("scout_step")
     if run.is_mission and steps:
@@ -554,6 +598,7 @@ def build_report(run_dir: str | Path, mission=None) -> str:
     sections = [
         ("Summary", _section_summary(run)),
         ("Field and flight paths", _section_field(run)),
+        ("Detection map", _section_detection_map(run)),
         ("Detections over the scout route", _section_detection_curve(run)),
         ("Position estimate", _section_kf(run)),
         ("Dataset", _section_dataset(run)),

@@ -23,6 +23,7 @@ from aqr_field.mission import load_mission
 from aqr_field.perception.frames import VideoFrameSource, scout_frame_source
 from aqr_field.perception.pose_history import PoseHistory
 from aqr_field.policy.package import load_package
+from aqr_field.report import write_report
 from aqr_field.vehicles.base import CameraPoseStamp
 from aqr_field.vehicles.mavlink_fleet import build_mavlink_sim_fleet
 from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
@@ -126,6 +127,9 @@ def test_model_scout_maps_what_its_camera_sees_and_writes_both_maps(tmp_path):
         assert fence.contains_enu(float(e), float(n))
         assert {"class", "confidence", "views", "sigma_m"} <= set(f["properties"])
     assert all("stage" in f["properties"] for f in truth["features"])
+    html = write_report(tmp_path / "run", mission=mission_path).read_text()
+    assert "<h2>Detection map</h2>" in html
+    assert "plants.geojson" in html and html.count("data:image/png") >= 2
 
 
 def test_a_camera_that_cannot_open_is_journalled_once_and_the_scout_flies_on(tmp_path):
