@@ -21,10 +21,12 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
+
 from aqr_field.dataset.layout import read_index
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
-from aqr_field.field.camera import Camera
+from aqr_field.field.camera import CLASS_NAMES, Camera, class_of_stage
 from aqr_field.flight.capture_phase import run_capture
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.coordinator import HANDOVER_WAIT_S, Coordinator
@@ -38,7 +40,7 @@ from aqr_field.flight.journal import (
     read_journal,
 )
 from aqr_field.flight.run_summary import summarise
-from aqr_field.flight.scout_phase import run_scout
+from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout
 from aqr_field.mission import Mission
 from aqr_field.perception.frames import FrameSource
 from aqr_field.perception.map_files import (
@@ -387,6 +389,7 @@ class MissionExecutor:
             orbited=set(state.orbited),
             scout_frames=self.scout_frames,
         )
+        self._restore_map(state)
         loop = asyncio.get_running_loop()
         installed = False
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -408,6 +411,27 @@ class MissionExecutor:
                 self._telemetry.close()
             writer.close()
             journal.close()
+
+    def _restore_map(self, state: ResumeState) -> None:
+        """A resumed run's detection map: the positives journalled before the stop.
+
+        (Healthy plants were never journalled; the scout maps them again where it flies.)
+        """
+        ctx, grid = self.ctx, self.mission.grid_map()
+        for plant in state.mapped:
+            e, n = plant["enu"]
+            cls = CLASS_NAMES.index(plant["class"])
+            sigma = float(plant.get("sigma_m", 1.0))
+            ctx.detections.add(float(e), float(n), cls, float(plant["confidence"]), sigma, 0.0)
+        if state.mapped:
+            ctx.coordinator.add_positions([tuple(p["enu"]) for p in state.mapped], grid)
+        plants = self.plants
+        if plants is not None and state.detected:  # the oracle's, at their true positions
+            ids = sorted(state.detected)
+            classes = class_of_stage(np.asarray(plants.stage)[ids])
+            for p, c in zip(ids, classes, strict=True):
+                ctx.detections.add(float(plants.x_m[p]), float(plants.y_m[p]), int(c), 1.0,
+                                   ORACLE_SIGMA_M, 0.0)
 
     def _write_maps(self) -> None:
         """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth."""

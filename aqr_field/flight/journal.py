@@ -95,6 +95,7 @@ class ResumeState:
     route_start: tuple[int, int] | None = None
     detected: set[int] = field(default_factory=set)
     detections: list[tuple[list | None, list[int]]] = field(default_factory=list)
+    mapped: list[dict] = field(default_factory=list)  # positives the scout's camera mapped
     capture_steps_done: int = 0
     capture_sub_cell: tuple[int, int] | None = None
     captured_sub_cells: set[tuple[int, int]] = field(default_factory=set)
@@ -117,6 +118,8 @@ class ResumeState:
             elif ev == "detection":
                 s.detected.update(int(p) for p in e["plants"])
                 s.detections.append((e.get("cell"), [int(p) for p in e["plants"]]))
+            elif ev == "mapped":
+                s.mapped.extend(e["plants"])
             elif ev == "capture_step":
                 s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
                 s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))

@@ -29,7 +29,13 @@ from aqr_field.perception.frames import describe_source
 from aqr_field.perception.scout_perception import FrameMapper
 from aqr_field.policy.routes import plan_route
 
-__all__ = ["MOVING_RADIUS_M", "INSPECT_RADIUS_M", "SENSE_PERIOD_S", "run_scout"]
+__all__ = [
+    "INSPECT_RADIUS_M",
+    "MOVING_RADIUS_M",
+    "ORACLE_SIGMA_M",
+    "SENSE_PERIOD_S",
+    "run_scout",
+]
 
 MOVING_RADIUS_M = 8.0
 INSPECT_RADIUS_M = 14.0
@@ -242,7 +248,8 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                             vehicle=agent.name,
                             plants=[
                                 {"id": p.id, "enu": [round(p.east, 2), round(p.north, 2)],
-                                 "class": p.class_name, "confidence": round(p.confidence, 3)}
+                                 "class": p.class_name, "confidence": round(p.confidence, 3),
+                                 "sigma_m": round(p.sigma_m, 3)}
                                 for p in new
                             ],
                             cell=agent.cell,

@@ -44,6 +44,7 @@ from aqr_field.vehicles.base import (
     Velocity,
     WallClock,
 )
+from aqr_field.vehicles.camera_download import fetch_capture_image, is_http_url
 
 log = logging.getLogger(__name__)
 
@@ -458,12 +459,17 @@ class MavsdkVehicle(StreamingVehicle):
         self._gimbal_commanded_at = self.clock.now()
 
     async def capture_frame(self) -> CapturedFrame:
-        """A pose-stamped frame; the picture itself stays on the camera (``meta['image_url']``)."""
+        """A pose-stamped frame, with the picture where the camera serves it over HTTP.
+
+        Otherwise (no MAVLink camera, no URL, a download that fails) the frame is
+        pose-only, said once per reason; ``meta['image_url']`` keeps what the camera gave.
+        """
         self._require_connection()
         fix = self._last_fix
         if fix is None:
             raise VehicleError(f"{self.name}: capture before any position arrived")
         meta: dict[str, Any] = {"backend": "mavsdk", "sysid": self.sysid}
+        image = None
         if self._camera_id is None:
             meta["camera"] = "none"
             if self._note_once(
@@ -474,6 +480,7 @@ class MavsdkVehicle(StreamingVehicle):
                 meta["note"] = "vehicle has no MAVLink camera: frames hold no image"
         else:
             meta.update(await self._take_photo())
+            image = await self._download(meta.get("image_url"), meta)
         # the gimbal's own report once it postdates our last command, else what we commanded
         pitch = self._commanded_pitch_deg
         reported = self._gimbal_pitch
@@ -483,8 +490,25 @@ class MavsdkVehicle(StreamingVehicle):
         yaw = self._yaw_deg if math.isfinite(self._yaw_deg) else 0.0
         pose = CameraPoseStamp(east, north, fix.alt_rel_m, yaw, pitch)
         return CapturedFrame(
-            self.clock.now(), fix.lat_deg, fix.lon_deg, fix.alt_rel_m, pose, meta=meta
+            self.clock.now(), fix.lat_deg, fix.lon_deg, fix.alt_rel_m, pose, image, meta=meta
         )
+
+    async def _download(self, url: str | None, meta: dict[str, Any]) -> np.ndarray | None:
+        """The photo at the capture info's HTTP URL, or None (pose-only, said once)."""
+        if not is_http_url(url):
+            if self._note_once(
+                "no-image-url",
+                f"{self.name}: the camera serves no HTTP image URL (got {url!r}); frames "
+                "carry the pose and projected labels, the pictures stay on the camera",
+            ):
+                meta["note"] = "camera gives no HTTP image URL: frames hold no image"
+            return None
+        try:
+            return await asyncio.to_thread(fetch_capture_image, url)
+        except VehicleError as err:
+            if self._note_once("download-failed", f"{self.name}: {err}; frames are pose-only"):
+                meta["note"] = str(err)
+            return None
 
     async def _take_photo(self) -> dict[str, Any]:
         await self._command("take photo", lambda: self.camera.take_photo(self._camera_id))
