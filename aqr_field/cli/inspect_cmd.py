@@ -117,7 +117,11 @@ def _detector_text(det: dict | None) -> str:
     text = f"ONNX, input {w}x{h}, classes {', '.join(det['classes'])}, {det['bytes']:,} B"
     figures = det.get("eval")
     if isinstance(figures, dict):
-        scalars = [(k, v) for k, v in _flat(figures) if isinstance(v, (int, float))]
+        # `aqr-fly detector eval --json`: overall and positives blocks first, else any scalars
+        shown = {k: figures[k] for k in ("overall", "positives")
+                 if isinstance(figures.get(k), dict)}
+        scalars = [(k, v) for k, v in _flat(shown or figures) if isinstance(v, (int, float))
+                   and k.rsplit(".", 1)[-1] in ("ap50", "ap50_95", "precision", "recall")]
         if scalars:
             text += "; eval " + ", ".join(f"{k}={_fmt(v)}" for k, v in scalars[:8])
     else:
