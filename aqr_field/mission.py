@@ -28,9 +28,11 @@ from pydantic import (
     model_validator,
 )
 from pydantic_core import PydanticCustomError
+from shapely.geometry import Polygon
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import MissionError
-from aqr_field.field.geo import Geofence, GridMap
+from aqr_field.field.geo import Geofence, GridMap, fence_polygon_problem
 
 __all__ = [
     "Altitudes",
@@ -237,8 +239,19 @@ class BatterySpec(_Section):
 
 class SafetySpec(_Section):
     min_clearance_m: NonNegativeFloat = 0.5
+    # the highest any flight altitude may be, above the field's ground (the usual legal limit)
+    ceiling_agl_m: PositiveFloat = 120.0
+    # a vehicle farther than this from the field is not this mission's: never armed
+    max_vehicle_distance_m: PositiveFloat = 500.0
     link_loss_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     command_retries: Annotated[int, Field(ge=0, le=20)] = 3
+    # the least height above the ground any orbit pass is flown at (passes below it are
+    # raised to it), measured from where the vehicle rests before take-off: a real
+    # autopilot's home can sit below the resting vehicle (PX4 SITL: 0.3-0.6 m)
+    min_agl_m: Annotated[float, Field(ge=0, le=10)] = 0.5
+    # the autopilot's own failsafe parameters (NAV_DLL_ACT, GF_ACTION, ...): ``set`` them
+    # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
+    autopilot_failsafes: Literal["set", "check"] = "set"
 
 
 # ---------------------------------------------------------------------------- vehicles
@@ -391,6 +404,16 @@ class Mission(_Section):
             raise _problem("altitudes.scout_m", f"{self.altitudes.scout_m:g} m is above the "
                                                 f"geofence ceiling geofence.max_alt_m "
                                                 f"({self.geofence.max_alt_m:g} m)")
+        top = max([self.altitudes.scout_m, self.altitudes.capture_m,
+                   *self.altitudes.orbit_passes_m])
+        if top > self.safety.ceiling_agl_m:
+            raise _problem("altitudes.scout_m", f"{top:g} m is above the ceiling "
+                                                f"safety.ceiling_agl_m "
+                                                f"({self.safety.ceiling_agl_m:g} m above ground)")
+        if self.safety.min_agl_m >= self.altitudes.capture_m:
+            raise _problem("safety.min_agl_m", f"{self.safety.min_agl_m:g} m must be below the "
+                                               f"capture altitude altitudes.capture_m "
+                                               f"({self.altitudes.capture_m:g} m)")
         cells = self.grid.cols * self.grid.rows
         if self.capture.top_k > cells:
             raise _problem("capture.top_k", f"{self.capture.top_k} is more than the grid's "
@@ -405,12 +428,17 @@ class Mission(_Section):
                                     "coordinates")
         if self.geofence.polygon is not None:
             fence = self._geofence_over(grid)
-            corners = [grid.geodetic_to_enu(lat, lon) for lat, lon in grid.field_corners()]
-            outside = [i for i, (e, n, _) in enumerate(corners)
-                       if fence.distance_inside_m(float(e), float(n)) < 0]
-            if outside:
-                raise _problem("geofence.polygon", f"does not contain the field (corner "
-                                                   f"{outside[0]} of the field is outside)")
+            problem = fence_polygon_problem(fence.polygon_enu)
+            if problem is not None:
+                raise _problem("geofence.polygon", problem)
+            corners = [grid.geodetic_to_enu(lat, lon)[:2] for lat, lon in grid.field_corners()]
+            outside = fence.outside_part(Polygon([(float(e), float(n)) for e, n in corners]))
+            if outside is not None:
+                p = outside.representative_point()
+                raise _problem("geofence.polygon", f"does not contain the field "
+                                                   f"({outside.area:.0f} m^2 of it is outside, "
+                                                   f"e.g. at {p.x:.1f} m east, {p.y:.1f} m "
+                                                   "north of the field's origin)")
         return self
 
     # ------------------------------------------------------------------ derived
@@ -458,6 +486,10 @@ class Mission(_Section):
     def output_dir(self) -> Path:
         return self.resolve(self.output)
 
+    def orbit_pass_heights(self) -> list[float]:
+        """The orbit passes as flown: each at least ``safety.min_agl_m`` above the ground."""
+        return [max(h, self.safety.min_agl_m) for h in self.altitudes.orbit_passes_m]
+
     def vehicle_for(self, role: Literal["scout", "capture"]) -> VehicleSpec:
         """The vehicle flying ``role`` (validation guarantees exactly one)."""
         attr = "flies_scout" if role == "scout" else "flies_capture"
@@ -488,18 +520,7 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission file; ``MissionError`` lists every problem found."""
     path = Path(path)
-    try:
-        if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
-            raise MissionError(f"{path}: {path.stat().st_size} bytes is too big for a mission "
-                               f"file (limit {MAX_FILE_BYTES}); refusing to parse it")
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MissionError(f"{path}: no such mission file") from None
-    except IsADirectoryError:
-        raise MissionError(f"{path}: is a folder, not a mission file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
-        raise MissionError(f"{path}: cannot read the mission file: {reason}") from None
+    text = _read_mission_text(path)
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as err:
@@ -516,6 +537,27 @@ def load_mission(path: str | Path) -> Mission:
         raise MissionError([f"{path}: {line}" for line in _problem_lines(err)]) from None
     mission._source = path.resolve()
     return mission
+
+
+def _read_mission_text(path: Path) -> str:
+    """The file's text: a regular file of at most ``MAX_FILE_BYTES``, UTF-8."""
+    try:
+        raw = read_bounded(path, MAX_FILE_BYTES)
+    except FileNotFoundError:
+        raise MissionError(f"{path}: no such mission file") from None
+    except IsADirectoryError:
+        raise MissionError(f"{path}: is a folder, not a mission file") from None
+    except FileRefused as err:
+        raise MissionError(f"{path}: {err}; a mission file is a small YAML file (limit "
+                           f"{MAX_FILE_BYTES} bytes); refusing to read it") from None
+    except OSError as err:
+        raise MissionError(f"{path}: cannot read the mission file: "
+                           f"{err.strerror or err}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise MissionError(f"{path}: cannot read the mission file: not UTF-8 text "
+                           f"(byte {err.start})") from None
 
 
 def _yaml_problem(err: yaml.YAMLError) -> str:

@@ -37,6 +37,7 @@ class RunContext:
     camera: Camera | None = None
     frames: dict[str, dict] = field(default_factory=dict)
     orbited: set[int] = field(default_factory=set)
+    frames_dropped: int = 0  # frames the disk could not hold (journalled ``frame_dropped``)
     # the plant-level map both scout detectors fill (the model's georeferenced boxes, or
     # the oracle's true positions), so the capture side reads one source
     detections: DetectionMap = field(default_factory=DetectionMap)
@@ -52,5 +53,6 @@ class RunContext:
         if self.plants is None or self.camera is None:
             return []
         e, n = agent.position
-        pose = CameraPoseStamp(e, n, frame.alt_rel_m, frame.pose.yaw_deg, frame.pose.pitch_deg)
+        up = frame.alt_rel_m - agent.ground_rel_m  # above the ground, not above home
+        pose = CameraPoseStamp(e, n, up, frame.pose.yaw_deg, frame.pose.pitch_deg)
         return project_plants(self.camera, pose, self.plants)

@@ -41,6 +41,7 @@ class SummarySource(Protocol):
     route: str | None
     sim_start: float
     wall_start: float
+    earlier_segments: list[dict]
 
     def _now(self) -> float: ...
 
@@ -63,9 +64,13 @@ def summarise(executor: SummarySource) -> dict:
             if t
             else (a.state is not None and not a.state.in_air and not a.state.armed)
         )
-        used = None
-        if a.battery is not None and a.battery_start is not None:
-            used = a.battery_start - a.battery.remaining_frac
+        used = a.battery_used_frac
+        earlier = [seg["vehicles"].get(a.name, {}) for seg in executor.earlier_segments]
+        distance = (t["distance_m"] if t else a.distance_m) + sum(
+            e.get("distance_m", 0.0) for e in earlier
+        )
+        if used is not None:
+            used += sum(e.get("battery_used_frac", 0.0) for e in earlier)
         for f in a.faults:
             faults[f["kind"]] += 1
         if a.filter.rejected:
@@ -76,10 +81,11 @@ def summarise(executor: SummarySource) -> dict:
             "role": a.role,
             "phase": a.phase,
             "failsafe": a.failsafe,
+            "escalation": a.escalation,
             "landed": landed,
             "inside_fence": bool(fence.contains_enu(end[0], end[1])),
             "end_enu_m": [round(float(v), 2) for v in end],
-            "distance_m": round(t["distance_m"] if t else a.distance_m, 1),
+            "distance_m": round(distance, 1),
             "battery_used_frac": None if used is None else round(used, 4),
             "gps_fixes_rejected": a.filter.rejected,
             "truth": t is not None,
@@ -92,7 +98,8 @@ def summarise(executor: SummarySource) -> dict:
         detected = len(ctx.coordinator.detected)
     else:  # pixels: the mapped positives that match a true one (none known on a real field)
         detected = (perception.get("truth") or {}).get("matched", 0)
-    sim_s = executor._now() - executor.sim_start
+    segment_s = executor._now() - executor.sim_start
+    sim_s = segment_s + sum(seg["sim_time_s"] for seg in executor.earlier_segments)
     wall_s = time.monotonic() - executor.wall_start
     return {
         "mission": executor.mission.name,
@@ -111,6 +118,8 @@ def summarise(executor: SummarySource) -> dict:
         "perception": perception,
         "frames": len(frames),
         "frames_by_source": dict(by_source),
+        "frames_dropped": ctx.frames_dropped,
+        "journal_write_failures": ctx.journal.failed,
         "capture_actions": len(capture_aqr),
         "mean_aqr": _mean(capture_aqr),
         "mean_orbit_aqr": _mean(orbit_aqr),
@@ -118,9 +127,10 @@ def summarise(executor: SummarySource) -> dict:
         "recovered_frames": executor.recovered_frames,
         "faults": dict(faults),
         "vehicles": vehicles,
-        "sim_time_s": round(sim_s, 1),
-        "wall_time_s": round(wall_s, 2),
-        "sim_wall_ratio": round(sim_s / wall_s, 1) if wall_s > 0 else None,
+        "sim_time_s": round(sim_s, 1),  # every segment of a resumed run
+        "segments": len(executor.earlier_segments) + 1,
+        "wall_time_s": round(wall_s, 2),  # this segment only
+        "sim_wall_ratio": round(segment_s / wall_s, 1) if wall_s > 0 else None,
     }
 
 
@@ -177,6 +187,8 @@ def summary_table(summary: dict):
         )
     by = ", ".join(f"{k} {v}" for k, v in sorted(summary["frames_by_source"].items()))
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")
+    if summary.get("frames_dropped"):
+        table.add_row("frames dropped (disk full)", f"[red]{summary['frames_dropped']}[/]")
     table.add_row("mean AQR (capture actions)", _fmt(summary["mean_aqr"]))
     table.add_row("mean AQR (orbit frames)", _fmt(summary["mean_orbit_aqr"]))
     table.add_row("orbits", str(summary["orbits"]))
@@ -184,6 +196,7 @@ def summary_table(summary: dict):
         state = "landed" if v["landed"] else "NOT LANDED"
         fence = "inside fence" if v["inside_fence"] else "OUTSIDE FENCE"
         fs = f", failsafe {v['failsafe']}" if v["failsafe"] else ""
+        fs += f", landed in place ({v['escalation']})" if v.get("escalation") else ""
         table.add_row(
             f"{name} ({v['role']})",
             f"{state}, {fence}{fs}; {v['distance_m']:.0f} m flown, battery used "
@@ -192,9 +205,11 @@ def summary_table(summary: dict):
     faults = ", ".join(f"{k} x{n}" for k, n in sorted(summary["faults"].items())) or "none"
     table.add_row("faults met", faults)
     ratio = summary["sim_wall_ratio"]
+    segments = summary.get("segments", 1)
     table.add_row(
         "simulated / wall time",
         f"{summary['sim_time_s']:.0f} s / {summary['wall_time_s']:.1f} s"
-        + (f" = {ratio:.0f}x" if ratio else ""),
+        + (f" = {ratio:.0f}x" if ratio and segments == 1 else "")
+        + (f" ({segments} segments; wall time of the last)" if segments > 1 else ""),
     )
     return table

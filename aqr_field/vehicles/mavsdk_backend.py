@@ -24,10 +24,12 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectio
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.camera import CameraAsync
 from mavsdk.asyncio.plugins.gimbal import GimbalAsync
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.exceptions import MavsdkError
-from mavsdk.logging import LogLevel, log_subscribe
+from mavsdk.plugins import camera, gimbal, telemetry
 from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
+from mavsdk.system import System
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
 from aqr_field.vehicles.base import (
@@ -45,6 +47,8 @@ from aqr_field.vehicles.base import (
     WallClock,
 )
 from aqr_field.vehicles.camera_download import fetch_capture_image, is_http_url
+from aqr_field.vehicles.connection_lock import ConnectionLock, lock_connection
+from aqr_field.vehicles.mavsdk_log import TALLY, route_mavsdk_logs
 
 log = logging.getLogger(__name__)
 
@@ -54,13 +58,11 @@ CAPTURE_WAIT_S = 5.0
 STATE_PERIOD_S = 1.0
 FIXED_CAMERA_PITCH_DEG = -90.0  # a vehicle without a gimbal: a nadir camera
 STATUS_TEXT_FRESH_S = 2.0
+PARAM_SETTLE_S = 1.0  # wall seconds for PX4's modules to pick up a parameter change
 # MAVSDK results that mean "nobody answered" rather than "the autopilot said no"
 _SILENT_RESULTS = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
 # MAVSDK flight-mode names -> the names every backend reports (PX4's short names)
 _MODE_NAMES = {"RETURN_TO_LAUNCH": "RTL"}
-
-_log_routed = False
-
 
 class ScaledWallClock(Clock):
     """Wall time times ``speed``: the clock of a simulator running ``speed`` x real time.
@@ -90,28 +92,6 @@ class ScaledWallClock(Clock):
         return self.now() - (time.monotonic() - t_mono) * self.speed
 
 
-def route_mavsdk_logs() -> None:
-    """Send the C++ library's log lines to Python logging (``mavsdk`` logger), not stdout."""
-    global _log_routed
-    if _log_routed:
-        return
-
-    levels = {
-        LogLevel.DEBUG: logging.DEBUG,
-        LogLevel.INFO: logging.INFO,
-        LogLevel.WARN: logging.WARNING,
-        LogLevel.ERROR: logging.ERROR,
-    }
-    mavsdk_log = logging.getLogger("mavsdk")
-
-    def handler(level, message, _file, _line) -> bool:
-        mavsdk_log.log(levels.get(level, logging.INFO), "%s", message)
-        return True  # suppress MAVSDK's own printing
-
-    log_subscribe(handler)
-    _log_routed = True
-
-
 class MavsdkVehicle(StreamingVehicle):
     """A PX4 autopilot (real, SITL, or ``aqr-fly sim serve``) reached through MAVSDK.
 
@@ -135,6 +115,8 @@ class MavsdkVehicle(StreamingVehicle):
         ``ScaledWallClock(speed)`` for a sim autopilot running faster than real time.
     """
 
+    has_params = True
+
     def __init__(
         self,
         name: str,
@@ -153,15 +135,15 @@ class MavsdkVehicle(StreamingVehicle):
         if detector is not None:
             # the executor senses through ``detect_positives`` only where the vehicle has it
             self.detect_positives = detector
-        self._mavsdk: Any = None
-        self._system: Any = None
+        self._mavsdk: Mavsdk | None = None
+        self._system: System | None = None
         self._tasks: list[asyncio.Task] = []
         # no attitude channel: the yaw is kept for the camera, the wind stays unknown
         self._streams = {
             k: TelemetryStream() for k in ("position", "velocity", "battery", "state", "gps")
         }
         self.home: Home | None = None
-        self.health: Any = None
+        self.health: telemetry.Health | None = None
         self.sysid: int | None = None
         self._armed = False
         self._in_air = False
@@ -180,11 +162,14 @@ class MavsdkVehicle(StreamingVehicle):
         self._captures: asyncio.Queue | None = None
         self._noted: set[str] = set()
         self.status_texts: collections.deque[tuple[float, str]] = collections.deque(maxlen=50)
+        self._state_heard: set[str] = set()  # armed, in-air, mode: each reported at least once
+        self._lock: ConnectionLock | None = None
 
     # ------------------------------------------------------------- connection
     async def connect(self, timeout_s: float) -> None:
-
         route_mavsdk_logs()
+        # before binding the port: a second aqr-fly on it would silently take the vehicle
+        self._lock = lock_connection(self.connection_url, self.name)
         self._mavsdk = Mavsdk(
             Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         )
@@ -207,6 +192,7 @@ class MavsdkVehicle(StreamingVehicle):
         self.action = ActionAsync(system)
         self.telemetry = TelemetryAsync(system)
         self.gimbal = GimbalAsync(system)
+        self.param = ParamAsync(system)
         t = self.telemetry
         self._spawn("position", t.subscribe_position(), self._on_position)
         self._spawn("velocity", t.subscribe_velocity_ned(), self._on_velocity)
@@ -248,7 +234,7 @@ class MavsdkVehicle(StreamingVehicle):
         )
 
     # ------------------------------------------------------------- telemetry handlers
-    def _on_position(self, p: Any) -> None:
+    def _on_position(self, p: telemetry.Position) -> None:
         if not math.isfinite(p.latitude_deg):
             return
         last = self._last_fix
@@ -268,64 +254,71 @@ class MavsdkVehicle(StreamingVehicle):
         self._last_fix = fix
         self._streams["position"].publish(fix)
 
-    def _on_velocity(self, v: Any) -> None:
+    def _on_velocity(self, v: telemetry.VelocityNed) -> None:
         self._streams["velocity"].publish(
             Velocity(self.clock.now(), v.east_m_s, v.north_m_s, -v.down_m_s)
         )
 
-    def _on_battery(self, b: Any) -> None:
+    def _on_battery(self, b: telemetry.Battery) -> None:
         frac = b.remaining_percent / 100.0 if math.isfinite(b.remaining_percent) else math.nan
         self._streams["battery"].publish(BatteryState(self.clock.now(), frac, b.voltage_v))
 
-    def _on_gps_info(self, g: Any) -> None:
+    def _on_gps_info(self, g: telemetry.GpsInfo) -> None:
         self._fix_type, self._satellites = int(g.fix_type), int(g.num_satellites)
         self._streams["gps"].publish(
             GpsInfo(self.clock.now(), self._fix_type, self._satellites, self._hdop)
         )
 
-    def _on_raw_gps(self, raw: Any) -> None:
+    def _on_raw_gps(self, raw: telemetry.RawGps) -> None:
         self._hdop = float(raw.hdop)
 
     def _publish_state(self) -> None:
+        # nothing until armed, in-air and mode have each been reported: a default
+        # "disarmed, on the ground" would let a run command a vehicle already flying
+        if len(self._state_heard) < 3:
+            return
         self._streams["state"].publish(
             VehicleState(self.clock.now(), self._armed, self._in_air, self._mode)
         )
 
     def _on_armed(self, armed: bool) -> None:
-        if armed != self._armed:
+        if armed != self._armed or "armed" not in self._state_heard:
+            self._state_heard.add("armed")
             self._armed = bool(armed)
             self._publish_state()
 
     def _on_in_air(self, in_air: bool) -> None:
-        if in_air != self._in_air:
+        if in_air != self._in_air or "in-air" not in self._state_heard:
+            self._state_heard.add("in-air")
             self._in_air = bool(in_air)
             self._publish_state()
 
-    def _on_flight_mode(self, mode: Any) -> None:
+    def _on_flight_mode(self, mode: telemetry.FlightMode) -> None:
         name = _MODE_NAMES.get(mode.name, mode.name)
-        if name != self._mode:
+        if name != self._mode or "mode" not in self._state_heard:
+            self._state_heard.add("mode")
             self._mode = name
             self._publish_state()
 
-    def _on_attitude(self, euler: Any) -> None:
+    def _on_attitude(self, euler: telemetry.EulerAngle) -> None:
         self._yaw_deg = float(euler.yaw_deg) % 360.0
 
-    def _on_home(self, h: Any) -> None:
+    def _on_home(self, h: telemetry.Position) -> None:
         if math.isfinite(h.latitude_deg) and not (h.latitude_deg == 0 and h.longitude_deg == 0):
             self.home = Home(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
 
-    def _on_health(self, health: Any) -> None:
+    def _on_health(self, health: telemetry.Health) -> None:
         self.health = health
 
-    def _on_status_text(self, st: Any) -> None:
+    def _on_status_text(self, st: telemetry.StatusText) -> None:
         self.status_texts.append((self.clock.now(), st.text))
         log.info("%s: autopilot says [%s] %s", self.name, st.type.name, st.text)
 
-    def _on_gimbal_list(self, gimbals: Any) -> None:
+    def _on_gimbal_list(self, gimbals: gimbal.GimbalList) -> None:
         if gimbals.gimbals and self._gimbal_id is None:
             self._gimbal_id = int(gimbals.gimbals[0].gimbal_id)
 
-    def _on_gimbal_attitude(self, att: Any) -> None:
+    def _on_gimbal_attitude(self, att: gimbal.Attitude) -> None:
         if self._gimbal_id is not None and att.gimbal_id == self._gimbal_id:
             self._gimbal_pitch = (self.clock.now(), float(att.euler_angle_forward.pitch_deg))
 
@@ -336,6 +329,13 @@ class MavsdkVehicle(StreamingVehicle):
             self._publish_state()
 
     # ------------------------------------------------------------- readiness
+    async def identity(self) -> dict[str, Any]:
+        """What answered the connection: system id, autopilot and vehicle type (heartbeat)."""
+        self._require_connection()
+        autopilot = await self._system.autopilot_type()
+        vehicle = await self._system.vehicle_type()
+        return {"sysid": self.sysid, "autopilot": autopilot.name, "vehicle_type": vehicle.name}
+
     async def wait_ready(self, timeout_s: float) -> Home:
         self._require_connection()
         loop = asyncio.get_running_loop()
@@ -407,8 +407,11 @@ class MavsdkVehicle(StreamingVehicle):
         await self._command("disarm", lambda: self.action.disarm())
 
     async def takeoff(self, alt_rel_m: float) -> None:
-        # PX4 climbs to MIS_TAKEOFF_ALT; MAVSDK sets that parameter for us
+        # PX4 climbs to MIS_TAKEOFF_ALT; MAVSDK sets that parameter for us. PX4's navigator
+        # takes a parameter change up asynchronously: a takeoff right after the set once
+        # climbed to the 2.5 m default on PX4 SITL, so give it a moment
         await self._command("takeoff altitude", lambda: self.action.set_takeoff_altitude(alt_rel_m))
+        await asyncio.sleep(PARAM_SETTLE_S)
         await self._command("takeoff", lambda: self.action.takeoff())
 
     async def goto(self, lat_deg: float, lon_deg: float, alt_rel_m: float, yaw_deg: float) -> None:
@@ -422,6 +425,20 @@ class MavsdkVehicle(StreamingVehicle):
     async def set_speed(self, ground_speed_m_s: float) -> None:
         """Cruise speed of the following gotos (MAV_CMD_DO_CHANGE_SPEED)."""
         await self._command("set speed", lambda: self.action.set_current_speed(ground_speed_m_s))
+
+    async def get_param(self, name: str, integer: bool) -> float:
+        get = self.param.get_param_int if integer else self.param.get_param_float
+        return float(await self._command(f"read {name}", lambda: get(name)))
+
+    async def set_param(self, name: str, value: float, integer: bool) -> None:
+        if integer:
+            await self._command(f"set {name}", lambda: self.param.set_param_int(name, int(value)))
+        else:
+            await self._command(f"set {name}", lambda: self.param.set_param_float(name, value))
+
+    def library_log(self) -> list[dict]:
+        """MAVSDK's log lines so far, counted by kind (one tally for the process)."""
+        return TALLY.snapshot()
 
     async def hold(self) -> None:
         await self._command("hold", lambda: self.action.hold())
@@ -548,7 +565,7 @@ class MavsdkVehicle(StreamingVehicle):
         self._spawn("capture-info", self.camera.subscribe_capture_info(), self._on_capture_info)
         return True
 
-    def _on_capture_info(self, info: Any) -> None:
+    def _on_capture_info(self, info: camera.CaptureInfo) -> None:
         if self._captures.full():
             self._captures.get_nowait()
         self._captures.put_nowait(info)
@@ -590,3 +607,6 @@ class MavsdkVehicle(StreamingVehicle):
             self._mavsdk.destroy()
             self._mavsdk = None
         self._system = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
