@@ -10,7 +10,10 @@ grid: {cols: 10, rows: 10}
 capture_grid: {cols: 5, rows: 5}
 altitudes: {scout_m: 15, capture_m: 4, orbit_passes_m: [0.5, 2.0]}
 speeds: {cruise_m_s: 5.0, capture_m_s: 2.0, climb_m_s: 2.0}
-scout: {route: value-coverage, steps: 200}
+# PX4 SITL renders no camera here: the scout senses with the plantation's oracle. On a
+# real drone, give scout.camera.source (device, stream URL or GStreamer pipeline) and
+# detector: model.
+scout: {route: value-coverage, steps: 200, detector: oracle}
 capture: {steps: 50, top_k: 5}
 orbit: {radius_m: 1.2, azimuths: 6}
 geofence: {margin_m: 20, max_alt_m: 40}
