@@ -15,10 +15,12 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
 - On request: AUTOPILOT_VERSION, HOME_POSITION, gimbal manager/device information,
   any streamed message (REQUEST_MESSAGE).
 - Commands (COMMAND_LONG and COMMAND_INT, each answered by COMMAND_ACK): arm/disarm,
-  NAV_TAKEOFF (altitude from MIS_TAKEOFF_ALT, as PX4), NAV_LAND,
+  NAV_TAKEOFF (param 7's altitude, else MIS_TAKEOFF_ALT, as PX4), NAV_LAND,
   NAV_RETURN_TO_LAUNCH, DO_SET_MODE, DO_REPOSITION (AMSL altitude, yaw in radians),
   DO_CHANGE_SPEED, DO_MOUNT_CONTROL and the gimbal-manager commands; anything else is
-  MAV_RESULT_UNSUPPORTED.
+  MAV_RESULT_UNSUPPORTED. A NaN or infinite parameter where a number is meant, a
+  reposition outside +-90 / +-180 deg or 10 km above or below home, is DENIED;
+  garbage and unusable messages are dropped and counted, never fatal.
 - Parameters: PARAM_REQUEST_LIST / READ / SET (``mavlink_params``).
 - PX4's failsafes: link loss (NAV_DLL_ACT after COM_DL_LOSS_T without a GCS
   heartbeat), low battery (COM_LOW_BAT_ACT), geofence (GF_ACTION), each after
@@ -120,6 +122,12 @@ MIN_WALL_INTERVAL_S = 0.02  # streams run at sim rate x speed, but at most 50 Hz
 GIMBAL_DEVICE_ID = 1  # a non-MAVLink gimbal driven by the autopilot's gimbal manager
 SWALLOW_RETRIES_S = 2.0  # MAVSDK retries an unanswered command for 3 x 0.5 s
 MAGIC_FORCE = 21196  # COMPONENT_ARM_DISARM param2 that forces arm/disarm
+MAX_ALT_FROM_HOME_M = 10_000.0  # a setpoint further above or below home is denied
+
+
+def _whole(value: float) -> int:
+    """A command's float parameter used as a number (id, mode, flag); -1 when not finite."""
+    return int(value) if math.isfinite(value) else -1
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -200,6 +208,7 @@ class AutopilotEndpoint:
         host: str = "127.0.0.1",
         gimbal: bool = True,
         params: dict[str, float] | None = None,
+        bind: str = "127.0.0.1",
     ):
         if not 1 <= sysid <= 254:
             raise ValueError(f"sysid must be 1-254, got {sysid}")
@@ -213,7 +222,7 @@ class AutopilotEndpoint:
         self.params = mavlink_params.ParamStore({"MAV_SYS_ID": sysid, **(params or {})})
         self.faults = Faults()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("0.0.0.0", 0))
+        self.sock.bind((bind, 0))  # loopback unless opened on purpose (sim serve --bind)
         self.sock.setblocking(False)
         self.mav = M.MAVLink(self, srcSystem=sysid, srcComponent=M.MAV_COMP_ID_AUTOPILOT1)
         self.mav.robust_parsing = True
@@ -227,6 +236,7 @@ class AutopilotEndpoint:
         self.status_texts: list[str] = []
         self.sent_counts: dict[str, int] = {}
         self.mode_log: list[tuple[float, str]] = []  # (sim s, mode) at every mode change
+        self.bad_messages = 0  # datagrams or messages refused as unusable
         self._apply_params()
 
     # ----------------------------------------------------------------- fault switches
@@ -303,8 +313,13 @@ class AutopilotEndpoint:
             self.server.drain_calls()
             if now_wall < self.faults.link_down_until_wall:
                 continue
-            for msg in self.mav.parse_buffer(data) or []:
-                self._handle(msg, now_wall)
+            try:
+                messages = self.mav.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - garbage on the wire: dropped, as PX4 drops it
+                self.bad_messages += 1
+                continue
+            for msg in messages:
+                self._handle_safely(msg, now_wall)
 
     # ----------------------------------------------------------------- state
     @property
@@ -551,6 +566,23 @@ class AutopilotEndpoint:
                     self.send(msg)
 
     # ----------------------------------------------------------------- messages in
+    def _handle_safely(self, msg, now_wall: float) -> None:
+        """``_handle``, but a message it cannot use (NaN where an id belongs, a value out
+        of range) is refused and counted: one bad message never stops the autopilot."""
+        try:
+            self._handle(msg, now_wall)
+        except (ValueError, OverflowError, TypeError, KeyError, IndexError) as err:
+            self.bad_messages += 1
+            self.statustext(f"Rejected {msg.get_type()}: {err}"[:50])
+            command = getattr(msg, "command", None)
+            if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT") and command is not None:
+                self.send(
+                    self.mav.command_ack_encode(
+                        command, M.MAV_RESULT_DENIED, 0, 0, msg.get_srcSystem(),
+                        msg.get_srcComponent(),
+                    )
+                )
+
     def _handle(self, msg, now_wall: float) -> None:
         kind = msg.get_type()
         if kind == "HEARTBEAT":
@@ -642,18 +674,18 @@ class AutopilotEndpoint:
         is_int = msg.get_type() == "COMMAND_INT"
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] >= 0.5:
-                if not self._armable() and int(p[1]) != MAGIC_FORCE:
+                if not self._armable() and _whole(p[1]) != MAGIC_FORCE:
                     raise CommandDenied("Arming denied: pre-arm checks failed")
                 v.arm()
             else:
-                if int(p[1]) == MAGIC_FORCE:
+                if _whole(p[1]) == MAGIC_FORCE:
                     v.armed = False  # kill: motors off wherever we are
                 else:
                     v.disarm()
             self.failsafe = None
             return M.MAV_RESULT_ACCEPTED
         if cmd == M.MAV_CMD_NAV_TAKEOFF:
-            v.takeoff(self.params["MIS_TAKEOFF_ALT"])
+            v.takeoff(self._takeoff_alt_rel(msg, is_int))
             self.failsafe = None
             return M.MAV_RESULT_ACCEPTED
         if cmd == M.MAV_CMD_NAV_LAND:
@@ -663,11 +695,11 @@ class AutopilotEndpoint:
             v.return_to_launch()
             return M.MAV_RESULT_ACCEPTED
         if cmd == M.MAV_CMD_DO_SET_MODE:
-            return self._set_mode(int(p[1]), int(p[2]))
+            return self._set_mode(_whole(p[1]), _whole(p[2]))
         if cmd == M.MAV_CMD_DO_REPOSITION:
             return self._reposition(msg, is_int)
         if cmd == M.MAV_CMD_DO_CHANGE_SPEED:
-            if p[1] > 0:
+            if math.isfinite(p[1]) and p[1] > 0:
                 self.params.set("MPC_XY_CRUISE", min(p[1], self.params["MPC_XY_VEL_MAX"]))
                 v.speed_limit_m_s = self.params["MPC_XY_CRUISE"]
             return M.MAV_RESULT_ACCEPTED
@@ -680,7 +712,9 @@ class AutopilotEndpoint:
         if cmd == M.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE:
             return M.MAV_RESULT_ACCEPTED if self.gimbal else M.MAV_RESULT_UNSUPPORTED
         if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            msg_id, interval_us = int(p[0]), p[1]
+            msg_id, interval_us = _whole(p[0]), p[1]
+            if not math.isfinite(interval_us):
+                return M.MAV_RESULT_DENIED
             if self._message(msg_id) is None and msg_id not in self.intervals:
                 return M.MAV_RESULT_UNSUPPORTED
             if interval_us < 0:
@@ -699,7 +733,7 @@ class AutopilotEndpoint:
             msg_id = {
                 M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
                 M.MAV_CMD_GET_HOME_POSITION: M.MAVLINK_MSG_ID_HOME_POSITION,
-            }.get(cmd, int(p[0]))
+            }.get(cmd, _whole(p[0]))
             out = self._message(msg_id)
             if out is None:
                 return M.MAV_RESULT_UNSUPPORTED
@@ -740,6 +774,8 @@ class AutopilotEndpoint:
         v = self.vehicle
         if not (math.isfinite(lat) and math.isfinite(lon)) or (lat == 0 and lon == 0):
             return M.MAV_RESULT_DENIED
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            return M.MAV_RESULT_DENIED  # PX4: an invalid global position is denied
         home_alt = self._home_geodetic()[2]
         if not math.isfinite(alt):
             alt_amsl = self.world.origin[2] + v.pos[2]
@@ -747,13 +783,36 @@ class AutopilotEndpoint:
             alt_amsl = home_alt + alt
         else:
             alt_amsl = alt
+        if abs(alt_amsl - home_alt) > MAX_ALT_FROM_HOME_M:
+            return M.MAV_RESULT_DENIED
         east, north, up = self.world.to_enu(lat, lon, alt_amsl)
         yaw_rad = msg.param4
         yaw = math.degrees(yaw_rad) % 360.0 if math.isfinite(yaw_rad) else None
-        speed = msg.param1 if msg.param1 > 0 else self.params["MPC_XY_CRUISE"]
+        speed = (
+            msg.param1
+            if math.isfinite(msg.param1) and msg.param1 > 0
+            else self.params["MPC_XY_CRUISE"]
+        )
         v.goto(east, north, up, yaw, speed_m_s=speed)
         self.failsafe = None
         return M.MAV_RESULT_ACCEPTED
+
+    def _takeoff_alt_rel(self, msg, is_int: bool) -> float:
+        """NAV_TAKEOFF's altitude above home: param 7 (AMSL, or relative in a relative
+        COMMAND_INT frame) when given, as PX4 takes it; MIS_TAKEOFF_ALT when NaN."""
+        home_alt = self._home_geodetic()[2]
+        alt = msg.z if is_int else msg.param7
+        if not math.isfinite(alt):
+            return self.params["MIS_TAKEOFF_ALT"]
+        relative = is_int and msg.frame in (
+            M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        )
+        alt_rel = alt if relative else alt - home_alt
+        if alt_rel > MAX_ALT_FROM_HOME_M:
+            raise CommandDenied(f"Takeoff denied: altitude {alt_rel:.0f} m above home")
+        # at or below home (a 0 where the caller meant "unset"): PX4's own takeoff altitude
+        return alt_rel if alt_rel > 0.0 else self.params["MIS_TAKEOFF_ALT"]
 
     # ----------------------------------------------------------------- failsafes
     def _start_failsafe(self, reason: str, action: str) -> None:
@@ -854,11 +913,13 @@ class MavlinkSimServer:
         host: str = "127.0.0.1",
         gimbal: bool = True,
         params: dict[str, float] | None = None,
+        bind: str = "127.0.0.1",
     ) -> AutopilotEndpoint:
-        """Serve ``vehicle`` as MAVLink system ``sysid``, sending to ``host:port``."""
+        """Serve ``vehicle`` as MAVLink system ``sysid``, sending to ``host:port`` from a
+        socket bound to ``bind`` (loopback by default)."""
         if any(e.sysid == sysid for e in self.endpoints):
             raise ValueError(f"sysid {sysid} already served")
-        endpoint = AutopilotEndpoint(self, vehicle, sysid, port, host, gimbal, params)
+        endpoint = AutopilotEndpoint(self, vehicle, sysid, port, host, gimbal, params, bind)
         self.endpoints.append(endpoint)
         return endpoint
 

@@ -24,30 +24,49 @@ class ParamSpec:
     kind: int  # MAV_PARAM_TYPE_INT32 or MAV_PARAM_TYPE_REAL32
     default: float
     meaning: str
+    low: float = -math.inf  # PX4's own min / max: a value outside is refused
+    high: float = math.inf
 
 
 PX4_PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("MAV_SYS_ID", INT32, 1, "MAVLink system ID"),
+    ParamSpec("MAV_SYS_ID", INT32, 1, "MAVLink system ID", 1, 250),
     ParamSpec("MAV_TYPE", INT32, mavlink2.MAV_TYPE_QUADROTOR, "vehicle type"),
-    ParamSpec("MIS_TAKEOFF_ALT", REAL32, 2.5, "takeoff altitude above home, m"),
-    ParamSpec("MPC_XY_CRUISE", REAL32, 5.0, "reposition (goto) speed, m/s"),
-    ParamSpec("MPC_XY_VEL_MAX", REAL32, 12.0, "maximum horizontal speed, m/s"),
-    ParamSpec("MPC_Z_VEL_MAX_UP", REAL32, 2.0, "maximum climb rate, m/s"),
-    ParamSpec("MPC_Z_VEL_MAX_DN", REAL32, 1.5, "maximum descent rate, m/s"),
-    ParamSpec("MPC_LAND_SPEED", REAL32, 0.7, "landing descent rate, m/s"),
-    ParamSpec("RTL_RETURN_ALT", REAL32, 20.0, "return altitude above home, m"),
-    ParamSpec("COM_DISARM_LAND", REAL32, 2.0, "auto-disarm this long after landing, s"),
-    ParamSpec("NAV_DLL_ACT", INT32, 2, "link-loss action: 0 off, 1 hold, 2 return, 3 land"),
-    ParamSpec("COM_DL_LOSS_T", INT32, 10, "link-loss timeout (no GCS heartbeat), s"),
-    ParamSpec("COM_FAIL_ACT_T", REAL32, 5.0, "hold this long before a failsafe action, s"),
-    ParamSpec("COM_LOW_BAT_ACT", INT32, 3, "battery action: 0 warn, 2 land, 3 return then land"),
-    ParamSpec("BAT_LOW_THR", REAL32, 0.15, "low battery level, fraction"),
-    ParamSpec("BAT_CRIT_THR", REAL32, 0.07, "critical battery level, fraction"),
-    ParamSpec("BAT_EMERGEN_THR", REAL32, 0.05, "emergency battery level, fraction"),
-    ParamSpec("GF_ACTION", INT32, 2, "geofence action: 0 none, 1 warn, 2 hold, 3 return, 5 land"),
-    ParamSpec("GF_MAX_HOR_DIST", REAL32, 0.0, "maximum distance from home, m (0 = off)"),
-    ParamSpec("GF_MAX_VER_DIST", REAL32, 0.0, "maximum height above home, m (0 = off)"),
-    ParamSpec("EKF2_GPS_P_GATE", REAL32, 5.0, "GPS position innovation gate, standard deviations"),
+    ParamSpec("MIS_TAKEOFF_ALT", REAL32, 2.5, "takeoff altitude above home, m", 0.0, 80.0),
+    ParamSpec("MPC_XY_CRUISE", REAL32, 5.0, "reposition (goto) speed, m/s", 0.0, 25.0),
+    ParamSpec("MPC_XY_VEL_MAX", REAL32, 12.0, "maximum horizontal speed, m/s", 0.0, 25.0),
+    ParamSpec("MPC_Z_VEL_MAX_UP", REAL32, 2.0, "maximum climb rate, m/s", 0.5, 10.0),
+    ParamSpec("MPC_Z_VEL_MAX_DN", REAL32, 1.5, "maximum descent rate, m/s", 0.5, 4.0),
+    ParamSpec("MPC_LAND_SPEED", REAL32, 0.7, "landing descent rate, m/s", 0.6, 4.0),
+    ParamSpec("RTL_RETURN_ALT", REAL32, 20.0, "return altitude above home, m", 0.0, 150.0),
+    ParamSpec("COM_DISARM_LAND", REAL32, 2.0, "auto-disarm this long after landing, s", -1.0, 20.0),
+    ParamSpec("NAV_DLL_ACT", INT32, 2, "link-loss action: 0 off, 1 hold, 2 return, 3 land", 0, 6),
+    ParamSpec("COM_DL_LOSS_T", INT32, 10, "link-loss timeout (no GCS heartbeat), s", 1, 300),
+    ParamSpec(
+        "COM_FAIL_ACT_T", REAL32, 5.0, "hold this long before a failsafe action, s", 0.0, 25.0
+    ),
+    ParamSpec(
+        "COM_LOW_BAT_ACT", INT32, 3, "battery action: 0 warn, 2 land, 3 return then land", 0, 3
+    ),
+    ParamSpec("BAT_LOW_THR", REAL32, 0.15, "low battery level, fraction", 0.12, 0.5),
+    ParamSpec("BAT_CRIT_THR", REAL32, 0.07, "critical battery level, fraction", 0.05, 0.5),
+    ParamSpec("BAT_EMERGEN_THR", REAL32, 0.05, "emergency battery level, fraction", 0.03, 0.5),
+    ParamSpec(
+        "GF_ACTION", INT32, 2, "geofence action: 0 none, 1 warn, 2 hold, 3 return, 5 land", 0, 5
+    ),
+    ParamSpec(
+        "GF_MAX_HOR_DIST", REAL32, 0.0, "maximum distance from home, m (0 = off)", 0.0, 10000.0
+    ),
+    ParamSpec(
+        "GF_MAX_VER_DIST", REAL32, 0.0, "maximum height above home, m (0 = off)", 0.0, 10000.0
+    ),
+    ParamSpec(
+        "EKF2_GPS_P_GATE",
+        REAL32,
+        5.0,
+        "GPS position innovation gate, standard deviations",
+        1.0,
+        10.0,
+    ),
     ParamSpec("CAL_GYRO0_ID", INT32, 1310988, "gyro calibrated (device id)"),
     ParamSpec("CAL_ACC0_ID", INT32, 1310988, "accelerometer calibrated (device id)"),
     ParamSpec("CAL_MAG0_ID", INT32, 197388, "magnetometer calibrated (device id)"),
@@ -85,6 +104,8 @@ class ParamStore:
         spec = self.specs[name]
         if not math.isfinite(value):
             raise ValueError(f"{name}: value must be finite")
+        if not spec.low <= value <= spec.high:
+            raise ValueError(f"{name}: {value:g} is outside {spec.low:g}..{spec.high:g}")
         self.values[name] = float(round(value)) if spec.kind == INT32 else float(value)
         return self.values[name]
 

@@ -119,17 +119,31 @@ class World:
 
     # ------------------------------------------------------------- geodesy
     def to_geodetic(self, east: float, north: float, up: float = 0.0) -> tuple[float, float, float]:
-        """ENU metres -> (lat deg, lon deg, alt m AMSL)."""
-        lat, lon, alt = pymap3d.enu2geodetic(east, north, up, *self.origin)
-        return float(lat), float(lon), float(alt)
+        """Sim metres -> (lat deg, lon deg, alt m AMSL), over a curved earth.
+
+        The sim's ground is flat, so ``up`` is height above the ground level through the
+        origin, and (``east``, ``north``) is where that ground lies in the origin's ENU
+        frame (pymap3d): 111 km away the tangent plane is 970 m above the ground, and
+        a flat-earth height there would put a 10 m setpoint into the ground.
+        """
+        ground = self.origin[2]
+        te, tn = east, north
+        for _ in range(3):  # the ENU point whose ground-level geodetic point is (east, north)
+            lat, lon, _ = pymap3d.enu2geodetic(te, tn, 0.0, *self.origin)
+            e, n, _ = pymap3d.geodetic2enu(lat, lon, ground, *self.origin)
+            te, tn = te + (east - e), tn + (north - n)
+        lat, lon, _ = pymap3d.enu2geodetic(te, tn, 0.0, *self.origin)
+        return float(lat), float(lon), float(ground + up)
 
     def to_enu(
         self, lat: float, lon: float, alt_amsl_m: float | None = None
     ) -> tuple[float, float, float]:
-        """(lat deg, lon deg, alt m AMSL) -> ENU metres; ``alt`` defaults to the ground."""
-        alt = self.origin[2] if alt_amsl_m is None else alt_amsl_m
-        e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *self.origin)
-        return float(e), float(n), float(u)
+        """(lat deg, lon deg, alt m AMSL) -> sim metres (``to_geodetic``'s inverse); ``alt``
+        defaults to the ground."""
+        ground = self.origin[2]
+        alt = ground if alt_amsl_m is None else alt_amsl_m
+        e, n, _ = pymap3d.geodetic2enu(lat, lon, ground, *self.origin)
+        return float(e), float(n), float(alt - ground)
 
     # ------------------------------------------------------------- sensing
     def plants_within(self, name: str, radius_m: float) -> np.ndarray:

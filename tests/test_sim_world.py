@@ -146,8 +146,10 @@ def test_battery_drains_faster_when_fast_and_fault_drop():
 def test_geodesy_against_pymap3d_and_determinism():
     world = World(*ORIGIN, seed=7)
     lat, lon, alt = world.to_geodetic(30.0, 40.0, 5.0)
-    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *ORIGIN)
-    assert (e, n, u) == pytest.approx((30.0, 40.0, 5.0), abs=1e-6)
+    # (east, north) is where the ground point lies in pymap3d's ENU; up is height above it
+    e, n, _ = pymap3d.geodetic2enu(lat, lon, ORIGIN[2], *ORIGIN)
+    assert (e, n, alt) == pytest.approx((30.0, 40.0, ORIGIN[2] + 5.0), abs=1e-6)
+    assert world.to_enu(lat, lon, alt) == pytest.approx((30.0, 40.0, 5.0), abs=1e-6)
 
     def trace(seed: int) -> list:
         w = flying_world(

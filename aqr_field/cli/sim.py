@@ -14,7 +14,7 @@ import time
 from aqr_field.cli.argtypes import number_between, whole_number
 from aqr_field.errors import ConfigError
 from sim_backend.mavlink_autopilot import COMMAND_NAMES, MavlinkSimServer
-from sim_backend.mavlink_params import PX4_PARAMS
+from sim_backend.mavlink_params import PX4_PARAMS, ParamStore
 from sim_backend.wind import Wind
 from sim_backend.world import World
 
@@ -41,6 +41,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sysid", type=whole_number(1, 254), default=1, help="MAVLink system ID (1)")
     p.add_argument("--port", type=whole_number(1, 65535), default=14540, help="client UDP port")
     p.add_argument("--host", default="127.0.0.1", help="client address (127.0.0.1)")
+    p.add_argument(
+        "--bind",
+        default="127.0.0.1",
+        help="local address the autopilot listens on (127.0.0.1: this machine only; "
+        "0.0.0.0 opens it to the network, for a --host elsewhere)",
+    )
     p.add_argument("--count", type=whole_number(1, 16), default=1, help="drones to serve (1)")
     p.add_argument("--lat", type=number_between(-90, 90), default=DEFAULT_LAT, help="home latitude")
     p.add_argument(
@@ -107,9 +113,14 @@ def _param(text: str) -> tuple[str, float]:
             f"unknown parameter '{name}' (known: {', '.join(sorted(known))})"
         )
     try:
-        return name, float(value)
+        number = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{name}: expected a number, got '{value}'") from None
+    try:  # PX4's own range for it
+        ParamStore({name: number})
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return name, number
 
 
 def run(args: argparse.Namespace) -> int:
@@ -130,9 +141,13 @@ def run(args: argparse.Namespace) -> int:
             gps_sigma_m=args.gps_sigma,
             gps_bias_sigma_m=1.5 * args.gps_sigma,
         )
-        endpoint = server.add_vehicle(
-            drone, args.sysid + i, args.port + i, args.host, not args.no_gimbal, params
-        )
+        try:
+            endpoint = server.add_vehicle(
+                drone, args.sysid + i, args.port + i, args.host, not args.no_gimbal, params,
+                bind=args.bind,
+            )
+        except OSError as err:
+            raise ConfigError(f"--bind {args.bind}: cannot listen there: {err}") from None
         for name in args.deny:
             endpoint.deny_command(name)
         for at, seconds in args.link_loss:
