@@ -47,6 +47,10 @@ _MOVES = ((0, 1), (0, -1), (1, 0), (-1, 0))  # N, S, E, W
 ORBIT_TRIGGER_M = 4.0  # a framed positive this close (filtered position) gets its orbit
 YAW_SETTLE_DEG = 5.0
 MAX_PENDING_FRAMES = 16  # frames waiting to be drawn and written before the flight waits
+ORBIT_TOL_M = 0.3  # an orbit waypoint counts as reached this near (filtered position)
+# the planner keeps this much more than the mission's clearance (the arrival tolerance,
+# the overshoot of a stop from 0.5 m/s and the wind), so the true track keeps the clearance
+ORBIT_MARGIN_M = 0.6
 
 
 def allowed_actions(
@@ -267,8 +271,9 @@ async def orbit_plant(
         radius_m=m.orbit.radius_m,
         n_azimuths=m.orbit.azimuths,
         pass_alts_m=tuple(m.altitudes.orbit_passes_m),
-        min_clearance_m=m.safety.min_clearance_m,
+        min_clearance_m=m.safety.min_clearance_m + ORBIT_MARGIN_M,
         grid=agent.grid,
+        plant_radius_m=float(plants.canopy_radius_m[plant]),  # its own canopy too
     )
     agent.phase = "orbit"
     commits.journal(
@@ -286,7 +291,11 @@ async def orbit_plant(
         if fid in ctx.frames:
             continue
         await agent.command("gimbal", lambda wp=wp: agent.vehicle.set_gimbal_pitch(wp.pitch_deg))
-        await agent.fly_to(wp.east, wp.north, wp.up, yaw_deg=wp.yaw_deg, tol_m=0.3, speed_m_s=speed)
+        for e, n, up in plan.approach[k]:  # over a canopy the straight leg would cut
+            await agent.fly_to(e, n, up, yaw_deg=wp.yaw_deg, tol_m=ORBIT_TOL_M, speed_m_s=speed)
+        await agent.fly_to(
+            wp.east, wp.north, wp.up, yaw_deg=wp.yaw_deg, tol_m=ORBIT_TOL_M, speed_m_s=speed
+        )
         await _settle_yaw(agent, wp.yaw_deg)
         await take_frame(
             agent,

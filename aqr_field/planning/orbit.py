@@ -12,7 +12,13 @@ azimuth, to the nearest clear radius within ``max_push_m``; if there is none it 
 dropped. The plan says which waypoints moved (``moved_m``) and which were dropped and why.
 
 Waypoints are ordered for flying: the low pass by increasing azimuth, then the high pass
-by decreasing azimuth, so the change of pass is a climb in place.
+by decreasing azimuth, so the change of pass is a climb in place. The straight legs
+between them are checked too (segment-to-canopy distance at the lower end's height, the
+orbited plant's own canopy included): a leg that passes too near a canopy (a dropped
+waypoint leaves a chord across a neighbour) is split, climbing in place to the transit
+height (every canopy top plus the clearance), crossing, and descending in place onto the
+next waypoint (``OrbitPlan.approach``). The first waypoint is always approached from
+above, so the way in from the capture altitude never descends through a canopy.
 """
 
 from __future__ import annotations
@@ -25,7 +31,13 @@ import numpy as np
 
 from aqr_field.errors import ConfigError
 
-__all__ = ["DroppedWaypoint", "OrbitPlan", "OrbitWaypoint", "plan_orbit"]
+__all__ = [
+    "DroppedWaypoint",
+    "OrbitPlan",
+    "OrbitWaypoint",
+    "leg_clearance_m",
+    "plan_orbit",
+]
 
 SELF_MATCH_M = 0.1  # a mapped plant whose stem is this close to the centre is the target
 
@@ -83,6 +95,9 @@ class OrbitPlan:
     target_up: float
     waypoints: list[OrbitWaypoint]
     dropped: list[DroppedWaypoint] = field(default_factory=list)
+    # per waypoint, the ENU points (east, north, up) to fly through before it, in order
+    approach: list[list[tuple[float, float, float]]] = field(default_factory=list)
+    transit_up: float = 0.0  # the height a split leg crosses at
 
     @property
     def moved(self) -> list[OrbitWaypoint]:
@@ -188,7 +203,59 @@ def plan_orbit(
                     moved_m=float(s - radius_m),
                 )
             )
-    return OrbitPlan((ce, cn), target_up, waypoints, dropped)
+    transit_up = float(max([*obstacles.top, plant_height_m, *pass_alts_m])) + min_clearance_m
+    approach = _approaches(waypoints, obstacles, min_clearance_m, transit_up)
+    return OrbitPlan((ce, cn), target_up, waypoints, dropped, approach, transit_up)
+
+
+def leg_clearance_m(a: Sequence[float], b: Sequence[float], plants: PlantMap) -> float:
+    """Least horizontal distance from the straight leg ``a -> b`` (ENU, metres) to the
+    edge of any canopy of ``plants`` the leg is not above (at the lower end's height);
+    negative inside a canopy, inf if no canopy reaches the leg's height."""
+    obs = _Obstacles(
+        np.stack([np.asarray(plants.x_m, float), np.asarray(plants.y_m, float)], axis=1),
+        np.asarray(plants.canopy_radius_m, float),
+        np.asarray(plants.height_m, float),
+        [],
+    )
+    gaps = _leg_gaps(np.asarray(a, float), np.asarray(b, float), obs, 0.0)
+    return float(gaps.min(initial=np.inf))
+
+
+def _leg_gaps(a: np.ndarray, b: np.ndarray, obs: _Obstacles, clearance_m: float) -> np.ndarray:
+    """Per canopy the leg is not ``clearance_m`` above: segment-to-stem distance minus radius."""
+    low = min(float(a[2]), float(b[2]))
+    keep = np.flatnonzero(low < obs.top + clearance_m)
+    if keep.size == 0:
+        return np.zeros(0)
+    p, q = a[:2], b[:2]
+    d = q - p
+    length2 = float(d @ d)
+    rel = obs.stems[keep] - p
+    t = np.clip(rel @ d / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(keep))
+    nearest = p + t[:, None] * d
+    return np.hypot(*(obs.stems[keep] - nearest).T) - obs.radius[keep]
+
+
+def _approaches(
+    waypoints: list[OrbitWaypoint], obs: _Obstacles, clearance_m: float, transit_up: float
+) -> list[list[tuple[float, float, float]]]:
+    """Per waypoint the points to fly through before it: from above for the first and
+    after any leg that would pass within ``clearance_m`` of a canopy, else none."""
+    out: list[list[tuple[float, float, float]]] = []
+    for k, wp in enumerate(waypoints):
+        above = (wp.east, wp.north, transit_up)
+        if k == 0:
+            out.append([above])
+            continue
+        prev = waypoints[k - 1]
+        a = np.array([prev.east, prev.north, prev.up])
+        b = np.array([wp.east, wp.north, wp.up])
+        if _leg_gaps(a, b, obs, clearance_m).min(initial=np.inf) < clearance_m:
+            out.append([(prev.east, prev.north, transit_up), above])
+        else:
+            out.append([])
+    return out
 
 
 @dataclass(frozen=True)
