@@ -21,7 +21,13 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
   MAV_RESULT_UNSUPPORTED. A NaN or infinite parameter where a number is meant, a
   reposition outside +-90 / +-180 deg or 10 km above or below home, is DENIED;
   garbage and unusable messages are dropped and counted, never fatal.
-- Parameters: PARAM_REQUEST_LIST / READ / SET (``mavlink_params``).
+- Missions (MAVLink mission protocol, MISSION_INT): upload (MISSION_COUNT ->
+  MISSION_REQUEST_INT per item -> MISSION_ITEM_INT -> MISSION_ACK, items PX4 would
+  refuse refused), MISSION_CLEAR_ALL, MISSION_SET_CURRENT, download; DO_SET_MODE
+  AUTO.MISSION (or MISSION_START) flies NAV_TAKEOFF, NAV_WAYPOINT, DO_CHANGE_SPEED,
+  NAV_RETURN_TO_LAUNCH and NAV_LAND items, reporting MISSION_CURRENT and
+  MISSION_ITEM_REACHED; any other flight command or a failsafe leaves the mission.
+- Parameters: PARAM_REQUEST_LIST / READ / SET (``mavlink_params``), PX4's ranges held.
 - PX4's failsafes: link loss (NAV_DLL_ACT after COM_DL_LOSS_T without a GCS
   heartbeat), low battery (COM_LOW_BAT_ACT), geofence (GF_ACTION), each after
   holding COM_FAIL_ACT_T seconds, as PX4 does.
@@ -123,6 +129,56 @@ GIMBAL_DEVICE_ID = 1  # a non-MAVLink gimbal driven by the autopilot's gimbal ma
 SWALLOW_RETRIES_S = 2.0  # MAVSDK retries an unanswered command for 3 x 0.5 s
 MAGIC_FORCE = 21196  # COMPONENT_ARM_DISARM param2 that forces arm/disarm
 MAX_ALT_FROM_HOME_M = 10_000.0  # a setpoint further above or below home is denied
+
+
+MISSION_MESSAGES = (
+    "MISSION_COUNT",
+    "MISSION_ITEM_INT",
+    "MISSION_CLEAR_ALL",
+    "MISSION_SET_CURRENT",
+    "MISSION_REQUEST_LIST",
+    "MISSION_REQUEST_INT",
+    "MISSION_ACK",
+)
+LEAVES_MISSION = (
+    M.MAV_CMD_NAV_TAKEOFF,
+    M.MAV_CMD_NAV_LAND,
+    M.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    M.MAV_CMD_DO_REPOSITION,
+)
+RELATIVE_FRAMES = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+GLOBAL_FRAMES = (*RELATIVE_FRAMES, M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
+MISSION_ACCEPT_RADIUS_M = 1.0  # a waypoint without its own acceptance radius
+RETURNING_ITEMS = (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_NAV_LAND)
+
+
+def _mission_item_problem(item) -> int | None:
+    """The MAV_MISSION_RESULT refusing an uploaded item PX4 would refuse, or None."""
+    if item.frame in GLOBAL_FRAMES and item.command in (
+        M.MAV_CMD_NAV_WAYPOINT,
+        M.MAV_CMD_NAV_TAKEOFF,
+        M.MAV_CMD_NAV_LAND,
+    ):
+        if item.command == M.MAV_CMD_NAV_WAYPOINT and not -90e7 <= item.x <= 90e7:
+            return M.MAV_MISSION_INVALID_PARAM5_X
+        if item.command == M.MAV_CMD_NAV_WAYPOINT and not -180e7 <= item.y <= 180e7:
+            return M.MAV_MISSION_INVALID_PARAM6_Y
+        if not (math.isfinite(item.z) and abs(item.z) <= MAX_ALT_FROM_HOME_M):
+            return M.MAV_MISSION_INVALID_PARAM7
+    return None
+
+
+@dataclass
+class MissionStore:
+    """The MAVLink mission protocol's state: uploaded items per mission type (0 mission,
+    1 geofence, 2 rally), an upload under way, and the mission item being flown."""
+
+    items: dict[int, list] = field(default_factory=lambda: {0: [], 1: [], 2: []})
+    upload: tuple[int, int, list] | None = None  # (mission type, count, items so far)
+    current: int = 0
+    active: bool = False  # flying the mission (PX4 AUTO.MISSION)
+    started: int = -1  # the item whose action has been commanded
+    next_current_wall: float = 0.0
 
 
 def _whole(value: float) -> int:
@@ -237,6 +293,7 @@ class AutopilotEndpoint:
         self.sent_counts: dict[str, int] = {}
         self.mode_log: list[tuple[float, str]] = []  # (sim s, mode) at every mode change
         self.bad_messages = 0  # datagrams or messages refused as unusable
+        self.mission = MissionStore()
         self._apply_params()
 
     # ----------------------------------------------------------------- fault switches
@@ -366,7 +423,7 @@ class AutopilotEndpoint:
             if self.failsafe and not self.failsafe.done:
                 state = M.MAV_STATE_CRITICAL
             return mav.heartbeat_encode(
-                self.mav_type, M.MAV_AUTOPILOT_PX4, base, px4_custom_mode(v.mode), state
+                self.mav_type, M.MAV_AUTOPILOT_PX4, base, px4_custom_mode(self._shown_mode()), state
             )
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             health = SENSORS
@@ -607,6 +664,8 @@ class AutopilotEndpoint:
                     msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
                 )
             )
+        elif kind in MISSION_MESSAGES:
+            self._mission_message(kind, msg)
         elif kind == "PARAM_REQUEST_LIST":
             for i in range(len(self.params.names)):
                 self._send_param(i)
@@ -663,7 +722,10 @@ class AutopilotEndpoint:
             self.statustext(f"Command {cmd} denied (fault injection)")
             return M.MAV_RESULT_DENIED
         try:
-            return self._execute(cmd, msg)
+            result = self._execute(cmd, msg)
+            if result == M.MAV_RESULT_ACCEPTED and cmd in LEAVES_MISSION:
+                self.mission.active = False  # PX4 leaves AUTO.MISSION for it
+            return result
         except CommandDenied as err:
             self.statustext(str(err))
             return M.MAV_RESULT_DENIED
@@ -688,6 +750,8 @@ class AutopilotEndpoint:
             v.takeoff(self._takeoff_alt_rel(msg, is_int))
             self.failsafe = None
             return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_MISSION_START:
+            return self._start_mission()
         if cmd == M.MAV_CMD_NAV_LAND:
             v.land()
             return M.MAV_RESULT_ACCEPTED
@@ -745,6 +809,8 @@ class AutopilotEndpoint:
         mode = MODE_BY_CUSTOM.get((main, sub))
         if mode is None and main == PX4_MODES["POSCTL"][0]:
             mode = "POSCTL"
+        if mode in ("HOLD", "POSCTL", "RTL", "LAND", "TAKEOFF"):
+            self.mission.active = False
         v = self.vehicle
         if mode in ("HOLD", "POSCTL"):  # position control with centred sticks holds, too
             if v.armed and v.in_air:
@@ -763,7 +829,7 @@ class AutopilotEndpoint:
         if mode == "OFFBOARD":
             raise CommandDenied("Offboard denied: no setpoint stream")
         if mode == "MISSION":
-            raise CommandDenied("Mission denied: no mission uploaded")
+            return self._start_mission()
         return M.MAV_RESULT_UNSUPPORTED
 
     def _reposition(self, msg, is_int: bool) -> int:
@@ -796,6 +862,156 @@ class AutopilotEndpoint:
         v.goto(east, north, up, yaw, speed_m_s=speed)
         self.failsafe = None
         return M.MAV_RESULT_ACCEPTED
+
+    # ----------------------------------------------------------------- mission protocol
+    def _mission_message(self, kind: str, msg) -> None:
+        """Upload (COUNT -> REQUEST_INT per item -> ACK), clear, set current, download."""
+        store, peer = self.mission, (msg.get_srcSystem(), msg.get_srcComponent())
+        kind_of = getattr(msg, "mission_type", 0)
+        if kind == "MISSION_COUNT":
+            if msg.count == 0:
+                store.items[kind_of] = []
+                self.send(self.mav.mission_ack_encode(*peer, M.MAV_MISSION_ACCEPTED, kind_of))
+                return
+            store.upload = (kind_of, msg.count, [])
+            self.send(self.mav.mission_request_int_encode(*peer, 0, kind_of))
+        elif kind == "MISSION_ITEM_INT" and store.upload is not None:
+            kind_of, count, got = store.upload
+            if msg.seq != len(got):  # a repeat or one ahead: ask again for the one we need
+                self.send(self.mav.mission_request_int_encode(*peer, len(got), kind_of))
+                return
+            problem = _mission_item_problem(msg)
+            if problem is not None:
+                store.upload = None
+                self.statustext(f"Mission item {msg.seq} rejected")
+                self.send(self.mav.mission_ack_encode(*peer, problem, kind_of))
+                return
+            got.append(msg)
+            if len(got) < count:
+                self.send(self.mav.mission_request_int_encode(*peer, len(got), kind_of))
+                return
+            store.items[kind_of], store.upload = got, None
+            if kind_of == 0:
+                store.current, store.started, store.active = 0, -1, False
+            self.send(self.mav.mission_ack_encode(*peer, M.MAV_MISSION_ACCEPTED, kind_of))
+        elif kind == "MISSION_CLEAR_ALL":
+            types = (0, 1, 2) if kind_of == M.MAV_MISSION_TYPE_ALL else (kind_of,)
+            for t in types:
+                store.items[t] = []
+            if 0 in types:
+                store.current, store.started, store.active = 0, -1, False
+            self.send(self.mav.mission_ack_encode(*peer, M.MAV_MISSION_ACCEPTED, kind_of))
+        elif kind == "MISSION_SET_CURRENT":
+            if 0 <= msg.seq < len(store.items[0]):
+                store.current, store.started = msg.seq, -1
+            self._send_mission_current()
+        elif kind == "MISSION_REQUEST_LIST":
+            self.send(self.mav.mission_count_encode(*peer, len(store.items[kind_of]), kind_of))
+        elif kind == "MISSION_REQUEST_INT":
+            items = store.items.get(kind_of, [])
+            if 0 <= msg.seq < len(items):
+                it = items[msg.seq]
+                self.send(
+                    self.mav.mission_item_int_encode(
+                        *peer, it.seq, it.frame, it.command, int(it.seq == store.current),
+                        it.autocontinue, it.param1, it.param2, it.param3, it.param4,
+                        it.x, it.y, it.z, kind_of,
+                    )
+                )
+
+    def _send_mission_current(self) -> None:
+        store = self.mission
+        self.send(self.mav.mission_current_encode(store.current, len(store.items[0])))
+
+    def _start_mission(self) -> int:
+        """AUTO.MISSION: fly the uploaded mission from the current item (PX4)."""
+        store = self.mission
+        if not store.items[0] or store.current >= len(store.items[0]):
+            raise CommandDenied("Mission denied: no mission uploaded")
+        if not self.vehicle.armed:
+            raise CommandDenied("Mission denied: not armed")
+        store.active, store.started = True, -1
+        self.failsafe = None
+        return M.MAV_RESULT_ACCEPTED
+
+    def _shown_mode(self) -> str:
+        """The mode the heartbeat reports: MISSION while the mission flies."""
+        return "MISSION" if self.mission.active else self.vehicle.mode
+
+    def _fly_mission(self, now_wall: float) -> None:
+        """One tick of AUTO.MISSION: command the current item, advance when it is done."""
+        store, v = self.mission, self.vehicle
+        if store.items[0] and now_wall >= store.next_current_wall:
+            store.next_current_wall = now_wall + 1.0
+            self._send_mission_current()
+        if not store.active:
+            return
+        items = store.items[0]
+        item = items[store.current]
+        cmd = item.command
+        if v.mode in ("RTL", "LAND") and cmd not in RETURNING_ITEMS:
+            store.active = False  # a failsafe (or the battery) took over
+            return
+        try:
+            if store.started != store.current:
+                store.started = store.current
+                self._begin_mission_item(item)
+            done = self._mission_item_done(item)
+        except CommandDenied as err:
+            store.active = False
+            self.statustext(f"Mission stopped: {err}"[:50])
+            return
+        if done:
+            self.send(self.mav.mission_item_reached_encode(store.current))
+            store.current += 1
+            if store.current >= len(items):
+                store.active, store.current = False, len(items) - 1
+            self._send_mission_current()
+
+    def _item_target(self, item) -> tuple[float, float, float]:
+        """An item's position in sim metres (relative or AMSL altitude, as its frame says)."""
+        lat, lon = item.x * 1e-7, item.y * 1e-7
+        home_alt = self._home_geodetic()[2]
+        alt = home_alt + item.z if item.frame in RELATIVE_FRAMES else item.z
+        return self.world.to_enu(lat, lon, alt)
+
+    def _begin_mission_item(self, item) -> None:
+        v, cmd = self.vehicle, item.command
+        if cmd == M.MAV_CMD_NAV_TAKEOFF:
+            alt_rel = item.z if item.frame in RELATIVE_FRAMES else item.z - self._home_geodetic()[2]
+            if v.on_ground:
+                v.takeoff(alt_rel)
+            else:
+                v.goto(v.pos[0], v.pos[1], v.home[2] + alt_rel)
+        elif cmd == M.MAV_CMD_NAV_WAYPOINT:
+            if v.on_ground:
+                raise CommandDenied("waypoint on the ground: takeoff first")
+            e, n, up = self._item_target(item)
+            yaw = math.degrees(item.param4) % 360 if math.isfinite(item.param4) else None
+            v.goto(e, n, up, yaw, speed_m_s=self.params["MPC_XY_CRUISE"])
+        elif cmd == M.MAV_CMD_DO_CHANGE_SPEED:
+            if math.isfinite(item.param2) and item.param2 > 0:
+                self.params.set("MPC_XY_CRUISE", min(item.param2, self.params["MPC_XY_VEL_MAX"]))
+                v.speed_limit_m_s = self.params["MPC_XY_CRUISE"]
+        elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            v.return_to_launch()
+        elif cmd == M.MAV_CMD_NAV_LAND:
+            v.land()
+
+    def _mission_item_done(self, item) -> bool:
+        v, cmd = self.vehicle, item.command
+        if cmd == M.MAV_CMD_NAV_TAKEOFF:
+            return v.in_air and v.mode == "HOLD" and abs(v.pos[2] - v.target[2]) < 0.3
+        if cmd == M.MAV_CMD_NAV_WAYPOINT:
+            radius = item.param2 if math.isfinite(item.param2) and item.param2 > 0 else 0.0
+            e, n, up = v.target
+            return (
+                math.hypot(v.pos[0] - e, v.pos[1] - n) < max(radius, MISSION_ACCEPT_RADIUS_M)
+                and abs(v.pos[2] - up) < 0.5
+            )
+        if cmd in RETURNING_ITEMS:
+            return not v.armed
+        return True  # DO_ items act at once; unknown items are skipped
 
     def _takeoff_alt_rel(self, msg, is_int: bool) -> float:
         """NAV_TAKEOFF's altitude above home: param 7 (AMSL, or relative in a relative
@@ -874,6 +1090,7 @@ class AutopilotEndpoint:
     def update(self, now_wall: float) -> None:
         """Run failsafes and send what is due (called by the server thread)."""
         self._update_failsafes(now_wall)
+        self._fly_mission(now_wall)
         if not self.mode_log or self.mode_log[-1][1] != self.vehicle.mode:
             self.mode_log.append((self.world.clock.now(), self.vehicle.mode))
         self._send_streams(now_wall)
