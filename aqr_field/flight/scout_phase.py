@@ -96,7 +96,13 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             sense(MOVING_RADIUS_M)
             await agent.clock.sleep(SENSE_PERIOD_S)
 
-    sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
+    # a resumed scout senses from where its route resumes, not on its way there (what
+    # it would see in transit would credit other cells and change the region)
+    sensing_task = (
+        None
+        if ctx.resume.scout_steps_done
+        else asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
+    )
     try:
         prev = None
         for i, step in enumerate(route):
@@ -113,6 +119,8 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                     stop=False,
                     speed_m_s=mission.speeds.cruise_m_s,
                 )
+            if sensing_task is None:
+                sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
             prev = cell
             if step.action == "INSPECT" or step.action == 4:
                 await agent.clock.sleep(INSPECT_HOVER_S)
@@ -129,7 +137,8 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                 time_s=agent.clock.now(),
             )
     finally:
-        sensing_task.cancel()
+        if sensing_task is not None:
+            sensing_task.cancel()
     journal.write(
         "phase_done",
         vehicle=agent.name,

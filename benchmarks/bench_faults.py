@@ -1,0 +1,228 @@
+"""The fault matrix: every way out of a flight ends with the drones on the ground.
+
+One row per scenario, each a whole mission in the in-process sim (simulated clock, no
+pixels): winds of 0-25 m/s, GPS noise of 1-20 m, each README fault and all of them
+together, a full disk (a ``DatasetWriter`` whose disk fills after 5 frames: a real
+full disk cannot be had cheaply), a policy whose values overflow in flight (a real
+Q-table of +-1e308), and a run killed (in process, at a journal write: nothing after
+it is recorded) at scout steps 8-22 and in the capture phase, then resumed. Per row:
+how each drone ended (landed inside the fence, landed in place after an escalation,
+or NOT LANDED), the failsafes, frames (dropped), whether ``run_end`` was written, and
+for the kills whether the resumed run's frames and orbits equal the uninterrupted run's.
+Winds of 20 and 25 m/s are refused by ``check`` / ``rehearse``; here they are flown
+anyway, to show the in-flight escalation.
+
+    python benchmarks/bench_faults.py            # the demo mission, shortened (--steps)
+    python benchmarks/bench_faults.py --full     # the demo mission as it is
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import errno
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+from rich.console import Console
+from rich.table import Table
+
+from aqr_field.cli.fly import apply_faults, parse_faults
+from aqr_field.dataset.writer import DatasetWriter
+from aqr_field.flight import executor as executor_mod
+from aqr_field.flight.executor import MissionExecutor
+from aqr_field.flight.journal import Journal, read_journal
+from aqr_field.mission import load_mission
+from aqr_field.policy.package import build_package, load_package
+from aqr_field.policy.qtable import ScoutQTable
+from aqr_field.vehicles.factory import build_fleet
+
+MISSIONS = Path(__file__).resolve().parents[1] / "missions"
+README_FAULTS = [
+    "gps-jump@120",
+    "link-loss@200+20:capture",
+    "gust@300",
+    "low-battery@350:scout",
+    "reject:gimbal",
+    "timeout:takeoffx1",
+]
+
+
+class Killed(SystemExit):
+    """Stands in for SIGKILL: no handler catches it, nothing after it is journalled."""
+
+
+class FullDiskWriter(DatasetWriter):
+    room = 5
+
+    def write_frame(self, *args, **kwargs):
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        self.room -= 1
+        return super().write_frame(*args, **kwargs)
+
+
+def killing_journal(ev_name: str, count: int):
+    class KilledJournal(Journal):
+        seen = 0
+
+        def write(self, ev, **data):
+            record = super().write(ev, **data)
+            if ev == ev_name:
+                type(self).seen += 1
+                if type(self).seen >= count:
+                    raise Killed
+            return record
+
+    return KilledJournal
+
+
+def fly(mission_path: Path, run_dir: Path, *, faults=(), resume=False, wind=None) -> dict:
+    mission = load_mission(mission_path)
+    if wind is not None:
+        sim = mission.sim.model_copy(
+            update={"wind": mission.sim.wind.model_copy(update={"mean_m_s": wind})}
+        )
+        mission = mission.model_copy(update={"sim": sim})
+    package = load_package(mission.policy_path)
+    fleet = build_fleet(mission, "sim", images=False)
+    apply_faults(fleet, parse_faults(list(faults), mission), mission)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ex = MissionExecutor(
+        mission, package, fleet.vehicles, run_dir, plants=fleet.plants, camera=fleet.camera,
+        resume=resume,
+    )
+
+    async def main():
+        try:
+            return await ex.run()
+        finally:
+            await fleet.close()
+
+    summary = asyncio.run(main())
+    fence = mission.geofence_area()
+    ends = {}
+    for name, drone in fleet.world.vehicles.items():
+        e, n, _ = drone.true_enu()
+        landed = drone.on_ground and not drone.armed
+        escalated = summary["vehicles"][name].get("escalation")
+        ends[name] = (
+            "NOT LANDED" if not landed
+            else f"landed in place ({escalated})" if escalated
+            else "landed, inside" if fence.contains_enu(e, n) else "landed, OUTSIDE"
+        )
+    summary["ends"] = ends
+    return summary
+
+
+def _row(table: Table, name: str, summary: dict | None, events: list[dict], wall: float,
+         same: str = "") -> None:
+    if summary is None:
+        table.add_row(name, "-", "-", "-", "-", same, f"{wall:.1f}")
+        return
+    fs = sorted({f"{e['vehicle']}:{e['failsafe']}" for e in events if e["ev"] == "failsafe"})
+    dropped = summary.get("frames_dropped", 0)
+    table.add_row(
+        name,
+        "; ".join(f"{k} {v}" for k, v in summary["ends"].items()),
+        ", ".join(fs) or "none",
+        f"{summary['frames']}" + (f" ({dropped} dropped)" if dropped else ""),
+        "yes" if any(e["ev"] == "run_end" for e in events) else "NO",
+        same,
+        f"{wall:.1f}",
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--full", action="store_true", help="the demo mission's own step counts")
+    ap.add_argument("--steps", default="60,20", help="scout,capture steps when not --full")
+    args = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="bench-faults-"))
+    doc = yaml.safe_load((MISSIONS / "demo.yaml").read_text())
+    if not args.full:
+        doc["scout"]["steps"], doc["capture"]["steps"] = (int(v) for v in args.steps.split(","))
+    doc["policy"], doc["output"] = str(MISSIONS / doc["policy"]), str(work / "runs")
+    mission_path = work / "demo.yaml"
+    mission_path.write_text(yaml.safe_dump(doc))
+    # the non-finite policy: the demo's capture net with a Q-table of +-1e308
+    bad = work / "bad"
+    bad.mkdir()
+    pkg = load_package(mission_path.parent / doc["policy"])
+    values = np.zeros_like(pkg.qtable.values)
+    values[::2], values[1::2] = 1e308, -1e308
+    ScoutQTable(values, pkg.qtable.cols, pkg.qtable.rows).save(bad / "q.json")
+    (bad / "c.npz").write_bytes(pkg.capture.to_npz_bytes())
+    build_package(bad / "q.json", bad / "c.npz", bad / "policy.aqrpkg")
+    bad_path = work / "bad.yaml"
+    bad_path.write_text(yaml.safe_dump({**doc, "policy": str(bad / "policy.aqrpkg")}))
+
+    table = Table(title="fault matrix (in-process sim, " + ("demo" if args.full else
+                  f"demo with {args.steps} scout,capture steps") + ")")
+    for col in ("scenario", "end of each drone", "failsafes", "frames", "run_end",
+                "resumed = uninterrupted", "wall s"):
+        table.add_column(col)
+
+    def run(name: str, path=mission_path, **kw) -> dict:
+        run_dir = work / name.replace(" ", "_").replace("/", "_")
+        t = time.monotonic()
+        summary = fly(path, run_dir, **kw)
+        _row(table, name, summary, read_journal(run_dir / "journal.jsonl"),
+             time.monotonic() - t)
+        return summary
+
+    baseline = run("baseline (wind 3)")
+    for w in (0, 10, 15, 20, 25):
+        run(f"wind {w} m/s", wind=float(w))
+    for sigma in (1, 5, 20):
+        doc_g = {**doc, "sim": {**doc["sim"], "gps": {**doc["sim"]["gps"], "sigma_m": sigma}}}
+        p = work / f"gps{sigma}.yaml"
+        p.write_text(yaml.safe_dump(doc_g))
+        run(f"GPS sigma {sigma} m", path=p)
+    for f in README_FAULTS:
+        run(f"fault {f}", faults=[f])
+    run("all README faults", faults=README_FAULTS)
+    real_writer = executor_mod.DatasetWriter
+    executor_mod.DatasetWriter = FullDiskWriter
+    try:
+        run("disk full after 5 frames")
+    finally:
+        executor_mod.DatasetWriter = real_writer
+    run("Q-table of +-1e308", path=bad_path)
+
+    base_dir = work / "baseline_(wind_3)"
+    base_events = read_journal(base_dir / "journal.jsonl")
+    frames0 = sorted(e["frame_id"] for e in base_events if e["ev"] == "frame")
+    kills = [("scout_step", k) for k in (8, 10, 12, 14, 16, 18, 20, 22)]
+    kills += [("capture_step", 3), ("frame", 20)]
+    for ev, count in kills:
+        name = f"SIGKILL at {ev} {count} + resume"
+        run_dir = work / f"kill_{ev}_{count}"
+        t = time.monotonic()
+        executor_mod.Journal = killing_journal(ev, count)
+        try:
+            fly(mission_path, run_dir)
+            killed = False
+        except Killed:
+            killed = True
+        finally:
+            executor_mod.Journal = Journal
+        summary = fly(mission_path, run_dir, resume=True) if killed else None
+        events = read_journal(run_dir / "journal.jsonl")
+        frames = sorted(e["frame_id"] for e in events if e["ev"] == "frame")
+        same = (
+            "not killed" if not killed
+            else "yes" if frames == frames0 and summary["orbits"] == baseline["orbits"]
+            else f"NO ({len(frames)} vs {len(frames0)} frames)"
+        )
+        _row(table, name, summary, events, time.monotonic() - t, same)
+    Console(width=200).print(table)
+    shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
