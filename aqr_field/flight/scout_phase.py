@@ -117,7 +117,13 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             await agent.clock.sleep(SENSE_PERIOD_S)
 
     if oracle:
-        sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
+        # a resumed scout senses from where its route resumes, not on its way there (what
+        # it would see in transit would credit other cells and change the region)
+        sensing_task = (
+            None
+            if ctx.resume.scout_steps_done
+            else asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
+        )
     else:
         cam = mission.scout.camera
         await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(cam.pitch_deg))
@@ -138,6 +144,8 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                     stop=False,
                     speed_m_s=mission.speeds.cruise_m_s,
                 )
+            if sensing_task is None:
+                sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
             prev = cell
             if step.action == "INSPECT" or step.action == 4:
                 await agent.clock.sleep(INSPECT_HOVER_S)
@@ -154,8 +162,9 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                 time_s=agent.clock.now(),
             )
     finally:
-        sensing_task.cancel()
-        await asyncio.gather(sensing_task, return_exceptions=True)
+        if sensing_task is not None:
+            sensing_task.cancel()
+            await asyncio.gather(sensing_task, return_exceptions=True)
     journal.write(
         "phase_done",
         vehicle=agent.name,
