@@ -37,7 +37,9 @@ def pair_run(tmp_path_factory):
     diseased = {}
 
     def setup(fleet, mission):
-        diseased["plants"] = plant_disease_under_region(fleet, mission)
+        # wide enough that the region picked from the scout's detections (credited to
+        # the cell the scout is in when it senses them) has positives under it
+        diseased["plants"] = plant_disease_under_region(fleet, mission, radius_m=9.0)
 
     summary, fleet, executor = fly(path, folder / "run", setup=setup, images=True)
     return summary, fleet, executor, folder / "run", diseased["plants"]
@@ -262,7 +264,10 @@ def test_frames_written_off_the_flight_loop_do_not_change_the_flight(pair_run, t
     summary, _, _, run_dir, _ = pair_run
     path = write_small_mission(tmp_path / "m", capture_steps=3)
     bare, _, _ = fly(
-        path, tmp_path / "run", setup=lambda f, m: plant_disease_under_region(f, m), images=False
+        path,
+        tmp_path / "run",
+        setup=lambda f, m: plant_disease_under_region(f, m, radius_m=9.0),
+        images=False,
     )
 
     def frames(folder):

@@ -157,10 +157,18 @@ def test_denied_arm_through_mavlink_is_a_clear_error_and_nothing_flies(tmp_path)
 def test_link_loss_mid_route_through_mavlink_holds_then_returns(tmp_path):
     def cut_capture_link(fleet, mission):
         plant_disease_under_region(fleet, mission)
-        endpoint = fleet.server.endpoints[1]
+        endpoint, world = fleet.server.endpoints[1], fleet.world
         assert endpoint.vehicle.name == "capture"
-        # 45 s into the flight, 6 s of wall time (60 sim s) without a link
-        fleet.server.at_sim_time(45.0, lambda: endpoint.lose_link(6.0))
+
+        # 10 sim s after the capture drone has climbed (preflight takes wall-clock time,
+        # many sim seconds at this speed), 6 s of wall time (72 sim s) without a link
+        def once_flying():
+            if endpoint.vehicle.in_air and endpoint.vehicle.pos[2] > 3.0:
+                world.schedule(world.clock.now() + 10.0, lambda: endpoint.lose_link(6.0))
+            else:
+                world.schedule(world.clock.now() + 0.5, once_flying)
+
+        fleet.server.at_sim_time(0.0, once_flying)
 
     summary, fleet, executor, run_dir = fly_mavlink(
         tmp_path, cut_capture_link, scout_steps=8, capture_steps=1

@@ -136,6 +136,7 @@ class MissionExecutor:
         self.wall_start = time.monotonic()
         self.sim_start = 0.0
         self.recovered_frames = 0
+        self._library_logged = False
 
     # ------------------------------------------------------------- set-up
     def _open_records(self) -> tuple[Journal, DatasetWriter, ResumeState]:
@@ -265,6 +266,9 @@ class MissionExecutor:
     def _journal_library_log(self, journal: Journal) -> None:
         """The flight library's own log lines (MAVSDK's), counted by kind, into the journal
         (the console showed the first line of each warning kind only)."""
+        if self._library_logged:
+            return
+        self._library_logged = True
         kinds = {
             (e["level"], e["kind"]): e for v in self.vehicles.values() for e in v.library_log()
         }
@@ -429,6 +433,7 @@ class MissionExecutor:
             await self._preflight(journal)
             await asyncio.gather(*(self._fly(a) for a in self.agents.values()))
             summary = summarise(self)
+            self._journal_library_log(journal)
             journal.write("run_end", time_s=self._now(), summary=summary)
             return summary
         finally:

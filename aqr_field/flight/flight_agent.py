@@ -46,6 +46,7 @@ TELEMETRY_ROW_PERIOD_S = 1.0
 SETTLE_SPEED_M_S = 0.3  # above the autopilot velocity's own error (about 0.1 m/s per axis)
 SETTLE_FOR_S = 1.0
 ALT_TOLERANCE_M = 1.0
+LINK_SILENCE_S = 2.0  # wall seconds without telemetry before the link counts as lost
 RESTING_FIXES = 20  # fixes at rest the ground's height above home is the median of
 LAND_SPEED_M_S = 0.7  # PX4's MPC_LAND_SPEED
 # after an outage, how long to wait for a state sent since (MAVSDK republishes it each
@@ -101,7 +102,12 @@ class FlightAgent:
         self.filter = PositionFilter(gps.sigma_m or 1.0, gps.bias_sigma_m, gps.bias_tau_s)
         self.cells = CellTracker(grid)
         self.wind = DragWindEstimator()
-        self.link = LinkWatch(lost_after_s=2.0, timeout_s=mission.safety.link_loss_timeout_s)
+        # telemetry gaps are wall-clock events (a loaded CPU, a radio): in a sim running
+        # K x real time, 2 s of silence means 2 wall seconds, K x 2 of the vehicle's
+        self.link = LinkWatch(
+            lost_after_s=LINK_SILENCE_S * getattr(vehicle.clock, "speed", 1.0),
+            timeout_s=mission.safety.link_loss_timeout_s,
+        )
         self.retries = mission.safety.command_retries
         self.home_enu = (0.0, 0.0)
         self.last_fix: PositionFix | None = None
@@ -388,6 +394,7 @@ class FlightAgent:
         tol_m: float = 1.5,
         speed_m_s: float | None = None,
         stop: bool = True,
+        aim_beyond_m: float = 0.0,
     ) -> bool:
         """Go to an ENU point and wait (bounded) until there; False if the wait timed out.
 
@@ -396,6 +403,12 @@ class FlightAgent:
         can take: GPS bias can hold the filtered position a metre or two off a point
         the autopilot has reached, and the autopilot knows when it is there. With
         ``stop=False`` (the scout passing through cells) being close is enough.
+
+        ``aim_beyond_m`` (with ``stop=False``): command a point that far beyond this one
+        along the leg, and arrive on passing it. An autopilot decelerates into every
+        reposition target (PX4 SITL averaged 2.4 m/s of a 5 m/s cruise over cell
+        centres 8-10 m apart); aiming past the point by the braking distance keeps it
+        at cruise speed through the point.
         """
         if not self.fence.contains_enu(e, n, alt_rel_m):
             raise VehicleError(
@@ -406,9 +419,14 @@ class FlightAgent:
         if speed != self._speed:
             await self.command("speed", lambda: self.vehicle.set_speed(speed))
             self._speed = speed
-        await self.goto_enu(e, n, alt_rel_m, yaw_deg)
         pe, pn = self.position
         d = math.hypot(e - pe, n - pn)
+        ue, un = ((e - pe) / d, (n - pn) / d) if d > 1e-6 else (0.0, 0.0)
+        ae, an = e + ue * aim_beyond_m, n + un * aim_beyond_m
+        aiming = aim_beyond_m > 0 and not stop and d > 1e-6
+        if not aiming or not self.fence.contains_enu(ae, an, alt_rel_m):
+            ae, an, aiming = e, n, False  # a point to stop at, or no room beyond it
+        await self.goto_enu(ae, an, alt_rel_m, yaw_deg)
         dz = abs(alt_rel_m - self.alt_rel_m)
         climb = self.mission.speeds.climb_m_s
         min_time = max(d / speed, dz / climb) * 0.8
@@ -440,8 +458,13 @@ class FlightAgent:
                     )
                 continue
             pe, pn = self.position
+            passed = (
+                aiming
+                and (pe - e) * ue + (pn - n) * un >= 0.0
+                and abs((pe - e) * un - (pn - n) * ue) < tol_m
+            )
             close = (
-                math.hypot(e - pe, n - pn) < tol_m
+                (math.hypot(e - pe, n - pn) < tol_m or passed)
                 and abs(alt_rel_m - self.alt_rel_m) < ALT_TOLERANCE_M
             )
             v = self.velocity
@@ -595,8 +618,9 @@ class FlightAgent:
             order = order[order.index(action) :]
         elif action == "disarm":  # still on the ground (interrupted before the climb)
             order = ["disarm"]
-        # none obeyed: most often the link dropped meanwhile; once more when it is back
-        if not await self._first_obeyed(order) and action != "disarm":
+        # none obeyed, or only the hold (most often the link dropped meanwhile): a
+        # hovering vehicle is not safe yet, so the return once more when the link is up
+        if await self._first_obeyed(order) in (None, "hold") and action != "disarm":
             if await self._recommand_after_outage():
                 await self._first_obeyed(order)
 
@@ -618,9 +642,19 @@ class FlightAgent:
         )
         return True
 
-    async def _first_obeyed(self, order: list[str]) -> bool:
-        """Command each action of ``order`` in turn until one is accepted; False if none."""
+    async def _first_obeyed(self, order: list[str]) -> str | None:
+        """Command each action of ``order`` in turn until one is accepted; its name, or
+        None if none was (``landed``: nothing to command, the vehicle is down)."""
         for name in order:
+            if name != "disarm" and self.state is not None and not self.state.in_air:
+                self.journal.write(
+                    "safe_action_skipped",
+                    vehicle=self.name,
+                    action=name,
+                    detail="the vehicle is on the ground",
+                    time_s=self.clock.now(),
+                )
+                return "landed"
             call = {
                 "rtl": self.vehicle.return_to_launch,
                 "land": self.vehicle.land,
@@ -632,7 +666,7 @@ class FlightAgent:
                 self.journal.write(
                     "safe_action", vehicle=self.name, action=name, time_s=self.clock.now()
                 )
-                return True
+                return name
             except CommandFailed as err:
                 self.journal.write(
                     "safe_action_failed",
@@ -641,7 +675,7 @@ class FlightAgent:
                     error=str(err),
                     time_s=self.clock.now(),
                 )
-        return False
+        return None
 
     async def _link_back(self, bound_s: float) -> bool:
         """Wait (bounded) for the link, then for a vehicle state sent after it came back."""

@@ -26,6 +26,15 @@ MOVING_RADIUS_M = 8.0
 INSPECT_RADIUS_M = 14.0
 SENSE_PERIOD_S = 0.5
 INSPECT_HOVER_S = 2.0
+# PX4's defaults, MPC_ACC_HOR 3 m/s^2 and MPC_JERK_AUTO 4 m/s^3: the deceleration takes
+# about 0.75 s to build up, flown at nearly full speed
+BRAKE_M_S2 = 3.0
+BRAKE_BUILD_UP_S = 0.4
+
+
+def braking_distance_m(speed_m_s: float) -> float:
+    """How far before a reposition target a multirotor at ``speed_m_s`` starts to slow."""
+    return speed_m_s**2 / (2.0 * BRAKE_M_S2) + speed_m_s * BRAKE_BUILD_UP_S
 
 
 def _start_cell(agent: FlightAgent) -> tuple[int, int]:
@@ -74,6 +83,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
     alt = mission.altitudes.scout_m
     # passing through: accept a cell well before its centre, so the scout keeps its speed
     tol = 0.45 * min(g.cell_width_m, g.cell_length_m)
+    lead = braking_distance_m(mission.speeds.cruise_m_s)
 
     def sense(radius: float) -> None:
         if sensor is None:
@@ -103,6 +113,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             if i < ctx.resume.scout_steps_done:
                 continue
             cell = (int(step.col), int(step.row))
+            inspect = step.action == "INSPECT" or step.action == 4
             if cell != prev:
                 e, n = g.cell_center_enu(*cell)
                 await agent.fly_to(
@@ -112,9 +123,10 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                     tol_m=tol,
                     stop=False,
                     speed_m_s=mission.speeds.cruise_m_s,
+                    aim_beyond_m=0.0 if inspect else lead,
                 )
             prev = cell
-            if step.action == "INSPECT" or step.action == 4:
+            if inspect:
                 await agent.clock.sleep(INSPECT_HOVER_S)
                 sense(INSPECT_RADIUS_M)
             coord.scout_visited(cell)
