@@ -268,6 +268,10 @@ class VehicleSpec(_Section):
     role: Literal["scout", "capture", "both"]
     backend: Literal["sim", "mavsdk"]
     connection: str | None = None
+    # the camera: on a pitchable gimbal, or fixed to the frame at mount_pitch_deg (0 level,
+    # -90 straight down). PX4 SITL's SIH quad has no gimbal: a nadir camera
+    camera_mount: Literal["gimbal", "fixed"] = "gimbal"
+    mount_pitch_deg: Annotated[float, Field(ge=-90, le=0)] = -90.0
 
     @model_validator(mode="after")
     def _connection(self) -> VehicleSpec:
@@ -281,7 +285,15 @@ class VehicleSpec(_Section):
                 raise _problem("connection", str(err)) from None
         elif self.connection is not None:
             raise _problem("connection", "only used with backend mavsdk (this vehicle is sim)")
+        if self.camera_mount == "gimbal" and self.mount_pitch_deg != -90.0:
+            raise _problem("mount_pitch_deg", "only used with camera_mount: fixed (a gimbal "
+                                              "points the camera itself)")
         return self
+
+    @property
+    def fixed_pitch_deg(self) -> float | None:
+        """The camera's pitch when it is fixed to the frame, None on a gimbal."""
+        return self.mount_pitch_deg if self.camera_mount == "fixed" else None
 
     @property
     def flies_scout(self) -> bool:

@@ -19,6 +19,7 @@ from aqr_field.cli.argtypes import whole_number
 from aqr_field.errors import MissionError
 from aqr_field.field.plan_export import plan_scout
 from aqr_field.mission import load_mission
+from aqr_field.planning.orbit import fixed_mount_passes
 from aqr_field.policy.package import load_package
 
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
@@ -93,6 +94,22 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
             f"orbit: pass(es) at {', '.join(f'{h:g}' for h in low)} m are flown at "
             f"safety.min_agl_m ({mission.safety.min_agl_m:g} m above the ground)"
         )
+    for v in mission.vehicles:
+        if v.flies_capture and v.fixed_pitch_deg is not None:
+            # a typical mature plant (1.2 m): its centroid at 0.6 m
+            fixed = fixed_mount_passes(mission.orbit_pass_heights(), 0.6, v.fixed_pitch_deg)
+            if not fixed:
+                warnings.append(
+                    f"orbit: skipped: {v.name}'s camera is fixed at {v.fixed_pitch_deg:g} deg, "
+                    "no orbit pass keeps a plant in view (a gimbal, or a mount at -30 to -60 "
+                    "deg, makes orbits possible)"
+                )
+            else:
+                warnings.append(
+                    f"orbit: {v.name}'s camera is fixed at {v.fixed_pitch_deg:g} deg: passes "
+                    + ", ".join(f"{h:g} m at radius {r:.1f} m" for h, r in fixed)
+                    + " (for a 1.2 m plant)"
+                )
     plan = plan_scout(mission)
     if plan.fallback:
         warnings.append(f"scout route: {plan.source}")

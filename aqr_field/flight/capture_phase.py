@@ -30,7 +30,7 @@ from aqr_field.field.aqr import frame_aqr
 from aqr_field.field.geo import GridMap
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
-from aqr_field.planning.orbit import plan_orbit
+from aqr_field.planning.orbit import OrbitPlan, fixed_mount_passes, plan_orbit
 from aqr_field.policy.capture_net import CAPTURE
 from aqr_field.policy.capture_state import capture_state_at
 from aqr_field.policy.qtable import Region
@@ -234,6 +234,43 @@ async def take_frame(
     return aqr, positives
 
 
+def _plan_plant_orbit(agent: FlightAgent, ctx: RunContext, plant: int) -> OrbitPlan:
+    """The orbit around ``plant``: the mission's radius with a gimbal; with a fixed
+    camera, each pass at the radius its mount pitch looks at the plant from (none if
+    no pass can: a nadir camera)."""
+    m, plants = ctx.mission, ctx.plants
+    centre = (float(plants.x_m[plant]), float(plants.y_m[plant]))
+    height = float(plants.height_m[plant])
+    if agent.fixed_pitch_deg is None:
+        passes = [(m.orbit.radius_m, tuple(m.orbit_pass_heights()))]
+    else:
+        fixed = fixed_mount_passes(m.orbit_pass_heights(), height / 2, agent.fixed_pitch_deg)
+        passes = [(r, (h,)) for h, r in fixed]
+    d = np.hypot(np.asarray(plants.x_m) - centre[0], np.asarray(plants.y_m) - centre[1])
+    waypoints, dropped = [], []
+    for radius, heights in passes:
+        nbr = np.flatnonzero((d < radius + 3.0) & (d > 1e-6))
+        plan = plan_orbit(
+            (centre[0], centre[1], 0.0),
+            height,
+            ctx.subset(nbr),
+            radius_m=radius,
+            n_azimuths=m.orbit.azimuths,
+            pass_alts_m=heights,
+            min_clearance_m=m.safety.min_clearance_m,
+            grid=agent.grid,
+        )
+        waypoints += plan.waypoints
+        dropped += plan.dropped
+    return OrbitPlan(centre, height / 2, waypoints, dropped)
+
+
+async def point_camera(agent: FlightAgent, pitch_deg: float) -> None:
+    """Pitch the gimbal; a camera fixed to the frame stays where it is mounted."""
+    if agent.fixed_pitch_deg is None:
+        await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(pitch_deg))
+
+
 async def orbit_plant(
     agent: FlightAgent,
     ctx: RunContext,
@@ -243,26 +280,24 @@ async def orbit_plant(
 ) -> None:
     """The 12-frame orbital inspection around ``plant`` (once per plant)."""
 
-    m, plants = ctx.mission, ctx.plants
-    centre = (float(plants.x_m[plant]), float(plants.y_m[plant]))
-    d = np.hypot(np.asarray(plants.x_m) - centre[0], np.asarray(plants.y_m) - centre[1])
-    nbr = np.flatnonzero((d < m.orbit.radius_m + 3.0) & (d > 1e-6))
-    plan = plan_orbit(
-        (centre[0], centre[1], 0.0),
-        float(plants.height_m[plant]),
-        ctx.subset(nbr),
-        radius_m=m.orbit.radius_m,
-        n_azimuths=m.orbit.azimuths,
-        pass_alts_m=tuple(m.orbit_pass_heights()),
-        min_clearance_m=m.safety.min_clearance_m,
-        grid=agent.grid,
-    )
+    m = ctx.mission
+    plan = _plan_plant_orbit(agent, ctx, plant)
+    if not plan.waypoints:
+        commits.journal(
+            "orbit_skipped",
+            vehicle=agent.name,
+            plant=plant,
+            reason=f"camera fixed at {agent.fixed_pitch_deg:g} deg: no pass keeps it in view",
+            time_s=agent.clock.now(),
+        )
+        ctx.orbited.add(plant)
+        return
     agent.phase = "orbit"
     commits.journal(
         "orbit_start",
         vehicle=agent.name,
         plant=plant,
-        centre=list(centre),
+        centre=list(plan.center_enu),
         waypoints=len(plan.waypoints),
         notes=plan.summary(),
         time_s=agent.clock.now(),
@@ -272,7 +307,7 @@ async def orbit_plant(
         fid = f"orbit-p{plant:05d}-w{k:02d}"
         if fid in ctx.frames:
             continue
-        await agent.command("gimbal", lambda wp=wp: agent.vehicle.set_gimbal_pitch(wp.pitch_deg))
+        await point_camera(agent, wp.pitch_deg)
         up = agent.rel_alt_for_agl(wp.up)  # above the ground where the vehicle rested
         await agent.fly_to(wp.east, wp.north, up, yaw_deg=wp.yaw_deg, tol_m=0.3, speed_m_s=speed)
         await _settle_yaw(agent, wp.yaw_deg)
@@ -293,7 +328,7 @@ async def orbit_plant(
     last = plan.waypoints[-1] if plan.waypoints else None
     if last is not None:
         await agent.fly_to(last.east, last.north, m.altitudes.capture_m, tol_m=1.0, speed_m_s=speed)
-    await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
+    await point_camera(agent, -90.0)
     await agent.fly_to(
         return_to[0],
         return_to[1],
@@ -340,7 +375,7 @@ async def run_capture(agent: FlightAgent, ctx: RunContext) -> None:
         await agent.fly_to(
             *centre(sub), alt, yaw_deg=agent.grid.heading_deg, tol_m=1.0, speed_m_s=speed
         )
-        await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
+        await point_camera(agent, -90.0)
         captured = set(ctx.resume.captured_sub_cells)
         for step in range(ctx.resume.capture_steps_done, m.capture.steps):
             if len(captured) == nc * nr:

@@ -203,6 +203,9 @@ class MissionExecutor:
             vehicle = self.vehicles[spec.name]
             agent = FlightAgent(vehicle, spec.role, self.mission, grid, fence, journal, telemetry)
             agent.notify = self.notify
+            if spec.fixed_pitch_deg is not None:
+                agent.fixed_pitch_deg = spec.fixed_pitch_deg
+                vehicle.fix_camera(spec.fixed_pitch_deg)
             self.agents[spec.name] = agent
         await asyncio.gather(*(a.start(CONNECT_TIMEOUT_S) for a in self.agents.values()))
         for agent in self.agents.values():
@@ -367,11 +370,14 @@ class MissionExecutor:
             held_s=limit_s,
             time_s=self._now(),
         )
+        flown = agent.distance_m
         agent.trigger(
             "flight_time",
             "rtl" if agent.in_air else "disarm",
-            f"still flying the mission after {limit_s:g} s (the battery's capacity): "
-            "a wait is stuck; return and land",
+            f"the mission outlasted the battery's {limit_s / 60:g} min in the {agent.phase} "
+            f"phase: {flown:.0f} m flown, {flown / limit_s:.1f} m/s on average against a "
+            f"{self.mission.speeds.cruise_m_s:g} m/s cruise (slower than `check` planned, "
+            "or a wait that never ended); return and land",
         )
 
     def interrupt(self) -> None:

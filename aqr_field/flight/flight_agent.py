@@ -136,6 +136,7 @@ class FlightAgent:
         self._resting_alts: collections.deque[float] = collections.deque(maxlen=RESTING_FIXES)
         self.ground_rel_m = 0.0
         self.landing_attempted = False
+        self.fixed_pitch_deg: float | None = None  # a camera fixed to the frame (no gimbal)
 
     # ------------------------------------------------------------- lifecycle
     async def start(self, timeout_s: float = 30.0) -> None:

@@ -295,3 +295,32 @@ def _check_inputs(
         raise ConfigError(f"safety.min_clearance_m: must be >= 0, got {min_clearance_m}")
     if not max_push_m >= 0:
         raise ConfigError(f"orbit: max_push_m must be >= 0, got {max_push_m}")
+
+
+# A camera fixed to the frame sees the plant centred only from one distance per height:
+# nearly straight down there is no orbit at all, and far out the plant is too small.
+FIXED_MOUNT_MIN_RADIUS_M = 0.6
+FIXED_MOUNT_MAX_RADIUS_M = 6.0
+FIXED_MOUNT_STEEPEST_DEG = 80.0
+
+
+def fixed_mount_passes(
+    pass_alts_m: Sequence[float], target_up_m: float, mount_pitch_deg: float
+) -> list[tuple[float, float]]:
+    """``(pass altitude, radius)`` pairs that keep the plant centred with a fixed camera.
+
+    A camera fixed at ``mount_pitch_deg`` (negative = down) at height ``h`` looks at the
+    plant's centroid (``target_up_m``) from a horizontal distance
+    ``r = (h - target_up) / tan(-pitch)``. Passes whose radius falls outside
+    ``[FIXED_MOUNT_MIN_RADIUS_M, FIXED_MOUNT_MAX_RADIUS_M]`` (too close to the canopy, or
+    the plant too small) are left out; a mount steeper than 80 deg down leaves none.
+    """
+    down = -float(mount_pitch_deg)
+    if down > FIXED_MOUNT_STEEPEST_DEG or down <= 0.0:
+        return []
+    passes = []
+    for h in pass_alts_m:
+        r = (float(h) - target_up_m) / np.tan(np.radians(down))
+        if FIXED_MOUNT_MIN_RADIUS_M <= r <= FIXED_MOUNT_MAX_RADIUS_M:
+            passes.append((float(h), float(r)))
+    return passes

@@ -191,6 +191,10 @@ class Vehicle(abc.ABC):
     async def set_param(self, name: str, value: float, integer: bool) -> None:
         raise VehicleError(f"{self.name}: this backend has no autopilot parameters")
 
+    def fix_camera(self, pitch_deg: float) -> None:
+        """The camera is fixed to the frame at ``pitch_deg`` (no gimbal): frames carry it."""
+        raise VehicleError(f"{self.name}: this backend cannot model a fixed camera")
+
     def library_log(self) -> list[dict]:
         """The flight library's own log lines, counted by kind (``mavsdk_log``); none here."""
         return []

@@ -93,7 +93,13 @@ def build_mavlink_sim_fleet(
         # PX4's link-loss failsafe lives in the endpoint (wall-clock link timer), not the drone
         drone.limits = dataclasses.replace(drone.limits, datalink_loss_s=None)
         port = free_udp_port()
-        endpoint = server.add_vehicle(drone, sysid=sysid, port=port, params=_px4_params(mission))
+        endpoint = server.add_vehicle(
+            drone,
+            sysid=sysid,
+            port=port,
+            gimbal=spec.camera_mount == "gimbal",  # PX4 SITL's SIH quad has none
+            params=_px4_params(mission),
+        )
         endpoint.home_below_m = PX4_HOME_BELOW_M
         vehicles[spec.name] = MavsdkVehicle(
             spec.name,

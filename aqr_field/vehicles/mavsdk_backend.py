@@ -155,6 +155,7 @@ class MavsdkVehicle(StreamingVehicle):
         self._captures: asyncio.Queue | None = None
         self._noted: set[str] = set()
         self.status_texts: collections.deque[tuple[float, str]] = collections.deque(maxlen=50)
+        self._fixed_camera = False
         self._state_heard: set[str] = set()  # armed, in-air, mode: each reported at least once
         self._lock: ConnectionLock | None = None
 
@@ -308,7 +309,7 @@ class MavsdkVehicle(StreamingVehicle):
         log.info("%s: autopilot says [%s] %s", self.name, st.type.name, st.text)
 
     def _on_gimbal_list(self, gimbals: Any) -> None:
-        if gimbals.gimbals and self._gimbal_id is None:
+        if gimbals.gimbals and self._gimbal_id is None and not self._fixed_camera:
             self._gimbal_id = int(gimbals.gimbals[0].gimbal_id)
 
     def _on_gimbal_attitude(self, att: Any) -> None:
@@ -421,6 +422,11 @@ class MavsdkVehicle(StreamingVehicle):
             await self._command(f"set {name}", lambda: self.param.set_param_int(name, int(value)))
         else:
             await self._command(f"set {name}", lambda: self.param.set_param_float(name, value))
+
+    def fix_camera(self, pitch_deg: float) -> None:
+        """No gimbal (PX4 SITL's SIH quad has none): frames carry the mount's pitch."""
+        self._commanded_pitch_deg = float(pitch_deg)
+        self._fixed_camera = True
 
     def library_log(self) -> list[dict]:
         """MAVSDK's log lines so far, counted by kind (one tally for the process)."""

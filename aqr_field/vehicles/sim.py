@@ -199,6 +199,7 @@ class SimVehicle(StreamingVehicle):
         self._last_seq = -1
         self._next_velocity = 0.0
         self._next_slow = 0.0
+        self._fixed_camera = False
         self._last_state: tuple | None = None
         self._rng = self.world.rng(200 + len(runner.vehicles))
         self._speed: float | None = None
@@ -301,7 +302,14 @@ class SimVehicle(StreamingVehicle):
         await self._command("speed", apply)
 
     async def set_gimbal_pitch(self, pitch_deg: float) -> None:
+        if self._fixed_camera:
+            raise CommandRejected(f"{self.name}: gimbal: this vehicle has none (fixed camera)")
         await self._command("gimbal", lambda: self.drone.set_gimbal_pitch(pitch_deg))
+
+    def fix_camera(self, pitch_deg: float) -> None:
+        """A gimbal-less drone: the camera stays at ``pitch_deg``; gimbal commands are refused."""
+        self.drone.set_gimbal_pitch(pitch_deg)
+        self._fixed_camera = True
 
     async def hold(self) -> None:
         await self._command("hold", self.drone.hold)
