@@ -160,6 +160,7 @@ class MissionExecutor:
         self.sim_start = 0.0
         self.recovered_frames = 0
         self.earlier_segments: list[dict] = []  # a resumed run's killed flights (telemetry)
+        self._library_logged = False
 
     # ------------------------------------------------------------- set-up
     def _open_records(self) -> tuple[Journal, DatasetWriter, ResumeState]:
@@ -231,6 +232,9 @@ class MissionExecutor:
             vehicle = self.vehicles[spec.name]
             agent = FlightAgent(vehicle, spec.role, self.mission, grid, fence, journal, telemetry)
             agent.notify = self.notify
+            if spec.fixed_pitch_deg is not None:
+                agent.fixed_pitch_deg = spec.fixed_pitch_deg
+                vehicle.fix_camera(spec.fixed_pitch_deg)
             self.agents[spec.name] = agent
         await asyncio.gather(*(a.start(CONNECT_TIMEOUT_S) for a in self.agents.values()))
         await self._identify_and_confirm(grid)
@@ -334,6 +338,9 @@ class MissionExecutor:
     def _journal_library_log(self, journal: Journal) -> None:
         """The flight library's own log lines (MAVSDK's), counted by kind, into the journal
         (the console showed the first line of each warning kind only)."""
+        if self._library_logged:
+            return
+        self._library_logged = True
         kinds = {
             (e["level"], e["kind"]): e for v in self.vehicles.values() for e in v.library_log()
         }
@@ -451,11 +458,14 @@ class MissionExecutor:
             held_s=limit_s,
             time_s=self._now(),
         )
+        flown = agent.distance_m
         agent.trigger(
             "flight_time",
             "rtl" if agent.in_air else "disarm",
-            f"still flying the mission after {limit_s:g} s (the battery's capacity): "
-            "a wait is stuck; return and land",
+            f"the mission outlasted the battery's {limit_s / 60:g} min in the {agent.phase} "
+            f"phase: {flown:.0f} m flown, {flown / limit_s:.1f} m/s on average against a "
+            f"{self.mission.speeds.cruise_m_s:g} m/s cruise (slower than `check` planned, "
+            "or a wait that never ended); return and land",
         )
 
     def interrupt(self) -> None:
@@ -542,6 +552,7 @@ class MissionExecutor:
                 journal.write("flight_error", error=error, time_s=self._now())
             self._write_maps()
             summary = summarise(self)
+            self._journal_library_log(journal)
             journal.write("run_end", time_s=self._now(), summary=summary, errors=errors)
             return summary
         finally:
