@@ -92,7 +92,8 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
     ## Episode End
     Never terminates; truncated after ``steps`` (50) steps. ``info`` holds the frame
     AQR of each capture (0 when no positive is in frame), frames written, dataset yield
-    (frames with a positive box), orbits flown and their frames.
+    (frames with a positive box), orbits flown and their frames, and the distinct
+    positive plants framed (``positives_framed``).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -148,7 +149,7 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
         )
 
     def _info(self) -> dict:
-        return dict(self.info)
+        return {**self.info, "positives_framed": len(self.captured)}
 
     def step(self, action):
         a = int(action)

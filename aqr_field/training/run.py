@@ -51,6 +51,7 @@ class EpisodeRecord:
     captures: int
     orbits: int
     frames: int
+    positives_framed: int  # distinct positive plants in a capture frame this episode
 
 
 CSV_FIELDS = tuple(f.name for f in fields(EpisodeRecord))
@@ -239,6 +240,7 @@ def train(
                 captures=len(aqrs),
                 orbits=int(cinfo["orbits"]),
                 frames=int(cinfo["frames"]),
+                positives_framed=int(cinfo["positives_framed"]),
             )
             result.records.append(record)
             result.qtable = table

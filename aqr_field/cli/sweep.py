@@ -1,0 +1,57 @@
+"""``aqr-fly sweep SWEEP.yaml``: run a grid of trials on Ray and write its tables and plots.
+
+Ray is the optional ``[sweep]`` extra; it is imported only when trials have to run.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rich.console import Console
+
+from aqr_field.cli.argtypes import whole_number
+from aqr_field.sweep.results import write_plots, write_tables
+from aqr_field.sweep.runner import TrialResult, run_sweep
+from aqr_field.sweep.spec import load_sweep
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "sweep",
+        help="run a grid of trials (train, detector-train, eval, fly) on Ray",
+        description="Run every trial of SWEEP.yaml as a Ray task in its own folder under "
+        "--out (finished trials are skipped, so a killed sweep resumes), then write "
+        "trials.csv, summary.csv, summary.md and plots/.",
+    )
+    p.add_argument("sweep", metavar="SWEEP.yaml", help="the sweep file")
+    p.add_argument("--out", metavar="DIR",
+                   help="sweep folder (default: runs/sweeps/<sweep name>)")
+    p.add_argument("--address", metavar="ADDRESS",
+                   help="a running Ray cluster (ray://HOST:10001 or auto); default: local Ray")
+    p.add_argument("--cpus", type=whole_number(1), default=1, metavar="N",
+                   help="local Ray: cores to use (default 1)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = load_sweep(args.sweep)
+    out = Path(args.out) if args.out else Path("runs") / "sweeps" / spec.name
+    console = Console(stderr=True)
+    total = len(spec.trials())
+    seen: list[TrialResult] = []
+
+    def on_result(r: TrialResult) -> None:
+        state = "done earlier" if r.skipped else f"{r.seconds:.0f} s"
+        console.print(f"[{len(seen) + 1}/{total}] {r.trial.id}: {state}")
+        seen.append(r)
+
+    results = run_sweep(spec, out, Path(args.sweep).parent, address=args.address,
+                        num_cpus=args.cpus, on_result=on_result)
+    text = write_tables(spec, results, out)
+    plots = write_plots(spec, results, out)
+    print(text)
+    for path in plots:
+        print(f"plot: {path}")
+    print(f"tables: {out / 'summary.md'}, {out / 'summary.csv'}, {out / 'trials.csv'}")
+    return 0
