@@ -32,7 +32,11 @@ from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.planning.orbit import plan_orbit
 from aqr_field.policy.capture_net import CAPTURE
-from aqr_field.policy.capture_state import capture_state_at
+from aqr_field.policy.capture_state import (
+    capture_state_at,
+    capture_state_of,
+    subcell_counts,
+)
 from aqr_field.policy.qtable import Region
 
 __all__ = [
@@ -341,6 +345,13 @@ async def run_capture(agent: FlightAgent, ctx: RunContext) -> None:
         )
         await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
         captured = set(ctx.resume.captured_sub_cells)
+        # capture.state seen: the detection map's positives per subcell (field frame)
+        ids = sorted(ctx.coordinator.detected) if ctx.plants is not None else []
+        du, dv = g.enu_to_field(ctx.plants.x_m[ids], ctx.plants.y_m[ids]) if ids else ([], [])
+        detected_per_sub = subcell_counts(
+            du, dv, (region.u0 * g.width_m, region.u1 * g.width_m),
+            (region.v0 * g.length_m, region.v1 * g.length_m), nc, nr,
+        )
         for step in range(ctx.resume.capture_steps_done, m.capture.steps):
             if len(captured) == nc * nr:
                 break  # every subcell has its frame: the rest of the budget buys nothing
@@ -350,7 +361,7 @@ async def run_capture(agent: FlightAgent, ctx: RunContext) -> None:
                     min(int(us[sub[0]] / g.cell_width_m), g.cols - 1),
                     min(int(vs[sub[1]] / g.cell_length_m), g.rows - 1),
                 )
-            state = capture_state_at(
+            paper = capture_state_at(
                 sub[0],
                 sub[1],
                 cell[0],
@@ -364,6 +375,7 @@ async def run_capture(agent: FlightAgent, ctx: RunContext) -> None:
                 max_steps=m.capture.steps,
                 eps=net.epsilon,
             )
+            state = capture_state_of(net.state_kind, paper, captured, detected_per_sub)
             action = net.act(
                 state,
                 np.random.default_rng([m.sim.seed, 7, step]),

@@ -1,4 +1,7 @@
-"""The capture drone's DQN (10 -> 64 -> 32 -> 5, ReLU) evaluated in numpy at flight time.
+"""The capture drone's DQN (D -> 64 -> 32 -> 5, ReLU) evaluated in numpy at flight time.
+
+D is the capture state's size: 10 for ``capture.state: paper`` (Eq. 2), 10 + 2 x subcells
+for ``seen`` (``aqr_field.policy.capture_state``); it is read from ``fc1.weight``.
 
 Training exports the torch network's ``state_dict`` as float32 arrays in torch's
 ``(out_features, in_features)`` layout under the keys ``fc1.weight, fc1.bias, ...,
@@ -19,7 +22,7 @@ from numpy.lib import format as npy_format
 
 from aqr_field.errors import PolicyError
 from aqr_field.policy.archive import read_members
-from aqr_field.policy.capture_state import STATE_DIM
+from aqr_field.policy.capture_state import STATE_DIM, state_kind_of_dim
 
 __all__ = [
     "ACTIONS",
@@ -29,6 +32,7 @@ __all__ = [
     "N_ACTIONS",
     "STATE_FEATURES",
     "CaptureNet",
+    "state_features",
 ]
 
 ACTIONS = ("N", "S", "E", "W", "CAPTURE")
@@ -49,13 +53,31 @@ STATE_FEATURES = (
     ("steps_n", "capture steps taken / step budget, capped at 1"),
     ("eps", "exploration rate the network acts with (the deployment epsilon at flight)"),
 )
-_LAYER_SHAPES = ((HIDDEN[0], STATE_DIM), (HIDDEN[1], HIDDEN[0]), (N_ACTIONS, HIDDEN[1]))
-_MAX_ARRAY_BYTES = 256 * 1024  # the largest real array (fc2.weight) is 8 KB
+_MAX_ARRAY_BYTES = 256 * 1024  # the largest real array (fc2.weight, or seen's fc1) is 16 KB
+
+
+def _layer_shapes(state_dim: int) -> tuple[tuple[int, int], ...]:
+    return ((HIDDEN[0], state_dim), (HIDDEN[1], HIDDEN[0]), (N_ACTIONS, HIDDEN[1]))
+
+
+def state_features(state_dim: int) -> list[tuple[str, str]]:
+    """(name, meaning) of every input of a ``state_dim`` network (paper, or seen)."""
+    kind = state_kind_of_dim(state_dim)
+    if kind is None:
+        raise PolicyError(f"capture network: input size {state_dim} is neither the paper's "
+                          f"{STATE_DIM} nor a seen state (10 + 2 x subcells)")
+    out = list(STATE_FEATURES)
+    n = kind[1]
+    out += [(f"framed_{i}", f"subcell {i} (row-major) already framed this episode")
+            for i in range(n)]
+    out += [(f"positives_{i}", f"scout-detected positives in subcell {i} / 3, capped at 1")
+            for i in range(n)]
+    return out
 
 
 @dataclass(frozen=True)
 class CaptureNet:
-    """A validated 10-64-32-5 ReLU MLP.
+    """A validated D-64-32-5 ReLU MLP (D: the state size, from ``fc1.weight``).
 
     ``weights[i]`` has torch's ``(out, in)`` shape; ``epsilon`` is the deployment
     exploration rate ``act`` uses (and the value the ``eps`` input should carry).
@@ -66,13 +88,17 @@ class CaptureNet:
     epsilon: float = 0.0
 
     def __post_init__(self) -> None:
-        if len(self.weights) != len(_LAYER_SHAPES) or len(self.biases) != len(_LAYER_SHAPES):
+        if len(self.weights) != len(LAYER_NAMES) or len(self.biases) != len(LAYER_NAMES):
             raise PolicyError(
-                f"capture network: expected {len(_LAYER_SHAPES)} layers, "
+                f"capture network: expected {len(LAYER_NAMES)} layers, "
                 f"got {len(self.weights)} weights and {len(self.biases)} biases"
             )
+        first = np.shape(self.weights[0])
+        dim = int(first[1]) if len(first) == 2 else STATE_DIM
+        if state_kind_of_dim(dim) is None:
+            dim = STATE_DIM  # not a state size: the shape check below names fc1.weight
         weights, biases = [], []
-        layers = zip(LAYER_NAMES, _LAYER_SHAPES, self.weights, self.biases, strict=True)
+        layers = zip(LAYER_NAMES, _layer_shapes(dim), self.weights, self.biases, strict=True)
         for name, shape, w, b in layers:
             weights.append(_checked(f"{name}.weight", w, shape))
             biases.append(_checked(f"{name}.bias", b, (shape[0],)))
@@ -162,8 +188,10 @@ class CaptureNet:
         single = x.ndim == 1
         if single:
             x = x[None, :]
-        if x.ndim != 2 or x.shape[1] != STATE_DIM:
-            raise PolicyError(f"capture state must have shape (n, {STATE_DIM}), got {x.shape}")
+        if x.ndim != 2 or x.shape[1] != self.state_dim:
+            raise PolicyError(
+                f"capture state must have shape (n, {self.state_dim}), got {x.shape}"
+            )
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = x @ w.T + b  # y = x W^T + b, torch.nn.Linear
@@ -196,6 +224,15 @@ class CaptureNet:
     # -- description --------------------------------------------------------------------
 
     @property
+    def state_dim(self) -> int:
+        return int(self.weights[0].shape[1])
+
+    @property
+    def state_kind(self) -> str:
+        """``paper`` (Eq. 2) or ``seen``, from the input size."""
+        return state_kind_of_dim(self.state_dim)[0]
+
+    @property
     def n_parameters(self) -> int:
         return int(sum(w.size + b.size for w, b in zip(self.weights, self.biases, strict=True)))
 
@@ -203,7 +240,8 @@ class CaptureNet:
         """A JSON-ready description: layer sizes, activation, parameter count, actions."""
         return {
             "kind": "mlp",
-            "layers": [STATE_DIM, *HIDDEN, N_ACTIONS],
+            "layers": [self.state_dim, *HIDDEN, N_ACTIONS],
+            "state": self.state_kind,
             "activation": "relu",
             "output": "linear (one Q-value per action)",
             "weight_layout": "torch nn.Linear (out_features, in_features), float32",

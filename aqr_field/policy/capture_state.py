@@ -11,16 +11,100 @@
 - ``steps_n``: capture steps taken / step budget;
 - ``eps``: the exploration rate the network acts with.
 
+``capture.state: seen`` (SPEC, beyond the paper) appends what the drone can know, per
+capture subcell (flat ``sub_row * sub_cols + sub_col``): 1 where a frame was already
+taken this episode, then the scout map's detected positives in the subcell,
+``min(count / POSITIVE_CAP, 1)``. ``paper`` stays the 10-d state unchanged.
+
 No torch here: ``aqr-fly fly`` imports this module.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
-__all__ = ["STATE_DIM", "capture_state", "capture_state_at"]
+__all__ = [
+    "STATE_DIM",
+    "STATE_KINDS",
+    "POSITIVE_CAP",
+    "capture_state",
+    "capture_state_at",
+    "capture_state_of",
+    "seen_state",
+    "state_dim",
+    "state_kind_of_dim",
+    "subcell_counts",
+]
 
-STATE_DIM = 10
+STATE_DIM = 10  # the paper's Eq. 2
+STATE_KINDS = ("paper", "seen")
+POSITIVE_CAP = 3  # detected positives that fill a subcell's feature (one frame holds ~1-3)
+
+
+def state_dim(kind: str, sub_cols: int = 5, sub_rows: int = 5) -> int:
+    """Input size of the capture network for a state kind and capture subgrid."""
+    if kind not in STATE_KINDS:
+        raise ValueError(f"capture state {kind!r} is not one of {', '.join(STATE_KINDS)}")
+    return STATE_DIM if kind == "paper" else STATE_DIM + 2 * sub_cols * sub_rows
+
+
+def state_kind_of_dim(dim: int) -> tuple[str, int] | None:
+    """(kind, subcells) an input size can be (``seen`` on a square subgrid), or None."""
+    if dim == STATE_DIM:
+        return "paper", 0
+    n = (dim - STATE_DIM) // 2
+    side = int(round(n**0.5))
+    if dim > STATE_DIM and (dim - STATE_DIM) % 2 == 0 and side * side == n:
+        return "seen", n
+    return None
+
+
+def subcell_counts(
+    u: np.ndarray, v: np.ndarray, u_edges: tuple[float, float], v_edges: tuple[float, float],
+    sub_cols: int, sub_rows: int,
+) -> np.ndarray:
+    """``(sub_rows, sub_cols)`` counts of points (field-frame metres) per subgrid cell.
+
+    The subgrid spans ``u_edges`` x ``v_edges`` (the capture region); points outside are
+    not counted.
+    """
+    u, v = np.asarray(u, float).ravel(), np.asarray(v, float).ravel()
+    (u0, u1), (v0, v1) = u_edges, v_edges
+    col = np.floor((u - u0) / max(u1 - u0, 1e-9) * sub_cols).astype(int)
+    row = np.floor((v - v0) / max(v1 - v0, 1e-9) * sub_rows).astype(int)
+    inside = (col >= 0) & (col < sub_cols) & (row >= 0) & (row < sub_rows)
+    out = np.zeros((sub_rows, sub_cols), dtype=np.int64)
+    np.add.at(out, (row[inside], col[inside]), 1)
+    return out
+
+
+def capture_state_of(
+    kind: str, paper: np.ndarray, framed_cells: Iterable[tuple[int, int]],
+    positives: np.ndarray,
+) -> np.ndarray:
+    """The network's input of state ``kind`` from Eq. 2, the subcells framed so far
+    (``(sub_col, sub_row)`` pairs) and the ``(sub_rows, sub_cols)`` positive counts;
+    training and flight both build it here."""
+    if kind == "paper":
+        return paper
+    framed = np.zeros(np.shape(positives), bool)
+    for sub_col, sub_row in framed_cells:
+        framed[sub_row, sub_col] = True
+    return seen_state(paper, framed, positives)
+
+
+def seen_state(paper: np.ndarray, framed: np.ndarray, positives: np.ndarray) -> np.ndarray:
+    """The ``seen`` state: Eq. 2, then framed flags, then capped positive counts; float32.
+
+    ``framed`` and ``positives`` are ``(sub_rows, sub_cols)`` (bool, counts).
+    """
+    framed = np.asarray(framed, dtype=np.float32).ravel()
+    pos = np.minimum(np.asarray(positives, dtype=np.float32).ravel() / POSITIVE_CAP, 1.0)
+    if framed.shape != pos.shape:
+        raise ValueError(f"framed {framed.shape} and positives {pos.shape} differ in shape")
+    return np.concatenate([np.asarray(paper, np.float32), framed, pos]).astype(np.float32)
 
 
 def capture_state(

@@ -43,7 +43,7 @@ from aqr_field.errors import PackageError, PolicyError
 from aqr_field.mission import load_mission
 from aqr_field.policy import signing
 from aqr_field.policy.archive import read_limited, read_members
-from aqr_field.policy.capture_net import STATE_FEATURES, CaptureNet
+from aqr_field.policy.capture_net import CaptureNet, state_features
 from aqr_field.policy.qtable import ScoutQTable
 
 __all__ = [
@@ -512,10 +512,11 @@ def _manifest(
             "member": CAPTURE,
             "architecture": capture.architecture(),
             "input": {
-                "dim": len(STATE_FEATURES),
+                "state": capture.state_kind,
+                "dim": capture.state_dim,
                 "features": [
                     {"name": name, "range": [0.0, 1.0], "meaning": meaning}
-                    for name, meaning in STATE_FEATURES
+                    for name, meaning in state_features(capture.state_dim)
                 ],
                 "normalisation": "each feature pre-scaled to [0, 1]; no further "
                 "mean/std scaling inside the network",

@@ -21,7 +21,12 @@ from gymnasium import spaces
 from aqr_field.field.aqr import frame_aqr
 from aqr_field.field.camera import Box, Camera, project_plants
 from aqr_field.planning.orbit import plan_orbit
-from aqr_field.policy.capture_state import STATE_DIM, capture_state_at
+from aqr_field.policy.capture_state import (
+    capture_state_at,
+    capture_state_of,
+    state_dim,
+    subcell_counts,
+)
 from aqr_field.policy.qtable import ScoutQTable
 from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import Plantation, generate_plantation
@@ -43,6 +48,7 @@ class CaptureSettings:
     altitude_m: float = 4.0
     pitch_deg: float = -90.0
     top_k: int = 5
+    state: str = "paper"  # capture state kind (policy.capture_state.STATE_KINDS)
     aqr: bool = True
     repeat_reward: bool = False
     reward_move: float = -0.05
@@ -70,17 +76,21 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
     """Capture drone over the scout's most promising region, photographing positives.
 
     ## Description
-    ``reset(options={"plantation": p, "qtable": table})`` takes the scout's Q-table (a
-    fresh plantation and an all-zero table when not given). The region is the bounding
-    box of the table's top-K cells; the drone starts at the centre of a ``grid x grid``
-    subgrid over it, 4 m up, camera pitched ``pitch_deg`` (-90: nadir), yaw north.
+    ``reset(options={"plantation": p, "qtable": table, "detected": uv})`` takes the
+    scout's Q-table (a fresh plantation and an all-zero table when not given) and the
+    field-frame positions of the positives the scout detected (``seen`` state only).
+    The region is the bounding box of the table's top-K cells; the drone starts at the
+    centre of a ``grid x grid`` subgrid over it, 4 m up, camera pitched ``pitch_deg``
+    (-90: nadir), yaw north.
     ``epsilon`` (an attribute the trainer sets) is the last state feature.
 
     ## Action Space
     ``Discrete(5)``: 0 N, 1 S, 2 E, 3 W (one subcell), 4 CAPTURE.
 
     ## Observation Space
-    ``Box(0, 1, (10,), float32)``: Eq. 2, built by ``policy.capture_state.capture_state_at``.
+    ``Box(0, 1, (D,), float32)``: Eq. 2 (D = 10), built by
+    ``policy.capture_state.capture_state_at``; ``state="seen"`` appends the framed flags
+    and detected positives per subcell (D = 10 + 2 x 25, ``policy.capture_state.seen_state``).
 
     ## Rewards
     CAPTURE: Eq. 4 AQR of the best-framed positive not captured before this episode
@@ -105,7 +115,8 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
     ):
         self.settings = s = settings or CaptureSettings()
         self.plantation_factory = plantation_factory or generate_plantation
-        self.observation_space = spaces.Box(0.0, 1.0, (STATE_DIM,), np.float32)
+        dim = state_dim(s.state, s.grid, s.grid)
+        self.observation_space = spaces.Box(0.0, 1.0, (dim,), np.float32)
         self.action_space = spaces.Discrete(len(ACTIONS))
         self.epsilon = 0.0
         self._reach_m = _ground_reach_m(s.altitude_m, s.pitch_deg, s.camera)
@@ -125,6 +136,9 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
         self._v = v0 + (np.arange(g) + 0.5) * (v1 - v0) / g
         self._scout_col = np.minimum((self._u / p.width_m * q.cols).astype(int), q.cols - 1)
         self._scout_row = np.minimum((self._v / p.length_m * q.rows).astype(int), q.rows - 1)
+        detected = np.asarray(options.get("detected", np.zeros((0, 2))), float).reshape(-1, 2)
+        self._positives = subcell_counts(detected[:, 0], detected[:, 1], (u0, u1), (v0, v1),
+                                         g, g)
         self.sub_col = self.sub_row = g // 2
         self.steps = 0
         self.captured: set[int] = set()
@@ -142,11 +156,12 @@ class CaptureEnv(gym.Env[np.ndarray, np.int64]):
     def _obs(self) -> np.ndarray:
         s, q = self.settings, self.qtable
         col, row = int(self._scout_col[self.sub_col]), int(self._scout_row[self.sub_row])
-        return capture_state_at(
+        paper = capture_state_at(
             self.sub_col, self.sub_row, col, row, q.neighbour_max_q(col, row), self.steps,
             sub_cols=s.grid, sub_rows=s.grid, cols=q.cols, rows=q.rows, max_steps=s.steps,
             eps=self.epsilon,
         )
+        return capture_state_of(s.state, paper, self._frames, self._positives)
 
     def _info(self) -> dict:
         return {**self.info, "positives_framed": len(self.captured)}

@@ -107,6 +107,9 @@ class TrainConfig(BaseModel):
     capture_repeat_reward: bool = False
     """Pay Eq. 4 for every positive frame, also of plants already photographed (the paper's
     literal reading; it rewards re-photographing one plant). Default: once per plant."""
+    capture_state: Literal["paper", "seen"] = "paper"
+    """Capture DQN input: the paper's 10-d Eq. 2, or ``seen`` (SPEC): Eq. 2 plus, per
+    subcell, whether it was already framed and the scout's detected positives in it."""
     double_dqn: bool = True
     """Double DQN targets (online argmax, target evaluation); false = Eq. 3 as printed."""
     top_k: int = Field(5, ge=1)

@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
+from aqr_field.policy.capture_state import state_dim
 from aqr_field.policy.qtable import ScoutQTable
 from aqr_field.training.baselines import capture_spiral
 from aqr_field.training.capture_env import CAPTURE, CaptureEnv, CaptureSettings
@@ -91,6 +92,7 @@ def capture_settings(config: TrainConfig) -> CaptureSettings:
         altitude_m=config.capture_altitude_m,
         pitch_deg=config.capture_pitch_deg,
         top_k=config.top_k,
+        state=config.capture_state,
         aqr=config.aqr,
         repeat_reward=config.capture_repeat_reward,
         reward_move=config.capture_reward_move,
@@ -167,6 +169,12 @@ def train_scout(
     return ScoutQTable(learner.q, config.grid_cols, config.grid_rows, meta)
 
 
+def scout_detections(env: ScoutEnv, plantation: Plantation) -> np.ndarray:
+    """(n, 2) field-frame positions of the positives the scout's episode detected."""
+    idx = np.flatnonzero(plantation.positive)[env.detected]
+    return np.column_stack([plantation.x_m[idx], plantation.y_m[idx]])
+
+
 def train(
     config: TrainConfig,
     *,
@@ -200,7 +208,10 @@ def train(
             # -- coordinator -> capture drone over the top-K region -----------------------
             eps_c = capture_epsilon(config, episode - 1) if dqn else 1.0
             capture_env.epsilon = eps_c
-            c, cinfo = capture_env.reset(options={"plantation": plantation, "qtable": table})
+            c, cinfo = capture_env.reset(options={
+                "plantation": plantation, "qtable": table,
+                "detected": scout_detections(scout_env, plantation),
+            })
             states, actions, rewards, nexts, r_in_online = [], [], [], [], []
             for t in range(config.capture_steps):
                 if dqn:
@@ -266,11 +277,14 @@ def _make_dqn(config: TrainConfig):
 
     torch.set_num_threads(config.torch_threads)
     torch.manual_seed(config.seed)
+    dim = state_dim(config.capture_state, config.capture_grid, config.capture_grid)
     return CaptureDQN(
+        state_dim=dim,
         gamma=config.dqn_gamma, lr=config.dqn_lr, batch=config.dqn_batch,
         buffer=config.dqn_buffer, learning_starts=config.dqn_learning_starts,
         updates=config.dqn_updates, double_dqn=config.double_dqn,
-        curiosity=Curiosity(config.icm_lr) if config.icm else None, beta=config.icm_beta,
+        curiosity=Curiosity(config.icm_lr, state_dim=dim) if config.icm else None,
+        beta=config.icm_beta,
         seed=config.seed,
     )
 
