@@ -19,7 +19,8 @@ from rich.table import Table
 from aqr_field.cli.argtypes import whole_number
 from aqr_field.errors import ConfigError
 from aqr_field.mission import load_mission
-from aqr_field.training.config import TrainConfig, load_config
+from aqr_field.training.config import TrainConfig, load_config, mission_overrides
+from aqr_field.training.field_history import history_foci, history_grid
 from aqr_field.training.metrics import final_metrics
 from aqr_field.training.plots import plot_learning_curves, plot_qtable_heatmap
 from aqr_field.training.run import plantation_factory, train
@@ -43,6 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="YAML or JSON of TrainConfig hyperparameters (unknown keys refused)")
     p.add_argument("--mission", metavar="MISSION.yaml",
                    help="train on this mission's field size, grids, altitudes and budgets")
+    p.add_argument("--history", nargs="+", metavar="RUN_DIR",
+                   help="field memory: draw the training plantations' disease foci from "
+                   "these flights' detections.geojson (their field from their mission.yaml "
+                   "unless --mission)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -59,34 +64,10 @@ def command_line(args: argparse.Namespace) -> str:
         value = getattr(args, flag)
         if value is not None:
             words += [f"--{flag}", str(value)]
+    if args.history:
+        words += ["--history", *map(str, args.history)]
     words += [f"--{flag}" for flag in ("force", "quiet") if getattr(args, flag)]
     return shlex.join(words)
-
-
-def _mission_overrides(mission) -> dict:
-    """The training-relevant parts of a mission: field, grids, altitudes, budgets."""
-
-    grid = mission.grid_map()
-    if mission.capture_grid.cols != mission.capture_grid.rows:
-        raise ConfigError(
-            f"capture_grid: training needs a square capture grid, got "
-            f"{mission.capture_grid.cols}x{mission.capture_grid.rows}"
-        )
-    return {
-        "field_width_m": float(grid.width_m),
-        "field_length_m": float(grid.length_m),
-        "grid_cols": grid.cols,
-        "grid_rows": grid.rows,
-        "capture_grid": mission.capture_grid.cols,
-        "capture_altitude_m": mission.altitudes.capture_m,
-        "orbit_passes_m": tuple(mission.altitudes.orbit_passes_m),
-        "scout_steps": mission.scout.steps,
-        "capture_steps": mission.capture.steps,
-        "top_k": mission.capture.top_k,
-        "orbit_radius_m": mission.orbit.radius_m,
-        "orbit_azimuths": mission.orbit.azimuths,
-        "min_clearance_m": mission.safety.min_clearance_m,
-    }
 
 
 def _factory(config, mission, base_dir):
@@ -122,7 +103,13 @@ def run(args: argparse.Namespace) -> int:
     if args.mission:
 
         mission = load_mission(args.mission)
-        overrides.update(_mission_overrides(mission))
+        overrides.update(mission_overrides(mission))
+    if args.history:
+        grid = mission.grid_map() if mission else history_grid(args.history)
+        if mission is None:  # train on the field the flights flew
+            flown = load_mission(Path(args.history[0]) / "mission.yaml")
+            overrides.update(mission_overrides(flown))
+        overrides["foci"] = history_foci(args.history, grid)
     if args.episodes is not None:
         overrides["episodes"] = args.episodes
     if args.seed is not None:

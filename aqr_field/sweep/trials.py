@@ -3,10 +3,11 @@
 - ``train``: ``aqr-fly train``'s own command (parameters: ``TrainConfig`` keys, plus
   ``mission`` and ``history``), run folder ``run/``; metrics: ``metrics.json``'s scalars
   and, per Table II window (``early``, ``converged``), the means of the episode columns.
-- ``eval``: a scout table trained scout-only (``TrainConfig`` keys, ``history``), flown by
-  every route over ``held_out`` fresh fields drawn with ``field_foci`` (default: the
-  config's foci); metrics: detection AUDC per route and the top-K region's share of the
-  positives (``aqr_field.training.route_eval``); ``detection_curves.csv``.
+- ``eval``: a scout table trained scout-only (``TrainConfig`` keys; ``prior`` fresh,
+  oracle or history with ``history`` run folders; ``mission``), flown by every route over
+  ``held_out`` fresh fields drawn around the true ``field_foci``; metrics: detection AUDC
+  per route and where the top-K prior points (``aqr_field.training.route_eval``);
+  ``detection_curves.csv``.
 - ``fly``: ``aqr-fly rehearse MISSION`` (parameters: ``mission``, ``seed``, ``wind``,
   ``gps_sigma``, ``route``, ``fault``, ``image_size``, ``no_images``), run folder ``run/``;
   metrics: ``summary.json``'s numbers, flattened (``vehicles.scout.distance_m``).
@@ -42,7 +43,7 @@ _NOT_METRICS = {"seconds", "episodes_per_second", "seed", "episodes", "interrupt
                 "wall_time_s", "sim_wall_ratio"}
 _PATH_KEYS = ("mission", "history", "plant_map")
 _TRAIN_EXTRA = ("mission", "history")
-_EVAL_EXTRA = ("history", "held_out", "field_foci")
+_EVAL_EXTRA = ("prior", "history", "mission", "held_out", "field_foci")
 _FLY_KEYS = ("mission", "seed", "wind", "gps_sigma", "route", "fault", "image_size",
              "no_images", "backend")
 
@@ -148,10 +149,10 @@ def run_eval(params: dict[str, Any], folder: Path) -> dict[str, float]:
     from aqr_field.training.route_eval import evaluate_scout
 
     config = _config(params, _EVAL_EXTRA)
-    foci = params.get("field_foci")
     metrics, curves = evaluate_scout(
-        config, history=params.get("history") or [], held_out=int(params.get("held_out", 20)),
-        field_foci=None if foci is None else [tuple(f) for f in foci],
+        config, prior=params.get("prior", "fresh"), history=params.get("history") or [],
+        mission=params.get("mission"), held_out=int(params.get("held_out", 20)),
+        field_foci=[tuple(f) for f in params.get("field_foci") or []],
     )
     names = list(curves)
     lines = ["step," + ",".join(names)]

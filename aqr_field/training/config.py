@@ -16,7 +16,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from aqr_field.errors import ConfigError
 
-__all__ = ["TrainConfig", "load_config", "ABLATIONS", "PAPER_LITERAL", "SPIRAL_BASELINE"]
+__all__ = [
+    "TrainConfig",
+    "load_config",
+    "mission_overrides",
+    "ABLATIONS",
+    "PAPER_LITERAL",
+    "SPIRAL_BASELINE",
+]
 
 
 class TrainConfig(BaseModel):
@@ -237,3 +244,28 @@ def load_config(path: str | Path) -> TrainConfig:
         kind = "JSON" if path.suffix == ".json" else "YAML"
         raise ConfigError(f"{path}: not valid {kind} ({msg})") from None
     return _validated({} if data is None else data, str(path))
+
+
+def mission_overrides(mission) -> dict:
+    """The training-relevant parts of a mission: field, grids, altitudes, budgets."""
+    grid = mission.grid_map()
+    if mission.capture_grid.cols != mission.capture_grid.rows:
+        raise ConfigError(
+            f"capture_grid: training needs a square capture grid, got "
+            f"{mission.capture_grid.cols}x{mission.capture_grid.rows}"
+        )
+    return {
+        "field_width_m": float(grid.width_m),
+        "field_length_m": float(grid.length_m),
+        "grid_cols": grid.cols,
+        "grid_rows": grid.rows,
+        "capture_grid": mission.capture_grid.cols,
+        "capture_altitude_m": mission.altitudes.capture_m,
+        "orbit_passes_m": tuple(mission.altitudes.orbit_passes_m),
+        "scout_steps": mission.scout.steps,
+        "capture_steps": mission.capture.steps,
+        "top_k": mission.capture.top_k,
+        "orbit_radius_m": mission.orbit.radius_m,
+        "orbit_azimuths": mission.orbit.azimuths,
+        "min_clearance_m": mission.safety.min_clearance_m,
+    }
