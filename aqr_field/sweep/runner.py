@@ -97,7 +97,9 @@ def run_sweep(
                 ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
                          runtime_env=env)
         try:
-            task = ray.remote(num_cpus=spec.cpus_per_trial, max_retries=0)(_timed_trial)
+            # a worker killed under it (Ray's OOM killer on a shared machine) is retried;
+            # a trial's own error is not
+            task = ray.remote(num_cpus=spec.cpus_per_trial, max_retries=3)(_timed_trial)
             pending = {
                 task.remote(spec.kind, t.params, str((out / t.id).resolve()),
                             str(Path(base_dir).resolve())): t
@@ -111,6 +113,10 @@ def run_sweep(
                 except ray.exceptions.RayTaskError as err:
                     cause = err.as_instanceof_cause()
                     raise ConfigError(f"trial {trial.id} failed: {cause}".splitlines()[0]) from None
+                except ray.exceptions.RayError as err:  # the worker died (OOM, node lost)
+                    reason = str(err).splitlines()[0]
+                    raise ConfigError(f"trial {trial.id}: its Ray worker died ({reason}); "
+                                      "rerun the sweep to resume") from None
                 doc = {"trial": trial.id, "labels": trial.labels, "params": trial.params,
                        "metrics": metrics, "seconds": round(seconds, 2)}
                 (out / trial.id).mkdir(parents=True, exist_ok=True)
