@@ -11,8 +11,9 @@
 - ``fly``: ``aqr-fly rehearse MISSION`` (parameters: ``mission``, ``seed``, ``wind``,
   ``gps_sigma``, ``route``, ``fault``, ``image_size``, ``no_images``), run folder ``run/``;
   metrics: ``summary.json``'s numbers, flattened (``vehicles.scout.distance_m``).
-- ``detector-train``: ``aqr-fly detector train`` then ``detector eval`` when that command
-  exists in this installation.
+- ``detector-train``: ``aqr-fly detector train DATASET`` (parameters: ``dataset``,
+  ``epochs``, ``imgsz``, ``seed``, ``batch``), model and run folder in the trial folder; metrics: mAP@0.5 (``ap50``), mAP@0.5:0.95 (``ap50_95``),
+  precision, recall and per-class AP on the dataset's val split.
 
 Paths in parameters are relative to the sweep file's folder. Every kind runs in the
 calling process: the runner makes each one a Ray task.
@@ -41,9 +42,10 @@ EPISODE_METRICS = ("detection_rate", "mean_aqr", "dataset_yield", "orbits",
 # run facts, not outcomes (wall time lives in the trial's own "seconds")
 _NOT_METRICS = {"seconds", "episodes_per_second", "seed", "episodes", "interrupted",
                 "wall_time_s", "sim_wall_ratio"}
-_PATH_KEYS = ("mission", "history", "plant_map")
+_PATH_KEYS = ("mission", "history", "plant_map", "dataset")
 _TRAIN_EXTRA = ("mission", "history")
 _EVAL_EXTRA = ("prior", "history", "mission", "held_out", "field_foci")
+_DETECTOR_KEYS = ("dataset", "epochs", "imgsz", "seed", "batch")
 _FLY_KEYS = ("mission", "seed", "wind", "gps_sigma", "route", "fault", "image_size",
              "no_images", "backend")
 
@@ -80,6 +82,12 @@ def check_params(kind: str, params: dict[str, Any]) -> None:
             raise ConfigError("fly: parameter 'mission' is required")
     elif kind == "detector-train":
         _detector_commands()
+        unknown = sorted(set(params) - set(_DETECTOR_KEYS))
+        if unknown:
+            raise ConfigError(f"unknown detector-train parameter {unknown[0]!r} "
+                              f"(detector-train takes {', '.join(_DETECTOR_KEYS)})")
+        if "dataset" not in params:
+            raise ConfigError("detector-train: parameter 'dataset' is required")
 
 
 def _cli(argv: list[str]) -> int:
@@ -187,8 +195,31 @@ def _detector_commands() -> None:
 
 
 def run_detector_train(params: dict[str, Any], folder: Path) -> dict[str, float]:
-    _detector_commands()
-    raise ConfigError("detector-train: not wired to 'aqr-fly detector' yet")
+    """``aqr-fly detector train DATASET`` (its best-val epoch exported), scored on the
+    dataset's val split by ``detector eval``'s own scorer."""
+    model, run = folder / "model.onnx", folder / "run"
+    argv = ["detector", "train", params["dataset"], "--out", str(model), "--run-dir", str(run),
+            "--quiet", "--force"]
+    for key in ("epochs", "imgsz", "seed", "batch"):
+        if params.get(key) is not None:
+            argv += [f"--{key}", str(params[key])]
+    _cli(argv)
+    metrics = json.loads((run / "metrics.json").read_text(encoding="utf-8"))
+    config = json.loads((run / "config.json").read_text(encoding="utf-8"))
+    scores = next(iter(metrics.get("val", {}).values()), None)
+    if scores is None:
+        raise ConfigError(f"detector-train: {params['dataset']} has no val split to score")
+    out = {"train_frames": float(config["train_frames"]),
+           "val_frames": float(config["val_frames"]),
+           "best_epoch": float(metrics["best_epoch"])}
+    overall = scores["overall"]
+    for key in ("ap50", "ap50_95", "precision", "recall"):
+        if overall.get(key) is not None:
+            out[key] = float(overall[key])
+    for name, row in scores.get("classes", {}).items():
+        if row.get("ap50") is not None:
+            out[f"ap50_{name}"] = float(row["ap50"])
+    return out
 
 
 TRIAL_RUNNERS: dict[str, Callable[[dict[str, Any], Path], dict[str, float]]] = {
