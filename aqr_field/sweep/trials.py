@@ -12,8 +12,9 @@
   ``gps_sigma``, ``route``, ``fault``, ``image_size``, ``no_images``), run folder ``run/``;
   metrics: ``summary.json``'s numbers, flattened (``vehicles.scout.distance_m``).
 - ``detector-train``: ``aqr-fly detector train DATASET`` (parameters: ``dataset``,
-  ``epochs``, ``imgsz``, ``seed``, ``batch``), model and run folder in the trial folder; metrics: mAP@0.5 (``ap50``), mAP@0.5:0.95 (``ap50_95``),
-  precision, recall and per-class AP on the dataset's val split.
+  ``epochs``, ``imgsz``, ``seed``, ``batch``), model and run folder in the trial folder;
+  metrics: mAP@0.5 (``ap50``), mAP@0.5:0.95 (``ap50_95``), precision, recall and
+  per-class AP on the dataset's val split.
 
 Paths in parameters are relative to the sweep file's folder. Every kind runs in the
 calling process: the runner makes each one a Ray task.
