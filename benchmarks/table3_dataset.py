@@ -1,0 +1,84 @@
+"""Table III, step 2: one dataset from the flights, split by field, curated Q1-Q4 / full / random.
+
+Reads the ``table3_flights`` sweep's run folders (``<sweep>/seed=N/run/dataset``): every
+frame of a field with seed < ``--val-from`` goes to train, every frame of the others to
+val (held-out fields: no field in both). Writes ``OUT/pool`` and, through
+``aqr_field.dataset.curate``, ``OUT/q1 .. q4, full, random`` (each with the pool's whole
+val split), and prints how saturated the pool's AQR is.
+
+    python benchmarks/table3_dataset.py runs/sweeps/table3_flights --out runs/table3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from aqr_field.atomic_io import write_atomic
+from aqr_field.dataset.curate import CURATED_SPLITS, curate
+from aqr_field.dataset.layout import (
+    DATA_YAML,
+    INDEX,
+    data_yaml_document,
+    read_data_yaml,
+    read_index,
+)
+
+
+def build_pool(flights: Path, out: Path, val_from: int) -> dict[str, int]:
+    counts = {"train": 0, "val": 0}
+    lines, names = [], None
+    for kind in ("images", "labels"):
+        for split in counts:
+            (out / kind / split).mkdir(parents=True, exist_ok=True)
+    for trial in sorted(flights.glob("seed=*")):
+        seed = int(trial.name.split("=", 1)[1])
+        src = trial / "run" / "dataset"
+        names = names or read_data_yaml(src).get("names")
+        split = "val" if seed >= val_from else "train"
+        for r in read_index(src):
+            if r.get("image") is None:
+                continue
+            fid = f"f{seed:03d}-{r['frame_id']}"
+            image = f"images/{split}/{fid}{Path(r['image']).suffix}"
+            label = f"labels/{split}/{fid}.txt"
+            shutil.copyfile(src / r["image"], out / image)
+            shutil.copyfile(src / r["label"], out / label)
+            rec = {**r, "frame_id": fid, "split": split, "split_by": "caller", "image": image,
+                   "label": label, "field_seed": seed}
+            lines.append(json.dumps(rec, separators=(",", ":")) + "\n")
+            counts[split] += 1
+    write_atomic(out / INDEX, "".join(lines).encode())
+    doc = data_yaml_document(out, {int(k): v for k, v in dict(names).items()})
+    write_atomic(out / DATA_YAML, yaml.safe_dump(doc, sort_keys=False).encode())
+    return counts
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("flights", help="the table3_flights sweep folder")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--val-from", type=int, default=100, help="fields with this seed or more: val")
+    args = ap.parse_args()
+    out = Path(args.out)
+    if out.exists():
+        raise SystemExit(f"--out {out} exists; choose a new folder")
+    counts = build_pool(Path(args.flights), out / "pool", args.val_from)
+    print(f"pool: {counts['train']} train frames, {counts['val']} val frames")
+    records = read_index(out / "pool")
+    aqr = np.array([r["aqr"] for r in records if r["split"] == "train" and r["aqr"] > 0])
+    print(f"positive train frames: {aqr.size}; AQR >= 3.75: {np.mean(aqr >= 3.75):.0%}; "
+          f"quartile edges {np.round(np.quantile(aqr, [0, .25, .5, .75, 1]), 3).tolist()}")
+    for split in CURATED_SPLITS:
+        s = curate(out / "pool", out / split, split, seed=0)
+        print(f"{split}: {s['train_frames']} train frames, AQR {s['aqr_min']:.3f}-"
+              f"{s['aqr_max']:.3f} (mean {s['aqr_mean']:.3f}), {s['val_frames']} val frames")
+
+
+if __name__ == "__main__":
+    main()
