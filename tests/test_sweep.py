@@ -99,6 +99,9 @@ def test_tiny_sweep_runs_every_trial_and_resumes_only_the_unfinished(tmp_path, l
         ({"params": {"episodes": 0}}, "trial arm=random,seed=0: config: episodes:"),
         ({"params": {"alpah": 0.1}}, "unknown key 'alpah'"),
         ({"report": {"group_by": ["colour"]}}, "'colour' is not an axis"),
+        ({"kind": "detector-train", "params": {}}, "parameter 'dataset' is required"),
+        ({"kind": "fly", "params": {"mission": "m.yaml", "wind_speed": 3}},
+         "unknown fly parameter 'wind_speed'"),
     ],
 )
 def test_bad_sweep_files_are_one_line_errors(tmp_path, capsys, change, message):
