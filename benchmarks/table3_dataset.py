@@ -4,7 +4,8 @@ Reads the ``table3_flights`` sweep's run folders (``<sweep>/seed=N/run/dataset``
 frame of a field with seed < ``--val-from`` goes to train, every frame of the others to
 val (held-out fields: no field in both). Writes ``OUT/pool`` and, through
 ``aqr_field.dataset.curate``, ``OUT/q1 .. q4, full, random`` (each with the pool's whole
-val split), and prints how saturated the pool's AQR is.
+val split), and prints how saturated the pool's AQR is. ``OUT/q4ns`` is Q4 ranked by the
+non-saturating variant (``aqr_score_unsaturated``; Full and Random do not depend on it).
 
     python benchmarks/table3_dataset.py runs/sweeps/table3_flights --out runs/table3
 """
@@ -28,6 +29,7 @@ from aqr_field.dataset.layout import (
     read_data_yaml,
     read_index,
 )
+from aqr_field.field.aqr import aqr_score_unsaturated
 
 
 def build_pool(flights: Path, out: Path, val_from: int) -> dict[str, int]:
@@ -74,10 +76,25 @@ def main() -> None:
     aqr = np.array([r["aqr"] for r in records if r["split"] == "train" and r["aqr"] > 0])
     print(f"positive train frames: {aqr.size}; AQR >= 3.75: {np.mean(aqr >= 3.75):.0%}; "
           f"quartile edges {np.round(np.quantile(aqr, [0, .25, .5, .75, 1]), 3).tolist()}")
-    for split in CURATED_SPLITS:
-        s = curate(out / "pool", out / split, split, seed=0)
-        print(f"{split}: {s['train_frames']} train frames, AQR {s['aqr_min']:.3f}-"
+    splits = [(split, out / "pool", split) for split in CURATED_SPLITS]
+    splits.append(("q4", unsaturated_pool(out / "pool", out / "pool-ns"), "q4ns"))
+    for split, pool, name in splits:
+        s = curate(pool, out / name, split, seed=0)
+        print(f"{name}: {s['train_frames']} train frames, AQR {s['aqr_min']:.3f}-"
               f"{s['aqr_max']:.3f} (mean {s['aqr_mean']:.3f}), {s['val_frames']} val frames")
+
+
+def unsaturated_pool(pool: Path, out: Path) -> Path:
+    """The pool with each frame's AQR re-scored by the non-saturating variant (same files)."""
+    shutil.copytree(pool, out)
+    lines = []
+    for r in read_index(out):
+        pos = [b for b in r.get("boxes") or [] if int(b[0]) in (1, 2)]
+        score = max((aqr_score_unsaturated(*b[1:5]) for b in pos), default=0.0)
+        lines.append(json.dumps({**r, "aqr": float(score), "aqr_eq4": r["aqr"]},
+                                separators=(",", ":")) + "\n")
+    write_atomic(out / INDEX, "".join(lines).encode())
+    return out
 
 
 if __name__ == "__main__":

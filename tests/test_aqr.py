@@ -91,3 +91,14 @@ def test_frame_aqr_of_a_projected_nadir_frame():
     expected = 1 + 2 * min(side * side / (1920 * 1080) / 0.04, 1) + 1
     assert frame_aqr(boxes) == pytest.approx(expected)
     assert len(boxes) == 2 and not boxes[1].positive
+
+
+def test_unsaturated_variant_peaks_at_the_reference_area():
+    from aqr_field.field.aqr import aqr_score, aqr_score_unsaturated
+
+    # below A_ref (4 % of the image) it is Eq. 4; a centred A_ref box scores 4 in both
+    for w in (0.05, 0.1, 0.15, 0.2):
+        assert aqr_score_unsaturated(0.5, 0.5, w, w) == pytest.approx(aqr_score(0.5, 0.5, w, w))
+    # a canopy filling 81 % of the frame: Eq. 4 still 4.0; the variant 1 + 2 sqrt(0.04/0.81) + 1
+    assert aqr_score(0.5, 0.5, 0.9, 0.9) == 4.0
+    assert aqr_score_unsaturated(0.5, 0.5, 0.9, 0.9) == pytest.approx(2 + 2 * (0.04 / 0.81) ** 0.5)

@@ -88,6 +88,13 @@ def test_tiny_sweep_runs_every_trial_and_resumes_only_the_unfinished(tmp_path, l
     assert (out / ids[2] / "run" / "episodes.csv").read_text().startswith("episode,")
     assert [r.trial.id for r in results] == ids
 
+    # --report-only tables what is finished and starts nothing
+    (out / ids[0] / RESULT_FILE).unlink()
+    assert main(["sweep", path, "--out", str(out), "--report-only"]) == 0
+    with open(out / "trials.csv", newline="") as fh:
+        assert [r["trial"] for r in csv.DictReader(fh)] == ids[1:]
+    assert not (out / ids[0] / RESULT_FILE).exists()
+
 
 @pytest.mark.parametrize(
     ("change", "message"),

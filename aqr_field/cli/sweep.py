@@ -11,6 +11,7 @@ from pathlib import Path
 from rich.console import Console
 
 from aqr_field.cli.argtypes import whole_number
+from aqr_field.errors import ConfigError
 from aqr_field.sweep.results import write_plots, write_tables
 from aqr_field.sweep.runner import TrialResult, run_sweep
 from aqr_field.sweep.spec import load_sweep
@@ -31,6 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="a running Ray cluster (ray://HOST:10001 or auto); default: local Ray")
     p.add_argument("--cpus", type=whole_number(1), default=1, metavar="N",
                    help="local Ray: cores to use (default 1)")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: tables and plots of the trials already finished")
     p.set_defaults(func=run)
 
 
@@ -47,7 +50,9 @@ def run(args: argparse.Namespace) -> int:
         seen.append(r)
 
     results = run_sweep(spec, out, Path(args.sweep).parent, address=args.address,
-                        num_cpus=args.cpus, on_result=on_result)
+                        num_cpus=args.cpus, on_result=on_result, run=not args.report_only)
+    if not results:
+        raise ConfigError(f"{out}: no finished trial to report")
     text = write_tables(spec, results, out)
     plots = write_plots(spec, results, out)
     print(text)

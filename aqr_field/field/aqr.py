@@ -12,6 +12,13 @@ paper's "coverage fraction": its own arithmetic (Sec. IV) solves a mean score of
 ``d_c = 0.23`` to ``coverage = (2.54 - 1 - (1 - 0.23)) / 2 = 0.385``, i.e. a box covering
 ``0.385 * 0.04 = 1.54 %`` of the image. A frame's AQR is its best positive box's, and 0
 when no positive is in view (SPEC: that is how the paper's early mean of 1.21 is possible).
+
+Eq. 4 saturates: every centred box of at least A_ref scores 4.0, so orbit frames at
+1.2 m, where one canopy fills the frame, all tie at the top and curation has nothing to
+rank. ``aqr_score_unsaturated`` is a documented variant (not the paper's, used only to
+test whether saturation decides Table III): the coverage term peaks at A_ref and falls
+as ``sqrt(A_ref / area)`` beyond it, ``fill = min(area / A_ref, sqrt(A_ref / area))``,
+so a plant that overflows the frame scores less than one framed whole.
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
-__all__ = ["AQR_MAX", "REFERENCE_AREA_FRAC", "aqr_score", "frame_aqr"]
+__all__ = ["AQR_MAX", "REFERENCE_AREA_FRAC", "aqr_score", "aqr_score_unsaturated", "frame_aqr"]
 
 REFERENCE_AREA_FRAC = 0.04  # A_ref / (W * H): the area of a well-framed plant
 AQR_MAX = 4.0  # a centred box covering at least A_ref
@@ -59,6 +66,16 @@ def aqr_score(cx, cy, w, h):
     # d_c: a centre outside the image (which a clipped box cannot have) still scores >= 1
     d_c = np.minimum(np.hypot(cx - 0.5, cy - 0.5) / _HALF_DIAGONAL, 1.0)
     score = 1.0 + 2.0 * coverage + (1.0 - d_c)
+    return float(score) if score.ndim == 0 else score
+
+
+def aqr_score_unsaturated(cx, cy, w, h):
+    """The non-saturating variant (module docstring): Eq. 4 with ``fill`` for coverage."""
+    cx, cy, w, h = (np.asarray(a, dtype=float) for a in (cx, cy, w, h))
+    ratio = np.maximum(w * h, 1e-12) / REFERENCE_AREA_FRAC
+    fill = np.minimum(ratio, np.sqrt(1.0 / ratio))
+    d_c = np.minimum(np.hypot(cx - 0.5, cy - 0.5) / _HALF_DIAGONAL, 1.0)
+    score = 1.0 + 2.0 * fill + (1.0 - d_c)
     return float(score) if score.ndim == 0 else score
 
 

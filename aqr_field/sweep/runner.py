@@ -61,8 +61,12 @@ def run_sweep(
     address: str | None = None,
     num_cpus: int = 1,
     on_result: Callable[[TrialResult], None] | None = None,
+    run: bool = True,
 ) -> list[TrialResult]:
-    """Every trial of ``spec`` finished under ``out/<trial id>/``; results in grid order."""
+    """Every trial of ``spec`` finished under ``out/<trial id>/``; results in grid order.
+
+    ``run=False`` starts nothing and returns the trials an earlier run finished.
+    """
     out = Path(out)
     trials = spec.trials()
     for trial in trials:
@@ -84,9 +88,11 @@ def run_sweep(
             done[trial.id] = TrialResult(trial, doc["metrics"], doc.get("seconds", 0.0), True)
             if on_result:
                 on_result(done[trial.id])
-        else:
+        elif run:
             shutil.rmtree(out / trial.id, ignore_errors=True)
             todo.append(trial)
+    if not run:
+        return [done[t.id] for t in trials if t.id in done]
     if todo:
         started_here = not ray.is_initialized()
         if started_here:
