@@ -15,6 +15,7 @@ grid:
     q4: {dataset: ../runs/table3/q4}
     full: {dataset: ../runs/table3/full}
     random: {dataset: ../runs/table3/random}
+    q4ns: {dataset: ../runs/table3/q4ns}    # Q4 ranked by the non-saturating AQR variant
     q1: {dataset: ../runs/table3/q1}
     q2: {dataset: ../runs/table3/q2}
     q3: {dataset: ../runs/table3/q3}
