@@ -3,24 +3,23 @@
 #   nice aqr-fly sweep sweeps/table3_flights.yaml --out runs/sweeps/table3_flights
 #   python benchmarks/table3_dataset.py runs/sweeps/table3_flights --out runs/table3
 #   nice aqr-fly sweep sweeps/table3.yaml --out runs/sweeps/table3
-# Small epochs (CPU, a shared machine): the comparison, not a good detector.
+# Small epochs and inputs (CPU, a shared machine): the comparison, not a good detector.
+# Q1-Q3: sweeps/table3_quartiles.yaml.
 name: table3
 kind: detector-train
 params:
-  epochs: 4
-  imgsz: 320
+  epochs: 3
+  imgsz: 192
   batch: 16
 grid:
+  seed: [0, 1, 2]
   split:
     q4: {dataset: ../runs/table3/q4}
     full: {dataset: ../runs/table3/full}
     random: {dataset: ../runs/table3/random}
     q4ns: {dataset: ../runs/table3/q4ns}    # Q4 ranked by the non-saturating AQR variant
-    q1: {dataset: ../runs/table3/q1}
-    q2: {dataset: ../runs/table3/q2}
-    q3: {dataset: ../runs/table3/q3}
-  seed: [0, 1, 2]
 report:
+  group_by: [split]
   baseline: full
   metrics: [ap50, ap50_95, ap50_diseased, ap50_dead, precision, recall, train_frames,
             best_epoch]
