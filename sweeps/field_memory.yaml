@@ -30,7 +30,9 @@ report:
             audc_value-coverage, audc_lawnmower, audc_ratio_value-coverage,
             detection_value-coverage]
   plots:
-    - {kind: curve, file: detection_curves.csv, column: value-coverage,
+    - {kind: curve, file: detection_curves.csv, column: value-coverage, xlabel: scout step,
        title: "value-coverage route: detected fraction vs scout step"}
+    - {kind: curve, file: detection_curves.csv, column: lawnmower, xlabel: scout step,
+       title: "lawnmower: detected fraction vs scout step (the same fields)"}
     - {kind: bar, metric: prior_positive_share}
     - {kind: bar, metric: audc_ratio_value-coverage}

@@ -157,7 +157,7 @@ def _plot(spec: SweepSpec, plot: PlotSpec, gs: list[Group], out: Path) -> Path:
             n = min(c.size for c in curves)
             mean = _rolling(np.mean([c[:n] for c in curves], axis=0), plot.window)
             ax.plot(np.arange(mean.size) + plot.window, mean, label=g.label)
-        ax.set_xlabel(Path(plot.file).stem.replace("_", " ") + " row")
+        ax.set_xlabel(plot.xlabel or ("episode" if plot.file == "episodes.csv" else "row"))
         ax.set_ylabel(plot.column + (f" ({plot.window}-row mean)" if plot.window > 1 else ""))
         ax.legend(fontsize=8)
         name = f"curve_{Path(plot.file).stem}_{plot.column}"

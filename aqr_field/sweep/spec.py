@@ -58,6 +58,8 @@ class PlotSpec(BaseModel):
     window: int = Field(1, ge=1)
     """curve: rolling-mean window, rows."""
     title: str | None = None
+    xlabel: str | None = None
+    """curve: the x axis's name (default: "episode" for episodes.csv, else "row")."""
 
 
 class ReportSpec(BaseModel):
