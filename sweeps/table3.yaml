@@ -8,9 +8,9 @@
 name: table3
 kind: detector-train
 params:
-  epochs: 3
-  imgsz: 192
-  batch: 16
+  epochs: 4
+  imgsz: 128
+  batch: 4       # the trainer warms up over 100 steps: small batches give the steps
 grid:
   seed: [0, 1, 2]
   split:

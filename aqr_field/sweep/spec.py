@@ -17,6 +17,7 @@
       plots:
         - {kind: bar, metric: converged_mean_aqr}
         - {kind: curve, file: episodes.csv, column: mean_aqr, window: 50}
+    cpus_per_trial: 1           # Ray CPUs each trial asks for
 
 A trial's id names its axis values (``arm=+AQR,seed=0``), which is also its folder's
 name, so a rerun finds the trials it already finished.
