@@ -112,3 +112,25 @@ def test_history_without_a_flight_folder_is_one_line_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "no mission.yaml" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "t").exists()
+
+
+def test_prior_metrics_count_positives_in_the_top_cells():
+    from aqr_field.policy.qtable import ScoutQTable
+    from aqr_field.training.route_eval import prior_metrics
+    from sim_backend.plantation import generate_plantation
+
+    p = generate_plantation(3)  # 105 m x 75 m: cells 10.5 m x 7.5 m
+    values = np.zeros((100, 5))
+    top = [(0, 0), (1, 0), (7, 7), (8, 7), (7, 8)]  # two corner cells, three far away
+    for c, r in top:
+        values[r * 10 + c] = 1.0
+    pos = p.positive
+    col = (p.x_m[pos] // 10.5).astype(int)
+    row = (p.y_m[pos] // 7.5).astype(int)
+    want = np.mean([(int(c), int(r)) in set(top) for c, r in zip(col, row, strict=True)])
+    got = prior_metrics(ScoutQTable(values), [p], foci=[(80.0, 57.0, 5.0), (50.0, 5.0, 5.0)],
+                        k=5)
+    assert got["prior_positive_share"] == pytest.approx(want)
+    assert got["prior_enrichment"] == pytest.approx(want / 0.05)
+    assert got["prior_foci_found"] == 0.5  # (80, 57) lies in cell (7, 7); (50, 5) in (4, 0)
+    assert got["prior_corner_cells"] == 2
