@@ -12,6 +12,7 @@ from aqr_field.flight.coordinator import Coordinator
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.flight.journal import Journal, ResumeState
 from aqr_field.mission import Mission
+from aqr_field.perception.detection_map import DetectionMap
 from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.package import PolicyPackage
 from aqr_field.vehicles.base import CameraPoseStamp, CapturedFrame
@@ -34,6 +35,7 @@ class RunContext:
     camera: Camera | None = None
     frames: dict[str, dict] = field(default_factory=dict)
     orbited: set[int] = field(default_factory=set)
+    detections: DetectionMap = field(default_factory=DetectionMap)
 
     def subset(self, idx: np.ndarray) -> PlantMap | None:
         return self.plants.subset(idx) if hasattr(self.plants, "subset") else self.plants

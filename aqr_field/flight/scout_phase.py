@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from aqr_field.field.camera import class_of_stage
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.policy.routes import plan_route
@@ -26,6 +27,7 @@ MOVING_RADIUS_M = 8.0
 INSPECT_RADIUS_M = 14.0
 SENSE_PERIOD_S = 0.5
 INSPECT_HOVER_S = 2.0
+ORACLE_SIGMA_M = 0.1  # the oracle reports true positions: a token uncertainty
 
 
 def _start_cell(agent: FlightAgent) -> tuple[int, int]:
@@ -35,6 +37,17 @@ def _start_cell(agent: FlightAgent) -> tuple[int, int]:
     col = min(max(int(math.floor(float(u) / g.cell_width_m)), 0), g.cols - 1)
     row = min(max(int(math.floor(float(v) / g.cell_length_m)), 0), g.rows - 1)
     return col, row
+
+
+def _map_oracle_detections(ctx: RunContext, plants: list[int], time_s: float) -> None:
+    """The oracle sensor's plants onto the detection map, at their true positions."""
+    if ctx.plants is None:
+        return
+    classes = class_of_stage(np.asarray(ctx.plants.stage)[plants])
+    for p, c in zip(plants, classes, strict=True):
+        ctx.detections.add(
+            float(ctx.plants.x_m[p]), float(ctx.plants.y_m[p]), int(c), 1.0, ORACLE_SIGMA_M, time_s
+        )
 
 
 async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
@@ -81,6 +94,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
         new = [int(p) for p in sensor(radius) if int(p) not in coord.detected]
         if new:
             coord.add_detections(new, agent.cell)
+            _map_oracle_detections(ctx, new, agent.clock.now())
             journal.write(
                 "detection",
                 vehicle=agent.name,
