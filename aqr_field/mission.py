@@ -44,6 +44,7 @@ __all__ = [
 # a field this big is almost certainly a typo in the bounds (beyond visual line of sight
 # many times over for the small drones the toolkit is for)
 MAX_FIELD_SIZE_M = 20_000.0
+MAX_CAPTURE_VEHICLES = 2
 MAX_FILE_BYTES = 1 << 20  # a mission is a few KB; refuse to parse anything absurd
 
 PositiveFloat = Annotated[float, Field(gt=0)]
@@ -162,6 +163,12 @@ class ScoutSpec(_Section):
 
 
 class CaptureSpec(_Section):
+    """``policy``: ``planner`` (default: detection-driven tours that fit the battery),
+    ``dqn`` (the paper's policy over the top-K region, with the flight action mask);
+    ``dqn-unmasked`` and ``random`` (uniform over the masked actions) are for comparison.
+    ``steps`` and ``top_k`` are the DQN's."""
+
+    policy: Literal["planner", "dqn", "dqn-unmasked", "random"] = "planner"
     steps: Annotated[int, Field(ge=1, le=10_000)] = 50
     top_k: Annotated[int, Field(ge=1)] = 5
 
@@ -346,15 +353,25 @@ class Mission(_Section):
                 raise _problem(f"vehicles[{i}].name",
                                f"'{v.name}' is already the name of vehicles[{seen[v.name]}]")
             seen[v.name] = i
-        for role, flies in (("scout", "flies_scout"), ("capture", "flies_capture")):
+        for role, flies, most in (("scout", "flies_scout", 1),
+                                  ("capture", "flies_capture", MAX_CAPTURE_VEHICLES)):
             holders = [i for i, v in enumerate(self.vehicles) if getattr(v, flies)]
             if not holders:
                 raise _problem("vehicles", f"no vehicle flies the {role} role (role {role} "
                                            "or both)")
-            if len(holders) > 1:
-                raise _problem(f"vehicles[{holders[1]}].role",
+            if len(holders) > most:
+                raise _problem(f"vehicles[{holders[most]}].role",
                                f"vehicles[{holders[0]}] already flies the {role} role; "
-                               "give one scout + one capture vehicle, or one 'both'")
+                               "give one scout and one or two capture vehicles, or one "
+                               "'both'")
+        capture = [i for i, v in enumerate(self.vehicles) if v.flies_capture]
+        if len(capture) > 1 and self.capture.policy != "planner":
+            raise _problem("capture.policy", f"two capture vehicles need the planner (the "
+                                             f"{self.capture.policy} policy flies one region "
+                                             "with one drone)")
+        if any(self.vehicles[i].role == "both" for i in capture) and len(capture) > 1:
+            raise _problem("vehicles", "a 'both' vehicle flies alone; give one scout and "
+                                       "capture vehicles instead")
         if self.altitudes.scout_m > self.geofence.max_alt_m:
             raise _problem("altitudes.scout_m", f"{self.altitudes.scout_m:g} m is above the "
                                                 f"geofence ceiling geofence.max_alt_m "
@@ -427,7 +444,7 @@ class Mission(_Section):
         return self.resolve(self.output)
 
     def vehicle_for(self, role: Literal["scout", "capture"]) -> VehicleSpec:
-        """The vehicle flying ``role`` (validation guarantees exactly one)."""
+        """The (first) vehicle flying ``role`` (validation guarantees at least one)."""
         attr = "flies_scout" if role == "scout" else "flies_capture"
         return next(v for v in self.vehicles if getattr(v, attr))
 

@@ -1,11 +1,13 @@
-"""The capture phase: the capture DQN on a 5x5 subgrid over the region, frames and orbits.
+"""The capture phase of ``capture.policy: dqn``: the DQN on a 5x5 subgrid over the region.
 
 Mirrors the training environment (``training.capture_env``): the subgrid's cell
 centres over the region at capture altitude, start in the centre cell, camera at
 nadir, yaw along the rows (north for a north-aligned field, as in training);
 N/S/E/W move one subcell, CAPTURE takes a frame. In flight the policy chooses among the
 actions that do not waste a step (``allowed_actions``): no move off the subgrid, no
-second frame of a subcell; the phase ends early once every subcell has its frame.
+second frame of a subcell; the phase ends early once every subcell has its frame
+(``dqn-unmasked`` and ``random`` are the comparison baselines: the DQN without the
+mask, and a uniform choice among the allowed actions).
 The state (Eq. 2) uses the scout cell under the *filtered* position. A positive
 plant framed for the first time gets the orbital inspection (``planning.plan_orbit``,
 12 frames) once; frames are committed through the ``DatasetWriter`` and journalled,
@@ -364,11 +366,13 @@ async def run_capture(agent: FlightAgent, ctx: RunContext) -> None:
                 max_steps=m.capture.steps,
                 eps=net.epsilon,
             )
-            action = net.act(
-                state,
-                np.random.default_rng([m.sim.seed, 7, step]),
-                allowed_actions(sub, captured, nc, nr),
-            )
+            rng = np.random.default_rng([m.sim.seed, 7, step])
+            allowed = allowed_actions(sub, captured, nc, nr)
+            if m.capture.policy == "random":  # the comparison baseline: any allowed action
+                action = int(rng.choice(np.flatnonzero(allowed)))
+            else:
+                mask = None if m.capture.policy == "dqn-unmasked" else allowed
+                action = net.act(state, rng, mask)
             aqr = None
             if action == CAPTURE:
                 captured.add(sub)

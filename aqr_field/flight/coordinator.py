@@ -14,22 +14,37 @@ when the scout is late (``wait_s`` passes: a slow greedy route, a scout in fails
 a real scout without a detector) the capture drone flies the prior region. The
 region goes through an ``asyncio.Queue``: the scout never waits for the capture
 drone, and the capture drone never waits longer than ``wait_s``.
+
+The capture planner (``capture.policy: planner``) does not take a region: it reads the
+detection map as it grows (``ctx.detections``, streamed by the scout). The coordinator
+tells it when there is work (the first cluster of ``CLUSTER_MIN`` positives within
+``CLUSTER_RADIUS_M``, or any positive once the scout is done) and shares the plants
+between capture drones: each drone *claims* the plants of its current tour, a plant
+claimed, being visited or already orbited is never offered to another, and nor is a
+plant within ``SEPARATION_M`` of another drone's current target (two drones never
+orbit side by side). Claims are made and released in one event loop, between awaits,
+so no two drones take the same plant, and no drone ever waits for another.
 """
 
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import math
 
 import numpy as np
 
 from aqr_field.flight.journal import Journal
+from aqr_field.perception.detection_map import DetectionMap, MappedPlant
+from aqr_field.planning.tour import CLUSTER_RADIUS_M, cluster_counts
 from aqr_field.policy.qtable import Region, ScoutQTable
 from aqr_field.vehicles.base import Clock
 
-__all__ = ["Coordinator", "HANDOVER_WAIT_S"]
+__all__ = ["CLUSTER_MIN", "Coordinator", "HANDOVER_WAIT_S", "SEPARATION_M"]
 
 HANDOVER_WAIT_S = 120.0
+CLUSTER_MIN = 3  # positives within CLUSTER_RADIUS_M of one of them: the first cluster
+SEPARATION_M = 8.0  # no drone works a plant this close to another drone's target
 
 
 class Coordinator:
@@ -40,6 +55,7 @@ class Coordinator:
         journal: Journal,
         clock: Clock,
         wait_s: float = HANDOVER_WAIT_S,
+        detections: DetectionMap | None = None,
     ):
         self.qtable = qtable
         self.k = k
@@ -53,6 +69,11 @@ class Coordinator:
         self._visited: set[tuple[int, int]] = set()
         self._queue: asyncio.Queue[tuple[str, Region]] = asyncio.Queue()
         self._produced = False
+        self.detections = detections if detections is not None else DetectionMap()
+        self.scout_finished = False
+        self.claims: dict[int, str] = {}  # detection-map plant id -> the drone whose tour has it
+        self.targets: dict[str, int] = {}  # drone -> the plant it is visiting now
+        self.visited: dict[int, str] = {}  # plant -> the drone that visited (framed, orbited) it
 
     def add_detections(self, plants: list[int], cell: tuple[int, int] | None) -> None:
         self.detected.update(plants)
@@ -65,8 +86,68 @@ class Coordinator:
             self._produce("observed")
 
     def scout_done(self) -> None:
+        self.scout_finished = True
         if not self._produced:
             self._produce("observed")
+
+    # ------------------------------------------------------------ streaming (planner)
+    def work_ready(self) -> bool:
+        """The first cluster is on the map, or the scout is done and found any positive."""
+        pos = self.detections.positives()
+        if self.scout_finished:
+            return bool(pos)
+        if len(pos) < CLUSTER_MIN:
+            return False
+        counts = cluster_counts(np.array([(p.east, p.north) for p in pos]), CLUSTER_RADIUS_M)
+        return bool((counts >= CLUSTER_MIN - 1).any())
+
+    async def wait_for(self, ready, clock, bound_s: float, poll_s: float = 1.0) -> bool:
+        """Wait (bounded by ``bound_s`` of ``clock``) until ``ready()``; whether it became so."""
+        deadline = clock.now() + bound_s
+        while not ready():
+            if clock.now() >= deadline:
+                return False
+            await clock.sleep(poll_s)
+        return True
+
+    def open_plants(self, drone: str) -> list[MappedPlant]:
+        """Positives ``drone`` may plan for: not visited, not another drone's, not beside
+        another drone's current target."""
+        others = [
+            self.detections.plants[t] for d, t in self.targets.items() if d != drone
+        ]
+        out = []
+        for p in self.detections.positives():
+            if p.id in self.visited or self.claims.get(p.id, drone) != drone:
+                continue
+            if any(math.hypot(p.east - o.east, p.north - o.north) < SEPARATION_M for o in others):
+                continue
+            out.append(p)
+        return out
+
+    def claim(self, drone: str, plants: list[int]) -> None:
+        """``drone``'s tour is now ``plants``: its older claims are released."""
+        for pid in [p for p, d in self.claims.items() if d == drone]:
+            del self.claims[pid]
+        for pid in plants:
+            if self.claims.setdefault(pid, drone) != drone or pid in self.visited:
+                raise RuntimeError(f"coordinator: plant {pid} is not {drone}'s to claim")
+
+    def start_visit(self, drone: str, plant: int) -> None:
+        if self.claims.get(plant) != drone or plant in self.visited:
+            raise RuntimeError(f"coordinator: {drone} may not visit plant {plant}")
+        self.targets[drone] = plant
+        self.visited[plant] = drone
+
+    def end_visit(self, drone: str) -> None:
+        plant = self.targets.pop(drone, None)
+        if plant is not None:
+            self.claims.pop(plant, None)
+
+    def release(self, drone: str) -> None:
+        """``drone`` is done (landing, or a failsafe): its claims go back to the others."""
+        self.end_visit(drone)
+        self.claim(drone, [])
 
     def observed_region(self) -> Region:
         """Top-K cells by detections this flight around each cell; the prior breaks ties.

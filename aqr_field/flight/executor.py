@@ -26,6 +26,7 @@ from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
 from aqr_field.field.camera import Camera
 from aqr_field.flight.capture_phase import run_capture
+from aqr_field.flight.capture_tour import run_tour_capture
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.coordinator import HANDOVER_WAIT_S, Coordinator
 from aqr_field.flight.flight_agent import CommandFailed, FlightAgent, FlightStuck
@@ -38,7 +39,7 @@ from aqr_field.flight.journal import (
     read_journal,
 )
 from aqr_field.flight.run_summary import summarise
-from aqr_field.flight.scout_phase import run_scout
+from aqr_field.flight.scout_phase import map_oracle_detections, run_scout
 from aqr_field.mission import Mission
 from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.package import PolicyPackage
@@ -233,22 +234,42 @@ class MissionExecutor:
         return first.clock.now()
 
     # ------------------------------------------------------------- flight
+    def _capture_left(self, agent: FlightAgent) -> bool:
+        done = self.ctx.resume.phases_done
+        return (
+            agent.role in ("capture", "both")
+            and "capture" not in done
+            and f"capture:{agent.name}" not in done
+        )
+
     def _work_left(self, agent: FlightAgent) -> bool:
         done = self.ctx.resume.phases_done
         scout = agent.role in ("scout", "both") and "scout" not in done
-        capture = agent.role in ("capture", "both") and "capture" not in done
-        return scout or capture
+        return scout or self._capture_left(agent)
 
     async def _flow(self, agent: FlightAgent) -> None:
 
         m = self.mission
-        await agent.takeoff(m.altitudes.scout_m)
         done = self.ctx.resume.phases_done
+        planner = m.capture.policy == "planner"
+        if agent.role in ("scout", "both") or not planner:
+            await agent.takeoff(m.altitudes.scout_m)
         if agent.role in ("scout", "both") and "scout" not in done:
             await run_scout(agent, self.ctx)
-        if agent.role in ("capture", "both") and "capture" not in done:
-            await run_capture(agent, self.ctx)
-        await agent.return_and_land()
+        if self._capture_left(agent):
+            if planner:  # waits on the ground for the first cluster, takes off itself
+                layer = [a.name for a in self.agents.values() if a.role != "scout"]
+                await run_tour_capture(agent, self.ctx, layer=layer.index(agent.name))
+            else:
+                await run_capture(agent, self.ctx)
+        if agent.in_air or (agent.state is not None and agent.state.armed):
+            await agent.return_and_land()
+        else:
+            agent.phase = "landed"
+            self.ctx.journal.write(
+                "vehicle_done", vehicle=agent.name, time_s=self._now(),
+                detail="nothing to fly: stayed on the ground",
+            )
 
     async def _fly(self, agent: FlightAgent) -> None:
         if self.interrupted:  # Ctrl-C came during preflight: nothing takes off
@@ -304,6 +325,8 @@ class MissionExecutor:
         vehicle's clock) with the battery failsafe silent, and returns and lands it.
         """
         limit_s = self.max_flight_s or self.mission.battery.capacity_min * 60.0
+        while not (agent.in_air or (agent.state is not None and agent.state.armed)):
+            await agent.clock.sleep(1.0)  # a capture drone waiting on the ground for work
         await agent.clock.sleep(limit_s)
         self.ctx.journal.write(
             "wait_stuck",
@@ -357,6 +380,7 @@ class MissionExecutor:
         )
         for cell, plants in state.detections:  # the scout's tally so far, for the ranking
             coordinator.add_detections(plants, None if cell is None else tuple(cell))
+            map_oracle_detections(coordinator.detections, self.plants, plants, 0.0)
         self.ctx = RunContext(
             self.mission,
             self.package,
@@ -369,7 +393,10 @@ class MissionExecutor:
             camera=self.camera,
             frames=dict(state.frames),
             orbited=set(state.orbited),
+            detections=coordinator.detections,
         )
+        if self.mission.capture.policy == "planner":  # orbits are journalled by map plant
+            coordinator.visited.update({p: "resumed" for p in state.orbited})
         loop = asyncio.get_running_loop()
         installed = False
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):

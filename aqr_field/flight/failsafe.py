@@ -23,6 +23,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from aqr_field.planning.energy import RETURN_MARGIN, FlightModel
+
 __all__ = [
     "GF_ACTION",
     "COM_LOW_BAT_ACT",
@@ -38,27 +40,14 @@ COM_LOW_BAT_ACT = "RTL"
 NAV_DLL_ACT = "RTL"
 # after a command has failed every retry: the gentlest action the vehicle still obeys
 SAFE_ABORT_SEQUENCE = ("rtl", "land", "hold")
-RETURN_MARGIN = 1.3  # headwind, detours and the landing's slow final metres
 
 
 def return_energy_frac(
-    distance_home_m: float,
-    alt_rel_m: float,
-    cruise_m_s: float,
-    descend_m_s: float,
-    capacity_min: float,
-    rtl_alt_m: float = 20.0,
-    climb_m_s: float = 2.0,
+    model: FlightModel, distance_home_m: float, alt_rel_m: float, rtl_alt_m: float
 ) -> float:
-    """Fraction of a full battery needed to fly home and land from here.
-
-    ``t = (climb to RTL altitude) + d / v_cruise + h / v_descend + 10 s``, at the hover
-    drain (the capacity is the hover endurance), times a 1.3 margin for headwind and
-    the slow last metres of the landing.
-    """
-    climb = max(rtl_alt_m - alt_rel_m, 0.0) / climb_m_s
-    t = climb + distance_home_m / cruise_m_s + max(rtl_alt_m, alt_rel_m) / descend_m_s + 10.0
-    return RETURN_MARGIN * t / (capacity_min * 60.0)
+    """Fraction of a full battery needed to fly home and land from here: the planner's own
+    battery model (``planning.energy``), with its ``RETURN_MARGIN`` for headwind and detours."""
+    return RETURN_MARGIN * model.return_home(distance_home_m, alt_rel_m, rtl_alt_m).frac
 
 
 def low_battery(remaining_frac: float, reserve_frac: float, return_frac: float) -> bool:

@@ -28,6 +28,7 @@ from aqr_field.flight.failsafe import (
 )
 from aqr_field.flight.journal import Journal, TelemetryCsv
 from aqr_field.mission import Mission
+from aqr_field.planning.energy import FlightModel
 from aqr_field.vehicles.base import (
     BatteryState,
     GpsInfo,
@@ -94,6 +95,7 @@ class FlightAgent:
         self.wind = DragWindEstimator()
         self.link = LinkWatch(lost_after_s=2.0, timeout_s=mission.safety.link_loss_timeout_s)
         self.retries = mission.safety.command_retries
+        self.model = FlightModel.for_mission(mission)
         self.home_enu = (0.0, 0.0)
         self.last_fix: PositionFix | None = None
         self.last_gps_enu: tuple[float, float] | None = None
@@ -609,12 +611,7 @@ class FlightAgent:
             return
         if self.battery is not None:
             need = return_energy_frac(
-                self.distance_home_m(),
-                self.alt_rel_m,
-                self.mission.speeds.cruise_m_s,
-                0.7,
-                battery.capacity_min,
-                rtl_alt_m=self.mission.altitudes.scout_m,
+                self.model, self.distance_home_m(), self.alt_rel_m, self.mission.altitudes.scout_m
             )
             if low_battery(self.battery.remaining_frac, battery.reserve_frac, need):
                 self.trigger(

@@ -19,9 +19,13 @@ import numpy as np
 from aqr_field.field.camera import class_of_stage
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
+from aqr_field.perception.detection_map import DetectionMap
+from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.routes import plan_route
 
-__all__ = ["MOVING_RADIUS_M", "INSPECT_RADIUS_M", "SENSE_PERIOD_S", "run_scout"]
+__all__ = [
+    "INSPECT_RADIUS_M", "MOVING_RADIUS_M", "SENSE_PERIOD_S", "map_oracle_detections", "run_scout",
+]
 
 MOVING_RADIUS_M = 8.0
 INSPECT_RADIUS_M = 14.0
@@ -39,14 +43,16 @@ def _start_cell(agent: FlightAgent) -> tuple[int, int]:
     return col, row
 
 
-def _map_oracle_detections(ctx: RunContext, plants: list[int], time_s: float) -> None:
+def map_oracle_detections(
+    detections: DetectionMap, truth: PlantMap | None, plants: list[int], time_s: float
+) -> None:
     """The oracle sensor's plants onto the detection map, at their true positions."""
-    if ctx.plants is None:
+    if truth is None:
         return
-    classes = class_of_stage(np.asarray(ctx.plants.stage)[plants])
+    classes = class_of_stage(np.asarray(truth.stage)[plants])
     for p, c in zip(plants, classes, strict=True):
-        ctx.detections.add(
-            float(ctx.plants.x_m[p]), float(ctx.plants.y_m[p]), int(c), 1.0, ORACLE_SIGMA_M, time_s
+        detections.add(
+            float(truth.x_m[p]), float(truth.y_m[p]), int(c), 1.0, ORACLE_SIGMA_M, time_s
         )
 
 
@@ -94,7 +100,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
         new = [int(p) for p in sensor(radius) if int(p) not in coord.detected]
         if new:
             coord.add_detections(new, agent.cell)
-            _map_oracle_detections(ctx, new, agent.clock.now())
+            map_oracle_detections(ctx.detections, ctx.plants, new, agent.clock.now())
             journal.write(
                 "detection",
                 vehicle=agent.name,

@@ -1,0 +1,218 @@
+"""The capture phase of ``capture.policy: planner``: tours of the detection map within the battery.
+
+The capture drone waits on the ground (disarmed, so its battery waits too) until the
+coordinator has work: the first cluster on the detection map the scout is filling.
+Then, until the battery says stop: plan a tour (``planning.tour``) from here over the
+positives this drone may take (``Coordinator.open_plants``) within the battery left
+minus the reserve and a planning margin (the return home is the tour's last leg),
+claim its plants, fly its first visit (``planning.visit``: the Eq. 4 capture frame,
+the orbit, clear legs between), and plan again, so detections that arrived meanwhile
+and the battery actually used count at once. When no orbit fits any more, visits
+without an orbit (one capture frame) use what is left; when nothing fits, the phase
+ends and the drone returns. A plant is visited once across all capture drones.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from aqr_field.field.camera import Camera
+from aqr_field.flight.capture_phase import FrameCommits, _settle_yaw, take_frame
+from aqr_field.flight.context import RunContext
+from aqr_field.flight.flight_agent import FlightAgent
+from aqr_field.perception.detection_map import MappedPlant
+from aqr_field.planning.energy import RETURN_MARGIN, Cost, FlightModel
+from aqr_field.planning.legs import Canopies, clear_path
+from aqr_field.planning.tour import MAX_CANDIDATES, cluster_counts, plan_tour, prizes
+from aqr_field.planning.visit import VisitPlan, VisitSettings, plan_visit, travel_cost
+
+__all__ = ["PLAN_MARGIN_FRAC", "TRACK_MARGIN_M", "run_tour_capture", "transit_up_m"]
+
+TRACK_MARGIN_M = 0.25  # added to min_clearance_m: tracking error in gusts, position error
+PLAN_MARGIN_FRAC = 0.02  # battery held back from each plan for the model's error
+NEWS_WAIT_S = 20.0  # nothing fits now but the scout still flies: wait this long for news
+LAYER_M = 1.5  # a second capture drone cruises this much higher than the first
+
+
+def transit_up_m(mission, layer: int) -> float:
+    """The cruising height of the ``layer``-th capture drone (0: the mission's capture_m)."""
+    return min(mission.altitudes.capture_m + LAYER_M * layer, mission.altitudes.scout_m - 2.0)
+
+
+class _Planner:
+    """One drone's visits, planned from the detection map and cached per mapped position."""
+
+    def __init__(self, agent: FlightAgent, ctx: RunContext, layer: int, solver: str):
+        m = ctx.mission
+        self.agent, self.ctx, self.solver = agent, ctx, solver
+        self.model = FlightModel.for_mission(m)
+        self.canopies = Canopies.of(ctx.plants)
+        self.settings = VisitSettings(
+            camera=ctx.camera or Camera(),
+            model=self.model,
+            speed_m_s=m.speeds.capture_m_s,
+            transit_up_m=transit_up_m(m, layer),
+            clearance_m=m.safety.min_clearance_m,
+            margin_m=TRACK_MARGIN_M,
+            orbit_radius_m=m.orbit.radius_m,
+            orbit_azimuths=m.orbit.azimuths,
+            orbit_passes_m=tuple(m.altitudes.orbit_passes_m),
+            yaw_deg=agent.grid.heading_deg,
+            grid=agent.grid,
+        )
+        self._plans: dict[tuple, VisitPlan | None] = {}
+
+    def home_cost(self, p) -> Cost:
+        a = self.agent
+        d = math.hypot(p[0] - a.home_enu[0], p[1] - a.home_enu[1])
+        return self.model.return_home(d, p[2], self.ctx.mission.altitudes.scout_m) * RETURN_MARGIN
+
+    def travel(self, a, b) -> Cost:
+        return travel_cost(self.model, self.settings.speed_m_s, a, b)
+
+    def visit_plan(self, p: MappedPlant, prize: float, orbit: bool) -> VisitPlan | None:
+        key = (p.id, round(p.east, 2), round(p.north, 2), p.class_id, orbit)
+        if key not in self._plans:
+            self._plans[key] = plan_visit(
+                p.id, p.east, p.north, p.class_id, p.sigma_m, prize, self.settings,
+                self.canopies, self.ctx.plants, orbit=orbit,
+            )
+        return self._plans[key]
+
+    def plan(self, here, budget: float, orbit: bool):
+        coord = self.ctx.coordinator
+        open_ = coord.open_plants(self.agent.name)
+        if not open_:
+            return None, {}
+        everyone = self.ctx.detections.positives()
+        xy = np.array([(p.east, p.north) for p in everyone])
+        counts = dict(zip((p.id for p in everyone), cluster_counts(xy), strict=True))
+        value = prizes([p.confidence for p in open_], [counts[p.id] for p in open_])
+        best = np.argsort(-value, kind="stable")[:MAX_CANDIDATES]
+        plans = {}
+        for i in best:
+            vp = self.visit_plan(open_[i], float(value[i]), orbit)
+            if vp is not None:
+                plans[vp.plant] = vp
+        tour = plan_tour(
+            here, [vp.visit for vp in plans.values()], self.travel, self.home_cost, budget,
+            solver=self.solver,
+        )
+        return tour, plans
+
+
+async def fly_visit(
+    agent: FlightAgent, ctx: RunContext, commits: FrameCommits, plan: VisitPlan, planner: _Planner
+) -> bool:
+    """Fly one visit's stops and take its frames; False if no clear way there was found."""
+    m, s = ctx.mission, planner.settings
+    need = s.clearance_m + s.margin_m
+    here = (*agent.position, agent.alt_rel_m)
+    path = clear_path(here, plan.stops[0].point, planner.canopies, need, s.transit_up_m)
+    if path is None:
+        commits.journal("visit_skipped", vehicle=agent.name, plant=plan.plant,
+                        reason="no clear leg to its capture pose", time_s=agent.clock.now())
+        return False
+    speed = m.speeds.capture_m_s
+    for p in path[:-1]:
+        await agent.fly_to(*p, tol_m=0.5, speed_m_s=speed)
+    commits.journal("visit_start", vehicle=agent.name, plant=plan.plant,
+                    pose=[plan.pose.east, plan.pose.north, plan.pose.up],
+                    expected_aqr=round(plan.pose.expected_aqr, 3),
+                    orbit_waypoints=sum(st.frame == "orbit" for st in plan.stops),
+                    notes=plan.orbit.summary() if plan.orbit else [], time_s=agent.clock.now())
+    pitch = None
+    for st in plan.stops:
+        if st.frame is not None and st.pitch_deg != pitch:
+            await agent.command("gimbal", lambda p=st.pitch_deg: agent.vehicle.set_gimbal_pitch(p))
+            pitch = st.pitch_deg
+        await agent.fly_to(st.east, st.north, st.up, yaw_deg=st.yaw_deg,
+                           tol_m=0.3 if st.frame else 0.5, speed_m_s=speed)
+        if st.frame is None:
+            continue
+        await _settle_yaw(agent, st.yaw_deg)
+        if st.frame == "capture":
+            agent.phase = "capture"
+            await take_frame(agent, ctx, commits, f"visit-m{plan.plant:05d}", "capture",
+                             plant=plan.plant, planned=list(st.point))
+        else:
+            agent.phase = "orbit"
+            await take_frame(agent, ctx, commits, f"orbit-m{plan.plant:05d}-w{st.waypoint:02d}",
+                             "orbit", plant=plan.plant, waypoint=st.waypoint,
+                             planned=list(st.point))
+    agent.phase = "capture"
+    if any(st.frame == "orbit" for st in plan.stops):
+        ctx.orbited.add(plan.plant)
+        commits.journal("orbit_done", vehicle=agent.name, plant=plan.plant,
+                        time_s=agent.clock.now())
+    commits.journal("visit_done", vehicle=agent.name, plant=plan.plant, time_s=agent.clock.now())
+    return True
+
+
+async def run_tour_capture(
+    agent: FlightAgent, ctx: RunContext, layer: int = 0, solver: str = "ortools"
+) -> None:
+    """Wait for the first cluster, then visit what the battery allows; ``layer`` is this
+    drone's index among the capture drones (its cruising height)."""
+    m, coord = ctx.mission, ctx.coordinator
+    agent.phase = "handover"
+    ctx.journal.write("phase", vehicle=agent.name, phase="handover", time_s=agent.clock.now())
+    ready = await coord.wait_for(coord.work_ready, agent.clock, m.battery.capacity_min * 60.0)
+    if not ready:
+        ctx.journal.write("nothing_to_capture", vehicle=agent.name, time_s=agent.clock.now(),
+                          detail="the scout mapped no positive")
+        return
+    planner = _Planner(agent, ctx, layer, solver)
+    up = planner.settings.transit_up_m
+    if not agent.in_air:
+        await agent.takeoff(up)
+    commits = FrameCommits(agent, ctx)
+    phase = "capture" if sum(v.flies_capture for v in m.vehicles) == 1 else f"capture:{agent.name}"
+    try:
+        commits.journal("phase", vehicle=agent.name, phase="capture", policy="planner",
+                        solver=solver, time_s=agent.clock.now())
+        await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
+        orbit = True
+        while True:
+            here = (*agent.position, max(agent.alt_rel_m, 0.0))
+            left = agent.battery.remaining_frac if agent.battery else 0.0
+            budget = left - m.battery.reserve_frac - PLAN_MARGIN_FRAC
+            version = ctx.detections.version
+            tour, plans = planner.plan(here, budget, orbit)
+            chosen = [] if tour is None else [v.plant for v in tour.visits]
+            coord.claim(agent.name, chosen)
+            commits.journal(
+                "tour", vehicle=agent.name, plants=chosen, orbits=orbit,
+                points=[list(map(lambda x: round(x, 2), v.start)) for v in tour.visits]
+                if tour else [],
+                battery_frac=round(tour.cost.frac, 4) if tour else 0.0,
+                time_s_planned=round(tour.cost.time_s, 1) if tour else 0.0,
+                budget_frac=round(budget, 4), battery_left=round(left, 4),
+                map_version=version, time_s=agent.clock.now(),
+            )
+            if not chosen:
+                if tour is not None and orbit:
+                    orbit = False  # no orbit fits: single capture frames use what is left
+                    continue
+                if coord.scout_finished or tour is not None:
+                    reason = "battery" if tour is not None else "no positive left"
+                    commits.journal("tour_end", vehicle=agent.name, reason=reason,
+                                    battery_left=round(left, 4), time_s=agent.clock.now())
+                    break
+                await coord.wait_for(
+                    lambda v=version: ctx.detections.version != v or coord.scout_finished,
+                    agent.clock, NEWS_WAIT_S,
+                )
+                continue
+            plan = plans[chosen[0]]
+            coord.start_visit(agent.name, plan.plant)
+            try:
+                await fly_visit(agent, ctx, commits, plan, planner)
+            finally:
+                coord.end_visit(agent.name)
+        commits.journal("phase_done", vehicle=agent.name, phase=phase, time_s=agent.clock.now())
+    finally:
+        coord.release(agent.name)
+        await commits.close()

@@ -1,0 +1,141 @@
+"""One battery and time model for the capture planner, ``aqr-fly check`` and the failsafes.
+
+Battery: a fraction of a full charge drained per second aloft,
+
+    rate = (1 / capacity_s) * (1 + K_AIR * (v_air / 10 m/s)^2 + K_CLIMB * max(v_up, 0) / 2 m/s)
+
+(``capacity_s`` is the mission's hover endurance, ``battery.capacity_min``), with the air
+speed from the ground speed and the mission's wind (mean and gusts); on the ground,
+armed, a tenth of the hover rate. Time: straight legs at the commanded speed plus a fixed
+cost per waypoint for braking and settling (``STOP_S`` where the flight stops,
+``PASS_S`` where it passes through, as the scout does), ``FRAME_S`` per frame (gimbal,
+yaw settle, trigger) and the vertical legs at the climb / descent / landing speeds.
+
+The constants are fitted to what the built-in simulator flies
+(``benchmarks/fit_flight_model.py``: least squares over the journals of flown missions,
+the fit and its residuals in the README); the drain's form is the simulator's battery
+(``sim_backend.battery``), its coefficients fitted from the flown telemetry. On a real
+drone refit them from its own logs: the form stays, the numbers are the airframe's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = [
+    "Cost", "FlightModel", "FRAME_S", "K_AIR", "K_CLIMB", "PASS_S", "RETURN_MARGIN", "STOP_S",
+]
+
+# fitted (benchmarks/fit_flight_model.py); see the module docstring
+K_AIR = 0.30  # drain per (air speed / 10 m/s)^2, in hover drains
+K_CLIMB = 0.30  # drain per (climb rate / 2 m/s), in hover drains
+STOP_S = 2.6  # a leg that ends stopped: braking, the settle check, the next command
+PASS_S = 0.9  # a waypoint flown through (the scout's cells): the slow-down and turn
+FRAME_S = 1.2  # one frame: gimbal command, yaw settle, trigger
+TAKEOFF_S = 3.0  # arming, the take-off command and the climb's last metre
+LAND_S = 6.0  # the slow last half metre of a landing and the disarm delay
+DESCEND_M_S = 1.5  # PX4 MPC_Z_VEL_MAX_DN
+LAND_M_S = 0.7  # PX4 MPC_LAND_SPEED
+GROUND_RATE = 0.1  # armed on the ground, in hover drains
+RETURN_MARGIN = 1.3  # the return leg budgeted with headroom: headwind, detours, the landing
+
+
+@dataclass(frozen=True)
+class Cost:
+    """Time (s) and battery (fraction of a full charge) of a piece of flight."""
+
+    time_s: float = 0.0
+    frac: float = 0.0
+
+    def __add__(self, other: Cost) -> Cost:
+        return Cost(self.time_s + other.time_s, self.frac + other.frac)
+
+    def __mul__(self, k: float) -> Cost:
+        return Cost(self.time_s * k, self.frac * k)
+
+
+@dataclass(frozen=True)
+class FlightModel:
+    """Time and battery of legs, hovers, frames, orbits and the return, for one mission."""
+
+    capacity_s: float
+    climb_m_s: float = 2.0
+    cruise_m_s: float = 5.0
+    wind_m_s: float = 0.0
+    gust_m_s: float = 0.0
+
+    @classmethod
+    def for_mission(cls, mission) -> FlightModel:
+        """The model for ``mission``'s battery, speeds and (simulated or expected) wind."""
+        w = mission.sim.wind
+        return cls(
+            capacity_s=mission.battery.capacity_min * 60.0,
+            climb_m_s=mission.speeds.climb_m_s,
+            cruise_m_s=mission.speeds.cruise_m_s,
+            wind_m_s=w.mean_m_s,
+            gust_m_s=w.gust_sigma_m_s,
+        )
+
+    # ---------------------------------------------------------------- rates
+    def rate(self, ground_speed_m_s: float = 0.0, up_m_s: float = 0.0) -> float:
+        """Battery fraction per second aloft; the air speed averaged over the wind's bearing
+        (``E|v - w|^2 = v^2 + w^2 + gust^2``)."""
+        air2 = ground_speed_m_s**2 + self.wind_m_s**2 + self.gust_m_s**2
+        return (1.0 + K_AIR * air2 / 100.0 + K_CLIMB * max(up_m_s, 0.0) / 2.0) / self.capacity_s
+
+    def hover(self, time_s: float) -> Cost:
+        return Cost(time_s, time_s * self.rate())
+
+    def ground(self, time_s: float) -> Cost:
+        """Armed on the ground (waiting for a handover after arming)."""
+        return Cost(time_s, time_s * GROUND_RATE / self.capacity_s)
+
+    # ---------------------------------------------------------------- pieces
+    def leg(self, distance_m: float, speed_m_s: float, stop: bool = True) -> Cost:
+        """A straight horizontal leg; braking and settling at its end."""
+        t = distance_m / speed_m_s
+        extra = STOP_S if stop else PASS_S
+        return Cost(t + extra, t * self.rate(speed_m_s) + extra * self.rate())
+
+    def vertical(self, dz_m: float) -> Cost:
+        """A climb (``dz > 0``) or descent, stopped at its end."""
+        if dz_m >= 0:
+            t = dz_m / self.climb_m_s
+            return Cost(t + STOP_S, t * self.rate(0.0, self.climb_m_s) + STOP_S * self.rate())
+        t = -dz_m / DESCEND_M_S
+        return self.hover(t + STOP_S)
+
+    def move(self, dxy_m: float, dz_m: float, speed_m_s: float) -> Cost:
+        """A leg that changes height too: the slower of the two motions, stopped at its end."""
+        t_xy, t_z = dxy_m / speed_m_s, abs(dz_m) / (self.climb_m_s if dz_m > 0 else DESCEND_M_S)
+        t = max(t_xy, t_z)
+        up = dz_m / t if dz_m > 0 and t > 0 else 0.0
+        v = dxy_m / t if t > 0 else 0.0
+        return Cost(t + STOP_S, t * self.rate(v, up) + STOP_S * self.rate())
+
+    def frame(self) -> Cost:
+        return self.hover(FRAME_S)
+
+    def takeoff(self, alt_m: float) -> Cost:
+        t = alt_m / self.climb_m_s + TAKEOFF_S
+        return Cost(t, t * self.rate(0.0, self.climb_m_s))
+
+    def land(self, alt_m: float) -> Cost:
+        return self.hover(alt_m / LAND_M_S + LAND_S)
+
+    def return_home(self, distance_m: float, alt_m: float, rtl_alt_m: float) -> Cost:
+        """Return to launch from here: climb to the RTL altitude, fly home, land."""
+        up = self.vertical(max(rtl_alt_m - alt_m, 0.0)) if rtl_alt_m > alt_m else Cost()
+        return up + self.leg(distance_m, self.cruise_m_s) + self.land(max(alt_m, rtl_alt_m))
+
+    def waypoints(self, points: list[tuple[float, float, float]], speed_m_s: float) -> Cost:
+        """Flying a chain of 3-D points, stopping at each."""
+        total = Cost()
+        for a, b in zip(points, points[1:], strict=False):
+            total += self.move(math.hypot(b[0] - a[0], b[1] - a[1]), b[2] - a[2], speed_m_s)
+        return total
+
+    def orbit(self, waypoints: list[tuple[float, float, float]], speed_m_s: float) -> Cost:
+        """An orbit's legs between its frame waypoints and one frame at each."""
+        return self.waypoints(waypoints, speed_m_s) + self.frame() * len(waypoints)

@@ -1,0 +1,163 @@
+"""One plant's visit as flown: its Eq. 4 capture pose, its orbit, and clear legs between them.
+
+The visit starts at the capture pose over the plant (``planning.framing``), takes the
+capture frame there, then flies the orbit (``planning.plan_orbit``, planned with the
+mission's clearance plus the flight margin, the plant's own canopy included), each leg
+made clear by ``planning.legs.clear_path`` (round the orbit's circle, or up, across and
+down), in the order that flies least (the nearest clear waypoint next, so each side of
+the plant gets both passes before the one crossing over the top), and ends above the
+last waypoint at the transit altitude. A waypoint no
+clear leg reaches is left out. The visit's cost comes from ``planning.energy``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from aqr_field.field.camera import Camera
+from aqr_field.planning.energy import Cost, FlightModel
+from aqr_field.planning.framing import FramingPose, frame_pose, plant_size
+from aqr_field.planning.legs import Canopies, clear_path
+from aqr_field.planning.orbit import OrbitPlan, plan_orbit
+from aqr_field.planning.tour import Visit
+
+__all__ = ["Stop", "VisitPlan", "VisitSettings", "plan_visit", "travel_cost"]
+
+NEIGHBOUR_REACH_M = 4.0  # canopies this near the orbit's circle can meet its legs
+
+
+@dataclass(frozen=True)
+class Stop:
+    """A point to fly to (ENU), the camera there, and which frame to take (None: none)."""
+
+    east: float
+    north: float
+    up: float
+    yaw_deg: float = float("nan")
+    pitch_deg: float = -90.0
+    frame: str | None = None  # "capture" or "orbit"
+    waypoint: int = -1  # the orbit waypoint's index
+
+    @property
+    def point(self) -> tuple[float, float, float]:
+        return (self.east, self.north, self.up)
+
+
+@dataclass(frozen=True)
+class VisitSettings:
+    """What every visit of one flight shares (from the mission and the vehicle)."""
+
+    camera: Camera
+    model: FlightModel
+    speed_m_s: float
+    transit_up_m: float  # this drone's cruising height between visits
+    clearance_m: float  # the mission's min_clearance_m
+    margin_m: float  # added to the clearance for the flight's tracking and estimate error
+    orbit_radius_m: float
+    orbit_azimuths: int
+    orbit_passes_m: tuple[float, ...]
+    yaw_deg: float = 0.0  # the capture frame's yaw (along the rows)
+    grid: object = None
+
+
+@dataclass(frozen=True)
+class VisitPlan:
+    plant: int
+    pose: FramingPose
+    stops: list[Stop]
+    visit: Visit
+    orbit: OrbitPlan | None = None
+    skipped: list[int] = field(default_factory=list)  # orbit waypoints no clear leg reaches
+
+
+def plan_visit(
+    plant_id: int,
+    east: float,
+    north: float,
+    class_id: int,
+    sigma_m: float,
+    prize: float,
+    s: VisitSettings,
+    canopies: Canopies,
+    plants=None,
+    orbit: bool = True,
+) -> VisitPlan | None:
+    """The visit of the plant mapped at (east, north), or None when no capture pose is clear."""
+    height, radius = plant_size(east, north, class_id, plants)
+    need = s.clearance_m + s.margin_m
+    pose = frame_pose(
+        s.camera, east, north, class_id, height_m=height, radius_m=radius,
+        max_up_m=s.transit_up_m, sigma_m=sigma_m + s.margin_m, clearance_m=need,
+        canopies=canopies if canopies.top.size else None, yaw_deg=s.yaw_deg,
+    )
+    if pose is None:
+        return None
+    stops = [Stop(pose.east, pose.north, pose.up, pose.yaw_deg, pose.pitch_deg, "capture")]
+    plan, skipped = None, []
+    if orbit:
+        # every leg of the orbit stays within this of the plant: only these canopies matter
+        canopies = canopies.within(east, north, s.orbit_radius_m + NEIGHBOUR_REACH_M)
+        plan = plan_orbit(
+            (east, north, 0.0), height, _Subset(canopies), radius_m=s.orbit_radius_m,
+            n_azimuths=s.orbit_azimuths, pass_alts_m=s.orbit_passes_m, min_clearance_m=need,
+            grid=s.grid, plant_radius_m=radius,
+        )
+        here = stops[0].point
+        left = dict(enumerate(plan.waypoints))
+        while left:
+            # the cheapest clear way to any waypoint not yet flown (a side of the plant
+            # done in both passes before crossing over the top to the other)
+            best = None
+            for k, wp in left.items():
+                target = (wp.east, wp.north, wp.up)
+                path = clear_path(here, target, canopies, need, s.transit_up_m, (east, north))
+                if path is None:
+                    continue
+                c = s.model.waypoints([here, *path], s.speed_m_s).time_s
+                if best is None or c < best[0] - 1e-9:
+                    best = (c, k, path)
+            if best is None:
+                skipped += sorted(left)
+                break
+            _, k, path = best
+            wp = left.pop(k)
+            stops += [Stop(*p) for p in path[:-1]]
+            stops.append(Stop(wp.east, wp.north, wp.up, wp.yaw_deg, wp.pitch_deg, "orbit", k))
+            here = path[-1]
+        if here != stops[0].point:
+            stops.append(Stop(here[0], here[1], max(s.transit_up_m, here[2])))
+    cost = s.model.waypoints([st.point for st in stops], s.speed_m_s)
+    cost += s.model.frame() * sum(st.frame is not None for st in stops)
+    visit = Visit(plant_id, prize, stops[0].point, stops[-1].point, cost)
+    return VisitPlan(plant_id, pose, stops, visit, plan, skipped)
+
+
+def travel_cost(model: FlightModel, speed_m_s: float, a, b) -> Cost:
+    """Between visits: straight across at the transit height, then down to the next pose."""
+    return model.move(math.hypot(b[0] - a[0], b[1] - a[1]), b[2] - a[2], speed_m_s)
+
+
+@dataclass(frozen=True)
+class _Subset:
+    """Canopies as a plant map (what ``plan_orbit`` reads)."""
+
+    canopies: Canopies
+
+    @property
+    def x_m(self) -> np.ndarray:
+        return self.canopies.stems[:, 0]
+
+    @property
+    def y_m(self) -> np.ndarray:
+        return self.canopies.stems[:, 1]
+
+    @property
+    def height_m(self) -> np.ndarray:
+        return self.canopies.top
+
+    @property
+    def canopy_radius_m(self) -> np.ndarray:
+        return self.canopies.radius
