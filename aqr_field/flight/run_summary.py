@@ -80,9 +80,12 @@ def summarise(executor: SummarySource) -> dict:
             "end_enu_m": [round(float(v), 2) for v in end],
             "distance_m": round(t["distance_m"] if t else a.distance_m, 1),
             "battery_used_frac": None if used is None else round(used, 4),
+            "battery_left_frac": None if a.battery is None else round(a.battery.remaining_frac, 4),
             "gps_fixes_rejected": a.filter.rejected,
             "truth": t is not None,
         }
+    # distinct positive plants in at least one frame with a positive box (labels' plant ids)
+    framed = {int(p) for f in frames for p in f.get("positives") or []}
     positives = None
     if ctx.plants is not None and hasattr(ctx.plants, "positive"):
         positives = int(np.asarray(ctx.plants.positive).sum())
@@ -108,6 +111,8 @@ def summarise(executor: SummarySource) -> dict:
         "mean_aqr": _mean(capture_aqr),
         "mean_orbit_aqr": _mean(orbit_aqr),
         "orbits": len(ctx.orbited),
+        "positives_framed": len(framed),
+        "positives_orbited": _positives_orbited(ctx, frames),
         "recovered_frames": executor.recovered_frames,
         "faults": dict(faults),
         "vehicles": vehicles,
@@ -115,6 +120,18 @@ def summarise(executor: SummarySource) -> dict:
         "wall_time_s": round(wall_s, 2),
         "sim_wall_ratio": round(sim_s / wall_s, 1) if wall_s > 0 else None,
     }
+
+
+def _positives_orbited(ctx: RunContext, frames: list[dict]) -> int:
+    """Orbited plants whose orbit frames' labels show a positive (the orbit count when no
+    orbit frame is journalled with its plant)."""
+    shown: dict[int, set] = {}
+    for f in frames:
+        if f.get("source") == "orbit" and f.get("plant") is not None:
+            shown.setdefault(int(f["plant"]), set()).update(f.get("positives") or [])
+    if not shown:
+        return len(ctx.orbited)
+    return sum(1 for p in ctx.orbited if shown.get(p))
 
 
 def _fmt(v: Any, pct: bool = False) -> str:
@@ -144,6 +161,10 @@ def summary_table(summary: dict):
     table.add_row("mean AQR (capture actions)", _fmt(summary["mean_aqr"]))
     table.add_row("mean AQR (orbit frames)", _fmt(summary["mean_orbit_aqr"]))
     table.add_row("orbits", str(summary["orbits"]))
+    table.add_row(
+        "positives framed / orbited",
+        f"{summary['positives_framed']} / {summary['positives_orbited']}",
+    )
     for name, v in summary["vehicles"].items():
         state = "landed" if v["landed"] else "NOT LANDED"
         fence = "inside fence" if v["inside_fence"] else "OUTSIDE FENCE"
@@ -151,7 +172,8 @@ def summary_table(summary: dict):
         table.add_row(
             f"{name} ({v['role']})",
             f"{state}, {fence}{fs}; {v['distance_m']:.0f} m flown, battery used "
-            f"{_fmt(v['battery_used_frac'], pct=True)}",
+            f"{_fmt(v['battery_used_frac'], pct=True)}, left "
+            f"{_fmt(v['battery_left_frac'], pct=True)}",
         )
     faults = ", ".join(f"{k} x{n}" for k, n in sorted(summary["faults"].items())) or "none"
     table.add_row("faults met", faults)

@@ -10,8 +10,8 @@ when that is at least ``min_clearance_m``.
 
 ``clear_path`` turns one wanted leg into legs that are clear: the straight leg if it
 is; around an orbit's centre on its circle (more waypoints, shorter chords) if both ends
-are on one orbit; else up (no higher than the canopies under it need, at most to the transit altitude), across and down (the columns above
-planned waypoints and the transit altitude are clear by construction, and checked).
+are on one orbit; else up (no higher than the canopies under it need, at most the
+transit altitude), across and down; every leg it returns is checked.
 """
 
 from __future__ import annotations
