@@ -25,7 +25,7 @@ capture_grid: {{cols: 3, rows: 3}}
 altitudes: {{scout_m: 12, capture_m: 4, orbit_passes_m: [0.5, 2.0]}}
 speeds: {{cruise_m_s: 5.0, capture_m_s: 2.0, climb_m_s: 2.0}}
 scout: {{route: {route}, steps: {scout_steps}}}
-capture: {{steps: {capture_steps}, top_k: 1}}
+capture: {{policy: {policy}, steps: {capture_steps}, top_k: 1}}
 orbit: {{radius_m: 1.2, azimuths: 6}}
 geofence: {{margin_m: 15, max_alt_m: 30}}
 battery: {{reserve_frac: 0.25, capacity_min: {capacity_min}}}
@@ -73,6 +73,7 @@ def write_small_mission(
     seed: int = 3,
     wind: float = 3.0,
     capacity_min: float = 20.0,
+    policy: str = "dqn",
 ) -> Path:
     """A small mission and its test policy package (top-1 cell: the centre) in ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -93,6 +94,7 @@ def write_small_mission(
             seed=seed,
             wind=wind,
             capacity_min=capacity_min,
+            policy=policy,
         )
     )
     return path

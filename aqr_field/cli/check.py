@@ -1,7 +1,8 @@
 """``aqr-fly check MISSION.yaml [--json]``: validate a mission and summarise what it will fly.
 
 Exit 0 when the mission is valid (warnings, e.g. a policy package not built yet, are
-printed but do not fail it), 2 when it is not, with one line per problem.
+printed but do not fail it), 2 when it is not, with one line per problem: among them a
+vehicle whose estimated flight (``planning.energy``) cannot keep the battery reserve.
 """
 
 from __future__ import annotations
@@ -18,12 +19,10 @@ from rich.table import Table
 from aqr_field.cli.argtypes import whole_number
 from aqr_field.errors import MissionError
 from aqr_field.field.plan_export import plan_scout
+from aqr_field.flight.capture_tour import PLAN_MARGIN_FRAC
 from aqr_field.mission import load_mission
+from aqr_field.planning.energy import RETURN_MARGIN, Cost, FlightModel
 from aqr_field.policy.package import load_package
-
-# dwell per capture action and per orbit frame: turn to the plant, settle, trigger
-CAPTURE_DWELL_S = 1.0
-ORBIT_FRAME_DWELL_S = 1.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -62,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
         _print_tables(summary)
     for warning in summary["warnings"]:
         print(f"warning: {warning}", file=sys.stderr)
+    if summary["problems"]:
+        raise MissionError([f"{args.mission}: {p}" for p in summary["problems"]])
     return 0
 
 
@@ -91,13 +92,8 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
     if plan.fallback:
         warnings.append(f"scout route: {plan.source}")
     estimate = estimate_flight(mission, plan, orbits=orbits)
-    for v in estimate["vehicles"]:
-        if not v["fits_reserve"]:
-            warnings.append(
-                f"battery: {v['name']} needs about {v['battery_frac']:.0%} of a "
-                f"{mission.battery.capacity_min:g}-min battery, leaving less than the "
-                f"{mission.battery.reserve_frac:.0%} reserve"
-            )
+    problems = [_battery_problem(mission, v, estimate) for v in estimate["vehicles"]
+                if not v["fits_reserve"]]
 
     f = mission.field
     return {
@@ -140,7 +136,24 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
                         "distance_m": round(estimate["scout"]["route_m"], 1)},
         "estimate": estimate,
         "warnings": warnings,
+        "problems": problems,
     }
+
+
+def _battery_problem(mission, v: dict, estimate: dict) -> str:
+    """What does not fit, and what to change, in one line."""
+    b = mission.battery
+    need_min = v["battery_frac"] * b.capacity_min / (1.0 - b.reserve_frac)
+    fixes = [f"battery.capacity_min >= {math.ceil(need_min)}"]
+    if v["role"] in ("scout", "both"):
+        fixes.append("fewer scout.steps")
+    if v["role"] in ("capture", "both"):
+        fixes.append("fewer orbits (--orbits)" if mission.capture.policy == "planner"
+                     else "fewer capture.steps")
+    fixes.append("a smaller field or a lower battery.reserve_frac")
+    return (f"battery: {v['name']} needs about {v['battery_frac']:.0%} of a "
+            f"{b.capacity_min:g}-min battery and cannot keep the {b.reserve_frac:.0%} reserve; "
+            f"set {', or '.join(fixes)}")
 
 
 def _polygon_area_m2(xy) -> float:
@@ -149,70 +162,98 @@ def _polygon_area_m2(xy) -> float:
 
 
 def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
-    """Flight time and battery share per vehicle from distances and the mission's speeds.
+    """Flight time and battery share per vehicle from ``planning.energy``'s model.
 
-    An estimate: straight legs at constant speed (no acceleration, no wind), home at
-    the field's origin corner, and ``orbits`` orbital inspections (default ``top_k``).
+    The scout flies its route through the cell centres (a pass-through cost per waypoint,
+    INSPECT hovers), home at the field's origin corner. The capture planner flies visits
+    (capture frame + orbit, ``NOMINAL_HOP_M`` apart) until the battery left is the
+    reserve, the planning margin and the return: as many as fit, or ``orbits``; the
+    ``dqn`` policy flies ``capture.steps`` subgrid steps and ``orbits`` (default
+    ``top_k``) orbits.
     """
     grid = mission.grid_map()
     alt, sp = mission.altitudes, mission.speeds
-    orbits = mission.capture.top_k if orbits is None else orbits
+    model = FlightModel.for_mission(mission)
+    rtl = alt.scout_m
 
-    # scout: climb, fly to the first cell, the route, INSPECT hovers, home, descend
+    # scout: take off, fly to the first cell, the route, INSPECT hovers, home, land
     pts = [grid.cell_center_enu(w.col, w.row) for w in plan.waypoints]
     route_m = sum(math.dist(a, b) for a, b in zip(pts, pts[1:], strict=False))
-    to_first, back = math.dist((0.0, 0.0), pts[0]), math.dist(pts[-1], (0.0, 0.0))
     hold_s = sum(w.hold_s for w in plan.waypoints)
-    scout_s = (2 * alt.scout_m / sp.climb_m_s + (to_first + route_m + back) / sp.cruise_m_s
-               + hold_s)
+    scout = model.takeoff(alt.scout_m) + model.leg(math.dist((0.0, 0.0), pts[0]), sp.cruise_m_s)
+    for a, b in zip(pts, pts[1:], strict=False):
+        scout += model.leg(math.dist(a, b), sp.cruise_m_s, stop=False)
+    scout += model.hover(hold_s) + model.return_home(math.dist(pts[-1], (0.0, 0.0)), rtl, rtl)
 
-    # capture: to the field centre and back, capture steps over a region of about
-    # sqrt(top_k) x sqrt(top_k) scout cells cut into the capture subgrid, and orbits
     centre = grid.field_to_enu(grid.width_m / 2, grid.length_m / 2)
-    transit_m = 2 * math.dist((0.0, 0.0), (float(centre[0]), float(centre[1])))
-    side = math.ceil(math.sqrt(mission.capture.top_k))
-    step_m = 0.5 * (side * grid.cell_width_m / mission.capture_grid.cols
-                    + side * grid.cell_length_m / mission.capture_grid.rows)
-    capture_steps_s = mission.capture.steps * (step_m / sp.capture_m_s + CAPTURE_DWELL_S)
-    orbit_s = _orbit_time_s(mission)
-    capture_s = (2 * alt.capture_m / sp.climb_m_s + transit_m / sp.cruise_m_s
-                 + capture_steps_s + orbits * orbit_s)
+    to_centre = math.dist((0.0, 0.0), (float(centre[0]), float(centre[1])))
+    visit = _nominal_visit(mission, model)
+    planner = mission.capture.policy == "planner"
+    if planner:
+        # a 'both' vehicle starts its capture with what the scout flight left
+        both = any(v.role == "both" for v in mission.vehicles)
+        start = (Cost() if both else model.takeoff(alt.capture_m))
+        start += model.leg(to_centre, sp.capture_m_s)
+        back = model.return_home(to_centre, alt.capture_m, rtl)
+        usable = (1.0 - mission.battery.reserve_frac - PLAN_MARGIN_FRAC
+                  - RETURN_MARGIN * back.frac - start.frac - (scout.frac if both else 0.0))
+        fit = max(int(usable // visit.frac), 0)
+        orbits = fit if orbits is None else min(orbits, fit)
+        capture = start + visit * orbits + back
+    else:
+        orbits = mission.capture.top_k if orbits is None else orbits
+        side = math.ceil(math.sqrt(mission.capture.top_k))
+        step_m = 0.5 * (side * grid.cell_width_m / mission.capture_grid.cols
+                        + side * grid.cell_length_m / mission.capture_grid.rows)
+        capture = model.takeoff(alt.scout_m) + model.leg(to_centre, sp.cruise_m_s)
+        capture += model.vertical(alt.capture_m - alt.scout_m)
+        capture += (model.leg(step_m, sp.capture_m_s) + model.frame()) * mission.capture.steps
+        capture += visit * orbits + model.return_home(to_centre, alt.capture_m, rtl)
 
     usable = 1.0 - mission.battery.reserve_frac
     vehicles = []
     for v in mission.vehicles:
-        t = (scout_s if v.flies_scout else 0.0) + (capture_s if v.flies_capture else 0.0)
-        frac = t / 60.0 / mission.battery.capacity_min
-        vehicles.append({"name": v.name, "role": v.role, "time_s": round(t, 1),
-                         "time_min": round(t / 60.0, 1), "battery_frac": round(frac, 3),
-                         "fits_reserve": frac <= usable})
+        c = (scout if v.flies_scout else Cost()) + (capture if v.flies_capture else Cost())
+        vehicles.append({"name": v.name, "role": v.role, "time_s": round(c.time_s, 1),
+                         "time_min": round(c.time_s / 60.0, 1), "battery_frac": round(c.frac, 3),
+                         "fits_reserve": c.frac <= usable and (orbits > 0 or not planner
+                                                               or not v.flies_capture)})
     return {
         "is_estimate": True,
-        "scout": {"time_s": round(scout_s, 1), "route_m": route_m,
-                  "inspect_hover_s": hold_s},
-        "capture": {"time_s": round(capture_s, 1), "steps": mission.capture.steps,
-                    "orbits": orbits, "orbit_s": round(orbit_s, 1)},
+        "scout": {"time_s": round(scout.time_s, 1), "battery_frac": round(scout.frac, 3),
+                  "route_m": route_m, "inspect_hover_s": hold_s},
+        "capture": {"time_s": round(capture.time_s, 1), "battery_frac": round(capture.frac, 3),
+                    "policy": mission.capture.policy, "steps": mission.capture.steps,
+                    "orbits": orbits, "orbit_s": round(visit.time_s, 1)},
         "vehicles": vehicles,
         "assumptions": [
-            "straight legs at the mission's speeds, no acceleration, no wind",
+            "planning.energy's battery and time model (fitted to the simulator), the "
+            f"mission's wind {model.wind_m_s:g} m/s",
             "home and landing at the field's origin corner",
-            f"capture region about {side}x{side} scout cells; one subgrid move and "
-            f"{CAPTURE_DWELL_S:g} s dwell per capture step",
-            f"{orbits} orbital inspection(s) of {len(mission.altitudes.orbit_passes_m)} passes "
-            f"x {mission.orbit.azimuths} frames, {ORBIT_FRAME_DWELL_S:g} s per frame",
+            (f"the planner visits as many plants as the battery allows ({orbits}), each a "
+             f"capture frame and an orbit, {NOMINAL_HOP_M:g} m apart"
+             if planner else f"{mission.capture.steps} DQN steps and {orbits} orbits"),
         ],
     }
 
 
-def _orbit_time_s(mission) -> float:
-    """One orbit: descend to each pass, go round the azimuths, climb back to capture height."""
+NOMINAL_HOP_M = 4.0  # between visited plants: a cluster's plants are a row or two apart
+
+
+def _nominal_visit(mission, model: FlightModel) -> Cost:
+    """One visit: hop from the last plant, the capture frame, the orbit's passes, back up."""
     n, r = mission.orbit.azimuths, mission.orbit.radius_m
-    sp, alt = mission.speeds, mission.altitudes
-    chord = 2 * r * math.sin(math.pi / n)
-    per_pass = (r + (n - 1) * chord) / sp.capture_m_s + n * ORBIT_FRAME_DWELL_S
-    heights = [alt.capture_m, *alt.orbit_passes_m, alt.capture_m]
-    vertical = sum(abs(b - a) for a, b in zip(heights, heights[1:], strict=False))
-    return len(alt.orbit_passes_m) * per_pass + vertical / sp.climb_m_s
+    up = mission.altitudes.capture_m
+    ring = [(r * math.sin(2 * math.pi * k / n), r * math.cos(2 * math.pi * k / n))
+            for k in range(n)]
+    points = [(0.0, 0.0, up)]
+    for i, h in enumerate(mission.altitudes.orbit_passes_m):
+        points += [(e, nn, h) for e, nn in (ring if i % 2 == 0 else ring[::-1])]
+    points.append((*points[-1][:2], up))
+    speed = mission.speeds.capture_m_s
+    return (model.leg(NOMINAL_HOP_M, speed) + model.frame()
+            + model.orbit(points[1:-1], speed) + model.waypoints(
+                [points[0], points[1]], speed) + model.waypoints(points[-2:], speed))
 
 
 def _print_tables(s: dict[str, Any]) -> None:

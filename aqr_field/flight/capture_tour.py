@@ -34,6 +34,7 @@ TRACK_MARGIN_M = 0.25  # added to min_clearance_m: tracking error in gusts, posi
 PLAN_MARGIN_FRAC = 0.02  # battery held back from each plan for the model's error
 NEWS_WAIT_S = 20.0  # nothing fits now but the scout still flies: wait this long for news
 LAYER_M = 1.5  # a second capture drone cruises this much higher than the first
+RANK_DISTANCE_M = 30.0  # a candidate this far away ranks as half its prize
 
 
 def transit_up_m(mission, layer: int) -> float:
@@ -90,7 +91,9 @@ class _Planner:
         xy = np.array([(p.east, p.north) for p in everyone])
         counts = dict(zip((p.id for p in everyone), cluster_counts(xy), strict=True))
         value = prizes([p.confidence for p in open_], [counts[p.id] for p in open_])
-        best = np.argsort(-value, kind="stable")[:MAX_CANDIDATES]
+        # offered to the solver: the best by prize, nearer ones first among equals
+        far = np.hypot([p.east - here[0] for p in open_], [p.north - here[1] for p in open_])
+        best = np.argsort(-value / (1.0 + far / RANK_DISTANCE_M), kind="stable")[:MAX_CANDIDATES]
         plans = {}
         for i in best:
             vp = self.visit_plan(open_[i], float(value[i]), orbit)

@@ -40,7 +40,7 @@ __all__ = [
 
 CLUSTER_RADIUS_M = 5.0
 CLUSTER_WEIGHT = 0.25
-MAX_CANDIDATES = 25
+MAX_CANDIDATES = 16
 _UNITS = 1_000_000  # battery micro-fractions per full charge (the solver's integers)
 _PRIZE_UNITS = 100 * _UNITS  # a prize of 1 outweighs any battery the tour can spend
 _SOLUTIONS = 60  # local-search solutions per solve: bounded work, deterministic

@@ -1,0 +1,102 @@
+"""What the capture drone gets out of one battery: planner vs masked DQN vs unmasked DQN vs random.
+
+Flies the demo mission's setup on held-out fields (simulator seeds the policy was not
+trained on), every policy on the same field with the same battery, scout and wind, no
+images (labels and poses only), and prints per policy: distinct positives framed,
+orbits, the mean AQR of the capture frames, the capture drone's battery used, and the
+planner's ratios over each baseline. (The tour solver against nearest-neighbour:
+``bench_tour_solver.py``.)
+
+    python benchmarks/bench_capture_yield.py --fields 20 [--first-seed 100] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+from aqr_field.flight.executor import MissionExecutor
+from aqr_field.mission import load_mission
+from aqr_field.policy.package import load_package
+from aqr_field.vehicles.factory import build_fleet
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICIES = ("planner", "dqn", "dqn-unmasked", "random")
+
+
+def fly_one(mission_path: Path, run_dir: Path) -> dict:
+    mission = load_mission(mission_path)
+    package = load_package(mission.policy_path)
+    fleet = build_fleet(mission, "sim", images=False)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ex = MissionExecutor(mission, package, fleet.vehicles, run_dir, plants=fleet.plants,
+                         camera=fleet.camera)
+
+    async def main():
+        try:
+            return await ex.run()
+        finally:
+            await fleet.close()
+
+    return asyncio.run(main())
+
+
+def mission_for(seed: int, policy: str, solver_dir: Path, base: dict) -> Path:
+    m = json.loads(json.dumps(base))
+    m["name"] = f"yield-{seed}-{policy}"
+    m["sim"]["seed"] = seed
+    m["capture"]["policy"] = policy
+    m["policy"] = str(ROOT / "policies" / "demo.aqrpkg")
+    m["output"] = str(solver_dir)
+    path = solver_dir / f"{m['name']}.yaml"
+    path.write_text(yaml.safe_dump(m))
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--fields", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=100, help="held out: the demo is seed 0")
+    ap.add_argument("--mission", default=str(ROOT / "missions" / "demo.yaml"))
+    ap.add_argument("--out", default=None, help="keep the run folders here")
+    args = ap.parse_args()
+    base = yaml.safe_load(Path(args.mission).read_text())
+    out = Path(args.out or tempfile.mkdtemp(prefix="bench-yield-"))
+    rows: dict[str, list[dict]] = {p: [] for p in POLICIES}
+    t0 = time.monotonic()
+    for seed in range(args.first_seed, args.first_seed + args.fields):
+        for policy in POLICIES:
+            path = mission_for(seed, policy, out, base)
+            s = fly_one(path, out / f"{seed}-{policy}")
+            cap = [v for v in s["vehicles"].values() if v["role"] != "scout"]
+            rows[policy].append({
+                "framed": s["positives_framed"], "orbits": s["orbits"],
+                "aqr": s["mean_aqr"] or 0.0,
+                "battery": sum(v["battery_used_frac"] or 0.0 for v in cap),
+            })
+            print(f"field {seed} {policy:13s} framed {s['positives_framed']:3d} orbits "
+                  f"{s['orbits']:3d} capture AQR {s['mean_aqr'] or 0:.2f} battery "
+                  f"{rows[policy][-1]['battery']:.0%}", flush=True)
+    print(f"\n{args.fields} held-out fields (seeds {args.first_seed}..), same battery "
+          f"({base['battery']['capacity_min']} min, reserve {base['battery']['reserve_frac']}); "
+          f"{time.monotonic() - t0:.0f} s wall")
+    mean = {p: {k: statistics.mean(r[k] for r in rows[p]) for k in rows[p][0]} for p in POLICIES}
+    print(f"{'policy':14s} {'framed':>7s} {'orbits':>7s} {'AQR':>6s} {'battery':>8s}")
+    for p in POLICIES:
+        m = mean[p]
+        print(f"{p:14s} {m['framed']:7.1f} {m['orbits']:7.1f} {m['aqr']:6.2f} {m['battery']:8.0%}")
+    for p in POLICIES[1:]:
+        b = mean[p]
+        print(f"planner / {p}: framed x{mean['planner']['framed'] / max(b['framed'], 1e-9):.1f}, "
+              f"orbits x{mean['planner']['orbits'] / max(b['orbits'], 1e-9):.1f}")
+
+
+if __name__ == "__main__":
+    main()
