@@ -61,6 +61,7 @@ def test_image_size_sets_the_rendered_pixels_not_the_labels(mission, tmp_path):
 
 def test_each_run_gets_a_fresh_folder_under_the_missions_output(mission, capsys):
     flags = ["--no-images", "--no-report"]
+    started = datetime.now(timezone.utc).replace(microsecond=0)
     for cmd in ("rehearse", "rehearse", "fly"):  # the same mission again is a new run
         assert main([cmd, str(mission), *flags]) == 0
     runs = sorted((mission.parent / "runs" / "small").iterdir())
@@ -74,9 +75,9 @@ def test_each_run_gets_a_fresh_folder_under_the_missions_output(mission, capsys)
     rehearsals = [r.name for r in runs if r.name.endswith("-rehearsal")]
     assert len(rehearsals) == 2
     now = datetime.now(timezone.utc)
-    for r in runs:  # UTC stamps of this minute (or the one before), -2 when a second repeats
+    for r in runs:  # UTC stamps of while the runs ran (however long load made that)
         stamp = datetime.strptime(r.name[:15], "%Y%m%d-%H%M%S").replace(tzinfo=timezone.utc)
-        assert 0 <= (now - stamp).total_seconds() < 120
+        assert started <= stamp <= now
     # a run folder from the default place resumes like any other (a finished one refuses)
     assert main(["fly", str(mission), "--resume", str(runs[0]), *flags]) == 2
 
