@@ -5,13 +5,14 @@ from __future__ import annotations
 import errno
 
 import numpy as np
+import pytest
 from exec_support import fly, inside_fence_and_landed, plant_disease_under_region
 from exec_support import write_small_mission as small
 
 from aqr_field.cli.fly import apply_faults, parse_faults
 from aqr_field.dataset.writer import DatasetWriter
+from aqr_field.errors import AqrError
 from aqr_field.flight.journal import read_journal
-from aqr_field.policy.package import build_package
 from aqr_field.policy.qtable import ScoutQTable
 
 
@@ -19,19 +20,27 @@ def _events(run_dir):
     return read_journal(run_dir / "journal.jsonl")
 
 
-def test_a_policy_whose_values_overflow_ends_in_return_and_land_for_every_drone(tmp_path):
-    # +-1e308 passes the table's finiteness check, but its value range overflows in flight
-    path = small(tmp_path, capture_steps=3)
+def test_a_q_table_whose_values_would_overflow_in_flight_is_refused(tmp_path):
+    # +-1e308 is finite, but its value range overflowed the capture state in flight
     values = np.zeros((25, 5))
     values[::2], values[1::2] = 1e308, -1e308
-    ScoutQTable(values, cols=5, rows=5).save(tmp_path / "q.json")
-    (tmp_path / "policy.aqrpkg").unlink()
-    build_package(tmp_path / "q.json", tmp_path / "c.npz", tmp_path / "policy.aqrpkg")
+    with pytest.raises(AqrError, match=r"values\[0\]\[0\]: 1e\+308 is beyond"):
+        ScoutQTable(values, cols=5, rows=5)
+
+
+def test_a_defect_in_a_phase_ends_in_return_and_land_for_every_drone(tmp_path, monkeypatch):
+    # a bug no real input can provoke any more (the Q-table bound refuses the +-1e308
+    # table that once did): a double raises where the capture phase builds its state
+    def defect(*args, **kwargs):
+        raise ValueError("capture state has a non-finite feature")
+
+    monkeypatch.setattr("aqr_field.flight.capture_phase.capture_state_of", defect)
+    path = small(tmp_path, capture_steps=3)
     run = tmp_path / "run"
     summary, fleet, ex = fly(path, run, setup=plant_disease_under_region)
     events = _events(run)
     abort = next(e for e in events if e["ev"] == "abort")
-    assert abort["unexpected"] and "not a finite number" in abort["error"]
+    assert abort["unexpected"] and "non-finite feature" in abort["error"]
     failsafes = {e["vehicle"]: e for e in events if e["ev"] == "failsafe"}
     assert set(failsafes) == {"scout", "capture"}  # the other drone returns too
     assert failsafes[abort["vehicle"]]["failsafe"] == "error"
@@ -43,7 +52,7 @@ def test_a_policy_whose_values_overflow_ends_in_return_and_land_for_every_drone(
 class FullDiskWriter(DatasetWriter):
     """The dataset's disk fills after ``room`` frames (a 4 MB tmpfs cannot be had here)."""
 
-    room = 2
+    room = 1
 
     def write_frame(self, *args, **kwargs):
         if self.room <= 0:
@@ -60,7 +69,7 @@ def test_a_full_disk_drops_and_counts_frames_and_the_flight_lands(tmp_path, monk
     events = _events(run)
     dropped = [e for e in events if e["ev"] == "frame_dropped"]
     assert dropped and all("No space left" in e["error"] for e in dropped)
-    assert summary["frames"] == 2 and summary["frames_dropped"] == len(dropped)
+    assert summary["frames"] == 1 and summary["frames_dropped"] == len(dropped)
     journalled = {e["frame_id"] for e in events if e["ev"] == "frame"}
     assert journalled.isdisjoint(e["frame_id"] for e in dropped)
     assert not any(e["ev"] == "abort" for e in events)
