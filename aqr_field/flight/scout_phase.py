@@ -18,7 +18,7 @@ import numpy as np
 
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
-from aqr_field.policy.routes import plan_route
+from aqr_field.policy.routes import Step, plan_route
 
 __all__ = ["MOVING_RADIUS_M", "INSPECT_RADIUS_M", "SENSE_PERIOD_S", "run_scout"]
 
@@ -44,6 +44,10 @@ def _start_cell(agent: FlightAgent) -> tuple[int, int]:
     col = min(max(int(math.floor(float(u) / g.cell_width_m)), 0), g.cols - 1)
     row = min(max(int(math.floor(float(v) / g.cell_length_m)), 0), g.rows - 1)
     return col, row
+
+
+def _is_inspect(step: Step) -> bool:
+    return step.action == "INSPECT" or step.action == 4
 
 
 async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
@@ -113,7 +117,9 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             if i < ctx.resume.scout_steps_done:
                 continue
             cell = (int(step.col), int(step.row))
-            inspect = step.action == "INSPECT" or step.action == 4
+            inspect = _is_inspect(step)
+            # the scout stops where it inspects next; elsewhere it passes through at speed
+            stops = inspect or (i + 1 < len(route) and _is_inspect(route[i + 1]))
             if cell != prev:
                 e, n = g.cell_center_enu(*cell)
                 await agent.fly_to(
@@ -123,7 +129,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                     tol_m=tol,
                     stop=False,
                     speed_m_s=mission.speeds.cruise_m_s,
-                    aim_beyond_m=0.0 if inspect else lead,
+                    aim_beyond_m=0.0 if stops else lead,
                 )
             prev = cell
             if inspect:
