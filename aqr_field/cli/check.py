@@ -25,6 +25,17 @@ from aqr_field.policy.package import load_package
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
 CAPTURE_DWELL_S = 1.0
 ORBIT_FRAME_DWELL_S = 1.0
+# An autopilot slows into every reposition and speeds up out of it: each target costs
+# about this many seconds per m/s of the leg's speed over flying it at constant speed.
+# Calibrated on PX4 SITL (SIH quad, PX4 5b6e441, MPC_ACC_HOR 3, MPC_JERK_AUTO 4): the
+# px4_sitl mission's 200-step scout route, 177 targets, 1,608 m at 5 m/s, flew in 634 s
+# against 391 s at constant speed, (634 - 391) / 177 / 5 = 0.27 s per m/s.
+REPOSITION_LOSS_S_PER_M_S = 0.27
+
+
+def reposition_loss_s(speed_m_s: float) -> float:
+    """Seconds one reposition target adds over a constant-speed leg at ``speed_m_s``."""
+    return REPOSITION_LOSS_S_PER_M_S * speed_m_s
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -187,7 +198,7 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
     to_first, back = math.dist((0.0, 0.0), pts[0]), math.dist(pts[-1], (0.0, 0.0))
     hold_s = sum(w.hold_s for w in plan.waypoints)
     scout_s = (2 * alt.scout_m / sp.climb_m_s + (to_first + route_m + back) / sp.cruise_m_s
-               + hold_s)
+               + hold_s + len(pts) * reposition_loss_s(sp.cruise_m_s))
 
     # capture: to the field centre and back, capture steps over a region of about
     # sqrt(top_k) x sqrt(top_k) scout cells cut into the capture subgrid, and orbits
@@ -196,7 +207,8 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
     side = math.ceil(math.sqrt(mission.capture.top_k))
     step_m = 0.5 * (side * grid.cell_width_m / mission.capture_grid.cols
                     + side * grid.cell_length_m / mission.capture_grid.rows)
-    capture_steps_s = mission.capture.steps * (step_m / sp.capture_m_s + CAPTURE_DWELL_S)
+    capture_steps_s = mission.capture.steps * (step_m / sp.capture_m_s + CAPTURE_DWELL_S
+                                               + reposition_loss_s(sp.capture_m_s))
     orbit_s = _orbit_time_s(mission)
     capture_s = (2 * alt.capture_m / sp.climb_m_s + transit_m / sp.cruise_m_s
                  + capture_steps_s + orbits * orbit_s)
@@ -217,7 +229,8 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
                     "orbits": orbits, "orbit_s": round(orbit_s, 1)},
         "vehicles": vehicles,
         "assumptions": [
-            "straight legs at the mission's speeds, no acceleration, no wind",
+            "straight legs at the mission's speeds, no wind; each reposition target "
+            f"{REPOSITION_LOSS_S_PER_M_S:g} s per m/s slower (PX4 SITL's braking)",
             "home and landing at the field's origin corner",
             f"capture region about {side}x{side} scout cells; one subgrid move and "
             f"{CAPTURE_DWELL_S:g} s dwell per capture step",
@@ -232,7 +245,8 @@ def _orbit_time_s(mission) -> float:
     n, r = mission.orbit.azimuths, mission.orbit.radius_m
     sp, alt = mission.speeds, mission.altitudes
     chord = 2 * r * math.sin(math.pi / n)
-    per_pass = (r + (n - 1) * chord) / sp.capture_m_s + n * ORBIT_FRAME_DWELL_S
+    per_pass = (r + (n - 1) * chord) / sp.capture_m_s + n * (
+        ORBIT_FRAME_DWELL_S + reposition_loss_s(sp.capture_m_s))
     heights = [alt.capture_m, *mission.orbit_pass_heights(), alt.capture_m]
     vertical = sum(abs(b - a) for a, b in zip(heights, heights[1:], strict=False))
     return len(alt.orbit_passes_m) * per_pass + vertical / sp.climb_m_s
