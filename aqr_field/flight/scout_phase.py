@@ -27,7 +27,7 @@ from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.perception.frames import describe_source
 from aqr_field.perception.scout_perception import FrameMapper
-from aqr_field.policy.routes import plan_route
+from aqr_field.policy.routes import Step, plan_route
 
 __all__ = [
     "INSPECT_RADIUS_M",
@@ -62,6 +62,10 @@ def _start_cell(agent: FlightAgent) -> tuple[int, int]:
     col = min(max(int(math.floor(float(u) / g.cell_width_m)), 0), g.cols - 1)
     row = min(max(int(math.floor(float(v) / g.cell_length_m)), 0), g.rows - 1)
     return col, row
+
+
+def _is_inspect(step: Step) -> bool:
+    return step.action == "INSPECT" or step.action == 4
 
 
 async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
@@ -144,7 +148,9 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             if i < ctx.resume.scout_steps_done:
                 continue
             cell = (int(step.col), int(step.row))
-            inspect = step.action == "INSPECT" or step.action == 4
+            inspect = _is_inspect(step)
+            # the scout stops where it inspects next; elsewhere it passes through at speed
+            stops = inspect or (i + 1 < len(route) and _is_inspect(route[i + 1]))
             if cell != prev:
                 e, n = g.cell_center_enu(*cell)
                 await agent.fly_to(
@@ -154,7 +160,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                     tol_m=tol,
                     stop=False,
                     speed_m_s=mission.speeds.cruise_m_s,
-                    aim_beyond_m=0.0 if inspect else lead,
+                    aim_beyond_m=0.0 if stops else lead,
                 )
             if sensing_task is None:
                 sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
