@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from exec_support import PAIR, fly, write_small_mission
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -21,7 +22,6 @@ from aqr_field.planning.visit import VisitSettings, plan_visit
 from aqr_field.policy.qtable import ScoutQTable
 from aqr_field.vehicles.base import CameraPoseStamp, WallClock
 from sim_backend.plantation import generate_plantation
-from tests.exec_support import PAIR, fly, write_small_mission
 
 MODEL = FlightModel(capacity_s=1200.0, wind_m_s=3.0, gust_m_s=1.0)
 
