@@ -231,6 +231,8 @@ def project_plants(
     edge = np.flatnonzero(front.any(axis=1) & ((lo < 0) | (hi > size)).any(axis=1))
     if edge.size:
         lo[edge], hi[edge] = _visible_extent(camera, px, cut_px, straddle, edge)
+        gone = ~(np.isfinite(lo).all(axis=1) & np.isfinite(hi).all(axis=1))
+        lo[gone] = hi[gone] = 0.0  # nothing of it in frame: a zero box, dropped below
     lo, hi = lo / size, hi / size
     wh = hi - lo
     visible = front.any(axis=1) & (wh[:, 0] > 0) & (wh[:, 1] > 0)
