@@ -5,13 +5,14 @@ from __future__ import annotations
 import errno
 
 import numpy as np
+import pytest
 from exec_support import fly, inside_fence_and_landed, plant_disease_under_region
 from exec_support import write_small_mission as small
 
 from aqr_field.cli.fly import apply_faults, parse_faults
 from aqr_field.dataset.writer import DatasetWriter
+from aqr_field.errors import PolicyError
 from aqr_field.flight.journal import read_journal
-from aqr_field.policy.package import build_package
 from aqr_field.policy.qtable import ScoutQTable
 
 
@@ -19,14 +20,21 @@ def _events(run_dir):
     return read_journal(run_dir / "journal.jsonl")
 
 
-def test_a_policy_whose_values_overflow_ends_in_return_and_land_for_every_drone(tmp_path):
-    # +-1e308 passes the table's finiteness check, but its value range overflows in flight
-    path = small(tmp_path, capture_steps=3)
+def test_a_policy_whose_values_overflow_is_refused_before_anything_flies():
+    # +-1e308 once passed the finiteness check and overflowed the value range in flight
     values = np.zeros((25, 5))
     values[::2], values[1::2] = 1e308, -1e308
-    ScoutQTable(values, cols=5, rows=5).save(tmp_path / "q.json")
-    (tmp_path / "policy.aqrpkg").unlink()
-    build_package(tmp_path / "q.json", tmp_path / "c.npz", tmp_path / "policy.aqrpkg")
+    with pytest.raises(PolicyError, match=r"values\[0\]\[0\]: 1e\+308 is beyond the \+-1e\+06"):
+        ScoutQTable(values, cols=5, rows=5)
+
+
+def test_an_error_in_flight_ends_in_return_and_land_for_every_drone(tmp_path, monkeypatch):
+    # the coordinator's ranking fails in flight as it did on a +-1e308 table
+    def overflowing(*args, **kwargs):
+        raise PolicyError("values[0][0]: not a finite number")
+
+    monkeypatch.setattr("aqr_field.flight.coordinator.ScoutQTable", overflowing)
+    path = small(tmp_path, capture_steps=3)
     run = tmp_path / "run"
     summary, fleet, ex = fly(path, run, setup=plant_disease_under_region)
     events = _events(run)
