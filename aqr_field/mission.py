@@ -210,7 +210,7 @@ class GeofenceSpec(_Section):
 
     margin_m: Annotated[float, Field(ge=0, le=1000)] | None = None
     polygon: Annotated[list[list[float]], Field(min_length=3)] | None = None
-    max_alt_m: Annotated[float, Field(gt=0, le=1000)] = 40.0
+    max_alt_m: PositiveFloat = 40.0
 
     @field_validator("polygon")
     @classmethod

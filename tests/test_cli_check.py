@@ -20,6 +20,7 @@ MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 DEMO = yaml.safe_load((MISSIONS / "demo.yaml").read_text())
 # edited copies are written elsewhere: they fly the shipped package, named absolutely
 DEMO["policy"] = str(MISSIONS.parent / "policies" / "demo.aqrpkg")
+DEMO["scout"]["detector"] = "oracle"  # the shipped package holds no detector model yet
 
 
 def _edit(fn: Callable[[dict], None]) -> Callable[[], str]:
