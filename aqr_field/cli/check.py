@@ -21,6 +21,7 @@ from aqr_field.cli.terminal import make_console
 from aqr_field.errors import AqrError, MissionError
 from aqr_field.mission import Mission, load_mission
 from aqr_field.perception.frames import describe_source
+from aqr_field.planning.orbit import fixed_mount_passes
 from aqr_field.readiness import Readiness, check_ready
 
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
@@ -102,6 +103,22 @@ def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> 
             "classes": [detector.names[i] for i in sorted(detector.names)],
             "bytes": detector.model_bytes,
         }
+    for v in mission.vehicles:
+        if v.flies_capture and v.fixed_pitch_deg is not None:
+            # a typical mature plant (1.2 m): its centroid at 0.6 m
+            fixed = fixed_mount_passes(mission.orbit_pass_heights(), 0.6, v.fixed_pitch_deg)
+            if not fixed:
+                warnings.append(
+                    f"orbit: skipped: {v.name}'s camera is fixed at {v.fixed_pitch_deg:g} deg, "
+                    "no orbit pass keeps a plant in view (a gimbal, or a mount at -30 to -60 "
+                    "deg, makes orbits possible)"
+                )
+            else:
+                warnings.append(
+                    f"orbit: {v.name}'s camera is fixed at {v.fixed_pitch_deg:g} deg: passes "
+                    + ", ".join(f"{h:g} m at radius {r:.1f} m" for h, r in fixed)
+                    + " (for a 1.2 m plant)"
+                )
     estimate = estimate_flight(mission, plan, orbits=orbits)
     for v in estimate["vehicles"]:
         if not v["fits_reserve"]:

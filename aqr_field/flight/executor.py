@@ -23,10 +23,12 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from aqr_field.dataset.layout import read_index
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.errors import ConfigError, MissionError, VehicleError
-from aqr_field.field.camera import Camera
+from aqr_field.field.camera import CLASS_NAMES, Camera, class_of_stage
 from aqr_field.field.geo import GridMap
 from aqr_field.flight.autopilot_params import AutopilotParam, apply_params, failsafe_params
 from aqr_field.flight.capture_phase import run_capture
@@ -43,7 +45,7 @@ from aqr_field.flight.journal import (
     segment_totals,
 )
 from aqr_field.flight.run_summary import summarise
-from aqr_field.flight.scout_phase import run_scout
+from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout
 from aqr_field.mission import Mission
 from aqr_field.perception.frames import FrameSource
 from aqr_field.perception.map_files import (
@@ -158,6 +160,7 @@ class MissionExecutor:
         self.sim_start = 0.0
         self.recovered_frames = 0
         self.earlier_segments: list[dict] = []  # a resumed run's killed flights (telemetry)
+        self._library_logged = False
 
     # ------------------------------------------------------------- set-up
     def _open_records(self) -> tuple[Journal, DatasetWriter, ResumeState]:
@@ -229,6 +232,9 @@ class MissionExecutor:
             vehicle = self.vehicles[spec.name]
             agent = FlightAgent(vehicle, spec.role, self.mission, grid, fence, journal, telemetry)
             agent.notify = self.notify
+            if spec.fixed_pitch_deg is not None:
+                agent.fixed_pitch_deg = spec.fixed_pitch_deg
+                vehicle.fix_camera(spec.fixed_pitch_deg)
             self.agents[spec.name] = agent
         await asyncio.gather(*(a.start(CONNECT_TIMEOUT_S) for a in self.agents.values()))
         await self._identify_and_confirm(grid)
@@ -332,6 +338,9 @@ class MissionExecutor:
     def _journal_library_log(self, journal: Journal) -> None:
         """The flight library's own log lines (MAVSDK's), counted by kind, into the journal
         (the console showed the first line of each warning kind only)."""
+        if self._library_logged:
+            return
+        self._library_logged = True
         kinds = {
             (e["level"], e["kind"]): e for v in self.vehicles.values() for e in v.library_log()
         }
@@ -449,11 +458,14 @@ class MissionExecutor:
             held_s=limit_s,
             time_s=self._now(),
         )
+        flown = agent.distance_m
         agent.trigger(
             "flight_time",
             "rtl" if agent.in_air else "disarm",
-            f"still flying the mission after {limit_s:g} s (the battery's capacity): "
-            "a wait is stuck; return and land",
+            f"the mission outlasted the battery's {limit_s / 60:g} min in the {agent.phase} "
+            f"phase: {flown:.0f} m flown, {flown / limit_s:.1f} m/s on average against a "
+            f"{self.mission.speeds.cruise_m_s:g} m/s cruise (slower than `check` planned, "
+            "or a wait that never ended); return and land",
         )
 
     def interrupt(self) -> None:
@@ -502,6 +514,8 @@ class MissionExecutor:
             where = None if cell is None else (int(cell[0]), int(cell[1]))
             if kind == "detection":
                 coordinator.add_detections(plants, where)
+            elif kind == "mapped":
+                coordinator.add_positions([tuple(p) for p in plants], self.mission.grid_map())
             elif where is not None:
                 coordinator.scout_visited(where)
         self.ctx = RunContext(
@@ -518,6 +532,7 @@ class MissionExecutor:
             orbited=set(state.orbited),
             scout_frames=self.scout_frames,
         )
+        self._restore_map(state)
         loop = asyncio.get_running_loop()
         installed = False
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -537,6 +552,7 @@ class MissionExecutor:
                 journal.write("flight_error", error=error, time_s=self._now())
             self._write_maps()
             summary = summarise(self)
+            self._journal_library_log(journal)
             journal.write("run_end", time_s=self._now(), summary=summary, errors=errors)
             return summary
         finally:
@@ -553,6 +569,25 @@ class MissionExecutor:
                 self._telemetry.close()
             writer.close()
             journal.close()
+
+    def _restore_map(self, state: ResumeState) -> None:
+        """A resumed run's detection map: the positives journalled before the stop.
+
+        (Healthy plants were never journalled; the scout maps them again where it flies.)
+        """
+        ctx = self.ctx
+        for plant in state.mapped:
+            e, n = plant["enu"]
+            cls = CLASS_NAMES.index(plant["class"])
+            sigma = float(plant.get("sigma_m", 1.0))
+            ctx.detections.add(float(e), float(n), cls, float(plant["confidence"]), sigma, 0.0)
+        plants = self.plants
+        if plants is not None and state.detected:  # the oracle's, at their true positions
+            ids = sorted(state.detected)
+            classes = class_of_stage(np.asarray(plants.stage)[ids])
+            for p, c in zip(ids, classes, strict=True):
+                ctx.detections.add(float(plants.x_m[p]), float(plants.y_m[p]), int(c), 1.0,
+                                   ORACLE_SIGMA_M, 0.0)
 
     def _write_maps(self) -> None:
         """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth."""

@@ -124,9 +124,11 @@ class ResumeState:
     scout_steps_done: int = 0
     route_start: tuple[int, int] | None = None
     detected: set[int] = field(default_factory=set)
-    # the scout's detections and visited cells in journal order: replayed, they give the
-    # coordinator the state (and the region) it had when the run was killed
-    scout_log: list[tuple[str, list | None, list[int]]] = field(default_factory=list)
+    # the scout's detections (oracle plant ids, or the camera's mapped positions) and
+    # visited cells in journal order: replayed, they give the coordinator the state (and
+    # the region) it had when the run was killed
+    scout_log: list[tuple[str, list | None, list]] = field(default_factory=list)
+    mapped: list[dict] = field(default_factory=list)  # positives the scout's camera mapped
     capture_steps_done: int = 0
     capture_sub_cell: tuple[int, int] | None = None
     captured_sub_cells: set[tuple[int, int]] = field(default_factory=set)
@@ -165,6 +167,14 @@ class ResumeState:
         elif ev == "detection":
             s.detected.update(int(p) for p in e["plants"])
             s.scout_log.append(("detection", e.get("cell"), [int(p) for p in e["plants"]]))
+        elif ev == "mapped":
+            for plant in e["plants"]:
+                east, north = (float(v) for v in plant["enu"])
+                s.mapped.append({**plant, "enu": [east, north],
+                                 "confidence": float(plant["confidence"])})
+                if plant["class"] not in ("healthy", "diseased", "dead"):
+                    raise ValueError(f"unknown class {plant['class']!r}")
+            s.scout_log.append(("mapped", None, [p["enu"] for p in s.mapped[-len(e["plants"]):]]))
         elif ev == "capture_step":
             s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
             s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
