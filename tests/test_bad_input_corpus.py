@@ -633,7 +633,7 @@ for _name, _argv, _needle in [
     ("sim-serve-wind-from-400", ["sim", "serve", "--wind-from", "400"], "--wind-from"),
     ("sim-serve-param-nan", ["sim", "serve", "--param", "MIS_TAKEOFF_ALT=nan"], "finite"),
     ("sim-serve-param-inf", ["sim", "serve", "--param", "COM_DL_LOSS_T=inf"], "finite"),
-    ("sim-serve-param-int", ["sim", "serve", "--param", "COM_DL_LOSS_T=1.5"], "whole number"),
+    ("sim-serve-param-range", ["sim", "serve", "--param", "COM_DL_LOSS_T=1e6"], "outside 1..300"),
     ("sim-serve-param-unknown", ["sim", "serve", "--param", "NOPE=1"], "unknown parameter"),
     ("sim-serve-param-form", ["sim", "serve", "--param", "MIS_TAKEOFF_ALT"], "expected a number"),
     ("sim-serve-port", ["sim", "serve", "--port", "0"], "--port"),
