@@ -11,7 +11,7 @@ from exec_support import write_small_mission as small
 
 from aqr_field.cli.fly import apply_faults, parse_faults
 from aqr_field.dataset.writer import DatasetWriter
-from aqr_field.errors import AqrError
+from aqr_field.errors import PolicyError
 from aqr_field.flight.journal import read_journal
 from aqr_field.policy.qtable import ScoutQTable
 
@@ -20,27 +20,26 @@ def _events(run_dir):
     return read_journal(run_dir / "journal.jsonl")
 
 
-def test_a_q_table_whose_values_would_overflow_in_flight_is_refused(tmp_path):
-    # +-1e308 is finite, but its value range overflowed the capture state in flight
+def test_a_policy_whose_values_overflow_is_refused_before_anything_flies():
+    # +-1e308 once passed the finiteness check and overflowed the value range in flight
     values = np.zeros((25, 5))
     values[::2], values[1::2] = 1e308, -1e308
-    with pytest.raises(AqrError, match=r"values\[0\]\[0\]: 1e\+308 is beyond"):
+    with pytest.raises(PolicyError, match=r"values\[0\]\[0\]: 1e\+308 is beyond the \+-1e\+06"):
         ScoutQTable(values, cols=5, rows=5)
 
 
-def test_a_defect_in_a_phase_ends_in_return_and_land_for_every_drone(tmp_path, monkeypatch):
-    # a bug no real input can provoke any more (the Q-table bound refuses the +-1e308
-    # table that once did): a double raises where the capture phase builds its state
-    def defect(*args, **kwargs):
-        raise ValueError("capture state has a non-finite feature")
+def test_an_error_in_flight_ends_in_return_and_land_for_every_drone(tmp_path, monkeypatch):
+    # the coordinator's ranking fails in flight as it did on a +-1e308 table
+    def overflowing(*args, **kwargs):
+        raise PolicyError("values[0][0]: not a finite number")
 
-    monkeypatch.setattr("aqr_field.flight.capture_phase.capture_state_of", defect)
+    monkeypatch.setattr("aqr_field.flight.coordinator.ScoutQTable", overflowing)
     path = small(tmp_path, capture_steps=3)
     run = tmp_path / "run"
     summary, fleet, ex = fly(path, run, setup=plant_disease_under_region)
     events = _events(run)
     abort = next(e for e in events if e["ev"] == "abort")
-    assert abort["unexpected"] and "non-finite feature" in abort["error"]
+    assert abort["unexpected"] and "not a finite number" in abort["error"]
     failsafes = {e["vehicle"]: e for e in events if e["ev"] == "failsafe"}
     assert set(failsafes) == {"scout", "capture"}  # the other drone returns too
     assert failsafes[abort["vehicle"]]["failsafe"] == "error"
