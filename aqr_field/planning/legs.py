@@ -16,6 +16,7 @@ transit altitude), across and down; every leg it returns is checked.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ __all__ = [
 ]
 
 STEP_M = 0.02  # headroom above a canopy when a leg goes over the top
+_FEW = 64  # up to this many canopies, a Python loop beats numpy's per-call cost
 _SEARCH_STEPS = 40  # ternary search: (2/3)^40 of the leg, well under a millimetre
 
 Point = tuple[float, float, float]
@@ -58,14 +60,21 @@ class Canopies:
         d = np.hypot(self.stems[:, 0] - east, self.stems[:, 1] - north) - self.radius
         return self.subset(np.flatnonzero(d < reach_m))
 
-    @property
+    @functools.cached_property
     def tallest_m(self) -> float:
         return float(self.top.max()) if self.top.size else 0.0
 
-    def near_segment(self, a: Point, b: Point, reach_m: float) -> np.ndarray:
+    @functools.cached_property
+    def lists(self) -> tuple[list, list, list]:
+        """Stems, radii and tops as Python lists (a few canopies: faster than numpy)."""
+        return self.stems.tolist(), self.radius.tolist(), self.top.tolist()
+
+    def near_segment(self, a: Point, b: Point, reach_m: float) -> np.ndarray | list[int]:
         """Indices of canopies whose stem is within ``radius + reach_m`` of the leg (plan)."""
         if not self.top.size:
-            return np.zeros(0, dtype=int)
+            return []
+        if self.top.size <= _FEW:
+            return self._near_few(a, b, reach_m)
         p, q = np.array(a[:2]), np.array(b[:2])
         d = q - p
         L2 = float(d @ d)
@@ -73,6 +82,20 @@ class Canopies:
         s = np.clip(rel @ d / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(rel))
         gap = np.hypot(*(rel - s[:, None] * d).T)
         return np.flatnonzero(gap < self.radius + reach_m)
+
+
+    def _near_few(self, a: Point, b: Point, reach_m: float) -> list[int]:
+        stems, radius, _ = self.lists
+        px, py = a[0], a[1]
+        dx, dy = b[0] - px, b[1] - py
+        L2 = dx * dx + dy * dy
+        out = []
+        for i, (sx, sy) in enumerate(stems):
+            rx, ry = sx - px, sy - py
+            t = min(max((rx * dx + ry * dy) / L2, 0.0), 1.0) if L2 > 0 else 0.0
+            if math.hypot(rx - t * dx, ry - t * dy) < radius[i] + reach_m:
+                out.append(i)
+        return out
 
 
 def point_clearance_m(points: np.ndarray, canopies: Canopies) -> np.ndarray:
@@ -125,11 +148,14 @@ def leg_is_clear(a: Point, b: Point, canopies: Canopies, clearance_m: float) -> 
     """Whether the leg keeps ``clearance_m`` from every canopy, exactly: a canopy is met
     where the leg is both below ``top + c`` (an interval of the leg, ``z`` is linear) and
     within ``r + c`` of its stem (an interval, from a quadratic); clear if they never meet."""
+    if min(a[2], b[2]) >= canopies.tallest_m + clearance_m:
+        return True
     ax, ay, az = a
     dx, dy, dz = b[0] - ax, b[1] - ay, b[2] - az
     L2 = dx * dx + dy * dy
+    stems, radius, tops = canopies.lists
     for i in canopies.near_segment(a, b, clearance_m + 1e-6):
-        top = float(canopies.top[i]) + clearance_m
+        top = tops[i] + clearance_m
         # below the top: z(t) = az + t dz < top
         if dz == 0:
             if az >= top:
@@ -141,8 +167,8 @@ def leg_is_clear(a: Point, b: Point, canopies: Canopies, clearance_m: float) -> 
             if lo >= hi:
                 continue
         # near the stem: |p(t) - stem| < R
-        R = float(canopies.radius[i]) + clearance_m
-        ex, ey = ax - canopies.stems[i][0], ay - canopies.stems[i][1]
+        R = radius[i] + clearance_m
+        ex, ey = ax - stems[i][0], ay - stems[i][1]
         if L2 == 0:
             if ex * ex + ey * ey < R * R:
                 return False
@@ -199,7 +225,7 @@ def clear_path(
                 return [*mids, b]
     # over the top: no higher than needed to clear every canopy under the leg
     near = canopies.near_segment(a, b, clearance_m)
-    top = float(canopies.top[near].max()) + clearance_m + STEP_M if near.size else 0.0
+    top = float(canopies.top[near].max()) + clearance_m + STEP_M if len(near) else 0.0
     up = min(transit_alt_m, top)
     over = [(a[0], a[1], max(up, a[2])), (b[0], b[1], max(up, b[2])), b]
     if _clear([a, *over], canopies, clearance_m):
