@@ -337,7 +337,20 @@ def _section_field(run: _Run) -> str:
             edgecolors="crimson",
             label=f"detections ({sum(len(d.get('plants', [])) for d in detections)} plants)",
         )
+    # the planner's tour: visits in the order flown (each drone), and the last plan's rest
+    visits = run.events("visit_start")
+    for k, name in enumerate(sorted({v["vehicle"] for v in visits})):
+        flown = np.array([v["pose"][:2] for v in visits if v["vehicle"] == name], float)
+        colour = _VEHICLE_COLOURS[(k + 1) % len(_VEHICLE_COLOURS)]
+        ax.plot(flown[:, 0], flown[:, 1], "-o", color=colour, ms=4, lw=1.6, zorder=5,
+                label=f"{name}: tour flown ({len(flown)} visits)")
+        last = [t for t in run.events("tour") if t["vehicle"] == name and t.get("points")]
+        if last:
+            rest = np.array([flown[-1], *[p[:2] for p in last[-1]["points"][1:]]], float)
+            ax.plot(rest[:, 0], rest[:, 1], ":", color=colour, lw=1.0, zorder=5,
+                    label=f"{name}: last plan, not flown")
     orbits = [o["centre"][:2] for o in run.events("orbit_start") if o.get("centre")]
+    orbits += [v["pose"][:2] for v in visits if v.get("orbit_waypoints")]
     if orbits:
         c = np.array(orbits, float)
         ax.scatter(
@@ -373,7 +386,7 @@ def _section_field(run: _Run) -> str:
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     body = _png_tag(
         fig,
-        "The field, its scout grid, both drones' paths, detections, "
+        "The field, its scout grid, the drones' paths, detections, the capture tour, "
         "capture and orbit frames (ENU metres from the field origin).",
     )
     return body + "".join(_missing(n) for n in notes)

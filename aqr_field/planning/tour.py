@@ -14,7 +14,8 @@ micro-units) capped at the budget and one ``time`` dimension; a visit left out c
 its prize (a disjunction), so the solver takes the most prize the battery allows,
 then the least battery for it. ``solver="nearest"`` is the baseline it is measured
 against (``benchmarks/bench_capture_yield.py``): the nearest visit that still fits,
-repeatedly. Both are deterministic (no wall-clock limit in the search).
+repeatedly. Both are deterministic (the routing search ends at its local optimum; a wall-clock
+limit is only a backstop).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ CLUSTER_WEIGHT = 0.25
 MAX_CANDIDATES = 16
 _UNITS = 1_000_000  # battery micro-fractions per full charge (the solver's integers)
 _PRIZE_UNITS = 100 * _UNITS  # a prize of 1 outweighs any battery the tour can spend
-_SOLUTIONS = 60  # local-search solutions per solve: bounded work, deterministic
+_SOLVE_LIMIT_S = 5
 
 Point = tuple[float, float, float]
 
@@ -165,10 +166,10 @@ def _routing(start, visits, travel, home_cost, budget) -> list[int]:
         routing.AddDisjunction([manager.NodeToIndex(k + 1)], prize_units[k])
     params = pywrapcp.DefaultRoutingSearchParameters()
     params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
-    params.local_search_metaheuristic = (
-        routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH
-    )
-    params.solution_limit = _SOLUTIONS
+    # greedy descent ends at a local optimum by itself (deterministic); guided local search
+    # with a solution limit can search forever when no tour but the empty one fits
+    params.local_search_metaheuristic = routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT
+    params.time_limit.FromSeconds(_SOLVE_LIMIT_S)  # a backstop only; never reached in tests
     solution = routing.SolveWithParameters(params)
     if solution is None:
         return []
