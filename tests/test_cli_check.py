@@ -274,7 +274,8 @@ def test_json_summary_has_the_numbers(capsys):
     scout = next(v for v in est["vehicles"] if v["role"] == "scout")
     floor_s = 2 * 15 / 2.0 + s["scout_route"]["distance_m"] / 5.0
     assert scout["time_s"] >= floor_s
-    assert scout["battery_frac"] == pytest.approx(scout["time_s"] / 60 / 20, abs=1e-3)
+    # the drain is at least the hover drain (capacity = hover endurance), more in the wind
+    assert scout["time_s"] / 60 / 20 <= scout["battery_frac"] <= 1.3 * scout["time_s"] / 60 / 20
     assert len(est["vehicles"]) == len(mission.vehicles)
 
 
@@ -286,12 +287,14 @@ def test_both_role_vehicle_carries_both_flights(capsys):
                                           abs=0.2)
 
 
-def test_short_battery_is_a_warning_not_a_failure(tmp_path, capsys):
+def test_a_flight_that_cannot_keep_its_reserve_fails_the_check(tmp_path, capsys):
     path = tmp_path / "m.yaml"
     path.write_text(_set("battery.capacity_min", 4)())
-    assert main(["check", str(path)]) == 0
+    assert main(["check", str(path)]) == 2
     err = capsys.readouterr().err
-    assert "warning: battery: capture needs about" in err and "25% reserve" in err
+    assert "battery: scout needs about" in err and "25% reserve" in err
+    assert "battery.capacity_min >= " in err and "fewer scout.steps" in err
+    assert "Traceback" not in err
 
 
 def test_broken_policy_package_fails_the_check(tmp_path, capsys):

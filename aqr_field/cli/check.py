@@ -189,6 +189,7 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
     to_centre = math.dist((0.0, 0.0), (float(centre[0]), float(centre[1])))
     visit = _nominal_visit(mission, model)
     planner = mission.capture.policy == "planner"
+    fit = 1  # visits the battery allows (the planner needs at least one)
     if planner:
         # a 'both' vehicle starts its capture with what the scout flight left
         both = any(v.role == "both" for v in mission.vehicles)
@@ -216,8 +217,7 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
         c = (scout if v.flies_scout else Cost()) + (capture if v.flies_capture else Cost())
         vehicles.append({"name": v.name, "role": v.role, "time_s": round(c.time_s, 1),
                          "time_min": round(c.time_s / 60.0, 1), "battery_frac": round(c.frac, 3),
-                         "fits_reserve": c.frac <= usable and (orbits > 0 or not planner
-                                                               or not v.flies_capture)})
+                         "fits_reserve": c.frac <= usable and (fit > 0 or not v.flies_capture)})
     return {
         "is_estimate": True,
         "scout": {"time_s": round(scout.time_s, 1), "battery_frac": round(scout.frac, 3),
