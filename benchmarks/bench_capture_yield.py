@@ -69,6 +69,7 @@ def main() -> None:
     args = ap.parse_args()
     base = yaml.safe_load(Path(args.mission).read_text())
     out = Path(args.out or tempfile.mkdtemp(prefix="bench-yield-"))
+    out.mkdir(parents=True, exist_ok=True)
     rows: dict[str, list[dict]] = {p: [] for p in POLICIES}
     t0 = time.monotonic()
     for seed in range(args.first_seed, args.first_seed + args.fields):
