@@ -227,7 +227,7 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
                     "orbits": orbits, "orbit_s": round(visit.time_s, 1)},
         "vehicles": vehicles,
         "assumptions": [
-            "planning.energy's battery and time model (fitted to the simulator), the "
+            "planning.energy's battery and time model (set from flown simulator runs), the "
             f"mission's wind {model.wind_m_s:g} m/s",
             "home and landing at the field's origin corner",
             (f"the planner visits as many plants as the battery allows ({orbits}), each a "

@@ -11,11 +11,11 @@ cost per waypoint for braking and settling (``STOP_S`` where the flight stops,
 ``PASS_S`` where it passes through, as the scout does), ``FRAME_S`` per frame (gimbal,
 yaw settle, trigger) and the vertical legs at the climb / descent / landing speeds.
 
-The constants are fitted to what the built-in simulator flies
-(``benchmarks/fit_flight_model.py``: least squares over the journals of flown missions,
-the fit and its residuals in the README); the drain's form is the simulator's battery
-(``sim_backend.battery``), its coefficients fitted from the flown telemetry. On a real
-drone refit them from its own logs: the form stays, the numbers are the airframe's.
+The drain's form and coefficients are the simulator's battery (``sim_backend.battery``);
+the time constants were set by hand from the journals of flown demo runs (about 3.8 s
+per orbit waypoint: leg, settle, yaw, frame), not by a least-squares fit. The README's
+``check`` table compares the estimate with flown missions. On a real drone refit them
+from its own logs: the form stays, the numbers are the airframe's.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ __all__ = [
     "Cost", "FlightModel", "FRAME_S", "K_AIR", "K_CLIMB", "PASS_S", "RETURN_MARGIN", "STOP_S",
 ]
 
-# fitted (benchmarks/fit_flight_model.py); see the module docstring
+# set from flown demo journals; see the module docstring
 K_AIR = 0.30  # drain per (air speed / 10 m/s)^2, in hover drains
 K_CLIMB = 0.30  # drain per (climb rate / 2 m/s), in hover drains
 STOP_S = 2.6  # a leg that ends stopped: braking, the settle check, the next command
