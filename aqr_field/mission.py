@@ -28,9 +28,11 @@ from pydantic import (
     model_validator,
 )
 from pydantic_core import PydanticCustomError
+from shapely.geometry import Polygon
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import MissionError
-from aqr_field.field.geo import Geofence, GridMap
+from aqr_field.field.geo import Geofence, GridMap, fence_polygon_problem
 
 __all__ = [
     "Altitudes",
@@ -156,9 +158,41 @@ class Speeds(_Section):
     climb_m_s: Annotated[float, Field(gt=0, le=10)] = 2.0
 
 
+class ScoutCameraSpec(_Section):
+    """The scout's camera: where frames come from, their size and FoV, pitch and timing.
+
+    ``source``: ``sim`` (the simulator renders the view), a device index (``0``), a
+    video file, an ``rtsp://``/``udp://``/``http://`` stream URL, or a GStreamer
+    pipeline ending in ``appsink``. ``latency_s`` is how long a frame takes from
+    exposure to receipt (it picks the pose a frame is georeferenced from).
+    """
+
+    source: str | Annotated[int, Field(ge=0, le=99)] = "sim"
+    width: Annotated[int, Field(ge=32, le=7680)] = 640
+    height: Annotated[int, Field(ge=32, le=4320)] = 360
+    hfov_deg: Annotated[float, Field(gt=1, lt=179)] = 60.0
+    pitch_deg: Annotated[float, Field(ge=-90, le=0)] = -90.0
+    period_s: Annotated[float, Field(ge=0.05, le=10)] = 1.0
+    latency_s: Annotated[float, Field(ge=0, le=5)] = 0.0
+
+    @field_validator("source")
+    @classmethod
+    def _source(cls, source: str | int) -> str | int:
+        if isinstance(source, str) and not source.strip():
+            raise _problem(None, "an empty source; use sim, a device index, a video file, "
+                                 "a stream URL or a GStreamer pipeline")
+        return source
+
+
 class ScoutSpec(_Section):
     route: Literal["value-coverage", "greedy", "lawnmower"] = "value-coverage"
     steps: Annotated[int, Field(ge=1, le=10_000)] = 200
+    # model: the package's ONNX detector on the camera's frames (flights); oracle: the
+    # paper's proximity sensor, which only a simulator has (training and comparison)
+    detector: Literal["model", "oracle"] = "model"
+    confidence: Annotated[float, Field(gt=0, lt=1)] = 0.25  # the detector's score threshold
+    iou: Annotated[float, Field(gt=0, lt=1)] = 0.5  # its class-wise NMS overlap
+    camera: ScoutCameraSpec = ScoutCameraSpec()
 
 
 class CaptureSpec(_Section):
@@ -176,7 +210,7 @@ class GeofenceSpec(_Section):
 
     margin_m: Annotated[float, Field(ge=0, le=1000)] | None = None
     polygon: Annotated[list[list[float]], Field(min_length=3)] | None = None
-    max_alt_m: PositiveFloat = 40.0
+    max_alt_m: Annotated[float, Field(gt=0, le=1000)] = 40.0
 
     @field_validator("polygon")
     @classmethod
@@ -205,8 +239,19 @@ class BatterySpec(_Section):
 
 class SafetySpec(_Section):
     min_clearance_m: NonNegativeFloat = 0.5
+    # the highest any flight altitude may be, above the field's ground (the usual legal limit)
+    ceiling_agl_m: PositiveFloat = 120.0
+    # a vehicle farther than this from the field is not this mission's: never armed
+    max_vehicle_distance_m: PositiveFloat = 500.0
     link_loss_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
     command_retries: Annotated[int, Field(ge=0, le=20)] = 3
+    # the least height above the ground any orbit pass is flown at (passes below it are
+    # raised to it), measured from where the vehicle rests before take-off: a real
+    # autopilot's home can sit below the resting vehicle (PX4 SITL: 0.3-0.6 m)
+    min_agl_m: Annotated[float, Field(ge=0, le=10)] = 0.5
+    # the autopilot's own failsafe parameters (NAV_DLL_ACT, GF_ACTION, ...): ``set`` them
+    # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
+    autopilot_failsafes: Literal["set", "check"] = "set"
 
 
 # ---------------------------------------------------------------------------- vehicles
@@ -261,6 +306,10 @@ class VehicleSpec(_Section):
     role: Literal["scout", "capture", "both"]
     backend: Literal["sim", "mavsdk"]
     connection: str | None = None
+    # the camera: on a pitchable gimbal, or fixed to the frame at mount_pitch_deg (0 level,
+    # -90 straight down). PX4 SITL's SIH quad has no gimbal: a nadir camera
+    camera_mount: Literal["gimbal", "fixed"] = "gimbal"
+    mount_pitch_deg: Annotated[float, Field(ge=-90, le=0)] = -90.0
 
     @model_validator(mode="after")
     def _connection(self) -> VehicleSpec:
@@ -274,7 +323,15 @@ class VehicleSpec(_Section):
                 raise _problem("connection", str(err)) from None
         elif self.connection is not None:
             raise _problem("connection", "only used with backend mavsdk (this vehicle is sim)")
+        if self.camera_mount == "gimbal" and self.mount_pitch_deg != -90.0:
+            raise _problem("mount_pitch_deg", "only used with camera_mount: fixed (a gimbal "
+                                              "points the camera itself)")
         return self
+
+    @property
+    def fixed_pitch_deg(self) -> float | None:
+        """The camera's pitch when it is fixed to the frame, None on a gimbal."""
+        return self.mount_pitch_deg if self.camera_mount == "fixed" else None
 
     @property
     def flies_scout(self) -> bool:
@@ -359,6 +416,16 @@ class Mission(_Section):
             raise _problem("altitudes.scout_m", f"{self.altitudes.scout_m:g} m is above the "
                                                 f"geofence ceiling geofence.max_alt_m "
                                                 f"({self.geofence.max_alt_m:g} m)")
+        top = max([self.altitudes.scout_m, self.altitudes.capture_m,
+                   *self.altitudes.orbit_passes_m])
+        if top > self.safety.ceiling_agl_m:
+            raise _problem("altitudes.scout_m", f"{top:g} m is above the ceiling "
+                                                f"safety.ceiling_agl_m "
+                                                f"({self.safety.ceiling_agl_m:g} m above ground)")
+        if self.safety.min_agl_m >= self.altitudes.capture_m:
+            raise _problem("safety.min_agl_m", f"{self.safety.min_agl_m:g} m must be below the "
+                                               f"capture altitude altitudes.capture_m "
+                                               f"({self.altitudes.capture_m:g} m)")
         cells = self.grid.cols * self.grid.rows
         if self.capture.top_k > cells:
             raise _problem("capture.top_k", f"{self.capture.top_k} is more than the grid's "
@@ -373,12 +440,17 @@ class Mission(_Section):
                                     "coordinates")
         if self.geofence.polygon is not None:
             fence = self._geofence_over(grid)
-            corners = [grid.geodetic_to_enu(lat, lon) for lat, lon in grid.field_corners()]
-            outside = [i for i, (e, n, _) in enumerate(corners)
-                       if fence.distance_inside_m(float(e), float(n)) < 0]
-            if outside:
-                raise _problem("geofence.polygon", f"does not contain the field (corner "
-                                                   f"{outside[0]} of the field is outside)")
+            problem = fence_polygon_problem(fence.polygon_enu)
+            if problem is not None:
+                raise _problem("geofence.polygon", problem)
+            corners = [grid.geodetic_to_enu(lat, lon)[:2] for lat, lon in grid.field_corners()]
+            outside = fence.outside_part(Polygon([(float(e), float(n)) for e, n in corners]))
+            if outside is not None:
+                p = outside.representative_point()
+                raise _problem("geofence.polygon", f"does not contain the field "
+                                                   f"({outside.area:.0f} m^2 of it is outside, "
+                                                   f"e.g. at {p.x:.1f} m east, {p.y:.1f} m "
+                                                   "north of the field's origin)")
         return self
 
     # ------------------------------------------------------------------ derived
@@ -426,6 +498,10 @@ class Mission(_Section):
     def output_dir(self) -> Path:
         return self.resolve(self.output)
 
+    def orbit_pass_heights(self) -> list[float]:
+        """The orbit passes as flown: each at least ``safety.min_agl_m`` above the ground."""
+        return [max(h, self.safety.min_agl_m) for h in self.altitudes.orbit_passes_m]
+
     def vehicle_for(self, role: Literal["scout", "capture"]) -> VehicleSpec:
         """The vehicle flying ``role`` (validation guarantees exactly one)."""
         attr = "flies_scout" if role == "scout" else "flies_capture"
@@ -456,18 +532,7 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission file; ``MissionError`` lists every problem found."""
     path = Path(path)
-    try:
-        if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
-            raise MissionError(f"{path}: {path.stat().st_size} bytes is too big for a mission "
-                               f"file (limit {MAX_FILE_BYTES}); refusing to parse it")
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MissionError(f"{path}: no such mission file") from None
-    except IsADirectoryError:
-        raise MissionError(f"{path}: is a folder, not a mission file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
-        raise MissionError(f"{path}: cannot read the mission file: {reason}") from None
+    text = _read_mission_text(path)
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as err:
@@ -484,6 +549,27 @@ def load_mission(path: str | Path) -> Mission:
         raise MissionError([f"{path}: {line}" for line in _problem_lines(err)]) from None
     mission._source = path.resolve()
     return mission
+
+
+def _read_mission_text(path: Path) -> str:
+    """The file's text: a regular file of at most ``MAX_FILE_BYTES``, UTF-8."""
+    try:
+        raw = read_bounded(path, MAX_FILE_BYTES)
+    except FileNotFoundError:
+        raise MissionError(f"{path}: no such mission file") from None
+    except IsADirectoryError:
+        raise MissionError(f"{path}: is a folder, not a mission file") from None
+    except FileRefused as err:
+        raise MissionError(f"{path}: {err}; a mission file is a small YAML file (limit "
+                           f"{MAX_FILE_BYTES} bytes); refusing to read it") from None
+    except OSError as err:
+        raise MissionError(f"{path}: cannot read the mission file: "
+                           f"{err.strerror or err}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise MissionError(f"{path}: cannot read the mission file: not UTF-8 text "
+                           f"(byte {err.start})") from None
 
 
 def _yaml_problem(err: yaml.YAMLError) -> str:

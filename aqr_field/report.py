@@ -36,6 +36,7 @@ from aqr_field.dataset.stats import dataset_stats
 from aqr_field.errors import AqrError
 from aqr_field.flight.journal import read_journal
 from aqr_field.mission import load_mission
+from aqr_field.perception.map_files import DETECTIONS_FILE, TRUTH_FILE, read_points
 from aqr_field.policy.package import load_package
 from aqr_field.policy.qtable import ScoutQTable
 
@@ -124,16 +125,36 @@ def _table(rows: list[tuple], header: tuple | None = None) -> str:
 
 
 def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if v is None:
+        return "-"
     if isinstance(v, float):
         return "-" if not math.isfinite(v) else f"{v:.4g}"
+    if isinstance(v, (dict, list)) and not v:
+        return "none"
     if isinstance(v, dict):
         return ", ".join(f"{k}: {_fmt(x)}" for k, x in v.items())
     if isinstance(v, list) and all(isinstance(x, (int, float)) for x in v):
         return ", ".join(_fmt(x) for x in v)
+    if isinstance(v, list) and all(isinstance(x, str) for x in v):
+        return ", ".join(v)
     if isinstance(v, list):
         text = json.dumps(v)
         return text if len(text) < 120 else text[:117] + "..."
     return str(v)
+
+
+# metrics the trainer stores as (mean, sd) pairs (training.metrics.phase_table)
+MEAN_SD_COLUMNS = ("detection_pct", "aqr")
+WIDE_COLUMNS = 6  # a per-entry table wider than this is shown turned, one row per field
+
+
+def _cell(column: str, value) -> object:
+    pair = isinstance(value, (list, tuple)) and len(value) == 2
+    if column in MEAN_SD_COLUMNS and pair and all(isinstance(x, (int, float)) for x in value):
+        return f"{value[0]:.2f} ± {value[1]:.2f}"
+    return value
 
 
 # -- the run ----------------------------------------------------------------------------
@@ -235,14 +256,25 @@ class _Run:
 
 
 def _document_tables(doc: dict, title: str) -> str:
-    """A key/value table of ``doc``; each dict-of-dicts value (per vehicle, per training
-    phase) becomes a table of its own with one row per entry."""
+    """A key/value table of ``doc``; each dict value becomes a table of its own: a plain
+    one (the sim settings) as key/value rows, a dict of dicts (per vehicle, per training
+    phase) with one row per entry, or one column per entry when it is wide."""
     rows, nested = [], []
     for key, value in doc.items():
         if isinstance(value, dict) and value and all(isinstance(v, dict) for v in value.values()):
             columns = list(dict.fromkeys(k for v in value.values() for k in v))
-            table_rows = [(name, *(v.get(c, "") for c in columns)) for name, v in value.items()]
-            nested.append(_table(table_rows, (key, *columns)))
+            # a column repeating the entry's own name (a phase's "phase") says nothing new
+            columns = [c for c in columns if any(v.get(c) != name for name, v in value.items())]
+            if len(columns) > WIDE_COLUMNS and len(value) < len(columns):
+                table_rows = [(c, *(_cell(c, v.get(c, "")) for v in value.values()))
+                              for c in columns]
+                nested.append(_table(table_rows, (key, *value)))
+            else:
+                table_rows = [(name, *(_cell(c, v.get(c, "")) for c in columns))
+                              for name, v in value.items()]
+                nested.append(_table(table_rows, (key, *columns)))
+        elif isinstance(value, dict) and value:
+            nested.append(_table(list(value.items()), (key, "value")))
         else:
             rows.append((key, value))
     return _table(rows, (title, "value")) + "".join(nested)
@@ -377,6 +409,49 @@ def _section_field(run: _Run) -> str:
         "capture and orbit frames (ENU metres from the field origin).",
     )
     return body + "".join(_missing(n) for n in notes)
+
+
+_CLASS_STYLE = {  # class -> (colour, marker size) on the detection map
+    "healthy": ("#6aa84f", 4),
+    "diseased": ("#e69138", 22),
+    "dead": ("#7f6000", 22),
+}
+
+
+def _section_detection_map(run: _Run) -> str:
+    """``detections.geojson`` drawn over the field, the truth (``plants.geojson``) beside it."""
+    det_path, truth_path = run.root / DETECTIONS_FILE, run.root / TRUTH_FILE
+    if not run.is_mission or not det_path.exists():
+        return ""
+    if run.grid is None:
+        return _missing(f"no mission file in the run folder: {DETECTIONS_FILE} is not drawn")
+    panels = [("mapped by the scout", det_path)]
+    if truth_path.exists():
+        panels.append(("truth (simulation)", truth_path))
+    fig = _figure(5.0 * len(panels) + 1.5, 5.0)
+    for k, (title, path) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1)
+        _draw_grid(ax, run.grid)
+        try:
+            enu, classes = read_points(path, run.grid)
+        except AqrError as err:
+            return _missing(str(err))
+        names = np.asarray(classes)
+        for cls, (colour, size) in _CLASS_STYLE.items():
+            sel = names == cls
+            if sel.any():
+                ax.scatter(enu[sel, 0], enu[sel, 1], s=size, color=colour,
+                           label=f"{cls} ({int(sel.sum())})", zorder=3)
+        ax.set_title(title, fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("east (m)")
+        ax.legend(fontsize=7, loc="upper right")
+    fig.axes[0].set_ylabel("north (m)")
+    caption = (f"The scout's plant map ({DETECTIONS_FILE}: one point per plant, class by "
+               "vote over its views)")
+    if len(panels) == 2:
+        caption += f" beside the simulated truth ({TRUTH_FILE})"
+    return _png_tag(fig, caption + "; both open in QGIS.")
 
 
 def _section_detection_curve(run: _Run) -> str:
@@ -554,6 +629,7 @@ def build_report(run_dir: str | Path, mission=None) -> str:
     sections = [
         ("Summary", _section_summary(run)),
         ("Field and flight paths", _section_field(run)),
+        ("Detection map", _section_detection_map(run)),
         ("Detections over the scout route", _section_detection_curve(run)),
         ("Position estimate", _section_kf(run)),
         ("Dataset", _section_dataset(run)),

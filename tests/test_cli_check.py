@@ -18,6 +18,8 @@ from aqr_field.cli import main
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 DEMO = yaml.safe_load((MISSIONS / "demo.yaml").read_text())
+# edited copies are written elsewhere: they fly the shipped package, named absolutely
+DEMO["policy"] = str(MISSIONS.parent / "policies" / "demo.aqrpkg")
 
 
 def _edit(fn: Callable[[dict], None]) -> Callable[[], str]:
@@ -97,6 +99,16 @@ BAD_MISSIONS: list[tuple[str, Callable[[], str], list[str]]] = [
      ["altitudes.capture_m: must be below scout_m"]),
     ("scout-above-fence", _set("altitudes.scout_m", 50),
      ["altitudes.scout_m: 50 m is above the geofence ceiling"]),
+    ("wind-beyond-the-airframe", _edit(lambda d: d["sim"]["wind"].update(mean_m_s=20)),
+     ["sim.wind.mean_m_s: 20 m/s mean + 2 x 1 m/s gusts = 22.0 m/s is at or above the "
+      "vehicle's maximum airspeed (19.6 m/s)"]),
+    ("scout-above-the-legal-ceiling", _edit(lambda d: (d["altitudes"].update(scout_m=9000),
+                                                       d["geofence"].update(max_alt_m=10000))),
+     ["altitudes.scout_m: 9000 m is above the ceiling safety.ceiling_agl_m (120 m above "
+      "ground)"]),
+    ("scout-above-a-lower-ceiling", _edit(lambda d: d.setdefault("safety", {}).update(
+        ceiling_agl_m=10)),
+     ["altitudes.scout_m: 15 m is above the ceiling safety.ceiling_agl_m (10 m above ground)"]),
     ("empty-orbit-passes", _set("altitudes.orbit_passes_m", []),
      ["altitudes.orbit_passes_m: list should have at least 1 item"]),
     ("unknown-backend", _set("vehicles.1.backend", "px4"),
@@ -212,7 +224,7 @@ def test_unreadable_inputs(tmp_path, capsys):
     huge = tmp_path / "huge.yaml"
     huge.write_text(DEMO_TEXT + "#" * (2 << 20) + "\n")
     assert main(["check", str(huge)]) == 2
-    assert "too big for a mission file" in capsys.readouterr().err
+    assert "over the 1048576-byte limit" in capsys.readouterr().err
     binary = tmp_path / "bin.yaml"
     binary.write_bytes(b"\xff\xfe\x00garbage")
     assert main(["check", str(binary)]) == 2
@@ -254,7 +266,7 @@ def test_a_policy_trained_for_another_field_is_flagged(capsys):
     assert "trained for" not in capsys.readouterr().err
     assert main(["check", str(MISSIONS / "rotated_field.yaml")]) == 0
     err = capsys.readouterr().err
-    assert "demo.aqrpkg was trained for mission 'demo''s field, not this one" in err
+    assert "demo.aqrpkg was trained for the field of mission 'demo', not this one" in err
 
 
 def test_json_summary_has_the_numbers(capsys):
@@ -312,3 +324,11 @@ def test_more_orbits_cost_more_time(capsys):
         times.append(est["capture"]["time_s"])
         orbit_s = est["capture"]["orbit_s"]
     assert times[1] - times[0] == pytest.approx(10 * orbit_s, abs=0.5)
+
+
+def test_a_wind_near_the_airframes_limit_is_a_warning(tmp_path, capsys):
+    path = tmp_path / "m.yaml"
+    path.write_text(_edit(lambda d: d["sim"]["wind"].update(mean_m_s=15))())
+    assert main(["check", str(path)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: sim.wind: 15 m/s mean + 2 x 1 m/s gusts = 17.0 m/s is near the " in err

@@ -1,7 +1,9 @@
 """``aqr-fly check MISSION.yaml [--json]``: validate a mission and summarise what it will fly.
 
-Exit 0 when the mission is valid (warnings, e.g. a policy package not built yet, are
-printed but do not fail it), 2 when it is not, with one line per problem.
+Exit 0 when the mission can fly as written (warnings, e.g. a battery estimate short of
+the reserve, are printed but do not fail it), 2 when it cannot, with one line per
+problem. The validation is ``fly``'s own (``aqr_field.readiness``): a mission ``check``
+passes is one ``fly`` takes off with.
 """
 
 from __future__ import annotations
@@ -12,14 +14,15 @@ import math
 import sys
 from typing import Any
 
-from rich.console import Console
 from rich.table import Table
 
 from aqr_field.cli.argtypes import whole_number
-from aqr_field.errors import MissionError
-from aqr_field.field.plan_export import plan_scout
-from aqr_field.mission import load_mission
-from aqr_field.policy.package import load_package
+from aqr_field.cli.terminal import make_console
+from aqr_field.errors import AqrError, MissionError
+from aqr_field.mission import Mission, load_mission
+from aqr_field.perception.frames import describe_source
+from aqr_field.planning.orbit import fixed_mount_passes
+from aqr_field.readiness import Readiness, check_ready
 
 # dwell per capture action and per orbit frame: turn to the plant, settle, trigger
 CAPTURE_DWELL_S = 1.0
@@ -50,12 +53,14 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         mission = load_mission(args.mission)
-    except MissionError as err:
+        ready = check_ready(mission)
+    except AqrError as err:
         if args.json:  # scripts get JSON on stdout too; the dispatcher prints the lines
+            problems = err.problems if isinstance(err, MissionError) else [str(err)]
             print(json.dumps({"file": str(args.mission), "valid": False,
-                              "problems": err.problems}, indent=2))
+                              "problems": problems}, indent=2))
         raise
-    summary = summarise(mission, orbits=args.orbits)
+    summary = summarise(mission, ready, orbits=args.orbits)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -65,31 +70,55 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
+def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> dict[str, Any]:
     """Everything ``check`` reports, as plain JSON-ready data."""
 
     grid = mission.grid_map()
     fence = mission.geofence_area()
-    warnings: list[str] = []
+    warnings = list(ready.warnings)
+    policy = {"path": str(mission.policy_path), "exists": True,
+              "status": f"ok ({ready.package.signature})"}
+    plan = ready.plan
 
-    policy: dict[str, Any] = {"path": None, "exists": False, "status": "none given"}
-    if mission.policy_path is not None:
-        policy["path"] = str(mission.policy_path)
-        policy["exists"] = mission.policy_path.exists()
-        if policy["exists"]:
-
-            package = load_package(mission.policy_path)  # a broken package fails the check
-            policy["status"] = f"ok ({package.signature})"
-            if note := package.other_field_warning(mission):
-                warnings.append(note)
-        else:
-            policy["status"] = "not found"
-            warnings.append(f"policy: {mission.policy_path} does not exist yet; flying needs "
-                            "it (build one with `aqr-fly train` + `aqr-fly package`)")
-
-    plan = plan_scout(mission)
-    if plan.fallback:
-        warnings.append(f"scout route: {plan.source}")
+    low = [h for h in mission.altitudes.orbit_passes_m if h < mission.safety.min_agl_m]
+    if low:
+        warnings.append(
+            f"orbit: pass(es) at {', '.join(f'{h:g}' for h in low)} m are flown at "
+            f"safety.min_agl_m ({mission.safety.min_agl_m:g} m above the ground)"
+        )
+    cam = mission.scout.camera
+    scout: dict[str, Any] = {
+        "detector": mission.scout.detector,
+        "camera": describe_source(cam.source) if mission.scout.detector == "model" else None,
+        "frame": f"{cam.width}x{cam.height}, HFOV {cam.hfov_deg:g} deg, pitch "
+        f"{cam.pitch_deg:g} deg, every {cam.period_s:g} s",
+    }
+    if mission.scout.detector == "oracle":
+        warnings.append("scout.detector: oracle is the simulator's proximity sensor "
+                        "(training and comparison); a real scout maps nothing with it")
+    detector = ready.detector
+    if detector is not None:
+        scout["model"] = {
+            "input_size": list(detector.input_size),
+            "classes": [detector.names[i] for i in sorted(detector.names)],
+            "bytes": detector.model_bytes,
+        }
+    for v in mission.vehicles:
+        if v.flies_capture and v.fixed_pitch_deg is not None:
+            # a typical mature plant (1.2 m): its centroid at 0.6 m
+            fixed = fixed_mount_passes(mission.orbit_pass_heights(), 0.6, v.fixed_pitch_deg)
+            if not fixed:
+                warnings.append(
+                    f"orbit: skipped: {v.name}'s camera is fixed at {v.fixed_pitch_deg:g} deg, "
+                    "no orbit pass keeps a plant in view (a gimbal, or a mount at -30 to -60 "
+                    "deg, makes orbits possible)"
+                )
+            else:
+                warnings.append(
+                    f"orbit: {v.name}'s camera is fixed at {v.fixed_pitch_deg:g} deg: passes "
+                    + ", ".join(f"{h:g} m at radius {r:.1f} m" for h, r in fixed)
+                    + " (for a 1.2 m plant)"
+                )
     estimate = estimate_flight(mission, plan, orbits=orbits)
     for v in estimate["vehicles"]:
         if not v["fits_reserve"]:
@@ -134,6 +163,7 @@ def summarise(mission, orbits: int | None = None) -> dict[str, Any]:
         "safety": mission.safety.model_dump(),
         "vehicles": [v.model_dump() for v in mission.vehicles],
         "policy": policy,
+        "scout_detector": scout,
         "output": str(mission.output_dir),
         "scout_route": {"route": plan.route, "source": plan.source, "steps": plan.steps,
                         "waypoints": len(plan.waypoints),
@@ -210,7 +240,7 @@ def _orbit_time_s(mission) -> float:
     sp, alt = mission.speeds, mission.altitudes
     chord = 2 * r * math.sin(math.pi / n)
     per_pass = (r + (n - 1) * chord) / sp.capture_m_s + n * ORBIT_FRAME_DWELL_S
-    heights = [alt.capture_m, *alt.orbit_passes_m, alt.capture_m]
+    heights = [alt.capture_m, *mission.orbit_pass_heights(), alt.capture_m]
     vertical = sum(abs(b - a) for a, b in zip(heights, heights[1:], strict=False))
     return len(alt.orbit_passes_m) * per_pass + vertical / sp.climb_m_s
 
@@ -249,11 +279,20 @@ def _print_tables(s: dict[str, Any]) -> None:
         t.add_row(f"vehicle {v['name']}", f"{v['role']}, {v['backend']} ({link})")
     p = s["policy"]
     t.add_row("policy", f"{p['path'] or '-'}: {p['status']}")
+    d = s["scout_detector"]
+    if d["detector"] == "model":
+        model = d.get("model")
+        what = (f"ONNX {model['input_size'][0]}x{model['input_size'][1]}, classes "
+                f"{', '.join(model['classes'])}" if model else "the package's (not checked: "
+                "no package yet)")
+        t.add_row("scout detector", f"model: {what}; camera {d['camera']}, {d['frame']}")
+    else:
+        t.add_row("scout detector", "oracle: the simulator's proximity sensor (8 m / 14 m)")
     r = s["scout_route"]
     t.add_row("scout route", f"{r['route']}: {r['steps']} steps, {r['waypoints']} waypoints, "
                              f"{r['distance_m']:.0f} m")
     t.add_row("runs under", s["output"])
-    console = Console()
+    console = make_console()
     console.print(t)
 
     e = s["estimate"]

@@ -6,11 +6,11 @@ import argparse
 import json
 import sys
 
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from aqr_field.cli.argtypes import number_between, whole_number
+from aqr_field.cli.terminal import make_console
 from aqr_field.dataset.check import check_dataset
 from aqr_field.dataset.curate import curate
 from aqr_field.dataset.layout import read_data_yaml
@@ -18,6 +18,8 @@ from aqr_field.dataset.preview import write_contact_sheet
 from aqr_field.dataset.scout_frames import SCOUT_MIN_AREA_FRAC, generate_scout_frames
 from aqr_field.dataset.stats import dataset_stats
 from aqr_field.errors import DatasetError
+
+MAX_PRINTED_PROBLEMS = 50  # the first problems and a count: a broken folder is not a flood
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -102,8 +104,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_check(args: argparse.Namespace) -> int:
 
     problems, summary = check_dataset(args.dir)
-    for line in problems:
+    for line in problems[:MAX_PRINTED_PROBLEMS]:
         print(f"{args.dir}: {line}", file=sys.stderr)
+    if len(problems) > MAX_PRINTED_PROBLEMS:
+        print(f"... and {len(problems) - MAX_PRINTED_PROBLEMS} more", file=sys.stderr)
     if problems:
         print(f"{len(problems)} problem(s) in {args.dir}", file=sys.stderr)
         return 2
@@ -135,7 +139,7 @@ def run_stats(args: argparse.Namespace) -> int:
         print(json.dumps(s, indent=2))
         return 0
 
-    console = Console()
+    console = make_console()
     console.print(
         f"[bold]{args.dir}[/]: {s['frames']} frames ({s['with_image']} with images, "
         f"{s['index_only']} index-only, {s['projected']} with projected labels); "
@@ -185,7 +189,7 @@ def run_generate(args: argparse.Namespace) -> int:
 
     total = args.fields * args.frames_per_field
     bar = Progress(TextColumn("[bold]generate"), BarColumn(), MofNCompleteColumn(),
-                   TimeRemainingColumn(), console=Console(stderr=True), disable=args.quiet)
+                   TimeRemainingColumn(), console=make_console(stderr=True), disable=args.quiet)
     task = bar.add_task("generate", total=total)
     with bar:
         s = generate_scout_frames(

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import re
 import shutil
 import sys
@@ -31,12 +32,15 @@ from rich.live import Live
 from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
-from aqr_field.errors import AqrError, ConfigError, MissionError
-from aqr_field.flight.executor import MissionExecutor, preflight_plan
+from aqr_field.cli.terminal import make_console
+from aqr_field.errors import AqrError, ConfigError
+from aqr_field.flight.autopilot_params import sitl_battery_params
+from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import JOURNAL
 from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
-from aqr_field.policy.package import load_package
+from aqr_field.perception.frames import FrameSource, scout_frame_source
+from aqr_field.readiness import check_ready
 from aqr_field.report import write_report
 from aqr_field.vehicles.factory import build_fleet
 from aqr_field.vehicles.sim import SimVehicle
@@ -93,6 +97,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-report", action="store_true", help="skip report.html")
     p.add_argument("--plain", action="store_true", help="plain progress lines, no live view")
+    p.add_argument(
+        "--yes",
+        action="store_true",
+        help="real vehicles (backend: mavsdk): arm what is shown without asking",
+    )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -265,6 +274,20 @@ def apply_faults(fleet: Any, faults: list[dict], mission: Any) -> None:
                 v.faults.time_out[f["command"]] = f["n"]
 
 
+def _scout_frames(mission: Any, fleet: Any) -> FrameSource | None:
+    """The scout camera of a ``model`` mission (the sim's renderer, or OpenCV's capture)."""
+    if mission.scout.detector != "model":
+        return None
+    scout = mission.vehicle_for("scout").name
+    heading = mission.grid_map().heading_deg
+    return scout_frame_source(
+        mission,
+        world=fleet.world,
+        drone_name=scout,
+        row_heading_deg=heading,
+    )
+
+
 def _fresh_run_folder(output: Any, rehearse: bool):
     """A new folder per run under the mission's ``output``: ``20261213-141502`` (UTC),
     ``-rehearsal`` for a rehearsal, ``-2``, ``-3``... when that second is taken.
@@ -322,6 +345,11 @@ def _run_folder(args: argparse.Namespace, mission: Any):
 
 
 # ----------------------------------------------------------------------------- display
+def _percent(fraction: float) -> str:
+    """``47%``, or ``-`` before the first battery reading (NaN)."""
+    return f"{fraction:.0%}" if math.isfinite(fraction) else "-"
+
+
 class _Display:
     """Live rich table on a terminal; otherwise a line per phase change and per minute."""
 
@@ -358,7 +386,7 @@ class _Display:
                 f"{r['alt_m']:.1f}",
                 str(r["detections"]) if r["role"] != "capture" else "-",
                 str(r["frames"]) if r["role"] != "scout" else "-",
-                f"{r['battery']:.0%}" if r["battery"] == r["battery"] else "-",
+                _percent(r["battery"]),
                 f"{r['wind_m_s']:.1f}" if r["wind_m_s"] == r["wind_m_s"] else "-",
                 f"{r['time_s']:.0f}",
             )
@@ -373,7 +401,7 @@ class _Display:
                 print(
                     f"[{r['time_s']:7.1f} s] {r['vehicle']:>8}: {r['phase']:<9} cell {cell:<5} "
                     f"alt {r['alt_m']:5.1f} m  detections {r['detections']:4d}  frames "
-                    f"{r['frames']:4d}  battery {r['battery']:.0%}",
+                    f"{r['frames']:4d}  battery {_percent(r['battery'])}",
                     flush=True,
                 )
         times = [r["time_s"] for r in self.executor.status()]
@@ -394,6 +422,35 @@ class _Display:
                 live.update(self._table())
 
 
+# ----------------------------------------------------------------------------- confirm
+def confirm_vehicles(rows: list[dict], *, yes: bool, console: Console) -> bool:
+    """Show what will fly; True to arm it: ``--yes``, or a "y" typed at a terminal.
+
+    Without ``--yes`` and without a terminal to ask on, nothing is armed.
+    """
+    table = Table(title="about to arm")
+    columns = ("vehicle", "role", "connection", "sysid", "autopilot", "type", "from field")
+    for col in (*columns, "battery"):
+        table.add_column(col)
+    for r in rows:
+        table.add_row(
+            r["vehicle"],
+            r["role"],
+            str(r["connection"]),
+            str(r.get("sysid", "-")),
+            str(r.get("autopilot", "-")),
+            str(r.get("vehicle_type", "-")),
+            f"{r['distance_from_field_m']:.0f} m",
+            f"{r['battery']:.0%}",
+        )
+    console.print(table)
+    if yes:
+        return True
+    if not sys.stdin.isatty():
+        raise ConfigError("real vehicles: pass --yes to arm them without a terminal to ask on")
+    return console.input("arm and fly these vehicles? [y/N] ").strip().lower() in ("y", "yes")
+
+
 # ----------------------------------------------------------------------------- run
 def run(args: argparse.Namespace) -> int:
 
@@ -405,13 +462,10 @@ def run(args: argparse.Namespace) -> int:
     if args.rehearse:
         mission = _overridden(mission, args)
     faults = parse_faults(args.fault, mission) if args.rehearse else []
-    if mission.policy_path is None:
-        raise MissionError(f"{args.mission}: policy: a mission needs a policy package to fly")
-    package = load_package(mission.policy_path)
-    problems = preflight_plan(mission, package)
-    if problems:
-        raise MissionError([f"{args.mission}: {p}" for p in problems])
-    if note := package.other_field_warning(mission):
+    simulated = args.rehearse or any(v.backend == "sim" for v in mission.vehicles)
+    ready = check_ready(mission, route=args.route, simulated=simulated)  # as `check` runs it
+    package = ready.package
+    for note in ready.warnings:
         print(f"warning: {note}", file=sys.stderr)
     backend = args.backend if args.rehearse else None
     _check_faults_fit(faults, backend)
@@ -424,6 +478,7 @@ def run(args: argparse.Namespace) -> int:
             vehicle.set_image_size(*size)
     try:
         apply_faults(fleet, faults, mission)
+        scout_frames = _scout_frames(mission, fleet)
         if run_dir is None:
             run_dir = _fresh_run_folder(mission.resolve(mission.output), args.rehearse)
     except BaseException:  # nothing has flown: stop the sim autopilots before reporting
@@ -441,9 +496,14 @@ def run(args: argparse.Namespace) -> int:
         route=args.route,
         resume=bool(args.resume),
         camera=fleet.camera,
+        # PX4 SITL's battery drains over 60 s to 50 % and stays there unless told otherwise
+        extra_params=sitl_battery_params(mission) if fleet.backend == "sitl" else None,
+        scout_frames=scout_frames,
     )
     live = sys.stdout.isatty() and not args.plain
-    console = Console()
+    console = make_console()
+    if not args.rehearse and any(v.backend == "mavsdk" for v in mission.vehicles):
+        executor.confirm = lambda rows: confirm_vehicles(rows, yes=args.yes, console=console)
     console.print(f"run folder: {run_dir}", soft_wrap=True)
 
     async def main() -> dict:

@@ -15,10 +15,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
 from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
+from aqr_field.cli.terminal import make_console
 from aqr_field.errors import ConfigError
 from aqr_field.policy.package import load_package
 
@@ -92,7 +92,50 @@ def summarise(package, top_k: int = 5) -> dict:
             "deployment_epsilon": package.capture.epsilon,
             "input": m["capture"].get("input"),
         },
+        "detector": _detector_summary(m),
     }
+
+
+def _detector_summary(manifest: dict) -> dict | None:
+    """The packaged detector: input size, classes, size and evaluation figures (or None)."""
+    det = manifest.get("detector")
+    if not det:
+        return None
+    member = manifest["members"].get(det["member"], {})
+    return {
+        "input_size": det["input_size"],
+        "classes": det["classes"],
+        "bytes": member.get("size"),
+        "eval": det.get("eval"),
+    }
+
+
+def _detector_text(det: dict | None) -> str:
+    if det is None:
+        return "none (a scout.detector: model mission cannot fly this package)"
+    w, h = det["input_size"]
+    text = f"ONNX, input {w}x{h}, classes {', '.join(det['classes'])}, {det['bytes']:,} B"
+    figures = det.get("eval")
+    if isinstance(figures, dict):
+        # `aqr-fly detector eval --json`: overall and positives blocks first, else any scalars
+        shown = {k: figures[k] for k in ("overall", "positives")
+                 if isinstance(figures.get(k), dict)}
+        scalars = [(k, v) for k, v in _flat(shown or figures) if isinstance(v, (int, float))
+                   and k.rsplit(".", 1)[-1] in ("ap50", "ap50_95", "precision", "recall")]
+        if scalars:
+            text += "; eval " + ", ".join(f"{k}={_fmt(v)}" for k, v in scalars[:8])
+    else:
+        text += "; no evaluation figures packaged"
+    return text
+
+
+def _flat(d: dict, prefix: str = ""):
+    """(dotted key, value) pairs of a nested mapping, depth first."""
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flat(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
 
 
 def _colour(t: float) -> str:
@@ -105,7 +148,7 @@ def _colour(t: float) -> str:
 
 def _print_rich(package, summary: dict) -> None:
 
-    console = Console(highlight=False)
+    console = make_console(highlight=False)
     m = package.manifest
     training = m.get("training") or {}
     info = Table.grid(padding=(0, 2))
@@ -139,6 +182,7 @@ def _print_rich(package, summary: dict) -> None:
         f"{layers} ReLU MLP, {cap['parameters']:,} parameters, deployment epsilon "
         f"{cap['deployment_epsilon']:g}",
     )
+    info.add_row("detector", _detector_text(summary["detector"]))
     members = ", ".join(
         f"{name} {meta['size']:,} B sha256:{meta['sha256'][:12]}"
         for name, meta in m["members"].items()
@@ -157,7 +201,7 @@ def _print_rich(package, summary: dict) -> None:
         box=None,
         padding=(0, 0),
     )
-    table.add_column("row", justify="right", style="bold")
+    table.add_column("row \\ col", justify="right", style="bold")
     shown = np.where(np.abs(grid) < 0.05, 0.0, grid)  # no "-0.0"
     width = max(len(f"{v:.1f}") for v in shown.ravel())
     for c in range(q.cols):

@@ -9,12 +9,13 @@ Several drones: ``--count N`` (sysids and ports counting up from ``--sysid`` and
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 from aqr_field.cli.argtypes import number_between, whole_number
 from aqr_field.errors import ConfigError
 from sim_backend.mavlink_autopilot import COMMAND_NAMES, MavlinkSimServer
-from sim_backend.mavlink_params import PX4_PARAMS
+from sim_backend.mavlink_params import PX4_PARAMS, ParamStore
 from sim_backend.wind import Wind
 from sim_backend.world import World
 
@@ -41,6 +42,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sysid", type=whole_number(1, 254), default=1, help="MAVLink system ID (1)")
     p.add_argument("--port", type=whole_number(1, 65535), default=14540, help="client UDP port")
     p.add_argument("--host", default="127.0.0.1", help="client address (127.0.0.1)")
+    p.add_argument(
+        "--bind",
+        default="127.0.0.1",
+        help="local address the autopilot listens on (127.0.0.1: this machine only; "
+        "0.0.0.0 opens it to the network, for a --host elsewhere)",
+    )
     p.add_argument("--count", type=whole_number(1, 16), default=1, help="drones to serve (1)")
     p.add_argument("--lat", type=number_between(-90, 90), default=DEFAULT_LAT, help="home latitude")
     p.add_argument(
@@ -55,9 +62,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--speed", type=number_between(0.01, 100), default=1.0, help="sim speed x wall clock (1)"
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed of wind and GPS noise")
+    p.add_argument(
+        "--seed", type=whole_number(0), default=0, help="random seed of wind and GPS noise"
+    )
     p.add_argument("--wind", type=number_between(0, 30), default=0.0, help="mean wind, m/s (0)")
-    p.add_argument("--wind-from", type=float, default=270.0, help="wind from bearing, deg (270)")
+    p.add_argument(
+        "--wind-from", type=number_between(0, 360), default=270.0, help="wind from bearing, deg"
+    )
     p.add_argument("--gusts", type=number_between(0, 10), default=0.0, help="gust sigma, m/s (0)")
     p.add_argument("--gps-sigma", type=number_between(0, 50), default=1.0, help="GPS noise, m (1)")
     p.add_argument("--no-gimbal", action="store_true", help="drones without a pitch gimbal")
@@ -93,6 +104,8 @@ def _fault(text: str) -> tuple[float, float]:
         at, value = (float(x) for x in parts)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected AT:VALUE (two numbers), got '{text}'") from None
+    if not (math.isfinite(at) and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"AT and VALUE must be finite numbers, got '{text}'")
     if at < 0 or value < 0:
         raise argparse.ArgumentTypeError(f"AT and VALUE must not be negative, got '{text}'")
     return at, value
@@ -107,9 +120,14 @@ def _param(text: str) -> tuple[str, float]:
             f"unknown parameter '{name}' (known: {', '.join(sorted(known))})"
         )
     try:
-        return name, float(value)
+        number = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{name}: expected a number, got '{value}'") from None
+    try:  # PX4's own range for it
+        ParamStore({name: number})
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return name, number
 
 
 def run(args: argparse.Namespace) -> int:
@@ -130,9 +148,13 @@ def run(args: argparse.Namespace) -> int:
             gps_sigma_m=args.gps_sigma,
             gps_bias_sigma_m=1.5 * args.gps_sigma,
         )
-        endpoint = server.add_vehicle(
-            drone, args.sysid + i, args.port + i, args.host, not args.no_gimbal, params
-        )
+        try:
+            endpoint = server.add_vehicle(
+                drone, args.sysid + i, args.port + i, args.host, not args.no_gimbal, params,
+                bind=args.bind,
+            )
+        except OSError as err:
+            raise ConfigError(f"--bind {args.bind}: cannot listen there: {err}") from None
         for name in args.deny:
             endpoint.deny_command(name)
         for at, seconds in args.link_loss:

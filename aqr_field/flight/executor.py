@@ -18,13 +18,19 @@ import asyncio
 import contextlib
 import math
 import signal
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+
+import numpy as np
 
 from aqr_field.dataset.layout import read_index
 from aqr_field.dataset.writer import DatasetWriter
-from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
-from aqr_field.field.camera import Camera
+from aqr_field.errors import ConfigError, MissionError, VehicleError
+from aqr_field.field.camera import CLASS_NAMES, Camera, class_of_stage
+from aqr_field.field.geo import GridMap
+from aqr_field.flight.autopilot_params import AutopilotParam, apply_params, failsafe_params
 from aqr_field.flight.capture_phase import run_capture
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.coordinator import HANDOVER_WAIT_S, Coordinator
@@ -36,10 +42,20 @@ from aqr_field.flight.journal import (
     ResumeState,
     TelemetryCsv,
     read_journal,
+    segment_totals,
 )
 from aqr_field.flight.run_summary import summarise
-from aqr_field.flight.scout_phase import run_scout
+from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout
 from aqr_field.mission import Mission
+from aqr_field.perception.frames import FrameSource
+from aqr_field.perception.map_files import (
+    DETECTIONS_FILE,
+    TRUTH_FILE,
+    detections_geojson,
+    truth_geojson,
+    write_geojson,
+)
+from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.package import PolicyPackage
 from aqr_field.vehicles.base import Vehicle
@@ -48,6 +64,10 @@ __all__ = ["MissionExecutor", "preflight_plan"]
 
 MIN_ARM_BATTERY_MARGIN = 0.10  # above the reserve, or the vehicle does not take off
 CONNECT_TIMEOUT_S = 30.0
+
+
+def _to_stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 def preflight_plan(mission: Mission, package: PolicyPackage) -> list[str]:
@@ -93,6 +113,12 @@ class MissionExecutor:
         Overrides ``mission.scout.route``.
     resume : bool
         Continue the run recorded in ``run_dir``.
+    confirm : callable, optional
+        Shown one row per vehicle (system id, autopilot, vehicle type, distance from
+        the field, battery) once connected and before arming; False arms nothing.
+    scout_frames : FrameSource, optional
+        The scout camera of a ``scout.detector: model`` mission
+        (``perception.frames.scout_frame_source``); without one the scout maps nothing.
     """
 
     def __init__(
@@ -108,6 +134,10 @@ class MissionExecutor:
         camera: Camera | None = None,
         handover_wait_s: float = HANDOVER_WAIT_S,
         max_flight_s: float | None = None,
+        extra_params: list[AutopilotParam] | None = None,
+        notify: Callable[[str], None] | None = None,
+        confirm: Callable[[list[dict]], bool] | None = None,
+        scout_frames: FrameSource | None = None,
     ):
         self.mission = mission
         self.package = package
@@ -119,12 +149,18 @@ class MissionExecutor:
         self.camera = camera
         self.handover_wait_s = handover_wait_s
         self.max_flight_s = max_flight_s  # None: the battery's capacity (flight-time guard)
+        self.extra_params = list(extra_params or [])  # e.g. PX4 SITL's battery simulation
+        self.notify = notify or _to_stderr  # what the operator must see, one line each
+        self.confirm = confirm  # shown what will fly before arming; False: nothing arms
+        self.scout_frames = scout_frames
         self.agents: dict[str, FlightAgent] = {}
         self.ctx: RunContext | None = None
         self.interrupted = False
         self.wall_start = time.monotonic()
         self.sim_start = 0.0
         self.recovered_frames = 0
+        self.earlier_segments: list[dict] = []  # a resumed run's killed flights (telemetry)
+        self._library_logged = False
 
     # ------------------------------------------------------------- set-up
     def _open_records(self) -> tuple[Journal, DatasetWriter, ResumeState]:
@@ -184,14 +220,26 @@ class MissionExecutor:
         problems = preflight_plan(self.mission, self.package)
         if problems:
             raise MissionError(problems)
+        # a model mission without a loadable detector stops here, before anything connects
+        self.ctx.detector = load_scout_detector(self.mission, self.package)
         grid, fence = self.mission.grid_map(), self.mission.geofence_area()
-        telemetry = TelemetryCsv(self.run_dir / TELEMETRY)
+        telemetry = TelemetryCsv(
+            self.run_dir / TELEMETRY, segment=self.ctx.resume.resumes + int(self.resume)
+        )
+        self.earlier_segments = segment_totals(telemetry.path, before=telemetry.segment)
         self._telemetry = telemetry
         for spec in self.mission.vehicles:
             vehicle = self.vehicles[spec.name]
             agent = FlightAgent(vehicle, spec.role, self.mission, grid, fence, journal, telemetry)
+            agent.notify = self.notify
+            if spec.fixed_pitch_deg is not None:
+                agent.fixed_pitch_deg = spec.fixed_pitch_deg
+                vehicle.fix_camera(spec.fixed_pitch_deg)
             self.agents[spec.name] = agent
         await asyncio.gather(*(a.start(CONNECT_TIMEOUT_S) for a in self.agents.values()))
+        await self._identify_and_confirm(grid)
+        for agent in self.agents.values():
+            await self._autopilot_params(agent)
         reserve = self.mission.battery.reserve_frac
         for agent in self.agents.values():
             e, n = agent.home_enu
@@ -208,6 +256,13 @@ class MissionExecutor:
                 )
             if agent.gps_info is not None and agent.gps_info.fix_type < 3:
                 raise VehicleError(f"{agent.name}: no 3-D GPS fix")
+            s = agent.state
+            if not self.resume and (s.armed or s.in_air):
+                raise VehicleError(
+                    f"{agent.name}: the vehicle is already {'flying' if s.in_air else 'armed'} "
+                    f"(mode {s.flight_mode}); another program may be flying it. Not taking "
+                    "it over (land and disarm it first, or --resume the run that flew it)"
+                )
         journal.write(
             "preflight_ok",
             time_s=self._now(),
@@ -222,6 +277,75 @@ class MissionExecutor:
                 for a in self.agents.values()
             },
         )
+
+    async def _autopilot_params(self, agent: FlightAgent) -> None:
+        """Read (and with ``safety.autopilot_failsafes: set``, set) the autopilot's failsafe
+        parameters, journal them and show them, before anything arms; or refuse."""
+        vehicle = agent.vehicle
+        if not vehicle.has_params:
+            return  # the in-process sim: its failsafes are built from the mission itself
+        mode = self.mission.safety.autopilot_failsafes
+        wanted = failsafe_params(self.mission, getattr(vehicle.clock, "speed", 1.0))
+        records = await apply_params(vehicle, wanted + self.extra_params, mode == "set")
+        self.ctx.journal.write(
+            "autopilot_params", vehicle=agent.name, mode=mode, params=records, time_s=self._now()
+        )
+        shown = ", ".join(
+            f"{r['name']} {r['was']:g} -> {r['now']:g}" if r["set"] else f"{r['name']} {r['now']:g}"
+            for r in records
+        )
+        self.notify(f"{agent.name}: autopilot parameters ({mode}): {shown}")
+    async def _identify_and_confirm(self, grid: GridMap) -> None:
+        """What answered each connection, checked, and (``confirm``) shown before arming.
+
+        A vehicle farther from the field than ``safety.max_vehicle_distance_m``, or that
+        reports another vehicle type than a multicopter, is not this mission's: refused.
+        """
+        limit = self.mission.safety.max_vehicle_distance_m
+        rows = []
+        for agent in self.agents.values():
+            u, v = grid.enu_to_field(*agent.home_enu)
+            off = math.hypot(
+                max(0.0, -float(u), float(u) - grid.width_m),
+                max(0.0, -float(v), float(v) - grid.length_m),
+            )
+            identity = getattr(agent.vehicle, "identity", None)
+            row = {
+                "vehicle": agent.name,
+                "role": agent.role,
+                "connection": getattr(agent.vehicle, "connection_url", "in-process sim"),
+                **(await identity() if identity is not None else {}),
+                "distance_from_field_m": round(off, 1),
+                "battery": agent.battery.remaining_frac,
+            }
+            if off > limit:
+                raise VehicleError(
+                    f"{agent.name}: the vehicle on {row['connection']} is {off:.0f} m from the "
+                    f"field (safety.max_vehicle_distance_m is {limit:g} m): not this "
+                    "mission's vehicle; not arming"
+                )
+            kind = row.get("vehicle_type", "MULTICOPTER")
+            if kind != "MULTICOPTER":
+                raise VehicleError(
+                    f"{agent.name}: the vehicle on {row['connection']} reports vehicle type "
+                    f"{kind}, the mission flies multicopters; not arming"
+                )
+            rows.append(row)
+        self.ctx.journal.write("vehicles_identified", time_s=self._now(), vehicles=rows)
+        if self.confirm is not None and not await asyncio.to_thread(self.confirm, rows):
+            raise ConfigError("not confirmed: nothing was armed")
+
+    def _journal_library_log(self, journal: Journal) -> None:
+        """The flight library's own log lines (MAVSDK's), counted by kind, into the journal
+        (the console showed the first line of each warning kind only)."""
+        if self._library_logged:
+            return
+        self._library_logged = True
+        kinds = {
+            (e["level"], e["kind"]): e for v in self.vehicles.values() for e in v.library_log()
+        }
+        if kinds:
+            journal.write("library_log", time_s=self._now(), kinds=list(kinds.values()))
 
     def _sim_settings(self) -> dict:
         """The simulator settings a resumed run must share (the same field and noise)."""
@@ -278,23 +402,44 @@ class MissionExecutor:
         except asyncio.CancelledError:
             if agent.failsafe is None:
                 raise
-        except (CommandFailed, VehicleError) as err:
-            self.ctx.journal.write(
-                "abort", vehicle=agent.name, error=str(err), time_s=self._now(), phase=agent.phase
-            )
-            if agent.in_air:
-                name = "stuck" if isinstance(err, FlightStuck) else "command"
-                agent.trigger(name, "rtl", str(err))
-            else:
-                with contextlib.suppress(AqrError):
-                    await agent.vehicle.disarm()
-                agent.phase = "aborted on the ground"
+        except Exception as err:  # noqa: BLE001 - every way out ends in return and land
+            self._abort(agent, err)
         finally:
             guard.cancel()
             if agent.role in ("scout", "both"):
-                self.ctx.coordinator.scout_done()
+                with contextlib.suppress(Exception):  # the abort above already covers it
+                    self.ctx.coordinator.scout_done()
         if agent.failsafe is not None:
             await agent.finish_failsafe()
+        if agent.airborne:
+            await agent.last_landing_attempt()
+
+    def _abort(self, agent: FlightAgent, err: Exception) -> None:
+        """A vehicle's mission task ended with ``err``: journal it, return and land it.
+
+        A command that failed every retry, or a stuck wait, ends this vehicle's flight
+        only; anything else (a defect, a full disk outside the frame writer, a policy
+        producing non-finite values) is unexpected, and every other drone returns too.
+        """
+        expected = isinstance(err, (CommandFailed, VehicleError))
+        detail = str(err) if expected else f"{type(err).__name__}: {err}"
+        self.ctx.journal.write(
+            "abort",
+            vehicle=agent.name,
+            error=detail,
+            unexpected=not expected,
+            time_s=self._now(),
+            phase=agent.phase,
+        )
+        name = "stuck" if isinstance(err, FlightStuck) else "command" if expected else "error"
+        if agent.in_air:
+            agent.trigger(name, "rtl", detail)
+        elif agent.state is not None and agent.state.armed:
+            agent.trigger(name, "disarm", detail)
+        else:
+            agent.phase = "aborted on the ground"
+        if not expected:
+            self._return_all("peer_error", f"{agent.name} aborted ({detail}): return and land")
 
     async def _flight_time_guard(self, agent: FlightAgent) -> None:
         """The last bound on every wait of a flight: no flight outlasts its battery.
@@ -313,11 +458,14 @@ class MissionExecutor:
             held_s=limit_s,
             time_s=self._now(),
         )
+        flown = agent.distance_m
         agent.trigger(
             "flight_time",
             "rtl" if agent.in_air else "disarm",
-            f"still flying the mission after {limit_s:g} s (the battery's capacity): "
-            "a wait is stuck; return and land",
+            f"the mission outlasted the battery's {limit_s / 60:g} min in the {agent.phase} "
+            f"phase: {flown:.0f} m flown, {flown / limit_s:.1f} m/s on average against a "
+            f"{self.mission.speeds.cruise_m_s:g} m/s cruise (slower than `check` planned, "
+            "or a wait that never ended); return and land",
         )
 
     def interrupt(self) -> None:
@@ -325,13 +473,20 @@ class MissionExecutor:
         if self.interrupted:
             return
         self.interrupted = True
+        self._return_all("interrupt", "Ctrl-C: return and land")
+
+    def _return_all(self, name: str, detail: str) -> None:
+        """Failsafe ``name`` on every vehicle still flying its mission: return and land
+        the airborne, disarm the armed, stop the rest before they take off."""
         for agent in self.agents.values():
+            if agent.failsafe is not None:
+                continue
             if agent.in_air:
-                agent.trigger("interrupt", "rtl", "Ctrl-C: return and land")
+                agent.trigger(name, "rtl", detail)
             elif agent.state is not None and agent.state.armed:
-                agent.trigger("interrupt", "disarm", "Ctrl-C before the climb: disarm")
+                agent.trigger(name, "disarm", f"{detail} (before the climb: disarm)")
             elif agent.mission_task is not None and not agent.mission_task.done():
-                agent.failsafe = "interrupt"
+                agent.failsafe = name
                 agent.mission_task.cancel()
 
     async def run(self) -> dict:
@@ -355,8 +510,14 @@ class MissionExecutor:
             next(iter(self.vehicles.values())).clock,
             wait_s=self.handover_wait_s,
         )
-        for cell, plants in state.detections:  # the scout's tally so far, for the ranking
-            coordinator.add_detections(plants, None if cell is None else tuple(cell))
+        for kind, cell, plants in state.scout_log:  # the coordinator as it was, in order
+            where = None if cell is None else (int(cell[0]), int(cell[1]))
+            if kind == "detection":
+                coordinator.add_detections(plants, where)
+            elif kind == "mapped":
+                coordinator.add_positions([tuple(p) for p in plants], self.mission.grid_map())
+            elif where is not None:
+                coordinator.scout_visited(where)
         self.ctx = RunContext(
             self.mission,
             self.package,
@@ -369,7 +530,9 @@ class MissionExecutor:
             camera=self.camera,
             frames=dict(state.frames),
             orbited=set(state.orbited),
+            scout_frames=self.scout_frames,
         )
+        self._restore_map(state)
         loop = asyncio.get_running_loop()
         installed = False
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -377,19 +540,61 @@ class MissionExecutor:
             installed = True
         try:
             await self._preflight(journal)
-            await asyncio.gather(*(self._fly(a) for a in self.agents.values()))
+            outcomes = await asyncio.gather(
+                *(self._fly(a) for a in self.agents.values()), return_exceptions=True
+            )
+            errors = [
+                f"{name}: {type(o).__name__}: {o}"
+                for name, o in zip(self.agents, outcomes, strict=True)
+                if isinstance(o, BaseException)
+            ]
+            for error in errors:  # past every failsafe: recorded, the run still ends
+                journal.write("flight_error", error=error, time_s=self._now())
+            self._write_maps()
             summary = summarise(self)
-            journal.write("run_end", time_s=self._now(), summary=summary)
+            self._journal_library_log(journal)
+            journal.write("run_end", time_s=self._now(), summary=summary, errors=errors)
             return summary
         finally:
             if installed:
                 loop.remove_signal_handler(signal.SIGINT)
             for agent in self.agents.values():
+                # the run is ending on an error: nothing is left in the air without a try
+                if agent.airborne and not agent.landing_attempted:
+                    with contextlib.suppress(Exception):
+                        await agent.last_landing_attempt()
                 await agent.stop()
+            self._journal_library_log(journal)
             if getattr(self, "_telemetry", None) is not None:
                 self._telemetry.close()
             writer.close()
             journal.close()
+
+    def _restore_map(self, state: ResumeState) -> None:
+        """A resumed run's detection map: the positives journalled before the stop.
+
+        (Healthy plants were never journalled; the scout maps them again where it flies.)
+        """
+        ctx = self.ctx
+        for plant in state.mapped:
+            e, n = plant["enu"]
+            cls = CLASS_NAMES.index(plant["class"])
+            sigma = float(plant.get("sigma_m", 1.0))
+            ctx.detections.add(float(e), float(n), cls, float(plant["confidence"]), sigma, 0.0)
+        plants = self.plants
+        if plants is not None and state.detected:  # the oracle's, at their true positions
+            ids = sorted(state.detected)
+            classes = class_of_stage(np.asarray(plants.stage)[ids])
+            for p, c in zip(ids, classes, strict=True):
+                ctx.detections.add(float(plants.x_m[p]), float(plants.y_m[p]), int(c), 1.0,
+                                   ORACLE_SIGMA_M, 0.0)
+
+    def _write_maps(self) -> None:
+        """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth."""
+        grid = self.mission.grid_map()
+        write_geojson(self.run_dir / DETECTIONS_FILE, detections_geojson(self.ctx.detections, grid))
+        if self.plants is not None:
+            write_geojson(self.run_dir / TRUTH_FILE, truth_geojson(self.plants, grid))
 
     # ------------------------------------------------------------- live view
     def status(self) -> list[dict]:
@@ -409,7 +614,7 @@ class MissionExecutor:
                     "battery": a.battery.remaining_frac if a.battery else math.nan,
                     "wind_m_s": math.hypot(*w) if w else math.nan,
                     "failsafe": a.failsafe,
-                    "detections": len(ctx.coordinator.detected) if ctx else 0,
+                    "detections": len(ctx.detections.positives()) if ctx else 0,
                     "frames": len(ctx.frames) if ctx else 0,
                     "time_s": a.clock.now(),
                 }

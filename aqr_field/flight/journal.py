@@ -9,6 +9,7 @@ frames are already done.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -18,9 +19,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from aqr_field.errors import ConfigError
 from aqr_field.policy.capture_net import CAPTURE
 
-__all__ = ["JOURNAL", "TELEMETRY", "Journal", "ResumeState", "TelemetryCsv", "read_journal"]
+__all__ = [
+    "JOURNAL",
+    "TELEMETRY",
+    "Journal",
+    "ResumeState",
+    "TelemetryCsv",
+    "read_journal",
+    "segment_totals",
+]
 
 JOURNAL = "journal.jsonl"
 TELEMETRY = "telemetry.csv"
@@ -51,26 +61,46 @@ def _cut_torn_tail(path: Path) -> None:
 
 
 class Journal:
-    """Append events to ``path``; every ``write`` is durable when it returns."""
+    """Append events to ``path``; every ``write`` is durable when it returns.
+
+    A write the disk refuses (full, failing) never raises into the flight: the
+    journal cuts the half-written line back off, counts the event in ``failed`` and
+    keeps ``last_error``, and the flight's failsafes go on (a journal must not be
+    the reason a drone stays in the air).
+    """
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         _cut_torn_tail(self.path)
-        self._fh = open(self.path, "ab")  # noqa: SIM115 - held open for the run
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self._size = os.fstat(self._fd).st_size
         self.count = 0
+        self.failed = 0
+        self.last_error: str | None = None
 
     def write(self, ev: str, **data: Any) -> dict:
-        """Record event ``ev`` with its fields; returns the record written."""
+        """Record event ``ev`` with its fields; returns the record (written or counted failed)."""
         record = {"ev": ev, **_plain(data)}
-        self._fh.write((json.dumps(record, separators=(",", ":")) + "\n").encode())
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+        line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
+        try:
+            view = memoryview(line)
+            while view:
+                view = view[os.write(self._fd, view) :]
+            os.fsync(self._fd)
+        except OSError as err:
+            self.failed += 1
+            self.last_error = f"{type(err).__name__}: {err}"
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self._size)
+            return record
+        self._size += len(line)
         self.count += 1
         return record
 
     def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def read_journal(path: str | os.PathLike) -> list[dict]:
@@ -94,7 +124,11 @@ class ResumeState:
     scout_steps_done: int = 0
     route_start: tuple[int, int] | None = None
     detected: set[int] = field(default_factory=set)
-    detections: list[tuple[list | None, list[int]]] = field(default_factory=list)
+    # the scout's detections (oracle plant ids, or the camera's mapped positions) and
+    # visited cells in journal order: replayed, they give the coordinator the state (and
+    # the region) it had when the run was killed
+    scout_log: list[tuple[str, list | None, list]] = field(default_factory=list)
+    mapped: list[dict] = field(default_factory=list)  # positives the scout's camera mapped
     capture_steps_done: int = 0
     capture_sub_cell: tuple[int, int] | None = None
     captured_sub_cells: set[tuple[int, int]] = field(default_factory=set)
@@ -107,34 +141,57 @@ class ResumeState:
 
     @classmethod
     def from_events(cls, events: Iterable[dict]) -> ResumeState:
+        """The state after ``events``; ``ConfigError`` names the first malformed one (a
+        journal edited or written by something else cannot be resumed from)."""
         s = cls()
-        for e in events:
-            ev = e.get("ev")
-            if ev == "route":
-                s.route_start = (int(e["start"][0]), int(e["start"][1]))
-            elif ev == "scout_step":
-                s.scout_steps_done = max(s.scout_steps_done, int(e["index"]) + 1)
-            elif ev == "detection":
-                s.detected.update(int(p) for p in e["plants"])
-                s.detections.append((e.get("cell"), [int(p) for p in e["plants"]]))
-            elif ev == "capture_step":
-                s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
-                s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
-                if e.get("action") == CAPTURE:
-                    s.captured_sub_cells.add(s.capture_sub_cell)
-            elif ev == "region":
-                s.region = e
-            elif ev == "orbit_done":
-                s.orbited.add(int(e["plant"]))
-            elif ev == "frame":
-                s.frames[str(e["frame_id"])] = e
-            elif ev == "phase_done":
-                s.phases_done.add(str(e["phase"]))
-            elif ev == "run_end":
-                s.finished = True
-            elif ev == "resume":
-                s.resumes += 1
+        for number, e in enumerate(events, start=1):
+            if not isinstance(e, dict) or not isinstance(e.get("ev"), str):
+                raise ConfigError(f"{JOURNAL}: event {number} is not an object with an 'ev' "
+                                  "name; this run cannot be resumed")
+            try:
+                s._apply(e)
+            except (KeyError, TypeError, ValueError, IndexError, OverflowError) as err:
+                why = f"{err.args[0]!r} missing" if isinstance(err, KeyError) else str(err)
+                raise ConfigError(f"{JOURNAL}: event {number} ({e['ev']}) is malformed: "
+                                  f"{why[:120]}; this run cannot be resumed") from None
         return s
+
+    def _apply(self, e: dict) -> None:
+        """Fold one event into the state."""
+        s, ev = self, e["ev"]
+        if ev == "route":
+            s.route_start = (int(e["start"][0]), int(e["start"][1]))
+        elif ev == "scout_step":
+            s.scout_steps_done = max(s.scout_steps_done, int(e["index"]) + 1)
+            s.scout_log.append(("visit", e.get("planned"), []))
+        elif ev == "detection":
+            s.detected.update(int(p) for p in e["plants"])
+            s.scout_log.append(("detection", e.get("cell"), [int(p) for p in e["plants"]]))
+        elif ev == "mapped":
+            for plant in e["plants"]:
+                east, north = (float(v) for v in plant["enu"])
+                s.mapped.append({**plant, "enu": [east, north],
+                                 "confidence": float(plant["confidence"])})
+                if plant["class"] not in ("healthy", "diseased", "dead"):
+                    raise ValueError(f"unknown class {plant['class']!r}")
+            s.scout_log.append(("mapped", None, [p["enu"] for p in s.mapped[-len(e["plants"]):]]))
+        elif ev == "capture_step":
+            s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
+            s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
+            if e.get("action") == CAPTURE:
+                s.captured_sub_cells.add(s.capture_sub_cell)
+        elif ev == "region":
+            s.region = e
+        elif ev == "orbit_done":
+            s.orbited.add(int(e["plant"]))
+        elif ev == "frame":
+            s.frames[str(e["frame_id"])] = e
+        elif ev == "phase_done":
+            s.phases_done.add(str(e["phase"]))
+        elif ev == "run_end":
+            s.finished = True
+        elif ev == "resume":
+            s.resumes += 1
 
 
 TELEMETRY_COLUMNS = (
@@ -158,14 +215,16 @@ TELEMETRY_COLUMNS = (
     "wind_e_m_s",
     "wind_n_m_s",
     "phase",
+    "segment",  # 0 for the first flight of a run, then 1, 2... for each --resume
 )
 
 
 class TelemetryCsv:
     """One row per vehicle per sample; flushed every row, fsynced at close."""
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, segment: int = 0):
         self.path = Path(path)
+        self.segment = segment
         _cut_torn_tail(self.path)
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._fh = open(self.path, "a", newline="")  # noqa: SIM115 - held open for the run
@@ -175,6 +234,7 @@ class TelemetryCsv:
 
     def row(self, **values: Any) -> None:
         out = []
+        values = {**values, "segment": self.segment}
         for c in TELEMETRY_COLUMNS:
             v = values.get(c, "")
             if isinstance(v, float):
@@ -194,3 +254,40 @@ class TelemetryCsv:
             self._fh.flush()
             os.fsync(self._fh.fileno())
             self._fh.close()
+
+
+def segment_totals(path: str | os.PathLike, before: int) -> list[dict]:
+    """Per earlier segment (``segment < before``) of a telemetry CSV: its simulated time
+    and, per vehicle, the distance flown (true track where known, else filtered;
+    airborne rows only) and the battery used, so a resumed run's summary covers them.
+    """
+    path = Path(path)
+    if before <= 0 or not path.exists():
+        return []
+    rows: dict[int, dict[str, list[dict]]] = {}
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            try:
+                seg = int(r.get("segment") or 0)
+            except ValueError:
+                continue
+            if seg < before:
+                rows.setdefault(seg, {}).setdefault(r["vehicle"], []).append(r)
+    out = []
+    for seg in sorted(rows):
+        times, vehicles = [], {}
+        for name, track in rows[seg].items():
+            times += [float(r["time_s"]) for r in track]
+            distance, last = 0.0, None
+            for r in track:
+                e = r["true_e_m"] or r["filt_e_m"]
+                n = r["true_n_m"] or r["filt_n_m"]
+                here = (float(e), float(n)) if e and n else None
+                if here and last and r["in_air"] == "True":
+                    distance += math.hypot(here[0] - last[0], here[1] - last[1])
+                last = here or last
+            charge = [float(r["battery_frac"]) for r in track if r["battery_frac"]]
+            used = max(charge[0] - charge[-1], 0.0) if charge else 0.0
+            vehicles[name] = {"distance_m": distance, "battery_used_frac": used}
+        out.append({"segment": seg, "sim_time_s": max(times) - min(times), "vehicles": vehicles})
+    return out

@@ -19,6 +19,7 @@ from rich.table import Table
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.mission import Mission
+from aqr_field.perception.scoring import score_positions
 
 __all__ = ["summarise", "summary_table"]
 
@@ -40,6 +41,7 @@ class SummarySource(Protocol):
     route: str | None
     sim_start: float
     wall_start: float
+    earlier_segments: list[dict]
 
     def _now(self) -> float: ...
 
@@ -62,9 +64,13 @@ def summarise(executor: SummarySource) -> dict:
             if t
             else (a.state is not None and not a.state.in_air and not a.state.armed)
         )
-        used = None
-        if a.battery is not None and a.battery_start is not None:
-            used = a.battery_start - a.battery.remaining_frac
+        used = a.battery_used_frac
+        earlier = [seg["vehicles"].get(a.name, {}) for seg in executor.earlier_segments]
+        distance = (t["distance_m"] if t else a.distance_m) + sum(
+            e.get("distance_m", 0.0) for e in earlier
+        )
+        if used is not None:
+            used += sum(e.get("battery_used_frac", 0.0) for e in earlier)
         for f in a.faults:
             faults[f["kind"]] += 1
         if a.filter.rejected:
@@ -75,26 +81,33 @@ def summarise(executor: SummarySource) -> dict:
             "role": a.role,
             "phase": a.phase,
             "failsafe": a.failsafe,
+            "escalation": a.escalation,
             "landed": landed,
             "inside_fence": bool(fence.contains_enu(end[0], end[1])),
             "end_enu_m": [round(float(v), 2) for v in end],
-            "distance_m": round(t["distance_m"] if t else a.distance_m, 1),
+            "distance_m": round(distance, 1),
             "battery_used_frac": None if used is None else round(used, 4),
             "gps_fixes_rejected": a.filter.rejected,
             "truth": t is not None,
         }
     positives = None
+    perception = _perception(executor.mission, ctx)
     if ctx.plants is not None and hasattr(ctx.plants, "positive"):
         positives = int(np.asarray(ctx.plants.positive).sum())
-    detected = len(ctx.coordinator.detected)
-    sim_s = executor._now() - executor.sim_start
+    if executor.mission.scout.detector == "oracle":
+        detected = len(ctx.coordinator.detected)
+    else:  # pixels: the mapped positives that match a true one (none known on a real field)
+        detected = (perception.get("truth") or {}).get("matched", 0)
+    segment_s = executor._now() - executor.sim_start
+    sim_s = segment_s + sum(seg["sim_time_s"] for seg in executor.earlier_segments)
     wall_s = time.monotonic() - executor.wall_start
     return {
         "mission": executor.mission.name,
         "route": executor.route or executor.mission.scout.route,
         "resumed": executor.resume,
         "interrupted": executor.interrupted,
-        "scout_detector": any(
+        "scout_detector": executor.mission.scout.detector == "model"
+        or any(
             hasattr(a.vehicle, "detect_positives")
             for a in executor.agents.values()
             if a.role in ("scout", "both")
@@ -102,8 +115,11 @@ def summarise(executor: SummarySource) -> dict:
         "detections": detected,
         "positives": positives,
         "detection_rate": None if not positives else round(detected / positives, 4),
+        "perception": perception,
         "frames": len(frames),
         "frames_by_source": dict(by_source),
+        "frames_dropped": ctx.frames_dropped,
+        "journal_write_failures": ctx.journal.failed,
         "capture_actions": len(capture_aqr),
         "mean_aqr": _mean(capture_aqr),
         "mean_orbit_aqr": _mean(orbit_aqr),
@@ -111,10 +127,25 @@ def summarise(executor: SummarySource) -> dict:
         "recovered_frames": executor.recovered_frames,
         "faults": dict(faults),
         "vehicles": vehicles,
-        "sim_time_s": round(sim_s, 1),
-        "wall_time_s": round(wall_s, 2),
-        "sim_wall_ratio": round(sim_s / wall_s, 1) if wall_s > 0 else None,
+        "sim_time_s": round(sim_s, 1),  # every segment of a resumed run
+        "segments": len(executor.earlier_segments) + 1,
+        "wall_time_s": round(wall_s, 2),  # this segment only
+        "sim_wall_ratio": round(segment_s / wall_s, 1) if wall_s > 0 else None,
     }
+
+
+def _perception(mission: Mission, ctx: RunContext) -> dict:
+    """What the scout mapped, and in simulation how it scores against the truth."""
+    out = {"detector": mission.scout.detector, **ctx.perception}
+    out["mapped_plants"] = len(ctx.detections)
+    out["mapped_positives"] = len(ctx.detections.positives())
+    plants = ctx.plants
+    if plants is not None and hasattr(plants, "positive"):
+        pos = np.asarray(plants.positive)
+        truth = np.column_stack([np.asarray(plants.x_m)[pos], np.asarray(plants.y_m)[pos]])
+        mapped = ctx.detections.positions(positive_only=True)
+        out["truth"] = score_positions(mapped, truth).as_dict()
+    return out
 
 
 def _fmt(v: Any, pct: bool = False) -> str:
@@ -139,8 +170,25 @@ def summary_table(summary: dict):
             "detection rate",
             "-" if det is None else f"{det:.1%} ({summary['detections']}/{summary['positives']})",
         )
+    p = summary.get("perception") or {}
+    truth = p.get("truth")
+    if p.get("detector") == "model":
+        lost = f", camera lost: {p['camera_lost']}" if p.get("camera_lost") else ""
+        bad = f", {p['undecodable']} undecodable" if p.get("undecodable") else ""
+        table.add_row(
+            "scout camera",
+            f"{p.get('frames', 0)} frames{bad}, {p['mapped_positives']} positives mapped{lost}",
+        )
+    if truth and truth.get("true_positives"):
+        table.add_row(
+            "recall / precision (vs truth)",
+            f"{_fmt(truth['recall'], pct=True)} / {_fmt(truth['precision'], pct=True)}"
+            f" (median position error {_fmt(truth['error_median_m'])} m)",
+        )
     by = ", ".join(f"{k} {v}" for k, v in sorted(summary["frames_by_source"].items()))
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")
+    if summary.get("frames_dropped"):
+        table.add_row("frames dropped (disk full)", f"[red]{summary['frames_dropped']}[/]")
     table.add_row("mean AQR (capture actions)", _fmt(summary["mean_aqr"]))
     table.add_row("mean AQR (orbit frames)", _fmt(summary["mean_orbit_aqr"]))
     table.add_row("orbits", str(summary["orbits"]))
@@ -148,6 +196,7 @@ def summary_table(summary: dict):
         state = "landed" if v["landed"] else "NOT LANDED"
         fence = "inside fence" if v["inside_fence"] else "OUTSIDE FENCE"
         fs = f", failsafe {v['failsafe']}" if v["failsafe"] else ""
+        fs += f", landed in place ({v['escalation']})" if v.get("escalation") else ""
         table.add_row(
             f"{name} ({v['role']})",
             f"{state}, {fence}{fs}; {v['distance_m']:.0f} m flown, battery used "
@@ -156,9 +205,11 @@ def summary_table(summary: dict):
     faults = ", ".join(f"{k} x{n}" for k, n in sorted(summary["faults"].items())) or "none"
     table.add_row("faults met", faults)
     ratio = summary["sim_wall_ratio"]
+    segments = summary.get("segments", 1)
     table.add_row(
         "simulated / wall time",
         f"{summary['sim_time_s']:.0f} s / {summary['wall_time_s']:.1f} s"
-        + (f" = {ratio:.0f}x" if ratio else ""),
+        + (f" = {ratio:.0f}x" if ratio and segments == 1 else "")
+        + (f" ({segments} segments; wall time of the last)" if segments > 1 else ""),
     )
     return table

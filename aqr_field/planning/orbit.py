@@ -12,7 +12,13 @@ azimuth, to the nearest clear radius within ``max_push_m``; if there is none it 
 dropped. The plan says which waypoints moved (``moved_m``) and which were dropped and why.
 
 Waypoints are ordered for flying: the low pass by increasing azimuth, then the high pass
-by decreasing azimuth, so the change of pass is a climb in place.
+by decreasing azimuth, so the change of pass is a climb in place. The straight legs
+between them are checked too (segment-to-canopy distance at the lower end's height, the
+orbited plant's own canopy included): a leg that passes too near a canopy (a dropped
+waypoint leaves a chord across a neighbour) is split, climbing in place to the transit
+height (every canopy top plus the clearance), crossing, and descending in place onto the
+next waypoint (``OrbitPlan.approach``). The first waypoint is always approached from
+above, so the way in from the capture altitude never descends through a canopy.
 """
 
 from __future__ import annotations
@@ -25,7 +31,13 @@ import numpy as np
 
 from aqr_field.errors import ConfigError
 
-__all__ = ["DroppedWaypoint", "OrbitPlan", "OrbitWaypoint", "plan_orbit"]
+__all__ = [
+    "DroppedWaypoint",
+    "OrbitPlan",
+    "OrbitWaypoint",
+    "leg_clearance_m",
+    "plan_orbit",
+]
 
 SELF_MATCH_M = 0.1  # a mapped plant whose stem is this close to the centre is the target
 
@@ -83,6 +95,9 @@ class OrbitPlan:
     target_up: float
     waypoints: list[OrbitWaypoint]
     dropped: list[DroppedWaypoint] = field(default_factory=list)
+    # per waypoint, the ENU points (east, north, up) to fly through before it, in order
+    approach: list[list[tuple[float, float, float]]] = field(default_factory=list)
+    transit_up: float = 0.0  # the height a split leg crosses at
 
     @property
     def moved(self) -> list[OrbitWaypoint]:
@@ -188,7 +203,59 @@ def plan_orbit(
                     moved_m=float(s - radius_m),
                 )
             )
-    return OrbitPlan((ce, cn), target_up, waypoints, dropped)
+    transit_up = float(max([*obstacles.top, plant_height_m, *pass_alts_m])) + min_clearance_m
+    approach = _approaches(waypoints, obstacles, min_clearance_m, transit_up)
+    return OrbitPlan((ce, cn), target_up, waypoints, dropped, approach, transit_up)
+
+
+def leg_clearance_m(a: Sequence[float], b: Sequence[float], plants: PlantMap) -> float:
+    """Least horizontal distance from the straight leg ``a -> b`` (ENU, metres) to the
+    edge of any canopy of ``plants`` the leg is not above (at the lower end's height);
+    negative inside a canopy, inf if no canopy reaches the leg's height."""
+    obs = _Obstacles(
+        np.stack([np.asarray(plants.x_m, float), np.asarray(plants.y_m, float)], axis=1),
+        np.asarray(plants.canopy_radius_m, float),
+        np.asarray(plants.height_m, float),
+        [],
+    )
+    gaps = _leg_gaps(np.asarray(a, float), np.asarray(b, float), obs, 0.0)
+    return float(gaps.min(initial=np.inf))
+
+
+def _leg_gaps(a: np.ndarray, b: np.ndarray, obs: _Obstacles, clearance_m: float) -> np.ndarray:
+    """Per canopy the leg is not ``clearance_m`` above: segment-to-stem distance minus radius."""
+    low = min(float(a[2]), float(b[2]))
+    keep = np.flatnonzero(low < obs.top + clearance_m)
+    if keep.size == 0:
+        return np.zeros(0)
+    p, q = a[:2], b[:2]
+    d = q - p
+    length2 = float(d @ d)
+    rel = obs.stems[keep] - p
+    t = np.clip(rel @ d / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(keep))
+    nearest = p + t[:, None] * d
+    return np.hypot(*(obs.stems[keep] - nearest).T) - obs.radius[keep]
+
+
+def _approaches(
+    waypoints: list[OrbitWaypoint], obs: _Obstacles, clearance_m: float, transit_up: float
+) -> list[list[tuple[float, float, float]]]:
+    """Per waypoint the points to fly through before it: from above for the first and
+    after any leg that would pass within ``clearance_m`` of a canopy, else none."""
+    out: list[list[tuple[float, float, float]]] = []
+    for k, wp in enumerate(waypoints):
+        above = (wp.east, wp.north, transit_up)
+        if k == 0:
+            out.append([above])
+            continue
+        prev = waypoints[k - 1]
+        a = np.array([prev.east, prev.north, prev.up])
+        b = np.array([wp.east, wp.north, wp.up])
+        if _leg_gaps(a, b, obs, clearance_m).min(initial=np.inf) < clearance_m:
+            out.append([(prev.east, prev.north, transit_up), above])
+        else:
+            out.append([])
+    return out
 
 
 @dataclass(frozen=True)
@@ -295,3 +362,32 @@ def _check_inputs(
         raise ConfigError(f"safety.min_clearance_m: must be >= 0, got {min_clearance_m}")
     if not max_push_m >= 0:
         raise ConfigError(f"orbit: max_push_m must be >= 0, got {max_push_m}")
+
+
+# A camera fixed to the frame sees the plant centred only from one distance per height:
+# nearly straight down there is no orbit at all, and far out the plant is too small.
+FIXED_MOUNT_MIN_RADIUS_M = 0.6
+FIXED_MOUNT_MAX_RADIUS_M = 6.0
+FIXED_MOUNT_STEEPEST_DEG = 80.0
+
+
+def fixed_mount_passes(
+    pass_alts_m: Sequence[float], target_up_m: float, mount_pitch_deg: float
+) -> list[tuple[float, float]]:
+    """``(pass altitude, radius)`` pairs that keep the plant centred with a fixed camera.
+
+    A camera fixed at ``mount_pitch_deg`` (negative = down) at height ``h`` looks at the
+    plant's centroid (``target_up_m``) from a horizontal distance
+    ``r = (h - target_up) / tan(-pitch)``. Passes whose radius falls outside
+    ``[FIXED_MOUNT_MIN_RADIUS_M, FIXED_MOUNT_MAX_RADIUS_M]`` (too close to the canopy, or
+    the plant too small) are left out; a mount steeper than 80 deg down leaves none.
+    """
+    down = -float(mount_pitch_deg)
+    if down > FIXED_MOUNT_STEEPEST_DEG or down <= 0.0:
+        return []
+    passes = []
+    for h in pass_alts_m:
+        r = (float(h) - target_up_m) / np.tan(np.radians(down))
+        if FIXED_MOUNT_MIN_RADIUS_M <= r <= FIXED_MOUNT_MAX_RADIUS_M:
+            passes.append((float(h), float(r)))
+    return passes

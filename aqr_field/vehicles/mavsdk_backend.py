@@ -14,6 +14,7 @@ import asyncio
 import collections
 import logging
 import math
+import time
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -23,9 +24,9 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectio
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.camera import CameraAsync
 from mavsdk.asyncio.plugins.gimbal import GimbalAsync
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.exceptions import MavsdkError
-from mavsdk.logging import LogLevel, log_subscribe
 from mavsdk.plugins import camera, gimbal, telemetry
 from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
 from mavsdk.system import System
@@ -45,6 +46,9 @@ from aqr_field.vehicles.base import (
     Velocity,
     WallClock,
 )
+from aqr_field.vehicles.camera_download import fetch_capture_image, is_http_url
+from aqr_field.vehicles.connection_lock import ConnectionLock, lock_connection
+from aqr_field.vehicles.mavsdk_log import TALLY, route_mavsdk_logs
 
 log = logging.getLogger(__name__)
 
@@ -54,13 +58,11 @@ CAPTURE_WAIT_S = 5.0
 STATE_PERIOD_S = 1.0
 FIXED_CAMERA_PITCH_DEG = -90.0  # a vehicle without a gimbal: a nadir camera
 STATUS_TEXT_FRESH_S = 2.0
+PARAM_SETTLE_S = 1.0  # wall seconds for PX4's modules to pick up a parameter change
 # MAVSDK results that mean "nobody answered" rather than "the autopilot said no"
 _SILENT_RESULTS = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
 # MAVSDK flight-mode names -> the names every backend reports (PX4's short names)
 _MODE_NAMES = {"RETURN_TO_LAUNCH": "RTL"}
-
-_log_routed = False
-
 
 class ScaledWallClock(Clock):
     """Wall time times ``speed``: the clock of a simulator running ``speed`` x real time.
@@ -86,27 +88,8 @@ class ScaledWallClock(Clock):
     async def sleep(self, seconds: float) -> None:
         await asyncio.sleep(max(0.0, seconds) / self.speed)
 
-
-def route_mavsdk_logs() -> None:
-    """Send the C++ library's log lines to Python logging (``mavsdk`` logger), not stdout."""
-    global _log_routed
-    if _log_routed:
-        return
-
-    levels = {
-        LogLevel.DEBUG: logging.DEBUG,
-        LogLevel.INFO: logging.INFO,
-        LogLevel.WARN: logging.WARNING,
-        LogLevel.ERROR: logging.ERROR,
-    }
-    mavsdk_log = logging.getLogger("mavsdk")
-
-    def handler(level, message, _file, _line) -> bool:
-        mavsdk_log.log(levels.get(level, logging.INFO), "%s", message)
-        return True  # suppress MAVSDK's own printing
-
-    log_subscribe(handler)
-    _log_routed = True
+    def at_monotonic(self, t_mono: float) -> float:
+        return self.now() - (time.monotonic() - t_mono) * self.speed
 
 
 class MavsdkVehicle(StreamingVehicle):
@@ -131,6 +114,8 @@ class MavsdkVehicle(StreamingVehicle):
         ``WallClock`` (default; real vehicles, PX4 SITL at real time) or
         ``ScaledWallClock(speed)`` for a sim autopilot running faster than real time.
     """
+
+    has_params = True
 
     def __init__(
         self,
@@ -177,11 +162,15 @@ class MavsdkVehicle(StreamingVehicle):
         self._captures: asyncio.Queue | None = None
         self._noted: set[str] = set()
         self.status_texts: collections.deque[tuple[float, str]] = collections.deque(maxlen=50)
+        self._fixed_camera = False
+        self._state_heard: set[str] = set()  # armed, in-air, mode: each reported at least once
+        self._lock: ConnectionLock | None = None
 
     # ------------------------------------------------------------- connection
     async def connect(self, timeout_s: float) -> None:
-
         route_mavsdk_logs()
+        # before binding the port: a second aqr-fly on it would silently take the vehicle
+        self._lock = lock_connection(self.connection_url, self.name)
         self._mavsdk = Mavsdk(
             Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         )
@@ -204,6 +193,7 @@ class MavsdkVehicle(StreamingVehicle):
         self.action = ActionAsync(system)
         self.telemetry = TelemetryAsync(system)
         self.gimbal = GimbalAsync(system)
+        self.param = ParamAsync(system)
         t = self.telemetry
         self._spawn("position", t.subscribe_position(), self._on_position)
         self._spawn("velocity", t.subscribe_velocity_ned(), self._on_velocity)
@@ -284,23 +274,30 @@ class MavsdkVehicle(StreamingVehicle):
         self._hdop = float(raw.hdop)
 
     def _publish_state(self) -> None:
+        # nothing until armed, in-air and mode have each been reported: a default
+        # "disarmed, on the ground" would let a run command a vehicle already flying
+        if len(self._state_heard) < 3:
+            return
         self._streams["state"].publish(
             VehicleState(self.clock.now(), self._armed, self._in_air, self._mode)
         )
 
     def _on_armed(self, armed: bool) -> None:
-        if armed != self._armed:
+        if armed != self._armed or "armed" not in self._state_heard:
+            self._state_heard.add("armed")
             self._armed = bool(armed)
             self._publish_state()
 
     def _on_in_air(self, in_air: bool) -> None:
-        if in_air != self._in_air:
+        if in_air != self._in_air or "in-air" not in self._state_heard:
+            self._state_heard.add("in-air")
             self._in_air = bool(in_air)
             self._publish_state()
 
     def _on_flight_mode(self, mode: telemetry.FlightMode) -> None:
         name = _MODE_NAMES.get(mode.name, mode.name)
-        if name != self._mode:
+        if name != self._mode or "mode" not in self._state_heard:
+            self._state_heard.add("mode")
             self._mode = name
             self._publish_state()
 
@@ -319,7 +316,7 @@ class MavsdkVehicle(StreamingVehicle):
         log.info("%s: autopilot says [%s] %s", self.name, st.type.name, st.text)
 
     def _on_gimbal_list(self, gimbals: gimbal.GimbalList) -> None:
-        if gimbals.gimbals and self._gimbal_id is None:
+        if gimbals.gimbals and self._gimbal_id is None and not self._fixed_camera:
             self._gimbal_id = int(gimbals.gimbals[0].gimbal_id)
 
     def _on_gimbal_attitude(self, att: gimbal.Attitude) -> None:
@@ -333,6 +330,13 @@ class MavsdkVehicle(StreamingVehicle):
             self._publish_state()
 
     # ------------------------------------------------------------- readiness
+    async def identity(self) -> dict[str, Any]:
+        """What answered the connection: system id, autopilot and vehicle type (heartbeat)."""
+        self._require_connection()
+        autopilot = await self._system.autopilot_type()
+        vehicle = await self._system.vehicle_type()
+        return {"sysid": self.sysid, "autopilot": autopilot.name, "vehicle_type": vehicle.name}
+
     async def wait_ready(self, timeout_s: float) -> Home:
         self._require_connection()
         loop = asyncio.get_running_loop()
@@ -404,8 +408,11 @@ class MavsdkVehicle(StreamingVehicle):
         await self._command("disarm", lambda: self.action.disarm())
 
     async def takeoff(self, alt_rel_m: float) -> None:
-        # PX4 climbs to MIS_TAKEOFF_ALT; MAVSDK sets that parameter for us
+        # PX4 climbs to MIS_TAKEOFF_ALT; MAVSDK sets that parameter for us. PX4's navigator
+        # takes a parameter change up asynchronously: a takeoff right after the set once
+        # climbed to the 2.5 m default on PX4 SITL, so give it a moment
         await self._command("takeoff altitude", lambda: self.action.set_takeoff_altitude(alt_rel_m))
+        await asyncio.sleep(PARAM_SETTLE_S)
         await self._command("takeoff", lambda: self.action.takeoff())
 
     async def goto(self, lat_deg: float, lon_deg: float, alt_rel_m: float, yaw_deg: float) -> None:
@@ -419,6 +426,25 @@ class MavsdkVehicle(StreamingVehicle):
     async def set_speed(self, ground_speed_m_s: float) -> None:
         """Cruise speed of the following gotos (MAV_CMD_DO_CHANGE_SPEED)."""
         await self._command("set speed", lambda: self.action.set_current_speed(ground_speed_m_s))
+
+    async def get_param(self, name: str, integer: bool) -> float:
+        get = self.param.get_param_int if integer else self.param.get_param_float
+        return float(await self._command(f"read {name}", lambda: get(name)))
+
+    async def set_param(self, name: str, value: float, integer: bool) -> None:
+        if integer:
+            await self._command(f"set {name}", lambda: self.param.set_param_int(name, int(value)))
+        else:
+            await self._command(f"set {name}", lambda: self.param.set_param_float(name, value))
+
+    def fix_camera(self, pitch_deg: float) -> None:
+        """No gimbal (PX4 SITL's SIH quad has none): frames carry the mount's pitch."""
+        self._commanded_pitch_deg = float(pitch_deg)
+        self._fixed_camera = True
+
+    def library_log(self) -> list[dict]:
+        """MAVSDK's log lines so far, counted by kind (one tally for the process)."""
+        return TALLY.snapshot()
 
     async def hold(self) -> None:
         await self._command("hold", lambda: self.action.hold())
@@ -456,12 +482,17 @@ class MavsdkVehicle(StreamingVehicle):
         self._gimbal_commanded_at = self.clock.now()
 
     async def capture_frame(self) -> CapturedFrame:
-        """A pose-stamped frame; the picture itself stays on the camera (``meta['image_url']``)."""
+        """A pose-stamped frame, with the picture where the camera serves it over HTTP.
+
+        Otherwise (no MAVLink camera, no URL, a download that fails) the frame is
+        pose-only, said once per reason; ``meta['image_url']`` keeps what the camera gave.
+        """
         self._require_connection()
         fix = self._last_fix
         if fix is None:
             raise VehicleError(f"{self.name}: capture before any position arrived")
         meta: dict[str, Any] = {"backend": "mavsdk", "sysid": self.sysid}
+        image = None
         if self._camera_id is None:
             meta["camera"] = "none"
             if self._note_once(
@@ -472,6 +503,7 @@ class MavsdkVehicle(StreamingVehicle):
                 meta["note"] = "vehicle has no MAVLink camera: frames hold no image"
         else:
             meta.update(await self._take_photo())
+            image = await self._download(meta.get("image_url"), meta)
         # the gimbal's own report once it postdates our last command, else what we commanded
         pitch = self._commanded_pitch_deg
         reported = self._gimbal_pitch
@@ -481,8 +513,25 @@ class MavsdkVehicle(StreamingVehicle):
         yaw = self._yaw_deg if math.isfinite(self._yaw_deg) else 0.0
         pose = CameraPoseStamp(east, north, fix.alt_rel_m, yaw, pitch)
         return CapturedFrame(
-            self.clock.now(), fix.lat_deg, fix.lon_deg, fix.alt_rel_m, pose, meta=meta
+            self.clock.now(), fix.lat_deg, fix.lon_deg, fix.alt_rel_m, pose, image, meta=meta
         )
+
+    async def _download(self, url: str | None, meta: dict[str, Any]) -> np.ndarray | None:
+        """The photo at the capture info's HTTP URL, or None (pose-only, said once)."""
+        if not is_http_url(url):
+            if self._note_once(
+                "no-image-url",
+                f"{self.name}: the camera serves no HTTP image URL (got {url!r}); frames "
+                "carry the pose and projected labels, the pictures stay on the camera",
+            ):
+                meta["note"] = "camera gives no HTTP image URL: frames hold no image"
+            return None
+        try:
+            return await asyncio.to_thread(fetch_capture_image, url)
+        except VehicleError as err:
+            if self._note_once("download-failed", f"{self.name}: {err}; frames are pose-only"):
+                meta["note"] = str(err)
+            return None
 
     async def _take_photo(self) -> dict[str, Any]:
         await self._command("take photo", lambda: self.camera.take_photo(self._camera_id))
@@ -527,6 +576,11 @@ class MavsdkVehicle(StreamingVehicle):
             self._captures.get_nowait()
         self._captures.put_nowait(info)
 
+    @property
+    def yaw_deg(self) -> float:
+        """The last reported heading (deg, 0 north, clockwise), NaN before any report."""
+        return self._yaw_deg
+
     def _enu(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
         origin = self.origin or (self.home.lat_deg, self.home.lon_deg, self.home.alt_amsl_m)
         e, n, _ = pymap3d.geodetic2enu(lat_deg, lon_deg, origin[2], *origin)
@@ -559,3 +613,6 @@ class MavsdkVehicle(StreamingVehicle):
             self._mavsdk.destroy()
             self._mavsdk = None
         self._system = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None

@@ -120,6 +120,9 @@ class SimTimeClock(Clock):
     def now(self) -> float:
         return self.world.clock.now()
 
+    def at_monotonic(self, t_mono: float) -> float:
+        return self.now()  # off-loop work is awaited with the world paused
+
     async def sleep(self, seconds: float) -> None:
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
@@ -231,6 +234,7 @@ class SimVehicle(StreamingVehicle):
         self._last_seq = -1
         self._next_velocity = 0.0
         self._next_slow = 0.0
+        self._fixed_camera = False
         self._last_state: tuple | None = None
         self._rng = self.world.rng(200 + len(runner.vehicles))
         self._speed: float | None = None
@@ -333,7 +337,14 @@ class SimVehicle(StreamingVehicle):
         await self._command("speed", apply)
 
     async def set_gimbal_pitch(self, pitch_deg: float) -> None:
+        if self._fixed_camera:
+            raise CommandRejected(f"{self.name}: gimbal: this vehicle has none (fixed camera)")
         await self._command("gimbal", lambda: self.drone.set_gimbal_pitch(pitch_deg))
+
+    def fix_camera(self, pitch_deg: float) -> None:
+        """A gimbal-less drone: the camera stays at ``pitch_deg``; gimbal commands are refused."""
+        self.drone.set_gimbal_pitch(pitch_deg)
+        self._fixed_camera = True
 
     async def hold(self) -> None:
         await self._command("hold", self.drone.hold)
