@@ -408,8 +408,8 @@ async def run_capture(agent: FlightAgent, ctx: RunContext) -> None:
         await point_camera(agent, -90.0)
         captured = set(ctx.resume.captured_sub_cells)
         # capture.state seen: the detection map's positives per subcell (field frame)
-        ids = sorted(ctx.coordinator.detected) if ctx.plants is not None else []
-        du, dv = g.enu_to_field(ctx.plants.x_m[ids], ctx.plants.y_m[ids]) if ids else ([], [])
+        en = ctx.coordinator.detections.positions(positive_only=True)
+        du, dv = g.enu_to_field(en[:, 0], en[:, 1]) if len(en) else ([], [])
         detected_per_sub = subcell_counts(
             du, dv, (region.u0 * g.width_m, region.u1 * g.width_m),
             (region.v0 * g.length_m, region.v1 * g.length_m), nc, nr,
