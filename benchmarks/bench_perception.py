@@ -1,7 +1,8 @@
 """Positives mapped from pixels vs the paper's oracle sensor, on the same route, held-out fields.
 
 Run: ``python benchmarks/bench_perception.py [--fields 20] [--first-seed 5000]
-[--detector policies/detector.onnx] [--period 1.5] [--workers 2] [--json OUT.json]``
+[--detector policies/detector.onnx] [--period 1.5] [--steps 200] [--workers 2]
+[--json OUT.json]``
 
 Each field is the demo mission with ``sim.seed`` = first-seed + i (plantations the
 detector never saw: ``aqr-fly dataset generate`` draws its fields from
@@ -78,11 +79,11 @@ class TimedDetector:
         return dets
 
 
-def _mission(seed: int, detector: str, period_s: float):
+def _mission(seed: int, detector: str, period_s: float, steps: int | None = None):
     base = load_mission(DEMO)
     scout = base.scout.model_copy(
-        update={"detector": detector, "camera": base.scout.camera.model_copy(
-            update={"period_s": period_s})}
+        update={"detector": detector, "steps": steps or base.scout.steps,
+                "camera": base.scout.camera.model_copy(update={"period_s": period_s})}
     )
     sim = base.sim.model_copy(update={"seed": seed})
     mission = base.model_copy(update={"scout": scout, "sim": sim})
@@ -90,9 +91,10 @@ def _mission(seed: int, detector: str, period_s: float):
     return mission
 
 
-def fly(seed: int, kind: str, package, detector: OnnxDetector | None, period_s: float):
+def fly(seed: int, kind: str, package, detector: OnnxDetector | None, period_s: float,
+        steps: int | None):
     """One flight; returns (executor, fleet, recording source or None, timed detector)."""
-    mission = _mission(seed, kind, period_s)
+    mission = _mission(seed, kind, period_s, steps)
     fleet = build_fleet(mission, "sim", images=False)
     source = timed = None
     if kind == "model":
@@ -145,15 +147,17 @@ def true_pose_errors(source: RecordingSource, timed: TimedDetector, plants) -> n
     return np.asarray(out)
 
 
-def field_figures(seed: int, detector_path: str, period: float, match_m: float) -> dict:
+def field_figures(
+    seed: int, detector_path: str, period: float, match_m: float, steps: int | None
+) -> dict:
     """Both flights over one field and their figures (runs in a worker process)."""
     base = load_mission(DEMO)
     model_bytes = Path(detector_path).read_bytes()
     package = dataclasses.replace(load_package(base.policy_path), detector=model_bytes)
     detector = OnnxDetector(model_bytes, conf=base.scout.confidence, iou=base.scout.iou,
                             threads=1)
-    oracle_ex, fleet, _, _ = fly(seed, "oracle", package, None, period)
-    model_ex, _, source, timed = fly(seed, "model", package, detector, period)
+    oracle_ex, fleet, _, _ = fly(seed, "oracle", package, None, period, steps)
+    model_ex, _, source, timed = fly(seed, "model", package, detector, period, steps)
     plants = fleet.plants
     pos = np.asarray(plants.positive)
     truth = np.column_stack([np.asarray(plants.x_m)[pos], np.asarray(plants.y_m)[pos]])
@@ -177,6 +181,8 @@ def main() -> None:
     ap.add_argument("--period", type=float, default=None,
                     help="scout frame period, s (default: the demo mission's)")
     ap.add_argument("--match", type=float, default=MATCH_M, help="scoring tolerance, m")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="scout route steps (default: the demo mission's 200)")
     ap.add_argument("--workers", type=int, default=1, help="fields flown in parallel")
     ap.add_argument("--json", help="write the per-field figures here")
     args = ap.parse_args()
@@ -185,10 +191,12 @@ def main() -> None:
     period = args.period or base.scout.camera.period_s
     detector = OnnxDetector(args.detector)
     print(f"{args.fields} held-out fields (demo mission, sim.seed {args.first_seed}..), "
-          f"frame period {period:g} s, match within {args.match:g} m, detector "
+          f"{args.steps or base.scout.steps} scout steps, frame period {period:g} s, match "
+          f"within {args.match:g} m, detector "
           f"{Path(args.detector).name} {detector.input_size[0]}x{detector.input_size[1]}")
     t0 = time.time()
-    jobs = [(args.first_seed + i, args.detector, period, args.match) for i in range(args.fields)]
+    jobs = [(args.first_seed + i, args.detector, period, args.match, args.steps)
+            for i in range(args.fields)]
     rows = []
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
         for row in pool.imap(_field_job, jobs):
