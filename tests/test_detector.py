@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import onnx
 import pytest
@@ -160,3 +162,12 @@ def test_decode_and_nms_on_a_small_case():
     assert nms(xyxy, scores, classes, iou=0.5).tolist() == [0, 2]  # IoU 0.6 > 0.5
     assert nms(xyxy, scores, classes, iou=0.7).tolist() == [0, 1, 2]
     assert nms(np.zeros((0, 4)), np.zeros(0), np.zeros(0, int), 0.5).size == 0
+
+
+def test_the_shipped_detector_loads_with_its_classes():
+    det = OnnxDetector(Path(__file__).resolve().parent.parent / "policies" / "detector.onnx")
+    assert det.input_size == (640, 368)
+    assert det.names == {0: "healthy", 1: "diseased", 2: "dead"}
+    assert det.class_map == {0: 0, 1: 1, 2: 2}
+    assert det.model_bytes < 2_000_000
+    assert len(det.detect(np.full((360, 640, 3), 114, np.uint8))) == 0  # nothing on bare grey
