@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "dataset",
     "detector",
     "report",
+    "sweep",
 ]
 
 

@@ -6,11 +6,11 @@ import argparse
 import json
 import sys
 
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from aqr_field.cli.argtypes import number_between, whole_number
+from aqr_field.cli.terminal import make_console
 from aqr_field.dataset.check import check_dataset
 from aqr_field.dataset.curate import curate
 from aqr_field.dataset.layout import read_data_yaml
@@ -139,7 +139,7 @@ def run_stats(args: argparse.Namespace) -> int:
         print(json.dumps(s, indent=2))
         return 0
 
-    console = Console()
+    console = make_console()
     console.print(
         f"[bold]{args.dir}[/]: {s['frames']} frames ({s['with_image']} with images, "
         f"{s['index_only']} index-only, {s['projected']} with projected labels); "
@@ -189,7 +189,7 @@ def run_generate(args: argparse.Namespace) -> int:
 
     total = args.fields * args.frames_per_field
     bar = Progress(TextColumn("[bold]generate"), BarColumn(), MofNCompleteColumn(),
-                   TimeRemainingColumn(), console=Console(stderr=True), disable=args.quiet)
+                   TimeRemainingColumn(), console=make_console(stderr=True), disable=args.quiet)
     task = bar.add_task("generate", total=total)
     with bar:
         s = generate_scout_frames(

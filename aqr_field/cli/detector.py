@@ -24,6 +24,7 @@ from rich.table import Table
 
 from aqr_field.atomic_io import write_atomic
 from aqr_field.cli.argtypes import number_between, whole_number
+from aqr_field.cli.terminal import make_console
 from aqr_field.dataset.frames import list_frames, read_frame
 from aqr_field.errors import ConfigError, DatasetError
 from aqr_field.perception.detector import OnnxDetector
@@ -108,7 +109,7 @@ def _fmt(value) -> str:
 
 
 def print_scores(scores: dict, console: Console | None = None) -> None:
-    console = console or Console()
+    console = console or make_console()
     table = Table(title=f"{scores['model']} on {scores['dataset']} ({scores['split']}, "
                         f"{scores['frames']} frames, precision/recall at conf {scores['conf']})")
     for col in ("class", "labels", "mAP@0.5", "mAP@0.5:0.95", "precision", "recall"):
@@ -174,7 +175,7 @@ def run_train(args: argparse.Namespace) -> int:
     steps = -(-len(train_frames) // config.batch) * config.epochs
     bar = Progress(TextColumn("[bold]detector"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("loss {task.fields[loss]:.3f}  val mAP50 {task.fields[map]:.3f}"),
-                   TimeRemainingColumn(), console=Console(stderr=True), disable=args.quiet)
+                   TimeRemainingColumn(), console=make_console(stderr=True), disable=args.quiet)
     task = bar.add_task("train", total=steps, loss=0.0, map=0.0)
 
     def on_epoch(record) -> None:
@@ -205,7 +206,7 @@ def run_train(args: argparse.Namespace) -> int:
             if list_frames([dataset], "val"):
                 metrics["val"][dataset] = evaluate_model(out, dataset)
     write_atomic(run_dir / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode())
-    console = Console()
+    console = make_console()
     console.print(f"wrote {out} ({len(model) / 1024:.0f} KiB, {params:,} parameters, best "
                   f"epoch {result.best_epoch} of {len(result.records)}); run folder {run_dir}")
     for scores in metrics.get("val", {}).values():

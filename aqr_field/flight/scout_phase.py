@@ -44,6 +44,15 @@ INSPECT_HOVER_S = 2.0
 ORACLE_SIGMA_M = 0.01  # the oracle knows where a plant is
 CAMERA_STALL_S = 3.0  # no new frame for this long (or 5 periods) = the camera stopped
 FRAME_MIN_MOVE_M = 1.0  # hovering (INSPECT, turns) shows no new ground: no frame until moved
+# PX4's defaults, MPC_ACC_HOR 3 m/s^2 and MPC_JERK_AUTO 4 m/s^3: the deceleration takes
+# about 0.75 s to build up, flown at nearly full speed
+BRAKE_M_S2 = 3.0
+BRAKE_BUILD_UP_S = 0.4
+
+
+def braking_distance_m(speed_m_s: float) -> float:
+    """How far before a reposition target a multirotor at ``speed_m_s`` starts to slow."""
+    return speed_m_s**2 / (2.0 * BRAKE_M_S2) + speed_m_s * BRAKE_BUILD_UP_S
 
 
 def _start_cell(agent: FlightAgent) -> tuple[int, int]:
@@ -94,6 +103,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
     alt = mission.altitudes.scout_m
     # passing through: accept a cell well before its centre, so the scout keeps its speed
     tol = 0.45 * min(g.cell_width_m, g.cell_length_m)
+    lead = braking_distance_m(mission.speeds.cruise_m_s)
 
     def sense(radius: float) -> None:
         if sensor is None:
@@ -117,7 +127,13 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             await agent.clock.sleep(SENSE_PERIOD_S)
 
     if oracle:
-        sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
+        # a resumed scout senses from where its route resumes, not on its way there (what
+        # it would see in transit would credit other cells and change the region)
+        sensing_task = (
+            None
+            if ctx.resume.scout_steps_done
+            else asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
+        )
     else:
         cam = mission.scout.camera
         await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(cam.pitch_deg))
@@ -128,6 +144,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             if i < ctx.resume.scout_steps_done:
                 continue
             cell = (int(step.col), int(step.row))
+            inspect = step.action == "INSPECT" or step.action == 4
             if cell != prev:
                 e, n = g.cell_center_enu(*cell)
                 await agent.fly_to(
@@ -137,9 +154,12 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                     tol_m=tol,
                     stop=False,
                     speed_m_s=mission.speeds.cruise_m_s,
+                    aim_beyond_m=0.0 if inspect else lead,
                 )
+            if sensing_task is None:
+                sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
             prev = cell
-            if step.action == "INSPECT" or step.action == 4:
+            if inspect:
                 await agent.clock.sleep(INSPECT_HOVER_S)
                 sense(INSPECT_RADIUS_M)
             coord.scout_visited(cell)
@@ -154,8 +174,9 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                 time_s=agent.clock.now(),
             )
     finally:
-        sensing_task.cancel()
-        await asyncio.gather(sensing_task, return_exceptions=True)
+        if sensing_task is not None:
+            sensing_task.cancel()
+            await asyncio.gather(sensing_task, return_exceptions=True)
     journal.write(
         "phase_done",
         vehicle=agent.name,
