@@ -34,7 +34,9 @@ def test_a_flight_reports_the_battery_it_used(tmp_path):
                             tmp_path / "run")
     used = summary["vehicles"]["solo"]["battery_used_frac"]
     drone = fleet.world.vehicles["solo"]
-    assert used == round(1.0 - drone.battery.remaining_frac, 4) and used > 0.02
+    # the last battery sample the agent heard, against the battery's truth at the end:
+    # the idle drain after that sample is at most a few 1e-4
+    assert abs(used - (1.0 - drone.battery.remaining_frac)) < 1e-3 and used > 0.02
 
 
 def test_sitl_battery_drains_over_the_mission_capacity_to_empty(tmp_path):

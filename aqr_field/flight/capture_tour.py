@@ -30,7 +30,9 @@ from aqr_field.planning.visit import VisitPlan, VisitSettings, plan_visit, trave
 
 __all__ = ["PLAN_MARGIN_FRAC", "TRACK_MARGIN_M", "run_tour_capture", "transit_up_m"]
 
-TRACK_MARGIN_M = 0.25  # added to min_clearance_m: tracking error in gusts, position error
+# added to min_clearance_m: the drone is released 0.3 m before a waypoint and overshoots,
+# plus tracking error in gusts (the DQN capture phase's orbits keep the same 0.6 m)
+TRACK_MARGIN_M = 0.6
 PLAN_MARGIN_FRAC = 0.02  # battery held back from each plan for the model's error
 NEWS_WAIT_S = 20.0  # nothing fits now but the scout still flies: wait this long for news
 LAYER_M = 1.5  # a second capture drone cruises this much higher than the first
