@@ -332,7 +332,10 @@ def test_more_orbits_cost_more_time(capsys):
 
 def test_a_wind_near_the_airframes_limit_is_a_warning(tmp_path, capsys):
     path = tmp_path / "m.yaml"
-    path.write_text(_edit(lambda d: d["sim"]["wind"].update(mean_m_s=15))())
+    def windy(d: dict) -> None:
+        d["sim"]["wind"].update(mean_m_s=15)
+        d["battery"]["capacity_min"] = 60  # so the battery estimate keeps its reserve
+    path.write_text(_edit(windy)())
     assert main(["check", str(path)]) == 0
     err = capsys.readouterr().err
     assert "warning: sim.wind: 15 m/s mean + 2 x 1 m/s gusts = 17.0 m/s is near the " in err

@@ -115,5 +115,6 @@ def test_a_battery_reading_that_rises_is_no_negative_use(tmp_path):
 
     summary, _, _ = fly(small(tmp_path, capture_steps=2), tmp_path / "run",
                         setup=first_reading_low)
-    assert summary["vehicles"]["scout"]["battery_used_frac"] == 0.0
+    # counted from the take-off reading (0.99, after the rise), never the low first one
+    assert 0.0 <= summary["vehicles"]["scout"]["battery_used_frac"] < 0.05
     assert summary["vehicles"]["capture"]["battery_used_frac"] > 0.0
