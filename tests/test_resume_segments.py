@@ -53,7 +53,9 @@ def test_the_resumed_capture_drone_gets_the_region_the_scout_already_earned(resu
     whole, (summary, fleet, ex), run, _ = resumed
     events = read_journal(run / "journal.jsonl")
     after = events[next(i for i, e in enumerate(events) if e["ev"] == "resume") :]
-    region = next(e for e in after if e["ev"] == "region")
+    # the region is journalled after the resume, or just before the kill (then the
+    # resumed capture drone takes it from the journal)
+    region = next(e for e in reversed(events) if e["ev"] == "region")
     scout_done = next(e for e in after if e["ev"] == "phase_done" and e["vehicle"] == "scout")
     # the prior cell (2, 2) was visited before the kill: no waiting for the scout's end
     assert region["time_s"] < scout_done["time_s"] and region["source"] == "observed"

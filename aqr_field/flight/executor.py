@@ -96,6 +96,22 @@ def preflight_plan(mission: Mission, package: PolicyPackage) -> list[str]:
     return problems
 
 
+# a loop being shut down (the run's task cancelled) may no longer advance a simulated
+# clock: the last landing then gets this many wall seconds to be commanded and seen
+LAST_LANDING_ON_SHUTDOWN_S = 10.0
+
+
+async def _last_landing(agent: FlightAgent) -> None:
+    """``agent.last_landing_attempt()``, bounded in wall time while the loop shuts down."""
+    task = asyncio.current_task()
+    cancelling = getattr(task, "cancelling", lambda: 0)()  # Python 3.11+
+    if not cancelling:
+        await agent.last_landing_attempt()
+        return
+    with contextlib.suppress(TimeoutError, asyncio.TimeoutError):
+        await asyncio.wait_for(agent.last_landing_attempt(), LAST_LANDING_ON_SHUTDOWN_S)
+
+
 class MissionExecutor:
     """Fly ``mission`` with ``package`` on ``vehicles`` and keep the run's records in ``run_dir``.
 
@@ -433,7 +449,7 @@ class MissionExecutor:
         if agent.failsafe is not None:
             await agent.finish_failsafe()
         if agent.airborne:
-            await agent.last_landing_attempt()
+            await _last_landing(agent)
 
     def _abort(self, agent: FlightAgent, err: Exception) -> None:
         """A vehicle's mission task ended with ``err``: journal it, return and land it.
@@ -588,7 +604,7 @@ class MissionExecutor:
                 # the run is ending on an error: nothing is left in the air without a try
                 if agent.airborne and not agent.landing_attempted:
                     with contextlib.suppress(Exception):
-                        await agent.last_landing_attempt()
+                        await _last_landing(agent)
                 await agent.stop()
             self._journal_library_log(journal)
             if getattr(self, "_telemetry", None) is not None:
