@@ -227,8 +227,9 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                       time_s=clock.now())
         return
     gps = mission.sim.gps
-    mapper = FrameMapper(ctx.detector, source.camera, ctx.detections,
-                         position_sigma_m=math.hypot(gps.sigma_m, gps.bias_sigma_m))
+    # the map registers frames at the rate the GPS bias wanders (the filter's model too)
+    ctx.detections.bias_sigma_m, ctx.detections.bias_tau_s = gps.bias_sigma_m, gps.bias_tau_s
+    mapper = FrameMapper(ctx.detector, source.camera, ctx.detections)
     try:
         await clock.pause_while(asyncio.to_thread(source.open))
     except CameraError as err:

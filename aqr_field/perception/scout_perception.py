@@ -68,7 +68,6 @@ class FrameMapper:
     detector: OnnxDetector
     camera: Camera
     detections: DetectionMap
-    position_sigma_m: float = 1.0
     altitude_sigma_m: float = ALTITUDE_SIGMA_M
     plane_up_m: tuple[float, float, float] = BOX_CENTRE_UP_M
     frames: int = 0
@@ -94,24 +93,25 @@ class FrameMapper:
         if len(dets) == 0:
             return []
         self.boxes += len(dets)
+        # sigma within the frame only: the pose's GPS error is common to all its boxes, and
+        # the map registers the frame against what it already holds (detection_map.py)
         points = georeference(
             self.camera,
             pose,
             dets.centres,
-            position_sigma_m=self.position_sigma_m,
+            position_sigma_m=0.0,
             altitude_sigma_m=self.altitude_sigma_m,
             plane_up_m=np.asarray(self.plane_up_m)[dets.class_id],
         )
+        ok = points.valid
+        if not ok.any():
+            return []
+        plants = self.detections.add_frame(
+            points.east[ok], points.north[ok], dets.class_id[ok], dets.confidence[ok],
+            points.sigma_m[ok], time_s,
+        )
         news = []
-        for i in np.flatnonzero(points.valid):
-            plant = self.detections.add(
-                float(points.east[i]),
-                float(points.north[i]),
-                int(dets.class_id[i]),
-                float(dets.confidence[i]),
-                float(points.sigma_m[i]),
-                time_s,
-            )
+        for plant in plants:
             if plant.positive and plant.id not in self._reported:
                 self._reported.add(plant.id)
                 news.append(plant)

@@ -1,0 +1,95 @@
+"""The detection map merges whole frames: registration against the map, one entry per plant."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aqr_field.perception.detection_map import CONFIRM_EVIDENCE, DetectionMap
+
+ROWS, PER_ROW = 5, 24  # east 3.5 m apart, north 1.5 m apart (the plantation's spacing)
+
+
+def _field(seed: int = 0):
+    rng = np.random.default_rng(seed)
+    e, n = np.meshgrid(np.arange(ROWS) * 3.5, np.arange(PER_ROW) * 1.5, indexing="ij")
+    xy = np.column_stack([e.ravel(), n.ravel()]) + rng.normal(0, 0.15, (ROWS * PER_ROW, 2))
+    cls = np.where(np.arange(len(xy)) % 7 == 3, 1, 0)
+    return xy, cls
+
+
+def _frames(xy, cls, biases, seed: int = 1):
+    """A scout up the rows and back down: frames 10 m long every 7.5 m, each seeing its
+    plants through one shared bias (plus 5 cm of geometry noise)."""
+    rng = np.random.default_rng(seed)
+    starts = list(np.arange(0.0, 30.0, 7.5))
+    starts += starts[::-1]
+    for k, (start, bias) in enumerate(zip(starts, biases, strict=False)):
+        seen = (xy[:, 1] >= start - 0.5) & (xy[:, 1] < start + 9.5)
+        pts = xy[seen] + np.asarray(bias) + rng.normal(0, 0.05, (int(seen.sum()), 2))
+        yield k, seen, pts, cls[seen]
+
+
+def _fly(dmap, xy, cls, biases):
+    seen_any = np.zeros(len(xy), dtype=bool)
+    for k, seen, pts, c in _frames(xy, cls, biases):
+        seen_any |= seen
+        dmap.add_frame(pts[:, 0], pts[:, 1], c, np.full(len(c), 0.8), np.full(len(c), 0.1),
+                       1.5 * k)
+    return seen_any
+
+
+def test_a_revisit_under_a_wandering_bias_strengthens_entries_instead_of_duplicating():
+    xy, cls = _field()
+    # the bias walks 1.2 m east and 0.9 m south over the flight: the way back sees every
+    # plant more than the gate away from where the way up put it
+    biases = [(0.15 * k, -0.11 * k) for k in range(8)]
+    dmap = DetectionMap()
+    seen = _fly(dmap, xy, cls, biases)
+    assert len(dmap) == int(seen.sum())
+    assert len(dmap.positives()) == int((cls[seen] == 1).sum())
+    # the map is rigid: every entry is its plant plus one common offset
+    got = dmap.positions()
+    nearest = np.argmin(np.linalg.norm(got[:, None] - xy[None], axis=2), axis=1)
+    err = got - xy[nearest]
+    assert len(set(nearest.tolist())) == len(dmap)
+    assert np.linalg.norm(err - err.mean(axis=0), axis=1).max() < 0.2
+    assert max(p.views for p in dmap.plants) >= 3
+
+    # the same points merged one by one (no registration) duplicate the plants
+    naive = DetectionMap()
+    for k, _, pts, c in _frames(xy, cls, biases):
+        for (e, n), ci in zip(pts, c, strict=True):
+            naive.add(float(e), float(n), int(ci), 0.8, 0.1, 1.5 * k)
+    assert len(naive) > 1.3 * len(dmap)
+
+
+def test_the_map_is_anchored_on_the_mean_bias_not_the_first_frames():
+    xy, cls = _field(2)
+    biases = [(1.0, -0.8)] + [(0.0, 0.0)] * 7  # the first frame alone is off
+    dmap = DetectionMap()
+    seen = _fly(dmap, xy, cls, biases)
+    got = dmap.positions()
+    nearest = np.argmin(np.linalg.norm(got[:, None] - xy[None], axis=2), axis=1)
+    common = (got - xy[nearest]).mean(axis=0)
+    # anchored on the first frame the map would be 1.28 m off; on the mean, 1/8 of it
+    assert np.linalg.norm(common) < 0.3
+    assert len(dmap) == int(seen.sum())
+    assert all(p.sigma_m >= dmap.anchor_sigma_m for p in dmap.plants)
+    assert dmap.anchor_sigma_m == pytest.approx(1.5 / np.sqrt(1 + 10.5 / 60))
+
+
+def test_a_positive_is_confirmed_only_with_enough_evidence():
+    weak = CONFIRM_EVIDENCE * 0.6
+    dmap = DetectionMap()
+    first = dmap.add_frame(np.array([0.0, 3.5]), np.array([0.0, 0.0]), np.array([1, 0]),
+                           np.array([weak, 0.9]), np.array([0.1, 0.1]), 0.0)
+    assert first[0].class_name == "diseased" and not first[0].positive
+    assert dmap.positives() == []
+    again = dmap.add_frame(np.array([0.05, 3.5]), np.array([0.02, 0.0]), np.array([1, 0]),
+                           np.array([weak, 0.9]), np.array([0.1, 0.1]), 1.5)
+    assert again[0] is first[0] and again[0].views == 2
+    assert [p.id for p in dmap.positives()] == [first[0].id]
+    with pytest.raises(ValueError):
+        dmap.add_frame(np.array([np.nan]), np.array([0.0]), np.array([1]), np.array([0.5]),
+                       np.array([0.1]), 3.0)
