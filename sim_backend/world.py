@@ -14,10 +14,10 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import pymap3d
 
 from sim_backend.battery import Battery
 from sim_backend.clock import SimClock
+from sim_backend.geodesy import LocalGeodesy
 from sim_backend.gps import GpsModel
 from sim_backend.multirotor import Multirotor, MultirotorLimits
 from sim_backend.wind import Wind
@@ -56,6 +56,7 @@ class World:
         dt_s: float = DEFAULT_DT_S,
     ):
         self.origin = (float(origin_lat), float(origin_lon), float(origin_alt_m))
+        self._geo = LocalGeodesy(*self.origin)  # pymap3d's numbers, without its overhead
         self.plants = plants
         self.seed = int(seed)
         self.clock = SimClock()
@@ -129,10 +130,10 @@ class World:
         ground = self.origin[2]
         te, tn = east, north
         for _ in range(3):  # the ENU point whose ground-level geodetic point is (east, north)
-            lat, lon, _ = pymap3d.enu2geodetic(te, tn, 0.0, *self.origin)
-            e, n, _ = pymap3d.geodetic2enu(lat, lon, ground, *self.origin)
+            lat, lon, _ = self._geo.enu2geodetic(te, tn, 0.0)
+            e, n, _ = self._geo.geodetic2enu(lat, lon, ground)
             te, tn = te + (east - e), tn + (north - n)
-        lat, lon, _ = pymap3d.enu2geodetic(te, tn, 0.0, *self.origin)
+        lat, lon, _ = self._geo.enu2geodetic(te, tn, 0.0)
         return float(lat), float(lon), float(ground + up)
 
     def to_enu(
@@ -142,7 +143,7 @@ class World:
         defaults to the ground."""
         ground = self.origin[2]
         alt = ground if alt_amsl_m is None else alt_amsl_m
-        e, n, _ = pymap3d.geodetic2enu(lat, lon, ground, *self.origin)
+        e, n, _ = self._geo.geodetic2enu(float(lat), float(lon), ground)
         return float(e), float(n), float(alt - ground)
 
     # ------------------------------------------------------------- sensing

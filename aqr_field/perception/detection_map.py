@@ -56,8 +56,11 @@ __all__ = [
 GATE_M = 0.7
 REGISTER_GATE_M = 0.7  # margin around a frame's predicted footprint for the entries it may meet
 SEARCH_M = 1.4  # candidate offsets this far from the prediction (~3 sigma of 1.5 s of bias)
-INLIER_M = 0.3  # a box explained by an entry: twice the plant jitter, a fifth of the spacing
+INLIER_M = 0.3  # a box paired with an entry to measure the offset
+MATCH_SCALE_M = 0.12  # a box's residual against its own plant's entry (a neighbour's: ~1.5 m,
+# or, on the lattice's alias, the two plants' jitter: 0.2 m); scores candidate offsets
 POSITIVE_VOTE = 3.0
+REGISTER_SIGMA_FLOOR_M = 0.05  # a frame's measured offset: no better than this
 CHI2_2DOF_99 = 9.21
 RELATIVE_SIGMA_FLOOR_M = 0.15  # box centre vs plant centre: height and canopy shape
 CONFIRM_EVIDENCE = 0.25  # summed positive confidence: one box at the detector's threshold
@@ -123,6 +126,8 @@ class DetectionMap:
         self._first_s = self._last_s = 0.0
         self._anchor = np.zeros(2)  # added to map-frame positions for the public ones
         self.registered = 0  # frames whose offset was measured against the map
+        self._positives: list[MappedPlant] = []
+        self._positives_version = -1
 
     # ------------------------------------------------------------ geometry helpers
     def _key(self, east: float, north: float) -> tuple[int, int]:
@@ -249,11 +254,14 @@ class DetectionMap:
         return out
 
     def _predict_offset(self, time_s: float) -> tuple[np.ndarray, float]:
+        """The frame's offset before its boxes: the last one, relaxed toward the mean
+        offset (the bias is zero-mean Gauss-Markov: it forgets at ``exp(-dt / tau)``)."""
         if self._offset_time is None:
             return np.zeros(2), 0.0  # the first frame defines the map's frame
-        dt = max(0.0, time_s - self._offset_time)
-        rate = 2.0 * self.bias_sigma_m**2 / self.bias_tau_s
-        return self._offset.copy(), min(self._offset_var + rate * dt, 2.0 * self.bias_sigma_m**2)
+        a = math.exp(-max(0.0, time_s - self._offset_time) / self.bias_tau_s)
+        mean = self._offset_sum / self._frames
+        var = a * a * self._offset_var + (1.0 - a * a) * self.bias_sigma_m**2
+        return mean + a * (self._offset - mean), var
 
     def _register(self, pts, var, pos, plants, offset, offset_var):
         """The frame's offset from its boxes paired with mapped plants (and the prediction).
@@ -279,7 +287,7 @@ class DetectionMap:
         # residual of box i against entry j under candidate k: pts_i - cand_k - ref_j
         res = pts[None, :, None, :] - cand[:, None, None, :] - ref[None, None, :, :]
         d = np.linalg.norm(res, axis=3)  # (k, n, m)
-        explained = np.where(d <= INLIER_M, weight[None], 0.0).max(axis=2).sum(axis=1)
+        explained = (weight[None] * np.exp(-0.5 * (d / MATCH_SCALE_M) ** 2)).max(axis=2).sum(axis=1)
         penalty = ((cand - offset) ** 2).sum(axis=1) / (2.0 * offset_var)
         best = cand[int(np.argmax(explained - penalty))]
         near = np.linalg.norm((pts - best)[:, None, :] - ref[None, :, :], axis=2)
@@ -290,7 +298,9 @@ class DetectionMap:
         keep = ok[rows, cols]
         rows, cols = rows[keep], cols[keep]
         w = 1.0 / (var[rows] + ref_var[cols])
-        prior_info, info = 1.0 / offset_var, float(w.sum())
+        prior_info = 1.0 / offset_var
+        info = min(float(w.sum()), 1.0 / REGISTER_SIGMA_FLOOR_M**2)
+        w = w * (info / float(w.sum()))
         resid = pts[rows] - ref[cols]
         offset = (prior_info * offset + (w[:, None] * resid).sum(axis=0)) / (prior_info + info)
         self.registered += 1
@@ -343,8 +353,12 @@ class DetectionMap:
         return best
 
     def positives(self) -> list[MappedPlant]:
-        """The confirmed positives (diseased or dead by vote, with enough evidence)."""
-        return [p for p in self.plants if p.positive]
+        """The confirmed positives (diseased or dead by vote, with enough evidence); a new
+        list each call, rebuilt only when the map changed (the live view asks every step)."""
+        if self._positives_version != self.version:
+            self._positives = [p for p in self.plants if p.positive]
+            self._positives_version = self.version
+        return list(self._positives)
 
     def __len__(self) -> int:
         return len(self.plants)
