@@ -19,7 +19,8 @@ Printed per field and pooled:
 - georeferencing error: (a) of the map's plants, one-to-one with the true positives,
   under the mission's GPS noise (what the capture drone gets), and (b) of every box
   centre from the *true* pose (the geometry and the detector alone), against the
-  nearest true plant;
+  nearest true plant; and (c) of the map against itself (the one-to-one pairs with
+  the field's common offset removed: the shape of the map, whatever its anchoring);
 - scout frames processed, and detector milliseconds per frame (wall clock in this
   process, load included; ``benchmarks/bench_detector.py`` times it on a pinned core).
 """
@@ -36,7 +37,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.mission import load_mission
@@ -147,6 +150,18 @@ def true_pose_errors(source: RecordingSource, timed: TimedDetector, plants) -> n
     return np.asarray(out)
 
 
+def relative_errors(mapped: np.ndarray, truth: np.ndarray, match_m: float) -> np.ndarray:
+    """The one-to-one pairs' errors once the map's common offset (their mean) is removed:
+    how well the map agrees with itself, whatever its anchoring."""
+    if len(mapped) == 0 or len(truth) == 0:
+        return np.zeros(0)
+    d = cdist(mapped, truth)
+    rows, cols = linear_sum_assignment(np.where(d <= match_m, d, 1e6))
+    keep = d[rows, cols] <= match_m
+    vec = mapped[rows[keep]] - truth[cols[keep]]
+    return np.linalg.norm(vec - vec.mean(axis=0), axis=1)
+
+
 def field_figures(
     seed: int, detector_path: str, period: float, match_m: float, steps: int | None
 ) -> dict:
@@ -164,11 +179,14 @@ def field_figures(
     o = score_positions(oracle_ex.ctx.detections.positions(True), truth, match_m)
     m = score_positions(model_ex.ctx.detections.positions(True), truth, match_m)
     te = true_pose_errors(source, timed, plants)
+    rel = relative_errors(model_ex.ctx.detections.positions(True), truth, match_m)
     return {
         "seed": seed, "true_positives": int(pos.sum()), "frames": len(timed.boxes),
         "oracle": o.as_dict(), "model": m.as_dict(),
         "map_errors_m": [round(float(v), 3) for v in m.errors_m],
         "true_pose_errors_m": [round(float(v), 3) for v in te],
+        "relative_errors_m": [round(float(v), 3) for v in rel],
+        "registered_frames": model_ex.ctx.detections.registered,
         "detect_ms": [round(v, 2) for v in timed.ms],
     }
 
@@ -211,6 +229,7 @@ def main() -> None:
                   f"[{time.time() - t0:.0f} s]", flush=True)
     me = np.concatenate([np.asarray(r["map_errors_m"]) for r in rows])
     te = np.concatenate([np.asarray(r["true_pose_errors_m"]) for r in rows])
+    re = np.concatenate([np.asarray(r["relative_errors_m"]) for r in rows])
     ms = np.concatenate([np.asarray(r["detect_ms"]) for r in rows])
 
     def pooled(kind: str, key: str) -> float:
@@ -231,6 +250,10 @@ def main() -> None:
           f"{dup} of {det} mapped positives")
     print(f"  georeferencing, map plants under the mission's GPS noise: median "
           f"{np.median(me):.2f} m, p95 {np.percentile(me, 95):.2f} m (goal <= 0.5 / 1.5 m)")
+    print(f"  the map against itself (each field's common offset removed): median "
+          f"{np.median(re):.2f} m, p95 {np.percentile(re, 95):.2f} m; frames registered "
+          f"against the map {sum(r['registered_frames'] for r in rows)} of "
+          f"{sum(r['frames'] for r in rows)}")
     print(f"  georeferencing, box centres from the true pose: median {np.median(te):.2f} m, "
           f"p95 {np.percentile(te, 95):.2f} m")
     print(f"  detector: {np.median(ms):.1f} ms per frame median (wall, this process), "

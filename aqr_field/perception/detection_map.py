@@ -60,7 +60,7 @@ INLIER_M = 0.3  # a box paired with an entry to measure the offset
 MATCH_SCALE_M = 0.12  # a box's residual against its own plant's entry (a neighbour's: ~1.5 m,
 # or, on the lattice's alias, the two plants' jitter: 0.2 m); scores candidate offsets
 POSITIVE_VOTE = 3.0
-REGISTER_SIGMA_FLOOR_M = 0.05  # a frame's measured offset: no better than this
+REGISTER_SIGMA_FLOOR_M = 0.15  # a frame's measured offset: no better than this
 CHI2_2DOF_99 = 9.21
 RELATIVE_SIGMA_FLOOR_M = 0.15  # box centre vs plant centre: height and canopy shape
 CONFIRM_EVIDENCE = 0.25  # summed positive confidence: one box at the detector's threshold
