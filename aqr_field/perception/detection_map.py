@@ -6,12 +6,13 @@ georeferenced from (1.5 m, wandering over ~30 s), far larger than the geometry's
 (``add_frame``):
 
 1. **Registration.** The frame's offset against the map (this frame's bias minus the
-   map's) is predicted from the last frame's (a random walk at the bias's rate,
-   ``2 bias_sigma^2 / tau`` m^2/s) and measured by the frame's boxes that pair up with
-   mapped plants (a minimum-distance assignment, ``scipy.optimize.linear_sum_assignment``,
-   inside ``REGISTER_GATE_M``), iterated three times. Consecutive frames overlap, so the
-   chain holds the map together as the bias wanders: a revisit lands on the plant's
-   entry instead of beside it.
+   map's) is predicted from the last frame's as a Gauss-Markov process (relaxing to the
+   mean offset over ``tau``, its variance growing at the bias's rate) and measured by the
+   frame's boxes against the mapped plants near them: candidate offsets voted for by
+   box-entry pairs, scored by a Gaussian kernel on the residuals less the prediction's
+   penalty (``_register``), the best refined by its pairs. Consecutive frames overlap,
+   so the chain holds the map together as the bias wanders: a revisit lands on the
+   plant's entry instead of beside it.
 2. **Association.** The shifted points are assigned to entries one-to-one per frame
    (two boxes of one frame are two plants), gated by Mahalanobis distance (chi-square
    99 %, 2 dof) with the relative sigmas and at most ``GATE_M``; the rest start entries.
@@ -54,7 +55,7 @@ __all__ = [
 # plants stand 1.5 m apart along a row and 3.5 m between rows: a view farther than
 # this from a mapped plant (after registration) is another plant
 GATE_M = 0.7
-REGISTER_GATE_M = 0.7  # margin around a frame's predicted footprint for the entries it may meet
+REGISTER_GATE_M = 0.7  # margin around a frame's predicted extent for the entries it may meet
 SEARCH_M = 1.4  # candidate offsets this far from the prediction (~3 sigma of 1.5 s of bias)
 INLIER_M = 0.3  # a box paired with an entry to measure the offset
 MATCH_SCALE_M = 0.12  # a box's residual against its own plant's entry (a neighbour's: ~1.5 m,
@@ -268,11 +269,12 @@ class DetectionMap:
 
         Plants stand on a lattice (1.5 m along a row), so the nearest entry from the
         predicted offset can be the neighbour: candidate offsets are voted for by every
-        box-entry pair within ``SEARCH_M`` of the prediction; a candidate scores the
-        boxes it explains (an entry within ``INLIER_M``, counted ``POSITIVE_VOTE`` times
-        where a positive box meets a positive entry: disease is sparse, so it pins the
-        pattern) less the prediction's penalty; the best is refined as the prior and its
-        pairs' inverse-variance mean.
+        box-entry pair within ``SEARCH_M`` of the prediction; a candidate scores each box
+        by its best entry, ``exp(-d^2 / 2 MATCH_SCALE_M^2)``, ``POSITIVE_VOTE`` times
+        where a positive box meets a positive entry (disease is sparse, so it pins the
+        pattern), less the prediction's penalty; the best is refined as the prior and
+        its pairs' (within ``INLIER_M``) inverse-variance mean, worth at most
+        ``REGISTER_SIGMA_FLOOR_M``.
         """
         if offset_var <= 0:
             return offset, offset_var
