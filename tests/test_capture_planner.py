@@ -14,6 +14,7 @@ from aqr_field.field.camera import Camera, project_plants
 from aqr_field.flight.coordinator import SEPARATION_M, Coordinator
 from aqr_field.flight.journal import read_journal
 from aqr_field.perception.detection_map import DetectionMap
+from aqr_field.planning.coverage import FramePose, FramingRecord, shown
 from aqr_field.planning.energy import Cost, FlightModel
 from aqr_field.planning.framing import frame_pose
 from aqr_field.planning.legs import Canopies, clear_path, leg_clearance_m, leg_is_clear
@@ -142,6 +143,39 @@ def test_the_framing_pose_centres_the_plant_and_covers_the_reference_area():
                       sigma_m=0.3, clearance_m=0.75) is None
 
 
+def test_a_nadir_frame_shows_the_positives_under_it_and_none_beyond_its_footprint():
+    """Independent: at 4 m, 60 deg hfov, 16:9, a 1.5 m top is 2.5 m away: the image spans
+    +-2.5 tan 30 = 1.44 m across (east at yaw 0) and +-0.81 m along (north), 5 % inset."""
+    det = DetectionMap()
+    half_w, half_h = 2.5 * math.tan(math.radians(30)), 2.5 * math.tan(math.radians(30)) * 9 / 16
+    spots = {"under": (10, 20), "east_in": (10 + 0.85 * half_w, 20),
+             "east_out": (10 + 0.95 * half_w, 20), "north_in": (10, 20 + 0.85 * half_h),
+             "north_out": (10, 20 + 0.95 * half_h), "far": (14, 20)}
+    ids = {name: det.add(e, n, 1, 0.9, 0.1, 0.0).id for name, (e, n) in spots.items()}
+    pose = FramePose(10.0, 20.0, 4.0, 0.0, -90.0)
+    got = {p.id for p in shown(Camera(), pose, det.positives())}
+    assert got == {ids["under"], ids["east_in"], ids["north_in"]}
+    # yawed a quarter turn, the long side of the image lies north-south
+    turned = {p.id for p in shown(Camera(), FramePose(10.0, 20.0, 4.0, 90.0, -90.0),
+                                  det.positives())}
+    assert ids["north_out"] in turned and ids["east_out"] not in turned
+
+
+def test_the_framing_record_counts_every_pose_and_follows_a_moved_plant():
+    det = DetectionMap()
+    a = det.add(10.0, 20.0, 1, 0.9, 0.1, 0.0)
+    b = det.add(30.0, 20.0, 2, 0.9, 0.1, 0.0)
+    rec = FramingRecord(Camera())
+    assert not rec.framed(det.positives()).any()
+    rec.add(FramePose(10.0, 20.0, 4.0, 0.0, -90.0))
+    assert rec.framed(det.positives()).tolist() == [True, False]
+    rec.add(FramePose(30.0, 20.0, 4.0, 0.0, -90.0))  # a later frame over b
+    assert rec.framed(det.positives()).tolist() == [True, True]
+    a.east = 50.0  # a's position moved (more views merged): judged again at the new one
+    assert rec.framed(det.positives()).tolist() == [False, True]
+    assert b.id == 1
+
+
 def test_two_capture_drones_never_get_the_same_plant():
     det = DetectionMap()
     rng = np.random.default_rng(0)
@@ -193,6 +227,10 @@ def test_two_capture_drones_fly_disjoint_plants_and_land(tmp_path):
     assert len(visits) == len(set(visits))
     assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
     assert summary["positives_orbited"] >= 2 and summary["positives_framed"] >= 2
+    # no visit flies to a plant an earlier capture frame (either drone's) already showed
+    poses = [e["pose"] for e in events if e["ev"] == "visit_start"]
+    for k, p in enumerate(poses):
+        assert all(math.hypot(p[0] - q[0], p[1] - q[1]) > 0.5 for q in poses[:k])
 
 
 def test_flying_the_planner_the_truth_never_comes_near_a_canopy(tmp_path):

@@ -14,6 +14,7 @@ ends and the drone returns. A plant is visited once across all capture drones.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -23,10 +24,17 @@ from aqr_field.flight.capture_phase import FrameCommits, _settle_yaw, take_frame
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.perception.detection_map import MappedPlant
+from aqr_field.planning.coverage import FramePose, FramingRecord, shown
 from aqr_field.planning.energy import RETURN_MARGIN, Cost, FlightModel
 from aqr_field.planning.legs import Canopies, clear_path
 from aqr_field.planning.tour import MAX_CANDIDATES, cluster_counts, plan_tour, prizes
-from aqr_field.planning.visit import VisitPlan, VisitSettings, plan_visit, travel_cost
+from aqr_field.planning.visit import (
+    VisitPlan,
+    VisitSettings,
+    plan_visit,
+    transit_legs,
+    travel_cost,
+)
 
 __all__ = ["PLAN_MARGIN_FRAC", "TRACK_MARGIN_M", "run_tour_capture", "transit_up_m"]
 
@@ -57,6 +65,7 @@ class _Planner:
             model=self.model,
             speed_m_s=m.speeds.capture_m_s,
             transit_up_m=transit_up_m(m, layer),
+            cruise_m_s=m.speeds.cruise_m_s,
             clearance_m=m.safety.min_clearance_m,
             margin_m=TRACK_MARGIN_M,
             orbit_radius_m=m.orbit.radius_m,
@@ -66,6 +75,13 @@ class _Planner:
             grid=agent.grid,
         )
         self._plans: dict[tuple, VisitPlan | None] = {}
+        if ctx.framing is None:  # the first capture drone's: every drone's frames count
+            # what the frames so far show, from their poses (a resumed run's journalled too)
+            ctx.framing = FramingRecord(self.settings.camera)
+            for f in ctx.frames.values():
+                if f.get("pose") and len(f["pose"]) == 5:
+                    ctx.framing.add(FramePose(*map(float, f["pose"])))
+        self.record = ctx.framing
 
     def home_cost(self, p) -> Cost:
         a = self.agent
@@ -73,7 +89,7 @@ class _Planner:
         return self.model.return_home(d, p[2], self.ctx.mission.altitudes.scout_m) * RETURN_MARGIN
 
     def travel(self, a, b) -> Cost:
-        return travel_cost(self.model, self.settings.speed_m_s, a, b)
+        return travel_cost(self.model, self.settings.speed_m_s, a, b, self.settings.cruise_m_s)
 
     def visit_plan(self, p: MappedPlant, prize: float, orbit: bool) -> VisitPlan | None:
         key = (p.id, round(p.east, 2), round(p.north, 2), p.class_id, orbit)
@@ -86,12 +102,15 @@ class _Planner:
 
     def plan(self, here, budget: float, orbit: bool):
         coord = self.ctx.coordinator
-        open_ = coord.open_plants(self.agent.name)
+        everyone = self.ctx.detections.positives()
+        unframed = [p for p, f in zip(everyone, self.record.framed(everyone), strict=True)
+                    if not f]
+        new = {p.id for p in unframed}
+        open_ = [p for p in coord.open_plants(self.agent.name) if p.id in new]
         if not open_:
             return None, {}
-        everyone = self.ctx.detections.positives()
-        xy = np.array([(p.east, p.north) for p in everyone])
-        counts = dict(zip((p.id for p in everyone), cluster_counts(xy), strict=True))
+        xy = np.array([(p.east, p.north) for p in unframed])
+        counts = dict(zip((p.id for p in unframed), cluster_counts(xy), strict=True))
         value = prizes([p.confidence for p in open_], [counts[p.id] for p in open_])
         # offered to the solver: the best by prize, nearer ones first among equals
         far = np.hypot([p.east - here[0] for p in open_], [p.north - here[1] for p in open_])
@@ -99,8 +118,16 @@ class _Planner:
         plans = {}
         for i in best:
             vp = self.visit_plan(open_[i], float(value[i]), orbit)
-            if vp is not None:
-                plans[vp.plant] = vp
+            if vp is None:
+                continue
+            # worth what its capture frame frames that no frame has yet (itself at least)
+            pose = FramePose(vp.pose.east, vp.pose.north, vp.pose.up, vp.pose.yaw_deg,
+                             vp.pose.pitch_deg)
+            gain = sum(q.confidence for q in shown(self.settings.camera, pose, unframed)
+                       if q.id != vp.plant)
+            prize = float(value[i]) + gain
+            plans[vp.plant] = dataclasses.replace(
+                vp, visit=dataclasses.replace(vp.visit, prize=prize))
         tour = plan_tour(
             here, [vp.visit for vp in plans.values()], self.travel, self.home_cost, budget,
             solver=self.solver,
@@ -115,14 +142,19 @@ async def fly_visit(
     m, s = ctx.mission, planner.settings
     need = s.clearance_m + s.margin_m
     here = (*agent.position, agent.alt_rel_m)
-    path = clear_path(here, plan.stops[0].point, planner.canopies, need, s.transit_up_m)
-    if path is None:
-        commits.journal("visit_skipped", vehicle=agent.name, plant=plan.plant,
-                        reason="no clear leg to its capture pose", time_s=agent.clock.now())
-        return False
+    legs, cruise = [], s.cruise_m_s or s.speed_m_s
+    for target, v in transit_legs(here, plan.stops[0].point, s.speed_m_s, cruise):
+        path = clear_path(here, target, planner.canopies, need, s.transit_up_m)
+        if path is None:
+            commits.journal("visit_skipped", vehicle=agent.name, plant=plan.plant,
+                            reason="no clear leg to its capture pose", time_s=agent.clock.now())
+            return False
+        legs += [(p, v) for p in path]
+        here = target
     speed = m.speeds.capture_m_s
-    for p in path[:-1]:
-        await agent.fly_to(*p, tol_m=0.5, speed_m_s=speed)
+    for k, (p, v) in enumerate(legs):
+        if k < len(legs) - 1 or v != speed:  # the capture pose itself is flown below
+            await agent.fly_to(*p, tol_m=0.5, speed_m_s=v)
     commits.journal("visit_start", vehicle=agent.name, plant=plan.plant,
                     pose=[plan.pose.east, plan.pose.north, plan.pose.up],
                     expected_aqr=round(plan.pose.expected_aqr, 3),
@@ -138,6 +170,7 @@ async def fly_visit(
         if st.frame is None:
             continue
         await _settle_yaw(agent, st.yaw_deg)
+        planner.record.add(FramePose(st.east, st.north, st.up, st.yaw_deg, st.pitch_deg))
         if st.frame == "capture":
             agent.phase = "capture"
             await take_frame(agent, ctx, commits, f"visit-m{plan.plant:05d}", "capture",

@@ -15,6 +15,7 @@ from aqr_field.flight.journal import Journal, ResumeState
 from aqr_field.mission import Mission
 from aqr_field.perception.detection_map import DetectionMap
 from aqr_field.perception.frames import FrameSource
+from aqr_field.planning.coverage import FramingRecord
 from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.package import PolicyPackage
 from aqr_field.vehicles.base import CameraPoseStamp, CapturedFrame
@@ -44,6 +45,8 @@ class RunContext:
     detector: Any = None  # the loaded OnnxDetector of a scout.detector: model mission
     scout_frames: FrameSource | None = None
     perception: dict = field(default_factory=dict)  # the scout camera's counts, for the summary
+    # the capture frames' poses and what they show, shared by every capture drone (planner)
+    framing: FramingRecord | None = None
 
     def subset(self, idx: np.ndarray) -> PlantMap | None:
         return self.plants.subset(idx) if hasattr(self.plants, "subset") else self.plants

@@ -24,12 +24,15 @@ import math
 from dataclasses import dataclass
 
 __all__ = [
-    "Cost", "FlightModel", "FRAME_S", "K_AIR", "K_CLIMB", "PASS_S", "RETURN_MARGIN", "STOP_S",
+    "Cost", "FlightModel", "FRAME_S", "GUST_GAIN", "K_AIR", "K_CLIMB", "PASS_S", "RETURN_MARGIN",
+    "STOP_S", "WIND_GAIN",
 ]
 
 # set from flown demo journals; see the module docstring
 K_AIR = 0.30  # drain per (air speed / 10 m/s)^2, in hover drains
 K_CLIMB = 0.30  # drain per (climb rate / 2 m/s), in hover drains
+WIND_GAIN = 1.0  # the mean wind's share of the air speed's mean square
+GUST_GAIN = 1.0  # the gusts' (sigma^2) share of it
 STOP_S = 2.6  # a leg that ends stopped: braking, the settle check, the next command
 PASS_S = 0.9  # a waypoint flown through (the scout's cells): the slow-down and turn
 FRAME_S = 1.2  # one frame: gimbal command, yaw settle, trigger
@@ -81,7 +84,7 @@ class FlightModel:
     def rate(self, ground_speed_m_s: float = 0.0, up_m_s: float = 0.0) -> float:
         """Battery fraction per second aloft; the air speed averaged over the wind's bearing
         (``E|v - w|^2 = v^2 + w^2 + gust^2``)."""
-        air2 = ground_speed_m_s**2 + self.wind_m_s**2 + self.gust_m_s**2
+        air2 = ground_speed_m_s**2 + WIND_GAIN * self.wind_m_s**2 + GUST_GAIN * self.gust_m_s**2
         return (1.0 + K_AIR * air2 / 100.0 + K_CLIMB * max(up_m_s, 0.0) / 2.0) / self.capacity_s
 
     def hover(self, time_s: float) -> Cost:

@@ -24,9 +24,13 @@ from aqr_field.planning.legs import Canopies, clear_path
 from aqr_field.planning.orbit import OrbitPlan, plan_orbit
 from aqr_field.planning.tour import Visit
 
-__all__ = ["Stop", "VisitPlan", "VisitSettings", "plan_visit", "travel_cost"]
+__all__ = [
+    "CRUISE_FROM_M", "Stop", "VisitPlan", "VisitSettings", "plan_visit", "transit_legs",
+    "travel_cost",
+]
 
 NEIGHBOUR_REACH_M = 4.0  # canopies this near the orbit's circle can meet its legs
+CRUISE_FROM_M = 4.0  # a level transit leg this long flies at the cruise speed
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,7 @@ class VisitSettings:
     orbit_passes_m: tuple[float, ...]
     yaw_deg: float = 0.0  # the capture frame's yaw (along the rows)
     grid: object = None
+    cruise_m_s: float | None = None  # long level legs between visits (None: speed_m_s)
 
 
 @dataclass(frozen=True)
@@ -135,9 +140,36 @@ def plan_visit(
     return VisitPlan(plant_id, pose, stops, visit, plan, skipped)
 
 
-def travel_cost(model: FlightModel, speed_m_s: float, a, b) -> Cost:
-    """Between visits: straight across at the transit height, then down to the next pose."""
-    return model.move(math.hypot(b[0] - a[0], b[1] - a[1]), b[2] - a[2], speed_m_s)
+def transit_legs(a, b, speed_m_s: float, cruise_m_s: float) -> list[tuple[tuple, float]]:
+    """Between visits: level at the higher end's height, then straight down (or up first).
+
+    Each leg with its speed: the level leg at ``cruise_m_s`` when it is at least
+    ``CRUISE_FROM_M`` long (it is at the transit height, above every canopy, where an
+    overshoot meets nothing), every other at ``speed_m_s``.
+    """
+    a, b = tuple(map(float, a)), tuple(map(float, b))
+    level = cruise_m_s if math.hypot(b[0] - a[0], b[1] - a[1]) >= CRUISE_FROM_M else speed_m_s
+    if a[2] >= b[2]:
+        legs = [((b[0], b[1], a[2]), level), (b, speed_m_s)]
+    else:
+        legs = [((a[0], a[1], b[2]), speed_m_s), (b, level)]
+    out, here = [], a
+    for p, v in legs:
+        if math.dist(here, p) > 1e-6:
+            out.append((p, v))
+            here = p
+    return out
+
+
+def travel_cost(
+    model: FlightModel, speed_m_s: float, a, b, cruise_m_s: float | None = None
+) -> Cost:
+    """Between visits (``transit_legs``): each leg stopped at its end."""
+    total, here = Cost(), tuple(map(float, a))
+    for p, v in transit_legs(a, b, speed_m_s, cruise_m_s or speed_m_s):
+        total += model.move(math.hypot(p[0] - here[0], p[1] - here[1]), p[2] - here[2], v)
+        here = p
+    return total
 
 
 @dataclass(frozen=True)
