@@ -71,10 +71,15 @@ def _record_legs(legs: list[dict]) -> None:
 
     async def fly_to(self, e, n, alt_rel_m, yaw_deg=float("nan"), tol_m=1.5, speed_m_s=None,
                      stop=True, aim_beyond_m=0.0):
-        t0, (pe, pn), pz = self.clock.now(), self.position, self.alt_rel_m
+        t0 = self.clock.now()
+        # a leg's length as a plan counts it: from the last leg's target (the drone is let
+        # go within the tolerance of it, already on its way), else from where it is
+        last = next((g for g in reversed(legs) if g["vehicle"] == self.name), None)
+        pe, pn, pz = last["to"] if last else (*self.position, self.alt_rel_m)
         ok = await flown(self, e, n, alt_rel_m, yaw_deg, tol_m, speed_m_s, stop, aim_beyond_m)
         legs.append({"vehicle": self.name, "t0": t0, "t1": self.clock.now(),
                      "dxy": math.hypot(e - pe, n - pn), "dz": alt_rel_m - pz,
+                     "to": (e, n, alt_rel_m),
                      "speed": speed_m_s or self.mission.speeds.cruise_m_s, "stop": stop})
         return ok
 

@@ -380,7 +380,9 @@ async def run_capture(agent: FlightAgent, ctx: RunContext) -> None:
     pe, pn = (float(x) for x in g.field_to_enu(pu, pv))
     if ctx.resume.region is None:
         await agent.fly_to(pe, pn, m.altitudes.scout_m, tol_m=2.0, speed_m_s=m.speeds.cruise_m_s)
-    source, region = await ctx.coordinator.region_for_capture(ctx.resume.region)
+    source, region = await ctx.coordinator.region_for_capture(
+        ctx.resume.region, waited_s=ctx.resume.handover_waited_s
+    )
     agent.phase = "capture"
     commits = FrameCommits(agent, ctx)
     try:

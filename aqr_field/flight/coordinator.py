@@ -11,7 +11,8 @@ We chose: the capture drone waits (holding, bounded by ``wait_s`` of its own clo
 for the scout to *produce* a region, which it does once it has visited every cell of
 the prior top-K (the value-coverage route flies those first) or finished its route;
 when the scout is late (``wait_s`` passes: a slow greedy route, a scout in failsafe,
-a real scout without a detector) the capture drone flies the prior region. The
+a real scout without a detector) the capture drone flies the prior region. The wait's
+progress is journalled, so a resumed run waits only what was left of it. The
 region goes through an ``asyncio.Queue``: the scout never waits for the capture
 drone, and the capture drone never waits longer than ``wait_s``.
 
@@ -41,9 +42,10 @@ from aqr_field.planning.tour import CLUSTER_RADIUS_M, cluster_counts
 from aqr_field.policy.qtable import Region, ScoutQTable
 from aqr_field.vehicles.base import Clock
 
-__all__ = ["CLUSTER_MIN", "Coordinator", "HANDOVER_WAIT_S", "SEPARATION_M"]
+__all__ = ["CLUSTER_MIN", "Coordinator", "HANDOVER_WAIT_S", "SEPARATION_M", "WAIT_JOURNAL_S"]
 
 HANDOVER_WAIT_S = 120.0
+WAIT_JOURNAL_S = 1.0  # the handover wait's progress is journalled this often (for --resume)
 CLUSTER_MIN = 3  # positives within CLUSTER_RADIUS_M of one of them: the first cluster
 SEPARATION_M = 8.0  # no drone works a plant this close to another drone's target
 
@@ -198,8 +200,15 @@ class Coordinator:
             source, region = "prior (the scout detected nothing)", self.prior
         self._queue.put_nowait((source, region))
 
-    async def region_for_capture(self, resumed: dict | None = None) -> tuple[str, Region]:
-        """The region the capture drone should work: produced by the scout, or the prior."""
+    async def region_for_capture(
+        self, resumed: dict | None = None, waited_s: float = 0.0
+    ) -> tuple[str, Region]:
+        """The region the capture drone should work: produced by the scout, or the prior.
+
+        The wait is journalled as it goes (``handover_wait``, its ``elapsed_s`` every
+        ``WAIT_JOURNAL_S``), so a resumed run waits only the rest (``waited_s``: what
+        the journal says had elapsed), not the whole ``wait_s`` again.
+        """
         if resumed is not None:
             r = resumed["region"]
             return resumed["source"], Region(**{**r, "cells": tuple(map(tuple, r["cells"]))})
@@ -207,10 +216,17 @@ class Coordinator:
             source, region = self._queue.get_nowait()
         except asyncio.QueueEmpty:
             getter = asyncio.ensure_future(self._queue.get())
-            timer = asyncio.ensure_future(self.clock.sleep(self.wait_s))
-            done, _ = await asyncio.wait({getter, timer}, return_when=asyncio.FIRST_COMPLETED)
-            timer.cancel()
-            if getter in done:
+            waited = min(max(waited_s, 0.0), self.wait_s)
+            while not getter.done() and waited < self.wait_s - 1e-9:
+                step = min(WAIT_JOURNAL_S, self.wait_s - waited)
+                timer = asyncio.ensure_future(self.clock.sleep(step))
+                await asyncio.wait({getter, timer}, return_when=asyncio.FIRST_COMPLETED)
+                timer.cancel()
+                if not getter.done():
+                    waited += step
+                    self.journal.write("handover_wait", elapsed_s=round(waited, 3),
+                                       wait_s=self.wait_s, time_s=self.clock.now())
+            if getter.done():
                 source, region = getter.result()
             else:
                 getter.cancel()

@@ -133,6 +133,7 @@ class ResumeState:
     capture_sub_cell: tuple[int, int] | None = None
     captured_sub_cells: set[tuple[int, int]] = field(default_factory=set)
     region: dict | None = None
+    handover_waited_s: float = 0.0  # of the DQN's handover wait, before the run stopped
     orbited: set[int] = field(default_factory=set)
     frames: dict[str, dict] = field(default_factory=dict)
     phases_done: set[str] = field(default_factory=set)
@@ -182,6 +183,8 @@ class ResumeState:
                 s.captured_sub_cells.add(s.capture_sub_cell)
         elif ev == "region":
             s.region = e
+        elif ev == "handover_wait":
+            s.handover_waited_s = max(s.handover_waited_s, float(e["elapsed_s"]))
         elif ev == "orbit_done":
             s.orbited.add(int(e["plant"]))
         elif ev == "frame":

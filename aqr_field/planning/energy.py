@@ -11,11 +11,19 @@ cost per waypoint for braking and settling (``STOP_S`` where the flight stops,
 ``PASS_S`` where it passes through, as the scout does), ``FRAME_S`` per frame (gimbal,
 yaw settle, trigger) and the vertical legs at the climb / descent / landing speeds.
 
-The drain's form and coefficients are the simulator's battery (``sim_backend.battery``);
-the time constants were set by hand from the journals of flown demo runs (about 3.8 s
-per orbit waypoint: leg, settle, yaw, frame), not by a least-squares fit. The README's
-``check`` table compares the estimate with flown missions. On a real drone refit them
-from its own logs: the form stays, the numbers are the airframe's.
+The drain's form is the simulator's battery (``sim_backend.battery``); every constant
+below was fitted by least squares to what the built-in simulator flies, by
+``benchmarks/fit_flight_model.py`` (4 missions on the demo's field at seeds 300-306,
+winds 0-6 m/s, gusts 0.5-2.5 m/s, 12- and 15-min batteries: 2,658 one-second windows
+aloft, 475 stopped legs, 240 legs flown through, 224 frames, 8 take-offs and landings).
+The battery terms come out as the simulator's own (0.300, 0.302); the wind's share of the
+air speed's mean square as 1.0 for the mean wind and 1.8 for the gust sigma (the gusts
+blow in two axes: 2 in theory). The time constants are what a piece takes beyond its
+motion at the commanded speed: negative for a leg flown through (arrival counts within
+the tolerance, at speed) and for the landing (the autopilot descends faster than its
+landing speed until the last metres). The README's ``check`` table compares the
+estimate with flown missions. On a real drone refit them from its own logs: the form
+stays, the numbers are the airframe's.
 """
 
 from __future__ import annotations
@@ -28,16 +36,16 @@ __all__ = [
     "STOP_S", "WIND_GAIN",
 ]
 
-# set from flown demo journals; see the module docstring
-K_AIR = 0.30  # drain per (air speed / 10 m/s)^2, in hover drains
-K_CLIMB = 0.30  # drain per (climb rate / 2 m/s), in hover drains
-WIND_GAIN = 1.0  # the mean wind's share of the air speed's mean square
-GUST_GAIN = 1.0  # the gusts' (sigma^2) share of it
-STOP_S = 2.6  # a leg that ends stopped: braking, the settle check, the next command
-PASS_S = 0.9  # a waypoint flown through (the scout's cells): the slow-down and turn
-FRAME_S = 1.2  # one frame: gimbal command, yaw settle, trigger
-TAKEOFF_S = 3.0  # arming, the take-off command and the climb's last metre
-LAND_S = 6.0  # the slow last half metre of a landing and the disarm delay
+# fitted by benchmarks/fit_flight_model.py (least squares); see the module docstring
+K_AIR = 0.300  # drain per (air speed / 10 m/s)^2, in hover drains
+K_CLIMB = 0.302  # drain per (climb rate / 2 m/s), in hover drains
+WIND_GAIN = 1.006  # the mean wind's share of the air speed's mean square
+GUST_GAIN = 1.807  # the gusts' (sigma^2) share of it
+STOP_S = 2.41  # a leg that ends stopped: braking, the settle check, the next command
+PASS_S = -0.28  # a waypoint flown through (the scout's cells): arrival within the tolerance
+FRAME_S = 0.36  # one frame: gimbal command, yaw settle, trigger
+TAKEOFF_S = 1.34  # arming, the take-off command and the climb's last metre
+LAND_S = -2.68  # the landing beyond its height at LAND_M_S (faster until the last metres)
 DESCEND_M_S = 1.5  # PX4 MPC_Z_VEL_MAX_DN
 LAND_M_S = 0.7  # PX4 MPC_LAND_SPEED
 GROUND_RATE = 0.1  # armed on the ground, in hover drains
@@ -83,7 +91,7 @@ class FlightModel:
     # ---------------------------------------------------------------- rates
     def rate(self, ground_speed_m_s: float = 0.0, up_m_s: float = 0.0) -> float:
         """Battery fraction per second aloft; the air speed averaged over the wind's bearing
-        (``E|v - w|^2 = v^2 + w^2 + gust^2``)."""
+        (``E|v - w|^2 = v^2 + w^2 + 2 gust^2`` in theory; the gains are fitted)."""
         air2 = ground_speed_m_s**2 + WIND_GAIN * self.wind_m_s**2 + GUST_GAIN * self.gust_m_s**2
         return (1.0 + K_AIR * air2 / 100.0 + K_CLIMB * max(up_m_s, 0.0) / 2.0) / self.capacity_s
 
