@@ -15,15 +15,15 @@ The drain's form is the simulator's battery (``sim_backend.battery``); every con
 below was fitted by least squares to what the built-in simulator flies, by
 ``benchmarks/fit_flight_model.py`` (4 missions on the demo's field at seeds 300-306,
 winds 0-6 m/s, gusts 0.5-2.5 m/s, 12- and 15-min batteries: 2,658 one-second windows
-aloft, 475 stopped legs, 240 legs flown through, 224 frames, 8 take-offs and landings).
+aloft, 486 stopped legs, 240 legs flown through, 237 frames, 8 take-offs and landings).
 The battery terms come out as the simulator's own (0.300, 0.302); the wind's share of the
 air speed's mean square as 1.0 for the mean wind and 1.8 for the gust sigma (the gusts
 blow in two axes: 2 in theory). The time constants are what a piece takes beyond its
-motion at the commanded speed: negative for a leg flown through (arrival counts within
-the tolerance, at speed) and for the landing (the autopilot descends faster than its
-landing speed until the last metres). The README's ``check`` table compares the
-estimate with flown missions. On a real drone refit them from its own logs: the form
-stays, the numbers are the airframe's.
+motion at the commanded speed (residual RMS: 1.7 s per stopped leg, 0.6 s per leg flown
+through and per frame, 0.06 s per take-off, 3.1 s per landing); the landing's is
+negative: the autopilot descends faster than its landing speed until the last metres.
+The README's ``check`` table compares the estimate with flown missions. On a real drone
+refit them from its own logs: the form stays, the numbers are the airframe's.
 """
 
 from __future__ import annotations
@@ -39,13 +39,13 @@ __all__ = [
 # fitted by benchmarks/fit_flight_model.py (least squares); see the module docstring
 K_AIR = 0.300  # drain per (air speed / 10 m/s)^2, in hover drains
 K_CLIMB = 0.302  # drain per (climb rate / 2 m/s), in hover drains
-WIND_GAIN = 1.006  # the mean wind's share of the air speed's mean square
-GUST_GAIN = 1.807  # the gusts' (sigma^2) share of it
-STOP_S = 2.41  # a leg that ends stopped: braking, the settle check, the next command
-PASS_S = -0.28  # a waypoint flown through (the scout's cells): arrival within the tolerance
-FRAME_S = 0.36  # one frame: gimbal command, yaw settle, trigger
+WIND_GAIN = 1.013  # the mean wind's share of the air speed's mean square
+GUST_GAIN = 1.843  # the gusts' (sigma^2) share of it
+STOP_S = 2.55  # a leg that ends stopped: braking, the settle check, the next command
+PASS_S = 0.28  # a waypoint flown through (the scout's cells): the slow-down and turn
+FRAME_S = 0.37  # one frame: gimbal command, yaw settle, trigger
 TAKEOFF_S = 1.34  # arming, the take-off command and the climb's last metre
-LAND_S = -2.68  # the landing beyond its height at LAND_M_S (faster until the last metres)
+LAND_S = -3.40  # the landing beyond its height at LAND_M_S (faster until the last metres)
 DESCEND_M_S = 1.5  # PX4 MPC_Z_VEL_MAX_DN
 LAND_M_S = 0.7  # PX4 MPC_LAND_SPEED
 GROUND_RATE = 0.1  # armed on the ground, in hover drains
