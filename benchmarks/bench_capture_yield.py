@@ -17,6 +17,7 @@ import argparse
 import asyncio
 import json
 import multiprocessing
+import shutil
 import statistics
 import tempfile
 import time
@@ -25,6 +26,7 @@ from pathlib import Path
 import yaml
 
 from aqr_field.flight.executor import MissionExecutor
+from aqr_field.flight.journal import read_journal
 from aqr_field.mission import load_mission
 from aqr_field.perception.frames import scout_frame_source
 from aqr_field.policy.package import load_package
@@ -72,10 +74,24 @@ def mission_for(seed: int, policy: str, solver_dir: Path, base: dict) -> Path:
     return path
 
 
+def _finished(run_dir: Path) -> dict | None:
+    """The summary of a flight this benchmark finished in ``run_dir`` (its journal's end)."""
+    journal = run_dir / "journal.jsonl"
+    if not journal.exists():
+        return None
+    ends = [e for e in read_journal(journal) if e["ev"] == "run_end"]
+    return ends[-1]["summary"] if ends else None
+
+
 def _fly_field(job: tuple) -> tuple[int, str, dict]:
     seed, policy, out, base = job
-    path = mission_for(seed, policy, out, base)
-    s = fly_one(path, out / f"{seed}-{policy}")
+    run_dir = out / f"{seed}-{policy}"
+    done = _finished(run_dir)
+    if done is not None:  # flown by an earlier run of this benchmark
+        s = done
+    else:
+        shutil.rmtree(run_dir, ignore_errors=True)  # a flight cut short: fly it again
+        s = fly_one(mission_for(seed, policy, out, base), run_dir)
     cap = [v for v in s["vehicles"].values() if v["role"] != "scout"]
     return seed, policy, {
         "framed": s["positives_framed"], "orbits": s["orbits"],
@@ -89,7 +105,8 @@ def main() -> None:
     ap.add_argument("--fields", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=100, help="held out: the demo is seed 0")
     ap.add_argument("--mission", default=str(ROOT / "missions" / "demo.yaml"))
-    ap.add_argument("--out", default=None, help="keep the run folders here")
+    ap.add_argument("--out", default=None,
+                    help="keep the run folders here (a rerun reads the flights already flown)")
     ap.add_argument("--policies", default=",".join(POLICIES), help="comma-separated, planner first")
     ap.add_argument("--workers", type=int, default=1, help="flights in parallel (processes)")
     ap.add_argument("--detector", choices=("model", "oracle"), default=None,
