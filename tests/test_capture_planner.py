@@ -19,7 +19,7 @@ from aqr_field.planning.energy import Cost, FlightModel
 from aqr_field.planning.framing import frame_pose
 from aqr_field.planning.legs import Canopies, clear_path, leg_clearance_m, leg_is_clear
 from aqr_field.planning.tour import Visit, plan_tour
-from aqr_field.planning.visit import VisitSettings, plan_visit
+from aqr_field.planning.visit import VisitSettings, plan_visit, transit_legs, travel_cost
 from aqr_field.policy.qtable import ScoutQTable
 from aqr_field.vehicles.base import CameraPoseStamp, WallClock
 from sim_backend.plantation import generate_plantation
@@ -141,6 +141,20 @@ def test_the_framing_pose_centres_the_plant_and_covers_the_reference_area():
     # a ceiling below the plant's top plus clearance: no pose
     assert frame_pose(Camera(), 10.0, 20.0, 1, height_m=1.5, radius_m=0.55, max_up_m=2.0,
                       sigma_m=0.3, clearance_m=0.75) is None
+
+
+def test_transits_cruise_level_above_the_canopies_then_descend_at_capture_speed():
+    a, b = (0.0, 0.0, 4.0), (30.0, 40.0, 3.25)
+    legs = transit_legs(a, b, 2.0, 5.0)
+    assert legs == [((30.0, 40.0, 4.0), 5.0), ((30.0, 40.0, 3.25), 2.0)]
+    # a short hop stays at the capture speed; climbing first when the next pose is higher
+    assert transit_legs((0.0, 0.0, 3.0), (1.0, 1.0, 4.0), 2.0, 5.0) == [
+        ((0.0, 0.0, 4.0), 2.0), ((1.0, 1.0, 4.0), 2.0)]
+    # the cost is the model's two legs, each stopped: 50 m at 5 m/s, then 0.75 m down
+    want = MODEL.move(50.0, 0.0, 5.0) + MODEL.move(0.0, -0.75, 2.0)
+    got = travel_cost(MODEL, 2.0, a, b, cruise_m_s=5.0)
+    assert got.time_s == pytest.approx(want.time_s) and got.frac == pytest.approx(want.frac)
+    assert got.time_s < travel_cost(MODEL, 2.0, a, b).time_s - 10.0  # 25 s at 2 m/s vs 10
 
 
 def test_a_nadir_frame_shows_the_positives_under_it_and_none_beyond_its_footprint():
