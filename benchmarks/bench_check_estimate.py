@@ -6,7 +6,7 @@ derived from the demo's file here), prints check's estimated flight time and bat
 beside what the in-process simulator flew (flight = armed to landed; battery from the
 simulator's), with the error in per cent. No images; the scout's camera and detector as
 each mission says. Every figure is deterministic (the simulator is seeded), so
-``check_readme_figures.py --check-estimate`` can diff the table against the README.
+``check_readme_figures.py --estimates`` diffs the table against the README.
 
     nice python benchmarks/bench_check_estimate.py [--workers 2] [--out DIR]
 """
@@ -104,25 +104,35 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="keep the missions and run folders here")
     ap.add_argument("--json", action="store_true", help="the rows as JSON, no table")
     args = ap.parse_args()
-    out = Path(args.out or tempfile.mkdtemp(prefix="bench-check-"))
-    out.mkdir(parents=True, exist_ok=True)
-    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-        results = dict(pool.map(_one, [(name, out) for name in MISSIONS]))
+    results = fly_all(Path(args.out or tempfile.mkdtemp(prefix="bench-check-")), args.workers)
     if args.json:
         print(json.dumps(results, indent=1))
         return
-    print("| mission | vehicle | time est / flown | battery est / flown |")
-    print("|---|---|---|---|")
+    lines, worst = table_lines(results)
+    print("\n".join(lines))
+    print(f"\nworst error {worst:.1%} (goal: within 15 %)")
+
+
+def fly_all(out: Path, workers: int = 2) -> dict[str, list[dict]]:
+    """Every mission's rows (check's estimate and the flown flight per vehicle)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        return dict(pool.map(_one, [(name, out) for name in MISSIONS]))
+
+
+def table_lines(results: dict[str, list[dict]]) -> tuple[list[str], float]:
+    """The README's markdown table and the worst relative error in it."""
+    lines = ["| mission | vehicle | time est / flown | battery est / flown |", "|---|---|---|---|"]
     worst = 0.0
     for name in MISSIONS:
         for r in results[name]:
             dt = r["time_est"] / r["time_flown"] - 1.0
             db = r["battery_est"] / r["battery_flown"] - 1.0 if r["battery_flown"] else 0.0
             worst = max(worst, abs(dt), abs(db))
-            print(f"| {name} | {r['vehicle']} | {r['time_est']:.0f} s / {r['time_flown']:.0f} s "
-                  f"({dt:+.1%}) | {r['battery_est']:.1%} / {r['battery_flown']:.1%} "
-                  f"({db:+.1%}) |")
-    print(f"\nworst error {worst:.1%} (goal: within 15 %)")
+            lines.append(f"| {name} | {r['vehicle']} | {r['time_est']:.0f} s / "
+                         f"{r['time_flown']:.0f} s ({dt:+.1%}) | {r['battery_est']:.1%} / "
+                         f"{r['battery_flown']:.1%} ({db:+.1%}) |")
+    return lines, worst
 
 
 if __name__ == "__main__":

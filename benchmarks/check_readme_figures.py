@@ -2,12 +2,15 @@
 
     python benchmarks/check_readme_figures.py              # the demo flight (~30 s)
     python benchmarks/check_readme_figures.py --training   # + Table II and the package (~5 min)
+    python benchmarks/check_readme_figures.py --estimates  # + check vs flown (5 flights, ~5 min)
 
 Checked by default: the demo flight's summary block (detection rate, frames, mean AQRs,
 orbits, each vehicle's line, faults, simulated time) and the prose figure of the demo's
 mean capture AQR. With ``--training``: the Table II phase rows (``bench_phases.py``'s
 3,030-episode seed-0 run), and that ``policies/demo.aqrpkg``'s recorded training and
-packaging commands reproduce its Q-table and capture network byte for byte. Wall times
+packaging commands reproduce its Q-table and capture network byte for byte. With
+``--estimates``: every row of the ``check`` estimate-vs-flown table
+(``bench_check_estimate.py``). Wall times
 and speed-ups are not checked: they depend on the machine and its load.
 
 Exit status 0 when every figure matches, 1 with one ``README: ...`` line per drift.
@@ -28,6 +31,7 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from bench_check_estimate import fly_all, table_lines
 from rich.console import Console
 
 from aqr_field.cli import main as aqr_fly
@@ -109,6 +113,14 @@ def phases_drift(readme: str) -> list[str]:
     return drift
 
 
+def estimates_drift(readme: str) -> list[str]:
+    """The check estimate-vs-flown rows (``bench_check_estimate.py``), each in the README."""
+    with tempfile.TemporaryDirectory() as tmp:
+        lines, _ = table_lines(fly_all(Path(tmp)))
+    return [f"README: check estimate row not found (or drifted): {line}"
+            for line in lines[2:] if line not in readme.splitlines()]
+
+
 def package_drift() -> list[str]:
     """Run the shipped package's recorded commands; its members must come out identical."""
     with zipfile.ZipFile(PACKAGE) as zf:
@@ -152,15 +164,20 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--training", action="store_true",
                     help="also retrain: Table II phases and the shipped package's hashes")
+    ap.add_argument("--estimates", action="store_true",
+                    help="also fly the check estimate-vs-flown table's missions")
     ap.add_argument("--readme", type=Path, default=README, help="README to check")
     args = ap.parse_args()
     readme = args.readme.read_text(encoding="utf-8")
     drift = demo_drift(readme, fly_demo())
     if args.training:
         drift += phases_drift(readme) + package_drift()
+    if args.estimates:
+        drift += estimates_drift(readme)
     for line in drift:
         print(line)
-    checked = "demo" + (", Table II, package hashes" if args.training else "")
+    checked = "demo" + (", Table II, package hashes" if args.training else "") + (
+        ", check estimates" if args.estimates else "")
     print(f"{'ok' if not drift else f'{len(drift)} figure(s) drifted'}: {checked}")
     return 1 if drift else 0
 
