@@ -196,11 +196,11 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
     """Flight time and battery share per vehicle from ``planning.energy``'s model.
 
     The scout flies its route through the cell centres (a pass-through cost per waypoint,
-    INSPECT hovers), home at the field's origin corner. The capture planner flies visits
-    (capture frame + orbit, ``NOMINAL_HOP_M`` apart) until the battery left is the
-    reserve, the planning margin and the return: as many as fit, or ``orbits``; the
-    ``dqn`` policy flies ``capture.steps`` subgrid steps and ``orbits`` (default
-    ``top_k``) orbits.
+    a stop where it inspects, INSPECT hovers), home at the field's origin corner. The
+    capture planner flies visits (capture frame + orbit, ``NOMINAL_HOP_M`` apart) until
+    the battery left is the reserve, the planning margin and the return: as many as fit,
+    or ``orbits``; the ``dqn`` policy flies ``capture.steps`` subgrid steps and ``orbits``
+    (default ``top_k``) orbits.
     """
     grid = mission.grid_map()
     alt, sp = mission.altitudes, mission.speeds
@@ -212,8 +212,9 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
     route_m = sum(math.dist(a, b) for a, b in zip(pts, pts[1:], strict=False))
     hold_s = sum(w.hold_s for w in plan.waypoints)
     scout = model.takeoff(alt.scout_m) + model.leg(math.dist((0.0, 0.0), pts[0]), sp.cruise_m_s)
-    for a, b in zip(pts, pts[1:], strict=False):
-        scout += model.leg(math.dist(a, b), sp.cruise_m_s, stop=False)
+    # the scout passes through cells at speed, but stops in the cells it inspects
+    for a, b, w in zip(pts, pts[1:], plan.waypoints[1:], strict=False):
+        scout += model.leg(math.dist(a, b), sp.cruise_m_s, stop=w.hold_s > 0)
     scout += model.hover(hold_s) + model.return_home(math.dist(pts[-1], (0.0, 0.0)), rtl, rtl)
 
     centre = grid.field_to_enu(grid.width_m / 2, grid.length_m / 2)
