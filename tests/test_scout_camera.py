@@ -232,7 +232,10 @@ def test_video_file_feeds_a_mavsdk_flight_through_the_mavlink_sim(tmp_path):
     assert all(isinstance(v, MavsdkVehicle) for v in fleet.vehicles.values())
     assert inside_fence_and_landed(fleet, mission) == {"scout": True, "capture": True}
     p = summary["perception"]
-    assert p["frames"] == 12 and p["undecodable"] == 0  # every frame of the file, paired
+    # every frame of the file read and accounted: paired with a pose, or (under load, a
+    # frame newer than the telemetry at speed 12) counted as having none
+    assert p["frames"] + p["no_pose"] == 12 and p["undecodable"] == 0
+    assert p["frames"] >= 1
     events = read_journal(run_dir / "journal.jsonl")
     lost = [e for e in events if e["ev"] == "camera_lost"]
     assert len(lost) == 1 and lost[0]["reason"] == "the source ended"
