@@ -7,14 +7,15 @@ kind: train
 params:
   episodes: 300
 grid:
+  seed: [0, 1, 2, 3, 4]   # first: a sweep cut short has whole seeds
   arm:
     scout-only: {capture_dqn: false, icm: false, aqr: false}
     +DQN: {capture_dqn: true, icm: false, aqr: false}
     +ICM: {capture_dqn: true, icm: true, aqr: false}
     +AQR: {capture_dqn: true, icm: true, aqr: true}
     spiral: {capture_dqn: false, capture_baseline: spiral, icm: false}
-  seed: [0, 1, 2, 3, 4]
 report:
+  group_by: [arm]
   baseline: scout-only
   metrics: [converged_detection_rate, converged_mean_aqr, converged_dataset_yield,
             converged_orbits, converged_positives_framed]

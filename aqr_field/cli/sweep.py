@@ -13,7 +13,7 @@ from rich.console import Console
 from aqr_field.cli.argtypes import whole_number
 from aqr_field.errors import ConfigError
 from aqr_field.sweep.results import write_plots, write_tables
-from aqr_field.sweep.runner import TrialResult, run_sweep
+from aqr_field.sweep.runner import CODE_CHANGE_CHOICES, TrialResult, run_sweep
 from aqr_field.sweep.spec import load_sweep
 
 
@@ -34,6 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="local Ray: cores to use (default 1)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: tables and plots of the trials already finished")
+    p.add_argument("--code-changed", choices=CODE_CHANGE_CHOICES, default="refuse",
+                   help="a finished trial whose result records other aqr_field sources: "
+                   "refuse to go on (default), rerun it, or accept it as it is")
     p.set_defaults(func=run)
 
 
@@ -49,8 +52,12 @@ def run(args: argparse.Namespace) -> int:
         console.print(f"[{len(seen) + 1}/{total}] {r.trial.id}: {state}")
         seen.append(r)
 
+    def note(line: str) -> None:
+        console.print(line, soft_wrap=True, markup=False, highlight=False)
+
     results = run_sweep(spec, out, Path(args.sweep).parent, address=args.address,
-                        num_cpus=args.cpus, on_result=on_result, run=not args.report_only)
+                        num_cpus=args.cpus, on_result=on_result, on_note=note,
+                        run=not args.report_only, on_code_change=args.code_changed)
     if not results:
         raise ConfigError(f"{out}: no finished trial to report")
     text = write_tables(spec, results, out)

@@ -1,9 +1,10 @@
 """A finished sweep's tables and figures: every trial (CSV), groups mean +- sd (CSV, markdown).
 
-``trials.csv`` has one row per trial (its axis labels, then every metric);
+``trials.csv`` has one row per trial (its axis labels, every metric, its code version);
 ``summary.csv`` and ``summary.md`` one row per group (the report's ``group_by`` axes),
 each metric as mean and sd over the group's trials (population sd, n in its own
-column), and with ``baseline`` a ratio of group mean to the baseline group's mean.
+column), and with ``baseline`` a ratio of group mean to the baseline group's mean;
+``summary.md`` ends with the code version(s) the trials ran on.
 Plots are PNGs in ``plots/``.
 """
 
@@ -18,6 +19,7 @@ import numpy as np
 
 from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import ConfigError
+from aqr_field.sweep.code_version import describe
 from aqr_field.sweep.runner import TrialResult
 from aqr_field.sweep.spec import PlotSpec, SweepSpec
 
@@ -72,10 +74,12 @@ def write_tables(spec: SweepSpec, results: Sequence[TrialResult], out: Path) -> 
     """Write trials.csv, summary.csv and summary.md under ``out``; returns the markdown."""
     metrics = _metrics(spec, results)
     axes = spec.axes()
-    rows = [["trial", *axes, *metrics, "seconds"]]
+    rows = [["trial", *axes, *metrics, "seconds", "code_sources", "code_commit", "code_dirty"]]
     for r in results:
+        code = r.code or {}
         rows.append([r.trial.id, *(r.trial.labels[a] for a in axes),
-                     *(r.metrics.get(m, "") for m in metrics), round(r.seconds, 2)])
+                     *(r.metrics.get(m, "") for m in metrics), round(r.seconds, 2),
+                     code.get("sources", ""), code.get("commit", ""), code.get("dirty", "")])
     write_atomic(out / "trials.csv", _csv(rows))
 
     gs = groups(spec, results)
@@ -112,7 +116,9 @@ def write_tables(spec: SweepSpec, results: Sequence[TrialResult], out: Path) -> 
     title = f"**{spec.name}**: {len(results)} trials, mean ± sd per group"
     if base:
         title += f", (x ratio to {base.label})"
-    text = title + "\n\n" + "\n".join(md) + "\n"
+    versions = list(dict.fromkeys(describe(r.code) for r in results))
+    code = "\n".join(f"code: {v}" for v in versions)
+    text = title + "\n\n" + "\n".join(md) + "\n\n" + code + "\n"
     write_atomic(out / "summary.md", text.encode())
     return text
 

@@ -6,26 +6,34 @@ trial and a rerun starts only the others; an unfinished trial's folder is cleare
 run again). Local Ray by default (``num_cpus`` cores), a running cluster by
 ``address``; on a cluster the trial folders live on the worker's disk, the results
 table on the driver's.
+
+Every result records the code version its worker ran (``aqr_field.sweep.code_version``).
+A finished trial whose sources differ from the driver's is stale: by default the sweep
+refuses to go on (one line naming the trial and both versions, before anything runs);
+``on_code_change="rerun"`` runs the stale trials again, ``"accept"`` keeps them.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import ConfigError
+from aqr_field.sweep.code_version import code_version, describe
 from aqr_field.sweep.spec import SweepSpec, Trial
 from aqr_field.sweep.trials import check_params, run_trial
 
-__all__ = ["RESULT_FILE", "TrialResult", "run_sweep", "read_result"]
+__all__ = ["CODE_CHANGE_CHOICES", "RESULT_FILE", "TrialResult", "run_sweep", "read_result"]
 
 RESULT_FILE = "result.json"
+CODE_CHANGE_CHOICES = ("refuse", "rerun", "accept")
 # every trial is single-threaded: numpy/torch in a worker must not fan out over the cores
 _THREAD_ENV = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
 
@@ -36,6 +44,7 @@ class TrialResult:
     metrics: dict[str, float]
     seconds: float
     skipped: bool  # finished by an earlier run of the sweep
+    code: dict[str, Any] | None = None  # the code version it ran on (None: not recorded)
 
 
 def read_result(folder: Path) -> dict[str, Any] | None:
@@ -47,10 +56,30 @@ def read_result(folder: Path) -> dict[str, Any] | None:
     return doc if isinstance(doc, dict) and isinstance(doc.get("metrics"), dict) else None
 
 
-def _timed_trial(kind: str, params: dict, folder: str, base_dir: str) -> tuple[dict, float]:
+def _timed_trial(kind: str, params: dict, folder: str,
+                 base_dir: str) -> tuple[dict, float, dict]:
     t0 = time.perf_counter()
     metrics = run_trial(kind, params, folder, base_dir)
-    return metrics, time.perf_counter() - t0
+    return metrics, time.perf_counter() - t0, code_version()
+
+
+def _check_address(address: str) -> None:
+    """A HOST:PORT (or ray://HOST:PORT) nobody answers on is refused in seconds, not after
+    Ray's own minutes of retrying; ``auto`` is left to Ray."""
+    if address == "auto":
+        return
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"--address {address!r}: expected HOST:PORT, ray://HOST:PORT or auto")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as err:
+        raise ConfigError(f"--address {address}: no Ray cluster answers there "
+                          f"({err.strerror or err})") from None
+
+
+def _same_code(a: dict[str, Any] | None, b: dict[str, Any]) -> bool:
+    return bool(a) and a.get("sources") == b["sources"]
 
 
 def run_sweep(
@@ -61,11 +90,15 @@ def run_sweep(
     address: str | None = None,
     num_cpus: int = 1,
     on_result: Callable[[TrialResult], None] | None = None,
+    on_note: Callable[[str], None] | None = None,
     run: bool = True,
+    on_code_change: Literal["refuse", "rerun", "accept"] = "refuse",
 ) -> list[TrialResult]:
     """Every trial of ``spec`` finished under ``out/<trial id>/``; results in grid order.
 
-    ``run=False`` starts nothing and returns the trials an earlier run finished.
+    ``run=False`` starts nothing and returns the trials an earlier run finished
+    (stale ones only with ``on_code_change="accept"``). ``on_note`` gets one line per
+    stale trial that is run again.
     """
     out = Path(out)
     trials = spec.trials()
@@ -79,17 +112,34 @@ def run_sweep(
         import ray
     except ImportError:
         raise ConfigError("aqr-fly sweep needs Ray: pip install 'aqr-field[sweep]'") from None
-    out.mkdir(parents=True, exist_ok=True)
+    if address and run:
+        _check_address(address)
+    current = code_version()
+    finished = {t.id: read_result(out / t.id) for t in trials}
+    stale = [t for t in trials
+             if finished[t.id] is not None and not _same_code(finished[t.id].get("code"), current)]
+    if stale and (on_code_change == "refuse" or (on_code_change == "rerun" and not run)):
+        first = stale[0]
+        raise ConfigError(
+            f"{out}: {len(stale)} finished trial(s) ran on other code (first {first.id}: "
+            f"{describe(finished[first.id].get('code'))}; this is {describe(current)}); "
+            "--code-changed rerun runs them again, --code-changed accept keeps them")
+    if on_code_change == "rerun":
+        for t in stale:
+            if on_note:
+                on_note(f"{t.id}: finished on {describe(finished[t.id].get('code'))}, "
+                        "running it again on this code")
+            finished[t.id] = None
     done: dict[str, TrialResult] = {}
     todo = []
     for trial in trials:
-        doc = read_result(out / trial.id)
+        doc = finished[trial.id]
         if doc is not None:
-            done[trial.id] = TrialResult(trial, doc["metrics"], doc.get("seconds", 0.0), True)
+            done[trial.id] = TrialResult(trial, doc["metrics"], doc.get("seconds", 0.0), True,
+                                         doc.get("code"))
             if on_result:
                 on_result(done[trial.id])
         elif run:
-            shutil.rmtree(out / trial.id, ignore_errors=True)
             todo.append(trial)
     if not run:
         return [done[t.id] for t in trials if t.id in done]
@@ -98,11 +148,18 @@ def run_sweep(
         if started_here:
             env = {"env_vars": dict(_THREAD_ENV)}
             if address:
-                ray.init(address=address, runtime_env=env, log_to_driver=False)
+                try:
+                    ray.init(address=address, runtime_env=env, log_to_driver=False)
+                except (ConnectionError, ValueError, RuntimeError) as err:
+                    raise ConfigError(f"--address {address}: "
+                                      f"{str(err).splitlines()[0]}") from None
             else:
                 ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
                          runtime_env=env)
         try:
+            out.mkdir(parents=True, exist_ok=True)
+            for trial in todo:  # an unfinished trial's folder starts over
+                shutil.rmtree(out / trial.id, ignore_errors=True)
             # a worker killed under it (Ray's OOM killer on a shared machine) is retried;
             # a trial's own error is not
             task = ray.remote(num_cpus=spec.cpus_per_trial, max_retries=3)(_timed_trial)
@@ -115,7 +172,7 @@ def run_sweep(
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 trial = pending.pop(ready[0])
                 try:
-                    metrics, seconds = ray.get(ready[0])
+                    metrics, seconds, code = ray.get(ready[0])
                 except ray.exceptions.RayTaskError as err:
                     cause = err.as_instanceof_cause()
                     raise ConfigError(f"trial {trial.id} failed: {cause}".splitlines()[0]) from None
@@ -124,11 +181,11 @@ def run_sweep(
                     raise ConfigError(f"trial {trial.id}: its Ray worker died ({reason}); "
                                       "rerun the sweep to resume") from None
                 doc = {"trial": trial.id, "labels": trial.labels, "params": trial.params,
-                       "metrics": metrics, "seconds": round(seconds, 2)}
+                       "metrics": metrics, "seconds": round(seconds, 2), "code": code}
                 (out / trial.id).mkdir(parents=True, exist_ok=True)
                 write_atomic(out / trial.id / RESULT_FILE,
                              (json.dumps(doc, indent=2, default=str) + "\n").encode())
-                done[trial.id] = TrialResult(trial, metrics, seconds, False)
+                done[trial.id] = TrialResult(trial, metrics, seconds, False, code)
                 if on_result:
                     on_result(done[trial.id])
         finally:
