@@ -4,18 +4,23 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
+import subprocess
+from pathlib import Path
 
 import pytest
 import yaml
 
 from aqr_field.cli import main
 from aqr_field.errors import ConfigError
+from aqr_field.sweep.code_version import code_version, sources_hash
 from aqr_field.sweep.runner import RESULT_FILE, run_sweep
 from aqr_field.sweep.spec import load_sweep
 from aqr_field.training.config import TrainConfig
 from aqr_field.training.run import train
 
 ray = pytest.importorskip("ray")
+ROOT = Path(__file__).resolve().parents[1]
 
 # 4 trials of 4 episodes on a 6-row field: seconds each, but the real training loop
 TINY = {
@@ -88,6 +93,40 @@ def test_tiny_sweep_runs_every_trial_and_resumes_only_the_unfinished(tmp_path, l
     assert (out / ids[2] / "run" / "episodes.csv").read_text().startswith("episode,")
     assert [r.trial.id for r in results] == ids
 
+    # every result records the code it ran on: this checkout's sources and commit
+    code = json.loads(before[ids[0]])["code"]
+    assert code["sources"] == sources_hash()
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
+                          text=True, check=False).stdout.strip()
+    if head:
+        assert code["commit"] == head and isinstance(code["dirty"], bool)
+    assert f"code: sources {code['sources'][:12]}" in (out / "summary.md").read_text()
+
+    # a finished trial of other code: refused in one line naming it, nothing runs
+    stale = json.loads(before[ids[1]])
+    stale["code"] = {**stale["code"], "sources": "0" * 64}
+    (out / ids[1] / RESULT_FILE).write_text(json.dumps(stale))
+    capsys.readouterr()
+    assert main(["sweep", path, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"first {ids[1]}: sources 000000000000" in err[0]
+    assert "--code-changed rerun" in err[0]
+    assert json.loads((out / ids[1] / RESULT_FILE).read_text())["code"]["sources"] == "0" * 64
+    # accept: tabled as it is, not rerun
+    assert main(["sweep", path, "--out", str(out), "--report-only", "--code-changed",
+                 "accept"]) == 0
+    assert "code: sources 000000000000" in (out / "summary.md").read_text()
+    # rerun: one line says so, and that trial alone runs again on this code
+    ran.clear()
+    run_sweep(spec, out, tmp_path, on_code_change="rerun", on_note=ran.append,
+              on_result=lambda r: ran.append((r.trial.id, r.skipped)))
+    assert ran[0].startswith(f"{ids[1]}: finished on sources 000000000000 (")
+    assert ran[0].endswith("), running it again on this code")
+    assert sorted(ran[1:]) == sorted([(i, i != ids[1]) for i in ids])
+    again = json.loads((out / ids[1] / RESULT_FILE).read_text())
+    assert again["code"]["sources"] == sources_hash()
+    assert again["metrics"] == json.loads(before[ids[1]])["metrics"]
+
     # --report-only tables what is finished and starts nothing
     (out / ids[0] / RESULT_FILE).unlink()
     assert main(["sweep", path, "--out", str(out), "--report-only"]) == 0
@@ -122,3 +161,17 @@ def test_bad_sweep_files_are_one_line_errors(tmp_path, capsys, change, message):
 def test_missing_sweep_file(tmp_path):
     with pytest.raises(ConfigError, match="sweep file not found"):
         load_sweep(tmp_path / "nope.yaml")
+
+
+def test_code_version_outside_git_is_the_package_version_and_a_hash_of_its_sources(tmp_path):
+    package = tmp_path / "aqr_field"  # a copy, not in any git work tree
+    shutil.copytree(ROOT / "aqr_field", package, ignore=shutil.ignore_patterns("__pycache__"))
+    version = code_version(package)
+    assert set(version) == {"package", "sources"}
+    assert version["sources"] == sources_hash(ROOT / "aqr_field")
+    # one changed byte in one module is another code version; a non-source file is not
+    (package / "notes.txt").write_text("not code")
+    assert sources_hash(package) == version["sources"]
+    target = package / "sweep" / "spec.py"
+    target.write_bytes(target.read_bytes() + b"#")
+    assert sources_hash(package) != version["sources"]
