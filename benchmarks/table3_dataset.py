@@ -1,6 +1,7 @@
 """Table III, step 2: one dataset from the flights, split by field, curated Q1-Q4 / full / random.
 
-Reads the ``table3_flights`` sweep's run folders (``<sweep>/seed=N/run/dataset``): every
+Reads the ``table3_flights`` sweep's finished run folders (``<sweep>/seed=N/run/dataset``,
+those with a ``result.json``: a cut-short sweep gives the fields it finished): every
 frame of a field with seed < ``--val-from`` goes to train, every frame of the others to
 val (held-out fields: no field in both). Writes ``OUT/pool`` and, through
 ``aqr_field.dataset.curate``, ``OUT/q1 .. q4, full, random`` (each with the pool's whole
@@ -30,19 +31,29 @@ from aqr_field.dataset.layout import (
     read_index,
 )
 from aqr_field.field.aqr import aqr_score_unsaturated
+from aqr_field.sweep.runner import RESULT_FILE
 
 
-def build_pool(flights: Path, out: Path, val_from: int) -> dict[str, int]:
+def build_pool(flights: Path, out: Path, val_from: int) -> dict[str, list[int]]:
+    """The pool of every finished flight's frames; returns the field seeds of each split."""
     counts = {"train": 0, "val": 0}
+    fields: dict[str, list[int]] = {"train": [], "val": []}
+
+    def split_of(seed: int) -> str:
+        return "val" if seed >= val_from else "train"
+
     lines, names = [], None
     for kind in ("images", "labels"):
         for split in counts:
             (out / kind / split).mkdir(parents=True, exist_ok=True)
-    for trial in sorted(flights.glob("seed=*")):
+    for trial in sorted(flights.glob("seed=*"), key=lambda t: int(t.name.split("=", 1)[1])):
+        if not (trial / RESULT_FILE).is_file():  # an unfinished flight of a cut-short sweep
+            continue
         seed = int(trial.name.split("=", 1)[1])
+        fields[split_of(seed)].append(seed)
         src = trial / "run" / "dataset"
         names = names or read_data_yaml(src).get("names")
-        split = "val" if seed >= val_from else "train"
+        split = split_of(seed)
         for r in read_index(src):
             if r.get("image") is None:
                 continue
@@ -58,7 +69,9 @@ def build_pool(flights: Path, out: Path, val_from: int) -> dict[str, int]:
     write_atomic(out / INDEX, "".join(lines).encode())
     doc = data_yaml_document(out, {int(k): v for k, v in dict(names).items()})
     write_atomic(out / DATA_YAML, yaml.safe_dump(doc, sort_keys=False).encode())
-    return counts
+    print(f"pool: {counts['train']} train frames from fields {fields['train']}, "
+          f"{counts['val']} val frames from fields {fields['val']}")
+    return fields
 
 
 def main() -> None:
@@ -70,8 +83,7 @@ def main() -> None:
     out = Path(args.out)
     if out.exists():
         raise SystemExit(f"--out {out} exists; choose a new folder")
-    counts = build_pool(Path(args.flights), out / "pool", args.val_from)
-    print(f"pool: {counts['train']} train frames, {counts['val']} val frames")
+    build_pool(Path(args.flights), out / "pool", args.val_from)
     records = read_index(out / "pool")
     aqr = np.array([r["aqr"] for r in records if r["split"] == "train" and r["aqr"] > 0])
     print(f"positive train frames: {aqr.size}; AQR >= 3.75: {np.mean(aqr >= 3.75):.0%}; "

@@ -8,7 +8,8 @@ params:
   mission: ../missions/demo.yaml
   image_size: 640x360
 grid:
-  seed: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 100, 101, 102, 103]
+  # the held-out fields first: a sweep cut short still has its validation set
+  seed: [100, 101, 102, 103, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]
 report:
   group_by: []
   metrics: [frames, capture_actions, mean_aqr, mean_orbit_aqr, orbits, detection_rate]
