@@ -1,16 +1,12 @@
-# Table III: a detector trained on each AQR split of the same flights' frames, scored on the
-# same held-out fields. First the flights and the splits:
-#   nice aqr-fly sweep sweeps/table3_flights.yaml --out runs/sweeps/table3_flights
-#   python benchmarks/table3_dataset.py runs/sweeps/table3_flights --out runs/table3
-#   nice aqr-fly sweep sweeps/table3_quartiles.yaml --out runs/sweeps/table3_quartiles
-# Small epochs and inputs (CPU, a shared machine): the comparison, not a good detector.
-# Q4, Full, Random: sweeps/table3.yaml (same settings).
+# Table III, the quartiles below Q4, same flights, splits and settings as sweeps/table3.yaml
+# (each 406-407 frames, 26 steps an epoch, 12 epochs):
+#   nice -n 19 aqr-fly sweep sweeps/table3_quartiles.yaml --out runs/sweeps/table3_quartiles
 name: table3_quartiles
 kind: detector-train
 params:
-  epochs: 4
-  imgsz: 128
-  batch: 4       # the trainer warms up over 100 steps: small batches give the steps
+  imgsz: 256
+  batch: 16
+  epochs: 12
 grid:
   seed: [0, 1, 2]
   split:
