@@ -27,6 +27,9 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
   AUTO.MISSION (or MISSION_START) flies NAV_TAKEOFF, NAV_WAYPOINT, DO_CHANGE_SPEED,
   NAV_RETURN_TO_LAUNCH and NAV_LAND items, reporting MISSION_CURRENT and
   MISSION_ITEM_REACHED; any other flight command or a failsafe leaves the mission.
+- Offboard (PX4's OFFBOARD mode, velocity control): SET_POSITION_TARGET_LOCAL_NED
+  velocity setpoints (NED, yaw); DO_SET_MODE OFFBOARD is accepted only while they
+  stream and the drone flies; setpoints silent for COM_OF_LOSS_T wall seconds: hold.
 - Parameters: PARAM_REQUEST_LIST / READ / SET (``mavlink_params``), PX4's ranges held.
 - PX4's failsafes: link loss (NAV_DLL_ACT after COM_DL_LOSS_T without a GCS
   heartbeat), low battery (COM_LOW_BAT_ACT), geofence (GF_ACTION), each after
@@ -299,6 +302,8 @@ class AutopilotEndpoint:
         self.mode_log: list[tuple[float, str]] = []  # (sim s, mode) at every mode change
         self.bad_messages = 0  # datagrams or messages refused as unusable
         self.mission = MissionStore()
+        # the last offboard velocity setpoint: (ENU m/s, yaw deg or None, wall s received)
+        self.offboard_setpoint: tuple[tuple[float, float, float], float | None, float] | None = None
         self._apply_params()
 
     # ----------------------------------------------------------------- fault switches
@@ -672,6 +677,8 @@ class AutopilotEndpoint:
             )
         elif kind in MISSION_MESSAGES:
             self._mission_message(kind, msg)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._offboard_setpoint(msg, now_wall)
         elif kind == "PARAM_REQUEST_LIST":
             for i in range(len(self.params.names)):
                 self._send_param(i)
@@ -833,7 +840,12 @@ class AutopilotEndpoint:
             v.takeoff(self.params["MIS_TAKEOFF_ALT"])
             return M.MAV_RESULT_ACCEPTED
         if mode == "OFFBOARD":
-            raise CommandDenied("Offboard denied: no setpoint stream")
+            sp = self.offboard_setpoint
+            if sp is None or time.monotonic() - sp[2] > self.params["COM_OF_LOSS_T"]:
+                raise CommandDenied("Offboard denied: no setpoint stream")
+            v.offboard(sp[0], sp[1])
+            self.failsafe = None
+            return M.MAV_RESULT_ACCEPTED
         if mode == "MISSION":
             return self._start_mission()
         return M.MAV_RESULT_UNSUPPORTED
@@ -868,6 +880,33 @@ class AutopilotEndpoint:
         v.goto(east, north, up, yaw, speed_m_s=speed)
         self.failsafe = None
         return M.MAV_RESULT_ACCEPTED
+
+    def _offboard_setpoint(self, msg, now_wall: float) -> None:
+        """A velocity setpoint (NED, as MAVSDK's offboard plugin sends): kept, and flown
+        at once in OFFBOARD. Position and acceleration setpoints are not modelled."""
+        vel_ignored = msg.type_mask & (
+            M.POSITION_TARGET_TYPEMASK_VX_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_VY_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+        )
+        values = (msg.vx, msg.vy, msg.vz)
+        if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED or vel_ignored:
+            return
+        if not all(math.isfinite(x) for x in values):
+            return
+        yaw_ignored = msg.type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+        yaw = None if yaw_ignored or not math.isfinite(msg.yaw) else math.degrees(msg.yaw) % 360
+        enu = (float(msg.vy), float(msg.vx), -float(msg.vz))
+        self.offboard_setpoint = (enu, yaw, now_wall)
+        if self.vehicle.mode == "OFFBOARD":
+            self.vehicle.offboard(enu, yaw)
+
+    def _offboard_loss(self, now_wall: float) -> None:
+        """PX4's offboard loss: setpoints silent for COM_OF_LOSS_T: hold (no RC to fall to)."""
+        sp, v = self.offboard_setpoint, self.vehicle
+        if v.mode == "OFFBOARD" and (sp is None or now_wall - sp[2] > self.params["COM_OF_LOSS_T"]):
+            v.hold()
+            self.statustext("Offboard loss: holding", M.MAV_SEVERITY_CRITICAL)
 
     # ----------------------------------------------------------------- mission protocol
     def _mission_message(self, kind: str, msg) -> None:
@@ -1096,6 +1135,7 @@ class AutopilotEndpoint:
     def update(self, now_wall: float) -> None:
         """Run failsafes and send what is due (called by the server thread)."""
         self._update_failsafes(now_wall)
+        self._offboard_loss(now_wall)
         self._fly_mission(now_wall)
         if not self.mode_log or self.mode_log[-1][1] != self.vehicle.mode:
             self.mode_log.append((self.world.clock.now(), self.vehicle.mode))

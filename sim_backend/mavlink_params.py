@@ -46,6 +46,9 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
         "COM_FAIL_ACT_T", REAL32, 5.0, "hold this long before a failsafe action, s", 0.0, 25.0
     ),
     ParamSpec(
+        "COM_OF_LOSS_T", REAL32, 1.0, "offboard setpoints silent this long: lost, s", 0.0, 60.0
+    ),
+    ParamSpec(
         "COM_LOW_BAT_ACT", INT32, 3, "battery action: 0 warn, 2 land, 3 return then land", 0, 3
     ),
     ParamSpec("BAT_LOW_THR", REAL32, 0.15, "low battery level, fraction", 0.12, 0.5),

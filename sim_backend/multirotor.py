@@ -14,7 +14,9 @@ real PX4 velocity loop behaves). Vertical: ``v_sp,z = sat(k_pz (z_sp - z), -v_do
 v_up)`` and a P velocity loop; no vertical wind.
 
 Modes carry PX4's names: ``HOLD`` (also the mode of a goto, as PX4's DO_REPOSITION
-is a loiter at the new point), ``TAKEOFF``, ``LAND``, ``RTL``; the autopilot navigates
+is a loiter at the new point), ``TAKEOFF``, ``LAND``, ``RTL`` and ``OFFBOARD`` (a
+velocity setpoint from outside replaces the position loop's, still changing at most at
+``MPC_ACC_HOR_MAX``, as PX4 tracks offboard velocity setpoints); the autopilot navigates
 on its true state (an ideal onboard EKF), while the GPS it carries reports fixes
 with noise, bias and glitches to whoever listens.
 """
@@ -107,6 +109,7 @@ class Multirotor:
         self.last_gps: GpsSample | None = None
         self._integral = [0.0, 0.0]
         self._v_sp = [0.0, 0.0]
+        self.offboard_velocity = (0.0, 0.0, 0.0)  # ENU m/s, flown in OFFBOARD
         self._landed_for_s = 0.0
         self._rtl_phase = ""
         self._last_gcs_s = 0.0
@@ -155,6 +158,14 @@ class Multirotor:
         self.target_yaw_deg = None if yaw_deg is None or math.isnan(yaw_deg) else float(yaw_deg)
         limit = self.limits.max_speed_m_s if speed_m_s is None else speed_m_s
         self.speed_limit_m_s = min(max(limit, 0.1), self.limits.max_speed_m_s)
+
+    def offboard(self, velocity_enu: tuple[float, float, float], yaw_deg: float | None) -> None:
+        """Fly ``velocity_enu`` (m/s) until another command: PX4's OFFBOARD velocity control."""
+        if not self.armed or self.on_ground:
+            raise CommandDenied("offboard: not flying")
+        self.mode = "OFFBOARD"
+        self.offboard_velocity = tuple(float(v) for v in velocity_enu)
+        self.target_yaw_deg = None if yaw_deg is None or math.isnan(yaw_deg) else float(yaw_deg)
 
     def hold(self) -> None:
         if not self.armed or self.on_ground:
@@ -261,6 +272,8 @@ class Multirotor:
             dist = math.hypot(dx, dy)
             vmax = min(self.speed_limit_m_s, math.sqrt(2.0 * 0.5 * lim.accel_m_s2 * dist) + 0.05)
             wx, wy = _sat(lim.k_p * dx, lim.k_p * dy, vmax)
+            if self.mode == "OFFBOARD":
+                wx, wy = _sat(*self.offboard_velocity[:2], lim.max_speed_m_s)
             sx, sy = _sat(wx - self._v_sp[0], wy - self._v_sp[1], lim.accel_m_s2 * dt_s)
             self._v_sp = [self._v_sp[0] + sx, self._v_sp[1] + sy]
             vsx, vsy = self._v_sp
@@ -289,10 +302,12 @@ class Multirotor:
             if self.mode == "LAND" or self._rtl_phase == "land":
                 vz_sp = -lim.land_m_s if self.pos[2] - self.home[2] > 0.5 else -0.5 * lim.land_m_s
             else:
-                vz_sp = max(
-                    -lim.descend_m_s,
-                    min(lim.climb_m_s, lim.k_pz * (self.target[2] - self.pos[2])),
+                want_z = (
+                    self.offboard_velocity[2]
+                    if self.mode == "OFFBOARD"
+                    else lim.k_pz * (self.target[2] - self.pos[2])
                 )
+                vz_sp = max(-lim.descend_m_s, min(lim.climb_m_s, want_z))
             az = max(-lim.accel_z_m_s2, min(lim.accel_z_m_s2, lim.k_vz * (vz_sp - self.vel[2])))
         else:
             ax = ay = az = 0.0

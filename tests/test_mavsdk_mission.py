@@ -59,10 +59,15 @@ def test_both_drones_flew_through_mavsdk_and_landed_at_home_inside_the_fence(mav
     assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
     for name, drone in fleet.world.vehicles.items():
         assert horizontal(drone.true_enu(), drone.home) < 1.0, name
-    # every command went over MAVLink and was acknowledged
+    # every command went over MAVLink and was acknowledged; the scout flew its route as
+    # OFFBOARD velocity setpoints (scout.flight: velocity), the capture drone repositions
     for endpoint in fleet.server.endpoints:
-        assert endpoint.sent_counts["COMMAND_ACK"] > 10
+        assert endpoint.sent_counts["COMMAND_ACK"] > 5
         assert "TAKEOFF" in [mode for _, mode in endpoint.mode_log]
+    modes = {e.sysid: [mode for _, mode in e.mode_log] for e in fleet.server.endpoints}
+    scout_id = fleet.vehicles["scout"].sysid
+    assert "OFFBOARD" in modes[scout_id]
+    assert all("OFFBOARD" not in m for sysid, m in modes.items() if sysid != scout_id)
 
 
 def test_route_detections_frames_and_labels_as_in_process(mavlink_run):

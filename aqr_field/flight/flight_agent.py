@@ -13,7 +13,7 @@ import asyncio
 import collections
 import math
 import statistics
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
@@ -32,6 +32,7 @@ from aqr_field.flight.journal import Journal, TelemetryCsv
 from aqr_field.mission import Mission
 from aqr_field.perception.pose_history import PoseHistory
 from aqr_field.planning.energy import FlightModel
+from aqr_field.planning.path_follow import PathFollower
 from aqr_field.vehicles.base import (
     BatteryState,
     GpsInfo,
@@ -505,6 +506,68 @@ class FlightAgent:
                 )
                 self._fault("arrival_timeout")
                 return False
+
+    async def follow_path(
+        self, points: list[tuple[float, float]], alt_rel_m: float, speed_m_s: float
+    ) -> AsyncIterator[int]:
+        """Fly ``points`` (ENU; the first is where the vehicle is) as velocity setpoints
+        (``planning.path_follow``), stopping at the last; yields each vertex index as it is
+        passed. The vehicle holds at the end. Bounded as ``fly_to``: a path not done in
+        2.5 x its cruise time + 20 s ends (journalled ``arrival_timeout``) with the vertices
+        left unyielded; so does the autopilot leaving velocity control for a hold (PX4's
+        offboard-loss failsafe). An RTL or LAND the autopilot chose is waited out here
+        (the agent's monitor follows it and cancels the mission task)."""
+        for e, n in points[1:]:
+            if not self.fence.contains_enu(e, n, alt_rel_m):
+                raise VehicleError(
+                    f"{self.name}: refusing a path outside the geofence "
+                    f"({e:.1f}, {n:.1f}, {alt_rel_m:.1f} m)"
+                )
+        follower = PathFollower(points, speed_m_s, alt_rel_m, self.mission.speeds.climb_m_s)
+        timeout = follower.total_m / speed_m_s * 2.5 + 20.0
+        hold_limit = self.link_hold_limit_s()
+        c = follower.command(*self.position, self.alt_rel_m)
+        await self.command(
+            "offboard", lambda: self.vehicle.start_velocity(c.east_m_s, c.north_m_s, c.up_m_s)
+        )
+        t0, outage, yielded, entered = self.clock.now(), 0.0, 1, False
+        try:
+            while True:
+                await self.clock.sleep(0.1)
+                now = self.clock.now()
+                if self._link_lost:
+                    outage += 0.1
+                    if outage > hold_limit:
+                        raise FlightStuck(
+                            f"{self.name}: link lost for {outage:.0f} s on the scout's path "
+                            "and no failsafe ended it; aborting"
+                        )
+                    continue
+                mode = self.state.flight_mode if self.state is not None else ""
+                entered = entered or mode == "OFFBOARD"
+                # an RTL or LAND of the autopilot's own: the monitor follows it
+                own_failsafe = entered and mode in AUTOPILOT_FAILSAFE_MODES
+                left = entered and mode != "OFFBOARD" and not own_failsafe
+                if left or now - t0 - outage > timeout:
+                    self.journal.write("arrival_timeout", vehicle=self.name, mode=mode,
+                                       target=[*points[-1], alt_rel_m], path=True, time_s=now)
+                    self._fault("arrival_timeout")
+                    return
+                if own_failsafe:
+                    continue
+                c = follower.command(*self.position, self.alt_rel_m)
+                while yielded < c.passed:
+                    yield yielded
+                    yielded += 1
+                if c.done:
+                    return
+                await self.command(
+                    "velocity",
+                    lambda c=c: self.vehicle.set_velocity(c.east_m_s, c.north_m_s, c.up_m_s),
+                )
+        finally:
+            if self.failsafe is None:  # a failsafe's own commands own the vehicle now
+                await self.command("hold", self.vehicle.stop_velocity)
 
     async def takeoff(self, alt_rel_m: float) -> None:
         self.phase = "takeoff"

@@ -17,6 +17,7 @@ stopping; INSPECT hovers. What the scout senses with (``scout.detector``):
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 
 import numpy as np
@@ -142,43 +143,83 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
         cam = mission.scout.camera
         await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(cam.pitch_deg))
         sensing_task = asyncio.create_task(_looking(agent, ctx), name=f"{agent.name}-camera")
+    velocity = mission.scout.flight == "velocity" and agent.vehicle.has_velocity_control
+    if mission.scout.flight == "velocity" and not velocity:
+        journal.write("scout_flight", vehicle=agent.name, flight="reposition",
+                      detail="this backend takes no velocity setpoints: each cell a reposition")
+    speed = mission.speeds.cruise_m_s
+
+    def stops(i: int) -> bool:
+        # the scout stops where it inspects next; elsewhere it passes through at speed
+        return _is_inspect(route[i]) or (i + 1 < len(route) and _is_inspect(route[i + 1]))
+
+    def record(i: int) -> None:
+        step = route[i]
+        cell = (int(step.col), int(step.row))
+        coord.scout_visited(cell)
+        journal.write(
+            "scout_step",
+            vehicle=agent.name,
+            index=i,
+            planned=list(cell),
+            action=step.action,
+            cell=agent.cell,
+            enu=list(agent.position),
+            time_s=agent.clock.now(),
+        )
+
+    async def reposition(cell: tuple[int, int], stop: bool) -> None:
+        e, n = g.cell_center_enu(*cell)
+        await agent.fly_to(float(e), float(n), alt, tol_m=tol, stop=False, speed_m_s=speed,
+                           aim_beyond_m=0.0 if stop else lead)
+
     try:
         prev = None
-        for i, step in enumerate(route):
-            if i < ctx.resume.scout_steps_done:
-                continue
+        i = ctx.resume.scout_steps_done
+        while i < len(route):
+            step = route[i]
             cell = (int(step.col), int(step.row))
-            inspect = _is_inspect(step)
-            # the scout stops where it inspects next; elsewhere it passes through at speed
-            stops = inspect or (i + 1 < len(route) and _is_inspect(route[i + 1]))
+            if velocity and cell != prev:
+                # the moves up to the next stop, flown as one path through the cell centres
+                j = i
+                while j + 1 < len(route) and not stops(j):
+                    j += 1
+                points = [agent.position]
+                vertex_steps: list[list[int]] = []
+                for k in range(i, j + 1):
+                    c = (int(route[k].col), int(route[k].row))
+                    if k == i or c != (int(route[k - 1].col), int(route[k - 1].row)):
+                        e, n = g.cell_center_enu(*c)
+                        points.append((float(e), float(n)))
+                        vertex_steps.append([])
+                    vertex_steps[-1].append(k)
+                flown = 0
+                async with contextlib.aclosing(agent.follow_path(points, alt, speed)) as path:
+                    async for vertex in path:
+                        for k in vertex_steps[vertex - 1]:
+                            record(k)
+                        flown = vertex
+                        if sensing_task is None:
+                            sensing_task = asyncio.create_task(sensing(),
+                                                               name=f"{agent.name}-sensor")
+                for steps in vertex_steps[flown:]:  # the path ended early: the rest, reposition
+                    c = (int(route[steps[0]].col), int(route[steps[0]].row))
+                    await reposition(c, stops(steps[-1]))
+                    for k in steps:
+                        record(k)
+                prev = (int(route[j].col), int(route[j].row))
+                i = j + 1
+                continue
             if cell != prev:
-                e, n = g.cell_center_enu(*cell)
-                await agent.fly_to(
-                    float(e),
-                    float(n),
-                    alt,
-                    tol_m=tol,
-                    stop=False,
-                    speed_m_s=mission.speeds.cruise_m_s,
-                    aim_beyond_m=0.0 if stops else lead,
-                )
+                await reposition(cell, stops(i))
             if sensing_task is None:
                 sensing_task = asyncio.create_task(sensing(), name=f"{agent.name}-sensor")
             prev = cell
-            if inspect:
+            if _is_inspect(step):
                 await agent.clock.sleep(INSPECT_HOVER_S)
                 sense(INSPECT_RADIUS_M)
-            coord.scout_visited(cell)
-            journal.write(
-                "scout_step",
-                vehicle=agent.name,
-                index=i,
-                planned=list(cell),
-                action=step.action,
-                cell=agent.cell,
-                enu=list(agent.position),
-                time_s=agent.clock.now(),
-            )
+            record(i)
+            i += 1
     finally:
         if sensing_task is not None:
             sensing_task.cancel()

@@ -192,6 +192,22 @@ class Vehicle(abc.ABC):
         """
         return None
 
+    # whether start_velocity / set_velocity / stop_velocity reach the autopilot (PX4 OFFBOARD)
+    has_velocity_control = False
+
+    async def start_velocity(self, east_m_s: float, north_m_s: float, up_m_s: float) -> None:
+        """Enter velocity control (PX4 OFFBOARD) flying this ENU velocity, m/s."""
+        raise VehicleError(f"{self.name}: this backend takes no velocity setpoints")
+
+    async def set_velocity(self, east_m_s: float, north_m_s: float, up_m_s: float) -> None:
+        """A new ENU velocity setpoint, m/s, while in velocity control."""
+        raise VehicleError(f"{self.name}: this backend takes no velocity setpoints")
+
+    async def stop_velocity(self) -> None:
+        """Leave velocity control holding where the vehicle is, if it is still in it
+        (never overriding a mode the autopilot or a failsafe has chosen since)."""
+        raise VehicleError(f"{self.name}: this backend takes no velocity setpoints")
+
     has_params = False  # whether get_param / set_param reach an autopilot (PX4 names)
 
     async def get_param(self, name: str, integer: bool) -> float:

@@ -24,11 +24,13 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectio
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.camera import CameraAsync
 from mavsdk.asyncio.plugins.gimbal import GimbalAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.exceptions import MavsdkError
 from mavsdk.plugins import camera, gimbal, telemetry
 from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
+from mavsdk.plugins.offboard import VelocityNedYaw
 from mavsdk.system import System
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
@@ -116,6 +118,7 @@ class MavsdkVehicle(StreamingVehicle):
     """
 
     has_params = True
+    has_velocity_control = True
 
     def __init__(
         self,
@@ -194,6 +197,7 @@ class MavsdkVehicle(StreamingVehicle):
         self.telemetry = TelemetryAsync(system)
         self.gimbal = GimbalAsync(system)
         self.param = ParamAsync(system)
+        self.offboard = OffboardAsync(system)
         t = self.telemetry
         self._spawn("position", t.subscribe_position(), self._on_position)
         self._spawn("velocity", t.subscribe_velocity_ned(), self._on_velocity)
@@ -426,6 +430,29 @@ class MavsdkVehicle(StreamingVehicle):
     async def set_speed(self, ground_speed_m_s: float) -> None:
         """Cruise speed of the following gotos (MAV_CMD_DO_CHANGE_SPEED)."""
         await self._command("set speed", lambda: self.action.set_current_speed(ground_speed_m_s))
+
+    def _velocity_setpoint(self, east_m_s: float, north_m_s: float, up_m_s: float):
+        # the heading held while flying: the last reported (no yawing along the route)
+        yaw = self._yaw_deg if math.isfinite(self._yaw_deg) else 0.0
+        return VelocityNedYaw(north_m_s, east_m_s, -up_m_s, yaw)
+
+    async def start_velocity(self, east_m_s: float, north_m_s: float, up_m_s: float) -> None:
+        """PX4 OFFBOARD velocity control; MAVSDK streams the last setpoint at 20 Hz."""
+        sp = self._velocity_setpoint(east_m_s, north_m_s, up_m_s)
+        await self._command("velocity setpoint", lambda: self.offboard.set_velocity_ned(sp))
+        await self._command("offboard start", lambda: self.offboard.start())
+
+    async def set_velocity(self, east_m_s: float, north_m_s: float, up_m_s: float) -> None:
+        sp = self._velocity_setpoint(east_m_s, north_m_s, up_m_s)
+        await self._command("velocity setpoint", lambda: self.offboard.set_velocity_ned(sp))
+
+    async def stop_velocity(self) -> None:
+        """Hold where the vehicle is (MAVSDK: offboard stop = HOLD), only if still in
+        OFFBOARD: after a failsafe's RTL the stop would turn the return into a hover."""
+        sp = self._velocity_setpoint(0.0, 0.0, 0.0)
+        await self._command("velocity setpoint", lambda: self.offboard.set_velocity_ned(sp))
+        if self._mode == "OFFBOARD":
+            await self._command("offboard stop", lambda: self.offboard.stop())
 
     async def get_param(self, name: str, integer: bool) -> float:
         get = self.param.get_param_int if integer else self.param.get_param_float
