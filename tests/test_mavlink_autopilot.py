@@ -224,3 +224,39 @@ def test_sim_serve_prints_where_mavsdk_connects_and_refuses_bad_flags(capsys):
     assert "--sysid: must be 1-254, got 300" in capsys.readouterr().err
     assert main(["sim", "serve", "--deny", "launch"]) == 2
     assert "--deny: unknown command 'launch'" in capsys.readouterr().err
+
+
+def _velocity_setpoint(gcs, north: float, east: float) -> None:
+    mask = (M.POSITION_TARGET_TYPEMASK_X_IGNORE | M.POSITION_TARGET_TYPEMASK_Y_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_Z_IGNORE | M.POSITION_TARGET_TYPEMASK_AX_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+    gcs.mav.set_position_target_local_ned_send(0, 7, 1, M.MAV_FRAME_LOCAL_NED, mask,
+                                               0, 0, 0, north, east, 0.0, 0, 0, 0, 0.0, 0)
+
+
+def test_offboard_velocity_needs_a_setpoint_stream_flies_it_and_holds_when_it_stops(link):
+    import time
+
+    _, endpoint, gcs = link
+    drone = endpoint.vehicle
+    main, sub = PX4_MODES["OFFBOARD"]
+    assert command(gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert command(gcs, M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
+    recv(gcs, "HEARTBEAT", timeout=15, pred=lambda m: m.custom_mode == px4_custom_mode("HOLD"))
+    # PX4 refuses OFFBOARD until setpoints stream
+    assert command(gcs, M.MAV_CMD_DO_SET_MODE, 1, main, sub) == M.MAV_RESULT_DENIED
+    _velocity_setpoint(gcs, 2.0, 0.0)
+    assert command(gcs, M.MAV_CMD_DO_SET_MODE, 1, main, sub) == M.MAV_RESULT_ACCEPTED
+    start = drone.true_enu()
+    deadline = time.monotonic() + 3.0  # 30 sim seconds at 10x
+    while time.monotonic() < deadline and drone.true_enu()[1] - start[1] < 20.0:
+        _velocity_setpoint(gcs, 2.0, 0.0)  # 2 m/s north, streamed as MAVSDK does (20 Hz)
+        time.sleep(0.05)
+    recv(gcs, "HEARTBEAT", pred=lambda m: m.custom_mode == px4_custom_mode("OFFBOARD"))
+    moved = [a - b for a, b in zip(drone.true_enu(), start, strict=True)]
+    assert moved[1] >= 20.0 and abs(moved[0]) < 1.0 and abs(moved[2]) < 0.3
+    assert drone.vel[1] == pytest.approx(2.0, abs=0.3)
+    # the stream stops: after COM_OF_LOSS_T (1 wall second) the drone holds where it is
+    recv(gcs, "HEARTBEAT", timeout=5, pred=lambda m: m.custom_mode == px4_custom_mode("HOLD"))
+    assert "Offboard loss: holding" in endpoint.status_texts

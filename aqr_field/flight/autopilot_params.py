@@ -9,18 +9,26 @@ action) and ``COM_LOW_BAT_ACT = 0`` (warn only), ``RTL_RETURN_ALT = 60`` m (abov
 most fences). Under ``--backend sitl`` PX4's battery simulation is also set to drain
 over the mission's capacity (``SIM_BAT_DRAIN``) down to empty (``SIM_BAT_MIN_PCT``),
 so a rehearsal meets the low-battery failsafe where the flight would.
+
+A read or set that goes unanswered (MAVSDK's param plugin times out now and then on a
+loaded link) is tried ``PARAM_TRIES`` times, ``PARAM_RETRY_S`` apart, before preflight
+fails with one line naming the parameter; a refusal is not retried.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
-from aqr_field.errors import VehicleError
+from aqr_field.errors import CommandTimeout, VehicleError
 
 __all__ = ["AutopilotParam", "apply_params", "failsafe_params", "sitl_battery_params"]
 
+PARAM_TRIES = 3
+PARAM_RETRY_S = 1.0  # wall seconds between tries
 MIN_LINK_LOSS_T_S = 3  # PX4 counts GCS heartbeats (1 Hz): fewer than three is a hair trigger
 
 
@@ -68,6 +76,19 @@ def _same(param: AutopilotParam, value: float) -> bool:
     return math.isclose(value, param.value, rel_tol=1e-4, abs_tol=1e-3)
 
 
+async def _patiently(what: str, vehicle: Any, call: Callable[[], Awaitable[Any]]) -> Any:
+    """``call()``, tried again after a timeout; ``VehicleError`` naming ``what`` at the end."""
+    for attempt in range(1, PARAM_TRIES + 1):
+        try:
+            return await call()
+        except CommandTimeout as err:
+            if attempt == PARAM_TRIES:
+                raise VehicleError(
+                    f"{vehicle.name}: {what}: no answer in {PARAM_TRIES} tries ({err})"
+                ) from None
+            await asyncio.sleep(PARAM_RETRY_S)
+
+
 async def apply_params(vehicle: Any, params: list[AutopilotParam], set_them: bool) -> list[dict]:
     """Read each of ``params`` on ``vehicle``; set those that differ when ``set_them``.
 
@@ -76,11 +97,16 @@ async def apply_params(vehicle: Any, params: list[AutopilotParam], set_them: boo
     """
     records, wrong = [], []
     for p in params:
-        was = await vehicle.get_param(p.name, p.integer)
+        def read(p: AutopilotParam = p) -> Awaitable[float]:
+            return vehicle.get_param(p.name, p.integer)
+
+        was = await _patiently(f"reading PX4 parameter {p.name}", vehicle, read)
         now, changed = was, False
         if not _same(p, was) and set_them:
-            await vehicle.set_param(p.name, p.value, p.integer)
-            now, changed = await vehicle.get_param(p.name, p.integer), True
+            await _patiently(f"setting PX4 parameter {p.name} to {p.value:g}", vehicle,
+                             lambda p=p: vehicle.set_param(p.name, p.value, p.integer))
+            now = await _patiently(f"reading PX4 parameter {p.name}", vehicle, read)
+            changed = True
         records.append(
             {"name": p.name, "was": was, "now": now, "want": p.value, "set": changed,
              "meaning": p.meaning}

@@ -9,7 +9,8 @@ is flown instead as velocity setpoints computed here, ten a second:
 - direction: towards a carrot ``LOOKAHEAD_M`` further along the path (pure pursuit),
   which rounds each corner off inside the cells;
 - speed: the cruise speed, limited so that the vehicle can brake at ``BRAKE_M_S2`` to
-  each corner's speed before it and to a stop at the path's end. A pure-pursuit turn
+  each corner's speed by half a lookahead before it (the turn has begun) and to a stop
+  at the path's end. A pure-pursuit turn
   through deflection ``theta`` has curvature about ``2 sin(theta / 2) / L``, so its
   speed is held to ``sqrt(TURN_M_S2 * L / (2 sin(theta / 2)))``.
 
@@ -154,6 +155,8 @@ class PathFollower:
                 continue
             if ahead > (v * v) / (2 * BRAKE_M_S2) + LOOKAHEAD_M:
                 break
+            # the turn begins as the carrot rounds the corner: be at its speed half-way in
+            ahead = max(ahead - LOOKAHEAD_M / 2.0, 0.0)
             v = min(v, math.sqrt(self.corner_m_s[k] ** 2 + 2.0 * BRAKE_M_S2 * ahead))
         lead = self.s + LOOKAHEAD_M
         for k in range(self._seg + 1, len(self.points)):
