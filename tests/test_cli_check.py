@@ -296,8 +296,11 @@ def test_both_role_vehicle_carries_both_flights(capsys):
     assert main(["check", str(MISSIONS / "px4_sitl.yaml"), "--json"]) == 0
     est = json.loads(capsys.readouterr().out)["estimate"]
     (px4,) = est["vehicles"]
-    assert px4["time_s"] == pytest.approx(est["scout"]["time_s"] + est["capture"]["time_s"],
-                                          abs=0.2)
+    # it flies on from the route's end to the capture: the scout's own return is not flown
+    scout = est["scout"]
+    assert scout["return_s"] > 15 / 0.7  # at least the landing from the scout altitude
+    assert px4["time_s"] == pytest.approx(
+        scout["time_s"] - scout["return_s"] + est["capture"]["time_s"], abs=0.3)
 
 
 def test_a_flight_that_cannot_keep_its_reserve_fails_the_check(tmp_path, capsys):

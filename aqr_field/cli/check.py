@@ -214,7 +214,11 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
     scout = model.takeoff(alt.scout_m) + model.leg(math.dist((0.0, 0.0), pts[0]), sp.cruise_m_s)
     for a, b in zip(pts, pts[1:], strict=False):
         scout += model.leg(math.dist(a, b), sp.cruise_m_s, stop=False)
-    scout += model.hover(hold_s) + model.return_home(math.dist(pts[-1], (0.0, 0.0)), rtl, rtl)
+    scout += model.hover(hold_s)
+    # a 'both' vehicle goes on to capture from the route's end: no return in between
+    scout_return = model.return_home(math.dist(pts[-1], (0.0, 0.0)), rtl, rtl)
+    scout_on = scout
+    scout += scout_return
 
     centre = grid.field_to_enu(grid.width_m / 2, grid.length_m / 2)
     to_centre = math.dist((0.0, 0.0), (float(centre[0]), float(centre[1])))
@@ -245,13 +249,17 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
     usable = 1.0 - mission.battery.reserve_frac
     vehicles = []
     for v in mission.vehicles:
-        c = (scout if v.flies_scout else Cost()) + (capture if v.flies_capture else Cost())
+        if v.flies_scout and v.flies_capture:
+            c = scout_on + capture
+        else:
+            c = (scout if v.flies_scout else Cost()) + (capture if v.flies_capture else Cost())
         vehicles.append({"name": v.name, "role": v.role, "time_s": round(c.time_s, 1),
                          "time_min": round(c.time_s / 60.0, 1), "battery_frac": round(c.frac, 3),
                          "fits_reserve": c.frac <= usable and (fit > 0 or not v.flies_capture)})
     return {
         "is_estimate": True,
         "scout": {"time_s": round(scout.time_s, 1), "battery_frac": round(scout.frac, 3),
+                  "return_s": round(scout_return.time_s, 1),
                   "route_m": route_m, "inspect_hover_s": hold_s},
         "capture": {"time_s": round(capture.time_s, 1), "battery_frac": round(capture.frac, 3),
                     "policy": mission.capture.policy, "steps": mission.capture.steps,

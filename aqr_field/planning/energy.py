@@ -20,11 +20,13 @@ from its own logs: the form stays, the numbers are the airframe's.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 __all__ = [
-    "Cost", "FlightModel", "FRAME_S", "K_AIR", "K_CLIMB", "PASS_S", "RETURN_MARGIN", "STOP_S",
+    "Cost", "FlightModel", "FRAME_S", "K_AIR", "K_CLIMB", "PASS_S", "Px4FlightModel",
+    "RETURN_MARGIN", "STOP_S",
 ]
 
 # set from flown demo journals; see the module docstring
@@ -39,6 +41,11 @@ DESCEND_M_S = 1.5  # PX4 MPC_Z_VEL_MAX_DN
 LAND_M_S = 0.7  # PX4 MPC_LAND_SPEED
 GROUND_RATE = 0.1  # armed on the ground, in hover drains
 RETURN_MARGIN = 1.3  # the return leg budgeted with headroom: headwind, detours, the landing
+# PX4 SITL's costs where they differ (fitted on its journals; see the module docstring)
+PX4_TAKEOFF_S = 12.1
+PX4_PASS_S = 0.57  # a cell passed, the route flown as velocity setpoints (scout.flight)
+PX4_REPOSITION_PASS_S = 1.35  # a cell passed as a reposition aimed beyond it
+PX4_FRAME_S = 3.84
 
 
 @dataclass(frozen=True)
@@ -69,13 +76,18 @@ class FlightModel:
     def for_mission(cls, mission) -> FlightModel:
         """The model for ``mission``'s battery, speeds and (simulated or expected) wind."""
         w = mission.sim.wind
-        return cls(
+        if cls is FlightModel and any(v.backend == "mavsdk" for v in mission.vehicles):
+            cls = Px4FlightModel  # the vehicles are PX4s: its costs (module docstring)
+        model = cls(
             capacity_s=mission.battery.capacity_min * 60.0,
             climb_m_s=mission.speeds.climb_m_s,
             cruise_m_s=mission.speeds.cruise_m_s,
             wind_m_s=w.mean_m_s,
             gust_m_s=w.gust_sigma_m_s,
         )
+        if isinstance(model, Px4FlightModel) and mission.scout.flight == "reposition":
+            model = dataclasses.replace(model, pass_s=PX4_REPOSITION_PASS_S)
+        return model
 
     # ---------------------------------------------------------------- rates
     def rate(self, ground_speed_m_s: float = 0.0, up_m_s: float = 0.0) -> float:
@@ -139,3 +151,21 @@ class FlightModel:
     def orbit(self, waypoints: list[tuple[float, float, float]], speed_m_s: float) -> Cost:
         """An orbit's legs between its frame waypoints and one frame at each."""
         return self.waypoints(waypoints, speed_m_s) + self.frame() * len(waypoints)
+
+
+@dataclass(frozen=True)
+class Px4FlightModel(FlightModel):
+    """``FlightModel`` with PX4's fitted costs: take-off, a cell passed, a frame."""
+
+    pass_s: float = PX4_PASS_S
+
+    def leg(self, distance_m: float, speed_m_s: float, stop: bool = True) -> Cost:
+        return super().leg(distance_m, speed_m_s, stop) + (
+            Cost() if stop else self.hover(self.pass_s - PASS_S)
+        )
+
+    def frame(self) -> Cost:
+        return super().frame() + self.hover(PX4_FRAME_S - FRAME_S)
+
+    def takeoff(self, alt_m: float) -> Cost:
+        return super().takeoff(alt_m) + self.hover(PX4_TAKEOFF_S - TAKEOFF_S)
