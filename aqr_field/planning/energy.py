@@ -42,9 +42,9 @@ LAND_M_S = 0.7  # PX4 MPC_LAND_SPEED
 GROUND_RATE = 0.1  # armed on the ground, in hover drains
 RETURN_MARGIN = 1.3  # the return leg budgeted with headroom: headwind, detours, the landing
 # PX4 SITL's costs where they differ (fitted on its journals; see the module docstring)
-PX4_TAKEOFF_S = 12.1
-PX4_PASS_S = 0.57  # a cell passed, the route flown as velocity setpoints (scout.flight)
-PX4_REPOSITION_PASS_S = 1.35  # a cell passed as a reposition aimed beyond it
+PX4_TAKEOFF_S = 10.7
+PX4_PASS_S = 0.53  # a cell passed, the route flown as velocity setpoints (scout.flight)
+PX4_REPOSITION_PASS_S = 0.95  # a cell passed as a reposition aimed beyond it
 PX4_FRAME_S = 3.84
 
 
