@@ -265,6 +265,10 @@ class SafetySpec(_Section):
     # the autopilot's own failsafe parameters (NAV_DLL_ACT, GF_ACTION, ...): ``set`` them
     # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
     autopilot_failsafes: Literal["set", "check"] = "set"
+    # upload: the mission's fence goes to the autopilot at preflight as an inclusion
+    # polygon (MAVSDK geofence plugin), so PX4 keeps it (GF_ACTION) with the link lost;
+    # a refused upload is said and journalled, aqr-fly's own fence holds either way
+    autopilot_fence: Literal["upload", "off"] = "upload"
 
 
 # ---------------------------------------------------------------------------- vehicles

@@ -30,6 +30,9 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
 - Offboard (PX4's OFFBOARD mode, velocity control): SET_POSITION_TARGET_LOCAL_NED
   velocity setpoints (NED, yaw); DO_SET_MODE OFFBOARD is accepted only while they
   stream and the drone flies; setpoints silent for COM_OF_LOSS_T wall seconds: hold.
+- Geofence (the mission protocol's fence type, as MAVSDK's geofence plugin uploads it):
+  inclusion polygons (NAV_FENCE_POLYGON_VERTEX_INCLUSION); leaving every one of them
+  is a breach, acted on by GF_ACTION as PX4 does.
 - Parameters: PARAM_REQUEST_LIST / READ / SET (``mavlink_params``), PX4's ranges held.
 - PX4's failsafes: link loss (NAV_DLL_ACT after COM_DL_LOSS_T without a GCS
   heartbeat), low battery (COM_LOW_BAT_ACT), geofence (GF_ACTION), each after
@@ -54,6 +57,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import shapely
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_backend import mavlink_params
@@ -302,6 +306,7 @@ class AutopilotEndpoint:
         self.mode_log: list[tuple[float, str]] = []  # (sim s, mode) at every mode change
         self.bad_messages = 0  # datagrams or messages refused as unusable
         self.mission = MissionStore()
+        self.fence_polygons: list[shapely.Polygon] = []  # uploaded inclusion fences, sim ENU
         # the last offboard velocity setpoint: (ENU m/s, yaw deg or None, wall s received)
         self.offboard_setpoint: tuple[tuple[float, float, float], float | None, float] | None = None
         self._apply_params()
@@ -348,6 +353,12 @@ class AutopilotEndpoint:
         self.server.call_soon(
             lambda: self.vehicle.gps.add_glitch(self.world.clock.now(), duration_s, offset)
         )
+
+    def replace_fence(self, polygon: list[tuple[float, float]]) -> None:
+        """The autopilot's inclusion fence becomes ``polygon`` ([(lat, lon), ...] deg), as
+        a second ground station uploading a smaller one would make it."""
+        shape = shapely.Polygon([self.world.to_enu(lat, lon)[:2] for lat, lon in polygon])
+        self.server.call_soon(lambda: setattr(self, "fence_polygons", [shape]))
 
     def battery_drop(self, percent: float) -> None:
         """The battery falls to ``percent`` % at once."""
@@ -936,6 +947,8 @@ class AutopilotEndpoint:
                 self.send(self.mav.mission_request_int_encode(*peer, len(got), kind_of))
                 return
             store.items[kind_of], store.upload = got, None
+            if kind_of == M.MAV_MISSION_TYPE_FENCE:
+                self._load_fence(got)
             if kind_of == 0:
                 store.current, store.started, store.active = 0, -1, False
             self.send(self.mav.mission_ack_encode(*peer, M.MAV_MISSION_ACCEPTED, kind_of))
@@ -943,6 +956,8 @@ class AutopilotEndpoint:
             types = (0, 1, 2) if kind_of == M.MAV_MISSION_TYPE_ALL else (kind_of,)
             for t in types:
                 store.items[t] = []
+            if M.MAV_MISSION_TYPE_FENCE in types:
+                self.fence_polygons = []
             if 0 in types:
                 store.current, store.started, store.active = 0, -1, False
             self.send(self.mav.mission_ack_encode(*peer, M.MAV_MISSION_ACCEPTED, kind_of))
@@ -963,6 +978,18 @@ class AutopilotEndpoint:
                         it.x, it.y, it.z, kind_of,
                     )
                 )
+
+    def _load_fence(self, items: list) -> None:
+        """Uploaded fence items -> inclusion polygons (param1 = the polygon's vertex count)."""
+        polygons, vertices = [], []
+        for it in items:
+            if it.command != M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION:
+                continue
+            vertices.append(self.world.to_enu(it.x * 1e-7, it.y * 1e-7, self.world.origin[2])[:2])
+            if len(vertices) >= max(int(it.param1), 3):
+                polygons.append(shapely.Polygon(vertices))
+                vertices = []
+        self.fence_polygons = polygons
 
     def _send_mission_current(self) -> None:
         store = self.mission
@@ -1114,7 +1141,10 @@ class AutopilotEndpoint:
         # geofence around home
         dh = math.hypot(v.pos[0] - v.home[0], v.pos[1] - v.home[1])
         dv = v.pos[2] - v.home[2]
-        breach = (p["GF_MAX_HOR_DIST"] > 0 and dh > p["GF_MAX_HOR_DIST"]) or (
+        outside_fence = bool(self.fence_polygons) and not any(
+            poly.covers(shapely.Point(v.pos[0], v.pos[1])) for poly in self.fence_polygons
+        )
+        breach = outside_fence or (p["GF_MAX_HOR_DIST"] > 0 and dh > p["GF_MAX_HOR_DIST"]) or (
             p["GF_MAX_VER_DIST"] > 0 and dv > p["GF_MAX_VER_DIST"]
         )
         if flying and breach and not self.fence_breached:

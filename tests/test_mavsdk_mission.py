@@ -230,3 +230,52 @@ def test_rehearse_cli_flies_mavlink_sim_with_a_fault_and_a_speed(tmp_path, capsy
     lost = [e for e in events if e["ev"] == "link_lost"]
     assert [e["vehicle"] for e in lost] == ["capture"]
     assert [e for e in events if e["ev"] == "link_restored"]
+
+
+def test_the_mission_fence_is_uploaded_to_each_autopilot_at_preflight(mavlink_run):
+    _, fleet, executor, run_dir, _ = mavlink_run
+    events = read_journal(run_dir / "journal.jsonl")
+    uploads = {e["vehicle"]: e for e in events if e["ev"] == "autopilot_fence"}
+    assert {name: e["uploaded"] for name, e in uploads.items()} == {"scout": True,
+                                                                     "capture": True}
+    order = [e["ev"] for e in events]
+    assert order.index("autopilot_fence") < order.index("armed")
+    fence = executor.mission.geofence_area().shape
+    for endpoint in fleet.server.endpoints:
+        (polygon,) = endpoint.fence_polygons
+        # the same polygon, through lat/lon and back into the sim's metres
+        assert polygon.symmetric_difference(fence).area < 1e-3 * fence.area
+
+
+def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp_path):
+    def shrink_scout_fence(fleet, mission):
+        endpoint, world = fleet.server.endpoints[0], fleet.world
+        assert endpoint.vehicle.name == "scout"
+        grid = mission.grid_map()
+        # a 4 m square at the field's far corner: the scout, on its route, is outside it
+        corner = [(grid.width_m - dx, grid.length_m - dy) for dx, dy in
+                  ((0, 0), (4, 0), (4, 4), (0, 4))]
+        square = [grid.enu_to_geodetic(e, n, 0.0)[:2] for e, n in corner]
+
+        def once_on_route():
+            if endpoint.vehicle.in_air and endpoint.vehicle.pos[2] > 8.0:
+                endpoint.replace_fence([(float(a), float(b)) for a, b in square])
+            else:
+                world.schedule(world.clock.now() + 0.5, once_on_route)
+
+        fleet.server.at_sim_time(0.0, once_on_route)
+
+    summary, fleet, executor, run_dir = fly_mavlink(
+        tmp_path, shrink_scout_fence, scout_steps=10, capture_steps=1
+    )
+    assert isinstance(summary, dict), summary
+    scout = fleet.world.vehicles["scout"]
+    assert scout.on_ground and not scout.armed
+    assert horizontal(scout.true_enu(), scout.home) < 1.0  # returned home and landed there
+    # PX4's GF_ACTION (set to return at preflight), after COM_FAIL_ACT_T's hold
+    failsafe = fleet.server.endpoints[0].failsafe
+    assert (failsafe.reason, failsafe.action, failsafe.done) == ("geofence breached", "RTL", True)
+    events = read_journal(run_dir / "journal.jsonl")
+    followed = [e for e in events if e["ev"] == "failsafe" and e["vehicle"] == "scout"]
+    assert followed and followed[0]["failsafe"] == "autopilot_failsafe"  # followed, not fought
+    assert summary["vehicles"]["scout"]["landed"]

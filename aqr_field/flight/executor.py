@@ -27,7 +27,7 @@ import numpy as np
 
 from aqr_field.dataset.layout import read_index
 from aqr_field.dataset.writer import DatasetWriter
-from aqr_field.errors import ConfigError, MissionError, VehicleError
+from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
 from aqr_field.field.camera import CLASS_NAMES, Camera, class_of_stage
 from aqr_field.field.geo import GridMap
 from aqr_field.flight.autopilot_params import AutopilotParam, apply_params, failsafe_params
@@ -257,6 +257,7 @@ class MissionExecutor:
         await self._identify_and_confirm(grid)
         for agent in self.agents.values():
             await self._autopilot_params(agent)
+            await self._autopilot_fence(agent, grid, fence)
         reserve = self.mission.battery.reserve_frac
         for agent in self.agents.values():
             e, n = agent.home_enu
@@ -312,6 +313,30 @@ class MissionExecutor:
             for r in records
         )
         self.notify(f"{agent.name}: autopilot parameters ({mode}): {shown}")
+    async def _autopilot_fence(self, agent: FlightAgent, grid: GridMap, fence) -> None:
+        """Upload the mission's fence to the autopilot (``safety.autopilot_fence``), which then
+        returns on a breach (GF_ACTION) even with the link lost; journalled either way. A
+        refusal is said in one line and the flight goes on under aqr-fly's own fence."""
+        vehicle = agent.vehicle
+        if not vehicle.has_fence_upload or self.mission.safety.autopilot_fence == "off":
+            return
+        polygon = []
+        for e, n in fence.polygon_enu:
+            lat, lon, _ = grid.enu_to_geodetic(float(e), float(n), 0.0)
+            polygon.append((float(lat), float(lon)))
+        try:
+            await vehicle.upload_fence(polygon)
+        except AqrError as err:
+            self.ctx.journal.write("autopilot_fence", vehicle=agent.name, uploaded=False,
+                                   vertices=len(polygon), error=str(err), time_s=self._now())
+            self.notify(f"{agent.name}: the mission fence was not uploaded to the autopilot "
+                        f"({err}); aqr-fly's own fence holds, the autopilot's does not")
+            return
+        self.ctx.journal.write("autopilot_fence", vehicle=agent.name, uploaded=True,
+                               vertices=len(polygon), time_s=self._now())
+        self.notify(f"{agent.name}: mission fence uploaded to the autopilot "
+                    f"({len(polygon)} vertices, breach: return)")
+
     async def _identify_and_confirm(self, grid: GridMap) -> None:
         """What answered each connection, checked, and (``confirm``) shown before arming.
 

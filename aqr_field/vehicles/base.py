@@ -208,6 +208,12 @@ class Vehicle(abc.ABC):
         (never overriding a mode the autopilot or a failsafe has chosen since)."""
         raise VehicleError(f"{self.name}: this backend takes no velocity setpoints")
 
+    has_fence_upload = False  # whether upload_fence reaches an autopilot's geofence
+
+    async def upload_fence(self, polygon: list[tuple[float, float]]) -> None:
+        """Give the autopilot ``polygon`` ([(lat, lon), ...] deg) as its inclusion fence."""
+        raise VehicleError(f"{self.name}: this backend keeps no autopilot geofence")
+
     has_params = False  # whether get_param / set_param reach an autopilot (PX4 names)
 
     async def get_param(self, name: str, integer: bool) -> float:

@@ -23,12 +23,14 @@ import pymap3d
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.camera import CameraAsync
+from mavsdk.asyncio.plugins.geofence import GeofenceAsync
 from mavsdk.asyncio.plugins.gimbal import GimbalAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.exceptions import MavsdkError
 from mavsdk.plugins import camera, gimbal, telemetry
+from mavsdk.plugins.geofence import FenceType, GeofenceData, Point, Polygon
 from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
 from mavsdk.plugins.offboard import VelocityNedYaw
 from mavsdk.system import System
@@ -119,6 +121,7 @@ class MavsdkVehicle(StreamingVehicle):
 
     has_params = True
     has_velocity_control = True
+    has_fence_upload = True
 
     def __init__(
         self,
@@ -198,6 +201,7 @@ class MavsdkVehicle(StreamingVehicle):
         self.gimbal = GimbalAsync(system)
         self.param = ParamAsync(system)
         self.offboard = OffboardAsync(system)
+        self.geofence = GeofenceAsync(system)
         t = self.telemetry
         self._spawn("position", t.subscribe_position(), self._on_position)
         self._spawn("velocity", t.subscribe_velocity_ned(), self._on_velocity)
@@ -430,6 +434,12 @@ class MavsdkVehicle(StreamingVehicle):
     async def set_speed(self, ground_speed_m_s: float) -> None:
         """Cruise speed of the following gotos (MAV_CMD_DO_CHANGE_SPEED)."""
         await self._command("set speed", lambda: self.action.set_current_speed(ground_speed_m_s))
+
+    async def upload_fence(self, polygon: list[tuple[float, float]]) -> None:
+        """The fence as one inclusion polygon (MAVLink fence protocol, PX4's geofence)."""
+        fence = Polygon([Point(lat, lon) for lat, lon in polygon], FenceType.INCLUSION)
+        data = GeofenceData(polygons=[fence], circles=[])
+        await self._command("geofence upload", lambda: self.geofence.upload_geofence(data))
 
     def _velocity_setpoint(self, east_m_s: float, north_m_s: float, up_m_s: float):
         # the heading held while flying: the last reported (no yawing along the route)
