@@ -909,7 +909,7 @@ class AutopilotEndpoint:
         yaw = None if yaw_ignored or not math.isfinite(msg.yaw) else math.degrees(msg.yaw) % 360
         enu = (float(msg.vy), float(msg.vx), -float(msg.vz))
         self.offboard_setpoint = (enu, yaw, now_wall)
-        if self.vehicle.mode == "OFFBOARD":
+        if self.vehicle.mode == "OFFBOARD" and self.vehicle.armed and self.vehicle.in_air:
             self.vehicle.offboard(enu, yaw)
 
     def _offboard_loss(self, now_wall: float) -> None:

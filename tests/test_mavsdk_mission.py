@@ -258,7 +258,7 @@ def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp
         square = [grid.enu_to_geodetic(e, n, 0.0)[:2] for e, n in corner]
 
         def once_on_route():
-            if endpoint.vehicle.in_air and endpoint.vehicle.pos[2] > 8.0:
+            if endpoint.vehicle.mode == "OFFBOARD":  # flying its route's velocity path
                 endpoint.replace_fence([(float(a), float(b)) for a, b in square])
             else:
                 world.schedule(world.clock.now() + 0.5, once_on_route)

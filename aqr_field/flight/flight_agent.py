@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import math
 import statistics
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -63,6 +64,9 @@ LAND_SPEED_M_S = 0.7  # PX4's MPC_LAND_SPEED
 FRESH_STATE_WAIT_S = 15.0
 # modes an autopilot enters on its own failsafes (NAV_DLL_ACT, COM_LOW_BAT_ACT, GF_ACTION)
 AUTOPILOT_FAILSAFE_MODES = ("RTL", "LAND")
+# velocity control left for a hold: watched this long for the autopilot's failsafe action
+# (PX4 holds COM_FAIL_ACT_T, 5 s by default, before it) before the scout goes on
+FAILSAFE_HOLD_WATCH_S = 8.0
 
 
 class CommandFailed(VehicleError):
@@ -135,6 +139,7 @@ class FlightAgent:
         self.distance_m = 0.0
         self.mission_task: asyncio.Task | None = None
         self._safe_task: asyncio.Task | None = None
+        self._reclaim_task: asyncio.Task | None = None
         self._tasks: list[asyncio.Task] = []
         self._link_lost = False
         self._slow_since: float | None = None
@@ -204,9 +209,10 @@ class FlightAgent:
         return [name for name, value in wanted.items() if value is None]
 
     async def stop(self) -> None:
-        for t in self._tasks:
+        tasks = self._tasks + [t for t in (self._reclaim_task,) if t is not None]
+        for t in tasks:
             t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await asyncio.gather(*tasks, return_exceptions=True)
         self._tasks.clear()
         await self.vehicle.close()
 
@@ -515,7 +521,8 @@ class FlightAgent:
         passed. The vehicle holds at the end. Bounded as ``fly_to``: a path not done in
         2.5 x its cruise time + 20 s ends (journalled ``arrival_timeout``) with the vertices
         left unyielded; so does the autopilot leaving velocity control for a hold (PX4's
-        offboard-loss failsafe). An RTL or LAND the autopilot chose is waited out here
+        offboard-loss failsafe) that it does not turn into an RTL or LAND within
+        ``FAILSAFE_HOLD_WATCH_S``. An RTL or LAND the autopilot chose is waited out here
         (the agent's monitor follows it and cancels the mission task)."""
         for e, n in points[1:]:
             if not self.fence.contains_enu(e, n, alt_rel_m):
@@ -531,6 +538,7 @@ class FlightAgent:
             "offboard", lambda: self.vehicle.start_velocity(c.east_m_s, c.north_m_s, c.up_m_s)
         )
         t0, outage, yielded, entered = self.clock.now(), 0.0, 1, False
+        left_at: float | None = None
         try:
             while True:
                 await self.clock.sleep(0.1)
@@ -545,9 +553,14 @@ class FlightAgent:
                     continue
                 mode = self.state.flight_mode if self.state is not None else ""
                 entered = entered or mode == "OFFBOARD"
-                # an RTL or LAND of the autopilot's own: the monitor follows it
+                # an RTL or LAND of the autopilot's own: the monitor follows it. A hold is
+                # watched a while first: PX4 holds COM_FAIL_ACT_T before a failsafe's action
                 own_failsafe = entered and mode in AUTOPILOT_FAILSAFE_MODES
-                left = entered and mode != "OFFBOARD" and not own_failsafe
+                held = entered and mode != "OFFBOARD" and not own_failsafe
+                left_at = (left_at or now) if held else None
+                left = left_at is not None and now - left_at > FAILSAFE_HOLD_WATCH_S
+                if held and not left:
+                    continue
                 if left or now - t0 - outage > timeout:
                     self.journal.write("arrival_timeout", vehicle=self.name, mode=mode,
                                        target=[*points[-1], alt_rel_m], path=True, time_s=now)
@@ -566,8 +579,12 @@ class FlightAgent:
                     lambda c=c: self.vehicle.set_velocity(c.east_m_s, c.north_m_s, c.up_m_s),
                 )
         finally:
-            if self.failsafe is None:  # a failsafe's own commands own the vehicle now
+            if self.failsafe is None:
                 await self.command("hold", self.vehicle.stop_velocity)
+            else:  # a failsafe's commands own the vehicle: no mode change, a zero setpoint
+                # only, so that no stale velocity is streamed if OFFBOARD came back
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(self.vehicle.set_velocity(0.0, 0.0, 0.0), 2.0)
 
     async def takeoff(self, alt_rel_m: float) -> None:
         self.phase = "takeoff"
@@ -906,6 +923,8 @@ class FlightAgent:
             self._telemetry_row(now)
         if self._link_lost or not self.in_air:
             return
+        if self.failsafe is not None and self.state.flight_mode == "OFFBOARD":
+            self._out_of_offboard(now)
         if self.returning:
             self._watch_return(now)
             return
@@ -942,6 +961,19 @@ class FlightAgent:
                     f"{need:.0%} and the reserve is {battery.reserve_frac:.0%} "
                     f"(COM_LOW_BAT_ACT = {COM_LOW_BAT_ACT})",
                 )
+
+    def _out_of_offboard(self, now: float) -> None:
+        """A failsafe is under way, yet the vehicle flies velocity setpoints (an offboard
+        start still in MAVSDK's hands when the failsafe cancelled the scout): the return
+        is commanded again, and again while OFFBOARD persists."""
+        if self._reclaim_task is not None and not self._reclaim_task.done():
+            return
+        self.journal.write("failsafe_recommand", vehicle=self.name, failsafe=self.failsafe,
+                           action="rtl", mode="OFFBOARD", alt_rel_m=round(self.alt_rel_m, 2),
+                           time_s=now)
+        self._reclaim_task = asyncio.create_task(
+            self._first_obeyed(["rtl", "land"]), name=f"{self.name}-out-of-offboard"
+        )
 
     def _watch_return(self, now: float) -> None:
         """GF_ACTION land: a return that cannot make progress home, or that leaves the

@@ -26,9 +26,9 @@ import numpy as np
 
 __all__ = ["BRAKE_M_S2", "LOOKAHEAD_M", "TURN_M_S2", "PathCommand", "PathFollower"]
 
-LOOKAHEAD_M = 6.0  # the carrot's lead: corners rounded within about 2 m of the cell centre
-BRAKE_M_S2 = 2.5  # under PX4's MPC_ACC_HOR (3 m/s^2): the braking the vehicle can follow
-TURN_M_S2 = 3.0  # the sideways acceleration allowed in a turn
+LOOKAHEAD_M = 8.0  # the carrot's lead: corners rounded within about 2.5 m of the cell centre
+BRAKE_M_S2 = 3.0  # PX4's MPC_ACC_HOR: the braking the vehicle follows
+TURN_M_S2 = 4.0  # the sideways acceleration allowed in a turn
 ARRIVED_M = 0.8  # the end counts as reached this close (the vehicle then holds there)
 REVERSAL_SIN = math.sin(math.radians(150.0) / 2.0)  # a turn sharper than 150 deg ...
 REVERSAL_M_S = 1.0  # ... is flown at walking pace
