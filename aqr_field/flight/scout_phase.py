@@ -2,7 +2,12 @@
 
 The route comes from ``policy.routes.plan_route`` (``value-coverage`` by default,
 ``greedy`` or ``lawnmower`` on request). Moves pass through cell centres without
-stopping; INSPECT hovers. What the scout senses with (``scout.detector``):
+stopping; INSPECT hovers. How the moves are flown (``scout.flight``): ``velocity``
+(default) flies each run of cells up to the next stop as velocity setpoints along them
+(``FlightAgent.follow_path``: PX4 OFFBOARD), so the autopilot keeps its speed; a backend
+without velocity control, or ``reposition``, commands each cell as a reposition aimed
+beyond it. Either way each step is journalled as the vehicle passes its cell. What the
+scout senses with (``scout.detector``):
 
 - ``model``: the package's ONNX detector on the scout camera's frames (one every
   ``scout.camera.period_s``), each box georeferenced from the pose at exposure into
