@@ -58,7 +58,7 @@ def test_a_straight_path_is_flown_at_cruise_and_ends_stopped_at_its_end():
 
 def test_before_a_right_angle_the_speed_is_down_to_the_turn_limit():
     pts = [(0.0, 0.0), (40.0, 0.0), (40.0, 40.0)]
-    track, passed, _, follower = fly(pts)
+    track, passed, _, follower = fly(pts, speed=8.0)  # above the right angle's limit
     assert passed == [0, 1, 2]
     limit = math.sqrt(TURN_M_S2 * LOOKAHEAD_M / (2.0 * math.sin(math.radians(45.0))))
     assert follower.corner_m_s[1] == pytest.approx(limit)

@@ -27,8 +27,8 @@ import numpy as np
 __all__ = ["BRAKE_M_S2", "LOOKAHEAD_M", "TURN_M_S2", "PathCommand", "PathFollower"]
 
 LOOKAHEAD_M = 8.0  # the carrot's lead: corners rounded within about 2.5 m of the cell centre
-BRAKE_M_S2 = 3.0  # PX4's MPC_ACC_HOR: the braking the vehicle follows
-TURN_M_S2 = 4.0  # the sideways acceleration allowed in a turn
+BRAKE_M_S2 = 4.0  # braking followed in OFFBOARD (firmer than the auto modes' MPC_ACC_HOR 3)
+TURN_M_S2 = 6.0  # sideways in a turn: about 31 deg of tilt (PX4 allows 45)
 ARRIVED_M = 0.8  # the end counts as reached this close (the vehicle then holds there)
 REVERSAL_SIN = math.sin(math.radians(150.0) / 2.0)  # a turn sharper than 150 deg ...
 REVERSAL_M_S = 1.0  # ... is flown at walking pace
