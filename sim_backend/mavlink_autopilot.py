@@ -27,6 +27,12 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
   AUTO.MISSION (or MISSION_START) flies NAV_TAKEOFF, NAV_WAYPOINT, DO_CHANGE_SPEED,
   NAV_RETURN_TO_LAUNCH and NAV_LAND items, reporting MISSION_CURRENT and
   MISSION_ITEM_REACHED; any other flight command or a failsafe leaves the mission.
+- Offboard (PX4's OFFBOARD mode, velocity control): SET_POSITION_TARGET_LOCAL_NED
+  velocity setpoints (NED, yaw); DO_SET_MODE OFFBOARD is accepted only while they
+  stream and the drone flies; setpoints silent for COM_OF_LOSS_T wall seconds: hold.
+- Geofence (the mission protocol's fence type, as MAVSDK's geofence plugin uploads it):
+  inclusion polygons (NAV_FENCE_POLYGON_VERTEX_INCLUSION); leaving every one of them
+  is a breach, acted on by GF_ACTION as PX4 does.
 - Parameters: PARAM_REQUEST_LIST / READ / SET (``mavlink_params``), PX4's ranges held.
 - PX4's failsafes: link loss (NAV_DLL_ACT after COM_DL_LOSS_T without a GCS
   heartbeat), low battery (COM_LOW_BAT_ACT), geofence (GF_ACTION), each after
@@ -51,6 +57,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import shapely
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_backend import mavlink_params
@@ -299,6 +306,9 @@ class AutopilotEndpoint:
         self.mode_log: list[tuple[float, str]] = []  # (sim s, mode) at every mode change
         self.bad_messages = 0  # datagrams or messages refused as unusable
         self.mission = MissionStore()
+        self.fence_polygons: list[shapely.Polygon] = []  # uploaded inclusion fences, sim ENU
+        # the last offboard velocity setpoint: (ENU m/s, yaw deg or None, wall s received)
+        self.offboard_setpoint: tuple[tuple[float, float, float], float | None, float] | None = None
         self._apply_params()
 
     # ----------------------------------------------------------------- fault switches
@@ -343,6 +353,12 @@ class AutopilotEndpoint:
         self.server.call_soon(
             lambda: self.vehicle.gps.add_glitch(self.world.clock.now(), duration_s, offset)
         )
+
+    def replace_fence(self, polygon: list[tuple[float, float]]) -> None:
+        """The autopilot's inclusion fence becomes ``polygon`` ([(lat, lon), ...] deg), as
+        a second ground station uploading a smaller one would make it."""
+        shape = shapely.Polygon([self.world.to_enu(lat, lon)[:2] for lat, lon in polygon])
+        self.server.call_soon(lambda: setattr(self, "fence_polygons", [shape]))
 
     def battery_drop(self, percent: float) -> None:
         """The battery falls to ``percent`` % at once."""
@@ -672,6 +688,8 @@ class AutopilotEndpoint:
             )
         elif kind in MISSION_MESSAGES:
             self._mission_message(kind, msg)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._offboard_setpoint(msg, now_wall)
         elif kind == "PARAM_REQUEST_LIST":
             for i in range(len(self.params.names)):
                 self._send_param(i)
@@ -833,7 +851,12 @@ class AutopilotEndpoint:
             v.takeoff(self.params["MIS_TAKEOFF_ALT"])
             return M.MAV_RESULT_ACCEPTED
         if mode == "OFFBOARD":
-            raise CommandDenied("Offboard denied: no setpoint stream")
+            sp = self.offboard_setpoint
+            if sp is None or time.monotonic() - sp[2] > self.params["COM_OF_LOSS_T"]:
+                raise CommandDenied("Offboard denied: no setpoint stream")
+            v.offboard(sp[0], sp[1])
+            self.failsafe = None
+            return M.MAV_RESULT_ACCEPTED
         if mode == "MISSION":
             return self._start_mission()
         return M.MAV_RESULT_UNSUPPORTED
@@ -869,6 +892,33 @@ class AutopilotEndpoint:
         self.failsafe = None
         return M.MAV_RESULT_ACCEPTED
 
+    def _offboard_setpoint(self, msg, now_wall: float) -> None:
+        """A velocity setpoint (NED, as MAVSDK's offboard plugin sends): kept, and flown
+        at once in OFFBOARD. Position and acceleration setpoints are not modelled."""
+        vel_ignored = msg.type_mask & (
+            M.POSITION_TARGET_TYPEMASK_VX_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_VY_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+        )
+        values = (msg.vx, msg.vy, msg.vz)
+        if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED or vel_ignored:
+            return
+        if not all(math.isfinite(x) for x in values):
+            return
+        yaw_ignored = msg.type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+        yaw = None if yaw_ignored or not math.isfinite(msg.yaw) else math.degrees(msg.yaw) % 360
+        enu = (float(msg.vy), float(msg.vx), -float(msg.vz))
+        self.offboard_setpoint = (enu, yaw, now_wall)
+        if self.vehicle.mode == "OFFBOARD" and self.vehicle.armed and self.vehicle.in_air:
+            self.vehicle.offboard(enu, yaw)
+
+    def _offboard_loss(self, now_wall: float) -> None:
+        """PX4's offboard loss: setpoints silent for COM_OF_LOSS_T: hold (no RC to fall to)."""
+        sp, v = self.offboard_setpoint, self.vehicle
+        if v.mode == "OFFBOARD" and (sp is None or now_wall - sp[2] > self.params["COM_OF_LOSS_T"]):
+            v.hold()
+            self.statustext("Offboard loss: holding", M.MAV_SEVERITY_CRITICAL)
+
     # ----------------------------------------------------------------- mission protocol
     def _mission_message(self, kind: str, msg) -> None:
         """Upload (COUNT -> REQUEST_INT per item -> ACK), clear, set current, download."""
@@ -897,6 +947,8 @@ class AutopilotEndpoint:
                 self.send(self.mav.mission_request_int_encode(*peer, len(got), kind_of))
                 return
             store.items[kind_of], store.upload = got, None
+            if kind_of == M.MAV_MISSION_TYPE_FENCE:
+                self._load_fence(got)
             if kind_of == 0:
                 store.current, store.started, store.active = 0, -1, False
             self.send(self.mav.mission_ack_encode(*peer, M.MAV_MISSION_ACCEPTED, kind_of))
@@ -904,6 +956,8 @@ class AutopilotEndpoint:
             types = (0, 1, 2) if kind_of == M.MAV_MISSION_TYPE_ALL else (kind_of,)
             for t in types:
                 store.items[t] = []
+            if M.MAV_MISSION_TYPE_FENCE in types:
+                self.fence_polygons = []
             if 0 in types:
                 store.current, store.started, store.active = 0, -1, False
             self.send(self.mav.mission_ack_encode(*peer, M.MAV_MISSION_ACCEPTED, kind_of))
@@ -924,6 +978,18 @@ class AutopilotEndpoint:
                         it.x, it.y, it.z, kind_of,
                     )
                 )
+
+    def _load_fence(self, items: list) -> None:
+        """Uploaded fence items -> inclusion polygons (param1 = the polygon's vertex count)."""
+        polygons, vertices = [], []
+        for it in items:
+            if it.command != M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION:
+                continue
+            vertices.append(self.world.to_enu(it.x * 1e-7, it.y * 1e-7, self.world.origin[2])[:2])
+            if len(vertices) >= max(int(it.param1), 3):
+                polygons.append(shapely.Polygon(vertices))
+                vertices = []
+        self.fence_polygons = polygons
 
     def _send_mission_current(self) -> None:
         store = self.mission
@@ -1075,7 +1141,10 @@ class AutopilotEndpoint:
         # geofence around home
         dh = math.hypot(v.pos[0] - v.home[0], v.pos[1] - v.home[1])
         dv = v.pos[2] - v.home[2]
-        breach = (p["GF_MAX_HOR_DIST"] > 0 and dh > p["GF_MAX_HOR_DIST"]) or (
+        outside_fence = bool(self.fence_polygons) and not any(
+            poly.covers(shapely.Point(v.pos[0], v.pos[1])) for poly in self.fence_polygons
+        )
+        breach = outside_fence or (p["GF_MAX_HOR_DIST"] > 0 and dh > p["GF_MAX_HOR_DIST"]) or (
             p["GF_MAX_VER_DIST"] > 0 and dv > p["GF_MAX_VER_DIST"]
         )
         if flying and breach and not self.fence_breached:
@@ -1096,6 +1165,7 @@ class AutopilotEndpoint:
     def update(self, now_wall: float) -> None:
         """Run failsafes and send what is due (called by the server thread)."""
         self._update_failsafes(now_wall)
+        self._offboard_loss(now_wall)
         self._fly_mission(now_wall)
         if not self.mode_log or self.mode_log[-1][1] != self.vehicle.mode:
             self.mode_log.append((self.world.clock.now(), self.vehicle.mode))

@@ -24,16 +24,23 @@ through and per frame, 0.06 s per take-off, 3.1 s per landing); the landing's is
 negative: the autopilot descends faster than its landing speed until the last metres.
 The README's ``check`` table compares the estimate with flown missions. On a real drone
 refit them from its own logs: the form stays, the numbers are the airframe's.
+
+``Px4FlightModel`` (missions whose vehicles fly ``backend: mavsdk``) keeps this form and
+replaces the costs PX4 SITL (SIH quad, PX4 5b6e441) showed to differ: the take-off, a cell
+passed (flown as velocity setpoints or as repositions, ``scout.flight``) and a frame,
+fitted on the journals of two 60-step PX4 flights of one route; the runs, the commands
+and the estimate against a flight not fitted on are in ``docs/vehicles.md``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 __all__ = [
-    "Cost", "FlightModel", "FRAME_S", "GUST_GAIN", "K_AIR", "K_CLIMB", "PASS_S", "RETURN_MARGIN",
-    "STOP_S", "WIND_GAIN",
+    "Cost", "FlightModel", "FRAME_S", "GUST_GAIN", "K_AIR", "K_CLIMB", "PASS_S", "Px4FlightModel",
+    "RETURN_MARGIN", "STOP_S", "WIND_GAIN",
 ]
 
 # fitted by benchmarks/fit_flight_model.py (least squares); see the module docstring
@@ -50,6 +57,11 @@ DESCEND_M_S = 1.5  # PX4 MPC_Z_VEL_MAX_DN
 LAND_M_S = 0.7  # PX4 MPC_LAND_SPEED
 GROUND_RATE = 0.1  # armed on the ground, in hover drains
 RETURN_MARGIN = 1.3  # the return leg budgeted with headroom: headwind, detours, the landing
+# PX4 SITL's costs where they differ (fitted on its journals; see the module docstring)
+PX4_TAKEOFF_S = 10.7
+PX4_PASS_S = 0.53  # a cell passed, the route flown as velocity setpoints (scout.flight)
+PX4_REPOSITION_PASS_S = 0.95  # a cell passed as a reposition aimed beyond it
+PX4_FRAME_S = 3.84
 
 
 @dataclass(frozen=True)
@@ -80,13 +92,18 @@ class FlightModel:
     def for_mission(cls, mission) -> FlightModel:
         """The model for ``mission``'s battery, speeds and (simulated or expected) wind."""
         w = mission.sim.wind
-        return cls(
+        if cls is FlightModel and any(v.backend == "mavsdk" for v in mission.vehicles):
+            cls = Px4FlightModel  # the vehicles are PX4s: its costs (module docstring)
+        model = cls(
             capacity_s=mission.battery.capacity_min * 60.0,
             climb_m_s=mission.speeds.climb_m_s,
             cruise_m_s=mission.speeds.cruise_m_s,
             wind_m_s=w.mean_m_s,
             gust_m_s=w.gust_sigma_m_s,
         )
+        if isinstance(model, Px4FlightModel) and mission.scout.flight == "reposition":
+            model = dataclasses.replace(model, pass_s=PX4_REPOSITION_PASS_S)
+        return model
 
     # ---------------------------------------------------------------- rates
     def rate(self, ground_speed_m_s: float = 0.0, up_m_s: float = 0.0) -> float:
@@ -150,3 +167,21 @@ class FlightModel:
     def orbit(self, waypoints: list[tuple[float, float, float]], speed_m_s: float) -> Cost:
         """An orbit's legs between its frame waypoints and one frame at each."""
         return self.waypoints(waypoints, speed_m_s) + self.frame() * len(waypoints)
+
+
+@dataclass(frozen=True)
+class Px4FlightModel(FlightModel):
+    """``FlightModel`` with PX4's fitted costs: take-off, a cell passed, a frame."""
+
+    pass_s: float = PX4_PASS_S
+
+    def leg(self, distance_m: float, speed_m_s: float, stop: bool = True) -> Cost:
+        return super().leg(distance_m, speed_m_s, stop) + (
+            Cost() if stop else self.hover(self.pass_s - PASS_S)
+        )
+
+    def frame(self) -> Cost:
+        return super().frame() + self.hover(PX4_FRAME_S - FRAME_S)
+
+    def takeoff(self, alt_m: float) -> Cost:
+        return super().takeoff(alt_m) + self.hover(PX4_TAKEOFF_S - TAKEOFF_S)
