@@ -1156,19 +1156,28 @@ class AutopilotEndpoint:
                 self.statustext("Geofence breached")
         elif not breach:
             self.fence_breached = False
-        fs = self.failsafe
+        self.step_due()
+
+    def step_due(self) -> None:
+        """Act on a failsafe whose hold has run out, and log a mode change, at sim time.
+
+        Called before every physics step as well as with each update, so the action comes
+        at the step its ``COM_FAIL_ACT_T`` ends however late the host runs the thread.
+        """
+        v, fs = self.vehicle, self.failsafe
         if fs and not fs.done and self.world.clock.now() >= fs.due_sim_s:
             fs.done = True
             if v.armed and v.in_air:
                 {"HOLD": v.hold, "RTL": v.return_to_launch, "LAND": v.land}[fs.action]()
+        if not self.mode_log or self.mode_log[-1][1] != v.mode:
+            self.mode_log.append((self.world.clock.now(), v.mode))
 
     def update(self, now_wall: float) -> None:
         """Run failsafes and send what is due (called by the server thread)."""
         self._update_failsafes(now_wall)
         self._offboard_loss(now_wall)
         self._fly_mission(now_wall)
-        if not self.mode_log or self.mode_log[-1][1] != self.vehicle.mode:
-            self.mode_log.append((self.world.clock.now(), self.vehicle.mode))
+        self.step_due()
         self._send_streams(now_wall)
 
     def close(self) -> None:
@@ -1268,6 +1277,8 @@ class MavlinkSimServer:
                 owed_s += min(now - last, 0.5) * self.speed
                 last = now
                 while owed_s >= self.world.dt_s:
+                    for endpoint in self.endpoints:
+                        endpoint.step_due()
                     self.world.step()
                     owed_s -= self.world.dt_s
                 for endpoint in self.endpoints:
