@@ -24,7 +24,7 @@ from aqr_field.errors import AqrError, MissionError
 from aqr_field.flight.capture_tour import PLAN_MARGIN_FRAC
 from aqr_field.mission import Mission, load_mission
 from aqr_field.perception.frames import describe_source
-from aqr_field.planning.energy import RETURN_MARGIN, Cost, FlightModel
+from aqr_field.planning.energy import RETURN_MARGIN, Cost, FlightModel, Px4FlightModel
 from aqr_field.planning.orbit import fixed_mount_passes
 from aqr_field.readiness import Readiness, check_ready
 
@@ -267,7 +267,7 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
                     "orbits": orbits, "orbit_s": round(visit.time_s, 1)},
         "vehicles": vehicles,
         "assumptions": [
-            "planning.energy's battery and time model (set from flown simulator runs), the "
+            f"planning.energy's battery and time model ({_fitted_on(model)}), the "
             f"mission's wind {model.wind_m_s:g} m/s",
             "home and landing at the field's origin corner",
             (f"the planner visits as many plants as the battery allows ({orbits}), each a "
@@ -275,6 +275,12 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
              if planner else f"{mission.capture.steps} DQN steps and {orbits} orbits"),
         ],
     }
+
+
+def _fitted_on(model: FlightModel) -> str:
+    if isinstance(model, Px4FlightModel):
+        return "PX4 SITL's fitted take-off, cell and frame costs: the vehicles fly PX4"
+    return "fitted to the built-in simulator's flights"
 
 
 NOMINAL_HOP_M = 4.0  # between visited plants: a cluster's plants are a row or two apart
