@@ -3,9 +3,11 @@
 One row per scenario, each a whole mission in the in-process sim (simulated clock, no
 pixels): winds of 0-25 m/s, GPS noise of 1-20 m, each README fault and all of them
 together, a full disk (a ``DatasetWriter`` whose disk fills after 5 frames: a real
-full disk cannot be had cheaply), a policy whose values overflow in flight (a real
-Q-table of +-1e308), and a run killed (in process, at a journal write: nothing after
-it is recorded) at scout steps 8-22 and in the capture phase, then resumed. Per row:
+full disk cannot be had cheaply), an unexpected error in the scout's flight (raised
+at its tenth step: a +-1e308 Q-table once overflowed there, and is now refused at load),
+and a run killed (in process, at a journal write: nothing after
+it is recorded) at scout steps 8-22 and in the capture planner's tour (after its third visit, at its
+20th frame), then resumed. Per row:
 how each drone ended (landed inside the fence, landed in place after an escalation,
 or NOT LANDED), the failsafes, frames (dropped), whether ``run_end`` was written, and
 for the kills whether the resumed run's frames and orbits equal the uninterrupted run's.
@@ -14,6 +16,7 @@ anyway, to show the in-flight escalation.
 
     python benchmarks/bench_faults.py            # the demo mission, shortened (--steps)
     python benchmarks/bench_faults.py --full     # the demo mission as it is
+    python benchmarks/bench_faults.py --policy dqn   # the paper's capture DQN
 """
 
 from __future__ import annotations
@@ -26,7 +29,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import yaml
 from rich.console import Console
 from rich.table import Table
@@ -37,8 +39,7 @@ from aqr_field.flight import executor as executor_mod
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import Journal, read_journal
 from aqr_field.mission import load_mission
-from aqr_field.policy.package import build_package, load_package
-from aqr_field.policy.qtable import ScoutQTable
+from aqr_field.policy.package import load_package
 from aqr_field.vehicles.factory import build_fleet
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
@@ -66,19 +67,22 @@ class FullDiskWriter(DatasetWriter):
         return super().write_frame(*args, **kwargs)
 
 
-def killing_journal(ev_name: str, count: int):
-    class KilledJournal(Journal):
+def raising_journal(ev_name: str, count: int, error: BaseException, once: bool = False):
+    """A journal that raises ``error`` at its ``count``-th ``ev_name`` (and every one after,
+    unless ``once``): ``Killed`` stands in for SIGKILL, any other error for a defect."""
+
+    class RaisingJournal(Journal):
         seen = 0
 
         def write(self, ev, **data):
             record = super().write(ev, **data)
             if ev == ev_name:
                 type(self).seen += 1
-                if type(self).seen >= count:
-                    raise Killed
+                if type(self).seen == count or (type(self).seen > count and not once):
+                    raise error
             return record
 
-    return KilledJournal
+    return RaisingJournal
 
 
 def fly(mission_path: Path, run_dir: Path, *, faults=(), resume=False, wind=None) -> dict:
@@ -141,26 +145,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", action="store_true", help="the demo mission's own step counts")
     ap.add_argument("--steps", default="60,20", help="scout,capture steps when not --full")
+    ap.add_argument("--policy", default=None, choices=("planner", "dqn"),
+                    help="capture.policy (default: the demo mission's)")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench-faults-"))
     doc = yaml.safe_load((MISSIONS / "demo.yaml").read_text())
     if not args.full:
         doc["scout"]["steps"], doc["capture"]["steps"] = (int(v) for v in args.steps.split(","))
+    # no pixels here: the scout maps with the simulator's oracle sensor, so the capture
+    # drone has positives to fly to (a camera scout without images maps nothing)
+    doc["scout"]["detector"] = "oracle"
+    if args.policy:
+        doc["capture"]["policy"] = args.policy
     doc["policy"], doc["output"] = str(MISSIONS / doc["policy"]), str(work / "runs")
     mission_path = work / "demo.yaml"
     mission_path.write_text(yaml.safe_dump(doc))
-    # the non-finite policy: the demo's capture net with a Q-table of +-1e308
-    bad = work / "bad"
-    bad.mkdir()
-    pkg = load_package(mission_path.parent / doc["policy"])
-    values = np.zeros_like(pkg.qtable.values)
-    values[::2], values[1::2] = 1e308, -1e308
-    ScoutQTable(values, pkg.qtable.cols, pkg.qtable.rows).save(bad / "q.json")
-    (bad / "c.npz").write_bytes(pkg.capture.to_npz_bytes())
-    build_package(bad / "q.json", bad / "c.npz", bad / "policy.aqrpkg")
-    bad_path = work / "bad.yaml"
-    bad_path.write_text(yaml.safe_dump({**doc, "policy": str(bad / "policy.aqrpkg")}))
-
     table = Table(title="fault matrix (in-process sim, " + ("demo" if args.full else
                   f"demo with {args.steps} scout,capture steps") + ")")
     for col in ("scenario", "end of each drone", "failsafes", "frames", "run_end",
@@ -192,18 +191,25 @@ def main() -> None:
         run("disk full after 5 frames")
     finally:
         executor_mod.DatasetWriter = real_writer
-    run("Q-table of +-1e308", path=bad_path)
+    executor_mod.Journal = raising_journal(
+        "scout_step", 10, RuntimeError("stand-in defect at scout step 10"), once=True
+    )
+    try:
+        run("error in flight at scout step 10")
+    finally:
+        executor_mod.Journal = Journal
 
     base_dir = work / "baseline_(wind_3)"
     base_events = read_journal(base_dir / "journal.jsonl")
     frames0 = sorted(e["frame_id"] for e in base_events if e["ev"] == "frame")
     kills = [("scout_step", k) for k in (8, 10, 12, 14, 16, 18, 20, 22)]
-    kills += [("capture_step", 3), ("frame", 20)]
+    kills += [("capture_step" if doc["capture"].get("policy") == "dqn" else "visit_done", 3),
+              ("frame", 20)]
     for ev, count in kills:
         name = f"SIGKILL at {ev} {count} + resume"
         run_dir = work / f"kill_{ev}_{count}"
         t = time.monotonic()
-        executor_mod.Journal = killing_journal(ev, count)
+        executor_mod.Journal = raising_journal(ev, count, Killed())
         try:
             fly(mission_path, run_dir)
             killed = False
