@@ -31,8 +31,10 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
   velocity setpoints (NED, yaw); DO_SET_MODE OFFBOARD is accepted only while they
   stream and the drone flies; setpoints silent for COM_OF_LOSS_T wall seconds: hold.
 - Geofence (the mission protocol's fence type, as MAVSDK's geofence plugin uploads it):
-  inclusion polygons (NAV_FENCE_POLYGON_VERTEX_INCLUSION); leaving every one of them
-  is a breach, acted on by GF_ACTION as PX4 does.
+  inclusion polygons (NAV_FENCE_POLYGON_VERTEX_INCLUSION); leaving every one of them,
+  or the cylinder around home (GF_MAX_HOR_DIST, GF_MAX_VER_DIST), is a breach, acted
+  on by GF_ACTION as PX4 does. ``fail_mission_storage`` refuses uploads as a PX4 whose
+  dataman never answers does.
 - Parameters: PARAM_REQUEST_LIST / READ / SET (``mavlink_params``), PX4's ranges held.
 - PX4's failsafes: link loss (NAV_DLL_ACT after COM_DL_LOSS_T without a GCS
   heartbeat), low battery (COM_LOW_BAT_ACT), geofence (GF_ACTION), each after
@@ -226,6 +228,8 @@ class Faults:
     ignored: dict[int, int | None] = field(default_factory=dict)
     # a swallowed command's retries (MAVSDK resends for 1.5 s) are swallowed with it
     swallowing_until_wall: dict[int, float] = field(default_factory=dict)
+    # the mission store cannot write (PX4 whose dataman never answers): uploads refused
+    mission_storage_failed: bool = False
 
     @staticmethod
     def spend(table: dict[int, int | None], cmd: int) -> bool:
@@ -359,6 +363,20 @@ class AutopilotEndpoint:
         a second ground station uploading a smaller one would make it."""
         shape = shapely.Polygon([self.world.to_enu(lat, lon)[:2] for lat, lon in polygon])
         self.server.call_soon(lambda: setattr(self, "fence_polygons", [shape]))
+
+    def fail_mission_storage(self) -> None:
+        """Refuse every mission and fence upload after its first item (MAV_MISSION_ERROR),
+        as PX4 does when its dataman never answers the write."""
+        self.server.call_soon(lambda: setattr(self.faults, "mission_storage_failed", True))
+
+    def set_param(self, name: str, value: float) -> None:
+        """Set PX4 parameter ``name``, as a second ground station's PARAM_SET would."""
+
+        def apply() -> None:
+            self.params.set(name, value)
+            self._apply_params()
+
+        self.server.call_soon(apply)
 
     def battery_drop(self, percent: float) -> None:
         """The battery falls to ``percent`` % at once."""
@@ -936,10 +954,14 @@ class AutopilotEndpoint:
             if msg.seq != len(got):  # a repeat or one ahead: ask again for the one we need
                 self.send(self.mav.mission_request_int_encode(*peer, len(got), kind_of))
                 return
-            problem = _mission_item_problem(msg)
+            problem = (
+                M.MAV_MISSION_ERROR if self.faults.mission_storage_failed
+                else _mission_item_problem(msg)
+            )
             if problem is not None:
                 store.upload = None
-                self.statustext(f"Mission item {msg.seq} rejected")
+                self.statustext("Unable to write on micro SD" if self.faults.mission_storage_failed
+                                else f"Mission item {msg.seq} rejected")
                 self.send(self.mav.mission_ack_encode(*peer, problem, kind_of))
                 return
             got.append(msg)

@@ -13,6 +13,7 @@ import asyncio
 import json
 
 import pytest
+import shapely
 from exec_support import (
     horizontal,
     inside_fence_and_landed,
@@ -245,6 +246,15 @@ def test_the_mission_fence_is_uploaded_to_each_autopilot_at_preflight(mavlink_ru
         (polygon,) = endpoint.fence_polygons
         # the same polygon, through lat/lon and back into the sim's metres
         assert polygon.symmetric_difference(fence).area < 1e-3 * fence.area
+        # and PX4's cylinder around home just enclosing it: the farthest fence point from
+        # home (shapely's Hausdorff distance from the point) and the ceiling, 2 m out
+        # rounded up to a metre
+        reach = shapely.Point(endpoint.vehicle.home[:2]).hausdorff_distance(fence)
+        assert reach + 2.0 <= endpoint.params["GF_MAX_HOR_DIST"] < reach + 3.0
+        assert endpoint.params["GF_MAX_VER_DIST"] == executor.mission.geofence.max_alt_m + 2.0
+        cylinder = {r["name"]: r for r in uploads[endpoint.vehicle.name]["cylinder"]}
+        assert cylinder["GF_MAX_HOR_DIST"]["was"] == 0.0  # PX4's default: off
+        assert cylinder["GF_MAX_HOR_DIST"]["now"] == endpoint.params["GF_MAX_HOR_DIST"]
 
 
 def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp_path):
@@ -278,4 +288,42 @@ def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp
     events = read_journal(run_dir / "journal.jsonl")
     followed = [e for e in events if e["ev"] == "failsafe" and e["vehicle"] == "scout"]
     assert followed and followed[0]["failsafe"] == "autopilot_failsafe"  # followed, not fought
+    assert summary["vehicles"]["scout"]["landed"]
+
+
+def test_a_refused_fence_upload_leaves_the_cylinder_whose_breach_returns_the_scout(tmp_path):
+    def refuse_uploads_then_shrink_the_cylinder(fleet, mission):
+        endpoint, world = fleet.server.endpoints[0], fleet.world
+        assert endpoint.vehicle.name == "scout"
+        endpoint.fail_mission_storage()  # as this PX4 SITL build with its dataman deaf
+
+        def once_on_route():
+            if endpoint.vehicle.mode == "OFFBOARD":  # flying its route's velocity path
+                endpoint.set_param("GF_MAX_HOR_DIST", 1.0)  # a ground station shrinks it
+            else:
+                world.schedule(world.clock.now() + 0.5, once_on_route)
+
+        fleet.server.at_sim_time(0.0, once_on_route)
+
+    summary, fleet, executor, run_dir = fly_mavlink(
+        tmp_path, refuse_uploads_then_shrink_the_cylinder, scout_steps=10, capture_steps=1
+    )
+    assert isinstance(summary, dict), summary
+    events = read_journal(run_dir / "journal.jsonl")
+    fence = {e["vehicle"]: e for e in events if e["ev"] == "autopilot_fence"}
+    assert fence["scout"]["uploaded"] is False
+    assert fence["scout"]["error"] == ("scout: geofence upload refused by the autopilot "
+                                       "(ERROR); autopilot: 'Unable to write on micro SD'")
+    assert fence["capture"]["uploaded"] is True
+    assert {r["name"] for r in fence["scout"]["cylinder"]} == {"GF_MAX_HOR_DIST",
+                                                               "GF_MAX_VER_DIST"}
+    endpoint = fleet.server.endpoints[0]
+    assert endpoint.fence_polygons == []  # nothing but the cylinder on the scout's autopilot
+    failsafe = endpoint.failsafe
+    assert (failsafe.reason, failsafe.action, failsafe.done) == ("geofence breached", "RTL", True)
+    scout = fleet.world.vehicles["scout"]
+    assert scout.on_ground and not scout.armed
+    assert horizontal(scout.true_enu(), scout.home) < 1.0  # returned home and landed there
+    followed = [e for e in events if e["ev"] == "failsafe" and e["vehicle"] == "scout"]
+    assert followed and followed[0]["failsafe"] == "autopilot_failsafe"
     assert summary["vehicles"]["scout"]["landed"]

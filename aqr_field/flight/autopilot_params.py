@@ -8,7 +8,11 @@ PX4's defaults are not what a mission needs: ``NAV_DLL_ACT = 0`` (link loss: no
 action) and ``COM_LOW_BAT_ACT = 0`` (warn only), ``RTL_RETURN_ALT = 60`` m (above
 most fences). Under ``--backend sitl`` PX4's battery simulation is also set to drain
 over the mission's capacity (``SIM_BAT_DRAIN``) down to empty (``SIM_BAT_MIN_PCT``),
-so a rehearsal meets the low-battery failsafe where the flight would.
+so a rehearsal meets the low-battery failsafe where the flight would. With the mission
+fence given to the autopilot (``safety.autopilot_fence: upload``) PX4's parameter fence,
+a cylinder around home (``GF_MAX_HOR_DIST``, ``GF_MAX_VER_DIST``), is set around the
+mission's fence as a backstop: it needs no mission storage, so it holds on an autopilot
+that refuses the polygon upload, and with the link gone.
 
 A read or set that goes unanswered (MAVSDK's param plugin times out now and then on a
 loaded link) is tried ``PARAM_TRIES`` times, ``PARAM_RETRY_S`` apart, before preflight
@@ -25,11 +29,22 @@ from typing import Any
 
 from aqr_field.errors import CommandTimeout, VehicleError
 
-__all__ = ["AutopilotParam", "apply_params", "failsafe_params", "sitl_battery_params"]
+__all__ = [
+    "AutopilotParam",
+    "apply_params",
+    "describe_params",
+    "failsafe_params",
+    "fence_cylinder_params",
+    "sitl_battery_params",
+]
 
 PARAM_TRIES = 3
 PARAM_RETRY_S = 1.0  # wall seconds between tries
 MIN_LINK_LOSS_T_S = 3  # PX4 counts GCS heartbeats (1 Hz): fewer than three is a hair trigger
+# PX4 measures the cylinder from its home (which can sit below the resting vehicle) on
+# its own estimate: this much wider and higher than the mission's fence, so aqr-fly's
+# own fence is met first and the cylinder only acts when that one did not
+FENCE_CYLINDER_MARGIN_M = 2.0
 
 
 @dataclass(frozen=True)
@@ -57,6 +72,19 @@ def failsafe_params(mission: Any, time_scale: float = 1.0) -> list[AutopilotPara
         AutopilotParam(
             "RTL_RETURN_ALT", mission.altitudes.scout_m, False, "return altitude: the scout's, m"
         ),
+    ]
+
+
+def fence_cylinder_params(fence: Any, home_enu: tuple[float, float]) -> list[AutopilotParam]:
+    """PX4's cylinder fence around home just enclosing the mission's ``fence`` (a
+    ``field.geo.Geofence``): its farthest vertex from ``home_enu`` and its ceiling, each
+    ``FENCE_CYLINDER_MARGIN_M`` out, rounded up to a whole metre."""
+    reach = max(math.hypot(e - home_enu[0], n - home_enu[1]) for e, n in fence.polygon_enu)
+    return [
+        AutopilotParam("GF_MAX_HOR_DIST", math.ceil(reach + FENCE_CYLINDER_MARGIN_M), False,
+                       "fence backstop: distance from home, m"),
+        AutopilotParam("GF_MAX_VER_DIST", math.ceil(fence.max_alt_m + FENCE_CYLINDER_MARGIN_M),
+                       False, "fence backstop: height above home, m"),
     ]
 
 
@@ -117,3 +145,11 @@ async def apply_params(vehicle: Any, params: list[AutopilotParam], set_them: boo
         how = "could not be set" if set_them else "differ (safety.autopilot_failsafes: check)"
         raise VehicleError(f"{vehicle.name}: autopilot parameters {how}: " + "; ".join(wrong))
     return records
+
+
+def describe_params(records: list[dict]) -> str:
+    """``apply_params``' records in one line: ``NAME was -> now`` where set, else ``NAME now``."""
+    return ", ".join(
+        f"{r['name']} {r['was']:g} -> {r['now']:g}" if r["set"] else f"{r['name']} {r['now']:g}"
+        for r in records
+    )

@@ -30,7 +30,13 @@ from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.errors import AqrError, ConfigError, MissionError, VehicleError
 from aqr_field.field.camera import CLASS_NAMES, Camera, class_of_stage
 from aqr_field.field.geo import GridMap
-from aqr_field.flight.autopilot_params import AutopilotParam, apply_params, failsafe_params
+from aqr_field.flight.autopilot_params import (
+    AutopilotParam,
+    apply_params,
+    describe_params,
+    failsafe_params,
+    fence_cylinder_params,
+)
 from aqr_field.flight.capture_phase import run_capture
 from aqr_field.flight.capture_tour import run_tour_capture
 from aqr_field.flight.context import RunContext
@@ -308,18 +314,29 @@ class MissionExecutor:
         self.ctx.journal.write(
             "autopilot_params", vehicle=agent.name, mode=mode, params=records, time_s=self._now()
         )
-        shown = ", ".join(
-            f"{r['name']} {r['was']:g} -> {r['now']:g}" if r["set"] else f"{r['name']} {r['now']:g}"
-            for r in records
-        )
+        shown = describe_params(records)
         self.notify(f"{agent.name}: autopilot parameters ({mode}): {shown}")
     async def _autopilot_fence(self, agent: FlightAgent, grid: GridMap, fence) -> None:
-        """Upload the mission's fence to the autopilot (``safety.autopilot_fence``), which then
-        returns on a breach (GF_ACTION) even with the link lost; journalled either way. A
-        refusal is said in one line and the flight goes on under aqr-fly's own fence."""
+        """Give the mission's fence to the autopilot (``safety.autopilot_fence``), which then
+        returns on a breach (GF_ACTION) even with the link lost: PX4's cylinder around home
+        just enclosing it (GF_MAX_HOR_DIST / GF_MAX_VER_DIST, set like the failsafe
+        parameters), and the polygon itself uploaded. Journalled and shown; a refused
+        polygon is said in one line and the flight goes on under the cylinder and
+        aqr-fly's own fence."""
         vehicle = agent.vehicle
-        if not vehicle.has_fence_upload or self.mission.safety.autopilot_fence == "off":
+        if self.mission.safety.autopilot_fence == "off":
             return
+        cylinder = []
+        if vehicle.has_params:
+            cylinder = await apply_params(
+                vehicle, fence_cylinder_params(fence, agent.home_enu), set_them=True
+            )
+        if not vehicle.has_fence_upload:
+            if cylinder:
+                self.ctx.journal.write("autopilot_fence", vehicle=agent.name, uploaded=False,
+                                       cylinder=cylinder, time_s=self._now())
+            return
+        backstop = f"; cylinder around home: {describe_params(cylinder)}" if cylinder else ""
         polygon = []
         for e, n in fence.polygon_enu:
             lat, lon, _ = grid.enu_to_geodetic(float(e), float(n), 0.0)
@@ -328,14 +345,17 @@ class MissionExecutor:
             await vehicle.upload_fence(polygon)
         except AqrError as err:
             self.ctx.journal.write("autopilot_fence", vehicle=agent.name, uploaded=False,
-                                   vertices=len(polygon), error=str(err), time_s=self._now())
+                                   vertices=len(polygon), error=str(err), cylinder=cylinder,
+                                   time_s=self._now())
+            held = "the autopilot's cylinder and aqr-fly's own fence hold" if cylinder else (
+                "aqr-fly's own fence holds, the autopilot's does not")
             self.notify(f"{agent.name}: the mission fence was not uploaded to the autopilot "
-                        f"({err}); aqr-fly's own fence holds, the autopilot's does not")
+                        f"({err}); {held}{backstop}")
             return
         self.ctx.journal.write("autopilot_fence", vehicle=agent.name, uploaded=True,
-                               vertices=len(polygon), time_s=self._now())
+                               vertices=len(polygon), cylinder=cylinder, time_s=self._now())
         self.notify(f"{agent.name}: mission fence uploaded to the autopilot "
-                    f"({len(polygon)} vertices, breach: return)")
+                    f"({len(polygon)} vertices, breach: return){backstop}")
 
     async def _identify_and_confirm(self, grid: GridMap) -> None:
         """What answered each connection, checked, and (``confirm``) shown before arming.

@@ -65,16 +65,16 @@ def _positives_near(plants: Plantation, position: Callable[[], tuple[float, floa
 
 
 def _px4_params(mission: Mission) -> dict[str, float]:
-    """The mission's speeds and altitude ceiling as PX4 parameters of the sim autopilot.
+    """The mission's speeds as PX4 parameters of the sim autopilot.
 
     The failsafe parameters (NAV_DLL_ACT, COM_DL_LOSS_T, GF_ACTION, COM_LOW_BAT_ACT,
-    RTL_RETURN_ALT) are not set here: the executor's preflight sets them through MAVSDK,
-    as on a real PX4 (``flight.autopilot_params``), starting from PX4's defaults.
+    RTL_RETURN_ALT) and the fence cylinder (GF_MAX_HOR_DIST, GF_MAX_VER_DIST) are not set
+    here: the executor's preflight sets them through MAVSDK, as on a real PX4
+    (``flight.autopilot_params``), starting from PX4's defaults.
     """
     return {
         "MPC_XY_CRUISE": mission.speeds.cruise_m_s,
         "MPC_Z_VEL_MAX_UP": mission.speeds.climb_m_s,
-        "GF_MAX_VER_DIST": mission.geofence.max_alt_m,
     }
 
 
