@@ -266,8 +266,9 @@ class SafetySpec(_Section):
     # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
     autopilot_failsafes: Literal["set", "check"] = "set"
     # upload: the mission's fence goes to the autopilot at preflight as an inclusion
-    # polygon (MAVSDK geofence plugin), so PX4 keeps it (GF_ACTION) with the link lost;
-    # a refused upload is said and journalled, aqr-fly's own fence holds either way
+    # polygon (MAVSDK geofence plugin), and PX4's cylinder around home (GF_MAX_HOR_DIST,
+    # GF_MAX_VER_DIST) is set just around it, so PX4 keeps it (GF_ACTION) with the link
+    # lost; a refused upload is said and journalled, aqr-fly's own fence holds either way
     autopilot_fence: Literal["upload", "off"] = "upload"
 
 
