@@ -9,7 +9,7 @@ import pytest
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
 from aqr_field.flight import autopilot_params
-from aqr_field.flight.autopilot_params import AutopilotParam, apply_params
+from aqr_field.flight.autopilot_params import AutopilotParam, apply_params, describe_params
 
 
 class FlakyParams:
@@ -52,7 +52,7 @@ def test_timeouts_short_of_the_limit_are_retried_and_the_value_set():
     records = asyncio.run(apply_params(px4, PARAMS, set_them=True))
     assert px4.values["NAV_DLL_ACT"] == 2
     assert records == [{"name": "NAV_DLL_ACT", "was": 0, "now": 2, "want": 2, "set": True,
-                        "meaning": "link loss: return"}]
+                        "kept_tighter": False, "meaning": "link loss: return"}]
     assert px4.requests == autopilot_params.PARAM_TRIES + 2  # the read's tries, set, re-read
 
 
@@ -72,3 +72,26 @@ def test_a_refusal_is_not_retried():
     with pytest.raises(CommandRejected, match="NAV_DLL_ACT"):
         asyncio.run(apply_params(px4, PARAMS, set_them=True))
     assert px4.requests == 1
+
+
+CYLINDER = [AutopilotParam("GF_MAX_HOR_DIST", 168, False, "fence backstop", limit=True)]
+
+
+@pytest.mark.parametrize("was, now", [(0.0, 168), (500.0, 168), (168.0, 168), (100.0, 100.0)])
+def test_a_limit_is_set_where_off_or_looser_and_an_operators_tighter_one_kept(was, now):
+    """PX4's cylinder fence: 0 is off and a wider one loosens nothing the mission needs,
+    so both become the mission's; a tighter one the operator chose is never widened."""
+    px4 = FlakyParams({"GF_MAX_HOR_DIST": was})
+    (record,) = asyncio.run(apply_params(px4, CYLINDER, set_them=True))
+    assert px4.values["GF_MAX_HOR_DIST"] == now == record["now"]
+    assert record["set"] is (was != now)
+    assert record["kept_tighter"] is (now < 168)
+    if now < 168:
+        assert describe_params([record]) == (
+            "GF_MAX_HOR_DIST 100 (kept: tighter than the mission's 168)")
+
+
+def test_a_limit_off_fails_a_read_only_check():
+    px4 = FlakyParams({"GF_MAX_HOR_DIST": 0.0})
+    with pytest.raises(VehicleError, match="GF_MAX_HOR_DIST = 0, needs 168"):
+        asyncio.run(apply_params(px4, CYLINDER, set_them=False))

@@ -49,12 +49,17 @@ FENCE_CYLINDER_MARGIN_M = 2.0
 
 @dataclass(frozen=True)
 class AutopilotParam:
-    """One parameter the run needs: PX4 name, INT32 or REAL32, value, and why."""
+    """One parameter the run needs: PX4 name, INT32 or REAL32, value, and why.
+
+    A ``limit`` is a bound the mission needs at most: the autopilot's own tighter value
+    (above 0, PX4's "off") is kept, never loosened to the mission's.
+    """
 
     name: str
     value: float
     integer: bool
     meaning: str
+    limit: bool = False
 
 
 def failsafe_params(mission: Any, time_scale: float = 1.0) -> list[AutopilotParam]:
@@ -82,9 +87,9 @@ def fence_cylinder_params(fence: Any, home_enu: tuple[float, float]) -> list[Aut
     reach = max(math.hypot(e - home_enu[0], n - home_enu[1]) for e, n in fence.polygon_enu)
     return [
         AutopilotParam("GF_MAX_HOR_DIST", math.ceil(reach + FENCE_CYLINDER_MARGIN_M), False,
-                       "fence backstop: distance from home, m"),
+                       "fence backstop: distance from home, m", limit=True),
         AutopilotParam("GF_MAX_VER_DIST", math.ceil(fence.max_alt_m + FENCE_CYLINDER_MARGIN_M),
-                       False, "fence backstop: height above home, m"),
+                       False, "fence backstop: height above home, m", limit=True),
     ]
 
 
@@ -98,7 +103,10 @@ def sitl_battery_params(mission: Any) -> list[AutopilotParam]:
     ]
 
 
-def _same(param: AutopilotParam, value: float) -> bool:
+def _holds(param: AutopilotParam, value: float) -> bool:
+    """``value`` serves the mission: the one it needs, or a limit's own tighter one."""
+    if param.limit and 0.0 < value <= param.value:
+        return True
     if param.integer:
         return int(round(value)) == int(round(param.value))
     return math.isclose(value, param.value, rel_tol=1e-4, abs_tol=1e-3)
@@ -130,16 +138,16 @@ async def apply_params(vehicle: Any, params: list[AutopilotParam], set_them: boo
 
         was = await _patiently(f"reading PX4 parameter {p.name}", vehicle, read)
         now, changed = was, False
-        if not _same(p, was) and set_them:
+        if not _holds(p, was) and set_them:
             await _patiently(f"setting PX4 parameter {p.name} to {p.value:g}", vehicle,
                              lambda p=p: vehicle.set_param(p.name, p.value, p.integer))
             now = await _patiently(f"reading PX4 parameter {p.name}", vehicle, read)
             changed = True
         records.append(
             {"name": p.name, "was": was, "now": now, "want": p.value, "set": changed,
-             "meaning": p.meaning}
+             "kept_tighter": p.limit and 0.0 < now < p.value, "meaning": p.meaning}
         )
-        if not _same(p, now):
+        if not _holds(p, now):
             wrong.append(f"{p.name} = {now:g}, needs {p.value:g} ({p.meaning})")
     if wrong:
         how = "could not be set" if set_them else "differ (safety.autopilot_failsafes: check)"
@@ -150,6 +158,8 @@ async def apply_params(vehicle: Any, params: list[AutopilotParam], set_them: boo
 def describe_params(records: list[dict]) -> str:
     """``apply_params``' records in one line: ``NAME was -> now`` where set, else ``NAME now``."""
     return ", ".join(
-        f"{r['name']} {r['was']:g} -> {r['now']:g}" if r["set"] else f"{r['name']} {r['now']:g}"
+        f"{r['name']} {r['was']:g} -> {r['now']:g}" if r["set"]
+        else f"{r['name']} {r['now']:g}" + (
+            f" (kept: tighter than the mission's {r['want']:g})" if r["kept_tighter"] else "")
         for r in records
     )
