@@ -93,3 +93,42 @@ def test_a_positive_is_confirmed_only_with_enough_evidence():
     with pytest.raises(ValueError):
         dmap.add_frame(np.array([np.nan]), np.array([0.0]), np.array([1]), np.array([0.5]),
                        np.array([0.1]), 3.0)
+
+
+def test_a_cut_view_joins_a_mapped_plant_but_starts_one_only_with_a_second_view():
+    dmap = DetectionMap()
+    one = np.ones(1)
+    whole = dmap.add_frame(np.array([0.0]), np.array([0.0]), np.array([0]), 0.9 * one,
+                           0.1 * one, 0.0)
+    # a diseased view from a box cut by the frame edge, 0.3 m off (its centre estimated)
+    joined = dmap.add_frame(np.array([0.3, 3.5]), np.array([0.0, 0.0]), np.array([1, 1]),
+                            np.array([0.9, 0.9]), np.array([0.3, 0.3]), 1.5,
+                            cut=np.array([True, True]))
+    assert joined[0] is whole[0] and whole[0].views == 2
+    assert joined[1] is None and len(dmap) == 1  # alone: waits, maps nothing
+    # the same frame's cut views never confirm each other; another frame's does
+    again = dmap.add_frame(np.array([3.4]), np.array([0.1]), np.array([2]), 0.8 * one,
+                           0.3 * one, 3.0, cut=np.array([True]))
+    assert again[0] is not None and again[0].views == 2 and len(dmap) == 2
+    assert again[0].positive
+    assert np.hypot(again[0].east - 3.45, again[0].north - 0.05) < 0.1
+
+
+def test_refine_keeps_a_wandering_flight_rigid_and_anchored_on_its_bias():
+    xy, cls = _field(3)
+    # 1.9 m of wander over the flight, then back: the map's shape must not follow it
+    biases = [(0.25 * k, -0.12 * k) for k in range(4)] + [(0.25 * (7 - k), -0.12 * (7 - k))
+                                                           for k in range(4, 8)]
+    dmap = DetectionMap()
+    seen = _fly(dmap, xy, cls, biases)
+    assert dmap.refine() == 0  # one entry per plant already: nothing to fold
+    got = dmap.positions()
+    assert len(got) == int(seen.sum())
+    nearest = np.argmin(np.linalg.norm(got[:, None] - xy[None], axis=2), axis=1)
+    err = got - xy[nearest]
+    assert len(set(nearest.tolist())) == len(got)
+    assert np.linalg.norm(err - err.mean(axis=0), axis=1).max() < 0.15
+    # no reference but the GPS: the map sits within the bias's own spread of the truth
+    mean_bias = np.asarray(biases).mean(axis=0)
+    assert np.linalg.norm(err.mean(axis=0)) <= np.linalg.norm(mean_bias) + 0.2
+    assert [p.id for p in dmap.positives()] == [p.id for p in dmap.plants if p.positive]

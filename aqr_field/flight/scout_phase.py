@@ -333,3 +333,5 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
             await clock.sleep(cam.period_s)
     finally:
         source.close()
+        # the route is flown (or the camera gone): the map re-solved from all its frames
+        stats["duplicates_folded"] = mapper.finish()

@@ -40,7 +40,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import sparse
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse.linalg import spsolve
+from scipy.spatial import cKDTree
 
 from aqr_field.perception.detections import CLASS_NAMES, POSITIVE_CLASSES
 
@@ -66,6 +69,10 @@ CHI2_2DOF_99 = 9.21
 RELATIVE_SIGMA_FLOOR_M = 0.15  # box centre vs plant centre: height and canopy shape
 CONFIRM_EVIDENCE = 0.25  # summed positive confidence: one box at the detector's threshold
 REANCHOR_M = 0.1
+REFINE_WHITE_M = 0.1  # a frame's pose error beside the bias (the filter's jitter, altitude)
+REFINE_ROBUST = 2.5  # a view's residual past this many sigmas is down-weighted (Huber)
+REFINE_ITERATIONS = 3
+DUPLICATE_M = 0.5  # two refined entries this close, never in one frame together: one plant
 
 
 @dataclass
@@ -83,6 +90,7 @@ class MappedPlant:
     last_seen_s: float
     votes: np.ndarray = field(default_factory=lambda: np.zeros(len(CLASS_NAMES)))
     confirmed: bool = False
+    merged_into: int | None = None  # a duplicate ``refine`` folded into another entry
     _map_e: float = 0.0  # position in the map's own frame (before anchoring)
     _map_n: float = 0.0
     _weight: float = 0.0
@@ -93,7 +101,7 @@ class MappedPlant:
 
     @property
     def positive(self) -> bool:
-        return self.class_id in POSITIVE_CLASSES and self.confirmed
+        return self.class_id in POSITIVE_CLASSES and self.confirmed and self.merged_into is None
 
 
 class DetectionMap:
@@ -129,6 +137,16 @@ class DetectionMap:
         self.registered = 0  # frames whose offset was measured against the map
         self._positives: list[MappedPlant] = []
         self._positives_version = -1
+        # every frame's views as merged (GPS-frame points, variance, entry), for ``refine``
+        self._view_frame: list[np.ndarray] = []
+        self._view_pts: list[np.ndarray] = []
+        self._view_var: list[np.ndarray] = []
+        self._view_entry: list[np.ndarray] = []
+        self._frame_times: list[float] = []
+        self._late_views: list[tuple] = []  # (frame, GPS-frame point, variance, entry)
+        # cut views no entry took: (GPS-frame point, map-frame point, var, class, conf,
+        # time, frame), each waiting for a second one
+        self._waiting: list[tuple] = []
 
     # ------------------------------------------------------------ geometry helpers
     def _key(self, east: float, north: float) -> tuple[int, int]:
@@ -224,12 +242,20 @@ class DetectionMap:
         confidence: np.ndarray,
         sigma_m: np.ndarray,
         time_s: float,
-    ) -> list[MappedPlant]:
+        cut: np.ndarray | None = None,
+    ) -> list[MappedPlant | None]:
         """Merge one frame's ground points (``sigma_m``: their error *within* the frame,
-        without the pose's GPS error); returns the entry of each point, in order."""
+        without the pose's GPS error); returns the entry of each point, in order.
+
+        Points from boxes ``cut`` by the image edge (their centres estimated) take no
+        part in the registration and start no entry on their own: one joins a mapped
+        plant, or waits as a candidate until a cut view from another frame meets it
+        (then the two start an entry), and is None in the result meanwhile.
+        """
         pts = np.column_stack([np.asarray(east, float), np.asarray(north, float)]).reshape(-1, 2)
         conf = np.asarray(confidence, dtype=float).reshape(-1)
         var = np.maximum(np.asarray(sigma_m, float).reshape(-1), RELATIVE_SIGMA_FLOOR_M) ** 2
+        cut = np.zeros(len(pts), bool) if cut is None else np.asarray(cut, bool).reshape(-1)
         if not (np.isfinite(pts).all() and np.isfinite(conf).all() and np.isfinite(var).all()
                 and math.isfinite(time_s)):
             raise ValueError("detection map: a non-finite detection")
@@ -239,17 +265,40 @@ class DetectionMap:
             lo = pts.min(axis=0) - offset - 2 * REGISTER_GATE_M
             hi = pts.max(axis=0) - offset + 2 * REGISTER_GATE_M
             plants = self._near(lo, hi)
-        if plants:
+        whole = ~cut
+        if plants and whole.any():
             pos = np.isin(np.asarray(class_id).reshape(-1), POSITIVE_CLASSES)
-            offset, offset_var = self._register(pts, var, pos, plants, offset, offset_var)
+            offset, offset_var = self._register(pts[whole], var[whole], pos[whole], plants,
+                                                offset, offset_var)
         self._offset, self._offset_var, self._offset_time = offset, offset_var, time_s
         if self._frames == 0:
             self._first_s = time_s
         self._frames += 1
         self._last_s = max(self._last_s, time_s)
         self._offset_sum += offset
-        out = self._associate(pts - offset, var, np.asarray(class_id, int).reshape(-1), conf,
-                              plants, time_s)
+        class_id = np.asarray(class_id, int).reshape(-1)
+        out: list[MappedPlant | None] = [None] * len(pts)
+        frame_no = len(self._frame_times)
+        self._frame_times.append(time_s)
+        taken: set[int] = set()
+        for i, plant in zip(np.flatnonzero(whole), self._associate(
+                pts[whole] - offset, var[whole], class_id[whole], conf[whole], plants, time_s),
+                strict=True):
+            out[i] = plant
+            taken.add(plant.id)
+        free = [p for p in plants if p.id not in taken]
+        idx = np.flatnonzero(cut)
+        for i, plant in zip(idx, self._associate(pts[cut] - offset, var[cut], class_id[cut],
+                                                 conf[cut], free, time_s, start=False),
+                            strict=True):
+            out[i] = plant if plant is not None else self._candidate(
+                pts[i], pts[i] - offset, var[i], int(class_id[i]), float(conf[i]), time_s,
+                frame_no)
+        joined = np.array([p is not None for p in out], bool)
+        self._view_frame.append(np.full(int(joined.sum()), frame_no))
+        self._view_pts.append(pts[joined])
+        self._view_var.append(var[joined])
+        self._view_entry.append(np.array([p.id for p in out if p is not None], dtype=int))
         self._reanchor()
         self.version += 1
         return out
@@ -308,7 +357,30 @@ class DetectionMap:
         self.registered += 1
         return offset, 1.0 / (prior_info + info)
 
-    def _associate(self, pts, var, class_id, conf, plants, time_s) -> list[MappedPlant]:
+    def _candidate(self, gps_pt, pt, var, class_id, confidence, time_s,
+                   frame_no) -> MappedPlant | None:
+        """A cut view no entry took: with a waiting one from another frame within the gate
+        it starts an entry (both views), else it waits; returns the entry or None."""
+        if self._waiting:
+            at = np.array([w[1] for w in self._waiting])
+            d2 = ((at - pt) ** 2).sum(axis=1)
+            s = np.array([w[2] for w in self._waiting]) + var
+            ok = (d2 <= self.gate_m**2) & (d2 / s <= CHI2_2DOF_99)
+            ok &= np.array([w[6] != frame_no for w in self._waiting])
+            if ok.any():
+                k = int(np.argmin(np.where(ok, d2 / s, np.inf)))
+                w_gps, w_pt, w_var, w_cls, w_conf, w_time, w_frame = self._waiting.pop(k)
+                plant = self._start(float(w_pt[0]), float(w_pt[1]), w_cls, w_conf, w_var, w_time)
+                self._fuse(plant, float(pt[0]), float(pt[1]), class_id, confidence, var, time_s)
+                self._late_views.append((w_frame, w_gps, w_var, plant.id))
+                return plant
+        self._waiting.append((gps_pt, pt, var, class_id, confidence, time_s, frame_no))
+        return None
+
+    def _associate(self, pts, var, class_id, conf, plants, time_s,
+                   start: bool = True) -> list[MappedPlant | None]:
+        """Points assigned one-to-one to ``plants``; the rest start entries (``start``)
+        or stay None."""
         out: list[MappedPlant | None] = [None] * len(pts)
         if plants and len(pts):
             ref = np.array([(p._map_e, p._map_n) for p in plants])
@@ -325,10 +397,10 @@ class DetectionMap:
                                    float(conf[r]), float(var[r]), time_s)
                         out[r] = plants[c]
         for r in range(len(pts)):
-            if out[r] is None:
+            if out[r] is None and start:
                 out[r] = self._start(float(pts[r, 0]), float(pts[r, 1]), int(class_id[r]),
                                      float(conf[r]), float(var[r]), time_s)
-        return out  # type: ignore[return-value]
+        return out
 
     def _reanchor(self) -> None:
         """Public positions follow the map's anchoring when it moves by ``REANCHOR_M``."""
@@ -339,6 +411,124 @@ class DetectionMap:
             for p in self.plants:
                 p.east, p.north = p._map_e + anchor[0], p._map_n + anchor[1]
                 p.sigma_m = math.sqrt(1.0 / p._weight + a2)
+
+    # ------------------------------------------------------------ smoothing
+    def refine(self) -> int:
+        """Re-solve every frame's offset and every entry's position at once from all the
+        views merged so far; returns the entries folded into others as duplicates.
+
+        The online merge is a forward filter: a frame's offset is fixed from the map as it
+        was, so small registration errors random-walk along the chain and the map's
+        anchoring is the mean of those offsets. Here the views keep their entries, and
+        the offsets ``o_f`` and positions ``p_j`` solve one linear least-squares problem
+        per axis: each view ``x = p_j + o_f`` (its own variance, Huber-weighted past
+        ``REFINE_ROBUST`` sigmas), the offsets a zero-mean Gauss-Markov sequence (the
+        GPS bias, plus ``REFINE_WHITE_M`` of white pose error). Every frame then informs
+        every other (a smoother, not a filter), and the map's anchoring is the bias's
+        flight average by construction. Entries that end within ``DUPLICATE_M`` of each
+        other and never share a frame are one plant seen on two passes: folded together
+        and solved again. Called once the scout has flown (``FrameMapper.finish``).
+        """
+        if not self._frame_times:
+            return 0
+        late = self._late_views
+        frame = np.concatenate(self._view_frame + [np.array([v[0] for v in late], int)])
+        pts = np.concatenate(self._view_pts + [np.array([v[1] for v in late]).reshape(-1, 2)])
+        var = np.concatenate(self._view_var + [np.array([v[2] for v in late], float)])
+        views = np.concatenate(self._view_entry + [np.array([v[3] for v in late], int)])
+        folded = 0
+        while True:
+            entry = np.array([self._survivor(i) for i in views])
+            ids, col = np.unique(entry, return_inverse=True)
+            offsets, where = self._smooth(frame, pts, var, col, len(ids))
+            for k, i in enumerate(ids):
+                plant = self.plants[i]
+                plant._map_e, plant._map_n = where[k] - self._anchor
+                plant.east, plant.north = where[k]
+            merged = self._fold_duplicates(ids, where, frame, col)
+            folded += merged
+            if not merged:
+                break
+        self._buckets = {}
+        for plant in self.plants:
+            if plant.merged_into is None:
+                self._buckets.setdefault(self._key(plant._map_e, plant._map_n), []).append(plant)
+        self.version += 1
+        return folded
+
+    def _survivor(self, i: int) -> int:
+        while self.plants[i].merged_into is not None:
+            i = self.plants[i].merged_into
+        return i
+
+    def _smooth(self, frame, pts, var, col, n_entries) -> tuple[np.ndarray, np.ndarray]:
+        """(frames, 2) offsets and (entries, 2) positions: the least-squares solution.
+
+        Unknowns per axis: each frame's offset ``o_f``, the bias under it ``b_f`` and each
+        entry ``p_j``; ``o_f - b_f`` is white (``REFINE_WHITE_M``), ``b`` the stationary
+        Gauss-Markov sequence (``b_0`` with the bias's variance, ``b_f - a b_(f-1)`` with
+        ``(1 - a^2)`` of it).
+        """
+        n_frames = len(self._frame_times)
+        n = 2 * n_frames + n_entries  # [o..., b..., p...]
+        a = np.exp(-np.diff(np.asarray(self._frame_times)) / self.bias_tau_s)
+        s2, w2 = self.bias_sigma_m**2, REFINE_WHITE_M**2
+        q = np.maximum((1.0 - a * a) * s2, 1e-12)
+        o = np.arange(n_frames)
+        b = n_frames + o
+        k = b[1:]
+        prior = sparse.coo_matrix(
+            (np.concatenate([np.full(n_frames, 1.0 / w2), np.full(n_frames, 1.0 / w2),
+                             np.full(n_frames, -1.0 / w2), np.full(n_frames, -1.0 / w2),
+                             [1.0 / max(s2, 1e-12)], 1.0 / q, a * a / q, -a / q, -a / q]),
+             (np.concatenate([o, b, o, b, [b[0]], k, k - 1, k, k - 1]),
+              np.concatenate([o, b, b, o, [b[0]], k, k - 1, k - 1, k]))),
+            shape=(n, n),
+        )
+        f, p = frame, 2 * n_frames + col
+        weight = 1.0 / var
+        for _ in range(REFINE_ITERATIONS):
+            views = sparse.coo_matrix(
+                (np.tile(weight, 4), (np.concatenate([f, p, f, p]), np.concatenate([f, p, p, f]))),
+                shape=(n, n),
+            )
+            rhs = np.zeros((n, 2))
+            np.add.at(rhs, f, weight[:, None] * pts)
+            np.add.at(rhs, p, weight[:, None] * pts)
+            x = spsolve((prior + views).tocsc(), rhs)
+            sigmas = np.linalg.norm(pts - x[f] - x[p], axis=1) / np.sqrt(var)
+            weight = np.minimum(1.0, REFINE_ROBUST / np.maximum(sigmas, 1e-9)) / var
+        return x[:n_frames], x[2 * n_frames:]
+
+    def _fold_duplicates(self, ids, where, frame, col) -> int:
+        """Fold entries within ``DUPLICATE_M`` that never share a frame; returns how many."""
+        frames_of = [set() for _ in ids]
+        for c, f in zip(col.tolist(), frame.tolist(), strict=True):
+            frames_of[c].add(f)
+        folded = 0
+        gone: set[int] = set()
+        for i, j in sorted(cKDTree(where).query_pairs(DUPLICATE_M)):
+            if i in gone or j in gone or frames_of[i] & frames_of[j]:
+                continue
+            first_wins = self.plants[ids[i]].views >= self.plants[ids[j]].views
+            keep, drop = (i, j) if first_wins else (j, i)
+            self._fold(self.plants[ids[keep]], self.plants[ids[drop]])
+            frames_of[keep] |= frames_of[drop]
+            gone.add(drop)
+            folded += 1
+        return folded
+
+    def _fold(self, keep: MappedPlant, drop: MappedPlant) -> None:
+        drop.merged_into = keep.id
+        keep.votes = keep.votes + drop.votes
+        keep.class_id = int(np.argmax(keep.votes))
+        keep._weight += drop._weight
+        keep.confidence = max(keep.confidence, drop.confidence)
+        keep.views += drop.views
+        keep.first_seen_s = min(keep.first_seen_s, drop.first_seen_s)
+        keep.last_seen_s = max(keep.last_seen_s, drop.last_seen_s)
+        keep.sigma_m = math.sqrt(1.0 / keep._weight + self._anchor_var())
+        self._confirm(keep)
 
     # ------------------------------------------------------------ reading
     def nearest(self, east: float, north: float, within_m: float) -> MappedPlant | None:
@@ -362,10 +552,14 @@ class DetectionMap:
             self._positives_version = self.version
         return list(self._positives)
 
+    def entries(self) -> list[MappedPlant]:
+        """The mapped plants, less the duplicates ``refine`` folded into others."""
+        return [p for p in self.plants if p.merged_into is None]
+
     def __len__(self) -> int:
-        return len(self.plants)
+        return len(self.entries())
 
     def positions(self, positive_only: bool = False) -> np.ndarray:
         """(n, 2) ENU east, north of the mapped plants (only positives if asked)."""
-        plants = self.positives() if positive_only else self.plants
+        plants = self.positives() if positive_only else self.entries()
         return np.array([(p.east, p.north) for p in plants], dtype=float).reshape(-1, 2)

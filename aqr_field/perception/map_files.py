@@ -58,7 +58,7 @@ def detections_geojson(dmap: DetectionMap, grid: GridMap) -> dict[str, Any]:
             "views": int(p.views),
             "sigma_m": round(float(p.sigma_m), 3),
         }
-        for p in dmap.plants
+        for p in dmap.entries()
     ]
     en = dmap.positions()
     return _collection(grid, en[:, 0], en[:, 1], props)

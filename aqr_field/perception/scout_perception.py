@@ -6,7 +6,9 @@ loads. ``FrameMapper`` runs the detector on one frame, georeferences each box ce
 from the pose at exposure and merges the ground points into the ``DetectionMap``.
 
 A box touching the image edge is the box of the plant's visible part, its centre not
-the plant's: it is left out (frames overlap, so the plant is seen whole in another).
+the plant's: its centre is put back from the extent it shows (``cut_box_centres``), and
+the map lets it join a mapped plant but start one only when a second view confirms it
+(``DetectionMap.add_frame``'s ``cut``): about 3 % of the positives are seen only cut.
 """
 
 from __future__ import annotations
@@ -33,6 +35,45 @@ __all__ = ["BOX_CENTRE_UP_M", "FrameMapper", "load_scout_detector", "scout_camer
 BOX_CENTRE_UP_M = (0.9, 0.75, 0.55)  # per project class: healthy, diseased, dead
 ALTITUDE_SIGMA_M = 0.3  # barometer-aided relative altitude
 EDGE_PX = 2.0  # a box this close to the image edge is cut by it
+# A box cut by one edge still shows the plant's far side and its full extent along the
+# edge: a canopy is about as wide as long from above, so its centre is half that extent in
+# from the far side (replayed on recorded frames, true pose: 0.21 m median, 0.45 m p90 from
+# the plant at half or more visible; the visible part's centre: 0.49 / 0.88 m).
+CUT_VISIBLE_FRAC = 0.5  # less of the plant in the frame than this: not mapped from it
+CUT_SIGMA_M = 0.3
+
+
+def _edges(xyxy: np.ndarray, width: int, height: int) -> tuple[np.ndarray, ...]:
+    """Which edge each box touches: left, top, right, bottom."""
+    return (xyxy[:, 0] <= EDGE_PX, xyxy[:, 1] <= EDGE_PX, xyxy[:, 2] >= width - EDGE_PX,
+            xyxy[:, 3] >= height - EDGE_PX)
+
+
+def cut_visible(xyxy: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The share of the plant a box shows: its cut extent over its whole one (1 whole, 0 for
+    a box cut on both axes or across the frame, which has no whole extent to go by)."""
+    left, top, right, bottom = _edges(xyxy, width, height)
+    w, h = xyxy[:, 2] - xyxy[:, 0], xyxy[:, 3] - xyxy[:, 1]
+    across = (left | right) & ~(top | bottom)  # cut in x, whole in y
+    along = (top | bottom) & ~(left | right)
+    share = np.ones(len(xyxy))
+    share = np.where(across, np.minimum(w / np.maximum(h, 1e-6), 1.0), share)
+    share = np.where(along, np.minimum(h / np.maximum(w, 1e-6), 1.0), share)
+    both = ((left & right) | (top & bottom) | ((left | right) & (top | bottom)))
+    return np.where(both, 0.0, share)
+
+
+def cut_box_centres(xyxy: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pixel centres of the plants behind the boxes, and which boxes are cut: a box
+    cut by one edge has its centre half its whole extent in from its far side."""
+    left, top, right, bottom = _edges(xyxy, width, height)
+    size = np.maximum(xyxy[:, 2] - xyxy[:, 0], xyxy[:, 3] - xyxy[:, 1])
+    c = (xyxy[:, :2] + xyxy[:, 2:]) / 2.0
+    cx = np.where(left & ~right, xyxy[:, 2] - size / 2, np.where(right & ~left,
+                                                                  xyxy[:, 0] + size / 2, c[:, 0]))
+    cy = np.where(top & ~bottom, xyxy[:, 3] - size / 2, np.where(bottom & ~top,
+                                                                  xyxy[:, 1] + size / 2, c[:, 1]))
+    return np.column_stack([cx, cy]), left | top | right | bottom
 
 
 def scout_camera(mission: Mission) -> Camera:
@@ -82,23 +123,18 @@ class FrameMapper:
         """Merge one frame's boxes; returns the plants that became positive with it."""
         self.frames += 1
         w, h = self.camera.width_px, self.camera.height_px
-        xyxy = dets.xyxy
-        inside = (
-            (xyxy[:, 0] > EDGE_PX)
-            & (xyxy[:, 1] > EDGE_PX)
-            & (xyxy[:, 2] < w - EDGE_PX)
-            & (xyxy[:, 3] < h - EDGE_PX)
-        )
-        dets = dets[inside]
+        centres, cut = cut_box_centres(dets.xyxy, w, h)
+        keep = ~cut | (cut_visible(dets.xyxy, w, h) >= CUT_VISIBLE_FRAC)
+        dets, centres, cut = dets[keep], centres[keep], cut[keep]
         if len(dets) == 0:
             return []
-        self.boxes += len(dets)
+        self.boxes += int((~cut).sum())
         # sigma within the frame only: the pose's GPS error is common to all its boxes, and
         # the map registers the frame against what it already holds (detection_map.py)
         points = georeference(
             self.camera,
             pose,
-            dets.centres,
+            centres,
             position_sigma_m=0.0,
             altitude_sigma_m=self.altitude_sigma_m,
             plane_up_m=np.asarray(self.plane_up_m)[dets.class_id],
@@ -106,13 +142,19 @@ class FrameMapper:
         ok = points.valid
         if not ok.any():
             return []
+        sigma = np.where(cut, np.maximum(points.sigma_m, CUT_SIGMA_M), points.sigma_m)
         plants = self.detections.add_frame(
             points.east[ok], points.north[ok], dets.class_id[ok], dets.confidence[ok],
-            points.sigma_m[ok], time_s,
+            sigma[ok], time_s, cut=cut[ok],
         )
         news = []
         for plant in plants:
-            if plant.positive and plant.id not in self._reported:
+            if plant is not None and plant.positive and plant.id not in self._reported:
                 self._reported.add(plant.id)
                 news.append(plant)
         return news
+
+    def finish(self) -> int:
+        """The scout has flown: the map re-solved from all its frames at once
+        (``DetectionMap.refine``); returns the duplicates folded."""
+        return self.detections.refine()
