@@ -1,6 +1,7 @@
 """The scout's detection map rebuilt from recorded flights, without re-flying: where it misses.
 
-Run: ``python benchmarks/replay_perception.py DIR [--kind model] [--match 2.0]``
+Run: ``python benchmarks/replay_perception.py DIR [--kind model] [--match 2.0] [--online]
+[--whole-only]``
 
 ``DIR`` holds ``bench_perception.py --record DIR``'s files, one per model flight
 (``model-SEED.npz`` under the mission's GPS, ``rtk-SEED.npz`` under an RTK-grade one):
@@ -26,6 +27,7 @@ error (what no registration can remove) and each missed positive's cause:
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +38,12 @@ from aqr_field.perception.detection_map import DetectionMap
 from aqr_field.perception.detections import POSITIVE_CLASSES, Detections
 from aqr_field.perception.georef import georeference
 from aqr_field.perception.scoring import MATCH_M, score_positions
-from aqr_field.perception.scout_perception import BOX_CENTRE_UP_M, EDGE_PX, FrameMapper
+from aqr_field.perception.scout_perception import (
+    BOX_CENTRE_UP_M,
+    CUT_VISIBLE_FRAC,
+    EDGE_PX,
+    FrameMapper,
+)
 from aqr_field.vehicles.base import CameraPoseStamp
 
 SEEN_M = 0.6  # a box centre from the true pose this near a plant is a view of it
@@ -55,11 +62,13 @@ def frames(rec) -> list[tuple[Detections, CameraPoseStamp, CameraPoseStamp, floa
     return out
 
 
-def replay(rec, refine: bool = True) -> DetectionMap:
-    """The map the flight would have built with the code as it is now."""
+def replay(rec, refine: bool = True, cut: bool = True) -> DetectionMap:
+    """The map the flight would have built with the code as it is now (without the final
+    refine, or leaving cut boxes out, as asked)."""
     sigma, bias_sigma, tau = rec["gps"]
     detections = DetectionMap(bias_sigma_m=float(bias_sigma), bias_tau_s=float(tau))
-    mapper = FrameMapper(None, Camera(*rec["camera"]), detections)
+    mapper = FrameMapper(None, Camera(*rec["camera"]), detections,
+                         cut_visible_frac=CUT_VISIBLE_FRAC if cut else math.inf)
     for dets, pose, _, t in frames(rec):
         mapper.merge(dets, pose, t)
     if refine:
@@ -92,10 +101,10 @@ def views(rec, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return whole, cut & ~whole
 
 
-def field(path: Path, match_m: float, refine: bool) -> dict:
+def field(path: Path, match_m: float, refine: bool, cut: bool) -> dict:
     rec = dict(np.load(path))
     truth = rec["plant_en"][rec["plant_positive"]]
-    detections = replay(rec, refine)
+    detections = replay(rec, refine, cut)
     mapped = detections.positions(True)
     score = score_positions(mapped, truth, match_m)
     whole, cut_only = views(rec, truth)
@@ -128,13 +137,15 @@ def main() -> None:
     ap.add_argument("--match", type=float, default=MATCH_M, help="scoring tolerance, m")
     ap.add_argument("--online", action="store_true",
                     help="the map as merged in flight, without the final refine")
+    ap.add_argument("--whole-only", action="store_true",
+                    help="leave boxes cut by the image edge out (the map before they were used)")
     args = ap.parse_args()
     paths = sorted(args.dir.glob(f"{args.kind}-*.npz"))
     if not paths:
         raise SystemExit(f"replay_perception: no {args.kind}-*.npz in {args.dir}")
     rows = []
     for path in paths:
-        r = field(path, args.match, not args.online)
+        r = field(path, args.match, not args.online, not args.whole_only)
         rows.append(r)
         s = r["score"]
         print(f"{r['seed']}: recall {s.recall:.3f} precision {s.precision:.3f} dup "

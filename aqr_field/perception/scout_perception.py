@@ -111,6 +111,7 @@ class FrameMapper:
     detections: DetectionMap
     altitude_sigma_m: float = ALTITUDE_SIGMA_M
     plane_up_m: tuple[float, float, float] = BOX_CENTRE_UP_M
+    cut_visible_frac: float = CUT_VISIBLE_FRAC  # above 1: cut boxes left out
     frames: int = 0
     boxes: int = 0
     _reported: set[int] = field(default_factory=set)
@@ -124,7 +125,7 @@ class FrameMapper:
         self.frames += 1
         w, h = self.camera.width_px, self.camera.height_px
         centres, cut = cut_box_centres(dets.xyxy, w, h)
-        keep = ~cut | (cut_visible(dets.xyxy, w, h) >= CUT_VISIBLE_FRAC)
+        keep = ~cut | (cut_visible(dets.xyxy, w, h) >= self.cut_visible_frac)
         dets, centres, cut = dets[keep], centres[keep], cut[keep]
         if len(dets) == 0:
             return []
