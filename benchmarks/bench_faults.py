@@ -37,7 +37,7 @@ from aqr_field.cli.fly import apply_faults, parse_faults
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.flight import executor as executor_mod
 from aqr_field.flight.executor import MissionExecutor
-from aqr_field.flight.journal import Journal, read_journal
+from aqr_field.flight.journal import TELEMETRY, Journal, last_battery, read_journal
 from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.factory import build_fleet
@@ -93,7 +93,9 @@ def fly(mission_path: Path, run_dir: Path, *, faults=(), resume=False, wind=None
         )
         mission = mission.model_copy(update={"sim": sim})
     package = load_package(mission.policy_path)
-    fleet = build_fleet(mission, "sim", images=False)
+    # resumed, the simulated drones keep the charge they had at the kill
+    charge = last_battery(run_dir / TELEMETRY) if resume else None
+    fleet = build_fleet(mission, "sim", images=False, battery_frac=charge)
     apply_faults(fleet, parse_faults(list(faults), mission), mission)
     run_dir.mkdir(parents=True, exist_ok=True)
     ex = MissionExecutor(

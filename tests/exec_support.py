@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aqr_field.flight.journal import TELEMETRY, last_battery
 from aqr_field.mission import load_mission
 from aqr_field.perception.frames import scout_frame_source
 from aqr_field.policy.capture_net import CaptureNet
@@ -144,7 +145,9 @@ def fly(
 
     mission = load_mission(mission_path)
     package = load_package(mission.policy_path)
-    fleet = build_fleet(mission, "sim", images=images, image_scale=0.25)
+    # resumed, the simulated drones keep the charge they had when the run stopped (as rehearse)
+    charge = last_battery(run_dir / TELEMETRY) if resume else None
+    fleet = build_fleet(mission, "sim", images=images, image_scale=0.25, battery_frac=charge)
     if setup is not None:
         setup(fleet, mission)
     if mission.scout.detector == "model" and "scout_frames" not in executor_kw:

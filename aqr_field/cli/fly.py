@@ -36,7 +36,7 @@ from aqr_field.cli.terminal import make_console
 from aqr_field.errors import AqrError, ConfigError
 from aqr_field.flight.autopilot_params import sitl_battery_params
 from aqr_field.flight.executor import MissionExecutor
-from aqr_field.flight.journal import JOURNAL
+from aqr_field.flight.journal import JOURNAL, TELEMETRY, last_battery
 from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
 from aqr_field.perception.frames import FrameSource, scout_frame_source
@@ -472,7 +472,11 @@ def run(args: argparse.Namespace) -> int:
     speed = _sim_speed(args, backend)
     run_dir = _run_folder(args, mission)
 
-    fleet = build_fleet(mission, backend, images=not args.no_images, sim_speed=speed)
+    # a resumed simulation's drones keep the charge they had when the run stopped
+    charge = last_battery(run_dir / TELEMETRY) if args.resume else None
+    fleet = build_fleet(
+        mission, backend, images=not args.no_images, sim_speed=speed, battery_frac=charge
+    )
     for vehicle in fleet.vehicles.values():
         if isinstance(vehicle, SimVehicle):
             vehicle.set_image_size(*size)

@@ -29,6 +29,7 @@ from aqr_field.planning.energy import RETURN_MARGIN, Cost, FlightModel
 from aqr_field.planning.legs import Canopies, clear_path
 from aqr_field.planning.tour import MAX_CANDIDATES, cluster_counts, plan_tour, prizes
 from aqr_field.planning.visit import (
+    Stop,
     VisitPlan,
     VisitSettings,
     plan_visit,
@@ -135,15 +136,25 @@ class _Planner:
         return tour, plans
 
 
+def _frame_id(plan: VisitPlan, st: Stop) -> str:
+    """The dataset's id of the frame a stop takes (a resumed run knows its frames by it)."""
+    if st.frame == "capture":
+        return f"visit-m{plan.plant:05d}"
+    return f"orbit-m{plan.plant:05d}-w{st.waypoint:02d}"
+
+
 async def fly_visit(
-    agent: FlightAgent, ctx: RunContext, commits: FrameCommits, plan: VisitPlan, planner: _Planner
+    agent: FlightAgent, ctx: RunContext, commits: FrameCommits, plan: VisitPlan, planner: _Planner,
+    first: int = 0,
 ) -> bool:
-    """Fly one visit's stops and take its frames; False if no clear way there was found."""
+    """Fly one visit's stops from ``first`` on and take their frames; False if no clear way
+    there was found."""
     m, s = ctx.mission, planner.settings
     need = s.clearance_m + s.margin_m
     here = (*agent.position, agent.alt_rel_m)
     legs, cruise = [], s.cruise_m_s or s.speed_m_s
-    for target, v in transit_legs(here, plan.stops[0].point, s.speed_m_s, cruise):
+    way = plan.stops[first].point if first < len(plan.stops) else None  # None: all were flown
+    for target, v in transit_legs(here, way, s.speed_m_s, cruise) if way else []:
         path = clear_path(here, target, planner.canopies, need, s.transit_up_m)
         if path is None:
             commits.journal("visit_skipped", vehicle=agent.name, plant=plan.plant,
@@ -161,7 +172,7 @@ async def fly_visit(
                     orbit_waypoints=sum(st.frame == "orbit" for st in plan.stops),
                     notes=plan.orbit.summary() if plan.orbit else [], time_s=agent.clock.now())
     pitch = None
-    for st in plan.stops:
+    for st in plan.stops[first:]:
         if st.frame is not None and st.pitch_deg != pitch:
             await agent.command("gimbal", lambda p=st.pitch_deg: agent.vehicle.set_gimbal_pitch(p))
             pitch = st.pitch_deg
@@ -173,13 +184,12 @@ async def fly_visit(
         planner.record.add(FramePose(st.east, st.north, st.up, st.yaw_deg, st.pitch_deg))
         if st.frame == "capture":
             agent.phase = "capture"
-            await take_frame(agent, ctx, commits, f"visit-m{plan.plant:05d}", "capture",
+            await take_frame(agent, ctx, commits, _frame_id(plan, st), "capture",
                              plant=plan.plant, planned=list(st.point))
         else:
             agent.phase = "orbit"
-            await take_frame(agent, ctx, commits, f"orbit-m{plan.plant:05d}-w{st.waypoint:02d}",
-                             "orbit", plant=plan.plant, waypoint=st.waypoint,
-                             planned=list(st.point))
+            await take_frame(agent, ctx, commits, _frame_id(plan, st), "orbit",
+                             plant=plan.plant, waypoint=st.waypoint, planned=list(st.point))
     agent.phase = "capture"
     if any(st.frame == "orbit" for st in plan.stops):
         ctx.orbited.add(plan.plant)
@@ -187,6 +197,40 @@ async def fly_visit(
                         time_s=agent.clock.now())
     commits.journal("visit_done", vehicle=agent.name, plant=plan.plant, time_s=agent.clock.now())
     return True
+
+
+async def _finish_open_visit(
+    agent: FlightAgent, ctx: RunContext, commits: FrameCommits, planner: _Planner, budget: float
+) -> None:
+    """A resumed run: the rest of the visit this drone was flying when the run stopped (the
+    frames it had not taken yet), before any new tour, as the uninterrupted run would have
+    gone on; left alone if it no longer fits the battery."""
+    started = ctx.resume.open_visits.get(agent.name)
+    coord = ctx.coordinator
+    if started is None or not 0 <= started["plant"] < len(ctx.detections.plants):
+        return
+    p = ctx.detections.plants[started["plant"]]
+    if p.id in coord.visited or coord.claims.get(p.id, agent.name) != agent.name:
+        return
+    plan = planner.visit_plan(p, p.confidence, orbit=started.get("orbit_waypoints", 0) > 0)
+    if plan is None:
+        return
+    left = [k for k, st in enumerate(plan.stops)
+            if st.frame is not None and _frame_id(plan, st) not in ctx.frames]
+    here = (*agent.position, max(agent.alt_rel_m, 0.0))
+    tour = plan_tour(here, [plan.visit], planner.travel, planner.home_cost, budget,
+                     solver=planner.solver)
+    commits.journal("visit_resumed", vehicle=agent.name, plant=p.id, frames_left=len(left),
+                    fits=bool(tour.visits), time_s=agent.clock.now())
+    if not tour.visits:
+        return
+    coord.claim(agent.name, [p.id])
+    coord.start_visit(agent.name, p.id)
+    try:
+        await fly_visit(agent, ctx, commits, plan, planner,
+                        first=left[0] if left else len(plan.stops))
+    finally:
+        coord.end_visit(agent.name)
 
 
 async def run_tour_capture(
@@ -212,6 +256,9 @@ async def run_tour_capture(
         commits.journal("phase", vehicle=agent.name, phase="capture", policy="planner",
                         solver=solver, time_s=agent.clock.now())
         await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
+        left = agent.battery.remaining_frac if agent.battery else 0.0
+        await _finish_open_visit(agent, ctx, commits, planner,
+                                 left - m.battery.reserve_frac - PLAN_MARGIN_FRAC)
         orbit = True
         while True:
             here = (*agent.position, max(agent.alt_rel_m, 0.0))

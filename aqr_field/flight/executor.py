@@ -598,8 +598,8 @@ class MissionExecutor:
             detections=coordinator.detections,
         )
         self._restore_map(state)
-        if self.mission.capture.policy == "planner":  # orbits are journalled by map plant
-            coordinator.visited.update({p: "resumed" for p in state.orbited})
+        if self.mission.capture.policy == "planner":  # visits are journalled by map plant
+            coordinator.visited.update({p: "resumed" for p in state.orbited | state.visited})
         loop = asyncio.get_running_loop()
         installed = False
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -650,7 +650,9 @@ class MissionExecutor:
             ctx.detections.add(float(e), float(n), cls, float(plant["confidence"]), sigma, 0.0)
         plants = self.plants
         if plants is not None and state.detected:  # the oracle's, at their true positions
-            ids = sorted(state.detected)
+            # in the order the scout found them, as the killed run added them: a plant's
+            # map id (which visits, orbits and frame ids name) is its place in that order
+            ids = [p for kind, _, found in state.scout_log if kind == "detection" for p in found]
             classes = class_of_stage(np.asarray(plants.stage)[ids])
             for p, c in zip(ids, classes, strict=True):
                 ctx.detections.add(float(plants.x_m[p]), float(plants.y_m[p]), int(c), 1.0,

@@ -28,6 +28,7 @@ __all__ = [
     "Journal",
     "ResumeState",
     "TelemetryCsv",
+    "last_battery",
     "read_journal",
     "segment_totals",
 ]
@@ -135,6 +136,10 @@ class ResumeState:
     region: dict | None = None
     handover_waited_s: float = 0.0  # of the DQN's handover wait, before the run stopped
     orbited: set[int] = field(default_factory=set)
+    visited: set[int] = field(default_factory=set)  # the capture planner's visits done
+    # per capture drone, the planner's visit it had started and not finished (its
+    # ``visit_start`` event): a resumed drone flies the rest of it first
+    open_visits: dict[str, dict] = field(default_factory=dict)
     frames: dict[str, dict] = field(default_factory=dict)
     phases_done: set[str] = field(default_factory=set)
     finished: bool = False
@@ -187,6 +192,11 @@ class ResumeState:
             s.handover_waited_s = max(s.handover_waited_s, float(e["elapsed_s"]))
         elif ev == "orbit_done":
             s.orbited.add(int(e["plant"]))
+        elif ev == "visit_start":
+            s.open_visits[str(e["vehicle"])] = {**e, "plant": int(e["plant"])}
+        elif ev == "visit_done":
+            s.visited.add(int(e["plant"]))
+            s.open_visits.pop(str(e["vehicle"]), None)
         elif ev == "frame":
             s.frames[str(e["frame_id"])] = e
         elif ev == "phase_done":
@@ -257,6 +267,23 @@ class TelemetryCsv:
             self._fh.flush()
             os.fsync(self._fh.fileno())
             self._fh.close()
+
+
+def last_battery(path: str | os.PathLike) -> dict[str, float]:
+    """Each vehicle's last reported charge in a telemetry CSV (a killed run's, at the kill):
+    a simulated drone resumes with it, as a real one would (a pack does not recharge
+    while the ground software restarts)."""
+    path = Path(path)
+    out: dict[str, float] = {}
+    if not path.exists():
+        return out
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                frac = float(r["battery_frac"])
+                if math.isfinite(frac):
+                    out[str(r["vehicle"])] = min(max(frac, 0.0), 1.0)
+    return out
 
 
 def segment_totals(path: str | os.PathLike, before: int) -> list[dict]:

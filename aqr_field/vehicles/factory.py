@@ -26,6 +26,7 @@ def build_fleet(
     image_scale: float = 1.0,
     faults: dict | None = None,
     sim_speed: float | None = None,
+    battery_frac: dict[str, float] | None = None,
 ) -> Fleet:
     """The vehicles for ``mission``: ``backend`` None = as the mission file says.
 
@@ -34,11 +35,13 @@ def build_fleet(
     ``image_scale`` sizes the simulator's rendered pixels against the mission camera,
     1920x1080 by default as ``aqr-fly --image-size`` (0.25: 480x270, for cheap tests;
     labels are normalised, so they are the same at any scale).
+    ``battery_frac`` starts simulated batteries at a charge (a resumed run's,
+    ``flight.journal.last_battery``); real vehicles report their own.
     """
     kinds = {spec.backend for spec in mission.vehicles} if backend is None else {backend}
     if kinds == {"sim"}:
 
-        world, runner, camera, grid = sim_world_for(mission, images)
+        world, runner, camera, grid = sim_world_for(mission, images, battery_frac)
         vehicles = {
             spec.name: runner.vehicle(
                 spec.name,
@@ -63,7 +66,9 @@ def build_fleet(
         # lazy: mavlink_fleet loads the mavsdk native binding, which only MAVLink flights need
         from aqr_field.vehicles.mavlink_fleet import DEFAULT_SIM_SPEED, build_mavlink_sim_fleet
 
-        return build_mavlink_sim_fleet(mission, images, sim_speed or DEFAULT_SIM_SPEED)
+        return build_mavlink_sim_fleet(
+            mission, images, sim_speed or DEFAULT_SIM_SPEED, battery_frac
+        )
     if kinds in ({"mavsdk"}, {"sitl"}):
         # lazy: mavlink_fleet loads the mavsdk native binding, which only MAVLink flights need
         from aqr_field.vehicles.mavlink_fleet import build_mavsdk_fleet

@@ -91,9 +91,10 @@ def sim_wind_verdict(mission: Mission) -> tuple[str | None, str | None]:
 
 
 def sim_world_for(
-    mission: Mission, images: bool = True
+    mission: Mission, images: bool = True, battery_frac: dict[str, float] | None = None
 ) -> tuple[World, SimWorldRunner, Camera, GridMap]:
-    """The simulated world of a mission: its field's plantation, wind, GPS and drones."""
+    """The simulated world of a mission: its field's plantation, wind, GPS and drones
+    (each battery full, or at ``battery_frac[name]``: a resumed run's charge)."""
 
     grid = mission.grid_map()
     sim = mission.sim
@@ -118,7 +119,9 @@ def sim_world_for(
             spec.name,
             (home[0], home[1], 0.0),
             limits=limits,
-            battery=Battery(mission.battery.capacity_min),
+            battery=Battery(
+                mission.battery.capacity_min, (battery_frac or {}).get(spec.name, 1.0)
+            ),
             gps_sigma_m=g.sigma_m,
             gps_bias_sigma_m=g.bias_sigma_m,
             gps_bias_tau_s=g.bias_tau_s,

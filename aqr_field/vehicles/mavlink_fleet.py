@@ -79,11 +79,14 @@ def _px4_params(mission: Mission) -> dict[str, float]:
 
 
 def build_mavlink_sim_fleet(
-    mission: Mission, images: bool = True, speed: float = DEFAULT_SIM_SPEED
+    mission: Mission,
+    images: bool = True,
+    speed: float = DEFAULT_SIM_SPEED,
+    battery_frac: dict[str, float] | None = None,
 ) -> Fleet:
     """Start one sim autopilot per mission vehicle on loopback; vehicles are ``MavsdkVehicle``."""
 
-    world, _runner, camera, grid = sim_world_for(mission, images)
+    world, _runner, camera, grid = sim_world_for(mission, images, battery_frac)
     server = MavlinkSimServer(world, speed=speed)
     origin = (grid.origin_lat, grid.origin_lon, grid.origin_alt)
     vehicles = {}
