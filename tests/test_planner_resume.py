@@ -14,7 +14,12 @@ import numpy as np
 import pytest
 from exec_support import fly, inside_fence_and_landed, write_small_mission
 
+from aqr_field.dataset.writer import DatasetWriter
+from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import Journal, read_journal
+from aqr_field.mission import load_mission
+from aqr_field.policy.package import load_package
+from aqr_field.vehicles.base import CameraPoseStamp
 
 
 class Killed(SystemExit):
@@ -112,3 +117,23 @@ def test_the_resumed_drone_first_finishes_the_orbit_it_was_flying(runs):
     assert after[: len(rest)] == rest
     resumed_visit = next(e for e in resumed[start:] if e["ev"] == "visit_resumed")
     assert resumed_visit["plant"] == cut["plant"] and resumed_visit["frames_left"] == len(rest)
+
+
+def test_a_frame_on_disk_but_not_journalled_keeps_its_pose_for_the_planner(tmp_path):
+    # a kill between a frame's commit to the dataset and its journal entry: the resumed
+    # run journals it from the index, with the pose the planner's framing record reads
+    path = write_small_mission(tmp_path, policy="planner")
+    mission, run = load_mission(path), tmp_path / "run"
+    run.mkdir()
+    Journal(run / "journal.jsonl").write("run_start", mission=mission.name, time_s=0.0)
+    writer = DatasetWriter(run / "dataset", seed=mission.sim.seed)
+    pose = CameraPoseStamp(10.0, 12.0, 4.0, 90.0, -90.0)
+    writer.write_frame(None, [], source="capture", pose=pose, lat=0.0, lon=0.0, alt_rel=4.0,
+                       time_s=0.0, aqr=0.0, mission=mission.name, frame_id="visit-m00003")
+    writer.close()
+    ex = MissionExecutor(mission, load_package(mission.policy_path), {}, run, resume=True)
+    journal, writer, state = ex._open_records()
+    journal.close()
+    writer.close()
+    assert ex.recovered_frames == 1
+    assert state.frames["visit-m00003"]["pose"] == [10.0, 12.0, 4.0, 90.0, -90.0]

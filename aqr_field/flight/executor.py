@@ -67,6 +67,14 @@ MIN_ARM_BATTERY_MARGIN = 0.10  # above the reserve, or the vehicle does not take
 CONNECT_TIMEOUT_S = 30.0
 
 
+def _pose_list(pose) -> list[float] | None:
+    """A dataset index's camera pose as the journal's ``frame`` events hold it."""
+    keys = ("east_m", "north_m", "up_m", "yaw_deg", "pitch_deg")
+    if not isinstance(pose, dict) or not all(isinstance(pose.get(k), (int, float)) for k in keys):
+        return None
+    return [float(pose[k]) for k in keys]
+
+
 def _to_stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
@@ -229,6 +237,8 @@ class MissionExecutor:
                     positives=positives,
                     recovered=True,
                     time_s=record.get("time_s"),
+                    # where it was taken: the capture planner's record of what is framed
+                    pose=_pose_list(record.get("pose")),
                 )
                 self.recovered_frames += 1
         return journal, writer, state
@@ -597,9 +607,15 @@ class MissionExecutor:
             scout_frames=self.scout_frames,
             detections=coordinator.detections,
         )
-        self._restore_map(state)
+        ids = self._restore_map(state)
         if self.mission.capture.policy == "planner":  # visits are journalled by map plant
-            coordinator.visited.update({p: "resumed" for p in state.orbited | state.visited})
+            done = {ids[p] for p in state.orbited | state.visited if p in ids}
+            coordinator.visited.update({p: "resumed" for p in done})
+            # a visit cut short is finished only where its plant kept its id (its frames
+            # are named by it): always with the oracle, whose map is rebuilt as it was
+            state.open_visits = {
+                v: e for v, e in state.open_visits.items() if ids.get(e["plant"]) == e["plant"]
+            }
         loop = asyncio.get_running_loop()
         installed = False
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -637,26 +653,35 @@ class MissionExecutor:
             writer.close()
             journal.close()
 
-    def _restore_map(self, state: ResumeState) -> None:
-        """A resumed run's detection map: the positives journalled before the stop.
+    def _restore_map(self, state: ResumeState) -> dict[int, int]:
+        """A resumed run's detection map: the positives journalled before the stop; returns
+        the killed run's map id of each -> its id in the rebuilt map.
 
-        (Healthy plants were never journalled; the scout maps them again where it flies.)
+        (Healthy plants were never journalled; the scout maps them again where it flies.
+        So a camera's map is rebuilt with other ids; the oracle's, only positives, keeps them.)
         """
         ctx = self.ctx
+        ids: dict[int, int] = {}
         for plant in state.mapped:
             e, n = plant["enu"]
             cls = CLASS_NAMES.index(plant["class"])
             sigma = float(plant.get("sigma_m", 1.0))
-            ctx.detections.add(float(e), float(n), cls, float(plant["confidence"]), sigma, 0.0)
+            rebuilt = ctx.detections.add(
+                float(e), float(n), cls, float(plant["confidence"]), sigma, 0.0
+            )
+            if "id" in plant:
+                ids[int(plant["id"])] = rebuilt.id
         plants = self.plants
         if plants is not None and state.detected:  # the oracle's, at their true positions
             # in the order the scout found them, as the killed run added them: a plant's
             # map id (which visits, orbits and frame ids name) is its place in that order
-            ids = [p for kind, _, found in state.scout_log if kind == "detection" for p in found]
-            classes = class_of_stage(np.asarray(plants.stage)[ids])
-            for p, c in zip(ids, classes, strict=True):
+            found = [p for kind, _, new in state.scout_log if kind == "detection" for p in new]
+            classes = class_of_stage(np.asarray(plants.stage)[found])
+            for p, c in zip(found, classes, strict=True):
                 ctx.detections.add(float(plants.x_m[p]), float(plants.y_m[p]), int(c), 1.0,
                                    ORACLE_SIGMA_M, 0.0)
+            ids.update((k, k) for k in range(len(ctx.detections)))
+        return ids
 
     def _write_maps(self) -> None:
         """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth."""
