@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -70,6 +71,7 @@ def runs(tmp_path_factory):
     with pytest.raises(Killed):
         fly(path, folder / "run", setup=_diseased_patch)
     mp.undo()
+    shutil.copytree(folder / "run", folder / "run-copy")  # the killed run, for another resume
     summary, fleet, ex = fly(path, folder / "run", setup=_diseased_patch, resume=True)
     return whole, read_journal(folder / "run" / "journal.jsonl"), at, summary, fleet, ex
 
@@ -117,6 +119,26 @@ def test_the_resumed_drone_first_finishes_the_orbit_it_was_flying(runs):
     assert after[: len(rest)] == rest
     resumed_visit = next(e for e in resumed[start:] if e["ev"] == "visit_resumed")
     assert resumed_visit["plant"] == cut["plant"] and resumed_visit["frames_left"] == len(rest)
+
+
+def test_a_done_scout_with_a_flat_battery_does_not_stop_the_resume(runs):
+    # the scout finished before the kill: resumed with 20 % (below the reserve + margin it
+    # needs to arm), it stays on the ground and the capture drone finishes the work
+    whole, _, _, resumed, _, ex = runs
+    copy = ex.run_dir.parent / "run-copy"
+
+    def flat_scout(fleet, mission):
+        _diseased_patch(fleet, mission)
+        fleet.world.vehicles["scout"].battery.remaining_frac = 0.2
+
+    summary, fleet, again = fly(ex.mission.source, copy, setup=flat_scout, resume=True)
+    events = read_journal(copy / "journal.jsonl")
+    start = next(i for i, e in enumerate(events) if e["ev"] == "resume")
+    armed = {e["vehicle"] for e in events[start:] if e["ev"] == "armed"}
+    assert armed == {"capture"}
+    assert summary["frames"] == resumed["frames"] == len(_frames(whole))
+    assert events[-1]["ev"] == "run_end"
+    assert inside_fence_and_landed(fleet, again.mission) == {"scout": True, "capture": True}
 
 
 def test_a_frame_on_disk_but_not_journalled_keeps_its_pose_for_the_planner(tmp_path):

@@ -276,7 +276,9 @@ class MissionExecutor:
                     f"{agent.name}: home ({e:.1f}, {n:.1f}) m is outside the "
                     "geofence; move the vehicle or the fence"
                 )
-            if agent.battery.remaining_frac < reserve + MIN_ARM_BATTERY_MARGIN:
+            # a resumed run's vehicle with nothing left to fly does not arm: its charge is moot
+            low = agent.battery.remaining_frac < reserve + MIN_ARM_BATTERY_MARGIN
+            if low and self._work_left(agent):
                 raise VehicleError(
                     f"{agent.name}: battery {agent.battery.remaining_frac:.0%} is "
                     f"below the reserve {reserve:.0%} + "
