@@ -10,7 +10,10 @@ it is recorded) at scout steps 8-22 and in the capture planner's tour (after its
 20th frame), then resumed. Per row:
 how each drone ended (landed inside the fence, landed in place after an escalation,
 or NOT LANDED), the failsafes, frames (dropped), whether ``run_end`` was written, and
-for the kills whether the resumed run's frames and orbits equal the uninterrupted run's.
+for the kills whether the resumed run's frames and orbits equal the uninterrupted run's
+(if not: how many frames were taken before the kill, and how many of those were taken
+again after the resume). A resumed run's simulated drones keep the charge they had at
+the kill.
 Winds of 20 and 25 m/s are refused by ``check`` / ``rehearse``; here they are flown
 anyway, to show the in-flight escalation.
 
@@ -222,10 +225,21 @@ def main() -> None:
         summary = fly(mission_path, run_dir, resume=True) if killed else None
         events = read_journal(run_dir / "journal.jsonl")
         frames = sorted(e["frame_id"] for e in events if e["ev"] == "frame")
+        cut = next((i for i, e in enumerate(events) if e["ev"] == "resume"), len(events))
+        before = [e for e in events[:cut] if e["ev"] == "frame"]
+        after = [e for e in events[cut:] if e["ev"] == "frame"]
+        # flown again: a frame taken before the kill taken again after it, under its id or
+        # another (the same planned pose: a plant's visit is planned the same every time)
+        def pose(e):  # recovered frames (on disk, not yet journalled at the kill) have none
+            return tuple(e.get("planned") or ())
+
+        ids, poses = {e["frame_id"] for e in before}, {pose(e) for e in before} - {()}
+        again = sum(e["frame_id"] in ids or pose(e) in poses for e in after)
         same = (
             "not killed" if not killed
             else "yes" if frames == frames0 and summary["orbits"] == baseline["orbits"]
-            else f"NO ({len(frames)} vs {len(frames0)} frames)"
+            else f"NO ({len(frames)} vs {len(frames0)} frames; {len(before)} before the kill, "
+            f"{again} of them flown again)"
         )
         _row(table, name, summary, events, time.monotonic() - t, same)
     Console(width=200).print(table)
