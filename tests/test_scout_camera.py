@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 from exec_support import fly, inside_fence_and_landed, write_small_mission
+from shapely import LineString, Point
 from test_detector import constant_model, ultralytics_output
 
 from aqr_field.cli import main
@@ -243,7 +244,12 @@ def test_video_file_feeds_a_mavsdk_flight_through_the_mavlink_sim(tmp_path):
     mapped = [e for e in events if e["ev"] == "mapped"]
     assert mapped and p["mapped_positives"] >= 1
     fence = mission.geofence_area()
+    # the model boxes the frame's centre, so each point lies under the scout's track (its
+    # estimated positions, the frame the map is in) at that frame's exposure: near the
+    # track, wherever load put the exposure and the journal write on it
+    track = LineString([fleet.world.vehicles["scout"].home[:2]]
+                       + [e["enu"][:2] for e in events if e["ev"] == "scout_step"])
     for e in mapped:
         for plant in e["plants"]:  # georeferenced from MAVSDK's pose at exposure
             assert fence.contains_enu(*plant["enu"])
-            assert math.dist(plant["enu"], e["enu"]) < 3.0
+            assert track.distance(Point(plant["enu"])) < 3.0
