@@ -186,14 +186,16 @@ class ScoutCameraSpec(_Section):
 
 
 class ScoutSpec(_Section):
-    """``flight``: how the route is flown. ``velocity`` (default): as velocity setpoints
-    along the route (PX4 OFFBOARD), so the autopilot keeps its speed through the cells;
-    a backend without velocity control (the in-process sim) flies ``reposition``: each
-    cell a reposition aimed beyond it, which PX4 decelerates into."""
+    """``flight``: how the route is flown. ``trajectory`` (default): as position +
+    velocity + acceleration setpoints along the route timed in advance (PX4 OFFBOARD),
+    so the autopilot tracks a planned motion; ``velocity``: as velocity setpoints from a
+    pure-pursuit guidance (PX4 OFFBOARD); a backend without offboard control (the
+    in-process sim) flies ``reposition``: each cell a reposition aimed beyond it, which
+    PX4 decelerates into."""
 
     route: Literal["value-coverage", "greedy", "lawnmower"] = "value-coverage"
     steps: Annotated[int, Field(ge=1, le=10_000)] = 200
-    flight: Literal["velocity", "reposition"] = "velocity"
+    flight: Literal["trajectory", "velocity", "reposition"] = "trajectory"
     # model: the package's ONNX detector on the camera's frames (flights); oracle: the
     # paper's proximity sensor, which only a simulator has (training and comparison)
     detector: Literal["model", "oracle"] = "model"

@@ -1,5 +1,8 @@
-"""The scout's route flown two ways on the sim multirotor, side by side, in simulated time.
+"""The scout's route flown three ways on the sim multirotor, side by side, in simulated time.
 
+- ``trajectory``: each run of cells up to the next stop as position + velocity +
+  acceleration setpoints along the timed path of ``planning.trajectory``
+  (``scout.flight: trajectory``), ten a second;
 - ``velocity``: each run of cells up to the next stop as velocity setpoints from
   ``planning.path_follow`` (``scout.flight: velocity``), ten a second;
 - ``reposition`` (baseline): each cell a reposition aimed the braking distance beyond it,
@@ -24,9 +27,10 @@ import math
 from aqr_field.flight.scout_phase import INSPECT_HOVER_S, braking_distance_m
 from aqr_field.mission import load_mission
 from aqr_field.planning.path_follow import PathFollower
+from aqr_field.planning.trajectory import ACCEL_M_S2, PathTrajectory, planned_time_s
 from aqr_field.policy.package import load_package
 from aqr_field.policy.routes import plan_route
-from sim_backend.multirotor import Multirotor
+from sim_backend.multirotor import Multirotor, OffboardSetpoint
 
 DT = 0.01
 PERIOD = 0.1
@@ -71,11 +75,44 @@ def fly_velocity(start, legs, speed, alt):
             c = follower.command(*d.pos)
             if c.done:
                 break
-            d.offboard((c.east_m_s, c.north_m_s, c.up_m_s), None)
+            d.offboard(OffboardSetpoint((c.east_m_s, c.north_m_s, c.up_m_s)))
             t = _run(d, PERIOD, t)
         d.hold()
         t = _run(d, INSPECT_HOVER_S if inspect else 0.0, t)
     return t, d
+
+
+def fly_trajectory(start, legs, speed, alt):
+    d, t = _drone(start, alt), 0.0
+    for cells, inspect in legs:
+        path = PathTrajectory([tuple(d.pos[:2]), *cells], speed, alt)
+        while True:
+            c = path.command(d.pos[0], d.pos[1], PERIOD)
+            if c.done:
+                break
+            d.offboard(OffboardSetpoint((c.east_m_s, c.north_m_s, 0.0), None,
+                                        (c.east_m, c.north_m, alt),
+                                        (c.east_m_s2, c.north_m_s2, 0.0)))
+            t = _run(d, PERIOD, t)
+        d.hold()
+        t = _run(d, INSPECT_HOVER_S if inspect else 0.0, t)
+    return t, d
+
+
+def bounds(start, legs, speed):
+    """(planned, no corners) moving times, s, and the hovers' total."""
+    planned = corners_free = 0.0
+    here = start
+    for cells, _ in legs:
+        pts = [here, *cells]
+        planned += planned_time_s(pts, speed)
+        length = sum(math.dist(a, b) for a, b in zip(pts, pts[1:], strict=False))
+        ramp = speed * speed / ACCEL_M_S2  # to cruise and back down
+        corners_free += (length / speed + speed / ACCEL_M_S2 if length >= ramp
+                         else 2.0 * math.sqrt(length / ACCEL_M_S2))
+        here = cells[-1]
+    hover = INSPECT_HOVER_S * sum(1 for _, inspect in legs if inspect)
+    return planned, corners_free, hover
 
 
 def fly_reposition(start, legs, speed, alt, tol):
@@ -116,16 +153,26 @@ def main() -> None:
                      for a, b in zip(cells, cells[1:], strict=False))
         length += sum(math.dist(a[0][-1], b[0][0]) for a, b in zip(legs, legs[1:], strict=False))
         times = {}
-        for name in ("velocity", "reposition"):
-            if name == "velocity":
+        label = f"{steps} steps, {sum(len(c) for c, _ in legs)} cells"
+        for name in ("trajectory", "velocity", "reposition"):
+            if name == "trajectory":
+                t, d = fly_trajectory(start, legs, speed, alt)
+            elif name == "velocity":
                 t, d = fly_velocity(start, legs, speed, alt)
             else:
                 t, d = fly_reposition(start, legs, speed, alt, tol)
             times[name] = t
-            label = f"{steps} steps, {sum(len(c) for c, _ in legs)} cells"
             print(f"{label:<22}{name:<12}{t:8.0f}{length:9.0f}{d.distance_m:9.0f}"
                   f"{length / t:7.2f}{length / t / speed:11.0%}")
-        print(f"{'':<22}velocity / reposition time: {times['velocity'] / times['reposition']:.2f}")
+        print(f"{'':<22}time / reposition's: trajectory "
+              f"{times['trajectory'] / times['reposition']:.2f}, velocity "
+              f"{times['velocity'] / times['reposition']:.2f}")
+        planned, free, hover = bounds(start, legs, speed)
+        for name, moving in (("planned", planned), ("no corners", free)):
+            print(f"{label:<22}{name:<12}{moving + hover:8.0f}{length:9.0f}{'':>9}"
+                  f"{length / (moving + hover):7.2f}{length / (moving + hover) / speed:11.0%}"
+                  f"   moving legs only: {length / moving:.2f} m/s, "
+                  f"{length / moving / speed:.0%} ({hover:.0f} s of hovers left out)")
 
 
 if __name__ == "__main__":

@@ -27,9 +27,10 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
   AUTO.MISSION (or MISSION_START) flies NAV_TAKEOFF, NAV_WAYPOINT, DO_CHANGE_SPEED,
   NAV_RETURN_TO_LAUNCH and NAV_LAND items, reporting MISSION_CURRENT and
   MISSION_ITEM_REACHED; any other flight command or a failsafe leaves the mission.
-- Offboard (PX4's OFFBOARD mode, velocity control): SET_POSITION_TARGET_LOCAL_NED
-  velocity setpoints (NED, yaw); DO_SET_MODE OFFBOARD is accepted only while they
-  stream and the drone flies; setpoints silent for COM_OF_LOSS_T wall seconds: hold.
+- Offboard (PX4's OFFBOARD mode): SET_POSITION_TARGET_LOCAL_NED velocity setpoints
+  (NED, yaw), or position setpoints (NED from home, as LOCAL_POSITION_NED) with
+  velocity and acceleration fed forward; DO_SET_MODE OFFBOARD is accepted only while
+  they stream and the drone flies; setpoints silent for COM_OF_LOSS_T wall seconds: hold.
 - Geofence (the mission protocol's fence type, as MAVSDK's geofence plugin uploads it):
   inclusion polygons (NAV_FENCE_POLYGON_VERTEX_INCLUSION); leaving every one of them
   is a breach, acted on by GF_ACTION as PX4 does.
@@ -61,7 +62,7 @@ import shapely
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_backend import mavlink_params
-from sim_backend.multirotor import CommandDenied, Multirotor
+from sim_backend.multirotor import CommandDenied, Multirotor, OffboardSetpoint
 from sim_backend.world import World
 
 M = mavlink2
@@ -307,8 +308,9 @@ class AutopilotEndpoint:
         self.bad_messages = 0  # datagrams or messages refused as unusable
         self.mission = MissionStore()
         self.fence_polygons: list[shapely.Polygon] = []  # uploaded inclusion fences, sim ENU
-        # the last offboard velocity setpoint: (ENU m/s, yaw deg or None, wall s received)
-        self.offboard_setpoint: tuple[tuple[float, float, float], float | None, float] | None = None
+        # the last offboard setpoint and the wall time it came
+        self.offboard_setpoint: tuple[OffboardSetpoint, float] | None = None
+        self.offboard_counts = {"velocity": 0, "trajectory": 0}  # setpoints received, by kind
         self._apply_params()
 
     # ----------------------------------------------------------------- fault switches
@@ -852,9 +854,9 @@ class AutopilotEndpoint:
             return M.MAV_RESULT_ACCEPTED
         if mode == "OFFBOARD":
             sp = self.offboard_setpoint
-            if sp is None or time.monotonic() - sp[2] > self.params["COM_OF_LOSS_T"]:
+            if sp is None or time.monotonic() - sp[1] > self.params["COM_OF_LOSS_T"]:
                 raise CommandDenied("Offboard denied: no setpoint stream")
-            v.offboard(sp[0], sp[1])
+            v.offboard(sp[0])
             self.failsafe = None
             return M.MAV_RESULT_ACCEPTED
         if mode == "MISSION":
@@ -893,29 +895,52 @@ class AutopilotEndpoint:
         return M.MAV_RESULT_ACCEPTED
 
     def _offboard_setpoint(self, msg, now_wall: float) -> None:
-        """A velocity setpoint (NED, as MAVSDK's offboard plugin sends): kept, and flown
-        at once in OFFBOARD. Position and acceleration setpoints are not modelled."""
-        vel_ignored = msg.type_mask & (
+        """A setpoint as MAVSDK's offboard plugin sends it (NED): a velocity, or a position
+        (from home) with velocity and acceleration fed forward; kept, and flown at once in
+        OFFBOARD. Position-only and acceleration-only setpoints are not modelled."""
+        mask = msg.type_mask
+        vel_ignored = mask & (
             M.POSITION_TARGET_TYPEMASK_VX_IGNORE
             | M.POSITION_TARGET_TYPEMASK_VY_IGNORE
             | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
         )
-        values = (msg.vx, msg.vy, msg.vz)
+        pos_ignored = mask & (
+            M.POSITION_TARGET_TYPEMASK_X_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_Y_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_Z_IGNORE
+        )
+        acc_ignored = mask & (
+            M.POSITION_TARGET_TYPEMASK_AX_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_AY_IGNORE
+            | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+        )
         if msg.coordinate_frame != M.MAV_FRAME_LOCAL_NED or vel_ignored:
             return
+        values = [msg.vx, msg.vy, msg.vz]
+        values += [] if pos_ignored else [msg.x, msg.y, msg.z]
+        values += [] if acc_ignored else [msg.afx, msg.afy, msg.afz]
         if not all(math.isfinite(x) for x in values):
             return
-        yaw_ignored = msg.type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+        yaw_ignored = mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
         yaw = None if yaw_ignored or not math.isfinite(msg.yaw) else math.degrees(msg.yaw) % 360
-        enu = (float(msg.vy), float(msg.vx), -float(msg.vz))
-        self.offboard_setpoint = (enu, yaw, now_wall)
+        h = self.vehicle.home
+        sp = OffboardSetpoint(
+            velocity_enu=(float(msg.vy), float(msg.vx), -float(msg.vz)),
+            yaw_deg=yaw,
+            position_enu=None if pos_ignored
+            else (h[0] + float(msg.y), h[1] + float(msg.x), h[2] - float(msg.z)),
+            accel_enu=None if acc_ignored or pos_ignored
+            else (float(msg.afy), float(msg.afx), -float(msg.afz)),
+        )
+        self.offboard_setpoint = (sp, now_wall)
+        self.offboard_counts["velocity" if sp.position_enu is None else "trajectory"] += 1
         if self.vehicle.mode == "OFFBOARD" and self.vehicle.armed and self.vehicle.in_air:
-            self.vehicle.offboard(enu, yaw)
+            self.vehicle.offboard(sp)
 
     def _offboard_loss(self, now_wall: float) -> None:
         """PX4's offboard loss: setpoints silent for COM_OF_LOSS_T: hold (no RC to fall to)."""
         sp, v = self.offboard_setpoint, self.vehicle
-        if v.mode == "OFFBOARD" and (sp is None or now_wall - sp[2] > self.params["COM_OF_LOSS_T"]):
+        if v.mode == "OFFBOARD" and (sp is None or now_wall - sp[1] > self.params["COM_OF_LOSS_T"]):
             v.hold()
             self.statustext("Offboard loss: holding", M.MAV_SEVERITY_CRITICAL)
 

@@ -16,7 +16,10 @@ v_up)`` and a P velocity loop; no vertical wind.
 Modes carry PX4's names: ``HOLD`` (also the mode of a goto, as PX4's DO_REPOSITION
 is a loiter at the new point), ``TAKEOFF``, ``LAND``, ``RTL`` and ``OFFBOARD`` (a
 velocity setpoint from outside replaces the position loop's, still changing at most at
-``MPC_ACC_HOR_MAX``, as PX4 tracks offboard velocity setpoints); the autopilot navigates
+``MPC_ACC_HOR_MAX``, as PX4 tracks offboard velocity setpoints; or a position setpoint
+with velocity and acceleration fed forward: ``v_sp = k_p (p_sp - p) + v_ff`` unsmoothed
+and ``a_ff`` added to the velocity loop's output, as PX4's position controller takes a
+trajectory); the autopilot navigates
 on its true state (an ideal onboard EKF), while the GPS it carries reports fixes
 with noise, bias and glitches to whoever listens.
 """
@@ -30,6 +33,17 @@ from sim_backend.battery import Battery
 from sim_backend.gps import GpsModel, GpsSample
 
 GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class OffboardSetpoint:
+    """What OFFBOARD flies: a velocity (ENU m/s), or with ``position_enu`` (world ENU m)
+    a position with the velocity (and ``accel_enu``, m/s^2) fed forward."""
+
+    velocity_enu: tuple[float, float, float]
+    yaw_deg: float | None = None
+    position_enu: tuple[float, float, float] | None = None
+    accel_enu: tuple[float, float, float] | None = None
 
 
 class CommandDenied(Exception):
@@ -109,7 +123,7 @@ class Multirotor:
         self.last_gps: GpsSample | None = None
         self._integral = [0.0, 0.0]
         self._v_sp = [0.0, 0.0]
-        self.offboard_velocity = (0.0, 0.0, 0.0)  # ENU m/s, flown in OFFBOARD
+        self.offboard_sp = OffboardSetpoint((0.0, 0.0, 0.0))  # flown in OFFBOARD
         self._landed_for_s = 0.0
         self._rtl_phase = ""
         self._last_gcs_s = 0.0
@@ -159,13 +173,14 @@ class Multirotor:
         limit = self.limits.max_speed_m_s if speed_m_s is None else speed_m_s
         self.speed_limit_m_s = min(max(limit, 0.1), self.limits.max_speed_m_s)
 
-    def offboard(self, velocity_enu: tuple[float, float, float], yaw_deg: float | None) -> None:
-        """Fly ``velocity_enu`` (m/s) until another command: PX4's OFFBOARD velocity control."""
+    def offboard(self, sp: OffboardSetpoint) -> None:
+        """Fly ``sp`` until another command: PX4's OFFBOARD control."""
         if not self.armed or self.on_ground:
             raise CommandDenied("offboard: not flying")
         self.mode = "OFFBOARD"
-        self.offboard_velocity = tuple(float(v) for v in velocity_enu)
-        self.target_yaw_deg = None if yaw_deg is None or math.isnan(yaw_deg) else float(yaw_deg)
+        self.offboard_sp = sp
+        yaw = sp.yaw_deg
+        self.target_yaw_deg = None if yaw is None or math.isnan(yaw) else float(yaw)
 
     def hold(self) -> None:
         if not self.armed or self.on_ground:
@@ -272,10 +287,19 @@ class Multirotor:
             dist = math.hypot(dx, dy)
             vmax = min(self.speed_limit_m_s, math.sqrt(2.0 * 0.5 * lim.accel_m_s2 * dist) + 0.05)
             wx, wy = _sat(lim.k_p * dx, lim.k_p * dy, vmax)
-            if self.mode == "OFFBOARD":
-                wx, wy = _sat(*self.offboard_velocity[:2], lim.max_speed_m_s)
-            sx, sy = _sat(wx - self._v_sp[0], wy - self._v_sp[1], lim.accel_m_s2 * dt_s)
-            self._v_sp = [self._v_sp[0] + sx, self._v_sp[1] + sy]
+            sp = self.offboard_sp if self.mode == "OFFBOARD" else None
+            ff = (0.0, 0.0)
+            if sp is not None and sp.position_enu is not None:  # a trajectory: unsmoothed
+                px, py = sp.position_enu[0] - self.pos[0], sp.position_enu[1] - self.pos[1]
+                wx, wy = _sat(lim.k_p * px + sp.velocity_enu[0], lim.k_p * py + sp.velocity_enu[1],
+                              lim.max_speed_m_s)
+                self._v_sp = [wx, wy]
+                ff = sp.accel_enu[:2] if sp.accel_enu is not None else ff
+            else:
+                if sp is not None:
+                    wx, wy = _sat(*sp.velocity_enu[:2], lim.max_speed_m_s)
+                sx, sy = _sat(wx - self._v_sp[0], wy - self._v_sp[1], lim.accel_m_s2 * dt_s)
+                self._v_sp = [self._v_sp[0] + sx, self._v_sp[1] + sy]
             vsx, vsy = self._v_sp
             # velocity PI loop -> thrust acceleration, saturated at the tilt limit
             a_tilt = GRAVITY * math.tan(math.radians(lim.tilt_max_deg))
@@ -291,8 +315,8 @@ class Multirotor:
                 self._integral[0] += ex * dt_s
                 self._integral[1] += ey * dt_s
             ax, ay = _sat(
-                lim.k_v * ex + lim.k_i * self._integral[0],
-                lim.k_v * ey + lim.k_i * self._integral[1],
+                lim.k_v * ex + lim.k_i * self._integral[0] + ff[0],
+                lim.k_v * ey + lim.k_i * self._integral[1] + ff[1],
                 a_tilt,
             )
             self.thrust_acc = [ax, ay]
@@ -302,11 +326,12 @@ class Multirotor:
             if self.mode == "LAND" or self._rtl_phase == "land":
                 vz_sp = -lim.land_m_s if self.pos[2] - self.home[2] > 0.5 else -0.5 * lim.land_m_s
             else:
-                want_z = (
-                    self.offboard_velocity[2]
-                    if self.mode == "OFFBOARD"
-                    else lim.k_pz * (self.target[2] - self.pos[2])
-                )
+                if sp is None:
+                    want_z = lim.k_pz * (self.target[2] - self.pos[2])
+                elif sp.position_enu is None:
+                    want_z = sp.velocity_enu[2]
+                else:
+                    want_z = lim.k_pz * (sp.position_enu[2] - self.pos[2]) + sp.velocity_enu[2]
                 vz_sp = max(-lim.descend_m_s, min(lim.climb_m_s, want_z))
             az = max(-lim.accel_z_m_s2, min(lim.accel_z_m_s2, lim.k_vz * (vz_sp - self.vel[2])))
         else:

@@ -25,7 +25,7 @@ grid: {{cols: 5, rows: 5}}
 capture_grid: {{cols: 3, rows: 3}}
 altitudes: {{scout_m: 12, capture_m: 4, orbit_passes_m: [0.5, 2.0]}}
 speeds: {{cruise_m_s: 5.0, capture_m_s: 2.0, climb_m_s: 2.0}}
-scout: {{route: {route}, steps: {scout_steps}, detector: {detector}, camera: {camera}}}
+scout: {{route: {route}, steps: {scout_steps}, detector: {detector}, camera: {camera}, flight: {flight}}}
 capture: {{policy: {policy}, steps: {capture_steps}, top_k: 1}}
 orbit: {{radius_m: 1.2, azimuths: 6}}
 geofence: {{margin_m: 15, max_alt_m: 30}}
@@ -78,6 +78,7 @@ def write_small_mission(
     camera: str = "{width: 160, height: 90, period_s: 1.0}",
     detector_model: bytes | None = None,
     policy: str = "dqn",
+    flight: str = "trajectory",
 ) -> Path:
     """A small mission and its test policy package (top-1 cell: the centre) in ``folder``.
 
@@ -111,6 +112,7 @@ def write_small_mission(
             detector=detector,
             camera=camera,
             policy=policy,
+            flight=flight,
         )
     )
     return path

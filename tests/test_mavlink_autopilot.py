@@ -260,3 +260,35 @@ def test_offboard_velocity_needs_a_setpoint_stream_flies_it_and_holds_when_it_st
     # the stream stops: after COM_OF_LOSS_T (1 wall second) the drone holds where it is
     recv(gcs, "HEARTBEAT", timeout=5, pred=lambda m: m.custom_mode == px4_custom_mode("HOLD"))
     assert "Offboard loss: holding" in endpoint.status_texts
+
+
+def test_offboard_position_setpoints_with_feed_forward_are_flown_in_the_local_frame(link):
+    import time
+
+    _, endpoint, gcs = link
+    drone = endpoint.vehicle
+    main, sub = PX4_MODES["OFFBOARD"]
+    assert command(gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert command(gcs, M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
+    recv(gcs, "HEARTBEAT", timeout=15, pred=lambda m: m.custom_mode == px4_custom_mode("HOLD"))
+    # a position (NED from home, as LOCAL_POSITION_NED reports) with velocity and
+    # acceleration fed forward, as MAVSDK's set_position_velocity_acceleration_ned sends
+    mask = M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+
+    def trajectory_setpoint(north: float, east: float, down: float) -> None:
+        gcs.mav.set_position_target_local_ned_send(0, 7, 1, M.MAV_FRAME_LOCAL_NED, mask,
+                                                   north, east, down, 0.0, 0.0, 0.0,
+                                                   0.0, 0.0, 0.0, 0.0, 0)
+
+    trajectory_setpoint(-6.0, 12.0, -4.0)
+    assert command(gcs, M.MAV_CMD_DO_SET_MODE, 1, main, sub) == M.MAV_RESULT_ACCEPTED
+    h = drone.home
+    target = (h[0] + 12.0, h[1] - 6.0, h[2] + 4.0)
+    deadline = time.monotonic() + 4.0  # 40 sim seconds at 10x
+    while time.monotonic() < deadline and math.dist(drone.true_enu(), target) > 0.2:
+        trajectory_setpoint(-6.0, 12.0, -4.0)
+        time.sleep(0.05)
+    assert drone.mode == "OFFBOARD"
+    assert math.dist(drone.true_enu(), target) < 0.3  # held there, not flown past
+    # the frame is the one LOCAL_POSITION_NED reports in (older reports are still queued)
+    recv(gcs, "LOCAL_POSITION_NED", pred=lambda m: math.dist((m.x, m.y, m.z), (-6, 12, -4)) < 0.5)

@@ -60,13 +60,15 @@ def test_both_drones_flew_through_mavsdk_and_landed_at_home_inside_the_fence(mav
     for name, drone in fleet.world.vehicles.items():
         assert horizontal(drone.true_enu(), drone.home) < 1.0, name
     # every command went over MAVLink and was acknowledged; the scout flew its route as
-    # OFFBOARD velocity setpoints (scout.flight: velocity), the capture drone repositions
+    # OFFBOARD trajectory setpoints (scout.flight: trajectory), the capture drone repositions
     for endpoint in fleet.server.endpoints:
         assert endpoint.sent_counts["COMMAND_ACK"] > 5
         assert "TAKEOFF" in [mode for _, mode in endpoint.mode_log]
     modes = {e.sysid: [mode for _, mode in e.mode_log] for e in fleet.server.endpoints}
     scout_id = fleet.vehicles["scout"].sysid
     assert "OFFBOARD" in modes[scout_id]
+    scout_endpoint = next(e for e in fleet.server.endpoints if e.sysid == scout_id)
+    assert scout_endpoint.offboard_counts["trajectory"] > 20  # position + feed-forward
     assert all("OFFBOARD" not in m for sysid, m in modes.items() if sysid != scout_id)
 
 
@@ -265,8 +267,10 @@ def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp
 
         fleet.server.at_sim_time(0.0, once_on_route)
 
+    # scout.flight: velocity here (the pair run above flies trajectories): a failsafe
+    # owns the vehicle under either kind of offboard setpoint
     summary, fleet, executor, run_dir = fly_mavlink(
-        tmp_path, shrink_scout_fence, scout_steps=10, capture_steps=1
+        tmp_path, shrink_scout_fence, scout_steps=10, capture_steps=1, flight="velocity"
     )
     assert isinstance(summary, dict), summary
     scout = fleet.world.vehicles["scout"]

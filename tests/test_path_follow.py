@@ -15,7 +15,7 @@ from aqr_field.planning.path_follow import (
     TURN_M_S2,
     PathFollower,
 )
-from sim_backend.multirotor import Multirotor
+from sim_backend.multirotor import Multirotor, OffboardSetpoint
 
 DT = 0.01  # physics step, s
 PERIOD = 0.1  # guidance period, s (ten setpoints a second, as the flight agent sends)
@@ -34,7 +34,7 @@ def fly(points, speed=5.0, alt=15.0, limit_s=600.0):
         passed += [k for k in range(len(passed), c.passed)]
         if c.done:
             return track, passed, t, follower
-        drone.offboard((c.east_m_s, c.north_m_s, c.up_m_s), None)
+        drone.offboard(OffboardSetpoint((c.east_m_s, c.north_m_s, c.up_m_s)))
         for _ in range(round(PERIOD / DT)):
             drone.step(t, DT, (0.0, 0.0))
             t += DT

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
 import math
 import statistics
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -34,6 +35,7 @@ from aqr_field.mission import Mission
 from aqr_field.perception.pose_history import PoseHistory
 from aqr_field.planning.energy import FlightModel
 from aqr_field.planning.path_follow import PathFollower
+from aqr_field.planning.trajectory import PathTrajectory, TrajectorySetpoint
 from aqr_field.vehicles.base import (
     BatteryState,
     GpsInfo,
@@ -514,11 +516,17 @@ class FlightAgent:
                 return False
 
     async def follow_path(
-        self, points: list[tuple[float, float]], alt_rel_m: float, speed_m_s: float
+        self,
+        points: list[tuple[float, float]],
+        alt_rel_m: float,
+        speed_m_s: float,
+        trajectory: bool = False,
     ) -> AsyncIterator[int]:
         """Fly ``points`` (ENU; the first is where the vehicle is) as velocity setpoints
-        (``planning.path_follow``), stopping at the last; yields each vertex index as it is
-        passed. The vehicle holds at the end. Bounded as ``fly_to``: a path not done in
+        (``planning.path_follow``), or with ``trajectory`` as position + velocity +
+        acceleration setpoints along the time-parametrised path
+        (``planning.trajectory``), stopping at the last; yields each vertex index as it
+        is passed. The vehicle holds at the end. Bounded as ``fly_to``: a path not done in
         2.5 x its cruise time + 20 s ends (journalled ``arrival_timeout``) with the vertices
         left unyielded; so does the autopilot leaving velocity control for a hold (PX4's
         offboard-loss failsafe) that it does not turn into an RTL or LAND within
@@ -530,19 +538,33 @@ class FlightAgent:
                     f"{self.name}: refusing a path outside the geofence "
                     f"({e:.1f}, {n:.1f}, {alt_rel_m:.1f} m)"
                 )
-        follower = PathFollower(points, speed_m_s, alt_rel_m, self.mission.speeds.climb_m_s)
-        timeout = follower.total_m / speed_m_s * 2.5 + 20.0
         hold_limit = self.link_hold_limit_s()
-        c = follower.command(*self.position, self.alt_rel_m)
-        await self.command(
-            "offboard", lambda: self.vehicle.start_velocity(c.east_m_s, c.north_m_s, c.up_m_s)
-        )
+        follower: PathFollower | PathTrajectory
+        if trajectory:
+            follower = PathTrajectory(points, speed_m_s, alt_rel_m)
+            timeout = follower.duration_s * 2.5 + 20.0
+            sp = follower.setpoint(0.0)
+            here = (*self.position, self.alt_rel_m)
+            await self.command(
+                "offboard",
+                lambda: self.vehicle.start_trajectory(*_trajectory_args(sp), here_enu=here),
+            )
+        else:
+            follower = PathFollower(points, speed_m_s, alt_rel_m, self.mission.speeds.climb_m_s)
+            timeout = follower.total_m / speed_m_s * 2.5 + 20.0
+            c = follower.command(*self.position, self.alt_rel_m)
+            await self.command(
+                "offboard", lambda: self.vehicle.start_velocity(c.east_m_s, c.north_m_s, c.up_m_s)
+            )
         t0, outage, yielded, entered = self.clock.now(), 0.0, 1, False
         left_at: float | None = None
+        last = t0
         try:
             while True:
                 await self.clock.sleep(0.1)
                 now = self.clock.now()
+                # the reference time waits out a link outage, a hold and a late loop
+                dt, last = now - last, now
                 if self._link_lost:
                     outage += 0.1
                     if outage > hold_limit:
@@ -568,16 +590,20 @@ class FlightAgent:
                     return
                 if own_failsafe:
                     continue
-                c = follower.command(*self.position, self.alt_rel_m)
+                if isinstance(follower, PathTrajectory):
+                    c = follower.command(*self.position, dt)
+                    send = functools.partial(self.vehicle.set_trajectory, *_trajectory_args(c))
+                else:
+                    c = follower.command(*self.position, self.alt_rel_m)
+                    send = functools.partial(
+                        self.vehicle.set_velocity, c.east_m_s, c.north_m_s, c.up_m_s
+                    )
                 while yielded < c.passed:
                     yield yielded
                     yielded += 1
                 if c.done:
                     return
-                await self.command(
-                    "velocity",
-                    lambda c=c: self.vehicle.set_velocity(c.east_m_s, c.north_m_s, c.up_m_s),
-                )
+                await self.command("velocity", send)
         finally:
             if self.failsafe is None:
                 await self.command("hold", self.vehicle.stop_velocity)
@@ -1048,3 +1074,14 @@ class FlightAgent:
             wind_n_m_s=w[1],
             phase=self.phase,
         )
+
+
+def _trajectory_args(
+    sp: TrajectorySetpoint,
+) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+    """A trajectory setpoint as the vehicle API's (position, velocity, acceleration)."""
+    return (
+        (sp.east_m, sp.north_m, sp.up_m),
+        (sp.east_m_s, sp.north_m_s, sp.up_m_s),
+        (sp.east_m_s2, sp.north_m_s2, 0.0),
+    )

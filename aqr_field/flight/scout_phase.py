@@ -2,10 +2,11 @@
 
 The route comes from ``policy.routes.plan_route`` (``value-coverage`` by default,
 ``greedy`` or ``lawnmower`` on request). Moves pass through cell centres without
-stopping; INSPECT hovers. How the moves are flown (``scout.flight``): ``velocity``
-(default) flies each run of cells up to the next stop as velocity setpoints along them
+stopping; INSPECT hovers. How the moves are flown (``scout.flight``): ``trajectory``
+(default) flies each run of cells up to the next stop as a timed path of position +
+velocity + acceleration setpoints, ``velocity`` as velocity setpoints along them
 (``FlightAgent.follow_path``: PX4 OFFBOARD), so the autopilot keeps its speed; a backend
-without velocity control, or ``reposition``, commands each cell as a reposition aimed
+without offboard control, or ``reposition``, commands each cell as a reposition aimed
 beyond it. Either way each step is journalled as the vehicle passes its cell. What the
 scout senses with (``scout.detector``):
 
@@ -148,10 +149,13 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
         cam = mission.scout.camera
         await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(cam.pitch_deg))
         sensing_task = asyncio.create_task(_looking(agent, ctx), name=f"{agent.name}-camera")
-    velocity = mission.scout.flight == "velocity" and agent.vehicle.has_velocity_control
-    if mission.scout.flight == "velocity" and not velocity:
+    trajectory = mission.scout.flight == "trajectory" and agent.vehicle.has_trajectory_control
+    velocity = trajectory or (
+        mission.scout.flight == "velocity" and agent.vehicle.has_velocity_control
+    )
+    if mission.scout.flight != "reposition" and not velocity:
         journal.write("scout_flight", vehicle=agent.name, flight="reposition",
-                      detail="this backend takes no velocity setpoints: each cell a reposition")
+                      detail="this backend takes no offboard setpoints: each cell a reposition")
     speed = mission.speeds.cruise_m_s
 
     def stops(i: int) -> bool:
@@ -199,7 +203,8 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                         vertex_steps.append([])
                     vertex_steps[-1].append(k)
                 flown = 0
-                async with contextlib.aclosing(agent.follow_path(points, alt, speed)) as path:
+                flight = agent.follow_path(points, alt, speed, trajectory)
+                async with contextlib.aclosing(flight) as path:
                     async for vertex in path:
                         for k in vertex_steps[vertex - 1]:
                             record(k)

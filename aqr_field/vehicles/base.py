@@ -194,6 +194,8 @@ class Vehicle(abc.ABC):
 
     # whether start_velocity / set_velocity / stop_velocity reach the autopilot (PX4 OFFBOARD)
     has_velocity_control = False
+    # whether start_trajectory / set_trajectory do (position + velocity + acceleration)
+    has_trajectory_control = False
 
     async def start_velocity(self, east_m_s: float, north_m_s: float, up_m_s: float) -> None:
         """Enter velocity control (PX4 OFFBOARD) flying this ENU velocity, m/s."""
@@ -204,9 +206,30 @@ class Vehicle(abc.ABC):
         raise VehicleError(f"{self.name}: this backend takes no velocity setpoints")
 
     async def stop_velocity(self) -> None:
-        """Leave velocity control holding where the vehicle is, if it is still in it
-        (never overriding a mode the autopilot or a failsafe has chosen since)."""
+        """Leave velocity (or trajectory) control holding where the vehicle is, if it is
+        still in it (never overriding a mode the autopilot or a failsafe has chosen since)."""
         raise VehicleError(f"{self.name}: this backend takes no velocity setpoints")
+
+    async def start_trajectory(
+        self,
+        position_enu: tuple[float, float, float],
+        velocity_enu: tuple[float, float, float],
+        accel_enu: tuple[float, float, float],
+        here_enu: tuple[float, float, float],
+    ) -> None:
+        """Enter offboard control (PX4 OFFBOARD) flying this setpoint: a position (m)
+        with its velocity (m/s) and acceleration (m/s^2) fed forward, ENU, in the frame
+        where the vehicle is now at ``here_enu`` (east, north, height above home)."""
+        raise VehicleError(f"{self.name}: this backend takes no trajectory setpoints")
+
+    async def set_trajectory(
+        self,
+        position_enu: tuple[float, float, float],
+        velocity_enu: tuple[float, float, float],
+        accel_enu: tuple[float, float, float],
+    ) -> None:
+        """A new trajectory setpoint, in the frame ``start_trajectory`` fixed."""
+        raise VehicleError(f"{self.name}: this backend takes no trajectory setpoints")
 
     has_fence_upload = False  # whether upload_fence reaches an autopilot's geofence
 

@@ -32,7 +32,7 @@ from mavsdk.exceptions import MavsdkError
 from mavsdk.plugins import camera, gimbal, telemetry
 from mavsdk.plugins.geofence import FenceType, GeofenceData, Point, Polygon
 from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
-from mavsdk.plugins.offboard import VelocityNedYaw
+from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
 from mavsdk.system import System
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
@@ -121,6 +121,7 @@ class MavsdkVehicle(StreamingVehicle):
 
     has_params = True
     has_velocity_control = True
+    has_trajectory_control = True
     has_fence_upload = True
 
     def __init__(
@@ -159,6 +160,8 @@ class MavsdkVehicle(StreamingVehicle):
         self._hdop = math.nan
         self._last_fix: PositionFix | None = None
         self._yaw_deg = math.nan
+        self._local_ned: tuple[float, float, float] | None = None  # PX4's local position, m
+        self._local_offset = (0.0, 0.0, 0.0)  # local NED minus the trajectory's frame
         self._gimbal_id: int | None = None
         self._gimbal_controlled = False
         self._gimbal_pitch: tuple[float, float] | None = None  # (time, pitch deg) reported
@@ -205,6 +208,7 @@ class MavsdkVehicle(StreamingVehicle):
         t = self.telemetry
         self._spawn("position", t.subscribe_position(), self._on_position)
         self._spawn("velocity", t.subscribe_velocity_ned(), self._on_velocity)
+        self._spawn("local-position", t.subscribe_position_velocity_ned(), self._on_local)
         self._spawn("battery", t.subscribe_battery(), self._on_battery)
         self._spawn("gps-info", t.subscribe_gps_info(), self._on_gps_info)
         self._spawn("raw-gps", t.subscribe_raw_gps(), self._on_raw_gps)
@@ -267,6 +271,11 @@ class MavsdkVehicle(StreamingVehicle):
         self._streams["velocity"].publish(
             Velocity(self.clock.now(), v.east_m_s, v.north_m_s, -v.down_m_s)
         )
+
+    def _on_local(self, pv: telemetry.PositionVelocityNed) -> None:
+        p = pv.position
+        if math.isfinite(p.north_m) and math.isfinite(p.east_m) and math.isfinite(p.down_m):
+            self._local_ned = (float(p.north_m), float(p.east_m), float(p.down_m))
 
     def _on_battery(self, b: telemetry.Battery) -> None:
         frac = b.remaining_percent / 100.0 if math.isfinite(b.remaining_percent) else math.nan
@@ -463,6 +472,39 @@ class MavsdkVehicle(StreamingVehicle):
         await self._command("velocity setpoint", lambda: self.offboard.set_velocity_ned(sp))
         if self._mode == "OFFBOARD":
             await self._command("offboard stop", lambda: self.offboard.stop())
+
+    async def start_trajectory(
+        self,
+        position_enu: tuple[float, float, float],
+        velocity_enu: tuple[float, float, float],
+        accel_enu: tuple[float, float, float],
+        here_enu: tuple[float, float, float],
+    ) -> None:
+        """PX4 OFFBOARD position control with velocity and acceleration fed forward
+        (SET_POSITION_TARGET_LOCAL_NED), in PX4's local frame: offset from the caller's
+        by where the vehicle is now in both (MAVSDK streams the last setpoint at 20 Hz)."""
+        if self._local_ned is None:
+            raise VehicleError(f"{self.name}: no local position reported yet (trajectory)")
+        n, e, d = self._local_ned
+        self._local_offset = (n - here_enu[1], e - here_enu[0], d + here_enu[2])
+        await self.set_trajectory(position_enu, velocity_enu, accel_enu)
+        await self._command("offboard start", lambda: self.offboard.start())
+
+    async def set_trajectory(
+        self,
+        position_enu: tuple[float, float, float],
+        velocity_enu: tuple[float, float, float],
+        accel_enu: tuple[float, float, float],
+    ) -> None:
+        on, oe, od = self._local_offset
+        yaw = self._yaw_deg if math.isfinite(self._yaw_deg) else 0.0
+        pos = PositionNedYaw(position_enu[1] + on, position_enu[0] + oe, od - position_enu[2], yaw)
+        vel = VelocityNedYaw(velocity_enu[1], velocity_enu[0], -velocity_enu[2], yaw)
+        acc = AccelerationNed(accel_enu[1], accel_enu[0], -accel_enu[2])
+        await self._command(
+            "trajectory setpoint",
+            lambda: self.offboard.set_position_velocity_acceleration_ned(pos, vel, acc),
+        )
 
     async def get_param(self, name: str, integer: bool) -> float:
         get = self.param.get_param_int if integer else self.param.get_param_float

@@ -1,0 +1,125 @@
+"""The scout's timed path (``planning.trajectory``): its plan against independent
+kinematics, and flown by the sim's multirotor as position + velocity + acceleration
+setpoints in simulated time: on the plan, through every vertex in order, stopped at the
+end; the reference waits for a vehicle that does not follow."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from aqr_field.planning.trajectory import (
+    ACCEL_M_S2,
+    ARRIVED_M,
+    BRAKE_M_S2,
+    LAG_STOP_M,
+    TURN_M_S2,
+    PathTrajectory,
+    planned_time_s,
+)
+from sim_backend.multirotor import Multirotor, OffboardSetpoint
+
+DT = 0.01  # physics step, s
+PERIOD = 0.1  # setpoint period, s (ten a second, as the flight agent sends)
+
+
+def fly(points, speed=5.0, alt=15.0, limit_s=600.0):
+    """Fly the trajectory on a simulated multirotor; (track, passed, time, trajectory, err)
+    with ``err`` the largest distance between the vehicle and the planned path."""
+    drone = Multirotor("scout")
+    drone.armed, drone.on_ground, drone.mode = True, False, "HOLD"
+    drone.pos = [points[0][0], points[0][1], alt]
+    drone.target = list(drone.pos)
+    path = PathTrajectory(points, speed, alt)
+    t, track, passed, err = 0.0, [], [], 0.0
+    while t < limit_s:
+        c = path.command(drone.pos[0], drone.pos[1], PERIOD)
+        passed += list(range(len(passed), c.passed))
+        if c.done:
+            return track, passed, t, path, err
+        drone.offboard(OffboardSetpoint((c.east_m_s, c.north_m_s, c.up_m_s), None,
+                                        (c.east_m, c.north_m, c.up_m),
+                                        (c.east_m_s2, c.north_m_s2, 0.0)))
+        off = np.hypot(path.xy[:, 0] - drone.pos[0], path.xy[:, 1] - drone.pos[1]).min()
+        err = max(err, float(off))
+        for _ in range(round(PERIOD / DT)):
+            drone.step(t, DT, (0.0, 0.0))
+            t += DT
+            track.append((t, *drone.pos, math.hypot(*drone.vel[:2])))
+    raise AssertionError(f"not done in {limit_s} s; at {drone.pos}")
+
+
+def test_a_straight_path_takes_the_trapezoid_time_and_is_flown_on_the_plan():
+    pts = [(0.0, 0.0), (10.0, 0.0), (20.0, 0.0), (30.0, 0.0), (40.0, 0.0), (50.0, 0.0)]
+    # from a hover to a hover: ramps at ACCEL / BRAKE and 5 m/s between
+    ramps = 5.0 / ACCEL_M_S2 / 2 * 5.0 + 5.0 / BRAKE_M_S2 / 2 * 5.0
+    expected = 5.0 / ACCEL_M_S2 + 5.0 / BRAKE_M_S2 + (50.0 - ramps) / 5.0
+    assert planned_time_s(pts, 5.0) == pytest.approx(expected, abs=0.02)
+    track, passed, t, path, err = fly(pts)
+    assert passed == list(range(len(pts)))
+    assert math.hypot(track[-1][1] - 50.0, track[-1][2]) < ARRIVED_M
+    middle = [v for _, x, _, _, v in track if 10.0 <= x <= 35.0]
+    assert min(middle) > 4.8  # no slowing at pass-through points
+    assert err < 0.3  # the feed-forward keeps the vehicle on the path
+    assert path.duration_s - PERIOD <= t < path.duration_s + 3.0  # on time
+
+
+def test_a_right_angle_is_an_arc_flown_at_its_turn_speed():
+    pts = [(0.0, 0.0), (40.0, 0.0), (40.0, 40.0)]
+    path = PathTrajectory(pts, 8.0, 15.0)  # 8 m/s: above what the arc allows
+    radius = 8.0 * 8.0 / TURN_M_S2  # the desired radius fits in the 20 m half-segments
+    on_arc = path.curv != 0
+    assert 1.0 / path.curv[on_arc] == pytest.approx(radius)  # a left turn: positive
+    assert path.v[on_arc] == pytest.approx(math.sqrt(TURN_M_S2 * radius))
+    # the arc's midpoint, the corner's vertex s, lies r (sqrt 2 - 1) inside the corner
+    mid = path.xy[np.searchsorted(path.s, path.vertex_s[1])]
+    corner_gap = math.hypot(mid[0] - 40.0, mid[1])
+    assert corner_gap == pytest.approx(radius * (math.sqrt(2) - 1), abs=0.1)
+    # the setpoint's acceleration on the arc is v^2 / r towards its centre
+    t_mid = float(np.interp(path.vertex_s[1], path.s, path.t))
+    sp = path.setpoint(t_mid)
+    centre = np.array([40.0 - radius, radius])
+    to_centre = (centre - mid) / np.linalg.norm(centre - mid)
+    acc = np.array([sp.east_m_s2, sp.north_m_s2])
+    assert float(acc @ to_centre) == pytest.approx(TURN_M_S2, rel=0.02)
+    track, passed, _, _, err = fly(pts, speed=8.0)
+    assert passed == [0, 1, 2]
+    assert err < 1.0  # 8 m/s through the arc, against the drag
+    in_turn = [v for _, x, y, _, v in track if math.hypot(x - mid[0], y - mid[1]) < 2.0]
+    assert math.sqrt(TURN_M_S2 * radius) - 0.5 < min(in_turn) < max(in_turn) < 8.0 + 0.3
+
+
+def test_a_path_that_doubles_back_stops_at_the_turn_and_passes_every_vertex_in_order():
+    pts = [(0.0, 0.0), (10.0, 0.0), (20.0, 0.0), (10.0, 0.0), (10.0, 8.0), (0.0, 8.0)]
+    path = PathTrajectory(pts, 5.0, 15.0)
+    turn = int(np.searchsorted(path.s, path.vertex_s[2]))
+    assert path.v[turn] == 0.0 and np.allclose(path.xy[turn], (20.0, 0.0))
+    track, passed, _, _, _ = fly(pts)
+    assert passed == list(range(len(pts)))
+    assert min(math.hypot(x - 20.0, y) for _, x, y, _, _ in track) < ARRIVED_M
+    assert math.hypot(track[-1][1], track[-1][2] - 8.0) < ARRIVED_M
+
+
+def test_the_reference_waits_for_a_vehicle_that_does_not_follow():
+    path = PathTrajectory([(0.0, 0.0), (30.0, 0.0), (60.0, 0.0)], 5.0, 15.0)
+    for _ in range(200):  # 20 s of setpoints, the vehicle stuck at the start
+        c = path.command(0.0, 0.0, PERIOD)
+        assert c.passed == 1 and not c.done
+    assert c.east_m <= LAG_STOP_M + 1e-9  # never further ahead than the lag allows
+    # then it follows: the reference runs on and the path ends at its end
+    for _ in range(600):
+        c = path.command(c.east_m, c.north_m, PERIOD)
+        if c.done:
+            break
+    assert c.done and c.passed == 3
+
+
+def test_points_closer_than_a_centimetre_merge_and_keep_their_indices():
+    path = PathTrajectory([(0.0, 0.0), (0.0, 0.001), (10.0, 0.0), (20.0, 0.0)], 5.0, 15.0)
+    assert path.vertex_s[0] == path.vertex_s[1] == 0.0
+    assert path.vertex_s[2] == pytest.approx(10.0, abs=0.01)
+    assert path.vertex_s[3] == pytest.approx(path.total_m)
+    here = PathTrajectory([(3.0, 4.0), (3.0, 4.0)], 5.0, 15.0)  # already there: done at once
+    assert here.duration_s == 0.0 and here.command(3.0, 4.0, PERIOD).done
