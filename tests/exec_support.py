@@ -25,7 +25,8 @@ grid: {{cols: 5, rows: 5}}
 capture_grid: {{cols: 3, rows: 3}}
 altitudes: {{scout_m: 12, capture_m: 4, orbit_passes_m: [0.5, 2.0]}}
 speeds: {{cruise_m_s: 5.0, capture_m_s: 2.0, climb_m_s: 2.0}}
-scout: {{route: {route}, steps: {scout_steps}, detector: {detector}, camera: {camera}, flight: {flight}}}
+scout: {{route: {route}, steps: {scout_steps}, detector: {detector}, camera: {camera},
+        flight: {flight}}}
 capture: {{policy: {policy}, steps: {capture_steps}, top_k: 1}}
 orbit: {{radius_m: 1.2, azimuths: 6}}
 geofence: {{margin_m: 15, max_alt_m: 30}}

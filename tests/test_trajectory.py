@@ -15,6 +15,7 @@ from aqr_field.planning.trajectory import (
     ARRIVED_M,
     BRAKE_M_S2,
     LAG_STOP_M,
+    SETTLED_S,
     TURN_M_S2,
     PathTrajectory,
     planned_time_s,
@@ -123,3 +124,21 @@ def test_points_closer_than_a_centimetre_merge_and_keep_their_indices():
     assert path.vertex_s[3] == pytest.approx(path.total_m)
     here = PathTrajectory([(3.0, 4.0), (3.0, 4.0)], 5.0, 15.0)  # already there: done at once
     assert here.duration_s == 0.0 and here.command(3.0, 4.0, PERIOD).done
+
+
+def test_a_vehicle_holding_the_end_a_little_off_it_is_done_once_settled():
+    # the autopilot holds the end in its own frame, here 2 m from where it is reported
+    path = PathTrajectory([(0.0, 0.0), (20.0, 0.0)], 5.0, 15.0)
+    c = path.command(0.0, 0.0, path.duration_s + 1.0)  # the reference at its end
+    while path.tau < path.duration_s:
+        c = path.command(c.east_m, c.north_m, PERIOD)
+    assert not path.command(18.0, 0.0, PERIOD, speed_m_s=1.0).done  # still moving
+    ticks = 0
+    while not path.command(18.0, 0.0, PERIOD, speed_m_s=0.1).done:
+        ticks += 1
+        assert ticks < 50
+    assert ticks * PERIOD == pytest.approx(SETTLED_S, abs=2 * PERIOD)
+    far = PathTrajectory([(0.0, 0.0), (20.0, 0.0)], 5.0, 15.0)
+    far.tau = far.duration_s
+    for _ in range(50):  # stopped 10 m short: not the end, whatever the speed
+        assert not far.command(10.0, 0.0, PERIOD, speed_m_s=0.0).done

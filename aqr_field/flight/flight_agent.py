@@ -544,7 +544,9 @@ class FlightAgent:
             follower = PathTrajectory(points, speed_m_s, alt_rel_m)
             timeout = follower.duration_s * 2.5 + 20.0
             sp = follower.setpoint(0.0)
-            here = (*self.position, self.alt_rel_m)
+            # where the vehicle is by the autopilot's own estimate (its fix), the frame
+            # its local position shares; the filtered position can sit a metre off it
+            here = (*(self.last_gps_enu or self.position), self.alt_rel_m)
             await self.command(
                 "offboard",
                 lambda: self.vehicle.start_trajectory(*_trajectory_args(sp), here_enu=here),
@@ -591,7 +593,9 @@ class FlightAgent:
                 if own_failsafe:
                     continue
                 if isinstance(follower, PathTrajectory):
-                    c = follower.command(*self.position, dt)
+                    v = self.velocity
+                    speed = math.hypot(v.east_m_s, v.north_m_s) if v else math.inf
+                    c = follower.command(*self.position, dt, speed)
                     send = functools.partial(self.vehicle.set_trajectory, *_trajectory_args(c))
                 else:
                     c = follower.command(*self.position, self.alt_rel_m)

@@ -25,11 +25,16 @@ negative: the autopilot descends faster than its landing speed until the last me
 The README's ``check`` table compares the estimate with flown missions. On a real drone
 refit them from its own logs: the form stays, the numbers are the airframe's.
 
-``Px4FlightModel`` (missions whose vehicles fly ``backend: mavsdk``) keeps this form and
-replaces the costs PX4 SITL (SIH quad, PX4 5b6e441) showed to differ: the take-off, a cell
-passed (flown as velocity setpoints or as repositions, ``scout.flight``) and a frame,
-fitted on the journals of two 60-step PX4 flights of one route; the runs, the commands
-and the estimate against a flight not fitted on are in ``docs/vehicles.md``.
+``Px4FlightModel`` (missions whose vehicles fly ``backend: mavsdk``) keeps this time form
+and replaces the costs PX4 SITL (SIH quad, PX4 5b6e441) showed to differ: the take-off, a
+cell passed (flown as a trajectory, as velocity setpoints or as repositions,
+``scout.flight``) and a frame, fitted on the journals of 60-step PX4 flights of one route.
+Its battery is PX4 SITL's simulated one, which `--backend sitl` sets to drain over the
+mission's capacity (``SIM_BAT_DRAIN``) whatever the vehicle does: a drain linear in armed
+time, ``PX4_DRAIN / capacity_s`` a second aloft or armed on the ground (``PX4_DRAIN``:
+the slope of the charge PX4 reported against armed wall-clock time in the PX4 flights,
+fitted). On a real drone both would be refitted from its logs. The runs,
+the commands and the estimate against flights not fitted on are in ``docs/vehicles.md``.
 """
 
 from __future__ import annotations
@@ -59,9 +64,13 @@ GROUND_RATE = 0.1  # armed on the ground, in hover drains
 RETURN_MARGIN = 1.3  # the return leg budgeted with headroom: headwind, detours, the landing
 # PX4 SITL's costs where they differ (fitted on its journals; see the module docstring)
 PX4_TAKEOFF_S = 10.7
-PX4_PASS_S = 0.53  # a cell passed, the route flown as velocity setpoints (scout.flight)
+PX4_TRAJECTORY_PASS_S = 0.53  # a cell passed, the route flown as a trajectory (scout.flight)
+PX4_PASS_S = 0.53  # a cell passed, the route flown as velocity setpoints
 PX4_REPOSITION_PASS_S = 0.95  # a cell passed as a reposition aimed beyond it
 PX4_FRAME_S = 3.84
+PX4_DRAIN = 0.934  # PX4 SITL's reported charge per armed second, in 1 / capacity_s
+_PX4_PASS = {"trajectory": PX4_TRAJECTORY_PASS_S, "velocity": PX4_PASS_S,
+             "reposition": PX4_REPOSITION_PASS_S}
 
 
 @dataclass(frozen=True)
@@ -101,8 +110,8 @@ class FlightModel:
             wind_m_s=w.mean_m_s,
             gust_m_s=w.gust_sigma_m_s,
         )
-        if isinstance(model, Px4FlightModel) and mission.scout.flight == "reposition":
-            model = dataclasses.replace(model, pass_s=PX4_REPOSITION_PASS_S)
+        if isinstance(model, Px4FlightModel):
+            model = dataclasses.replace(model, pass_s=_PX4_PASS[mission.scout.flight])
         return model
 
     # ---------------------------------------------------------------- rates
@@ -171,9 +180,16 @@ class FlightModel:
 
 @dataclass(frozen=True)
 class Px4FlightModel(FlightModel):
-    """``FlightModel`` with PX4's fitted costs: take-off, a cell passed, a frame."""
+    """``FlightModel`` with PX4's fitted costs (take-off, a cell passed, a frame) and PX4
+    SITL's battery: drained linearly in armed time, flying or not."""
 
-    pass_s: float = PX4_PASS_S
+    pass_s: float = PX4_TRAJECTORY_PASS_S
+
+    def rate(self, ground_speed_m_s: float = 0.0, up_m_s: float = 0.0) -> float:
+        return PX4_DRAIN / self.capacity_s
+
+    def ground(self, time_s: float) -> Cost:
+        return self.hover(time_s)
 
     def leg(self, distance_m: float, speed_m_s: float, stop: bool = True) -> Cost:
         return super().leg(distance_m, speed_m_s, stop) + (

@@ -46,6 +46,9 @@ BRAKE_M_S2 = 4.0
 TURN_M_S2 = 6.0  # sideways in an arc: about 31 deg of tilt (PX4 allows 45)
 REVERSAL_DEG = 150.0  # a turn sharper than this stops at the vertex
 ARRIVED_M = 0.8  # the end counts as reached this close (the vehicle then holds there)
+SETTLED_M_S = 0.3  # ... or once the vehicle moves slower than this ...
+SETTLED_S = 1.0  # ... for this long after the reference ended ...
+SETTLED_WITHIN_M = 4.0  # ... this close to the end
 LAG_OK_M = 3.0  # the reference time runs at full rate while the vehicle is this close ...
 LAG_STOP_M = 6.0  # ... and waits for it this far behind
 WINDOW_M = 4.0  # the vehicle's progress is searched this far ahead of the last
@@ -100,6 +103,7 @@ class PathTrajectory:
         self.total_m = float(self.s[-1])
         self.tau = 0.0
         self._i = 0  # the sample the vehicle's progress is at
+        self._settled_s = 0.0  # how long the vehicle has been slow since the reference ended
 
     # ------------------------------------------------------------------ planning
     def _build(self, pts: np.ndarray, speed: float, turn: float) -> None:
@@ -231,15 +235,25 @@ class PathTrajectory:
         self._i += int(np.argmin(d))
         return float(self.s[self._i])
 
-    def command(self, east: float, north: float, dt_s: float) -> TrajectorySetpoint:
+    def command(
+        self, east: float, north: float, dt_s: float, speed_m_s: float = math.inf
+    ) -> TrajectorySetpoint:
         """Advance the reference by ``dt_s`` (less, or not at all, while the vehicle at
-        ``(east, north)`` lags behind it) and return its setpoint."""
+        ``(east, north)`` lags behind it) and return its setpoint. Done once the reference
+        has ended and the vehicle is within ``ARRIVED_M`` of the end or, moving slower
+        than ``SETTLED_M_S`` for ``SETTLED_S``, holds it: the autopilot holds the end in its
+        own frame, which may sit a metre or two from the position given here (a filtered
+        estimate of the autopilot's)."""
         progress = self.progress_m(east, north)
         ref = float(np.interp(self.tau, self.t, self.s))
         rate = min(1.0, max(0.0, (LAG_STOP_M - (ref - progress)) / (LAG_STOP_M - LAG_OK_M)))
-        self.tau = min(self.tau + rate * min(max(dt_s, 0.0), MAX_TICK_S), self.duration_s)
+        dt = min(max(dt_s, 0.0), MAX_TICK_S)
+        ended = self.tau >= self.duration_s
+        self._settled_s = self._settled_s + dt if ended and speed_m_s < SETTLED_M_S else 0.0
+        self.tau = min(self.tau + rate * dt, self.duration_s)
         to_end = float(np.hypot(*(self.points[-1] - (east, north))))
-        done = self.tau >= self.duration_s and to_end < ARRIVED_M
+        near = to_end < ARRIVED_M or (self._settled_s >= SETTLED_S and to_end < SETTLED_WITHIN_M)
+        done = ended and near
         passed = len(self.points) if done else int(
             np.searchsorted(self.vertex_s, progress + 1e-9, side="right"))
         return self.setpoint(self.tau, passed, done)
