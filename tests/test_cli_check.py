@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from aqr_field.cli import main
+from aqr_field.planning import energy
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 DEMO = yaml.safe_load((MISSIONS / "demo.yaml").read_text())
@@ -301,6 +302,11 @@ def test_both_role_vehicle_carries_both_flights(capsys):
     assert scout["return_s"] > 15 / 0.7  # at least the landing from the scout altitude
     assert px4["time_s"] == pytest.approx(
         scout["time_s"] - scout["return_s"] + est["capture"]["time_s"], abs=0.3)
+    # a PX4: each planner visit budgeted as PX4 SITL flew them, its simulated battery
+    # drained linearly in armed time
+    assert est["capture"]["orbit_s"] == pytest.approx(energy.PX4_VISIT_S, abs=0.05)
+    assert px4["battery_frac"] == pytest.approx(
+        px4["time_s"] * energy.PX4_DRAIN / (20 * 60.0), abs=0.002)
 
 
 def test_a_flight_that_cannot_keep_its_reserve_fails_the_check(tmp_path, capsys):

@@ -24,7 +24,13 @@ from aqr_field.errors import AqrError, MissionError
 from aqr_field.flight.capture_tour import PLAN_MARGIN_FRAC
 from aqr_field.mission import Mission, load_mission
 from aqr_field.perception.frames import describe_source
-from aqr_field.planning.energy import RETURN_MARGIN, Cost, FlightModel, Px4FlightModel
+from aqr_field.planning.energy import (
+    PX4_VISIT_S,
+    RETURN_MARGIN,
+    Cost,
+    FlightModel,
+    Px4FlightModel,
+)
 from aqr_field.planning.orbit import fixed_mount_passes
 from aqr_field.readiness import Readiness, check_ready
 
@@ -287,7 +293,10 @@ NOMINAL_HOP_M = 4.0  # between visited plants: a cluster's plants are a row or t
 
 
 def _nominal_visit(mission, model: FlightModel) -> Cost:
-    """One visit: hop from the last plant, the capture frame, the orbit's passes, back up."""
+    """One visit: hop from the last plant, the capture frame, the orbit's passes, back up;
+    on PX4, the mean visit PX4 SITL flew (``planning.energy.PX4_VISIT_S``)."""
+    if isinstance(model, Px4FlightModel):
+        return model.hover(PX4_VISIT_S)
     n, r = mission.orbit.azimuths, mission.orbit.radius_m
     up = mission.altitudes.capture_m
     ring = [(r * math.sin(2 * math.pi * k / n), r * math.cos(2 * math.pi * k / n))

@@ -35,6 +35,10 @@ time, ``PX4_DRAIN / capacity_s`` a second aloft or armed on the ground (``PX4_DR
 the slope of the charge PX4 reported against armed wall-clock time in the PX4 flights,
 fitted). On a real drone both would be refitted from its logs. The runs,
 the commands and the estimate against flights not fitted on are in ``docs/vehicles.md``.
+``aqr-fly check`` budgets each planner visit on PX4 at ``PX4_VISIT_S``, the mean of the
+visits PX4 SITL flew (start to start, 6 visits of a 60-step flight) rather than the sum of
+a full 12-waypoint orbit's pieces (98 s): on that field the clearance rules kept 2 to 6 of
+an orbit's 12 waypoints, each slower than the pieces' sum.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "Cost", "FlightModel", "FRAME_S", "GUST_GAIN", "K_AIR", "K_CLIMB", "PASS_S", "Px4FlightModel",
-    "RETURN_MARGIN", "STOP_S", "WIND_GAIN",
+    "PX4_VISIT_S", "RETURN_MARGIN", "STOP_S", "WIND_GAIN",
 ]
 
 # fitted by benchmarks/fit_flight_model.py (least squares); see the module docstring
@@ -69,6 +73,7 @@ PX4_PASS_S = 0.53  # a cell passed, the route flown as velocity setpoints
 PX4_REPOSITION_PASS_S = 0.95  # a cell passed as a reposition aimed beyond it
 PX4_FRAME_S = 3.84
 PX4_DRAIN = 0.934  # PX4 SITL's reported charge per armed second, in 1 / capacity_s
+PX4_VISIT_S = 78.8  # a planner visit (hop, capture frame, orbit) as PX4 SITL flew them
 _PX4_PASS = {"trajectory": PX4_TRAJECTORY_PASS_S, "velocity": PX4_PASS_S,
              "reposition": PX4_REPOSITION_PASS_S}
 
