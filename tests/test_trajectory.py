@@ -142,3 +142,12 @@ def test_a_vehicle_holding_the_end_a_little_off_it_is_done_once_settled():
     far.tau = far.duration_s
     for _ in range(50):  # stopped 10 m short: not the end, whatever the speed
         assert not far.command(10.0, 0.0, PERIOD, speed_m_s=0.0).done
+
+
+def test_the_autopilots_own_fix_at_the_end_ends_the_path_at_once():
+    path = PathTrajectory([(0.0, 0.0), (20.0, 0.0)], 5.0, 15.0)
+    path.tau = path.duration_s
+    path._i = len(path.s) - 1  # the vehicle's progress at the end
+    # the filtered position 1.5 m short, still moving; the autopilot's fix at the end
+    assert not path.command(18.5, 0.0, PERIOD, speed_m_s=1.0).done
+    assert path.command(18.5, 0.0, PERIOD, speed_m_s=1.0, fix=(19.6, 0.1)).done

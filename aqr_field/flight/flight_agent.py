@@ -595,7 +595,7 @@ class FlightAgent:
                 if isinstance(follower, PathTrajectory):
                     v = self.velocity
                     speed = math.hypot(v.east_m_s, v.north_m_s) if v else math.inf
-                    c = follower.command(*self.position, dt, speed)
+                    c = follower.command(*self.position, dt, speed, self.last_gps_enu)
                     send = functools.partial(self.vehicle.set_trajectory, *_trajectory_args(c))
                 else:
                     c = follower.command(*self.position, self.alt_rel_m)

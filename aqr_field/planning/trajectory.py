@@ -236,14 +236,19 @@ class PathTrajectory:
         return float(self.s[self._i])
 
     def command(
-        self, east: float, north: float, dt_s: float, speed_m_s: float = math.inf
+        self,
+        east: float,
+        north: float,
+        dt_s: float,
+        speed_m_s: float = math.inf,
+        fix: tuple[float, float] | None = None,
     ) -> TrajectorySetpoint:
         """Advance the reference by ``dt_s`` (less, or not at all, while the vehicle at
         ``(east, north)`` lags behind it) and return its setpoint. Done once the reference
-        has ended and the vehicle is within ``ARRIVED_M`` of the end or, moving slower
-        than ``SETTLED_M_S`` for ``SETTLED_S``, holds it: the autopilot holds the end in its
-        own frame, which may sit a metre or two from the position given here (a filtered
-        estimate of the autopilot's)."""
+        has ended and the vehicle (or the autopilot's own ``fix``, the frame it holds the
+        end in, which may sit a metre or two from a filtered ``(east, north)``) is within
+        ``ARRIVED_M`` of the end or, slower than ``SETTLED_M_S`` for ``SETTLED_S``, within
+        ``SETTLED_WITHIN_M``."""
         progress = self.progress_m(east, north)
         ref = float(np.interp(self.tau, self.t, self.s))
         rate = min(1.0, max(0.0, (LAG_STOP_M - (ref - progress)) / (LAG_STOP_M - LAG_OK_M)))
@@ -252,6 +257,8 @@ class PathTrajectory:
         self._settled_s = self._settled_s + dt if ended and speed_m_s < SETTLED_M_S else 0.0
         self.tau = min(self.tau + rate * dt, self.duration_s)
         to_end = float(np.hypot(*(self.points[-1] - (east, north))))
+        if fix is not None:
+            to_end = min(to_end, float(np.hypot(*(self.points[-1] - fix))))
         near = to_end < ARRIVED_M or (self._settled_s >= SETTLED_S and to_end < SETTLED_WITHIN_M)
         done = ended and near
         passed = len(self.points) if done else int(
