@@ -28,7 +28,9 @@ refit them from its own logs: the form stays, the numbers are the airframe's.
 ``Px4FlightModel`` (missions whose vehicles fly ``backend: mavsdk``) keeps this time form
 and replaces the costs PX4 SITL (SIH quad, PX4 5b6e441) showed to differ: the take-off, a
 cell passed (flown as a trajectory, as velocity setpoints or as repositions,
-``scout.flight``) and a frame, fitted on the journals of 60-step PX4 flights of one route.
+``scout.flight``) and a frame, fitted on the journals of 60-step PX4 flights of one route
+(the trajectory's: armed to the last scout step, 145.2 s, against the estimate's 176.5 s
+at the velocity cost, over 60 cells passed: the corners it cuts pay for its turns).
 Its battery is PX4 SITL's simulated one, which `--backend sitl` sets to drain over the
 mission's capacity (``SIM_BAT_DRAIN``) whatever the vehicle does: a drain linear in armed
 time, ``PX4_DRAIN / capacity_s`` a second aloft or armed on the ground (``PX4_DRAIN``:
@@ -68,7 +70,7 @@ GROUND_RATE = 0.1  # armed on the ground, in hover drains
 RETURN_MARGIN = 1.3  # the return leg budgeted with headroom: headwind, detours, the landing
 # PX4 SITL's costs where they differ (fitted on its journals; see the module docstring)
 PX4_TAKEOFF_S = 10.7
-PX4_TRAJECTORY_PASS_S = 0.53  # a cell passed, the route flown as a trajectory (scout.flight)
+PX4_TRAJECTORY_PASS_S = 0.01  # a cell passed, the route flown as a trajectory (scout.flight)
 PX4_PASS_S = 0.53  # a cell passed, the route flown as velocity setpoints
 PX4_REPOSITION_PASS_S = 0.95  # a cell passed as a reposition aimed beyond it
 PX4_FRAME_S = 3.84
