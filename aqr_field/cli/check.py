@@ -239,7 +239,7 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
         start += model.leg(to_centre, sp.capture_m_s)
         back = model.return_home(to_centre, alt.capture_m, rtl)
         usable = (1.0 - mission.battery.reserve_frac - PLAN_MARGIN_FRAC
-                  - RETURN_MARGIN * back.frac - start.frac - (scout.frac if both else 0.0))
+                  - RETURN_MARGIN * back.frac - start.frac - (scout_on.frac if both else 0.0))
         fit = max(int(usable // visit.frac), 0)
         orbits = fit if orbits is None else min(orbits, fit)
         capture = start + visit * orbits + back
