@@ -249,7 +249,8 @@ def test_the_mission_fence_is_uploaded_to_each_autopilot_at_preflight(mavlink_ru
         assert polygon.symmetric_difference(fence).area < 1e-3 * fence.area
 
 
-def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp_path):
+@pytest.mark.parametrize("flight", ["trajectory", "velocity"])
+def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp_path, flight):
     def shrink_scout_fence(fleet, mission):
         endpoint, world = fleet.server.endpoints[0], fleet.world
         assert endpoint.vehicle.name == "scout"
@@ -260,19 +261,19 @@ def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp
         square = [grid.enu_to_geodetic(e, n, 0.0)[:2] for e, n in corner]
 
         def once_on_route():
-            if endpoint.vehicle.mode == "OFFBOARD":  # flying its route's velocity path
+            if endpoint.vehicle.mode == "OFFBOARD":  # flying its route's offboard path
                 endpoint.replace_fence([(float(a), float(b)) for a, b in square])
             else:
                 world.schedule(world.clock.now() + 0.5, once_on_route)
 
         fleet.server.at_sim_time(0.0, once_on_route)
 
-    # scout.flight: velocity here (the pair run above flies trajectories): a failsafe
-    # owns the vehicle under either kind of offboard setpoint
+    # a failsafe owns the vehicle under either kind of offboard setpoint
     summary, fleet, executor, run_dir = fly_mavlink(
-        tmp_path, shrink_scout_fence, scout_steps=10, capture_steps=1, flight="velocity"
+        tmp_path, shrink_scout_fence, scout_steps=10, capture_steps=1, flight=flight
     )
     assert isinstance(summary, dict), summary
+    assert fleet.server.endpoints[0].offboard_counts[flight] > 0  # flown as asked
     scout = fleet.world.vehicles["scout"]
     assert scout.on_ground and not scout.armed
     assert horizontal(scout.true_enu(), scout.home) < 1.0  # returned home and landed there
