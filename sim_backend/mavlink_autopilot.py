@@ -420,11 +420,17 @@ class AutopilotEndpoint:
         return self.world.to_geodetic(east, north, up - self.home_below_m)
 
     def _armable(self) -> bool:
-        fix = self.vehicle.last_gps
+        fix, sp = self.vehicle.last_gps, self.offboard_setpoint
+        # as PX4: OFFBOARD (restored on the ground after a failsafe ended an offboard
+        # flight) fails the pre-arm checks without a live setpoint stream
+        offboard_unfed = self.vehicle.mode == "OFFBOARD" and (
+            sp is None or time.monotonic() - sp[1] > self.params["COM_OF_LOSS_T"]
+        )
         return (
             fix is not None
             and fix.fix_type >= 3
             and self.vehicle.battery.remaining_frac >= self.params["BAT_LOW_THR"]
+            and not offboard_unfed
         )
 
     def _boot_ms(self) -> int:
@@ -839,7 +845,7 @@ class AutopilotEndpoint:
             self.mission.active = False
         v = self.vehicle
         if mode in ("HOLD", "POSCTL"):  # position control with centred sticks holds, too
-            if v.armed and v.in_air:
+            if (v.armed and v.in_air) or not v.armed:  # disarmed: a mode change on the ground
                 v.hold()
             self.failsafe = None
             return M.MAV_RESULT_ACCEPTED
@@ -940,7 +946,9 @@ class AutopilotEndpoint:
     def _offboard_loss(self, now_wall: float) -> None:
         """PX4's offboard loss: setpoints silent for COM_OF_LOSS_T: hold (no RC to fall to)."""
         sp, v = self.offboard_setpoint, self.vehicle
-        if v.mode == "OFFBOARD" and (sp is None or now_wall - sp[1] > self.params["COM_OF_LOSS_T"]):
+        if v.mode == "OFFBOARD" and v.armed and (
+            sp is None or now_wall - sp[1] > self.params["COM_OF_LOSS_T"]
+        ):  # disarmed on the ground, PX4 stays in OFFBOARD (and will not arm in it)
             v.hold()
             self.statustext("Offboard loss: holding", M.MAV_SEVERITY_CRITICAL)
 

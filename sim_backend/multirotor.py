@@ -183,6 +183,9 @@ class Multirotor:
         self.target_yaw_deg = None if yaw is None or math.isnan(yaw) else float(yaw)
 
     def hold(self) -> None:
+        if not self.armed and self.on_ground:  # PX4 takes Hold on the ground, disarmed
+            self.mode = "HOLD"
+            return
         if not self.armed or self.on_ground:
             raise CommandDenied("hold: not flying")
         self.mode = "HOLD"

@@ -284,3 +284,21 @@ def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp
     followed = [e for e in events if e["ev"] == "failsafe" and e["vehicle"] == "scout"]
     assert followed and followed[0]["failsafe"] == "autopilot_failsafe"  # followed, not fought
     assert summary["vehicles"]["scout"]["landed"]
+
+
+def test_a_vehicle_left_in_offboard_on_the_ground_is_put_in_hold_before_arming(tmp_path):
+    """PX4 restores OFFBOARD on the ground after a failsafe landing ended an offboard
+    flight, and fails its pre-arm checks in it: the next run commands Hold, then arms."""
+    def left_in_offboard(fleet, mission):
+        for endpoint in fleet.server.endpoints:
+            endpoint.vehicle.mode = "OFFBOARD"
+            assert not endpoint._armable()  # as PX4: no arming in an unfed OFFBOARD
+
+    summary, fleet, executor, run_dir = fly_mavlink(
+        tmp_path, left_in_offboard, scout_steps=4, capture_steps=1
+    )
+    assert isinstance(summary, dict), summary
+    events = read_journal(run_dir / "journal.jsonl")
+    resets = {e["vehicle"] for e in events if e["ev"] == "mode_reset"}
+    assert resets == {"scout", "capture"}
+    assert inside_fence_and_landed(fleet, executor.mission) == {"scout": True, "capture": True}

@@ -173,6 +173,11 @@ class FlightAgent:
             time_s=self.clock.now(),
             home={"lat": home.lat_deg, "lon": home.lon_deg, "enu": self.home_enu},
         )
+        if self.vehicle.mode_reset_from is not None:
+            self.journal.write("mode_reset", vehicle=self.name, time_s=self.clock.now(),
+                               mode=self.vehicle.mode_reset_from, to="HOLD")
+            self.notify(f"{self.name}: was in {self.vehicle.mode_reset_from} on the ground "
+                        "(an earlier flight's); commanded HOLD so that it can arm")
         v = self.vehicle
         for name, stream, handler in (
             ("position", v.position_stream, self._on_fix),

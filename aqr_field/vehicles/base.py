@@ -162,6 +162,8 @@ class Vehicle(abc.ABC):
 
     name: str
     clock: Clock
+    # the mode ``wait_ready`` took the vehicle out of, on the ground, so that it could arm
+    mode_reset_from: str | None = None
 
     @abc.abstractmethod
     async def connect(self, timeout_s: float) -> None:

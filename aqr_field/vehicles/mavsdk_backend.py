@@ -362,12 +362,24 @@ class MavsdkVehicle(StreamingVehicle):
             missing = self._not_ready()
             if not missing:
                 return self.home
+            if missing == ["pre-arm checks failing"] and self._unfed_offboard_on_ground():
+                # PX4 restores OFFBOARD on the ground after a failsafe landing ended an
+                # offboard flight, and fails its pre-arm checks in it: Hold clears that
+                self.mode_reset_from = self._mode
+                log.warning("%s: on the ground in %s: commanding HOLD", self.name, self._mode)
+                await self.hold()
             if loop.time() >= deadline:
                 raise VehicleError(
                     f"{self.name} ({self.connection_url}): not ready after "
                     f"{timeout_s:g} s: {', '.join(missing)}"
                 )
             await asyncio.sleep(0.1)
+
+    def _unfed_offboard_on_ground(self) -> bool:
+        return (
+            self._mode == "OFFBOARD" and self.mode_reset_from is None
+            and {"armed", "in-air"} <= self._state_heard and not self._armed and not self._in_air
+        )
 
     def _not_ready(self) -> list[str]:
         missing = []
