@@ -61,13 +61,15 @@ def test_both_drones_flew_through_mavsdk_and_landed_at_home_inside_the_fence(mav
     for name, drone in fleet.world.vehicles.items():
         assert horizontal(drone.true_enu(), drone.home) < 1.0, name
     # every command went over MAVLink and was acknowledged; the scout flew its route as
-    # OFFBOARD velocity setpoints (scout.flight: velocity), the capture drone repositions
+    # OFFBOARD trajectory setpoints (scout.flight: trajectory), the capture drone repositions
     for endpoint in fleet.server.endpoints:
         assert endpoint.sent_counts["COMMAND_ACK"] > 5
         assert "TAKEOFF" in [mode for _, mode in endpoint.mode_log]
     modes = {e.sysid: [mode for _, mode in e.mode_log] for e in fleet.server.endpoints}
     scout_id = fleet.vehicles["scout"].sysid
     assert "OFFBOARD" in modes[scout_id]
+    scout_endpoint = next(e for e in fleet.server.endpoints if e.sysid == scout_id)
+    assert scout_endpoint.offboard_counts["trajectory"] > 20  # position + feed-forward
     assert all("OFFBOARD" not in m for sysid, m in modes.items() if sysid != scout_id)
 
 
@@ -257,7 +259,8 @@ def test_the_mission_fence_is_uploaded_to_each_autopilot_at_preflight(mavlink_ru
         assert cylinder["GF_MAX_HOR_DIST"]["now"] == endpoint.params["GF_MAX_HOR_DIST"]
 
 
-def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp_path):
+@pytest.mark.parametrize("flight", ["trajectory", "velocity"])
+def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp_path, flight):
     def shrink_scout_fence(fleet, mission):
         endpoint, world = fleet.server.endpoints[0], fleet.world
         assert endpoint.vehicle.name == "scout"
@@ -268,17 +271,19 @@ def test_a_fence_shrunk_under_the_flying_scout_ends_in_the_autopilots_return(tmp
         square = [grid.enu_to_geodetic(e, n, 0.0)[:2] for e, n in corner]
 
         def once_on_route():
-            if endpoint.vehicle.mode == "OFFBOARD":  # flying its route's velocity path
+            if endpoint.vehicle.mode == "OFFBOARD":  # flying its route's offboard path
                 endpoint.replace_fence([(float(a), float(b)) for a, b in square])
             else:
                 world.schedule(world.clock.now() + 0.5, once_on_route)
 
         fleet.server.at_sim_time(0.0, once_on_route)
 
+    # a failsafe owns the vehicle under either kind of offboard setpoint
     summary, fleet, executor, run_dir = fly_mavlink(
-        tmp_path, shrink_scout_fence, scout_steps=10, capture_steps=1
+        tmp_path, shrink_scout_fence, scout_steps=10, capture_steps=1, flight=flight
     )
     assert isinstance(summary, dict), summary
+    assert fleet.server.endpoints[0].offboard_counts[flight] > 0  # flown as asked
     scout = fleet.world.vehicles["scout"]
     assert scout.on_ground and not scout.armed
     assert horizontal(scout.true_enu(), scout.home) < 1.0  # returned home and landed there
@@ -298,7 +303,7 @@ def test_a_refused_fence_upload_leaves_the_cylinder_whose_breach_returns_the_sco
         endpoint.fail_mission_storage()  # as this PX4 SITL build with its dataman deaf
 
         def once_on_route():
-            if endpoint.vehicle.mode == "OFFBOARD":  # flying its route's velocity path
+            if endpoint.vehicle.mode == "OFFBOARD":  # flying its route in offboard
                 endpoint.set_param("GF_MAX_HOR_DIST", 1.0)  # a ground station shrinks it
             else:
                 world.schedule(world.clock.now() + 0.5, once_on_route)
@@ -327,3 +332,21 @@ def test_a_refused_fence_upload_leaves_the_cylinder_whose_breach_returns_the_sco
     followed = [e for e in events if e["ev"] == "failsafe" and e["vehicle"] == "scout"]
     assert followed and followed[0]["failsafe"] == "autopilot_failsafe"
     assert summary["vehicles"]["scout"]["landed"]
+
+
+def test_a_vehicle_left_in_offboard_on_the_ground_is_put_in_hold_before_arming(tmp_path):
+    """PX4 restores OFFBOARD on the ground after a failsafe landing ended an offboard
+    flight, and fails its pre-arm checks in it: the next run commands Hold, then arms."""
+    def left_in_offboard(fleet, mission):
+        for endpoint in fleet.server.endpoints:
+            endpoint.vehicle.mode = "OFFBOARD"
+            assert not endpoint._armable()  # as PX4: no arming in an unfed OFFBOARD
+
+    summary, fleet, executor, run_dir = fly_mavlink(
+        tmp_path, left_in_offboard, scout_steps=4, capture_steps=1
+    )
+    assert isinstance(summary, dict), summary
+    events = read_journal(run_dir / "journal.jsonl")
+    resets = {e["vehicle"] for e in events if e["ev"] == "mode_reset"}
+    assert resets == {"scout", "capture"}
+    assert inside_fence_and_landed(fleet, executor.mission) == {"scout": True, "capture": True}
