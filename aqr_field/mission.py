@@ -28,11 +28,10 @@ from pydantic import (
     model_validator,
 )
 from pydantic_core import PydanticCustomError
-from shapely.geometry import Polygon
 
 from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import MissionError
-from aqr_field.field.geo import Geofence, GridMap, fence_polygon_problem
+from aqr_field.field.geo import Geofence, GridMap, fence_polygon_problem, lat_lon_wrap_problem
 
 __all__ = [
     "Altitudes",
@@ -47,6 +46,10 @@ __all__ = [
 # many times over for the small drones the toolkit is for)
 MAX_FIELD_SIZE_M = 20_000.0
 MAX_CAPTURE_VEHICLES = 2
+# the closest spacing in a coffee block (plants 1.5 m apart along a row; SPEC): a smaller
+# scout cell holds no whole plant, and the scout, whose GPS errs by metres, cannot tell
+# it from its neighbours (an 8 m x 6 m field cut 10 x 10 flew 1,683 m to a low battery)
+MIN_CELL_M = 1.5
 MAX_FILE_BYTES = 1 << 20  # a mission is a few KB; refuse to parse anything absurd
 
 PositiveFloat = Annotated[float, Field(gt=0)]
@@ -468,19 +471,36 @@ class Mission(_Section):
             raise _problem("field", f"{grid.width_m:.0f} m x {grid.length_m:.0f} m is larger "
                                     f"than {MAX_FIELD_SIZE_M / 1000:.0f} km; check the "
                                     "coordinates")
+        if min(grid.cell_width_m, grid.cell_length_m) < MIN_CELL_M:
+            most_cols = max(1, math.floor(grid.width_m / MIN_CELL_M))
+            most_rows = max(1, math.floor(grid.length_m / MIN_CELL_M))
+            raise _problem("grid", f"cells of {grid.cell_width_m:.2f} m x "
+                                   f"{grid.cell_length_m:.2f} m are smaller than the "
+                                   f"{MIN_CELL_M:g} m between coffee plants; this "
+                                   f"{grid.width_m:.0f} m x {grid.length_m:.0f} m field takes "
+                                   f"at most cols: {most_cols}, rows: {most_rows}")
+        field_shape = grid.field_shape()
+        problem = lat_lon_wrap_problem(grid, field_shape)
+        if problem is not None:
+            raise _problem("field", f"the field {problem}; such a field cannot be given as "
+                                    "lat/lon (fence, plan, maps): not supported")
+        fence = self._geofence_over(grid)
         if self.geofence.polygon is not None:
-            fence = self._geofence_over(grid)
             problem = fence_polygon_problem(fence.polygon_enu)
             if problem is not None:
                 raise _problem("geofence.polygon", problem)
-            corners = [grid.geodetic_to_enu(lat, lon)[:2] for lat, lon in grid.field_corners()]
-            outside = fence.outside_part(Polygon([(float(e), float(n)) for e, n in corners]))
+            outside = fence.outside_part(field_shape)
             if outside is not None:
                 p = outside.representative_point()
                 raise _problem("geofence.polygon", f"does not contain the field "
                                                    f"({outside.area:.0f} m^2 of it is outside, "
                                                    f"e.g. at {p.x:.1f} m east, {p.y:.1f} m "
                                                    "north of the field's origin)")
+        problem = lat_lon_wrap_problem(grid, fence.shape)
+        if problem is not None:
+            where = "geofence.polygon" if self.geofence.polygon is not None else "geofence.margin_m"
+            raise _problem(where, f"the fence {problem}; such a fence cannot be given as "
+                                  "lat/lon (PX4, QGroundControl): not supported")
         return self
 
     # ------------------------------------------------------------------ derived

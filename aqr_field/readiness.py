@@ -11,8 +11,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from shapely.geometry import Polygon
-
 from aqr_field.errors import MissionError
 from aqr_field.field.plan_export import ScoutPlan, plan_scout
 from aqr_field.flight.executor import preflight_plan
@@ -80,8 +78,7 @@ def fence_problems(mission: Mission) -> list[str]:
     edge it leaves the field: the fence must contain the field grown by that radius.
     """
     grid, fence = mission.grid_map(), mission.geofence_area()
-    corners = [grid.geodetic_to_enu(lat, lon)[:2] for lat, lon in grid.field_corners()]
-    field_shape = Polygon([(float(e), float(n)) for e, n in corners])
+    field_shape = grid.field_shape()
     radius = mission.orbit.radius_m
     rest = fence.outside_part(field_shape.buffer(radius))
     if rest is None:

@@ -28,9 +28,17 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.validation import explain_validity
 
-__all__ = ["Geofence", "GridMap", "MIN_VERTEX_SPACING_M", "fence_polygon_problem"]
+__all__ = [
+    "Geofence",
+    "GridMap",
+    "MIN_VERTEX_SPACING_M",
+    "fence_polygon_problem",
+    "lat_lon_wrap_problem",
+]
 
 MIN_VERTEX_SPACING_M = 0.01  # fence vertices closer than this are the same point
+# a vertex this far (degrees) past longitude 180 is rounding, not a crossing
+ANTIMERIDIAN_TOLERANCE_DEG = 1e-9
 
 ArrayLike = float | np.ndarray
 
@@ -371,6 +379,11 @@ class GridMap:
         """The field's four corners ``(lat, lon)``, counter-clockwise from the origin."""
         return self._rectangle(0.0, 0.0, 1.0, 1.0)
 
+    def field_shape(self) -> Polygon:
+        """The field as a shapely polygon in ENU metres (its four corners)."""
+        corners = [self.geodetic_to_enu(lat, lon)[:2] for lat, lon in self.field_corners()]
+        return Polygon([(float(e), float(n)) for e, n in corners])
+
     def _rectangle(self, a0: float, b0: float, a1: float, b1: float) -> list[tuple[float, float]]:
         """Corners of the part of the field between normalised field coordinates."""
         a = np.array([a0, a1, a1, a0])
@@ -501,6 +514,31 @@ def fence_polygon_problem(polygon_enu: np.ndarray) -> str | None:
         return f"not a simple polygon ({reason}{where})"
     if ring.area < 1.0:
         return f"encloses {ring.area:.2g} m^2; the vertices are (nearly) on one line"
+    return None
+
+
+def lat_lon_wrap_problem(grid: GridMap, shape: Polygon) -> str | None:
+    """Why an ENU ``shape`` (metres, in ``grid``'s frame) cannot be written as lat/lon, or None.
+
+    The flight itself works in the local ENU frame, where neither the antimeridian nor a
+    pole is special; but the fence PX4 is given, the QGroundControl plan and every
+    GeoJSON are lat/lon polygons, and one whose longitudes wrap from +180 to -180, or
+    that holds a pole (every longitude), is drawn and enforced as a different area.
+    """
+    for name, pole_lat in (("North", 90.0), ("South", -90.0)):
+        e, n, _ = pymap3d.geodetic2enu(pole_lat, grid.origin_lon, grid.origin_alt,
+                                       grid.origin_lat, grid.origin_lon, grid.origin_alt)
+        if shape.distance(shapely.Point(float(e), float(n))) < MIN_VERTEX_SPACING_M:
+            return f"reaches the {name} Pole (lat {pole_lat:+g}), where longitudes meet"
+    e, n = np.asarray(shape.exterior.coords, dtype=float).T
+    _, lon, _ = pymap3d.enu2geodetic(e, n, 0.0, grid.origin_lat, grid.origin_lon, grid.origin_alt)
+    # each vertex's longitude continued from the origin's, without wrapping at +-180
+    lon = grid.origin_lon + (np.asarray(lon) - grid.origin_lon + 180.0) % 360.0 - 180.0
+    past = np.abs(lon) - 180.0
+    if np.max(past) > ANTIMERIDIAN_TOLERANCE_DEG:
+        i = int(np.argmax(past))
+        return (f"crosses the antimeridian (longitude 180), e.g. at {e[i]:.1f} m east, "
+                f"{n[i]:.1f} m north of the field's origin")
     return None
 
 

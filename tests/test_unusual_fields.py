@@ -1,0 +1,136 @@
+"""Valid-but-unusual fields a new user writes: near the antimeridian or a pole, tiny cells.
+
+Each nonsensical one is refused at load with one line naming the field and the problem
+(``aqr-fly check`` exits 2); each sensible neighbour of it still loads, its geometry
+checked against pymap3d from the field's corner.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pymap3d
+import pytest
+import yaml
+
+from aqr_field.cli import main
+from aqr_field.errors import MissionError
+from aqr_field.mission import load_mission
+
+MISSIONS = Path(__file__).resolve().parents[1] / "missions"
+
+
+def _corner_mission(tmp_path: Path, lat: float, lon: float, heading: float,
+                    width: float = 105.0, length: float = 75.0, **sections) -> Path:
+    data = yaml.safe_load((MISSIONS / "rotated_field.yaml").read_text())
+    data["field"] = {"corner": {"lat": lat, "lon": lon}, "heading_deg": heading,
+                     "width_m": width, "length_m": length, "ground_alt_amsl_m": 1800}
+    data.update(sections)
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _only_problem(path: Path) -> str:
+    with pytest.raises(MissionError) as info:
+        load_mission(path)
+    assert len(info.value.problems) == 1
+    return info.value.problems[0]
+
+
+def test_a_field_across_the_antimeridian_is_refused(tmp_path, capsys):
+    # Fiji: 75 m east of a corner 0.0005 deg (53 m) west of 180 deg runs 22 m past it
+    path = _corner_mission(tmp_path, -16.5, 179.9995, 90.0)
+    problem = _only_problem(path)
+    assert problem.startswith(f"{path}: field: the field crosses the antimeridian")
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "antimeridian" in err[0]
+    # the same field turned to run west, away from 180 deg, is fine, and in the right place
+    mission = load_mission(_corner_mission(tmp_path, -16.5, 179.9995, 270.0))
+    lat, lon = mission.grid_map().field_corners()[2]  # 75 m west, 105 m north of the corner
+    e, n, _ = pymap3d.geodetic2enu(lat, lon, 1800, -16.5, 179.9995, 1800)
+    assert (e, n) == pytest.approx((-75.0, 105.0), abs=1e-6)
+
+
+def test_a_margin_fence_across_the_antimeridian_is_refused(tmp_path):
+    # the field ends 6 m short of 180 deg; its 15 m margin would not
+    data = yaml.safe_load((MISSIONS / "demo.yaml").read_text())
+    data["field"]["bounds"] = {"lat_min": -16.5, "lon_min": 179.99894,
+                               "lat_max": -16.4993, "lon_max": 179.99994}
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert "geofence.margin_m: the fence crosses the antimeridian" in _only_problem(path)
+    data["geofence"]["margin_m"] = 5.0  # stops 1 m short of it
+    path.write_text(yaml.safe_dump(data))
+    lons = [lon for _, lon in load_mission(path).geofence_area().polygon]
+    assert max(lons) < 180.0 and min(lons) > 179.998
+
+
+def test_an_explicit_fence_across_the_antimeridian_is_refused(tmp_path):
+    d = 0.0003
+    corner_lat, corner_lon = -16.5, 179.9985  # the field ends 0.5 m west of 180 deg
+    polygon = [[corner_lat - d, corner_lon - d], [corner_lat - d, -179.9998],
+               [corner_lat + 0.0012, -179.9998], [corner_lat + 0.0012, corner_lon - d]]
+    path = _corner_mission(tmp_path, corner_lat, corner_lon, 0.0, width=159.5, length=110.0,
+                           geofence={"polygon": polygon, "max_alt_m": 40})
+    problem = _only_problem(path)
+    assert "geofence.polygon: the fence crosses the antimeridian" in problem
+
+
+@pytest.mark.parametrize("lat,heading,pole", [(89.9995, 350.0, "North"), (89.9995, 0.0, "North"),
+                                              (-89.9995, 170.0, "South")])
+def test_a_field_over_a_pole_is_refused(tmp_path, lat, heading, pole):
+    # 0.0005 deg is 56 m from the pole: a 75 m field running towards it goes over it
+    # (heading 0: the pole on its west edge)
+    problem = _only_problem(_corner_mission(tmp_path, lat, 10.0, heading))
+    assert f"field: the field reaches the {pole} Pole" in problem
+    # 45 m long, it stops 10 m short: its fence (15 m margin) does not; one of 5 m does
+    with pytest.raises(MissionError, match="geofence.margin_m: the fence reaches the"):
+        load_mission(_corner_mission(tmp_path, lat, 10.0, heading, length=45.0))
+    grid = load_mission(_corner_mission(tmp_path, lat, 10.0, heading, length=45.0,
+                                        geofence={"margin_m": 5, "max_alt_m": 40})).grid_map()
+    assert max(abs(la) for la, _ in grid.field_corners()) < 90.0
+
+
+def test_a_box_up_to_the_pole_is_refused_as_such(tmp_path):
+    # it was refused as "geofence: cell (7, 0) at 15 m is outside the fence"
+    data = yaml.safe_load((MISSIONS / "demo.yaml").read_text())
+    data["field"]["bounds"] = {"lat_min": 89.9993, "lon_min": 0.0, "lat_max": 90.0,
+                               "lon_max": 60.0}
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert "field: the field reaches the North Pole" in _only_problem(path)
+
+
+def test_cells_smaller_than_the_plant_spacing_are_refused(tmp_path, capsys):
+    # an 8 m x 6 m plot cut 10 x 10: cells of 0.8 m x 0.6 m, which flew 1,683 m of
+    # wandering to a low-battery landing with nothing mapped
+    path = _corner_mission(tmp_path, 7.7, 36.8, 127.0, width=8.0, length=6.0)
+    problem = _only_problem(path)
+    assert problem == (f"{path}: grid: cells of 0.80 m x 0.60 m are smaller than the 1.5 m "
+                       "between coffee plants; this 8 m x 6 m field takes at most cols: 5, "
+                       "rows: 4")
+    assert main(["check", str(path)]) == 2
+    assert "grid: cells of 0.80 m" in capsys.readouterr().err
+    # the grid it names loads: cells of 1.6 m x 1.5 m
+    data = yaml.safe_load(path.read_text())
+    data["grid"] = {"cols": 5, "rows": 4}
+    data["capture"]["top_k"] = 5
+    path.write_text(yaml.safe_dump(data))
+    grid = load_mission(path).grid_map()
+    assert (grid.cell_width_m, grid.cell_length_m) == pytest.approx((1.6, 1.5))
+
+
+@pytest.mark.parametrize("lat,lon,heading", [(-21.2, -45.0, 30.0), (4.6, -75.6, 127.0),
+                                             (7.7, 36.8, 270.0), (12.7, 108.0, 0.0)])
+def test_rotated_fields_in_both_hemispheres_load_where_pymap3d_puts_them(
+        tmp_path, lat, lon, heading):
+    grid = load_mission(_corner_mission(tmp_path, lat, lon, heading)).grid_map()
+    h = np.radians(heading)
+    for (clat, clon), (u, v) in zip(grid.field_corners(),
+                                    [(0, 0), (105, 0), (105, 75), (0, 75)], strict=True):
+        want = pymap3d.enu2geodetic(u * np.cos(h) + v * np.sin(h),
+                                    v * np.cos(h) - u * np.sin(h), 0.0, lat, lon, 1800)
+        assert (clat, clon) == pytest.approx(want[:2], abs=1e-9)
