@@ -9,6 +9,7 @@ route, the capture area and every orbit lie inside the fence, under its ceiling.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from aqr_field.errors import MissionError
@@ -20,7 +21,11 @@ from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.policy.package import PolicyPackage, load_package
 from aqr_field.vehicles.fleet import sim_wind_verdict
 
-__all__ = ["Readiness", "check_ready", "fence_problems"]
+__all__ = ["Readiness", "check_ready", "fence_problems", "fence_margin_warning"]
+
+# a real vehicle's horizontal position error, 1 sigma, metres: a u-blox M8's 2.5 m CEP
+# (SPEC), CEP = 1.1774 sigma for a circular normal
+REAL_GPS_SIGMA_M = 2.5 / 1.1774
 
 
 @dataclass(frozen=True)
@@ -64,6 +69,8 @@ def check_ready(
     if problems:
         raise MissionError([f"{label}: {p}" for p in problems])
     warnings = [wind_warning] if wind_warning else []
+    if note := fence_margin_warning(mission, simulated):
+        warnings.append(note)
     if note := package.other_field_warning(mission):
         warnings.append(note)
     return Readiness(package, plan, detector, warnings)
@@ -89,3 +96,27 @@ def fence_problems(mission: Mission) -> list[str]:
         f"fence (e.g. at {p.x:.1f} m east, {p.y:.1f} m north of the field's origin); keep "
         f"the fence at least {radius:g} m outside the field"
     ]
+
+
+def fence_margin_warning(mission: Mission, simulated: bool = True) -> str | None:
+    """A fence the orbits clear by less than twice the position error, or None.
+
+    The geofence failsafe acts on the filtered position, which errs by the GPS's error:
+    an orbit around a plant at the field's edge flown 0.1 m inside the fence (a 1.3 m
+    margin) read 2.2 m outside it and returned the capture drone with half its battery
+    left. ``simulated``: the error is the mission's ``sim.gps`` (white noise and bias),
+    else a u-blox M8's.
+    """
+    gps = mission.sim.gps
+    sigma = math.hypot(gps.sigma_m, gps.bias_sigma_m) if simulated else REAL_GPS_SIGMA_M
+    grid, fence = mission.grid_map(), mission.geofence_area()
+    gap = fence.shape.exterior.distance(grid.field_shape())
+    radius = mission.orbit.radius_m
+    need = radius + 2.0 * sigma
+    if gap >= need:
+        return None
+    source = "sim.gps" if simulated else "a u-blox M8's 2.5 m CEP"
+    return (f"geofence: the fence comes {gap:.1f} m from the field, {gap - radius:.1f} m beyond "
+            f"the orbits ({radius:g} m), inside twice the position error (2 x {sigma:.1f} m, "
+            f"{source}): a stray fix trips the geofence failsafe and cuts the flight short; "
+            f"keep it at least {math.ceil(need * 10) / 10:.1f} m outside the field")

@@ -17,6 +17,8 @@ import yaml
 from aqr_field.cli import main
 from aqr_field.errors import MissionError
 from aqr_field.mission import load_mission
+from aqr_field.readiness import fence_margin_warning
+from aqr_field.vehicles.fleet import _home_positions
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 
@@ -26,6 +28,7 @@ def _corner_mission(tmp_path: Path, lat: float, lon: float, heading: float,
     data = yaml.safe_load((MISSIONS / "rotated_field.yaml").read_text())
     data["field"] = {"corner": {"lat": lat, "lon": lon}, "heading_deg": heading,
                      "width_m": width, "length_m": length, "ground_alt_amsl_m": 1800}
+    data["policy"] = str(MISSIONS.parent / "policies" / "demo.aqrpkg")
     data.update(sections)
     path = tmp_path / "m.yaml"
     path.write_text(yaml.safe_dump(data))
@@ -134,3 +137,52 @@ def test_rotated_fields_in_both_hemispheres_load_where_pymap3d_puts_them(
         want = pymap3d.enu2geodetic(u * np.cos(h) + v * np.sin(h),
                                     v * np.cos(h) - u * np.sin(h), 0.0, lat, lon, 1800)
         assert (clat, clon) == pytest.approx(want[:2], abs=1e-9)
+
+
+def _tight_fence_mission(tmp_path: Path, margin: float) -> Path:
+    # a 60 m x 45 m block at 127 deg in Ethiopia with the fence `margin` metres out
+    return _corner_mission(tmp_path, 7.7, 36.8, 127.0, width=60.0, length=45.0,
+                           geofence={"margin_m": margin, "max_alt_m": 40})
+
+
+def test_check_warns_of_a_fence_inside_the_gps_error_of_the_orbits(tmp_path, capsys):
+    # 1.3 m out, the orbits (1.2 m) pass 0.1 m inside it: flown, a filtered fix 2.2 m
+    # outside tripped the geofence failsafe and returned the capture drone early
+    path = _tight_fence_mission(tmp_path, 1.3)
+    assert fence_margin_warning(load_mission(path)) == (
+        "geofence: the fence comes 1.3 m from the field, 0.1 m beyond the orbits (1.2 m), "
+        "inside twice the position error (2 x 1.8 m, sim.gps): a stray fix trips the "
+        "geofence failsafe and cuts the flight short; keep it at least 4.9 m outside the field")
+    assert main(["check", str(path)]) == 0  # flyable: a warning, not a refusal
+    assert "warning: geofence: the fence comes 1.3 m" in capsys.readouterr().err
+    # a real vehicle's receiver errs more: 2 x 2.1 m
+    assert "at least 5.5 m" in fence_margin_warning(load_mission(path), simulated=False)
+    assert fence_margin_warning(load_mission(_tight_fence_mission(tmp_path, 4.9))) is None
+
+
+@pytest.mark.parametrize("margin,inside_m", [(4.8, 2 * np.hypot(1.0, 1.5)), (15.0, 10.0),
+                                             (2.0, 4.0)])
+def test_simulated_homes_stand_twice_the_gps_error_inside_the_fence(tmp_path, margin, inside_m):
+    # half the 4.8 m margin out (2.4 m from the fence) a take-off fix tripped the fence
+    mission = load_mission(_tight_fence_mission(tmp_path, margin))
+    fence = mission.geofence_area()
+    homes = _home_positions(mission, 3)
+    assert [fence.distance_inside_m(e, n) for e, n in homes] == pytest.approx([inside_m] * 3)
+    assert len({(round(e, 3), round(n, 3)) for e, n in homes}) == 3
+
+
+def test_a_grid_the_package_was_not_trained_for_says_how_to_get_one(tmp_path, capsys):
+    # a 14 m x 300 m strip cut 2 x 20 with the demo's 10 x 10 table: it said only
+    # "policy: the Q-table is 10x10, the mission grid 2x20"
+    path = _corner_mission(tmp_path, -21.2, -45.0, 45.0, width=14.0, length=300.0,
+                           grid={"cols": 2, "rows": 20})
+    plan = tmp_path / "out.plan"
+    for argv in (["check", str(path)], ["plan", str(path), "--qgc", str(plan)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1
+        assert err[0].endswith(
+            "policy: the Q-table is 10x10 (demo.aqrpkg), the mission grid 2x20: train a table "
+            "for this grid (aqr-fly train --mission m.yaml --out runs/NAME, then aqr-fly "
+            "package --from-run runs/NAME --detector MODEL.onnx --out NAME.aqrpkg)")
+    assert not plan.exists()

@@ -102,12 +102,10 @@ def plan_scout(
             fallback = True
         else:
 
-            qtable = load_package(path).qtable
-            if (qtable.cols, qtable.rows) != (grid.cols, grid.rows):
-                raise PolicyError(
-                    f"{path}: the Q-table is {qtable.cols}x{qtable.rows} but the mission grid "
-                    f"is {grid.cols}x{grid.rows}"
-                )
+            package = load_package(path)
+            if mismatch := package.grid_problem(mission):
+                raise PolicyError(f"{path}: {mismatch}")
+            qtable = package.qtable
             source = f"{kind} route from the Q-table of {path}"
         if fallback:
             kind = "lawnmower"

@@ -89,12 +89,8 @@ def preflight_plan(mission: Mission, package: PolicyPackage) -> list[str]:
     """Problems with flying ``mission`` with ``package``, before anything connects or arms."""
     problems = []
     grid, fence = mission.grid_map(), mission.geofence_area()
-    q = package.qtable
-    if (q.cols, q.rows) != (grid.cols, grid.rows):
-        problems.append(
-            f"policy: the Q-table is {q.cols}x{q.rows}, the mission grid {grid.cols}x{grid.rows}"
-        )
-        return problems
+    if mismatch := package.grid_problem(mission):
+        return [mismatch]
     alt = mission.altitudes.scout_m
     for col in range(grid.cols):
         for row in range(grid.rows):

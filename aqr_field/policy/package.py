@@ -162,6 +162,19 @@ class PolicyPackage:
         sig = self.manifest.get("signature")
         return sig["public_key_sha256"] if sig else None
 
+    def grid_problem(self, mission: Any) -> str | None:
+        """Why the Q-table cannot fly ``mission``'s grid (one line), or None when it fits."""
+        q, grid = self.qtable, mission.grid
+        if (q.cols, q.rows) == (grid.cols, grid.rows):
+            return None
+        where = mission.source.name if mission.source is not None else "MISSION.yaml"
+        return (
+            f"policy: the Q-table is {q.cols}x{q.rows} ({Path(self.source).name}), the mission "
+            f"grid {grid.cols}x{grid.rows}: train a table for this grid (aqr-fly train --mission "
+            f"{where} --out runs/NAME, then aqr-fly package --from-run runs/NAME --detector "
+            "MODEL.onnx --out NAME.aqrpkg)"
+        )
+
     def other_field_warning(self, mission: Any) -> str | None:
         """A line for the operator when the table was trained for another field.
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
@@ -42,10 +43,19 @@ class Fleet:
 
 
 def _home_positions(mission: Mission, n: int) -> list[tuple[float, float]]:
-    """Take-off spots: off the origin corner, inside the fence, 4 m apart (ENU metres)."""
+    """Take-off spots: off the origin corner, 4 m apart (ENU metres), and at least twice
+    the simulated GPS's error inside the fence, else just inside the field.
+
+    Half the margin out, as before, put them 2.4 m from a 4.8 m fence, where a filtered
+    fix 2.6 m off tripped the geofence failsafe during the take-off.
+    """
     grid, fence = mission.grid_map(), mission.geofence_area()
     margin = mission.geofence.margin_m if mission.geofence.margin_m is not None else 15.0
-    d = min(5.0, margin / 2.0) if margin >= 4.0 else -2.0
+    gps = mission.sim.gps
+    clear = 2.0 * math.hypot(gps.sigma_m, gps.bias_sigma_m)
+    d = min(5.0, margin - clear)
+    if d < 1.0:  # no room outside the field: 2 m inside it
+        d = -2.0
     homes = []
     for i in range(n):
         e, n_ = grid.field_to_enu(-d + 4.0 * i, -d)
