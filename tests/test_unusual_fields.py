@@ -15,8 +15,10 @@ import pytest
 import yaml
 
 from aqr_field.cli import main
+from aqr_field.cli.inspect_cmd import grid_axes
 from aqr_field.errors import MissionError
 from aqr_field.mission import load_mission
+from aqr_field.policy.package import build_package, load_package
 from aqr_field.readiness import fence_margin_warning
 from aqr_field.vehicles.fleet import _home_positions
 
@@ -186,3 +188,33 @@ def test_a_grid_the_package_was_not_trained_for_says_how_to_get_one(tmp_path, ca
             "for this grid (aqr-fly train --mission m.yaml --out runs/NAME, then aqr-fly "
             "package --from-run runs/NAME --detector MODEL.onnx --out NAME.aqrpkg)")
     assert not plan.exists()
+
+
+def test_inspect_names_a_rotated_fields_axes_by_their_bearings(tmp_path, capsys):
+    # the heatmap said "column (east)", "row (north)" for a field whose rows run at 25 deg
+    from test_package import make_run_folder
+
+    run = make_run_folder(tmp_path / "runs", seed=5)
+    axes = {}
+    for mission in ("rotated_field", "demo"):
+        out = tmp_path / f"{mission}.aqrpkg"
+        build_package(run / "qtable.json", run / "capture.npz", out,
+                      field_mission=MISSIONS / f"{mission}.yaml", run_dir=run)
+        axes[mission] = grid_axes(load_package(out))
+        assert main(["inspect", str(out), "--png", str(tmp_path / f"{mission}.png")]) == 0
+        assert f"max_a Q ({axes[mission][1]} up)" in " ".join(capsys.readouterr().out.split())
+    assert axes == {"rotated_field": ("across the rows, bearing 115 deg",
+                                      "along the rows, bearing 25 deg"),
+                    "demo": ("east", "north")}
+
+
+def test_a_two_column_tables_figure_is_wide_enough_for_its_title(tmp_path):
+    # 2 columns made a 2.2 in figure whose title and legend were cut off at both sides
+    import matplotlib.image
+    from test_package import make_run_folder
+
+    run = make_run_folder(tmp_path / "runs", seed=2, cols=2, rows=20)
+    out = tmp_path / "strip.aqrpkg"
+    build_package(run / "qtable.json", run / "capture.npz", out, run_dir=run)
+    assert main(["inspect", str(out), "--png", str(tmp_path / "strip.png")]) == 0
+    assert matplotlib.image.imread(tmp_path / "strip.png").shape[1] >= 600  # 5 in at 120 dpi

@@ -1,9 +1,9 @@
 """`aqr-fly inspect PKG`: verify a policy package and show what it would fly.
 
-The manifest summary, the scout Q-table as a heatmap over the grid (north at the top,
-row 0 at the bottom) with the greedy action of every cell as an arrow, the coordinator's
-top-K region, and the capture network's size; ``--json`` for machines, ``--png`` for a
-figure. Verification is ``load_package``'s: a tampered package is refused, exit 2.
+The manifest summary, the scout Q-table as a heatmap over the grid (north, or a rotated
+field's rows, up; row 0 at the bottom) with the greedy action of every cell as an arrow,
+the coordinator's top-K region, and the capture network's size; ``--json`` for machines,
+``--png`` for a figure. Verification is ``load_package``'s: a tampered package is refused, exit 2.
 """
 
 from __future__ import annotations
@@ -195,7 +195,8 @@ def _print_rich(package, summary: dict) -> None:
     lo, hi = float(grid.min()), float(grid.max())
     top = set(map(tuple, summary["scout"]["top_k_region"]["cells"]))
     table = Table(
-        title=f"scout Q-table {q.cols}x{q.rows}: greedy action and max_a Q (north up)",
+        title=f"scout Q-table {q.cols}x{q.rows}: greedy action and max_a Q "
+              f"({grid_axes(package)[1]} up)",
         show_header=True,
         header_style="bold",
         box=None,
@@ -250,6 +251,18 @@ def _field_text(fld: dict | None) -> str:
     return f"mission {fld.get('mission')}: {where}"
 
 
+def grid_axes(package) -> tuple[str, str]:
+    """Which way the grid's columns and rows run on the ground (north and east on a lat/lon
+    box, or when the package records no field; the rows' bearings on a rotated field,
+    whose columns are not east)."""
+    fld = (package.manifest.get("field") or {}).get("field") or {}
+    heading = float(fld.get("heading_deg") or 0.0) % 360.0
+    if heading == 0.0:
+        return "east", "north"
+    return (f"across the rows, bearing {(heading + 90.0) % 360.0:g} deg",
+            f"along the rows, bearing {heading:g} deg")
+
+
 def write_png(package, path: str, top_k: int = 5) -> None:
     """Heatmap of max_a Q with greedy arrows and the top-K region (matplotlib, Agg)."""
 
@@ -267,7 +280,8 @@ def write_png(package, path: str, top_k: int = 5) -> None:
     if not out.parent.is_dir():
         raise ConfigError(f"--png {out}: folder {out.parent} does not exist")
     q = package.qtable
-    fig, ax = plt.subplots(figsize=(1.0 + 0.6 * q.cols, 0.8 + 0.6 * q.rows), dpi=120)
+    # at least 5 in wide: a 2-column table's figure cut its own title and legend off
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.0 + 0.6 * q.cols), 0.8 + 0.6 * q.rows), dpi=120)
     im = ax.imshow(q.value_grid, origin="lower", cmap="viridis")
     fig.colorbar(im, ax=ax, label="max_a Q")
     dirs = ((0, 0.35), (0, -0.35), (0.35, 0), (-0.35, 0))
@@ -301,8 +315,9 @@ def write_png(package, path: str, top_k: int = 5) -> None:
                                lw=1, ls="--"))
     ax.set_xticks(range(q.cols))
     ax.set_yticks(range(q.rows))
-    ax.set_xlabel("column (east →)")
-    ax.set_ylabel("row (north ↑)")
+    col_axis, row_axis = grid_axes(package)
+    ax.set_xlabel(f"column ({col_axis} →)")
+    ax.set_ylabel(f"row ({row_axis} ↑)")
     ax.set_title(f"{Path(package.source).name}: scout greedy policy")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=8, frameon=False)
     fig.tight_layout()
