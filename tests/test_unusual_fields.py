@@ -7,6 +7,8 @@ checked against pymap3d from the field's corner.
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -218,3 +220,31 @@ def test_a_two_column_tables_figure_is_wide_enough_for_its_title(tmp_path):
     build_package(run / "qtable.json", run / "capture.npz", out, run_dir=run)
     assert main(["inspect", str(out), "--png", str(tmp_path / "strip.png")]) == 0
     assert matplotlib.image.imread(tmp_path / "strip.png").shape[1] >= 600  # 5 in at 120 dpi
+
+
+def test_the_scout_flies_its_route_over_small_cells_not_circles_around_it(tmp_path):
+    # a 12 m x 9 m plot cut 5 x 5: cells of 2.4 m x 1.8 m, under the GPS's error. The
+    # scout aimed 6.2 m past each centre (its braking distance) and had to pass within
+    # 0.8 m of it: it flew 269 m for a route of 84 m (home, 24 cell centres, home)
+    from exec_support import fly, write_small_mission
+
+    path = write_small_mission(tmp_path, scout_steps=25, capture_steps=2)
+    path.write_text(path.read_text().replace(
+        "  bounds: {lat_min: -20.54000, lon_min: -47.40100, lat_max: -20.53964, "
+        "lon_max: -47.40052}",
+        "  corner: {lat: -20.54, lon: -47.401}\n  heading_deg: 0\n  width_m: 12\n"
+        "  length_m: 9"))
+    mission = load_mission(path)
+    grid = mission.grid_map()
+    assert (grid.cell_width_m, grid.cell_length_m) == pytest.approx((2.4, 1.8))
+    summary, fleet, _ = fly(path, tmp_path / "run")
+    events = [json.loads(line) for line in (tmp_path / "run" / "journal.jsonl").open()]
+    home = next(e["home"]["enu"] for e in events
+                if e["ev"] == "ready" and e["vehicle"] == "scout")
+    cells = [tuple(e["planned"]) for e in events if e["ev"] == "scout_step"]
+    assert len(cells) >= 20
+    centres = [home, *(grid.cell_center_enu(c, r) for c, r in cells), home]
+    route_m = sum(math.dist(a, b) for a, b in zip(centres[:-1], centres[1:], strict=True))
+    scout = summary["vehicles"]["scout"]
+    assert scout["landed"] and scout["inside_fence"]
+    assert scout["distance_m"] < 1.8 * route_m, (scout["distance_m"], route_m)

@@ -55,6 +55,9 @@ FRAME_MIN_MOVE_M = 1.0  # hovering (INSPECT, turns) shows no new ground: no fram
 # about 0.75 s to build up, flown at nearly full speed
 BRAKE_M_S2 = 3.0
 BRAKE_BUILD_UP_S = 0.4
+# the filtered position RMS error under the mission GPS (bench_estimation: 2.03 m): a cell
+# passed within less is passed by luck
+PASS_TOLERANCE_FLOOR_M = 2.0
 
 
 def braking_distance_m(speed_m_s: float) -> float:
@@ -112,9 +115,14 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             "the scout records no detections",
         )
     alt = mission.altitudes.scout_m
-    # passing through: accept a cell well before its centre, so the scout keeps its speed
-    tol = 0.45 * min(g.cell_width_m, g.cell_length_m)
-    lead = braking_distance_m(mission.speeds.cruise_m_s)
+    # passing through: accept a cell well before its centre, so the scout keeps its speed,
+    # and never closer than the filtered position's own error; aim past it by the braking
+    # distance, but not past the next cell. Cells under ~4 m (a 40 m x 30 m field cut
+    # 10 x 10) flew 2.3x their route (1.8 m cells: 5.4x), overshooting every cell centre
+    # and circling back to come within a tolerance smaller than the GPS's error
+    cell = min(g.cell_width_m, g.cell_length_m)
+    tol = max(0.45 * cell, PASS_TOLERANCE_FLOOR_M)
+    lead = min(braking_distance_m(mission.speeds.cruise_m_s), cell)
 
     def sense(radius: float) -> None:
         if sensor is None:
