@@ -248,3 +248,22 @@ def test_the_scout_flies_its_route_over_small_cells_not_circles_around_it(tmp_pa
     scout = summary["vehicles"]["scout"]
     assert scout["landed"] and scout["inside_fence"]
     assert scout["distance_m"] < 1.8 * route_m, (scout["distance_m"], route_m)
+
+
+def test_a_package_from_a_run_trained_for_a_mission_records_that_field(tmp_path, capsys):
+    # trained with --mission and packaged --from-run, it recorded no field: no warning
+    # when flown on another field, and inspect labelled the rotated grid east/north
+    run, pkg = tmp_path / "run", tmp_path / "rot.aqrpkg"
+    rotated = MISSIONS / "rotated_field.yaml"
+    assert main(["train", "--episodes", "2", "--out", str(run), "--quiet",
+                 "--mission", str(rotated)]) == 0
+    assert (run / "mission.yaml").read_bytes() == rotated.read_bytes()
+    assert main(["package", "--from-run", str(run), "--out", str(pkg)]) == 0
+    package = load_package(pkg)
+    assert package.manifest["field"]["mission"] == "rotated-field"
+    assert package.manifest["field"]["field"]["heading_deg"] == 25
+    assert grid_axes(package)[1] == "along the rows, bearing 25 deg"
+    demo = load_mission(MISSIONS / "demo.yaml")
+    assert "was trained for the field of mission 'rotated-field'" in (
+        package.other_field_warning(demo))
+    assert package.other_field_warning(load_mission(rotated)) is None

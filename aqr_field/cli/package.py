@@ -8,7 +8,7 @@ from pathlib import Path
 
 from aqr_field.errors import ConfigError
 from aqr_field.policy import signing
-from aqr_field.policy.package import build_package
+from aqr_field.policy.package import RUN_MISSION, build_package
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -26,7 +26,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--qtable", metavar="Q.json", help="scout Q-table JSON")
     src.add_argument("--capture", metavar="WEIGHTS", help="capture network weights (.npz)")
     p.add_argument("--out", required=True, metavar="PKG", help="package to write (NAME.aqrpkg)")
-    p.add_argument("--field", metavar="MISSION.yaml", help="record the field this policy is for")
+    p.add_argument("--field", metavar="MISSION.yaml",
+                   help="record the field this policy is for (default: the mission the run "
+                        "was trained for, train --mission)")
     p.add_argument("--sign", metavar="KEY", help="Ed25519 private key (aqr-fly keygen) to sign")
     p.add_argument(
         "--epsilon",
@@ -72,6 +74,13 @@ def _command(args: argparse.Namespace) -> str:
     return shlex.join(argv)
 
 
+def _trained_mission(run_dir: Path | None) -> Path | None:
+    """The mission a run was trained for (``train --mission``), which the package then
+    records as its field; a package without one warns on no other field."""
+    path = None if run_dir is None else run_dir / RUN_MISSION
+    return path if path is not None and path.is_file() else None
+
+
 def run(args: argparse.Namespace) -> int:
 
 
@@ -94,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         qtable,
         capture,
         args.out,
-        field_mission=args.field,
+        field_mission=args.field or _trained_mission(run_dir),
         sign_key=args.sign,
         run_dir=run_dir,
         deployment_epsilon=args.epsilon,

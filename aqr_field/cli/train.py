@@ -119,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
 
     factory = _factory(config, mission, Path(args.config).parent if args.config else Path.cwd())
     folder = RunFolder(args.out, force=args.force)
-    folder.write_start(config, command_line(args))
+    folder.write_start(config, command_line(args),
+                       mission=Path(args.mission).read_bytes() if mission else None)
 
     progress = None if args.quiet else _Progress(config.episodes)
     try:

@@ -55,6 +55,7 @@ __all__ = [
     "PACKAGE_SUFFIX",
     "DEFAULT_DEPLOYMENT_EPSILON",
     "PolicyPackage",
+    "RUN_MISSION",
     "build_package",
     "load_package",
     "load_package_bytes",
@@ -63,6 +64,9 @@ __all__ = [
 FORMAT_NAME = "aqr-field/policy-package"
 FORMAT_VERSION = 1
 PACKAGE_SUFFIX = ".aqrpkg"
+# a training run's copy of the mission it trained for (``aqr-fly train --mission``): the
+# field its package is recorded for unless ``--field`` names another
+RUN_MISSION = "mission.yaml"
 MANIFEST, QTABLE, CAPTURE, SIGNATURE = "manifest.json", "qtable.json", "capture.npz", "manifest.sig"
 DETECTOR = "detector.onnx"
 PAYLOAD_MEMBERS = (QTABLE, CAPTURE)  # every package; the detector is optional

@@ -27,6 +27,7 @@ import numpy as np
 
 from aqr_field.atomic_io import write_atomic
 from aqr_field.errors import ConfigError
+from aqr_field.policy.package import RUN_MISSION
 from aqr_field.training.config import TrainConfig
 from aqr_field.training.run import CSV_FIELDS, EpisodeRecord, TrainResult, record_dict
 
@@ -59,10 +60,14 @@ class RunFolder:
         self._csv = csv.DictWriter(self._csv_file, fieldnames=CSV_FIELDS)
         self._csv.writeheader()
 
-    def write_start(self, config: TrainConfig, command: str) -> None:
+    def write_start(self, config: TrainConfig, command: str, mission: bytes | None = None) -> None:
+        """The command, the config and (``--mission``) the mission file trained for, which
+        ``aqr-fly package --from-run`` records as the package's field."""
         write_atomic(self.path / "command.txt", (command + "\n").encode())
         text = json.dumps(config.model_dump(mode="json"), indent=2) + "\n"
         write_atomic(self.path / "config.json", text.encode())
+        if mission is not None:
+            write_atomic(self.path / RUN_MISSION, mission)
 
     def append_episode(self, record: EpisodeRecord) -> None:
         row = record_dict(record)
