@@ -567,6 +567,9 @@ def load_mission(path: str | Path) -> Mission:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as err:
         raise MissionError(f"{path}: {_yaml_problem(err)}") from None
+    except RecursionError:  # [[[[... thousands deep: PyYAML's composer recurses per level
+        raise MissionError(f"{path}: YAML nested too deeply; a mission is a few levels of "
+                           "sections") from None
     if data is None:
         raise MissionError(f"{path}: the file is empty; a mission is a YAML mapping "
                            "(see missions/demo.yaml)")

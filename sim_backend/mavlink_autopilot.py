@@ -292,6 +292,7 @@ class AutopilotEndpoint:
         self.target = (host, int(port))
         self.gimbal = gimbal
         self.mav_type = M.MAV_TYPE_QUADROTOR  # the heartbeat's vehicle type
+        self.autopilot = M.MAV_AUTOPILOT_PX4  # the heartbeat's autopilot (a fault hook: not PX4)
         self.params = mavlink_params.ParamStore({"MAV_SYS_ID": sysid, **(params or {})})
         self.faults = Faults()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -471,7 +472,7 @@ class AutopilotEndpoint:
             if self.failsafe and not self.failsafe.done:
                 state = M.MAV_STATE_CRITICAL
             return mav.heartbeat_encode(
-                self.mav_type, M.MAV_AUTOPILOT_PX4, base, px4_custom_mode(self._shown_mode()), state
+                self.mav_type, self.autopilot, base, px4_custom_mode(self._shown_mode()), state
             )
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             health = SENSORS

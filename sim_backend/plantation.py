@@ -325,6 +325,8 @@ def _read_points(path: Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
         raise PlantMapError(f"plant map {path}: cannot read ({err})") from None
     except json.JSONDecodeError as err:
         raise PlantMapError(f"plant map {path}: not JSON (line {err.lineno}: {err.msg})") from None
+    except RecursionError:
+        raise PlantMapError(f"plant map {path}: not JSON (nested too deeply)") from None
     if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection":
         raise PlantMapError(f"plant map {path}: expected a GeoJSON FeatureCollection")
     features = doc.get("features")

@@ -33,6 +33,7 @@ from exec_support import write_small_mission
 from aqr_field.cli import main
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.field.camera import Box
+from aqr_field.flight.journal import read_journal
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_PKG = ROOT / "policies" / "demo.aqrpkg"
@@ -116,6 +117,9 @@ _raw("mission-binary", b"\xff\xfe\x00\x01garbage", "not UTF-8")
 _raw("mission-too-big", DEMO_TEXT + "#" * (2 << 20) + "\n", "byte limit")
 _raw("mission-unknown-key", DEMO_TEXT + "scout_alt: 3\n", "unknown key")
 _raw("mission-yaml-python-tag", "name: !!python/object:os.system x\n", "YAML syntax error")
+_raw("mission-deep-list", "name: " + "[" * 5000 + "]" * 5000 + "\n", "nested too deeply")
+_raw("mission-deep-mapping", "name: " + "{a: " * 5000 + "1" + "}" * 5000 + "\n",
+     "nested too deeply")
 add("mission-unknown-nested-key", "did you mean", _edited("altitudes.scout", 3))
 add("mission-missing", "no such mission file", lambda tmp: ["check", str(tmp / "nope.yaml")])
 add("mission-folder", "is a folder", lambda tmp: ["check", str(tmp)])
@@ -482,6 +486,9 @@ _datasets("no-frame-id", lambda tmp: _append(_dataset(tmp), b'{"a": 1}\n'), "has
 _datasets("no-data-yaml", lambda tmp: _unlink(_dataset(tmp), "data.yaml"), "data.yaml")
 _datasets("data-yaml-list", lambda tmp: _write(_dataset(tmp), "data.yaml", "- a\n"),
           "expected a mapping")
+_datasets("data-yaml-deep", lambda tmp: _write(_dataset(tmp), "data.yaml",
+                                              "a: " + "[" * 5000 + "]" * 5000),
+          "nested too deeply", ("check",))
 _datasets("data-yaml-binary", lambda tmp: _write(_dataset(tmp), "data.yaml", b"\xff\xfe"),
           "data.yaml")
 _datasets("missing-folder", lambda tmp: tmp / "nothing-here", "", ("check", "stats", "curate",
@@ -652,6 +659,67 @@ for _name, _argv, _needle in [
                                                            for a in argv])
 
 
+# ------------------------------------------------------------------------ sweeps, configs, maps
+DEEP_YAML = "a: " + "[" * 5000 + "]" * 5000 + "\n"
+DEEP_JSON = "[" * 100_000 + "]" * 100_000
+
+
+def _sweep(name: str, text: str | None, needle: str) -> None:
+    def setup(tmp: Path) -> list[str]:
+        path = Path("/dev/zero") if text is None else _bytes(tmp, "s.yaml", text.encode())
+        return ["sweep", str(path), "--out", str(tmp / "out")]
+
+    add(f"sweep-{name}", needle, setup)
+
+
+_sweep("dev-zero", None, "not a regular file")
+_sweep("deep", DEEP_YAML, "nested too deeply")
+add("sweep-folder", "is a folder", lambda tmp: ["sweep", str(tmp), "--out", str(tmp / "out")])
+
+
+SWAPPED_MAP = {"type": "FeatureCollection", "features": [{  # [lat, lon], not [lon, lat]
+    "type": "Feature", "properties": {"status": "dead"},
+    "geometry": {"type": "Point", "coordinates": [-20.5398, -47.4008]}}]}
+
+
+def _config(name: str, file: str, text: str, needle: str, with_mission: bool = False) -> None:
+    def setup(tmp: Path) -> list[str]:
+        (tmp / "deep.geojson").write_text(DEEP_JSON)
+        (tmp / "swapped.geojson").write_text(json.dumps(SWAPPED_MAP))
+        mission = ["--mission", str(write_small_mission(tmp / "m"))] if with_mission else []
+        return ["train", "--config", str(_bytes(tmp, file, text.encode())), *mission,
+                "--out", str(tmp / "out"), "--episodes", "1"]
+
+    add(f"config-{name}", needle, setup)
+
+
+_config("deep-json", "c.json", DEEP_JSON, "nested too deeply")
+_config("deep-yaml", "c.yaml", DEEP_YAML, "nested too deeply")
+for _name, _map, _needle in [("dev-zero", "/dev/zero", "plant_map: /dev/zero: not a regular"),
+                             ("deep", "deep.geojson", "nested too deeply"),
+                             ("swapped", "swapped.geojson", "lies outside the field")]:
+    _config(f"plant-map-{_name}", "c.yaml", f"plant_map: {_map}\n", _needle, with_mission=True)
+
+
+@case("out-under-a-file", "is a file, not a folder")
+def _(tmp: Path) -> list[str]:
+    (tmp / "notes.txt").write_text("mine")
+    return ["rehearse", str(write_small_mission(tmp / "m")), "--out", str(tmp / "notes.txt" / "r")]
+
+
+@case("dataset-generate-out-is-a-file", "not an empty folder")
+def _(tmp: Path) -> list[str]:
+    (tmp / "notes.txt").write_text("mine")
+    return ["dataset", "generate", "--fields", "1", "--out", str(tmp / "notes.txt"), "--quiet"]
+
+
+@case("dataset-generate-out-under-a-file", "cannot make the dataset folders")
+def _(tmp: Path) -> list[str]:
+    (tmp / "notes.txt").write_text("mine")
+    return ["dataset", "generate", "--fields", "1", "--out", str(tmp / "notes.txt" / "ds"),
+            "--quiet"]
+
+
 # ------------------------------------------------------------------------ the runner
 def _snapshot(*roots: Path) -> dict[str, tuple[int, int]]:
     files = {}
@@ -704,6 +772,12 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
     assert needle in err, (needle, err)
     assert _snapshot(tmp_path) == before, "a refused input wrote or changed files"
     assert peak < MAX_TRACED_BYTES, f"{peak / 2**20:.0f} MB traced"
+
+
+def test_a_journal_line_nested_too_deeply_ends_the_journal_there(tmp_path):
+    path = tmp_path / "journal.jsonl"
+    path.write_text(json.dumps(START) + "\n" + DEEP_JSON + "\n" + json.dumps(START) + "\n")
+    assert read_journal(path) == [START]  # as a torn line: what follows it is not trusted
 
 
 # a few through the installed command in their own process: exit status, stderr, memory

@@ -80,6 +80,37 @@ def test_a_vehicle_of_another_type_is_refused(tmp_path):
     assert all(not d.armed for d in fleet.world.vehicles.values())
 
 
+@pytest.mark.parametrize("autopilot,shown", [(M.MAV_AUTOPILOT_ARDUPILOTMEGA, "ARDUPILOT"),
+                                             (M.MAV_AUTOPILOT_GENERIC, "GENERIC")])
+def test_an_autopilot_other_than_px4_is_refused_before_arming(tmp_path, autopilot, shown):
+    # ArduPilot was refused only by chance (PX4's NAV_DLL_ACT went unanswered, 5 s later,
+    # under a misleading message), and a GENERIC autopilot was flown as if it were PX4
+    def other_autopilot(fleet):
+        fleet.server.endpoints[1].autopilot = autopilot
+
+    executor, fleet, main = _through_mavsdk(tmp_path, setup=other_autopilot,
+                                            confirm=lambda r: True)
+    with pytest.raises(VehicleError, match=f"capture: .* reports autopilot {shown}, aqr-fly "
+                       "flies PX4"):
+        asyncio.run(main())
+    assert all(not d.armed and d.distance_m == 0.0 for d in fleet.world.vehicles.values())
+    assert not any(e["ev"] == "autopilot_params" for e in read_journal(executor.run_dir /
+                                                                       "journal.jsonl"))
+
+
+def test_two_mission_vehicles_answering_as_one_system_are_refused(tmp_path):
+    # a MAVLink router forwarding one drone to both ports, or two drones left at MAV_SYS_ID 1:
+    # both were flown, each agent commanding whichever drone answered
+    def same_sysid(fleet):
+        endpoint = fleet.server.endpoints[1]
+        endpoint.sysid = endpoint.mav.srcSystem = 1
+
+    executor, fleet, main = _through_mavsdk(tmp_path, setup=same_sysid, confirm=lambda r: True)
+    with pytest.raises(VehicleError, match="capture: .* answers as system 1, as scout does"):
+        asyncio.run(main())
+    assert all(not d.armed and d.distance_m == 0.0 for d in fleet.world.vehicles.values())
+
+
 def test_without_yes_and_without_a_terminal_nothing_is_armed(monkeypatch):
     monkeypatch.setattr("sys.stdin.isatty", lambda: False)
     row = {"vehicle": "px4", "role": "both", "connection": "udpin://0.0.0.0:14540", "sysid": 1,

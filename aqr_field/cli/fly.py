@@ -330,6 +330,9 @@ def _run_folder(args: argparse.Namespace, mission: Any):
     if not args.out:
         return None  # a fresh folder, made once the fleet is built (bad input writes nothing)
     run_dir = Path(args.out)
+    above = next(p for p in run_dir.absolute().parents if p.exists())
+    if not run_dir.exists() and not above.is_dir():
+        raise ConfigError(f"--out {run_dir}: {above} is a file, not a folder")
     if run_dir.exists() and (run_dir.is_file() or any(run_dir.iterdir())):
         if not args.force:
             raise ConfigError(
@@ -485,10 +488,14 @@ def run(args: argparse.Namespace) -> int:
         scout_frames = _scout_frames(mission, fleet)
         if run_dir is None:
             run_dir = _fresh_run_folder(mission.resolve(mission.output), args.rehearse)
+        try:
+            run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"--out {run_dir}: cannot make the run folder "
+                              f"({err.strerror or err})") from None
     except BaseException:  # nothing has flown: stop the sim autopilots before reporting
         asyncio.run(fleet.close())
         raise
-    run_dir.mkdir(parents=True, exist_ok=True)
     if mission.source is not None and not (run_dir / "mission.yaml").exists():
         write_atomic(run_dir / "mission.yaml", mission.source.read_bytes())
     executor = MissionExecutor(

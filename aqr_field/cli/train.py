@@ -15,6 +15,7 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from rich.table import Table
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.cli.argtypes import whole_number
 from aqr_field.cli.terminal import make_console
 from aqr_field.errors import ConfigError
@@ -26,6 +27,8 @@ from aqr_field.training.plots import plot_learning_curves, plot_qtable_heatmap
 from aqr_field.training.run import plantation_factory, train
 from aqr_field.training.run_folder import RunFolder
 from sim_backend.plantation import PlantMapError, from_geojson
+
+MAX_PLANT_MAP_BYTES = 64 << 20  # a surveyed map of a large estate is a few MB of GeoJSON
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -87,6 +90,12 @@ def _factory(config, mission, base_dir):
     args = dict(origin_lat=grid.origin_lat, origin_lon=grid.origin_lon,
                 heading_deg=grid.heading_deg, width_m=grid.width_m, length_m=grid.length_m,
                 contagion_p=config.contagion_p)
+    try:  # sim_backend reads the map as it is: a device, FIFO or flood is refused here first
+        read_bounded(path, MAX_PLANT_MAP_BYTES)
+    except FileRefused as err:
+        raise ConfigError(f"plant_map: {path}: {err}; refusing to read it as a plant map") from None
+    except OSError:
+        pass  # missing, a folder, unreadable: from_geojson says which
     try:
         from_geojson(path, rng_or_seed=0, **args)  # refuse a bad map before training starts
     except PlantMapError as err:

@@ -218,6 +218,8 @@ def read_data_yaml(root: Path) -> dict:
         raise DatasetError(f"{path}: cannot read ({reason})") from None
     except yaml.YAMLError as err:
         raise DatasetError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
+    except RecursionError:
+        raise DatasetError(f"{path}: not valid YAML (nested too deeply)") from None
     if not isinstance(doc, dict):
         raise DatasetError(f"{path}: expected a mapping, found {type(doc).__name__}")
     return doc

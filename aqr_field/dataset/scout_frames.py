@@ -82,8 +82,9 @@ def generate_scout_frames(
     class and split, the val fields), also written as ``generate.json``.
     """
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise DatasetError(f"--out: {out} exists and is not empty (nothing overwritten)")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DatasetError(f"--out: {out} exists and is not an empty folder (nothing "
+                           "overwritten)")
     if fields < 1 or frames_per_field < 1:
         raise DatasetError("--fields and --frames-per-field: need at least 1 each")
     camera = Camera(int(width_px), int(height_px), float(hfov_deg))

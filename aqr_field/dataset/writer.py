@@ -104,9 +104,13 @@ class DatasetWriter:
         self.names = dict(enumerate(CLASS_NAMES))
         self.discarded: list[str] = []
         self._lock = threading.Lock()
-        for split in SPLITS:
-            (self.root / "images" / split).mkdir(parents=True, exist_ok=True)
-            (self.root / "labels" / split).mkdir(parents=True, exist_ok=True)
+        try:
+            for split in SPLITS:
+                (self.root / "images" / split).mkdir(parents=True, exist_ok=True)
+                (self.root / "labels" / split).mkdir(parents=True, exist_ok=True)
+        except OSError as err:  # a file where a folder should be, a read-only disk
+            raise DatasetError(f"{self.root}: cannot make the dataset folders "
+                               f"({err.strerror or err}: {err.filename})") from None
         self._write_data_yaml()
         self._ids: set[str] = set()
         self._resume()

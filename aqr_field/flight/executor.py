@@ -372,11 +372,15 @@ class MissionExecutor:
     async def _identify_and_confirm(self, grid: GridMap) -> None:
         """What answered each connection, checked, and (``confirm``) shown before arming.
 
-        A vehicle farther from the field than ``safety.max_vehicle_distance_m``, or that
-        reports another vehicle type than a multicopter, is not this mission's: refused.
+        A vehicle farther from the field than ``safety.max_vehicle_distance_m``, that
+        reports another vehicle type than a multicopter or another autopilot than PX4 (whose
+        modes and failsafe parameters aqr-fly sets), or that answers with the system id of
+        another of the mission's vehicles (one drone reached twice, or two drones with one
+        MAV_SYS_ID), is not this mission's: refused.
         """
         limit = self.mission.safety.max_vehicle_distance_m
         rows = []
+        by_sysid: dict[int, str] = {}
         for agent in self.agents.values():
             u, v = grid.enu_to_field(*agent.home_enu)
             off = math.hypot(
@@ -404,6 +408,22 @@ class MissionExecutor:
                     f"{agent.name}: the vehicle on {row['connection']} reports vehicle type "
                     f"{kind}, the mission flies multicopters; not arming"
                 )
+            autopilot = row.get("autopilot", "PX4")
+            if autopilot != "PX4":
+                raise VehicleError(
+                    f"{agent.name}: the vehicle on {row['connection']} reports autopilot "
+                    f"{autopilot}, aqr-fly flies PX4 (its flight modes and failsafe "
+                    "parameters); not arming"
+                )
+            sysid = row.get("sysid")
+            if sysid is not None and sysid in by_sysid:
+                raise VehicleError(
+                    f"{agent.name}: the vehicle on {row['connection']} answers as system "
+                    f"{sysid}, as {by_sysid[sysid]} does: one drone reached twice, or two "
+                    "drones with the same MAV_SYS_ID (give each its own); not arming"
+                )
+            if sysid is not None:
+                by_sysid[sysid] = agent.name
             rows.append(row)
         self.ctx.journal.write("vehicles_identified", time_s=self._now(), vehicles=rows)
         if self.confirm is not None and not await asyncio.to_thread(self.confirm, rows):

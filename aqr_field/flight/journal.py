@@ -113,7 +113,7 @@ def read_journal(path: str | os.PathLike) -> list[dict]:
                 break
             try:
                 events.append(json.loads(raw))
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, RecursionError):
                 break
     return events
 

@@ -95,6 +95,8 @@ def read_points(path: str | Path, grid: GridMap) -> tuple[np.ndarray, list[str]]
         classes = [str(f["properties"]["class"]) for f in doc["features"]]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise AqrError(f"{path}: not a plant map GeoJSON ({type(err).__name__}: {err})") from None
+    except RecursionError:
+        raise AqrError(f"{path}: not a plant map GeoJSON (nested too deeply)") from None
     if not coords:
         return np.zeros((0, 2)), []
     lonlat = np.asarray(coords, dtype=float)

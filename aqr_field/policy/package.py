@@ -479,6 +479,9 @@ def _describe_detector(
             info["eval"] = _plain(json.loads(raw.decode("utf-8")))
         except (UnicodeDecodeError, json.JSONDecodeError) as err:
             raise PackageError(f"--detector-eval {eval_path}: not valid JSON ({err})") from None
+        except RecursionError:
+            raise PackageError(f"--detector-eval {eval_path}: not valid JSON (nested too "
+                               "deeply)") from None
     return info
 
 
@@ -504,6 +507,8 @@ def _read_run(run_dir: Path) -> dict[str, Any]:
             run[key] = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
             raise PackageError(f"--from-run {path}: not valid JSON ({err})") from None
+        except RecursionError:
+            raise PackageError(f"--from-run {path}: not valid JSON (nested too deeply)") from None
     return run
 
 

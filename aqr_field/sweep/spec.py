@@ -34,12 +34,14 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import ConfigError
 
 __all__ = ["TRIAL_KINDS", "PlotSpec", "ReportSpec", "SweepSpec", "Trial", "load_sweep"]
 
 TRIAL_KINDS = ("train", "detector-train", "eval", "fly")
 _NAME = re.compile(r"^[A-Za-z0-9_.+-]+$")
+MAX_SWEEP_BYTES = 1 << 20  # a sweep file is a page of YAML; /dev/zero or a flood is refused
 
 
 class PlotSpec(BaseModel):
@@ -154,13 +156,20 @@ def load_sweep(path: str | Path) -> SweepSpec:
     """Read and validate a sweep file; ``ConfigError`` (one line naming the field) otherwise."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = yaml.safe_load(read_bounded(path, MAX_SWEEP_BYTES).decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: sweep file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder, not a sweep file") from None
+    except FileRefused as err:
+        raise ConfigError(f"{path}: {err}; refusing to read it as a sweep file") from None
     except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: cannot read ({err})") from None
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else err
+        raise ConfigError(f"{path}: cannot read ({reason})") from None
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid YAML (nested too deeply)") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping (name, kind, params, grid, report)")
     try:

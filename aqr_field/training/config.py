@@ -242,8 +242,9 @@ def load_config(path: str | Path) -> TrainConfig:
         raise ConfigError(f"{path}: cannot read ({err})") from None
     try:
         data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as err:
-        msg = str(err).splitlines()[0]
+    except (json.JSONDecodeError, yaml.YAMLError, RecursionError) as err:
+        msg = str(err).splitlines()[0] if not isinstance(err, RecursionError) else (
+            "nested too deeply")
         kind = "JSON" if path.suffix == ".json" else "YAML"
         raise ConfigError(f"{path}: not valid {kind} ({msg})") from None
     return _validated({} if data is None else data, str(path))

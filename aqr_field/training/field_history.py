@@ -54,6 +54,8 @@ def read_detections(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]
         raise ConfigError(f"{path}: no {DETECTIONS_FILE} (not a flight's run folder?)") from None
     except (OSError, UnicodeDecodeError, ValueError) as err:
         raise ConfigError(f"{path}: not readable JSON ({err})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not readable JSON (nested too deeply)") from None
     if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection":
         raise ConfigError(f"{path}: not a GeoJSON FeatureCollection")
     features = doc.get("features")
