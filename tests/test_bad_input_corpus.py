@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import yaml
 from exec_support import write_small_mission
+from test_detector import constant_model
 
 from aqr_field.cli import main
 from aqr_field.dataset.writer import DatasetWriter
@@ -294,14 +295,18 @@ def _zip(members: dict[str, bytes]) -> bytes:
 
 def _repacked(qtable_doc: dict) -> Callable[[bytes], bytes]:
     """The package with its Q-table replaced and the manifest's checksums redone."""
+    return _member_replaced("qtable.json", json.dumps(qtable_doc).encode())
+
+
+def _member_replaced(name: str, data: bytes) -> Callable[[bytes], bytes]:
+    """The package with member ``name`` replaced and the manifest's checksums redone."""
 
     def edit(raw: bytes) -> bytes:
         members = _members(raw)
-        text = json.dumps(qtable_doc).encode()
         manifest = json.loads(members["manifest.json"])
-        manifest["members"]["qtable.json"] = {"sha256": hashlib.sha256(text).hexdigest(),
-                                              "size": len(text)}
-        members["qtable.json"] = text
+        manifest["members"][name] = {"sha256": hashlib.sha256(data).hexdigest(),
+                                     "size": len(data)}
+        members[name] = data
         members["manifest.json"] = json.dumps(manifest).encode()
         return _zip(members)
 
@@ -358,6 +363,28 @@ def _(tmp: Path) -> list[str]:
 @case("pkg-png-in-missing-folder", "")
 def _(tmp: Path) -> list[str]:
     return ["inspect", str(DEMO_PKG), "--png", str(tmp / "no" / "such" / "x.png") + "/"]
+
+
+def _detector_flown(name: str, model: Callable[[], bytes], needle: str) -> None:
+    """``check`` of the demo with its package's detector replaced (checksums redone)."""
+
+    def setup(tmp: Path) -> list[str]:
+        onnx_member = _members(DEMO_PKG.read_bytes())["detector.onnx"]
+        pkg = _bytes(tmp, "p.aqrpkg", _member_replaced("detector.onnx", model(onnx_member))(
+            DEMO_PKG.read_bytes()))
+        scout = {**DEMO["scout"], "detector": "model"}
+        return ["check", str(_mission(tmp, {**DEMO, "policy": str(pkg), "scout": scout}))]
+
+    add(f"pkg-detector-{name}", needle, setup)
+
+
+# the error named "model bytes", not the package and member to fix
+_detector_flown("truncated", lambda m: m[: len(m) // 2], "p.aqrpkg: detector.onnx: not a readable")
+_detector_flown("text", lambda m: b"not a model", "p.aqrpkg: detector.onnx: not a readable")
+_detector_flown("other-output", lambda m: constant_model(np.zeros((1, 10), np.float32)),
+                "p.aqrpkg: detector.onnx: output shape [1, 10]")
+_detector_flown("no-positive-class", lambda m: constant_model(
+    np.zeros((1, 6, 20), np.float32), names={0: "cat", 1: "dog"}), "no class means diseased")
 
 
 add("package-no-inputs", "give --from-run", lambda tmp: [

@@ -260,6 +260,9 @@ class OnnxDetector:
         the project's healthy, diseased, dead.
     threads : int, optional
         onnxruntime intra-op threads (default: onnxruntime's choice).
+    source : str, optional
+        What the errors name (default: the path, or ``model bytes``): the package member
+        a packaged model came from, so a refusal says which file to fix.
 
     Raises
     ------
@@ -276,12 +279,13 @@ class OnnxDetector:
         iou: float = 0.5,
         class_names: Mapping[int, str] | Sequence[str] | None = None,
         threads: int | None = None,
+        source: str | None = None,
     ):
         for key, value in (("conf", conf), ("iou", iou)):
             if not 0.0 < float(value) < 1.0:
                 raise DetectorError(f"detector {key}: must be in (0, 1), got {value}")
         self.conf, self.iou = float(conf), float(iou)
-        label = "model bytes" if isinstance(model, bytes) else str(model)
+        label = source or ("model bytes" if isinstance(model, bytes) else str(model))
         self.source = label
         options = ort.SessionOptions()
         options.log_severity_level = 3  # onnxruntime's own warnings are not the user's problem

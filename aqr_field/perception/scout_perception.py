@@ -23,7 +23,7 @@ from aqr_field.mission import Mission
 from aqr_field.perception.detection_map import DetectionMap, MappedPlant
 from aqr_field.perception.detector import OnnxDetector
 from aqr_field.perception.georef import georeference
-from aqr_field.policy.package import PolicyPackage
+from aqr_field.policy.package import DETECTOR, PolicyPackage
 from aqr_field.vehicles.base import CameraPoseStamp
 
 __all__ = ["BOX_CENTRE_UP_M", "FrameMapper", "load_scout_detector", "scout_camera"]
@@ -99,7 +99,8 @@ def load_scout_detector(mission: Mission, package: PolicyPackage) -> OnnxDetecto
             "(aqr-fly package ... --detector MODEL.onnx; or scout.detector: oracle, the "
             "simulator's sensor)"
         )
-    return OnnxDetector(package.detector, conf=s.confidence, iou=s.iou)
+    return OnnxDetector(package.detector, conf=s.confidence, iou=s.iou,
+                        source=f"policy {package.source}: {DETECTOR}")
 
 
 @dataclass

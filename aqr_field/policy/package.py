@@ -463,9 +463,9 @@ def _describe_detector(
     from aqr_field.perception.detector import OnnxDetector
 
     try:
-        detector = OnnxDetector(model)
+        detector = OnnxDetector(model, source=f"--detector {path}")
     except AqrError as err:
-        raise PackageError(f"--detector {path}: {err}") from None
+        raise PackageError(str(err)) from None
     info: dict[str, Any] = {
         "member": DETECTOR,
         "input_size": [int(v) for v in detector.input_size],
