@@ -559,6 +559,27 @@ def _(tmp: Path) -> list[str]:
     return ["dataset", "check", str(root)]
 
 
+def _eval_labels(name: str, text: str, needle: str) -> None:
+    """``detector eval`` of a dataset whose val labels are ``text``: scored as truth before."""
+
+    def setup(tmp: Path) -> list[str]:
+        root = _dataset(tmp)
+        for label in (root / "labels" / "val").iterdir():
+            label.write_text(text)
+        return ["detector", "eval", str(ROOT / "policies" / "detector.onnx"), str(root)]
+
+    add(f"detector-eval-label-{name}", needle, setup)
+
+
+_eval_labels("cx-1.5", "1 1.5 0.5 0.2 0.2\n", ":1: cx outside [0, 1]")
+_eval_labels("nan", "1 0.5 nan 0.2 0.2\n", ":1: cy outside [0, 1]")
+_eval_labels("negative-w", "1 0.5 0.5 0.2 0.2\n2 0.5 0.5 -0.1 0.2\n", ":2: w outside [0, 1]")
+_eval_labels("fractional-class", "1.5 0.5 0.5 0.2 0.2\n", "class '1.5' is not an integer")
+_eval_labels("off-image", "1 0.95 0.5 0.2 0.2\n", "outside the image")
+add("detector-eval-model-dev-zero", "not a regular file", lambda tmp: [
+    "detector", "eval", "/dev/zero", str(_dataset(tmp))])
+
+
 add("dataset-curate-bad-split", "--split", lambda tmp: [
     "dataset", "curate", str(_dataset(tmp)), "--split", "q5", "--out", str(tmp / "out")])
 add("dataset-curate-out-exists", "already exists", lambda tmp: [
@@ -674,6 +695,11 @@ for _name, _argv, _needle in [
     ("sim-serve-count", ["sim", "serve", "--count", "99"], "--count"),
     ("sim-serve-fault-nan", ["sim", "serve", "--link-loss", "nan:3"], "finite"),
     ("sim-serve-deny", ["sim", "serve", "--deny", "fly", "--duration", "0"], "--deny"),
+    ("sim-serve-host", ["sim", "serve", "--host", "not a host", "--duration", "0"], "--host"),
+    ("sim-serve-sysid-count", ["sim", "serve", "--sysid", "250", "--count", "8", "--duration",
+                               "0"], "system ids end at 254"),
+    ("sim-serve-port-count", ["sim", "serve", "--port", "65530", "--count", "8", "--duration",
+                              "0"], "UDP ports end at 65535"),
     ("train-episodes", ["train", "--episodes", "0", "--out", "{tmp}/t"], "--episodes"),
     ("train-config-missing", ["train", "--config", "{tmp}/none.yaml", "--out", "{tmp}/t"],
      "not found"),

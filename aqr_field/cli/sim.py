@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import socket
 import time
 
 from aqr_field.cli.argtypes import number_between, whole_number
@@ -137,6 +138,18 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(
                 f"--deny: unknown command '{name}' (one of {', '.join(COMMAND_NAMES)})"
             )
+    last = args.count - 1  # drone i is system sysid + i, sending to port + i
+    if args.sysid + last > 254:
+        raise ConfigError(f"--sysid {args.sysid} --count {args.count}: the last drone would be "
+                          f"system {args.sysid + last}; MAVLink system ids end at 254")
+    if args.port + last > 65535:
+        raise ConfigError(f"--port {args.port} --count {args.count}: the last drone would send "
+                          f"to port {args.port + last}; UDP ports end at 65535")
+    try:  # a mistyped address sent every datagram nowhere, silently
+        socket.getaddrinfo(args.host, args.port, socket.AF_INET, socket.SOCK_DGRAM)
+    except OSError as err:
+        raise ConfigError(f"--host {args.host}: not an address this machine can send to "
+                          f"({err.strerror or err})") from None
     world = World(args.lat, args.lon, args.alt, seed=args.seed)
     world.wind = Wind(args.wind, args.wind_from, gust_sigma_m_s=args.gusts, rng=world.rng(0))
     server = MavlinkSimServer(world, speed=args.speed)

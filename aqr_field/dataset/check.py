@@ -57,7 +57,7 @@ def _check_label_lines(
     for number, line in enumerate(lines, start=1):
         if not line.strip():
             continue
-        found = _label_line_problem(line, n_classes, seen)
+        found = label_line_problem(line, n_classes, seen)
         if isinstance(found, int):
             classes.append(found)
         elif len(problems) < MAX_PROBLEMS_PER_FILE:
@@ -69,7 +69,7 @@ def _check_label_lines(
     return problems, classes
 
 
-def _label_line_problem(line: str, n_classes: int, seen: set[tuple]) -> int | str:
+def label_line_problem(line: str, n_classes: int, seen: set[tuple]) -> int | str:
     """The class id of a valid label line, or what is wrong with it."""
     fields = line.split()
     if len(fields) != 5:

@@ -13,6 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from aqr_field.bounded_read import FileRefused, read_bounded
+from aqr_field.dataset.check import MAX_LABEL_BYTES, label_line_problem
 from aqr_field.dataset.layout import label_relpath, read_data_yaml
 from aqr_field.errors import DatasetError
 from aqr_field.perception.detections import CLASS_NAMES
@@ -32,16 +34,23 @@ class Frame:
 
 
 def _read_labels(path: Path) -> np.ndarray:
+    """A label file's rows, each line held to ``dataset check``'s rules: a box outside the
+    image, of NaN or negative size, or a fractional class was trained on and scored."""
     if not path.is_file():
         return np.zeros((0, 5))
-    rows = [line.split() for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
     try:
-        labels = np.array(rows, dtype=float).reshape(-1, 5)
-    except ValueError:
-        raise DatasetError(f"{path}: not YOLO label lines (class cx cy w h)") from None
-    if ((labels[:, 0] < 0) | (labels[:, 0] >= len(CLASS_NAMES))).any():
-        raise DatasetError(f"{path}: a class id outside 0..{len(CLASS_NAMES) - 1}")
-    return labels
+        text = read_bounded(path, MAX_LABEL_BYTES).decode("utf-8")
+    except (OSError, FileRefused, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path}: cannot read the label file ({err})") from None
+    rows, seen = [], set()
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        problem = label_line_problem(line, len(CLASS_NAMES), seen)
+        if isinstance(problem, str):
+            raise DatasetError(f"{path}:{number}: {problem} (aqr-fly dataset check lists all)")
+        rows.append(line.split())
+    return np.array(rows, dtype=float).reshape(-1, 5)
 
 
 def list_frames(roots: Sequence[str | Path], split: str) -> list[Frame]:

@@ -24,6 +24,7 @@ import numpy as np
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as ort_state
 
+from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import DetectorError
 from aqr_field.perception.detections import CLASS_NAMES, POSITIVE_CLASSES, Detections
 
@@ -42,6 +43,7 @@ __all__ = [
 PAD_VALUE = 114  # the grey Ultralytics pads letterboxes with
 MAX_DETECTIONS = 300  # per image after NMS, as Ultralytics' default max_det
 DYNAMIC_INPUT = (640, 640)  # input size of a model exported with dynamic axes
+MAX_MODEL_BYTES = 64 * 1024 * 1024  # as a package's detector member; /dev/zero is refused
 _LOAD_ERRORS = (ort_state.Fail, ort_state.InvalidProtobuf, ort_state.InvalidGraph,
                 ort_state.InvalidArgument, ort_state.NotImplemented, ort_state.NoSuchFile)
 _RUN_ERRORS = (ort_state.RuntimeException, ort_state.Fail, ort_state.InvalidArgument)
@@ -293,11 +295,11 @@ class OnnxDetector:
             options.intra_op_num_threads = int(threads)
             options.inter_op_num_threads = 1
         try:
-            payload = model if isinstance(model, bytes) else Path(model).read_bytes()
+            payload = model if isinstance(model, bytes) else read_bounded(model, MAX_MODEL_BYTES)
             self._session = ort.InferenceSession(
                 payload, options, providers=["CPUExecutionProvider"]
             )
-        except (OSError, *_LOAD_ERRORS) as err:
+        except (OSError, FileRefused, *_LOAD_ERRORS) as err:
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise DetectorError(f"{label}: not a readable ONNX model: {first}") from None
         self.model_bytes = len(payload)
