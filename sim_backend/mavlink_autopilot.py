@@ -866,6 +866,7 @@ class AutopilotEndpoint:
         if mode in ("HOLD", "POSCTL"):  # position control with centred sticks holds, too
             if (v.armed and v.in_air) or not v.armed:  # disarmed: a mode change on the ground
                 v.hold()
+                v.mode = mode  # POSCTL: shown as the pilot's, until a command takes it back
             self.failsafe = None
             return M.MAV_RESULT_ACCEPTED
         if mode == "RTL":

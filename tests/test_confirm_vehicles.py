@@ -1,10 +1,14 @@
 """Real vehicles are shown and confirmed before arming; a vehicle that is not the mission's
-is refused. Flown through the real MAVSDK client against the sim autopilots (loopback)."""
+is refused; a vehicle another ground station takes over is left to it. Flown through the
+real MAVSDK client against the sim autopilots (loopback)."""
 
 from __future__ import annotations
 
 import asyncio
 import csv
+import socket
+import threading
+import time
 
 import pytest
 from exec_support import fly, write_small_mission
@@ -19,10 +23,11 @@ from aqr_field.flight.journal import read_journal
 from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.mavlink_fleet import build_mavlink_sim_fleet
+from sim_backend.mavlink_autopilot import PX4_MODES
 
 
-def _through_mavsdk(folder, setup=None, confirm=None):
-    mission = load_mission(write_small_mission(folder, scout_steps=2, capture_steps=1))
+def _through_mavsdk(folder, setup=None, confirm=None, scout_steps=2):
+    mission = load_mission(write_small_mission(folder, scout_steps=scout_steps, capture_steps=1))
     fleet = build_mavlink_sim_fleet(mission, images=False, speed=8.0)
     if setup is not None:
         setup(fleet)
@@ -109,6 +114,61 @@ def test_two_mission_vehicles_answering_as_one_system_are_refused(tmp_path):
     with pytest.raises(VehicleError, match="capture: .* answers as system 1, as scout does"):
         asyncio.run(main())
     assert all(not d.armed and d.distance_m == 0.0 for d in fleet.world.vehicles.values())
+
+
+class _SecondGcs:
+    """Another ground station (QGC's system id 255) on the autopilot's own port."""
+
+    def __init__(self, endpoint):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.address = endpoint.sock.getsockname()
+        self.mav = M.MAVLink(self, srcSystem=255, srcComponent=190)
+        self.sysid = endpoint.sysid
+
+    def write(self, data: bytes) -> None:
+        self.sock.sendto(data, self.address)
+
+    def set_mode(self, main: int, sub: int = 0) -> None:
+        self.mav.command_long_send(self.sysid, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                   M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0)
+
+
+def test_a_pilot_taking_over_from_another_ground_station_is_not_fought(tmp_path):
+    # POSCTL from a second GCS mid-scout: aqr-fly's next reposition took the drone back
+    # (PX4 leaves POSCTL for Hold on DO_REPOSITION) and its route went on, unjournalled
+    events = {}
+
+    def pilot(fleet):
+        endpoint = fleet.server.endpoints[0]
+        drone, gcs = endpoint.vehicle, _SecondGcs(endpoint)
+
+        def fly():
+            deadline = time.monotonic() + 60
+            while drone.mode != "OFFBOARD" and time.monotonic() < deadline:
+                time.sleep(0.02)
+            gcs.set_mode(*PX4_MODES["POSCTL"])  # the pilot has it
+            clock = fleet.world.clock
+            events["takeover_sim_s"] = clock.now()
+            while clock.now() < events["takeover_sim_s"] + 12 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            modes = [m for _, m in endpoint.mode_log]
+            events["modes_before_landing"] = modes[modes.index("POSCTL"):]
+            gcs.set_mode(*PX4_MODES["LAND"])  # and lands it
+
+        threading.Thread(target=fly, daemon=True).start()
+
+    executor, fleet, main = _through_mavsdk(tmp_path, setup=pilot, confirm=lambda r: True,
+                                            scout_steps=20)
+    asyncio.run(main())
+    journal = read_journal(executor.run_dir / "journal.jsonl")
+    takeover = next(e for e in journal if e["ev"] == "failsafe" and e["vehicle"] == "scout")
+    assert takeover["failsafe"] == "pilot_takeover" and "POSCTL" in takeover["detail"]
+    assert events["modes_before_landing"] == ["POSCTL"]  # nothing commanded from here
+    steps = [e for e in journal if e["ev"] == "scout_step"]
+    assert len(steps) < 20 and all(e["time_s"] <= takeover["time_s"] for e in steps)
+    landed = next(e for e in journal if e["ev"] == "landed" and e["vehicle"] == "scout")
+    assert landed["after_failsafe"] == "pilot_takeover"
+    assert all(not d.armed for d in fleet.world.vehicles.values())
 
 
 def test_without_yes_and_without_a_terminal_nothing_is_armed(monkeypatch):

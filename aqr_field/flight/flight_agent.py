@@ -66,6 +66,9 @@ LAND_SPEED_M_S = 0.7  # PX4's MPC_LAND_SPEED
 FRESH_STATE_WAIT_S = 15.0
 # modes an autopilot enters on its own failsafes (NAV_DLL_ACT, COM_LOW_BAT_ACT, GF_ACTION)
 AUTOPILOT_FAILSAFE_MODES = ("RTL", "LAND")
+# modes a pilot (RC or another ground station) takes a vehicle into: never commanded from
+# here, and any command of ours (a reposition) would take the vehicle back from the pilot
+PILOT_MODES = ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO", "RATTITUDE")
 # velocity control left for a hold: watched this long for the autopilot's failsafe action
 # (PX4 holds COM_FAIL_ACT_T, 5 s by default, before it) before the scout goes on
 FAILSAFE_HOLD_WATCH_S = 8.0
@@ -973,6 +976,14 @@ class FlightAgent:
                 "autopilot_failsafe",
                 "follow",
                 f"the autopilot switched to {mode} on its own during the {self.phase} phase",
+            )
+            return
+        if mode in PILOT_MODES:
+            self.trigger(
+                "pilot_takeover",
+                "follow",
+                f"switched to {mode} during the {self.phase} phase (a pilot or another "
+                "ground station): no more commands from aqr-fly; the pilot lands it",
             )
             return
         e, n = self.position
