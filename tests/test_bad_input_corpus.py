@@ -29,10 +29,12 @@ import numpy as np
 import pytest
 import yaml
 from exec_support import write_small_mission
+from test_detector import constant_model
 
 from aqr_field.cli import main
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.field.camera import Box
+from aqr_field.flight.journal import read_journal
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_PKG = ROOT / "policies" / "demo.aqrpkg"
@@ -116,6 +118,9 @@ _raw("mission-binary", b"\xff\xfe\x00\x01garbage", "not UTF-8")
 _raw("mission-too-big", DEMO_TEXT + "#" * (2 << 20) + "\n", "byte limit")
 _raw("mission-unknown-key", DEMO_TEXT + "scout_alt: 3\n", "unknown key")
 _raw("mission-yaml-python-tag", "name: !!python/object:os.system x\n", "YAML syntax error")
+_raw("mission-deep-list", "name: " + "[" * 5000 + "]" * 5000 + "\n", "nested too deeply")
+_raw("mission-deep-mapping", "name: " + "{a: " * 5000 + "1" + "}" * 5000 + "\n",
+     "nested too deeply")
 add("mission-unknown-nested-key", "did you mean", _edited("altitudes.scout", 3))
 add("mission-missing", "no such mission file", lambda tmp: ["check", str(tmp / "nope.yaml")])
 add("mission-folder", "is a folder", lambda tmp: ["check", str(tmp)])
@@ -290,14 +295,18 @@ def _zip(members: dict[str, bytes]) -> bytes:
 
 def _repacked(qtable_doc: dict) -> Callable[[bytes], bytes]:
     """The package with its Q-table replaced and the manifest's checksums redone."""
+    return _member_replaced("qtable.json", json.dumps(qtable_doc).encode())
+
+
+def _member_replaced(name: str, data: bytes) -> Callable[[bytes], bytes]:
+    """The package with member ``name`` replaced and the manifest's checksums redone."""
 
     def edit(raw: bytes) -> bytes:
         members = _members(raw)
-        text = json.dumps(qtable_doc).encode()
         manifest = json.loads(members["manifest.json"])
-        manifest["members"]["qtable.json"] = {"sha256": hashlib.sha256(text).hexdigest(),
-                                              "size": len(text)}
-        members["qtable.json"] = text
+        manifest["members"][name] = {"sha256": hashlib.sha256(data).hexdigest(),
+                                     "size": len(data)}
+        members[name] = data
         members["manifest.json"] = json.dumps(manifest).encode()
         return _zip(members)
 
@@ -354,6 +363,28 @@ def _(tmp: Path) -> list[str]:
 @case("pkg-png-in-missing-folder", "")
 def _(tmp: Path) -> list[str]:
     return ["inspect", str(DEMO_PKG), "--png", str(tmp / "no" / "such" / "x.png") + "/"]
+
+
+def _detector_flown(name: str, model: Callable[[], bytes], needle: str) -> None:
+    """``check`` of the demo with its package's detector replaced (checksums redone)."""
+
+    def setup(tmp: Path) -> list[str]:
+        onnx_member = _members(DEMO_PKG.read_bytes())["detector.onnx"]
+        pkg = _bytes(tmp, "p.aqrpkg", _member_replaced("detector.onnx", model(onnx_member))(
+            DEMO_PKG.read_bytes()))
+        scout = {**DEMO["scout"], "detector": "model"}
+        return ["check", str(_mission(tmp, {**DEMO, "policy": str(pkg), "scout": scout}))]
+
+    add(f"pkg-detector-{name}", needle, setup)
+
+
+# the error named "model bytes", not the package and member to fix
+_detector_flown("truncated", lambda m: m[: len(m) // 2], "p.aqrpkg: detector.onnx: not a readable")
+_detector_flown("text", lambda m: b"not a model", "p.aqrpkg: detector.onnx: not a readable")
+_detector_flown("other-output", lambda m: constant_model(np.zeros((1, 10), np.float32)),
+                "p.aqrpkg: detector.onnx: output shape [1, 10]")
+_detector_flown("no-positive-class", lambda m: constant_model(
+    np.zeros((1, 6, 20), np.float32), names={0: "cat", 1: "dog"}), "no class means diseased")
 
 
 add("package-no-inputs", "give --from-run", lambda tmp: [
@@ -482,6 +513,9 @@ _datasets("no-frame-id", lambda tmp: _append(_dataset(tmp), b'{"a": 1}\n'), "has
 _datasets("no-data-yaml", lambda tmp: _unlink(_dataset(tmp), "data.yaml"), "data.yaml")
 _datasets("data-yaml-list", lambda tmp: _write(_dataset(tmp), "data.yaml", "- a\n"),
           "expected a mapping")
+_datasets("data-yaml-deep", lambda tmp: _write(_dataset(tmp), "data.yaml",
+                                              "a: " + "[" * 5000 + "]" * 5000),
+          "nested too deeply", ("check",))
 _datasets("data-yaml-binary", lambda tmp: _write(_dataset(tmp), "data.yaml", b"\xff\xfe"),
           "data.yaml")
 _datasets("missing-folder", lambda tmp: tmp / "nothing-here", "", ("check", "stats", "curate",
@@ -523,6 +557,27 @@ def _(tmp: Path) -> list[str]:
     with open(label, "w") as f:  # 3 million bad lines, ~50 MB
         f.write("x 0.5 0.5 0.2 0.2\n" * 3_000_000)
     return ["dataset", "check", str(root)]
+
+
+def _eval_labels(name: str, text: str, needle: str) -> None:
+    """``detector eval`` of a dataset whose val labels are ``text``: scored as truth before."""
+
+    def setup(tmp: Path) -> list[str]:
+        root = _dataset(tmp)
+        for label in (root / "labels" / "val").iterdir():
+            label.write_text(text)
+        return ["detector", "eval", str(ROOT / "policies" / "detector.onnx"), str(root)]
+
+    add(f"detector-eval-label-{name}", needle, setup)
+
+
+_eval_labels("cx-1.5", "1 1.5 0.5 0.2 0.2\n", ":1: cx outside [0, 1]")
+_eval_labels("nan", "1 0.5 nan 0.2 0.2\n", ":1: cy outside [0, 1]")
+_eval_labels("negative-w", "1 0.5 0.5 0.2 0.2\n2 0.5 0.5 -0.1 0.2\n", ":2: w outside [0, 1]")
+_eval_labels("fractional-class", "1.5 0.5 0.5 0.2 0.2\n", "class '1.5' is not an integer")
+_eval_labels("off-image", "1 0.95 0.5 0.2 0.2\n", "outside the image")
+add("detector-eval-model-dev-zero", "not a regular file", lambda tmp: [
+    "detector", "eval", "/dev/zero", str(_dataset(tmp))])
 
 
 add("dataset-curate-bad-split", "--split", lambda tmp: [
@@ -640,6 +695,11 @@ for _name, _argv, _needle in [
     ("sim-serve-count", ["sim", "serve", "--count", "99"], "--count"),
     ("sim-serve-fault-nan", ["sim", "serve", "--link-loss", "nan:3"], "finite"),
     ("sim-serve-deny", ["sim", "serve", "--deny", "fly", "--duration", "0"], "--deny"),
+    ("sim-serve-host", ["sim", "serve", "--host", "not a host", "--duration", "0"], "--host"),
+    ("sim-serve-sysid-count", ["sim", "serve", "--sysid", "250", "--count", "8", "--duration",
+                               "0"], "system ids end at 254"),
+    ("sim-serve-port-count", ["sim", "serve", "--port", "65530", "--count", "8", "--duration",
+                              "0"], "UDP ports end at 65535"),
     ("train-episodes", ["train", "--episodes", "0", "--out", "{tmp}/t"], "--episodes"),
     ("train-config-missing", ["train", "--config", "{tmp}/none.yaml", "--out", "{tmp}/t"],
      "not found"),
@@ -650,6 +710,67 @@ for _name, _argv, _needle in [
 ]:
     add(f"flag-{_name}", _needle, lambda tmp, argv=_argv: [a.replace("{tmp}", str(tmp))
                                                            for a in argv])
+
+
+# ------------------------------------------------------------------------ sweeps, configs, maps
+DEEP_YAML = "a: " + "[" * 5000 + "]" * 5000 + "\n"
+DEEP_JSON = "[" * 100_000 + "]" * 100_000
+
+
+def _sweep(name: str, text: str | None, needle: str) -> None:
+    def setup(tmp: Path) -> list[str]:
+        path = Path("/dev/zero") if text is None else _bytes(tmp, "s.yaml", text.encode())
+        return ["sweep", str(path), "--out", str(tmp / "out")]
+
+    add(f"sweep-{name}", needle, setup)
+
+
+_sweep("dev-zero", None, "not a regular file")
+_sweep("deep", DEEP_YAML, "nested too deeply")
+add("sweep-folder", "is a folder", lambda tmp: ["sweep", str(tmp), "--out", str(tmp / "out")])
+
+
+SWAPPED_MAP = {"type": "FeatureCollection", "features": [{  # [lat, lon], not [lon, lat]
+    "type": "Feature", "properties": {"status": "dead"},
+    "geometry": {"type": "Point", "coordinates": [-20.5398, -47.4008]}}]}
+
+
+def _config(name: str, file: str, text: str, needle: str, with_mission: bool = False) -> None:
+    def setup(tmp: Path) -> list[str]:
+        (tmp / "deep.geojson").write_text(DEEP_JSON)
+        (tmp / "swapped.geojson").write_text(json.dumps(SWAPPED_MAP))
+        mission = ["--mission", str(write_small_mission(tmp / "m"))] if with_mission else []
+        return ["train", "--config", str(_bytes(tmp, file, text.encode())), *mission,
+                "--out", str(tmp / "out"), "--episodes", "1"]
+
+    add(f"config-{name}", needle, setup)
+
+
+_config("deep-json", "c.json", DEEP_JSON, "nested too deeply")
+_config("deep-yaml", "c.yaml", DEEP_YAML, "nested too deeply")
+for _name, _map, _needle in [("dev-zero", "/dev/zero", "plant_map: /dev/zero: not a regular"),
+                             ("deep", "deep.geojson", "nested too deeply"),
+                             ("swapped", "swapped.geojson", "lies outside the field")]:
+    _config(f"plant-map-{_name}", "c.yaml", f"plant_map: {_map}\n", _needle, with_mission=True)
+
+
+@case("out-under-a-file", "is a file, not a folder")
+def _(tmp: Path) -> list[str]:
+    (tmp / "notes.txt").write_text("mine")
+    return ["rehearse", str(write_small_mission(tmp / "m")), "--out", str(tmp / "notes.txt" / "r")]
+
+
+@case("dataset-generate-out-is-a-file", "not an empty folder")
+def _(tmp: Path) -> list[str]:
+    (tmp / "notes.txt").write_text("mine")
+    return ["dataset", "generate", "--fields", "1", "--out", str(tmp / "notes.txt"), "--quiet"]
+
+
+@case("dataset-generate-out-under-a-file", "cannot make the dataset folders")
+def _(tmp: Path) -> list[str]:
+    (tmp / "notes.txt").write_text("mine")
+    return ["dataset", "generate", "--fields", "1", "--out", str(tmp / "notes.txt" / "ds"),
+            "--quiet"]
 
 
 # ------------------------------------------------------------------------ the runner
@@ -704,6 +825,12 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
     assert needle in err, (needle, err)
     assert _snapshot(tmp_path) == before, "a refused input wrote or changed files"
     assert peak < MAX_TRACED_BYTES, f"{peak / 2**20:.0f} MB traced"
+
+
+def test_a_journal_line_nested_too_deeply_ends_the_journal_there(tmp_path):
+    path = tmp_path / "journal.jsonl"
+    path.write_text(json.dumps(START) + "\n" + DEEP_JSON + "\n" + json.dumps(START) + "\n")
+    assert read_journal(path) == [START]  # as a torn line: what follows it is not trusted
 
 
 # a few through the installed command in their own process: exit status, stderr, memory

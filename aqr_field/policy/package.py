@@ -480,9 +480,9 @@ def _describe_detector(
     from aqr_field.perception.detector import OnnxDetector
 
     try:
-        detector = OnnxDetector(model)
+        detector = OnnxDetector(model, source=f"--detector {path}")
     except AqrError as err:
-        raise PackageError(f"--detector {path}: {err}") from None
+        raise PackageError(str(err)) from None
     info: dict[str, Any] = {
         "member": DETECTOR,
         "input_size": [int(v) for v in detector.input_size],
@@ -496,6 +496,9 @@ def _describe_detector(
             info["eval"] = _plain(json.loads(raw.decode("utf-8")))
         except (UnicodeDecodeError, json.JSONDecodeError) as err:
             raise PackageError(f"--detector-eval {eval_path}: not valid JSON ({err})") from None
+        except RecursionError:
+            raise PackageError(f"--detector-eval {eval_path}: not valid JSON (nested too "
+                               "deeply)") from None
     return info
 
 
@@ -521,6 +524,8 @@ def _read_run(run_dir: Path) -> dict[str, Any]:
             run[key] = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
             raise PackageError(f"--from-run {path}: not valid JSON ({err})") from None
+        except RecursionError:
+            raise PackageError(f"--from-run {path}: not valid JSON (nested too deeply)") from None
     return run
 
 
