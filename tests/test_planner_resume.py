@@ -1,19 +1,22 @@
 """The capture planner killed mid-orbit and resumed: no frame flown twice, none lost.
 
-The resumed run rebuilds the detection map from the journal with the plant ids the
-killed run had (visits, orbits and frame ids name plants by them), finishes the orbit
-it was flying and tours on from there, as the uninterrupted run did.
+The resumed run rebuilds the detection map from the journal and names its plants by the
+ids the killed run had (visits, orbits and frame ids name plants by them), finishes the
+orbit it was flying and tours on from there, as the uninterrupted run did: with the
+oracle sensor and with the scout's camera (whose rebuilt map numbers plants otherwise).
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import math
 import shutil
 
 import numpy as np
 import pytest
 from exec_support import fly, inside_fence_and_landed, write_small_mission
+from test_detector import constant_model, ultralytics_output
 
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.flight.executor import MissionExecutor
@@ -159,3 +162,82 @@ def test_a_frame_on_disk_but_not_journalled_keeps_its_pose_for_the_planner(tmp_p
     writer.close()
     assert ex.recovered_frames == 1
     assert state.frames["visit-m00003"]["pose"] == [10.0, 12.0, 4.0, 90.0, -90.0]
+
+
+# --- the camera detector: the map is rebuilt from the journal's positives only -------------
+
+
+def _camera_model() -> bytes:
+    """A detector that sees a diseased plant at the frame's centre and a healthy one either
+    side: the healthy entries take map ids between the positives', so a map rebuilt from
+    the journalled positives numbers them otherwise."""
+    rows = [(32, 24, 8, 8, 1, 0.9), (12, 24, 8, 8, 0, 0.8), (52, 24, 8, 8, 0, 0.8)]
+    return constant_model(ultralytics_output(rows, nc=3), size=(64, 48))
+
+
+@pytest.fixture(scope="module")
+def camera_runs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("camera-resume")
+    path = write_small_mission(folder, policy="planner", scout_steps=10, capacity_min=8.0,
+                               detector="model", detector_model=_camera_model())
+    fly(path, folder / "whole")
+    whole = read_journal(folder / "whole" / "journal.jsonl")
+    # killed at the second orbit frame of the second visit with an orbit, after the scout's
+    # route was flown and its map refined
+    orbiting = [e["plant"] for e in whole if e["ev"] == "visit_start" and e["orbit_waypoints"]]
+    ids = [f["frame_id"] for f in _frames(whole)]
+    at = ids.index(next(i for i in ids if i.startswith(f"orbit-m{orbiting[1]:05d}"))) + 2
+    mp = pytest.MonkeyPatch()
+    mp.setattr("aqr_field.flight.executor.Journal", _killing_journal(at))
+    with pytest.raises(Killed):
+        fly(path, folder / "run")
+    mp.undo()
+    killed = read_journal(folder / "run" / "journal.jsonl")
+    assert any(e["ev"] == "phase_done" and e["phase"] == "scout" for e in killed)
+    summary, fleet, ex = fly(path, folder / "run", resume=True)
+    return whole, killed, read_journal(folder / "run" / "journal.jsonl"), at, summary, fleet, ex
+
+
+def test_a_resumed_camera_run_first_finishes_the_visit_it_was_cut_off_in(camera_runs):
+    whole, killed, resumed, at, summary, fleet, ex = camera_runs
+    cut = _frames(whole)[at - 1]
+    rest = [f["frame_id"] for f in _frames(whole)[at:] if f["plant"] == cut["plant"]]
+    assert rest, "the kill did not fall inside an orbit"
+    after = [e for e in resumed[len(killed):] if e["ev"] == "frame"]
+    assert [f["frame_id"] for f in after[: len(rest)]] == rest
+    (again,) = [e for e in resumed if e["ev"] == "visit_resumed"]
+    assert again["plant"] == cut["plant"] and again["frames_left"] == len(rest)
+    assert resumed[-1]["ev"] == "run_end"
+    assert inside_fence_and_landed(fleet, ex.mission) == {"scout": True, "capture": True}
+
+
+def test_a_resumed_camera_run_gives_no_frame_id_of_the_killed_run_to_another_plant(camera_runs):
+    whole, killed, resumed, at, summary, *_ = camera_runs
+    before = {f["frame_id"]: f for f in _frames(killed)}
+    after = _frames(resumed[len(killed):])
+    assert after and not before.keys() & {f["frame_id"] for f in after}  # none taken again
+    # every visit flown after the resume took all its frames then (a frame id the killed
+    # run had used for another plant was once counted as taken, and the frame never was)
+    cut = _frames(whole)[at - 1]["plant"]
+    for visit in (e for e in resumed[len(killed):] if e["ev"] == "visit_start"):
+        if visit["plant"] != cut:
+            taken = [f for f in after if f["plant"] == visit["plant"]]
+            assert len(taken) == visit["orbit_waypoints"] + 1, visit["plant"]
+    # an id names one plant and pose, in the dataset and against the uninterrupted run
+    index = [json.loads(line) for line in (camera_runs[-1].run_dir / "dataset" /
+                                           "index.jsonl").read_text().splitlines()]
+    assert len(index) == len({r["frame_id"] for r in index}) == summary["frames"]
+    planned = {f["frame_id"]: f["planned"] for f in _frames(whole)}
+    for f in _frames(resumed):
+        if f["frame_id"] in planned:
+            assert math.dist(f["planned"], planned[f["frame_id"]]) < 1e-6, f["frame_id"]
+
+
+def test_a_resume_after_the_scout_plans_from_the_map_its_refine_settled_on(camera_runs):
+    _, killed, *_, ex = camera_runs
+    (refined,) = [e for e in killed if e["ev"] == "map_refined"]
+    first = {p["id"]: p["enu"] for e in killed if e["ev"] == "mapped" for p in e["plants"]}
+    settled = {p["id"]: p["enu"] for p in refined["plants"]}
+    assert max(math.dist(settled[i], first[i]) for i in settled) > 0.05  # refine moved them
+    rebuilt = sorted((round(p.east, 3), round(p.north, 3)) for p in ex.ctx.detections.positives())
+    assert rebuilt == sorted((round(e, 3), round(n, 3)) for e, n in settled.values())

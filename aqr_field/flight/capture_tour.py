@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from aqr_field.field.camera import Camera
+from aqr_field.field.camera import CLASS_NAMES, Camera
 from aqr_field.flight.capture_phase import FrameCommits, _settle_yaw, take_frame
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
@@ -136,11 +136,12 @@ class _Planner:
         return tour, plans
 
 
-def _frame_id(plan: VisitPlan, st: Stop) -> str:
-    """The dataset's id of the frame a stop takes (a resumed run knows its frames by it)."""
+def _frame_id(plant: int, st: Stop) -> str:
+    """The dataset's id of the frame a stop of the visit of ``plant`` (its run id,
+    ``flight.plant_ids``) takes: a resumed run knows its frames by it."""
     if st.frame == "capture":
-        return f"visit-m{plan.plant:05d}"
-    return f"orbit-m{plan.plant:05d}-w{st.waypoint:02d}"
+        return f"visit-m{plant:05d}"
+    return f"orbit-m{plant:05d}-w{st.waypoint:02d}"
 
 
 async def fly_visit(
@@ -148,8 +149,9 @@ async def fly_visit(
     first: int = 0,
 ) -> bool:
     """Fly one visit's stops from ``first`` on and take their frames; False if no clear way
-    there was found."""
+    there was found. The journal and the frame ids name the plant by its run id."""
     m, s = ctx.mission, planner.settings
+    name = ctx.plant_ids.run_id(plan.plant)
     need = s.clearance_m + s.margin_m
     here = (*agent.position, agent.alt_rel_m)
     legs, cruise = [], s.cruise_m_s or s.speed_m_s
@@ -157,7 +159,7 @@ async def fly_visit(
     for target, v in transit_legs(here, way, s.speed_m_s, cruise) if way else []:
         path = clear_path(here, target, planner.canopies, need, s.transit_up_m)
         if path is None:
-            commits.journal("visit_skipped", vehicle=agent.name, plant=plan.plant,
+            commits.journal("visit_skipped", vehicle=agent.name, plant=name,
                             reason="no clear leg to its capture pose", time_s=agent.clock.now())
             return False
         legs += [(p, v) for p in path]
@@ -166,7 +168,10 @@ async def fly_visit(
     for k, (p, v) in enumerate(legs):
         if k < len(legs) - 1 or v != speed:  # the capture pose itself is flown below
             await agent.fly_to(*p, tol_m=0.5, speed_m_s=v)
-    commits.journal("visit_start", vehicle=agent.name, plant=plan.plant,
+    east, north, class_id, sigma_m = plan.planned_from
+    commits.journal("visit_start", vehicle=agent.name, plant=name,
+                    mapped={"enu": [east, north], "class": CLASS_NAMES[class_id],
+                            "sigma_m": sigma_m},
                     pose=[plan.pose.east, plan.pose.north, plan.pose.up],
                     expected_aqr=round(plan.pose.expected_aqr, 3),
                     orbit_waypoints=sum(st.frame == "orbit" for st in plan.stops),
@@ -184,18 +189,17 @@ async def fly_visit(
         planner.record.add(FramePose(st.east, st.north, st.up, st.yaw_deg, st.pitch_deg))
         if st.frame == "capture":
             agent.phase = "capture"
-            await take_frame(agent, ctx, commits, _frame_id(plan, st), "capture",
-                             plant=plan.plant, planned=list(st.point))
+            await take_frame(agent, ctx, commits, _frame_id(name, st), "capture",
+                             plant=name, planned=list(st.point))
         else:
             agent.phase = "orbit"
-            await take_frame(agent, ctx, commits, _frame_id(plan, st), "orbit",
-                             plant=plan.plant, waypoint=st.waypoint, planned=list(st.point))
+            await take_frame(agent, ctx, commits, _frame_id(name, st), "orbit",
+                             plant=name, waypoint=st.waypoint, planned=list(st.point))
     agent.phase = "capture"
     if any(st.frame == "orbit" for st in plan.stops):
-        ctx.orbited.add(plan.plant)
-        commits.journal("orbit_done", vehicle=agent.name, plant=plan.plant,
-                        time_s=agent.clock.now())
-    commits.journal("visit_done", vehicle=agent.name, plant=plan.plant, time_s=agent.clock.now())
+        ctx.orbited.add(name)
+        commits.journal("orbit_done", vehicle=agent.name, plant=name, time_s=agent.clock.now())
+    commits.journal("visit_done", vehicle=agent.name, plant=name, time_s=agent.clock.now())
     return True
 
 
@@ -204,23 +208,34 @@ async def _finish_open_visit(
 ) -> None:
     """A resumed run: the rest of the visit this drone was flying when the run stopped (the
     frames it had not taken yet), before any new tour, as the uninterrupted run would have
-    gone on; left alone if it no longer fits the battery."""
+    gone on: planned again from where the plant was mapped when the visit was planned,
+    so its stops and frame ids are the killed run's; left alone if it no longer fits the
+    battery, or its plant is no longer on the map."""
     started = ctx.resume.open_visits.get(agent.name)
     coord = ctx.coordinator
-    if started is None or not 0 <= started["plant"] < len(ctx.detections.plants):
+    if started is None:
         return
-    p = ctx.detections.plants[started["plant"]]
+    name = started["plant"]
+    at = ctx.plant_ids.map_id(name)
+    if at is None or not 0 <= at < len(ctx.detections.plants):
+        return
+    p = ctx.detections.plants[at]
     if p.id in coord.visited or coord.claims.get(p.id, agent.name) != agent.name:
         return
+    mapped = started.get("mapped")  # absent in journals written before it was journalled
+    if mapped is not None:
+        (east, north), cls = mapped["enu"], CLASS_NAMES.index(mapped["class"])
+        p = dataclasses.replace(p, east=float(east), north=float(north), class_id=cls,
+                                sigma_m=float(mapped["sigma_m"]))
     plan = planner.visit_plan(p, p.confidence, orbit=started.get("orbit_waypoints", 0) > 0)
     if plan is None:
         return
     left = [k for k, st in enumerate(plan.stops)
-            if st.frame is not None and _frame_id(plan, st) not in ctx.frames]
+            if st.frame is not None and _frame_id(name, st) not in ctx.frames]
     here = (*agent.position, max(agent.alt_rel_m, 0.0))
     tour = plan_tour(here, [plan.visit], planner.travel, planner.home_cost, budget,
                      solver=planner.solver)
-    commits.journal("visit_resumed", vehicle=agent.name, plant=p.id, frames_left=len(left),
+    commits.journal("visit_resumed", vehicle=agent.name, plant=name, frames_left=len(left),
                     fits=bool(tour.visits), time_s=agent.clock.now())
     if not tour.visits:
         return
@@ -269,7 +284,8 @@ async def run_tour_capture(
             chosen = [] if tour is None else [v.plant for v in tour.visits]
             coord.claim(agent.name, chosen)
             commits.journal(
-                "tour", vehicle=agent.name, plants=chosen, orbits=orbit,
+                "tour", vehicle=agent.name, plants=[ctx.plant_ids.run_id(p) for p in chosen],
+                orbits=orbit,
                 points=[list(map(lambda x: round(x, 2), v.start)) for v in tour.visits]
                 if tour else [],
                 battery_frac=round(tour.cost.frac, 4) if tour else 0.0,
@@ -282,7 +298,10 @@ async def run_tour_capture(
                     orbit = False  # no orbit fits: single capture frames use what is left
                     continue
                 if coord.scout_finished or tour is not None:
-                    reason = "battery" if tour is not None else "no positive left"
+                    # battery: visits were planned, none fits; else no positive is left
+                    # to visit, or none left has a clear capture pose
+                    reason = ("battery" if plans else "no positive left" if tour is None
+                              else "no clear capture pose")
                     commits.journal("tour_end", vehicle=agent.name, reason=reason,
                                     battery_left=round(left, 4), time_s=agent.clock.now())
                     break

@@ -12,6 +12,7 @@ from aqr_field.field.camera import Box, Camera, project_plants
 from aqr_field.flight.coordinator import Coordinator
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.flight.journal import Journal, ResumeState
+from aqr_field.flight.plant_ids import PlantIds
 from aqr_field.mission import Mission
 from aqr_field.perception.detection_map import DetectionMap
 from aqr_field.perception.frames import FrameSource
@@ -42,6 +43,9 @@ class RunContext:
     # the plant-level map both scout detectors fill (the model's georeferenced boxes, or
     # the oracle's true positions), so the capture side reads one source
     detections: DetectionMap = field(default_factory=DetectionMap)
+    # the run's ids of its map's plants (what the journal and frame ids name), the same
+    # across --resume; the map's own ids for a fresh run
+    plant_ids: PlantIds = field(default_factory=PlantIds)
     detector: Any = None  # the loaded OnnxDetector of a scout.detector: model mission
     scout_frames: FrameSource | None = None
     perception: dict = field(default_factory=dict)  # the scout camera's counts, for the summary

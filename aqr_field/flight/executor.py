@@ -51,6 +51,7 @@ from aqr_field.flight.journal import (
     read_journal,
     segment_totals,
 )
+from aqr_field.flight.plant_ids import PlantIds
 from aqr_field.flight.run_summary import summarise
 from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout
 from aqr_field.mission import Mission
@@ -629,15 +630,10 @@ class MissionExecutor:
             scout_frames=self.scout_frames,
             detections=coordinator.detections,
         )
-        ids = self._restore_map(state)
-        if self.mission.capture.policy == "planner":  # visits are journalled by map plant
-            done = {ids[p] for p in state.orbited | state.visited if p in ids}
-            coordinator.visited.update({p: "resumed" for p in done})
-            # a visit cut short is finished only where its plant kept its id (its frames
-            # are named by it): always with the oracle, whose map is rebuilt as it was
-            state.open_visits = {
-                v: e for v, e in state.open_visits.items() if ids.get(e["plant"]) == e["plant"]
-            }
+        self._restore_map(state)
+        if self.mission.capture.policy == "planner":  # visits are journalled by run plant id
+            done = {self.ctx.plant_ids.map_id(p) for p in state.orbited | state.visited}
+            coordinator.visited.update({p: "resumed" for p in done - {None}})
         loop = asyncio.get_running_loop()
         installed = False
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -675,24 +671,25 @@ class MissionExecutor:
             writer.close()
             journal.close()
 
-    def _restore_map(self, state: ResumeState) -> dict[int, int]:
-        """A resumed run's detection map: the positives journalled before the stop; returns
-        the killed run's map id of each -> its id in the rebuilt map.
+    def _restore_map(self, state: ResumeState) -> None:
+        """A resumed run's detection map: the positives journalled before the stop (a
+        camera's as its last ``map_refined`` left them, once the scout's route was flown),
+        and ``ctx.plant_ids``, the run's id of each rebuilt plant.
 
         (Healthy plants were never journalled; the scout maps them again where it flies.
-        So a camera's map is rebuilt with other ids; the oracle's, only positives, keeps them.)
+        So a camera's map is rebuilt with other map ids; the oracle's, only positives,
+        keeps them.)
         """
         ctx = self.ctx
-        ids: dict[int, int] = {}
-        for plant in state.mapped:
+        restored: dict[int, int] = {}  # rebuilt map id -> run id
+        for run_id, plant in state.mapped.items():
             e, n = plant["enu"]
             cls = CLASS_NAMES.index(plant["class"])
             sigma = float(plant.get("sigma_m", 1.0))
             rebuilt = ctx.detections.add(
                 float(e), float(n), cls, float(plant["confidence"]), sigma, 0.0
             )
-            if "id" in plant:
-                ids[int(plant["id"])] = rebuilt.id
+            restored.setdefault(rebuilt.id, run_id)
         plants = self.plants
         if plants is not None and state.detected:  # the oracle's, at their true positions
             # in the order the scout found them, as the killed run added them: a plant's
@@ -700,10 +697,10 @@ class MissionExecutor:
             found = [p for kind, _, new in state.scout_log if kind == "detection" for p in new]
             classes = class_of_stage(np.asarray(plants.stage)[found])
             for p, c in zip(found, classes, strict=True):
-                ctx.detections.add(float(plants.x_m[p]), float(plants.y_m[p]), int(c), 1.0,
-                                   ORACLE_SIGMA_M, 0.0)
-            ids.update((k, k) for k in range(len(ctx.detections)))
-        return ids
+                rebuilt = ctx.detections.add(float(plants.x_m[p]), float(plants.y_m[p]), int(c),
+                                             1.0, ORACLE_SIGMA_M, 0.0)
+                restored[rebuilt.id] = rebuilt.id
+        ctx.plant_ids = PlantIds.rebuilt(restored, len(ctx.detections.plants), state.max_plant_id)
 
     def _write_maps(self) -> None:
         """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth."""

@@ -129,7 +129,10 @@ class ResumeState:
     # visited cells in journal order: replayed, they give the coordinator the state (and
     # the region) it had when the run was killed
     scout_log: list[tuple[str, list | None, list]] = field(default_factory=list)
-    mapped: list[dict] = field(default_factory=list)  # positives the scout's camera mapped
+    # the scout camera's positives by run id (``flight.plant_ids``): as first mapped, or as
+    # the map's last ``map_refined`` left them (the scout's route flown)
+    mapped: dict[int, dict] = field(default_factory=dict)
+    max_plant_id: int = -1  # the largest plant id any event named (-1: none)
     capture_steps_done: int = 0
     capture_sub_cell: tuple[int, int] | None = None
     captured_sub_cells: set[tuple[int, int]] = field(default_factory=set)
@@ -173,14 +176,13 @@ class ResumeState:
         elif ev == "detection":
             s.detected.update(int(p) for p in e["plants"])
             s.scout_log.append(("detection", e.get("cell"), [int(p) for p in e["plants"]]))
-        elif ev == "mapped":
-            for plant in e["plants"]:
-                east, north = (float(v) for v in plant["enu"])
-                s.mapped.append({**plant, "enu": [east, north],
-                                 "confidence": float(plant["confidence"])})
-                if plant["class"] not in ("healthy", "diseased", "dead"):
-                    raise ValueError(f"unknown class {plant['class']!r}")
-            s.scout_log.append(("mapped", None, [p["enu"] for p in s.mapped[-len(e["plants"]):]]))
+        elif ev in ("mapped", "map_refined"):
+            plants = [s._mapped_plant(plant) for plant in e["plants"]]
+            if ev == "map_refined":  # the whole map's positives, re-solved: they replace it
+                s.mapped.clear()
+            else:
+                s.scout_log.append(("mapped", None, [p["enu"] for p in plants]))
+            s.mapped.update((p["id"], p) for p in plants)
         elif ev == "capture_step":
             s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
             s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
@@ -191,20 +193,36 @@ class ResumeState:
         elif ev == "handover_wait":
             s.handover_waited_s = max(s.handover_waited_s, float(e["elapsed_s"]))
         elif ev == "orbit_done":
-            s.orbited.add(int(e["plant"]))
+            s.orbited.add(s._plant(e["plant"]))
         elif ev == "visit_start":
-            s.open_visits[str(e["vehicle"])] = {**e, "plant": int(e["plant"])}
+            s.open_visits[str(e["vehicle"])] = {**e, "plant": s._plant(e["plant"])}
         elif ev == "visit_done":
-            s.visited.add(int(e["plant"]))
+            s.visited.add(s._plant(e["plant"]))
             s.open_visits.pop(str(e["vehicle"]), None)
         elif ev == "frame":
             s.frames[str(e["frame_id"])] = e
+            if e.get("plant") is not None:
+                s._plant(e["plant"])
         elif ev == "phase_done":
             s.phases_done.add(str(e["phase"]))
         elif ev == "run_end":
             s.finished = True
         elif ev == "resume":
             s.resumes += 1
+
+    def _plant(self, plant_id: Any) -> int:
+        """A plant id an event names, counted in ``max_plant_id``."""
+        plant_id = int(plant_id)
+        self.max_plant_id = max(self.max_plant_id, plant_id)
+        return plant_id
+
+    def _mapped_plant(self, plant: dict) -> dict:
+        """One plant of a ``mapped`` or ``map_refined`` event, checked."""
+        east, north = (float(v) for v in plant["enu"])
+        if plant["class"] not in ("healthy", "diseased", "dead"):
+            raise ValueError(f"unknown class {plant['class']!r}")
+        return {**plant, "id": self._plant(plant["id"]), "enu": [east, north],
+                "confidence": float(plant["confidence"])}
 
 
 TELEMETRY_COLUMNS = (

@@ -12,9 +12,12 @@ scout senses with (``scout.detector``):
 
 - ``model``: the package's ONNX detector on the scout camera's frames (one every
   ``scout.camera.period_s``), each box georeferenced from the pose at exposure into
-  ``ctx.detections``. A camera that cannot open or stops delivering is journalled
-  once (``camera_lost``) and the scout flies its route on; the coordinator then
-  falls back to the prior region as with no detections.
+  ``ctx.detections``, each new positive journalled (``mapped``). A camera that cannot
+  open or stops delivering is journalled once (``camera_lost``) and the scout flies its
+  route on; the coordinator then falls back to the prior region as with no detections.
+  When the camera loop ends the map is re-solved from all its frames
+  (``DetectionMap.refine``) and its positives journalled as they now stand
+  (``map_refined``), which a resumed run rebuilds its map from.
 - ``oracle``: the paper's proximity sensor (8 m moving, 14 m on INSPECT, horizontal
   distance), which only a simulator has (``detect_positives``); the plants it finds
   go into the same ``ctx.detections`` at their true positions.
@@ -32,6 +35,7 @@ from aqr_field.errors import CameraError
 from aqr_field.field.camera import class_of_stage
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
+from aqr_field.perception.detection_map import MappedPlant
 from aqr_field.perception.frames import describe_source
 from aqr_field.perception.scout_perception import FrameMapper
 from aqr_field.policy.routes import Step, plan_route
@@ -325,12 +329,7 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                         journal.write(
                             "mapped",
                             vehicle=agent.name,
-                            plants=[
-                                {"id": p.id, "enu": [round(p.east, 2), round(p.north, 2)],
-                                 "class": p.class_name, "confidence": round(p.confidence, 3),
-                                 "sigma_m": round(p.sigma_m, 3)}
-                                for p in new
-                            ],
+                            plants=[_mapped_record(ctx, p) for p in new],
                             cell=agent.cell,
                             enu=list(agent.position),
                             time_s=frame_time,
@@ -338,5 +337,21 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
             await clock.sleep(cam.period_s)
     finally:
         source.close()
-        # the route is flown (or the camera gone): the map re-solved from all its frames
-        stats["duplicates_folded"] = mapper.finish()
+        # the route is flown (or the camera gone): the map re-solved from all its frames,
+        # journalled whole, so a resume plans from these positions too
+        stats["duplicates_folded"] = folded = mapper.finish()
+        journal.write("map_refined", vehicle=agent.name, folded=folded,
+                      plants=[_mapped_record(ctx, p, exact=True)
+                              for p in ctx.detections.positives()],
+                      time_s=clock.now())
+
+
+def _mapped_record(ctx: RunContext, plant: MappedPlant, exact: bool = False) -> dict:
+    """A mapped positive as the journal holds it: its run id (``flight.plant_ids``), ENU,
+    class, confidence, sigma; rounded, or ``exact`` (a resumed run plans from them)."""
+    def r(value: float, digits: int) -> float:
+        return float(value) if exact else round(value, digits)
+
+    return {"id": ctx.plant_ids.run_id(plant.id), "enu": [r(plant.east, 2), r(plant.north, 2)],
+            "class": plant.class_name, "confidence": r(plant.confidence, 3),
+            "sigma_m": r(plant.sigma_m, 3)}

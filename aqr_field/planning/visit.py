@@ -76,6 +76,9 @@ class VisitPlan:
     visit: Visit
     orbit: OrbitPlan | None = None
     skipped: list[int] = field(default_factory=list)  # orbit waypoints no clear leg reaches
+    # the plant as mapped when planned (east, north, class_id, sigma_m): the same visit
+    # is planned again from it (a resumed run finishing one cut short)
+    planned_from: tuple[float, float, int, float] | None = None
 
 
 def plan_visit(
@@ -137,7 +140,8 @@ def plan_visit(
     cost = s.model.waypoints([st.point for st in stops], s.speed_m_s)
     cost += s.model.frame() * sum(st.frame is not None for st in stops)
     visit = Visit(plant_id, prize, stops[0].point, stops[-1].point, cost)
-    return VisitPlan(plant_id, pose, stops, visit, plan, skipped)
+    return VisitPlan(plant_id, pose, stops, visit, plan, skipped,
+                     (float(east), float(north), int(class_id), float(sigma_m)))
 
 
 def transit_legs(a, b, speed_m_s: float, cruise_m_s: float) -> list[tuple[tuple, float]]:
