@@ -274,3 +274,22 @@ def test_flying_the_planner_the_truth_never_comes_near_a_canopy(tmp_path):
         np.hypot(low[:, None, 0] - can.stems[:, 0], low[:, None, 1] - can.stems[:, 1]) - can.radius,
     ).min(axis=1)
     assert clear.min() >= 0.3  # the small mission's min_clearance_m
+
+
+def test_a_tour_that_ends_with_no_clear_capture_pose_says_so_not_battery(tmp_path):
+    # the one positive stands 5 m tall: no capture pose under the 4 m cruise clears it, so
+    # there is nothing to plan, with the battery nearly full
+    def tall_positive(fleet, mission):
+        e, n = (float(v) for v in mission.grid_map().cell_center_enu(2, 2))
+        plants = fleet.world.plants
+        k = int(np.argmin(np.hypot(np.asarray(plants.x_m) - e, np.asarray(plants.y_m) - n)))
+        plants.stage[:] = 2
+        plants.stage[k], plants.height_m[k] = 5, 5.0
+
+    path = write_small_mission(tmp_path, policy="planner", scout_steps=25)
+    summary, fleet, _ = fly(path, tmp_path / "run", setup=tall_positive)
+    events = read_journal(tmp_path / "run" / "journal.jsonl")
+    (end,) = [e for e in events if e["ev"] == "tour_end"]
+    assert end["reason"] == "no clear capture pose" and end["battery_left"] > 0.5
+    assert not [e for e in events if e["ev"] == "visit_start"]
+    assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())

@@ -25,7 +25,7 @@ from exec_support import (
 from aqr_field.cli import main
 from aqr_field.cli.fly import parse_faults
 from aqr_field.dataset.layout import read_index
-from aqr_field.errors import ConfigError
+from aqr_field.errors import CommandTimeout, ConfigError
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import read_journal
 from aqr_field.mission import load_mission
@@ -45,6 +45,18 @@ def mavlink_run(tmp_path_factory):
         # a diseased patch wide enough that the region the coordinator picks around it
         # (wall-clock handover timing varies) has positives under its centre
         diseased.extend(plant_disease_under_region(fleet, mission, radius_m=9.0))
+        # the scout's 10th trajectory setpoint times out once (MAVSDK streams setpoints
+        # unacknowledged, so the MAVLink sim cannot refuse one): retried, and journalled
+        scout, calls = fleet.vehicles["scout"], []
+        send = scout.set_trajectory
+
+        async def once_timing_out(*args):
+            calls.append(args)
+            if len(calls) == 10:
+                raise CommandTimeout("scout: trajectory setpoint: no answer (test)")
+            await send(*args)
+
+        scout.set_trajectory = once_timing_out
 
     folder = tmp_path_factory.mktemp("mavlink-pair")
     summary, fleet, executor, run_dir = fly_mavlink(folder, setup, scout_steps=14, capture_steps=1)
@@ -89,6 +101,16 @@ def test_route_detections_frames_and_labels_as_in_process(mavlink_run):
         assert r["projected"] is True  # no pixels over MAVLink: labels from the plant map
         assert journal_frames[r["frame_id"]]["aqr"] == pytest.approx(r["aqr"], abs=1e-4)
     assert any(r["boxes"] for r in index)
+
+
+def test_a_trajectory_setpoint_that_failed_is_journalled_as_a_trajectory_command(mavlink_run):
+    _, _, _, run_dir, _ = mavlink_run
+    events = read_journal(run_dir / "journal.jsonl")
+    failed = [(e["vehicle"], e["command"], e["kind"]) for e in events
+              if e["ev"] == "command_failed"]
+    assert failed == [("scout", "trajectory", "timeout")]
+    (ok,) = [e for e in events if e["ev"] == "command_ok"]
+    assert (ok["vehicle"], ok["command"], ok["attempt"]) == ("scout", "trajectory", 2)
 
 
 def test_orbit_flown_around_a_diseased_plant(mavlink_run):

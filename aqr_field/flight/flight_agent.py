@@ -601,9 +601,11 @@ class FlightAgent:
                     v = self.velocity
                     speed = math.hypot(v.east_m_s, v.north_m_s) if v else math.inf
                     c = follower.command(*self.position, dt, speed, self.last_gps_enu)
+                    kind = "trajectory"
                     send = functools.partial(self.vehicle.set_trajectory, *_trajectory_args(c))
                 else:
                     c = follower.command(*self.position, self.alt_rel_m)
+                    kind = "velocity"
                     send = functools.partial(
                         self.vehicle.set_velocity, c.east_m_s, c.north_m_s, c.up_m_s
                     )
@@ -612,7 +614,7 @@ class FlightAgent:
                     yielded += 1
                 if c.done:
                     return
-                await self.command("velocity", send)
+                await self.command(kind, send)  # the setpoint's kind names it in the journal
         finally:
             if self.failsafe is None:
                 await self.command("hold", self.vehicle.stop_velocity)
