@@ -422,3 +422,44 @@ def test_a_rotated_field_is_flown_in_its_own_grid(tmp_path):
     for e in steps:  # and that cell is where the drone was, in the rotated grid
         cols, rows = grid.field_cell_of_enu(*e["enu"])
         assert abs(int(cols) - e["cell"][0]) <= 1 and abs(int(rows) - e["cell"][1]) <= 1
+
+
+def test_an_offboard_path_held_for_a_lost_link_is_bounded_as_fly_to_is(tmp_path):
+    """follow_path (the scout's offboard path) holds through an outage on the same bound as
+    fly_to, journalled the same way. The in-process sim takes no offboard setpoints, and a
+    MAVLink sim's clock stops with its link: here its setpoint calls are no-ops (the drone
+    holds where it is) and the outage is the sim's own."""
+    mission = load_mission(write_small_mission(tmp_path))
+    grid = mission.grid_map()
+    fleet = build_fleet(mission, "sim", images=False)
+    vehicle = fleet.vehicles["scout"]
+
+    async def hold(*args, **kwargs):
+        return None
+
+    vehicle.has_trajectory_control = True
+    vehicle.start_trajectory = vehicle.set_trajectory = vehicle.stop_velocity = hold
+    vehicle.set_velocity = hold
+    journal = Journal(tmp_path / "journal.jsonl")
+    agent = FlightAgent(vehicle, "scout", mission, grid, mission.geofence_area(), journal)
+    alt = mission.altitudes.scout_m
+    end = [float(v) for v in grid.cell_center_enu(4, 4)]
+
+    async def scenario():
+        try:
+            await agent.start()
+            await agent.takeoff(alt)
+            vehicle.faults.link_loss.append((agent.clock.now() + 1.0, 10_000.0))
+            path = agent.follow_path([agent.position, tuple(end)], alt, 5.0, trajectory=True)
+            with pytest.raises(FlightStuck, match="link lost for .* on the scout's path"):
+                async for _ in path:
+                    pass
+        finally:
+            await agent.stop()
+            await fleet.close()
+
+    asyncio.run(scenario())
+    journal.close()
+    (stuck,) = [e for e in read_journal(tmp_path / "journal.jsonl") if e["ev"] == "wait_stuck"]
+    assert (stuck["wait"], stuck["target"]) == ("link-loss hold", [*end, alt])
+    assert mission.safety.link_loss_timeout_s < stuck["held_s"] <= agent.link_hold_limit_s() + 0.2

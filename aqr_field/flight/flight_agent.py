@@ -50,6 +50,7 @@ __all__ = ["CommandFailed", "FlightAgent", "FlightStuck"]
 MONITOR_PERIOD_S = 0.5
 FAILSAFE_PHASES = {"rtl": "return", "autopilot": "return (autopilot)"}
 TELEMETRY_ROW_PERIOD_S = 1.0
+WAIT_TICK_S = 0.1  # how often a wait for the vehicle (fly_to, follow_path) looks
 SETTLE_SPEED_M_S = 0.3  # above the autopilot velocity's own error (about 0.1 m/s per axis)
 SETTLE_FOR_S = 1.0
 ALT_TOLERANCE_M = 1.0
@@ -470,29 +471,14 @@ class FlightAgent:
         timeout = max(d / speed, dz / climb) * 2.5 + 20.0
         t0 = self.clock.now()
         outage = 0.0
-        hold_limit = self.link_hold_limit_s()
         self._slow_since = None
         while True:
-            await self.clock.sleep(0.1)
+            await self.clock.sleep(WAIT_TICK_S)
             now = self.clock.now()
             if self._link_lost:
-                # the vehicle holds at its setpoint; the link watch decides (its failsafe
-                # cancels this wait after the mission's link-loss timeout), but never
-                # for longer than the hold limit
-                outage += 0.1
-                if outage > hold_limit:
-                    self.journal.write(
-                        "wait_stuck",
-                        vehicle=self.name,
-                        wait="link-loss hold",
-                        target=[e, n, alt_rel_m],
-                        held_s=round(outage, 1),
-                        time_s=now,
-                    )
-                    raise FlightStuck(
-                        f"{self.name}: link lost for {outage:.0f} s on the way to "
-                        f"({e:.1f}, {n:.1f}) m and no failsafe ended the hold; aborting"
-                    )
+                outage = self._held_for_link(
+                    outage, [e, n, alt_rel_m], f"on the way to ({e:.1f}, {n:.1f}) m"
+                )
                 continue
             pe, pn = self.position
             passed = (
@@ -543,7 +529,6 @@ class FlightAgent:
                     f"{self.name}: refusing a path outside the geofence "
                     f"({e:.1f}, {n:.1f}, {alt_rel_m:.1f} m)"
                 )
-        hold_limit = self.link_hold_limit_s()
         follower: PathFollower | PathTrajectory
         if trajectory:
             follower = PathTrajectory(points, speed_m_s, alt_rel_m)
@@ -568,17 +553,14 @@ class FlightAgent:
         last = t0
         try:
             while True:
-                await self.clock.sleep(0.1)
+                await self.clock.sleep(WAIT_TICK_S)
                 now = self.clock.now()
                 # the reference time waits out a link outage, a hold and a late loop
                 dt, last = now - last, now
                 if self._link_lost:
-                    outage += 0.1
-                    if outage > hold_limit:
-                        raise FlightStuck(
-                            f"{self.name}: link lost for {outage:.0f} s on the scout's path "
-                            "and no failsafe ended it; aborting"
-                        )
+                    outage = self._held_for_link(
+                        outage, [*points[-1], alt_rel_m], "on the scout's path"
+                    )
                     continue
                 mode = self.state.flight_mode if self.state is not None else ""
                 entered = entered or mode == "OFFBOARD"
@@ -694,6 +676,19 @@ class FlightAgent:
                 return True
             await self.clock.sleep(0.5)
         return False
+
+    def _held_for_link(self, held_s: float, target: list[float], where: str) -> float:
+        """One tick more of a wait (``fly_to``, ``follow_path``) held for a lost link: the
+        vehicle holds, and the link watch decides (its failsafe cancels the wait after the
+        mission's link-loss timeout); past ``link_hold_limit_s`` nothing did, and the wait
+        is journalled ``wait_stuck`` and ends in ``FlightStuck``. Returns the time held."""
+        held_s += WAIT_TICK_S
+        if held_s > self.link_hold_limit_s():
+            self.journal.write("wait_stuck", vehicle=self.name, wait="link-loss hold",
+                               target=target, held_s=round(held_s, 1), time_s=self.clock.now())
+            raise FlightStuck(f"{self.name}: link lost for {held_s:.0f} s {where} and no "
+                              "failsafe ended the hold; aborting")
+        return held_s
 
     def link_hold_limit_s(self) -> float:
         """Longest a wait may hold for a lost link: the mission's link-loss timeout, the
