@@ -20,7 +20,8 @@ from test_detector import constant_model, ultralytics_output
 
 from aqr_field.dataset.writer import DatasetWriter
 from aqr_field.flight.executor import MissionExecutor
-from aqr_field.flight.journal import Journal, read_journal
+from aqr_field.flight.journal import Journal, ResumeState, read_journal
+from aqr_field.flight.plant_ids import PlantIds
 from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.base import CameraPoseStamp
@@ -241,3 +242,35 @@ def test_a_resume_after_the_scout_plans_from_the_map_its_refine_settled_on(camer
     assert max(math.dist(settled[i], first[i]) for i in settled) > 0.05  # refine moved them
     rebuilt = sorted((round(p.east, 3), round(p.north, 3)) for p in ex.ctx.detections.positives())
     assert rebuilt == sorted((round(e, 3), round(n, 3)) for e, n in settled.values())
+
+
+def _mapped(ev, *plants):
+    return {"ev": ev, "plants": [{"id": i, "enu": [e, n], "class": "diseased",
+                                  "confidence": 0.9, "sigma_m": 0.2} for i, e, n in plants]}
+
+
+def test_a_journal_gives_the_map_as_first_mapped_until_the_scouts_refine_replaces_it():
+    during = ResumeState.from_events([_mapped("mapped", (3, 1.0, 2.0)),
+                                      _mapped("mapped", (7, 5.0, 5.0))])
+    assert {i: p["enu"] for i, p in during.mapped.items()} == {3: [1.0, 2.0], 7: [5.0, 5.0]}
+    after = ResumeState.from_events([
+        _mapped("mapped", (3, 1.0, 2.0)), _mapped("mapped", (7, 5.0, 5.0)),
+        _mapped("map_refined", (3, 1.1, 2.1)),  # 7 folded into 3, or no longer positive
+        _mapped("mapped", (9, 8.0, 1.0)),  # a resumed scout's camera maps on
+        {"ev": "visit_done", "vehicle": "capture", "plant": 12},
+    ])
+    assert {i: p["enu"] for i, p in after.mapped.items()} == {3: [1.1, 2.1], 9: [8.0, 1.0]}
+    assert after.max_plant_id == 12
+    # the coordinator replays the positives as they were mapped, refine or not
+    assert [p for kind, _, p in after.scout_log] == [[[1.0, 2.0]], [[5.0, 5.0]], [[8.0, 1.0]]]
+
+
+def test_plants_mapped_after_a_resume_get_ids_no_earlier_plant_had():
+    # a camera's map rebuilt from run ids 3 and 9 (map ids 0 and 1), after ids up to 12
+    ids = PlantIds.rebuilt({0: 3, 1: 9}, map_size=2, used=12)
+    assert [ids.run_id(k) for k in range(4)] == [3, 9, 15, 16]
+    assert [ids.map_id(r) for r in (3, 9, 12, 15, 16)] == [0, 1, None, 2, 3]
+    # the oracle's map is rebuilt as it was: its ids, and new plants, go on as before
+    same = PlantIds.rebuilt({0: 0, 1: 1}, map_size=2, used=1)
+    assert [same.run_id(k) for k in range(4)] == [0, 1, 2, 3]
+    assert [same.map_id(r) for r in range(4)] == [0, 1, 2, 3]
