@@ -20,6 +20,11 @@ anyway, to show the in-flight escalation.
     python benchmarks/bench_faults.py            # the demo mission, shortened (--steps)
     python benchmarks/bench_faults.py --full     # the demo mission as it is
     python benchmarks/bench_faults.py --policy dqn   # the paper's capture DQN
+    python benchmarks/bench_faults.py --detector model   # the scout's camera and detector
+
+With ``--detector model`` the scout maps with the package's detector on rendered frames
+(the demo's own setting) instead of the simulator's oracle sensor; each such flight
+renders and detects its scout frames, so only the baseline and the kills are flown.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from aqr_field.flight import executor as executor_mod
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import TELEMETRY, Journal, last_battery, read_journal
 from aqr_field.mission import load_mission
+from aqr_field.perception.frames import scout_frame_source
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.factory import build_fleet
 
@@ -101,9 +107,13 @@ def fly(mission_path: Path, run_dir: Path, *, faults=(), resume=False, wind=None
     fleet = build_fleet(mission, "sim", images=False, battery_frac=charge)
     apply_faults(fleet, parse_faults(list(faults), mission), mission)
     run_dir.mkdir(parents=True, exist_ok=True)
+    frames = None
+    if mission.scout.detector == "model":  # the scout camera's frames, rendered
+        frames = scout_frame_source(mission, world=fleet.world,
+                                    drone_name=mission.vehicle_for("scout").name)
     ex = MissionExecutor(
         mission, package, fleet.vehicles, run_dir, plants=fleet.plants, camera=fleet.camera,
-        resume=resume,
+        resume=resume, scout_frames=frames,
     )
 
     async def main():
@@ -152,21 +162,26 @@ def main() -> None:
     ap.add_argument("--steps", default="60,20", help="scout,capture steps when not --full")
     ap.add_argument("--policy", default=None, choices=("planner", "dqn"),
                     help="capture.policy (default: the demo mission's)")
+    ap.add_argument("--detector", default="oracle", choices=("oracle", "model"),
+                    help="scout.detector: the sim's oracle sensor (default), or the package's "
+                         "detector on rendered frames (baseline and kills only)")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench-faults-"))
     doc = yaml.safe_load((MISSIONS / "demo.yaml").read_text())
     if not args.full:
         doc["scout"]["steps"], doc["capture"]["steps"] = (int(v) for v in args.steps.split(","))
-    # no pixels here: the scout maps with the simulator's oracle sensor, so the capture
-    # drone has positives to fly to (a camera scout without images maps nothing)
-    doc["scout"]["detector"] = "oracle"
+    # no capture pixels here; the scout maps with the simulator's oracle sensor unless
+    # --detector model (its camera frames are rendered whatever the capture images)
+    doc["scout"]["detector"] = args.detector
+    camera = args.detector == "model"
     if args.policy:
         doc["capture"]["policy"] = args.policy
     doc["policy"], doc["output"] = str(MISSIONS / doc["policy"]), str(work / "runs")
     mission_path = work / "demo.yaml"
     mission_path.write_text(yaml.safe_dump(doc))
     table = Table(title="fault matrix (in-process sim, " + ("demo" if args.full else
-                  f"demo with {args.steps} scout,capture steps") + ")")
+                  f"demo with {args.steps} scout,capture steps") +
+                  f", scout.detector {args.detector})")
     for col in ("scenario", "end of each drone", "failsafes", "frames", "run_end",
                 "resumed = uninterrupted", "wall s"):
         table.add_column(col)
@@ -180,29 +195,30 @@ def main() -> None:
         return summary
 
     baseline = run("baseline (wind 3)")
-    for w in (0, 10, 15, 20, 25):
+    for w in () if camera else (0, 10, 15, 20, 25):
         run(f"wind {w} m/s", wind=float(w))
-    for sigma in (1, 5, 20):
+    for sigma in () if camera else (1, 5, 20):
         doc_g = {**doc, "sim": {**doc["sim"], "gps": {**doc["sim"]["gps"], "sigma_m": sigma}}}
         p = work / f"gps{sigma}.yaml"
         p.write_text(yaml.safe_dump(doc_g))
         run(f"GPS sigma {sigma} m", path=p)
-    for f in README_FAULTS:
+    for f in () if camera else README_FAULTS:
         run(f"fault {f}", faults=[f])
-    run("all README faults", faults=README_FAULTS)
-    real_writer = executor_mod.DatasetWriter
-    executor_mod.DatasetWriter = FullDiskWriter
-    try:
-        run("disk full after 5 frames")
-    finally:
-        executor_mod.DatasetWriter = real_writer
-    executor_mod.Journal = raising_journal(
-        "scout_step", 10, RuntimeError("stand-in defect at scout step 10"), once=True
-    )
-    try:
-        run("error in flight at scout step 10")
-    finally:
-        executor_mod.Journal = Journal
+    if not camera:
+        run("all README faults", faults=README_FAULTS)
+        real_writer = executor_mod.DatasetWriter
+        executor_mod.DatasetWriter = FullDiskWriter
+        try:
+            run("disk full after 5 frames")
+        finally:
+            executor_mod.DatasetWriter = real_writer
+        executor_mod.Journal = raising_journal(
+            "scout_step", 10, RuntimeError("stand-in defect at scout step 10"), once=True
+        )
+        try:
+            run("error in flight at scout step 10")
+        finally:
+            executor_mod.Journal = Journal
 
     base_dir = work / "baseline_(wind_3)"
     base_events = read_journal(base_dir / "journal.jsonl")
