@@ -11,9 +11,10 @@ it is recorded) at scout steps 8-22 and in the capture planner's tour (after its
 how each drone ended (landed inside the fence, landed in place after an escalation,
 or NOT LANDED), the failsafes, frames (dropped), whether ``run_end`` was written, and
 for the kills whether the resumed run's frames and orbits equal the uninterrupted run's
-(if not: how many frames were taken before the kill, and how many of those were taken
-again after the resume). A resumed run's simulated drones keep the charge they had at
-the kill.
+(if not: how many frames were taken before the kill, how many of those were taken
+again after the resume, and how many frames of the visits flown after it were not taken
+because the killed run had used their ids). A resumed run's simulated drones keep the
+charge they had at the kill.
 Winds of 20 and 25 m/s are refused by ``check`` / ``rehearse``; here they are flown
 anyway, to show the in-flight escalation.
 
@@ -251,11 +252,18 @@ def main() -> None:
 
         ids, poses = {e["frame_id"] for e in before}, {pose(e) for e in before} - {()}
         again = sum(e["frame_id"] in ids or pose(e) in poses for e in after)
+        # not taken: a planner visit flown after the resume (not the one it finished) short
+        # of its frames, their ids counted as taken (the killed run had used them)
+        resumed = {e["plant"] for e in events[cut:] if e["ev"] == "visit_resumed"}
+        missing = sum(
+            e["orbit_waypoints"] + 1 - sum(f.get("plant") == e["plant"] for f in after)
+            for e in events[cut:] if e["ev"] == "visit_start" and e["plant"] not in resumed
+        )
         same = (
             "not killed" if not killed
             else "yes" if frames == frames0 and summary["orbits"] == baseline["orbits"]
             else f"NO ({len(frames)} vs {len(frames0)} frames; {len(before)} before the kill, "
-            f"{again} of them flown again)"
+            f"{again} of them flown again; {missing} not taken under a used id)"
         )
         _row(table, name, summary, events, time.monotonic() - t, same)
     Console(width=200).print(table)
