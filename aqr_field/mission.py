@@ -189,13 +189,17 @@ class ScoutSpec(_Section):
     """``flight``: how the route is flown. ``trajectory`` (default): as position +
     velocity + acceleration setpoints along the route timed in advance (PX4 OFFBOARD),
     so the autopilot tracks a planned motion; ``velocity``: as velocity setpoints from a
-    pure-pursuit guidance (PX4 OFFBOARD); a backend without offboard control (the
+    pure-pursuit guidance (PX4 OFFBOARD); ``mission``: the whole route uploaded before
+    it is flown as the autopilot's own mission (PX4 AUTO.MISSION: fly-through waypoints
+    at the cell centres with the cruise speed, an INSPECT a waypoint holding the hover),
+    which PX4 flies on its own cornering limits; an upload the autopilot refuses falls
+    back to ``trajectory``. A backend without offboard control or missions (the
     in-process sim) flies ``reposition``: each cell a reposition aimed beyond it, which
     PX4 decelerates into."""
 
     route: Literal["value-coverage", "greedy", "lawnmower"] = "value-coverage"
     steps: Annotated[int, Field(ge=1, le=10_000)] = 200
-    flight: Literal["trajectory", "velocity", "reposition"] = "trajectory"
+    flight: Literal["trajectory", "velocity", "mission", "reposition"] = "trajectory"
     # model: the package's ONNX detector on the camera's frames (flights); oracle: the
     # paper's proximity sensor, which only a simulator has (training and comparison)
     detector: Literal["model", "oracle"] = "model"

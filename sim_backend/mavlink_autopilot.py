@@ -158,8 +158,17 @@ LEAVES_MISSION = (
 )
 RELATIVE_FRAMES = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 GLOBAL_FRAMES = (*RELATIVE_FRAMES, M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
-MISSION_ACCEPT_RADIUS_M = 1.0  # a waypoint without its own acceptance radius
+# a waypoint without its own acceptance radius: PX4 SITL's multicopter turned its
+# fly-through waypoints about 2 m out (1.7 m/s through a right angle, 1.0-1.4 m inside)
+MISSION_ACCEPT_RADIUS_M = 2.0
+MISSION_ALT_RADIUS_M = 0.8  # NAV_MC_ALT_RAD
 RETURNING_ITEMS = (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_NAV_LAND)
+
+
+def _accept_radius(item) -> float:
+    """A NAV_WAYPOINT's acceptance radius (param 2), PX4's default where it has none."""
+    given = item.param2
+    return given if math.isfinite(given) and given > 0 else MISSION_ACCEPT_RADIUS_M
 
 
 def _mission_item_problem(item) -> int | None:
@@ -188,6 +197,7 @@ class MissionStore:
     current: int = 0
     active: bool = False  # flying the mission (PX4 AUTO.MISSION)
     started: int = -1  # the item whose action has been commanded
+    arrived_s: float | None = None  # sim time the current waypoint's radius was reached
     next_current_wall: float = 0.0
 
 
@@ -1115,7 +1125,9 @@ class AutopilotEndpoint:
                 raise CommandDenied("waypoint on the ground: takeoff first")
             e, n, up = self._item_target(item)
             yaw = math.degrees(item.param4) % 360 if math.isfinite(item.param4) else None
-            v.goto(e, n, up, yaw, speed_m_s=self.params["MPC_XY_CRUISE"])
+            self.mission.arrived_s = None
+            v.goto(e, n, up, yaw, speed_m_s=self.params["MPC_XY_CRUISE"],
+                   pass_speed_m_s=self._pass_speed(item, (e, n)))
         elif cmd == M.MAV_CMD_DO_CHANGE_SPEED:
             if math.isfinite(item.param2) and item.param2 > 0:
                 self.params.set("MPC_XY_CRUISE", min(item.param2, self.params["MPC_XY_VEL_MAX"]))
@@ -1125,17 +1137,48 @@ class AutopilotEndpoint:
         elif cmd == M.MAV_CMD_NAV_LAND:
             v.land()
 
+    def _pass_speed(self, item, target_en: tuple[float, float]) -> float | None:
+        """The speed PX4 flies a fly-through waypoint (hold time 0) at, turning onto the
+        next waypoint's leg; None where it stops (a hold, the last waypoint, a next
+        waypoint inside the acceptance radius or straight back)."""
+        if math.isfinite(item.param1) and item.param1 > 0:
+            return None
+        store = self.mission
+        later = store.items[0][store.current + 1:]
+        nxt = next((it for it in later if it.command == M.MAV_CMD_NAV_WAYPOINT), None)
+        if nxt is None:
+            return None
+        radius = _accept_radius(item)
+        ne, nn, _ = self._item_target(nxt)
+        te, tn = target_en
+        pe, pn = self.vehicle.pos[0], self.vehicle.pos[1]
+        back = (pe - te, pn - tn)
+        ahead = (ne - te, nn - tn)
+        if math.hypot(*ahead) <= radius or math.hypot(*back) < 1e-6:
+            return None
+        # alpha: the angle between the legs at the waypoint (pi when straight on)
+        cos_a = (back[0] * ahead[0] + back[1] * ahead[1]) / (math.hypot(*back) * math.hypot(*ahead))
+        alpha = math.acos(max(-1.0, min(1.0, cos_a)))
+        p = self.params
+        turn = math.sqrt(p["MPC_XY_TRAJ_P"] * p["MPC_ACC_HOR"] * radius
+                         * math.tan(min(alpha, math.pi - 1e-6) / 2.0))
+        return min(turn, p["MPC_XY_CRUISE"])
+
     def _mission_item_done(self, item) -> bool:
         v, cmd = self.vehicle, item.command
         if cmd == M.MAV_CMD_NAV_TAKEOFF:
             return v.in_air and v.mode == "HOLD" and abs(v.pos[2] - v.target[2]) < 0.3
         if cmd == M.MAV_CMD_NAV_WAYPOINT:
-            radius = item.param2 if math.isfinite(item.param2) and item.param2 > 0 else 0.0
             e, n, up = v.target
-            return (
-                math.hypot(v.pos[0] - e, v.pos[1] - n) < max(radius, MISSION_ACCEPT_RADIUS_M)
-                and abs(v.pos[2] - up) < 0.5
-            )
+            within = (math.hypot(v.pos[0] - e, v.pos[1] - n) < _accept_radius(item)
+                      and abs(v.pos[2] - up) < MISSION_ALT_RADIUS_M)
+            hold = item.param1 if math.isfinite(item.param1) else 0.0
+            if hold <= 0.0 or not within:
+                return within
+            # a hold: counted from reaching the radius, as PX4's time inside
+            now, store = self.world.clock.now(), self.mission
+            store.arrived_s = now if store.arrived_s is None else store.arrived_s
+            return now - store.arrived_s >= hold
         if cmd in RETURNING_ITEMS:
             return not v.armed
         return True  # DO_ items act at once; unknown items are skipped

@@ -34,6 +34,11 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("MIS_TAKEOFF_ALT", REAL32, 2.5, "takeoff altitude above home, m", 0.0, 80.0),
     ParamSpec("MPC_XY_CRUISE", REAL32, 5.0, "reposition (goto) speed, m/s", 0.0, 25.0),
     ParamSpec("MPC_XY_VEL_MAX", REAL32, 12.0, "maximum horizontal speed, m/s", 0.0, 25.0),
+    # how a mission's fly-through waypoint is turned (PX4's defaults): at most
+    # sqrt(MPC_XY_TRAJ_P * MPC_ACC_HOR * r * tan(alpha / 2)) through it, r its acceptance
+    # radius (NAV_ACC_RAD's 2 m multicopter share where it has none), alpha between the legs
+    ParamSpec("MPC_ACC_HOR", REAL32, 3.0, "auto modes' horizontal acceleration, m/s^2", 2.0, 15.0),
+    ParamSpec("MPC_XY_TRAJ_P", REAL32, 0.5, "share of MPC_ACC_HOR used in turns", 0.1, 1.0),
     ParamSpec("MPC_Z_VEL_MAX_UP", REAL32, 2.0, "maximum climb rate, m/s", 0.5, 10.0),
     ParamSpec("MPC_Z_VEL_MAX_DN", REAL32, 1.5, "maximum descent rate, m/s", 0.5, 4.0),
     ParamSpec("MPC_LAND_SPEED", REAL32, 0.7, "landing descent rate, m/s", 0.6, 4.0),

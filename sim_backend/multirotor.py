@@ -119,6 +119,7 @@ class Multirotor:
         self.target = list(self.home)
         self.target_yaw_deg: float | None = None
         self.speed_limit_m_s = self.limits.max_speed_m_s
+        self.pass_speed_m_s: float | None = None  # flying through the target at this speed
         self.distance_m = 0.0
         self.last_gps: GpsSample | None = None
         self._integral = [0.0, 0.0]
@@ -153,6 +154,7 @@ class Multirotor:
         if not self.on_ground:
             raise CommandDenied("takeoff: already in the air")
         self.mode = "TAKEOFF"
+        self.pass_speed_m_s = None
         self.target = [self.pos[0], self.pos[1], self.home[2] + alt_rel_m]
         self.speed_limit_m_s = self.limits.max_speed_m_s
 
@@ -163,11 +165,15 @@ class Multirotor:
         up: float,
         yaw_deg: float | None = None,
         speed_m_s: float | None = None,
+        pass_speed_m_s: float | None = None,
     ) -> None:
-        """Reposition to an ENU point (metres; ``up`` relative to the ENU origin)."""
+        """Reposition to an ENU point (metres; ``up`` relative to the ENU origin); with
+        ``pass_speed_m_s``, fly through it instead, braking only down to that speed (a
+        mission's fly-through waypoint: the autopilot turns onto the next leg near it)."""
         if not self.armed or self.on_ground:
             raise CommandDenied("goto: not flying")
         self.mode = "HOLD"
+        self.pass_speed_m_s = pass_speed_m_s
         self.target = [float(east), float(north), float(up)]
         self.target_yaw_deg = None if yaw_deg is None or math.isnan(yaw_deg) else float(yaw_deg)
         limit = self.limits.max_speed_m_s if speed_m_s is None else speed_m_s
@@ -178,6 +184,7 @@ class Multirotor:
         if not self.armed or self.on_ground:
             raise CommandDenied("offboard: not flying")
         self.mode = "OFFBOARD"
+        self.pass_speed_m_s = None
         self.offboard_sp = sp
         yaw = sp.yaw_deg
         self.target_yaw_deg = None if yaw is None or math.isnan(yaw) else float(yaw)
@@ -189,6 +196,7 @@ class Multirotor:
         if not self.armed or self.on_ground:
             raise CommandDenied("hold: not flying")
         self.mode = "HOLD"
+        self.pass_speed_m_s = None
         # stop where braking ends, as PX4's loiter does
         self.target = list(self.pos)
 
@@ -196,12 +204,14 @@ class Multirotor:
         if not self.armed or self.on_ground:
             raise CommandDenied("land: not flying")
         self.mode = "LAND"
+        self.pass_speed_m_s = None
         self.target = [self.pos[0], self.pos[1], self.home[2]]
 
     def return_to_launch(self) -> None:
         if not self.armed or self.on_ground:
             raise CommandDenied("rtl: not flying")
         self.mode = "RTL"
+        self.pass_speed_m_s = None
         self._rtl_phase = "climb"
         rtl_alt = max(self.pos[2], self.home[2] + self.limits.rtl_alt_m)
         self.target = [self.pos[0], self.pos[1], rtl_alt]
@@ -290,6 +300,12 @@ class Multirotor:
             dist = math.hypot(dx, dy)
             vmax = min(self.speed_limit_m_s, math.sqrt(2.0 * 0.5 * lim.accel_m_s2 * dist) + 0.05)
             wx, wy = _sat(lim.k_p * dx, lim.k_p * dy, vmax)
+            through = self.pass_speed_m_s
+            if through is not None and self.mode == "HOLD" and dist > 1e-6:
+                # through the target: towards it at the speed that brakes to ``through`` there
+                v = min(self.speed_limit_m_s,
+                        math.sqrt(through**2 + 2.0 * 0.5 * lim.accel_m_s2 * dist))
+                wx, wy = dx / dist * v, dy / dist * v
             sp = self.offboard_sp if self.mode == "OFFBOARD" else None
             ff = (0.0, 0.0)
             if sp is not None and sp.position_enu is not None:  # a trajectory: unsmoothed

@@ -13,6 +13,7 @@ import asyncio
 import collections
 import contextlib
 import functools
+import itertools
 import math
 import statistics
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -43,9 +44,10 @@ from aqr_field.vehicles.base import (
     Vehicle,
     VehicleState,
     Velocity,
+    Waypoint,
 )
 
-__all__ = ["CommandFailed", "FlightAgent", "FlightStuck"]
+__all__ = ["CommandFailed", "FlightAgent", "FlightStuck", "MissionRefused"]
 
 MONITOR_PERIOD_S = 0.5
 FAILSAFE_PHASES = {"rtl": "return", "autopilot": "return (autopilot)"}
@@ -69,6 +71,9 @@ AUTOPILOT_FAILSAFE_MODES = ("RTL", "LAND")
 # velocity control left for a hold: watched this long for the autopilot's failsafe action
 # (PX4 holds COM_FAIL_ACT_T, 5 s by default, before it) before the scout goes on
 FAILSAFE_HOLD_WATCH_S = 8.0
+# a mission waypoint that holds is held from this close to its point (its acceptance
+# radius): the hold is a hover over the point, not the braking into it
+HOLD_ACCEPT_M = 1.0
 
 
 class CommandFailed(VehicleError):
@@ -77,6 +82,11 @@ class CommandFailed(VehicleError):
 
 class FlightStuck(VehicleError):
     """A wait passed its bound with nothing else ending it; the vehicle returns and lands."""
+
+
+class MissionRefused(VehicleError):
+    """The autopilot took no mission (upload or start refused or unanswered): nothing
+    was flown, so the caller flies the route another way."""
 
 
 class FlightAgent:
@@ -620,6 +630,98 @@ class FlightAgent:
                 # only, so that no stale velocity is streamed if OFFBOARD came back
                 with contextlib.suppress(Exception):
                     await asyncio.wait_for(self.vehicle.set_velocity(0.0, 0.0, 0.0), 2.0)
+
+    async def fly_mission(
+        self,
+        points: list[tuple[float, float]],
+        holds_s: list[float],
+        alt_rel_m: float,
+        speed_m_s: float,
+        acceptance_m: float,
+    ) -> AsyncIterator[int]:
+        """Fly ``points`` (ENU; the first is where the vehicle is) as the autopilot's own
+        mission (PX4 AUTO.MISSION): a waypoint per point after the first, fly-through
+        where its ``holds_s`` is 0 (turning within ``acceptance_m``), else stopping to hold
+        that long (held from ``HOLD_ACCEPT_M`` of it); yields each vertex
+        index as the autopilot reports its waypoint done. ``MissionRefused`` (before
+        anything flew) when the upload or the start is refused or unanswered, tried once:
+        a PX4 whose mission storage is dead refuses every retry too. Bounded as
+        ``follow_path``: a mission not done in 2.5 x its cruise time and holds + 20 s
+        ends (``arrival_timeout``), as does a hold that no RTL or LAND of the autopilot's
+        own follows within ``FAILSAFE_HOLD_WATCH_S``; an RTL or LAND the autopilot chose
+        is waited out here (the monitor follows it and cancels the mission task). The
+        vehicle holds at the end, unless a failsafe owns it."""
+        for e, n in points[1:]:
+            if not self.fence.contains_enu(e, n, alt_rel_m):
+                raise VehicleError(
+                    f"{self.name}: refusing a mission outside the geofence "
+                    f"({e:.1f}, {n:.1f}, {alt_rel_m:.1f} m)"
+                )
+        waypoints = []
+        for (e, n), hold in zip(points[1:], holds_s, strict=True):
+            lat, lon, _ = self.grid.enu_to_geodetic(e, n, 0.0)
+            radius = min(acceptance_m, HOLD_ACCEPT_M) if hold > 0 else acceptance_m
+            waypoints.append(Waypoint(float(lat), float(lon), alt_rel_m, speed_m_s, hold, radius))
+        length = sum(math.dist(a, b) for a, b in itertools.pairwise(points))
+        timeout = (length / speed_m_s + sum(holds_s)) * 2.5 + 20.0
+        done = [0]  # waypoints the autopilot reports done
+
+        async def progress() -> None:
+            async for n in self.vehicle.mission_progress():
+                done[0] = max(done[0], min(n, len(waypoints)))
+
+        watch = asyncio.create_task(progress(), name=f"{self.name}-mission-progress")
+        started = False
+        try:
+            try:
+                t_up = self.clock.now()
+                await self.vehicle.upload_mission(waypoints)
+                self.journal.write("mission_uploaded", vehicle=self.name,
+                                   waypoints=len(waypoints), upload_s=round(
+                                       self.clock.now() - t_up, 2), time_s=self.clock.now())
+                await self.vehicle.start_mission()
+            except (CommandRejected, CommandTimeout, VehicleError) as err:
+                raise MissionRefused(str(err)) from None
+            started = True
+            self._speed = speed_m_s  # the mission's speed item set the autopilot's cruise
+            hold_limit = self.link_hold_limit_s()
+            t0, outage, yielded, entered = self.clock.now(), 0.0, 1, False
+            left_at: float | None = None
+            while True:
+                await self.clock.sleep(0.1)
+                now = self.clock.now()
+                if self._link_lost:
+                    # the autopilot flies its mission on without us; the link watch decides
+                    outage += 0.1
+                    if outage > hold_limit:
+                        raise FlightStuck(
+                            f"{self.name}: link lost for {outage:.0f} s in the scout's "
+                            "mission and no failsafe ended it; aborting"
+                        )
+                    continue
+                mode = self.state.flight_mode if self.state is not None else ""
+                entered = entered or mode == "MISSION"
+                if entered:
+                    while yielded <= done[0]:
+                        yield yielded
+                        yielded += 1
+                    if yielded > len(waypoints):
+                        return
+                own_failsafe = entered and mode in AUTOPILOT_FAILSAFE_MODES
+                held = entered and mode != "MISSION" and not own_failsafe
+                left_at = (left_at or now) if held else None
+                left = left_at is not None and now - left_at > FAILSAFE_HOLD_WATCH_S
+                if left or now - t0 - outage > timeout:
+                    self.journal.write("arrival_timeout", vehicle=self.name, mode=mode,
+                                       target=[*points[-1], alt_rel_m], mission=True,
+                                       waypoints_done=done[0], time_s=now)
+                    self._fault("arrival_timeout")
+                    return
+        finally:
+            watch.cancel()
+            await asyncio.gather(watch, return_exceptions=True)
+            if started and self.failsafe is None and self.state is not None and self.state.in_air:
+                await self.command("hold", self.vehicle.hold)
 
     async def takeoff(self, alt_rel_m: float) -> None:
         self.phase = "takeoff"

@@ -5,9 +5,12 @@ The route comes from ``policy.routes.plan_route`` (``value-coverage`` by default
 stopping; INSPECT hovers. How the moves are flown (``scout.flight``): ``trajectory``
 (default) flies each run of cells up to the next stop as a timed path of position +
 velocity + acceleration setpoints, ``velocity`` as velocity setpoints along them
-(``FlightAgent.follow_path``: PX4 OFFBOARD), so the autopilot keeps its speed; a backend
-without offboard control, or ``reposition``, commands each cell as a reposition aimed
-beyond it. Either way each step is journalled as the vehicle passes its cell. What the
+(``FlightAgent.follow_path``: PX4 OFFBOARD), so the autopilot keeps its speed;
+``mission`` uploads the whole route as the autopilot's mission and follows its progress
+(``FlightAgent.fly_mission``: PX4 AUTO.MISSION), what it does not fly (refused, or left
+unfinished) flown on as ``trajectory``; a backend without offboard control, or
+``reposition``, commands each cell as a reposition aimed beyond it. Either way each
+step is journalled as the vehicle passes its cell. What the
 scout senses with (``scout.detector``):
 
 - ``model``: the package's ONNX detector on the scout camera's frames (one every
@@ -31,7 +34,7 @@ import numpy as np
 from aqr_field.errors import CameraError
 from aqr_field.field.camera import class_of_stage
 from aqr_field.flight.context import RunContext
-from aqr_field.flight.flight_agent import FlightAgent
+from aqr_field.flight.flight_agent import FlightAgent, MissionRefused
 from aqr_field.perception.frames import describe_source
 from aqr_field.perception.scout_perception import FrameMapper
 from aqr_field.policy.routes import Step, plan_route
@@ -149,11 +152,15 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
         cam = mission.scout.camera
         await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(cam.pitch_deg))
         sensing_task = asyncio.create_task(_looking(agent, ctx), name=f"{agent.name}-camera")
-    trajectory = mission.scout.flight == "trajectory" and agent.vehicle.has_trajectory_control
+    as_mission = mission.scout.flight == "mission" and agent.vehicle.has_mission
+    # a mission the autopilot refuses, or leaves unfinished, is flown on as a trajectory
+    trajectory = (
+        mission.scout.flight in ("trajectory", "mission") and agent.vehicle.has_trajectory_control
+    )
     velocity = trajectory or (
         mission.scout.flight == "velocity" and agent.vehicle.has_velocity_control
     )
-    if mission.scout.flight != "reposition" and not velocity:
+    if mission.scout.flight != "reposition" and not velocity and not as_mission:
         journal.write("scout_flight", vehicle=agent.name, flight="reposition",
                       detail="this backend takes no offboard setpoints: each cell a reposition")
     speed = mission.speeds.cruise_m_s
@@ -182,9 +189,41 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
         await agent.fly_to(float(e), float(n), alt, tol_m=tol, stop=False, speed_m_s=speed,
                            aim_beyond_m=0.0 if stop else lead)
 
+    def cell_of(k: int) -> tuple[int, int]:
+        return int(route[k].col), int(route[k].row)
+
     try:
         prev = None
         i = ctx.resume.scout_steps_done
+        if as_mission and i < len(route):
+            # the rest of the route as one autopilot mission: a waypoint per cell entered
+            # (fly-through) and per INSPECT (holding the hover where the scout stopped)
+            points, holds, vertex_steps = [agent.position], [], []
+            for k in range(i, len(route)):
+                if k == i or _is_inspect(route[k]) or cell_of(k) != cell_of(k - 1):
+                    e, n = g.cell_center_enu(*cell_of(k))
+                    points.append((float(e), float(n)))
+                    holds.append(INSPECT_HOVER_S if _is_inspect(route[k]) else 0.0)
+                    vertex_steps.append([])
+                vertex_steps[-1].append(k)
+            flight = agent.fly_mission(points, holds, alt, speed, tol)
+            try:
+                async with contextlib.aclosing(flight) as legs:
+                    async for vertex in legs:
+                        for k in vertex_steps[vertex - 1]:
+                            if _is_inspect(route[k]):
+                                sense(INSPECT_RADIUS_M)  # held there INSPECT_HOVER_S
+                            record(k)
+                            i, prev = k + 1, cell_of(k)
+                        if sensing_task is None:
+                            sensing_task = asyncio.create_task(sensing(),
+                                                               name=f"{agent.name}-sensor")
+            except MissionRefused as err:
+                journal.write("scout_flight", vehicle=agent.name, flight="trajectory",
+                              detail=f"the autopilot took no mission: {err}",
+                              time_s=agent.clock.now())
+                agent.notify(f"{agent.name}: the autopilot took no mission ({err}); "
+                             "the scout flies its route as a trajectory")
         while i < len(route):
             step = route[i]
             cell = (int(step.col), int(step.row))

@@ -73,11 +73,12 @@ PX4_TAKEOFF_S = 10.7
 PX4_TRAJECTORY_PASS_S = 0.01  # a cell passed, the route flown as a trajectory (scout.flight)
 PX4_PASS_S = 0.53  # a cell passed, the route flown as velocity setpoints
 PX4_REPOSITION_PASS_S = 0.95  # a cell passed as a reposition aimed beyond it
+PX4_MISSION_PASS_S = 0.95  # a cell passed as a fly-through waypoint of PX4's own mission
 PX4_FRAME_S = 3.84
 PX4_DRAIN = 0.934  # PX4 SITL's reported charge per armed second, in 1 / capacity_s
 PX4_VISIT_S = 78.8  # a planner visit (hop, capture frame, orbit) as PX4 SITL flew them
 _PX4_PASS = {"trajectory": PX4_TRAJECTORY_PASS_S, "velocity": PX4_PASS_S,
-             "reposition": PX4_REPOSITION_PASS_S}
+             "mission": PX4_MISSION_PASS_S, "reposition": PX4_REPOSITION_PASS_S}
 
 
 @dataclass(frozen=True)

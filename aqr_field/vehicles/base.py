@@ -151,6 +151,21 @@ class CapturedFrame:
 
 
 @dataclass(frozen=True)
+class Waypoint:
+    """One item of an autopilot mission (PX4 AUTO.MISSION): a point at ``alt_rel_m`` above
+    home, flown to at ``speed_m_s``. ``hold_s`` 0 is a fly-through waypoint (the autopilot
+    turns onto the next leg once within ``acceptance_m``, without stopping); above 0 it
+    stops there and holds that long."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_rel_m: float
+    speed_m_s: float
+    hold_s: float = 0.0
+    acceptance_m: float = 2.0
+
+
+@dataclass(frozen=True)
 class Home:
     lat_deg: float
     lon_deg: float
@@ -232,6 +247,21 @@ class Vehicle(abc.ABC):
     ) -> None:
         """A new trajectory setpoint, in the frame ``start_trajectory`` fixed."""
         raise VehicleError(f"{self.name}: this backend takes no trajectory setpoints")
+
+    has_mission = False  # whether upload_mission / start_mission reach an autopilot's mission
+
+    async def upload_mission(self, waypoints: list[Waypoint]) -> None:
+        """Replace the autopilot's mission with ``waypoints`` (the mission protocol)."""
+        raise VehicleError(f"{self.name}: this backend flies no autopilot missions")
+
+    async def start_mission(self) -> None:
+        """Fly the uploaded mission from its first waypoint (PX4 AUTO.MISSION)."""
+        raise VehicleError(f"{self.name}: this backend flies no autopilot missions")
+
+    def mission_progress(self) -> AsyncIterator[int]:
+        """The uploaded mission's progress as it is reported: how many of its waypoints
+        are done (reached, and held where they hold); the count of them at the end."""
+        return _no_values()
 
     has_fence_upload = False  # whether upload_fence reaches an autopilot's geofence
 

@@ -25,6 +25,7 @@ from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.camera import CameraAsync
 from mavsdk.asyncio.plugins.geofence import GeofenceAsync
 from mavsdk.asyncio.plugins.gimbal import GimbalAsync
+from mavsdk.asyncio.plugins.mission import MissionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
@@ -32,6 +33,7 @@ from mavsdk.exceptions import MavsdkError
 from mavsdk.plugins import camera, gimbal, telemetry
 from mavsdk.plugins.geofence import FenceType, GeofenceData, Point, Polygon
 from mavsdk.plugins.gimbal import ControlMode, GimbalMode, SendMode
+from mavsdk.plugins.mission import MissionItem, MissionPlan
 from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
 from mavsdk.system import System
 
@@ -49,6 +51,7 @@ from aqr_field.vehicles.base import (
     VehicleState,
     Velocity,
     WallClock,
+    Waypoint,
 )
 from aqr_field.vehicles.camera_download import fetch_capture_image, is_http_url
 from aqr_field.vehicles.connection_lock import ConnectionLock, lock_connection
@@ -62,6 +65,7 @@ CAPTURE_WAIT_S = 5.0
 STATE_PERIOD_S = 1.0
 FIXED_CAMERA_PITCH_DEG = -90.0  # a vehicle without a gimbal: a nadir camera
 STATUS_TEXT_FRESH_S = 2.0
+MISSION_UPLOAD_S_PER_ITEM = 0.1  # the upload's bound beyond COMMAND_TIMEOUT_S, per waypoint
 PARAM_SETTLE_S = 1.0  # wall seconds for PX4's modules to pick up a parameter change
 # MAVSDK results that mean "nobody answered" rather than "the autopilot said no"
 _SILENT_RESULTS = {"TIMEOUT", "NO_SYSTEM", "CONNECTION_ERROR"}
@@ -123,6 +127,7 @@ class MavsdkVehicle(StreamingVehicle):
     has_velocity_control = True
     has_trajectory_control = True
     has_fence_upload = True
+    has_mission = True
 
     def __init__(
         self,
@@ -174,6 +179,7 @@ class MavsdkVehicle(StreamingVehicle):
         self._fixed_camera = False
         self._state_heard: set[str] = set()  # armed, in-air, mode: each reported at least once
         self._lock: ConnectionLock | None = None
+        self._mission_items = 0  # waypoints of the mission last uploaded
 
     # ------------------------------------------------------------- connection
     async def connect(self, timeout_s: float) -> None:
@@ -205,6 +211,7 @@ class MavsdkVehicle(StreamingVehicle):
         self.param = ParamAsync(system)
         self.offboard = OffboardAsync(system)
         self.geofence = GeofenceAsync(system)
+        self.mission = MissionAsync(system)
         t = self.telemetry
         self._spawn("position", t.subscribe_position(), self._on_position)
         self._spawn("velocity", t.subscribe_velocity_ned(), self._on_velocity)
@@ -407,16 +414,19 @@ class MavsdkVehicle(StreamingVehicle):
         recent = [text for t, text in self.status_texts if now - t <= STATUS_TEXT_FRESH_S]
         return f"; autopilot: {recent[-1]!r}" if recent else ""
 
-    async def _command(self, action_name: str, call: Callable[[], Any]) -> Any:
+    async def _command(
+        self, action_name: str, call: Callable[[], Any], timeout_s: float | None = None
+    ) -> Any:
         """Run one MAVSDK call, bounded in time, with MAVSDK's errors turned into ours."""
 
         self._require_connection()
+        bound = self.command_timeout_s if timeout_s is None else timeout_s
         try:
-            return await asyncio.wait_for(call(), self.command_timeout_s)
+            return await asyncio.wait_for(call(), bound)
         except asyncio.TimeoutError:
             raise CommandTimeout(
                 f"{self.name}: {action_name}: no answer within "
-                f"{self.command_timeout_s:g} s on {self.connection_url}"
+                f"{bound:g} s on {self.connection_url}"
             ) from None
         except MavsdkError as err:
             result = getattr(err, "result", None)
@@ -461,6 +471,45 @@ class MavsdkVehicle(StreamingVehicle):
         fence = Polygon([Point(lat, lon) for lat, lon in polygon], FenceType.INCLUSION)
         data = GeofenceData(polygons=[fence], circles=[])
         await self._command("geofence upload", lambda: self.geofence.upload_geofence(data))
+
+    async def upload_mission(self, waypoints: list[Waypoint]) -> None:
+        """The waypoints as MAVSDK mission items (each a NAV_WAYPOINT, its speed a
+        DO_CHANGE_SPEED where it changes); no return after the mission (aqr-fly commands
+        the return itself)."""
+        items = [
+            MissionItem(
+                latitude_deg=w.lat_deg,
+                longitude_deg=w.lon_deg,
+                relative_altitude_m=w.alt_rel_m,
+                speed_m_s=w.speed_m_s,
+                is_fly_through=w.hold_s <= 0.0,
+                loiter_time_s=w.hold_s if w.hold_s > 0.0 else math.nan,
+                acceptance_radius_m=w.acceptance_m,
+            )
+            for w in waypoints
+        ]
+        bound = self.command_timeout_s + MISSION_UPLOAD_S_PER_ITEM * len(items)
+        self._mission_items = 0
+        await self._command(
+            "mission upload", lambda: self.mission.upload_mission(MissionPlan(items)), bound
+        )
+        self._mission_items = len(items)
+
+    async def start_mission(self) -> None:
+        await self._command("mission start", lambda: self.mission.start_mission())
+
+    async def mission_progress(self) -> AsyncIterator[int]:
+        """MAVSDK's mission progress (MISSION_CURRENT, MISSION_ITEM_REACHED): its current
+        item, which counts the items done; reports of another mission (a count other
+        than the upload's) are left out."""
+        self._require_connection()
+        stream = self.mission.subscribe_mission_progress()
+        try:
+            async for p in stream:
+                if self._mission_items and int(p.total) == self._mission_items:
+                    yield int(p.current)
+        finally:
+            await stream.aclose()
 
     def _velocity_setpoint(self, east_m_s: float, north_m_s: float, up_m_s: float):
         # the heading held while flying: the last reported (no yawing along the route)
