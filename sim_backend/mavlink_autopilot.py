@@ -24,9 +24,12 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
 - Missions (MAVLink mission protocol, MISSION_INT): upload (MISSION_COUNT ->
   MISSION_REQUEST_INT per item -> MISSION_ITEM_INT -> MISSION_ACK, items PX4 would
   refuse refused), MISSION_CLEAR_ALL, MISSION_SET_CURRENT, download; DO_SET_MODE
-  AUTO.MISSION (or MISSION_START) flies NAV_TAKEOFF, NAV_WAYPOINT, DO_CHANGE_SPEED,
-  NAV_RETURN_TO_LAUNCH and NAV_LAND items, reporting MISSION_CURRENT and
-  MISSION_ITEM_REACHED; any other flight command or a failsafe leaves the mission.
+  AUTO.MISSION (or MISSION_START) flies NAV_TAKEOFF, NAV_WAYPOINT, NAV_LOITER_TIME,
+  NAV_DELAY, DO_CHANGE_SPEED, NAV_RETURN_TO_LAUNCH and NAV_LAND items, reporting MISSION_CURRENT
+  and MISSION_ITEM_REACHED; any other flight command or a failsafe leaves the mission.
+  A waypoint with hold time 0 is flown through as PX4 does: switched to the next leg at
+  its acceptance radius (param 2, else 2 m), at most sqrt(MPC_XY_TRAJ_P * MPC_ACC_HOR *
+  r * tan(alpha / 2)) through it (alpha between the legs); a hold stops and holds it.
 - Offboard (PX4's OFFBOARD mode): SET_POSITION_TARGET_LOCAL_NED velocity setpoints
   (NED, yaw), or position setpoints (NED from home, as LOCAL_POSITION_NED) with
   velocity and acceleration fed forward; DO_SET_MODE OFFBOARD is accepted only while
@@ -163,11 +166,14 @@ GLOBAL_FRAMES = (*RELATIVE_FRAMES, M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
 MISSION_ACCEPT_RADIUS_M = 2.0
 MISSION_ALT_RADIUS_M = 0.8  # NAV_MC_ALT_RAD
 RETURNING_ITEMS = (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_NAV_LAND)
+# items flown to a point and held there param 1 s (0: a fly-through waypoint); MAVSDK
+# uploads a waypoint's loiter time as a NAV_DELAY after it (held where the vehicle is)
+HOLDING_ITEMS = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_DELAY)
 
 
 def _accept_radius(item) -> float:
     """A NAV_WAYPOINT's acceptance radius (param 2), PX4's default where it has none."""
-    given = item.param2
+    given = item.param2 if item.command == M.MAV_CMD_NAV_WAYPOINT else math.nan
     return given if math.isfinite(given) and given > 0 else MISSION_ACCEPT_RADIUS_M
 
 
@@ -1106,7 +1112,12 @@ class AutopilotEndpoint:
             self._send_mission_current()
 
     def _item_target(self, item) -> tuple[float, float, float]:
-        """An item's position in sim metres (relative or AMSL altitude, as its frame says)."""
+        """An item's position in sim metres (relative or AMSL altitude, as its frame says);
+        a delay, or a loiter at no position, is where the vehicle is."""
+        if item.command == M.MAV_CMD_NAV_DELAY or (
+            item.command == M.MAV_CMD_NAV_LOITER_TIME and item.x == 0 and item.y == 0
+        ):
+            return tuple(self.vehicle.target)
         lat, lon = item.x * 1e-7, item.y * 1e-7
         home_alt = self._home_geodetic()[2]
         alt = home_alt + item.z if item.frame in RELATIVE_FRAMES else item.z
@@ -1120,14 +1131,15 @@ class AutopilotEndpoint:
                 v.takeoff(alt_rel)
             else:
                 v.goto(v.pos[0], v.pos[1], v.home[2] + alt_rel)
-        elif cmd == M.MAV_CMD_NAV_WAYPOINT:
+        elif cmd in HOLDING_ITEMS:
             if v.on_ground:
                 raise CommandDenied("waypoint on the ground: takeoff first")
             e, n, up = self._item_target(item)
             yaw = math.degrees(item.param4) % 360 if math.isfinite(item.param4) else None
             self.mission.arrived_s = None
             v.goto(e, n, up, yaw, speed_m_s=self.params["MPC_XY_CRUISE"],
-                   pass_speed_m_s=self._pass_speed(item, (e, n)))
+                   pass_speed_m_s=self._pass_speed(item, (e, n)),
+                   pass_within_m=_accept_radius(item))
         elif cmd == M.MAV_CMD_DO_CHANGE_SPEED:
             if math.isfinite(item.param2) and item.param2 > 0:
                 self.params.set("MPC_XY_CRUISE", min(item.param2, self.params["MPC_XY_VEL_MAX"]))
@@ -1144,8 +1156,10 @@ class AutopilotEndpoint:
         if math.isfinite(item.param1) and item.param1 > 0:
             return None
         store = self.mission
+        if item.command != M.MAV_CMD_NAV_WAYPOINT:
+            return None
         later = store.items[0][store.current + 1:]
-        nxt = next((it for it in later if it.command == M.MAV_CMD_NAV_WAYPOINT), None)
+        nxt = next((it for it in later if it.command in HOLDING_ITEMS), None)
         if nxt is None:
             return None
         radius = _accept_radius(item)
@@ -1168,7 +1182,7 @@ class AutopilotEndpoint:
         v, cmd = self.vehicle, item.command
         if cmd == M.MAV_CMD_NAV_TAKEOFF:
             return v.in_air and v.mode == "HOLD" and abs(v.pos[2] - v.target[2]) < 0.3
-        if cmd == M.MAV_CMD_NAV_WAYPOINT:
+        if cmd in HOLDING_ITEMS:
             e, n, up = v.target
             within = (math.hypot(v.pos[0] - e, v.pos[1] - n) < _accept_radius(item)
                       and abs(v.pos[2] - up) < MISSION_ALT_RADIUS_M)

@@ -120,6 +120,7 @@ class Multirotor:
         self.target_yaw_deg: float | None = None
         self.speed_limit_m_s = self.limits.max_speed_m_s
         self.pass_speed_m_s: float | None = None  # flying through the target at this speed
+        self.pass_within_m = 0.0  # reached this far from the target
         self.distance_m = 0.0
         self.last_gps: GpsSample | None = None
         self._integral = [0.0, 0.0]
@@ -166,14 +167,17 @@ class Multirotor:
         yaw_deg: float | None = None,
         speed_m_s: float | None = None,
         pass_speed_m_s: float | None = None,
+        pass_within_m: float = 0.0,
     ) -> None:
         """Reposition to an ENU point (metres; ``up`` relative to the ENU origin); with
-        ``pass_speed_m_s``, fly through it instead, braking only down to that speed (a
-        mission's fly-through waypoint: the autopilot turns onto the next leg near it)."""
+        ``pass_speed_m_s``, fly through it instead, braking only down to that speed by
+        ``pass_within_m`` of it (a mission's fly-through waypoint: the autopilot turns
+        onto the next leg there)."""
         if not self.armed or self.on_ground:
             raise CommandDenied("goto: not flying")
         self.mode = "HOLD"
         self.pass_speed_m_s = pass_speed_m_s
+        self.pass_within_m = float(pass_within_m)
         self.target = [float(east), float(north), float(up)]
         self.target_yaw_deg = None if yaw_deg is None or math.isnan(yaw_deg) else float(yaw_deg)
         limit = self.limits.max_speed_m_s if speed_m_s is None else speed_m_s
@@ -303,8 +307,9 @@ class Multirotor:
             through = self.pass_speed_m_s
             if through is not None and self.mode == "HOLD" and dist > 1e-6:
                 # through the target: towards it at the speed that brakes to ``through`` there
+                ahead = max(dist - self.pass_within_m, 0.0)
                 v = min(self.speed_limit_m_s,
-                        math.sqrt(through**2 + 2.0 * 0.5 * lim.accel_m_s2 * dist))
+                        math.sqrt(through**2 + 2.0 * 0.5 * lim.accel_m_s2 * ahead))
                 wx, wy = dx / dist * v, dy / dist * v
             sp = self.offboard_sp if self.mode == "OFFBOARD" else None
             ff = (0.0, 0.0)
