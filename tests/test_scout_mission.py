@@ -3,7 +3,8 @@ real MAVSDK client against the MAVLink sim, which turns fly-through waypoints as
 
 A flown mission lands inside the fence with every route step journalled; a refused
 upload (a PX4 whose mission storage is dead) falls back to the trajectory and still
-lands; a failsafe in mid-mission takes the vehicle out of it, home and down.
+lands; a failsafe in mid-mission takes the vehicle out of it, home and down; a resumed
+run flies on from the steps done.
 """
 
 from __future__ import annotations
@@ -12,17 +13,22 @@ import asyncio
 import math
 
 import pytest
-from exec_support import horizontal, inside_fence_and_landed
+from exec_support import horizontal, inside_fence_and_landed, write_small_mission
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.mission import MissionAsync
 from mavsdk.exceptions import MavsdkError
 from mavsdk.plugins.mission import MissionItem, MissionPlan
 from pymavlink.dialects.v20 import common as M
-from test_mavsdk_mission import fly_mavlink
+from test_mavsdk_mission import SPEED, fly_mavlink
 
-from aqr_field.flight.journal import read_journal
+from aqr_field.flight.executor import MissionExecutor
+from aqr_field.flight.journal import Journal, read_journal
 from aqr_field.flight.scout_phase import INSPECT_HOVER_S
+from aqr_field.mission import load_mission
+from aqr_field.policy.package import load_package
+from aqr_field.vehicles.mavlink_fleet import build_mavlink_sim_fleet
+from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
 from sim_backend.mavlink_autopilot import MavlinkSimServer, free_udp_port
 from sim_backend.world import World
 
@@ -206,3 +212,58 @@ def test_the_sim_turns_fly_through_waypoints_as_px4_and_stops_at_a_hold(tmp_path
     # the hold: stopped over the point for its 3 s
     held = [s for s in near(30.0, 30.0, 0.5) if s[3] < 0.3]
     assert held and held[-1][0] - held[0][0] >= 2.5
+
+
+class Killed(SystemExit):
+    """Stands in for SIGKILL: nothing after it is journalled, no handler catches it."""
+
+
+def _killing_journal(after_scout_steps: int):
+    class KilledJournal(Journal):
+        def write(self, ev, **data):
+            record = super().write(ev, **data)
+            if ev == "scout_step" and data["index"] + 1 == after_scout_steps:
+                raise Killed
+            return record
+
+    return KilledJournal
+
+
+def test_a_resumed_mission_uploads_and_flies_the_steps_not_done(tmp_path, monkeypatch):
+    """The run stopped dead in mid-mission (its last landing attempt lands the vehicles),
+    then ``--resume``: the mission uploaded again holds only the steps not journalled, and
+    each step is journalled once over both runs."""
+    steps = 14
+    mission = load_mission(write_small_mission(tmp_path, scout_steps=steps, capture_steps=1,
+                                               route="value-coverage", flight="mission"))
+    package = load_package(mission.policy_path)
+    fleet = build_mavlink_sim_fleet(mission, images=False, speed=SPEED)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+
+    async def fly(vehicles, resume):
+        executor = MissionExecutor(mission, package, vehicles, run_dir, plants=fleet.plants,
+                                   camera=fleet.camera, resume=resume)
+        try:
+            return await executor.run()
+        finally:
+            for v in vehicles.values():
+                await v.close()
+
+    with monkeypatch.context() as mp:
+        mp.setattr("aqr_field.flight.executor.Journal", _killing_journal(6))
+        with pytest.raises(Killed):
+            asyncio.run(fly(fleet.vehicles, resume=False))
+    again = {name: MavsdkVehicle(name, v.connection_url, origin=v.origin,
+                                 detector=v.detect_positives, clock=v.clock)
+             for name, v in fleet.vehicles.items()}
+    try:
+        summary = asyncio.run(fly(again, resume=True))
+    finally:
+        asyncio.run(fleet.close())
+    assert isinstance(summary, dict), summary
+    events = read_journal(run_dir / "journal.jsonl")
+    assert sorted(e["index"] for e in _route_steps(events)) == list(range(steps))
+    first, second = [e for e in events if e["ev"] == "mission_uploaded"]
+    assert (first["waypoints"], second["waypoints"]) == (steps, steps - 6)  # a cell a step
+    assert inside_fence_and_landed(fleet, mission) == {"scout": True, "capture": True}

@@ -27,10 +27,11 @@ refit them from its own logs: the form stays, the numbers are the airframe's.
 
 ``Px4FlightModel`` (missions whose vehicles fly ``backend: mavsdk``) keeps this time form
 and replaces the costs PX4 SITL (SIH quad, PX4 5b6e441) showed to differ: the take-off, a
-cell passed (flown as a trajectory, as velocity setpoints or as repositions,
-``scout.flight``) and a frame, fitted on the journals of 60-step PX4 flights of one route
-(the trajectory's: armed to the last scout step, 145.2 s, against the estimate's 176.5 s
-at the velocity cost, over 60 cells passed: the corners it cuts pay for its turns).
+cell passed (flown as a trajectory, as velocity setpoints, as PX4's own mission or as
+repositions, ``scout.flight``) and a frame, fitted on the journals of 60-step PX4 flights
+of one route (the trajectory's: armed to the last scout step, 145.2 s, against the
+estimate's 176.5 s at the velocity cost, over 60 cells passed: the corners it cuts pay for
+its turns).
 Its battery is PX4 SITL's simulated one, which `--backend sitl` sets to drain over the
 mission's capacity (``SIM_BAT_DRAIN``) whatever the vehicle does: a drain linear in armed
 time, ``PX4_DRAIN / capacity_s`` a second aloft or armed on the ground (``PX4_DRAIN``:
@@ -73,7 +74,10 @@ PX4_TAKEOFF_S = 10.7
 PX4_TRAJECTORY_PASS_S = 0.01  # a cell passed, the route flown as a trajectory (scout.flight)
 PX4_PASS_S = 0.53  # a cell passed, the route flown as velocity setpoints
 PX4_REPOSITION_PASS_S = 0.95  # a cell passed as a reposition aimed beyond it
-PX4_MISSION_PASS_S = 0.95  # a cell passed as a fly-through waypoint of PX4's own mission
+# a cell passed as a fly-through waypoint of PX4's own mission (scout.flight: mission):
+# the trajectory's cost plus the mission's extra time over the same 60-step route in one
+# PX4 session, per cell (169.7 s against 120.8 s, 59 legs; docs/vehicles.md)
+PX4_MISSION_PASS_S = 0.84
 PX4_FRAME_S = 3.84
 PX4_DRAIN = 0.934  # PX4 SITL's reported charge per armed second, in 1 / capacity_s
 PX4_VISIT_S = 78.8  # a planner visit (hop, capture frame, orbit) as PX4 SITL flew them
