@@ -474,8 +474,11 @@ class MavsdkVehicle(StreamingVehicle):
 
     async def upload_mission(self, waypoints: list[Waypoint]) -> None:
         """The waypoints as MAVSDK mission items (each a NAV_WAYPOINT, its speed a
-        DO_CHANGE_SPEED where it changes); no return after the mission (aqr-fly commands
-        the return itself)."""
+        DO_CHANGE_SPEED after it); no return after the mission (aqr-fly commands the
+        return itself). The autopilot's mission is cleared first: PX4 SITL kept refusing
+        AUTO.MISSION ("Switching to Mission is currently not available") after the same
+        mission was uploaded again, its feasibility check failed at boot against an
+        earlier geofence and not re-run for an unchanged mission."""
         items = [
             MissionItem(
                 latitude_deg=w.lat_deg,
@@ -490,6 +493,7 @@ class MavsdkVehicle(StreamingVehicle):
         ]
         bound = self.command_timeout_s + MISSION_UPLOAD_S_PER_ITEM * len(items)
         self._mission_items = 0
+        await self._command("mission clear", lambda: self.mission.clear_mission())
         await self._command(
             "mission upload", lambda: self.mission.upload_mission(MissionPlan(items)), bound
         )
