@@ -13,7 +13,7 @@ import asyncio
 import math
 
 import pytest
-from exec_support import horizontal, inside_fence_and_landed, write_small_mission
+from exec_support import fly, horizontal, inside_fence_and_landed, write_small_mission
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.mission import MissionAsync
@@ -267,3 +267,16 @@ def test_a_resumed_mission_uploads_and_flies_the_steps_not_done(tmp_path, monkey
     first, second = [e for e in events if e["ev"] == "mission_uploaded"]
     assert (first["waypoints"], second["waypoints"]) == (steps, steps - 6)  # a cell a step
     assert inside_fence_and_landed(fleet, mission) == {"scout": True, "capture": True}
+
+
+def test_a_backend_without_missions_flies_the_route_as_repositions(tmp_path):
+    """The in-process sim has neither missions nor offboard control: as for
+    ``trajectory``, each cell a reposition, said once in the journal."""
+    path = write_small_mission(tmp_path, scout_steps=12, capture_steps=1, flight="mission")
+    summary, fleet, executor = fly(path, tmp_path / "run")
+    events = read_journal(tmp_path / "run" / "journal.jsonl")
+    flights = [e for e in events if e["ev"] == "scout_flight"]
+    assert [(e["vehicle"], e["flight"]) for e in flights] == [("scout", "reposition")]
+    assert not [e for e in events if e["ev"] == "mission_uploaded"]
+    assert [e["index"] for e in _route_steps(events)] == list(range(12))
+    assert inside_fence_and_landed(fleet, executor.mission) == {"scout": True, "capture": True}
