@@ -27,6 +27,8 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
   AUTO.MISSION (or MISSION_START) flies NAV_TAKEOFF, NAV_WAYPOINT, NAV_LOITER_TIME,
   NAV_DELAY, DO_CHANGE_SPEED, NAV_RETURN_TO_LAUNCH and NAV_LAND items, reporting MISSION_CURRENT
   and MISSION_ITEM_REACHED; any other flight command or a failsafe leaves the mission.
+  Armed on the ground in AUTO.MISSION (PX4 shows it again after a failsafe landing ended
+  a mission flight), it takes off into the stored mission, as PX4's navigator does.
   A waypoint with hold time 0 is flown through as PX4 does: switched to the next leg at
   its acceptance radius (param 2, else 2 m), at most sqrt(MPC_XY_TRAJ_P * MPC_ACC_HOR *
   r * tan(alpha / 2)) through it (alpha between the legs); a hold stops and holds it.
@@ -205,6 +207,7 @@ class MissionStore:
     started: int = -1  # the item whose action has been commanded
     arrived_s: float | None = None  # sim time the current waypoint's radius was reached
     next_current_wall: float = 0.0
+    takeoff_first: bool = False  # armed on the ground in AUTO.MISSION: PX4 climbs, then flies it
 
 
 def _whole(value: float) -> int:
@@ -806,6 +809,13 @@ class AutopilotEndpoint:
                 if not self._armable() and _whole(p[1]) != MAGIC_FORCE:
                     raise CommandDenied("Arming denied: pre-arm checks failed")
                 v.arm()
+                if self.mission.active and v.on_ground:
+                    # as PX4's navigator: armed landed in AUTO.MISSION, it takes off to
+                    # MIS_TAKEOFF_ALT and flies whatever mission it holds
+                    v.takeoff(self.params["MIS_TAKEOFF_ALT"])
+                    self.mission.takeoff_first, self.mission.started = True, -1
+                    self.statustext("Armed in Mission: taking off into the stored mission",
+                                    M.MAV_SEVERITY_INFO)
             else:
                 if _whole(p[1]) == MAGIC_FORCE:
                     v.armed = False  # kill: motors off wherever we are
@@ -1091,6 +1101,12 @@ class AutopilotEndpoint:
             self._send_mission_current()
         if not store.active:
             return
+        if not v.armed:
+            return  # shown on the ground, disarmed: nothing flies until armed
+        if store.takeoff_first:
+            if v.mode == "TAKEOFF":
+                return
+            store.takeoff_first = False
         items = store.items[0]
         item = items[store.current]
         cmd = item.command

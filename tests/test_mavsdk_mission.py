@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 
 import pytest
 import shapely
@@ -21,6 +22,7 @@ from exec_support import (
     plant_disease_under_region,
     write_small_mission,
 )
+from pymavlink.dialects.v20 import common as M
 
 from aqr_field.cli import main
 from aqr_field.cli.fly import parse_faults
@@ -371,4 +373,29 @@ def test_a_vehicle_left_in_offboard_on_the_ground_is_put_in_hold_before_arming(t
     events = read_journal(run_dir / "journal.jsonl")
     resets = {e["vehicle"] for e in events if e["ev"] == "mode_reset"}
     assert resets == {"scout", "capture"}
+    assert inside_fence_and_landed(fleet, executor.mission) == {"scout": True, "capture": True}
+
+
+def test_a_vehicle_left_in_mission_on_the_ground_flies_no_stale_mission(tmp_path):
+    """PX4 shows MISSION again on the ground after a failsafe landing ended a mission
+    flight, and armed in it takes off into the mission it holds (an earlier run's, maybe
+    another field's). MAVSDK's arm commands Hold first from MISSION (its action plugin
+    does for PX4): pinned here, so a change of the arm path cannot let that mission fly."""
+    def left_in_mission(fleet, mission):
+        for endpoint in fleet.server.endpoints:
+            lat, lon, _ = endpoint.world.to_geodetic(60.0, 60.0, 0.0)  # 60 m off, NE
+            stale = endpoint.mav.mission_item_int_encode(
+                0, 0, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, 1, 1,
+                0, 2, 0, math.nan, int(lat * 1e7), int(lon * 1e7), 20.0, 0,
+            )
+            endpoint.mission.items[0], endpoint.mission.active = [stale], True
+            assert endpoint._shown_mode() == "MISSION"
+
+    summary, fleet, executor, run_dir = fly_mavlink(
+        tmp_path, left_in_mission, scout_steps=4, capture_steps=1
+    )
+    assert isinstance(summary, dict), summary
+    for endpoint in fleet.server.endpoints:
+        assert not any("stored mission" in text for text in endpoint.status_texts)
+        assert not endpoint.mission.active
     assert inside_fence_and_landed(fleet, executor.mission) == {"scout": True, "capture": True}
