@@ -1101,8 +1101,8 @@ class AutopilotEndpoint:
             self._send_mission_current()
         if not store.active:
             return
-        if not v.armed:
-            return  # shown on the ground, disarmed: nothing flies until armed
+        if not v.armed and store.started < 0:
+            return  # shown on the ground, not begun: nothing flies until armed
         if store.takeoff_first:
             if v.mode == "TAKEOFF":
                 return
