@@ -1093,12 +1093,15 @@ class AutopilotEndpoint:
         """The mode the heartbeat reports: MISSION while the mission flies."""
         return "MISSION" if self.mission.active else self.vehicle.mode
 
-    def _fly_mission(self, now_wall: float) -> None:
-        """One tick of AUTO.MISSION: command the current item, advance when it is done."""
-        store, v = self.mission, self.vehicle
+    def _send_mission_current_due(self, now_wall: float) -> None:
+        store = self.mission
         if store.items[0] and now_wall >= store.next_current_wall:
             store.next_current_wall = now_wall + 1.0
             self._send_mission_current()
+
+    def _fly_mission(self) -> None:
+        """One step of AUTO.MISSION: command the current item, advance when it is done."""
+        store, v = self.mission, self.vehicle
         if not store.active:
             return
         if not v.armed and store.started < 0:
@@ -1289,7 +1292,8 @@ class AutopilotEndpoint:
         self.step_due()
 
     def step_due(self) -> None:
-        """Act on a failsafe whose hold has run out, and log a mode change, at sim time.
+        """Act on a failsafe whose hold has run out, log a mode change and fly the mission
+        on, at sim time.
 
         Called before every physics step as well as with each update, so the action comes
         at the step its ``COM_FAIL_ACT_T`` ends however late the host runs the thread.
@@ -1301,12 +1305,15 @@ class AutopilotEndpoint:
                 {"HOLD": v.hold, "RTL": v.return_to_launch, "LAND": v.land}[fs.action]()
         if not self.mode_log or self.mode_log[-1][1] != v.mode:
             self.mode_log.append((self.world.clock.now(), v.mode))
+        # a mission's leg switches at its acceptance radius: once a wall tick, a loaded
+        # host's 0.5-s tick at 8x passed 4 m of a corner before turning
+        self._fly_mission()
 
     def update(self, now_wall: float) -> None:
         """Run failsafes and send what is due (called by the server thread)."""
         self._update_failsafes(now_wall)
         self._offboard_loss(now_wall)
-        self._fly_mission(now_wall)
+        self._send_mission_current_due(now_wall)
         self.step_due()
         self._send_streams(now_wall)
 
