@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from mavsdk.exceptions import MavsdkError
 
 from aqr_field.flight.journal import TELEMETRY, last_battery
 from aqr_field.mission import load_mission
@@ -210,3 +211,15 @@ def orbits_flown(events: list[dict], plants) -> list[tuple[dict, list[dict]]]:
         assert 1 <= len(frames) == start["waypoints"] <= 12
         flown.append((start, frames))
     return flown
+
+
+async def arm_once_fixed(action) -> None:
+    """Arm through MAVSDK's ``ActionAsync``, retried until the sim receiver has its first
+    3-D fix (the sim refuses arming without one, as PX4 does)."""
+    for _ in range(40):
+        try:
+            await action.arm()
+            return
+        except MavsdkError:
+            await asyncio.sleep(0.25)
+    await action.arm()  # the last try's refusal is the test's error

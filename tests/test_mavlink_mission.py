@@ -8,11 +8,10 @@ import json
 import math
 
 import pytest
-from exec_support import write_small_mission
+from exec_support import arm_once_fixed, write_small_mission
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
-from mavsdk.exceptions import MavsdkError
 
 from aqr_field.cli import main
 from aqr_field.mission import load_mission
@@ -31,12 +30,7 @@ async def _fly_plan(plan_path, port: int, drone) -> tuple[list[int], object]:
         await mission.clear_mission()
         await mission.upload_mission(data.mission_items)
         action = ActionAsync(system)
-        for _ in range(40):  # until the receiver has its first 3-D fix
-            try:
-                await action.arm()
-                break
-            except MavsdkError:
-                await asyncio.sleep(0.25)
+        await arm_once_fixed(action)
         await mission.start_mission()
         reached = []
         progress = mission.subscribe_mission_progress()

@@ -13,11 +13,16 @@ import asyncio
 import math
 
 import pytest
-from exec_support import fly, horizontal, inside_fence_and_landed, write_small_mission
+from exec_support import (
+    arm_once_fixed,
+    fly,
+    horizontal,
+    inside_fence_and_landed,
+    write_small_mission,
+)
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.mission import MissionAsync
-from mavsdk.exceptions import MavsdkError
 from mavsdk.plugins.mission import MissionItem, MissionPlan
 from pymavlink.dialects.v20 import common as M
 from test_mavsdk_mission import SPEED, fly_mavlink
@@ -147,12 +152,7 @@ async def _fly_waypoints(port: int, items: list[MissionItem], drone) -> None:
         assert system is not None
         mission, action = MissionAsync(system), ActionAsync(system)
         await mission.upload_mission(MissionPlan(items))
-        for _ in range(40):  # until the receiver has its first 3-D fix
-            try:
-                await action.arm()
-                break
-            except MavsdkError:
-                await asyncio.sleep(0.25)
+        await arm_once_fixed(action)
         await action.set_takeoff_altitude(10.0)
         await action.takeoff()
         while not (drone.in_air and drone.mode == "HOLD" and drone.pos[2] > 9.7):
