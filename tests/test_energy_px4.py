@@ -12,6 +12,7 @@ import yaml
 from aqr_field.mission import load_mission
 from aqr_field.planning import energy
 from aqr_field.planning.energy import FlightModel, Px4FlightModel
+from aqr_field.planning.trajectory import ACCEL_M_S2, BRAKE_M_S2, planned_time_s
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 
@@ -58,3 +59,21 @@ def test_a_route_flown_as_repositions_is_charged_px4s_reposition_pass_cost(tmp_p
     assert model.pass_s == energy.PX4_REPOSITION_PASS_S > energy.PX4_PASS_S
     velocity = FlightModel.for_mission(load_mission(_px4_mission(tmp_path, flight="velocity")))
     assert velocity.pass_s == energy.PX4_PASS_S
+
+
+def test_the_trajectory_scouts_inspect_stop_costs_its_planned_braking_not_a_mode_switch(tmp_path):
+    traj = FlightModel.for_mission(load_mission(_px4_mission(tmp_path)))
+    # 20 m at 5 m/s, then stopped in OFFBOARD (the dwell's hover is charged apart)
+    assert traj.scout_leg(20.0, 5.0, stop=True).time_s == pytest.approx(
+        4.0 + energy.PX4_TRAJECTORY_PASS_S + energy.PX4_DWELL_STOP_S)
+    assert traj.scout_leg(20.0, 5.0, stop=False) == traj.leg(20.0, 5.0, stop=False)
+    # at least what the trajectory plans for a stop: braking into it and accelerating out
+    # of it, against passing through (a zero-length dwell makes the vertex a stop)
+    line = [(0.0, 0.0), (20.0, 0.0), (40.0, 0.0)]
+    stop_s = planned_time_s(line, 5.0, dwell_s=[0.0, 1e-9, 0.0]) - planned_time_s(line, 5.0)
+    assert stop_s == pytest.approx(5.0 / (2 * ACCEL_M_S2) + 5.0 / (2 * BRAKE_M_S2), abs=0.02)
+    assert energy.PX4_DWELL_STOP_S >= stop_s
+    # a velocity scout still leaves OFFBOARD at each stop: a stopped leg, as before
+    velocity = FlightModel.for_mission(load_mission(_px4_mission(tmp_path, flight="velocity")))
+    assert velocity.scout_leg(20.0, 5.0, stop=True) == velocity.leg(20.0, 5.0, stop=True)
+    assert velocity.leg(20.0, 5.0, stop=True).time_s == pytest.approx(4.0 + energy.STOP_S)

@@ -10,7 +10,9 @@ the MAVLink camera delivers no pixels.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
+import math
 
 import pytest
 import shapely
@@ -28,6 +30,7 @@ from aqr_field.dataset.layout import read_index
 from aqr_field.errors import CommandTimeout, ConfigError
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import read_journal
+from aqr_field.flight.scout_phase import INSPECT_HOVER_S, INSPECT_RADIUS_M
 from aqr_field.mission import load_mission
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.factory import build_fleet
@@ -372,3 +375,49 @@ def test_a_vehicle_left_in_offboard_on_the_ground_is_put_in_hold_before_arming(t
     resets = {e["vehicle"] for e in events if e["ev"] == "mode_reset"}
     assert resets == {"scout", "capture"}
     assert inside_fence_and_landed(fleet, executor.mission) == {"scout": True, "capture": True}
+
+
+def test_the_trajectory_scout_stays_in_offboard_through_an_inspect_and_holds_its_cell(tmp_path):
+    # value-coverage over 26 steps of the small mission: 25 cells and one INSPECT at the
+    # table's best cell (2, 2), mid-route; the scout's true track sampled in sim time
+    track = []
+
+    def sample_scout(fleet, mission):
+        endpoint, world = fleet.server.endpoints[0], fleet.world
+        assert endpoint.vehicle.name == "scout"
+
+        def every():
+            v = endpoint.vehicle
+            track.append((world.clock.now(), v.mode, *v.true_enu()[:2], math.hypot(*v.vel[:2])))
+            world.schedule(world.clock.now() + 0.1, every)
+
+        fleet.server.at_sim_time(0.0, every)
+
+    summary, fleet, executor, run_dir = fly_mavlink(
+        tmp_path, sample_scout, route="value-coverage", scout_steps=26, capture_steps=1
+    )
+    assert isinstance(summary, dict), summary
+    events = read_journal(run_dir / "journal.jsonl")
+    steps = [e for e in events if e["ev"] == "scout_step" and e["vehicle"] == "scout"]
+    assert [e["index"] for e in steps] == list(range(26))  # every step journalled, in order
+    (inspect,) = [e for e in steps if e["action"] == "INSPECT"]
+    assert 0 < inspect["index"] < 25  # mid-route: the path goes on after it
+    # one OFFBOARD from the route's first cell to its last: no hold, no new start at the stop
+    modes = [m for _, m in fleet.server.endpoints[0].mode_log]
+    assert modes.count("OFFBOARD") == 1
+    grid = executor.mission.grid_map()
+    centre = [float(x) for x in grid.cell_center_enu(*inspect["planned"])]
+    # stopped at the INSPECT cell for its dwell, in OFFBOARD (the longest such run; the
+    # vehicle flies in its GPS frame, metres off the true centre, and a load-delayed
+    # vehicle arrives into the reference's 2-s dwell: half of it is asked). Passing
+    # through, the scout would turn this cell's corner at 4-5 m/s
+    held, run = 0.0, 0.0
+    for (t0, mode, e, n, v), (t1, *_) in itertools.pairwise(track):
+        near = mode == "OFFBOARD" and math.dist((e, n), centre) < 3.0 and v < 1.0
+        run = run + (t1 - t0) if near else 0.0
+        held = max(held, run)
+    assert held >= INSPECT_HOVER_S / 2
+    # it sensed at the INSPECT radius there, and the scout landed at home
+    assert any(e["ev"] == "detection" and e["radius_m"] == INSPECT_RADIUS_M for e in events)
+    scout = fleet.world.vehicles["scout"]
+    assert scout.on_ground and not scout.armed and summary["vehicles"]["scout"]["landed"]

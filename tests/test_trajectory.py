@@ -26,14 +26,14 @@ DT = 0.01  # physics step, s
 PERIOD = 0.1  # setpoint period, s (ten a second, as the flight agent sends)
 
 
-def fly(points, speed=5.0, alt=15.0, limit_s=600.0):
+def fly(points, speed=5.0, alt=15.0, limit_s=600.0, dwell=None):
     """Fly the trajectory on a simulated multirotor; (track, passed, time, trajectory, err)
     with ``err`` the largest distance between the vehicle and the planned path."""
     drone = Multirotor("scout")
     drone.armed, drone.on_ground, drone.mode = True, False, "HOLD"
     drone.pos = [points[0][0], points[0][1], alt]
     drone.target = list(drone.pos)
-    path = PathTrajectory(points, speed, alt)
+    path = PathTrajectory(points, speed, alt, dwell_s=dwell)
     t, track, passed, err = 0.0, [], [], 0.0
     while t < limit_s:
         c = path.command(drone.pos[0], drone.pos[1], PERIOD)
@@ -151,3 +151,53 @@ def test_the_autopilots_own_fix_at_the_end_ends_the_path_at_once():
     # the filtered position 1.5 m short, still moving; the autopilot's fix at the end
     assert not path.command(18.5, 0.0, PERIOD, speed_m_s=1.0).done
     assert path.command(18.5, 0.0, PERIOD, speed_m_s=1.0, fix=(19.6, 0.1)).done
+
+
+def hover_to_hover_s(length_m, speed=5.0):
+    """A straight leg from a hover to a hover: accelerating at ACCEL, braking at BRAKE, the
+    cruise between (the trapezoid; long enough to reach it)."""
+    ramps_m = speed * speed / (2 * ACCEL_M_S2) + speed * speed / (2 * BRAKE_M_S2)
+    assert length_m >= ramps_m
+    return speed / ACCEL_M_S2 + speed / BRAKE_M_S2 + (length_m - ramps_m) / speed
+
+
+def test_a_dwell_stops_at_its_vertex_for_its_time_and_passes_it_once_held():
+    # a right angle that would be an arc, made a stop by a 2-s dwell; 3 s held at the end
+    pts = [(0.0, 0.0), (20.0, 0.0), (20.0, 15.0)]
+    dwell = [0.0, 2.0, 3.0]
+    expected = hover_to_hover_s(20.0) + 2.0 + hover_to_hover_s(15.0) + 3.0
+    assert planned_time_s(pts, 5.0, dwell_s=dwell) == pytest.approx(expected, abs=0.02)
+    path = PathTrajectory(pts, 5.0, 15.0, dwell_s=dwell)
+    assert not (path.curv != 0).any()  # no arc: a stop
+    arrive = hover_to_hover_s(20.0)
+    for t in (arrive + 0.05, arrive + 1.0, arrive + 1.95):  # standing still at the vertex
+        sp = path.setpoint(t)
+        assert (sp.east_m, sp.north_m) == pytest.approx((20.0, 0.0), abs=0.01)
+        assert math.hypot(sp.east_m_s, sp.north_m_s) < 0.1 and sp.east_m_s2 == sp.north_m_s2 == 0
+    # a vehicle on its setpoint: the vertex counts as passed only once its dwell is held
+    passed_at, c = {}, path.command(0.0, 0.0, 0.0)
+    while not c.done:
+        c = path.command(c.east_m, c.north_m, PERIOD)
+        for k in range(len(passed_at), c.passed):
+            passed_at[k] = path.tau
+    assert passed_at[1] == pytest.approx(arrive + 2.0, abs=PERIOD + 0.01)
+    assert path.tau == pytest.approx(expected, abs=0.02)  # the end's dwell held too
+    # flown: through both vertices in order, stopped at the corner for the dwell
+    track, passed, t, _, _ = fly(pts, dwell=dwell)
+    assert passed == [0, 1, 2]
+    there = [(tt, v) for tt, x, y, _, v in track if math.hypot(x - 20.0, y) < ARRIVED_M]
+    assert there[-1][0] - there[0][0] >= 2.0  # held at the corner for the dwell ...
+    assert min(v for _, v in there) < 0.1  # ... stopped there
+    assert t >= expected - PERIOD
+
+
+def test_a_dwell_at_the_start_or_on_merged_points_adds_up():
+    straight = hover_to_hover_s(20.0)
+    # held where the vehicle is, then flown; two points 1 mm apart hold both their dwells
+    assert planned_time_s([(0.0, 0.0), (20.0, 0.0)], 5.0, dwell_s=[1.5, 0.0]) == pytest.approx(
+        straight + 1.5, abs=0.02)
+    merged = PathTrajectory([(0.0, 0.0), (10.0, 0.0), (10.0, 0.001), (20.0, 0.0)], 5.0, 15.0,
+                            dwell_s=[0.0, 1.0, 2.0, 0.0])
+    assert merged.duration_s == pytest.approx(2 * hover_to_hover_s(10.0) + 3.0, abs=0.02)
+    with pytest.raises(ValueError, match="dwell_s"):
+        PathTrajectory([(0.0, 0.0), (20.0, 0.0)], 5.0, 15.0, dwell_s=[1.0])

@@ -220,7 +220,7 @@ def estimate_flight(mission, plan, orbits: int | None = None) -> dict[str, Any]:
     scout = model.takeoff(alt.scout_m) + model.leg(math.dist((0.0, 0.0), pts[0]), sp.cruise_m_s)
     # the scout passes through cells at speed, but stops in the cells it inspects
     for a, b, w in zip(pts, pts[1:], plan.waypoints[1:], strict=False):
-        scout += model.leg(math.dist(a, b), sp.cruise_m_s, stop=w.hold_s > 0)
+        scout += model.scout_leg(math.dist(a, b), sp.cruise_m_s, stop=w.hold_s > 0)
     scout += model.hover(hold_s)
     # a 'both' vehicle goes on to capture from the route's end: no return in between
     scout_return = model.return_home(math.dist(pts[-1], (0.0, 0.0)), rtl, rtl)

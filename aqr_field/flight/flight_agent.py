@@ -525,17 +525,20 @@ class FlightAgent:
         alt_rel_m: float,
         speed_m_s: float,
         trajectory: bool = False,
+        dwell_s: list[float] | None = None,
     ) -> AsyncIterator[int]:
         """Fly ``points`` (ENU; the first is where the vehicle is) as velocity setpoints
         (``planning.path_follow``), or with ``trajectory`` as position + velocity +
         acceleration setpoints along the time-parametrised path
-        (``planning.trajectory``), stopping at the last; yields each vertex index as it
-        is passed. The vehicle holds at the end. Bounded as ``fly_to``: a path not done in
-        2.5 x its cruise time + 20 s ends (journalled ``arrival_timeout``) with the vertices
-        left unyielded; so does the autopilot leaving velocity control for a hold (PX4's
-        offboard-loss failsafe) that it does not turn into an RTL or LAND within
-        ``FAILSAFE_HOLD_WATCH_S``. An RTL or LAND the autopilot chose is waited out here
-        (the agent's monitor follows it and cancels the mission task)."""
+        (``planning.trajectory``; ``dwell_s``, one per point, the time it holds stopped
+        at each, staying in OFFBOARD), stopping at the last; yields each vertex index as it
+        is passed (a dwell's once held). The vehicle holds at the end. Bounded as
+        ``fly_to``: a path not done in 2.5 x its planned time + 20 s ends (journalled
+        ``arrival_timeout``) with the vertices left unyielded; so does the autopilot
+        leaving velocity control for a hold (PX4's offboard-loss failsafe) that it does
+        not turn into an RTL or LAND within ``FAILSAFE_HOLD_WATCH_S``. An RTL or LAND the
+        autopilot chose is waited out here (the agent's monitor follows it and cancels
+        the mission task)."""
         for e, n in points[1:]:
             if not self.fence.contains_enu(e, n, alt_rel_m):
                 raise VehicleError(
@@ -544,7 +547,7 @@ class FlightAgent:
                 )
         follower: PathFollower | PathTrajectory
         if trajectory:
-            follower = PathTrajectory(points, speed_m_s, alt_rel_m)
+            follower = PathTrajectory(points, speed_m_s, alt_rel_m, dwell_s=dwell_s)
             timeout = follower.duration_s * 2.5 + 20.0
             sp = follower.setpoint(0.0)
             # where the vehicle is by the autopilot's own estimate (its fix), the frame

@@ -3,8 +3,11 @@
 The route comes from ``policy.routes.plan_route`` (``value-coverage`` by default,
 ``greedy`` or ``lawnmower`` on request). Moves pass through cell centres without
 stopping; INSPECT hovers. How the moves are flown (``scout.flight``): ``trajectory``
-(default) flies each run of cells up to the next stop as a timed path of position +
-velocity + acceleration setpoints, ``velocity`` as velocity setpoints along them
+(default) flies the whole route (the rest, on resume) as one timed path of position +
+velocity + acceleration setpoints, each INSPECT a stop in it with its hover built into
+the time profile (a dwell), so the vehicle stays in OFFBOARD through it (a hold and a
+fresh OFFBOARD per stop cost PX4 SITL about 2.6 s each); ``velocity`` flies each run of
+cells up to the next stop as velocity setpoints along them, hovering between
 (``FlightAgent.follow_path``: PX4 OFFBOARD), so the autopilot keeps its speed;
 ``mission`` uploads the whole route as the autopilot's mission and follows its progress
 (``FlightAgent.fly_mission``: PX4 AUTO.MISSION), what it does not fly (refused, or left
@@ -181,6 +184,10 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
         # the scout stops where it inspects next; elsewhere it passes through at speed
         return _is_inspect(route[i]) or (i + 1 < len(route) and _is_inspect(route[i + 1]))
 
+    def path_ends(i: int) -> bool:
+        # a trajectory dwells at its stops: one path to the route's end
+        return i + 1 == len(route) or (not trajectory and stops(i))
+
     def record(i: int) -> None:
         step = route[i]
         cell = (int(step.col), int(step.row))
@@ -204,6 +211,12 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
     def cell_of(k: int) -> tuple[int, int]:
         return int(route[k].col), int(route[k].row)
 
+    def inspected(k: int) -> None:
+        # an INSPECT step: sensed at its radius where the scout holds (its hover done)
+        if _is_inspect(route[k]):
+            sense(INSPECT_RADIUS_M)
+        record(k)
+
     try:
         prev = None
         i = ctx.resume.scout_steps_done
@@ -223,9 +236,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
                 async with contextlib.aclosing(flight) as legs:
                     async for vertex in legs:
                         for k in vertex_steps[vertex - 1]:
-                            if _is_inspect(route[k]):
-                                sense(INSPECT_RADIUS_M)  # held there INSPECT_HOVER_S
-                            record(k)
+                            inspected(k)  # an INSPECT held there INSPECT_HOVER_S
                             i, prev = k + 1, cell_of(k)
                         if sensing_task is None:
                             sensing_task = asyncio.create_task(sensing(),
@@ -240,34 +251,40 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             step = route[i]
             cell = (int(step.col), int(step.row))
             if velocity and cell != prev:
-                # the moves up to the next stop, flown as one path through the cell centres
+                # the moves up to the path's end, flown as one path through the cell
+                # centres; a trajectory holds each INSPECT's hover at its cell (a dwell)
                 j = i
-                while j + 1 < len(route) and not stops(j):
+                while not path_ends(j):
                     j += 1
                 points = [agent.position]
+                dwells = [0.0]
                 vertex_steps: list[list[int]] = []
                 for k in range(i, j + 1):
-                    c = (int(route[k].col), int(route[k].row))
-                    if k == i or c != (int(route[k - 1].col), int(route[k - 1].row)):
-                        e, n = g.cell_center_enu(*c)
+                    if k == i or cell_of(k) != cell_of(k - 1):
+                        e, n = g.cell_center_enu(*cell_of(k))
                         points.append((float(e), float(n)))
+                        dwells.append(0.0)
                         vertex_steps.append([])
                     vertex_steps[-1].append(k)
+                    if trajectory and _is_inspect(route[k]):
+                        dwells[-1] += INSPECT_HOVER_S
                 flown = 0
-                flight = agent.follow_path(points, alt, speed, trajectory)
+                flight = agent.follow_path(points, alt, speed, trajectory,
+                                           dwell_s=dwells if trajectory else None)
                 async with contextlib.aclosing(flight) as path:
                     async for vertex in path:
                         for k in vertex_steps[vertex - 1]:
-                            record(k)
+                            inspected(k)
                         flown = vertex
                         if sensing_task is None:
                             sensing_task = asyncio.create_task(sensing(),
                                                                name=f"{agent.name}-sensor")
                 for steps in vertex_steps[flown:]:  # the path ended early: the rest, reposition
-                    c = (int(route[steps[0]].col), int(route[steps[0]].row))
-                    await reposition(c, stops(steps[-1]))
+                    await reposition(cell_of(steps[0]), stops(steps[-1]))
                     for k in steps:
-                        record(k)
+                        if _is_inspect(route[k]):
+                            await agent.clock.sleep(INSPECT_HOVER_S)
+                        inspected(k)
                 prev = (int(route[j].col), int(route[j].row))
                 i = j + 1
                 continue
@@ -278,8 +295,7 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
             prev = cell
             if _is_inspect(step):
                 await agent.clock.sleep(INSPECT_HOVER_S)
-                sense(INSPECT_RADIUS_M)
-            record(i)
+            inspected(i)
             i += 1
     finally:
         if sensing_task is not None:

@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "Cost", "FlightModel", "FRAME_S", "GUST_GAIN", "K_AIR", "K_CLIMB", "PASS_S", "Px4FlightModel",
-    "PX4_VISIT_S", "RETURN_MARGIN", "STOP_S", "WIND_GAIN",
+    "PX4_DWELL_STOP_S", "PX4_VISIT_S", "RETURN_MARGIN", "STOP_S", "WIND_GAIN",
 ]
 
 # fitted by benchmarks/fit_flight_model.py (least squares); see the module docstring
@@ -78,6 +78,12 @@ PX4_REPOSITION_PASS_S = 0.95  # a cell passed as a reposition aimed beyond it
 # the trajectory's cost plus the mission's extra time over the same 60-step route in one
 # PX4 session, per cell (169.7 s against 120.8 s, 59 legs; docs/vehicles.md)
 PX4_MISSION_PASS_S = 0.84
+# a stop of the trajectory scout at an INSPECT cell, beyond the cell's PX4_TRAJECTORY_PASS_S:
+# the braking and the acceleration the trajectory plans (cruise / (2 ACCEL) + cruise /
+# (2 BRAKE), 1.25 s at 5 m/s and 4 m/s^2), the vehicle arriving after its reference and
+# the time the dwell's reference waits for it (fitted on the demo route, docs/vehicles.md).
+# The dwell itself is the INSPECT hover, counted apart. Other flights stop as any leg
+PX4_DWELL_STOP_S = 1.75
 PX4_FRAME_S = 3.84
 PX4_DRAIN = 0.934  # PX4 SITL's reported charge per armed second, in 1 / capacity_s
 PX4_VISIT_S = 78.8  # a planner visit (hop, capture frame, orbit) as PX4 SITL flew them
@@ -123,7 +129,10 @@ class FlightModel:
             gust_m_s=w.gust_sigma_m_s,
         )
         if isinstance(model, Px4FlightModel):
-            model = dataclasses.replace(model, pass_s=_PX4_PASS[mission.scout.flight])
+            flight = mission.scout.flight
+            model = dataclasses.replace(
+                model, pass_s=_PX4_PASS[flight],
+                scout_stop_s=PX4_DWELL_STOP_S if flight == "trajectory" else None)
         return model
 
     # ---------------------------------------------------------------- rates
@@ -146,6 +155,10 @@ class FlightModel:
         t = distance_m / speed_m_s
         extra = STOP_S if stop else PASS_S
         return Cost(t + extra, t * self.rate(speed_m_s) + extra * self.rate())
+
+    def scout_leg(self, distance_m: float, speed_m_s: float, stop: bool) -> Cost:
+        """A leg of the scout's route: through a cell, or stopping at one it inspects."""
+        return self.leg(distance_m, speed_m_s, stop)
 
     def vertical(self, dz_m: float) -> Cost:
         """A climb (``dz > 0``) or descent, stopped at its end."""
@@ -196,6 +209,7 @@ class Px4FlightModel(FlightModel):
     SITL's battery: drained linearly in armed time, flying or not."""
 
     pass_s: float = PX4_TRAJECTORY_PASS_S
+    scout_stop_s: float | None = PX4_DWELL_STOP_S  # None: the scout stops as any leg
 
     def rate(self, ground_speed_m_s: float = 0.0, up_m_s: float = 0.0) -> float:
         return PX4_DRAIN / self.capacity_s
@@ -207,6 +221,12 @@ class Px4FlightModel(FlightModel):
         return super().leg(distance_m, speed_m_s, stop) + (
             Cost() if stop else self.hover(self.pass_s - PASS_S)
         )
+
+    def scout_leg(self, distance_m: float, speed_m_s: float, stop: bool) -> Cost:
+        # a stop in the trajectory is its braking and acceleration, flown in OFFBOARD
+        if not stop or self.scout_stop_s is None:
+            return self.leg(distance_m, speed_m_s, stop)
+        return self.hover(distance_m / speed_m_s + self.pass_s + self.scout_stop_s)
 
     def frame(self) -> Cost:
         return super().frame() + self.hover(PX4_FRAME_S - FRAME_S)

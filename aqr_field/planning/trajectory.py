@@ -10,19 +10,23 @@ velocity and acceleration forward and only corrects the error.
 
 - geometry: the points joined by straight lines, each corner rounded by a circular arc
   of radius up to cruise^2 / ``TURN_M_S2``, kept within half of each neighbouring
-  segment; a turn sharper than ``REVERSAL_DEG`` is a stop at the vertex and the way back;
+  segment; a turn sharper than ``REVERSAL_DEG`` is a stop at the vertex and the way back,
+  as is a vertex with a dwell (``dwell_s``: the scout's INSPECT hover, held in OFFBOARD);
 - speed: at most the cruise, ``sqrt(TURN_M_S2 r)`` on an arc, 0 at the start (the
   vehicle is holding), at a reversal and at the end, reached accelerating at
   ``ACCEL_M_S2`` and braking at ``BRAKE_M_S2`` (a forward and a backward pass over the
   arc length);
-- time: ``s(t)`` from the profile; the setpoint at ``t`` is the point ``s(t)``, the speed
-  along the tangent and the acceleration ``v dv/ds`` along it plus ``v^2 / r`` towards
-  the arc's centre.
+- time: ``s(t)`` from the profile, standing still at a dwell's vertex for its dwell; the
+  setpoint at ``t`` is the point ``s(t)``, the speed along the tangent and the
+  acceleration ``v dv/ds`` along it plus ``v^2 / r`` towards the arc's centre.
 
 In flight the reference time runs with the clock but slows, then waits, for a vehicle
 more than ``LAG_OK_M`` behind it (wind, a slow autopilot, a link outage), so the setpoint
 never runs away from the vehicle; the vertices count as passed by the vehicle's own
-progress (its projection onto the path, never going back). ENU metres and seconds.
+progress (its projection onto the path, never going back). At a dwell the reference
+stops at the vertex until the vehicle has arrived there (as at the end), then holds the
+dwell out: the vehicle hovers there for the whole dwell, however late it came; the vertex
+counts as passed once the dwell is held. ENU metres and seconds.
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ TURN_M_S2 = 6.0  # sideways in an arc: about 31 deg of tilt (PX4 allows 45)
 REVERSAL_DEG = 150.0  # a turn sharper than this stops at the vertex
 ARRIVED_M = 0.8  # the end counts as reached this close (the vehicle then holds there)
 SETTLED_M_S = 0.5  # ... or once the vehicle moves slower than this ...
-SETTLED_S = 0.3  # ... for this long after the reference ended (a few readings) ...
+SETTLED_S = 0.3  # ... for this long after the reference stopped there (a few readings) ...
 SETTLED_WITHIN_M = 4.0  # ... this close to the end
 LAG_OK_M = 3.0  # the reference time runs at full rate while the vehicle is this close ...
 LAG_STOP_M = 6.0  # ... and waits for it this far behind
@@ -75,7 +79,8 @@ class TrajectorySetpoint:
 
 class PathTrajectory:
     """``points`` (ENU (east, north); the first where the vehicle holds) flown at
-    ``speed_m_s`` and ``alt_m``, stopping at the last.
+    ``speed_m_s`` and ``alt_m``, stopping at the last; ``dwell_s`` (one per point, or
+    none) is how long the plan holds at each point, stopped there.
 
     ``setpoint(t)`` is the plan at time ``t``; ``command(east, north, dt)`` advances the
     reference time by ``dt`` (waiting for a lagging vehicle) and returns its setpoint
@@ -90,25 +95,31 @@ class PathTrajectory:
         accel_m_s2: float = ACCEL_M_S2,
         brake_m_s2: float = BRAKE_M_S2,
         turn_m_s2: float = TURN_M_S2,
+        dwell_s: list[float] | None = None,
     ):
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
         if len(pts) < 2:
             raise ValueError("a path needs at least two points")
+        dwell = np.zeros(len(pts)) if dwell_s is None else np.asarray(dwell_s, dtype=float)
+        if dwell.shape != (len(pts),) or (dwell < 0).any():
+            raise ValueError("dwell_s needs one duration >= 0 per point")
         self.points = pts
         self.speed_m_s = float(speed_m_s)
         self.alt_m = float(alt_m)
-        self._build(pts, self.speed_m_s, turn_m_s2)
+        self._build(pts, self.speed_m_s, turn_m_s2, dwell)
         self._profile(accel_m_s2, brake_m_s2)
         self.duration_s = float(self.t[-1])
         self.total_m = float(self.s[-1])
         self.tau = 0.0
         self._i = 0  # the sample the vehicle's progress is at
-        self._settled_s = 0.0  # how long the vehicle has been slow since the reference ended
+        self._settled_s = 0.0  # how long the vehicle has been slow since the reference stopped
+        self._dwell_i = 0  # the next dwell the vehicle has not arrived at
 
     # ------------------------------------------------------------------ planning
-    def _build(self, pts: np.ndarray, speed: float, turn: float) -> None:
+    def _build(self, pts: np.ndarray, speed: float, turn: float, dwell: np.ndarray) -> None:
         """Samples every ``_DS_M`` or less: position, unit tangent, signed curvature
-        (left positive) and the speed allowed; the arc length of each input vertex."""
+        (left positive), the speed allowed and the time held there; the arc length of each
+        input vertex and the sample its dwell ends at."""
         keep = [0]  # vertices closer than 1 cm to the last kept one merge into it
         for k in range(1, len(pts)):
             if np.hypot(*(pts[k] - pts[keep[-1]])) > 0.01:
@@ -116,6 +127,8 @@ class PathTrajectory:
         merged = [keep.index(next(j for j in reversed(keep) if j <= k)) for k in range(len(pts))]
         v_pts = pts[keep]
         n = len(v_pts)
+        v_dwell = np.zeros(n)  # the dwells of merged vertices add up
+        np.add.at(v_dwell, merged, dwell)
         seg = np.diff(v_pts, axis=0) if n > 1 else np.zeros((0, 2))
         seg_len = np.hypot(seg[:, 0], seg[:, 1])
         unit = seg / seg_len[:, None] if n > 1 else seg
@@ -127,7 +140,7 @@ class PathTrajectory:
         for k in range(1, n - 1):
             a, b = unit[k - 1], unit[k]
             theta = math.acos(float(np.clip(np.dot(a, b), -1.0, 1.0)))
-            if theta > math.radians(REVERSAL_DEG):
+            if theta > math.radians(REVERSAL_DEG) or v_dwell[k] > 0:
                 stop[k] = True
             elif theta > 1e-3:
                 half_tan = math.tan(theta / 2.0)
@@ -136,18 +149,28 @@ class PathTrajectory:
                 turn_sign[k] = 1.0 if a[0] * b[1] - a[1] * b[0] > 0 else -1.0
         xy: list[np.ndarray] = [v_pts[0]]
         tangent: list[np.ndarray] = [unit[0] if n > 1 else np.array([1.0, 0.0])]
-        curv, vlim, s = [0.0], [0.0], [0.0]
+        curv, vlim, s, hold = [0.0], [0.0], [0.0], [0.0]
         vertex_s = np.zeros(n)
+        dwell_end = np.zeros(n, dtype=int)  # the sample a vertex's dwell ends at (0: none)
 
-        def emit(p: np.ndarray, t: np.ndarray, k_curv: float, v: float, ds: float) -> None:
+        def emit(p: np.ndarray, t: np.ndarray, k_curv: float, v: float, ds: float,
+                 held_s: float = 0.0) -> None:
             xy.append(p)
             tangent.append(t)
             curv.append(k_curv)
             vlim.append(v)
             s.append(s[-1] + ds)
+            hold.append(held_s)
 
-        if n == 1:  # nowhere to go: a path of one sample, done at once
+        def dwell_at(k: int) -> None:
+            # the vertex again, reached ``v_dwell[k]`` after it: the plan stands still there
+            if v_dwell[k] > 0:
+                emit(xy[-1], tangent[-1], 0.0, 0.0, 0.0, float(v_dwell[k]))
+                dwell_end[k] = len(s) - 1
+
+        if n == 1:  # nowhere to go: a path of one sample, done at once (or after its dwell)
             emit(v_pts[0], tangent[0], 0.0, 0.0, 0.0)
+        dwell_at(0)
         for k in range(n - 1):
             a = v_pts[k] + unit[k] * cut[k]
             b = v_pts[k + 1] - unit[k] * cut[k + 1]
@@ -155,12 +178,10 @@ class PathTrajectory:
             m = max(1, math.ceil(length / _DS_M))
             for j in range(1, m + 1):
                 emit(a + (b - a) * (j / m), unit[k], 0.0, speed, length / m)
-            if k + 1 == n - 1:
+            if k + 1 == n - 1 or stop[k + 1]:
                 vlim[-1] = 0.0
                 vertex_s[k + 1] = s[-1]
-            elif stop[k + 1]:
-                vlim[-1] = 0.0
-                vertex_s[k + 1] = s[-1]
+                dwell_at(k + 1)
             elif radius[k + 1] > 0:
                 r, sign = radius[k + 1], turn_sign[k + 1]
                 normal = np.array([-unit[k][1], unit[k][0]]) * sign
@@ -185,7 +206,9 @@ class PathTrajectory:
         self.curv = np.array(curv)
         self.vlim = np.array(vlim)
         self.s = np.array(s)
+        self.hold = np.array(hold)
         self.vertex_s = vertex_s[merged]
+        self._dwell_end = dwell_end[merged]
 
     def _profile(self, accel: float, brake: float) -> None:
         """Speed at each sample (forward and backward passes) and the time at it."""
@@ -197,8 +220,13 @@ class PathTrajectory:
             v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * brake * ds[i]))
         self.v = v
         mean = v[:-1] + v[1:]
-        dt = np.where(mean > 0, 2.0 * ds / np.where(mean > 0, mean, 1.0), 0.0)
+        dt = np.where(mean > 0, 2.0 * ds / np.where(mean > 0, mean, 1.0), 0.0) + self.hold[1:]
         self.t = np.concatenate([[0.0], np.cumsum(dt)])
+        # a vertex with a dwell counts as passed once the reference has held it out
+        self.vertex_release_t = np.where(self._dwell_end > 0, self.t[self._dwell_end], 0.0)
+        ends = sorted(set(int(j) for j in self._dwell_end if j > 0))
+        # (the reference's arrival there, the vertex) of each dwell, in order
+        self._dwells = [(float(self.t[j - 1]), self.xy[j]) for j in ends]
         # tangential acceleration over each interval, v dv/ds
         safe_ds = np.where(ds > 0, ds, 1.0)
         self.a_tan = np.where(ds > 0, (v[1:] ** 2 - v[:-1] ** 2) / (2.0 * safe_ds), 0.0)
@@ -224,6 +252,15 @@ class PathTrajectory:
             float(acc[0]), float(acc[1]),
             passed, done,
         )
+
+    def _arrived(self, at: np.ndarray, east: float, north: float,
+                 fix: tuple[float, float] | None) -> bool:
+        """The vehicle (or the autopilot's ``fix``) within ``ARRIVED_M`` of ``at``, or
+        within ``SETTLED_WITHIN_M`` once settled there."""
+        to = float(np.hypot(*(at - (east, north))))
+        if fix is not None:
+            to = min(to, float(np.hypot(*(at - fix))))
+        return to < ARRIVED_M or (self._settled_s >= SETTLED_S and to < SETTLED_WITHIN_M)
 
     def progress_m(self, east: float, north: float) -> float:
         """The vehicle's arc length along the path: its nearest sample within
@@ -254,15 +291,24 @@ class PathTrajectory:
         rate = min(1.0, max(0.0, (LAG_STOP_M - (ref - progress)) / (LAG_STOP_M - LAG_OK_M)))
         dt = min(max(dt_s, 0.0), MAX_TICK_S)
         ended = self.tau >= self.duration_s
-        self._settled_s = self._settled_s + dt if ended and speed_m_s < SETTLED_M_S else 0.0
-        self.tau = min(self.tau + rate * dt, self.duration_s)
-        to_end = float(np.hypot(*(self.points[-1] - (east, north))))
-        if fix is not None:
-            to_end = min(to_end, float(np.hypot(*(self.points[-1] - fix))))
-        near = to_end < ARRIVED_M or (self._settled_s >= SETTLED_S and to_end < SETTLED_WITHIN_M)
-        done = ended and near
+        # the reference waits at the next dwell's vertex (or the end) for the vehicle
+        stop_t, stop_xy = self._dwells[self._dwell_i] if self._dwell_i < len(self._dwells) else (
+            self.duration_s, self.points[-1])
+        waiting = self.tau >= stop_t - 1e-9
+        self._settled_s = self._settled_s + dt if waiting and speed_m_s < SETTLED_M_S else 0.0
+        arrived = waiting and self._arrived(stop_xy, east, north, fix)
+        if arrived and not ended:  # there: its dwell runs, the reference goes on after it
+            self._dwell_i += 1
+            self._settled_s = 0.0
+            stop_t = (self._dwells[self._dwell_i][0] if self._dwell_i < len(self._dwells)
+                      else self.duration_s)
+        self.tau = min(self.tau + rate * dt, max(stop_t, self.tau), self.duration_s)
+        done = ended and arrived
         passed = len(self.points) if done else int(
             np.searchsorted(self.vertex_s, progress + 1e-9, side="right"))
+        held = np.flatnonzero(self.vertex_release_t[:passed] > self.tau + 1e-9)
+        if held.size:  # still dwelling there
+            passed = int(held[0])
         return self.setpoint(self.tau, passed, done)
 
 
@@ -272,7 +318,9 @@ def planned_time_s(
     accel_m_s2: float = ACCEL_M_S2,
     brake_m_s2: float = BRAKE_M_S2,
     turn_m_s2: float = TURN_M_S2,
+    dwell_s: list[float] | None = None,
 ) -> float:
-    """The time the trajectory through ``points`` takes, from a hover to a hover: the
-    least any vehicle held to these limits can fly it in."""
-    return PathTrajectory(points, speed_m_s, 0.0, accel_m_s2, brake_m_s2, turn_m_s2).duration_s
+    """The time the trajectory through ``points`` takes, from a hover to a hover, with its
+    dwells: the least any vehicle held to these limits can fly it in."""
+    return PathTrajectory(points, speed_m_s, 0.0, accel_m_s2, brake_m_s2, turn_m_s2,
+                          dwell_s).duration_s
