@@ -201,3 +201,28 @@ def test_a_dwell_at_the_start_or_on_merged_points_adds_up():
     assert merged.duration_s == pytest.approx(2 * hover_to_hover_s(10.0) + 3.0, abs=0.02)
     with pytest.raises(ValueError, match="dwell_s"):
         PathTrajectory([(0.0, 0.0), (20.0, 0.0)], 5.0, 15.0, dwell_s=[1.0])
+
+
+def test_the_dwell_waits_for_the_vehicle_to_arrive_then_runs_its_full_time():
+    path = PathTrajectory([(0.0, 0.0), (20.0, 0.0), (40.0, 0.0)], 5.0, 15.0,
+                          dwell_s=[0.0, 2.0, 0.0])
+    arrive = path.vertex_release_t[1] - 2.0  # the plan's arrival there
+    assert arrive == pytest.approx(hover_to_hover_s(20.0), abs=0.01)
+    path.tau = arrive  # the reference at the vertex, the vehicle 2 m short of it, moving
+    path._i = int(np.searchsorted(path.s, 18.0))
+    for _ in range(50):
+        c = path.command(18.0, 0.0, PERIOD, speed_m_s=1.0)
+        assert path.tau == arrive and c.passed == 1  # waiting for it
+    ticks = 0  # arrived at the vertex: the dwell's 2 s run from here, then it is passed
+    while path.command(20.0, 0.0, PERIOD, speed_m_s=0.0).passed < 2:
+        ticks += 1
+        assert ticks < 100
+    assert ticks * PERIOD == pytest.approx(2.0, abs=1.5 * PERIOD)
+    # a vehicle that holds 2 m off the vertex (the autopilot's own frame) is let go once
+    # settled there, as at the end
+    off = PathTrajectory([(0.0, 0.0), (20.0, 0.0), (40.0, 0.0)], 5.0, 15.0,
+                         dwell_s=[0.0, 2.0, 0.0])
+    off.tau, off._i = arrive, int(np.searchsorted(off.s, 18.0))
+    for _ in range(round(SETTLED_S / PERIOD) + 2):
+        off.command(18.0, 0.0, PERIOD, speed_m_s=0.1)
+    assert off.tau > arrive
