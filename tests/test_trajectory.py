@@ -185,9 +185,10 @@ def test_a_dwell_stops_at_its_vertex_for_its_time_and_passes_it_once_held():
     # flown: through both vertices in order, stopped at the corner for the dwell
     track, passed, t, _, _ = fly(pts, dwell=dwell)
     assert passed == [0, 1, 2]
+    # stopped at the corner, there for most of the dwell: it comes a little after its
+    # reference and leaves with it
     there = [(tt, v) for tt, x, y, _, v in track if math.hypot(x - 20.0, y) < ARRIVED_M]
-    assert there[-1][0] - there[0][0] >= 2.0  # held at the corner for the dwell ...
-    assert min(v for _, v in there) < 0.1  # ... stopped there
+    assert there[-1][0] - there[0][0] >= 1.5 and min(v for _, v in there) < 0.1
     assert t >= expected - PERIOD
 
 
@@ -203,26 +204,21 @@ def test_a_dwell_at_the_start_or_on_merged_points_adds_up():
         PathTrajectory([(0.0, 0.0), (20.0, 0.0)], 5.0, 15.0, dwell_s=[1.0])
 
 
-def test_the_dwell_waits_for_the_vehicle_to_arrive_then_runs_its_full_time():
+def test_the_dwell_runs_on_the_references_time_and_waits_only_as_for_a_lagging_vehicle():
     path = PathTrajectory([(0.0, 0.0), (20.0, 0.0), (40.0, 0.0)], 5.0, 15.0,
                           dwell_s=[0.0, 2.0, 0.0])
     arrive = path.vertex_release_t[1] - 2.0  # the plan's arrival there
     assert arrive == pytest.approx(hover_to_hover_s(20.0), abs=0.01)
-    path.tau = arrive  # the reference at the vertex, the vehicle 2 m short of it, moving
-    path._i = int(np.searchsorted(path.s, 18.0))
-    for _ in range(50):
-        c = path.command(18.0, 0.0, PERIOD, speed_m_s=1.0)
-        assert path.tau == arrive and c.passed == 1  # waiting for it
-    ticks = 0  # arrived at the vertex: the dwell's 2 s run from here, then it is passed
+    path.tau, path._i = arrive, int(np.searchsorted(path.s, path.vertex_s[1]))
+    ticks = 0  # the vehicle at the vertex: the dwell's 2 s run, then the vertex is passed
     while path.command(20.0, 0.0, PERIOD, speed_m_s=0.0).passed < 2:
         ticks += 1
         assert ticks < 100
     assert ticks * PERIOD == pytest.approx(2.0, abs=1.5 * PERIOD)
-    # a vehicle that holds 2 m off the vertex (the autopilot's own frame) is let go once
-    # settled there, as at the end
-    off = PathTrajectory([(0.0, 0.0), (20.0, 0.0), (40.0, 0.0)], 5.0, 15.0,
-                         dwell_s=[0.0, 2.0, 0.0])
-    off.tau, off._i = arrive, int(np.searchsorted(off.s, 18.0))
-    for _ in range(round(SETTLED_S / PERIOD) + 2):
-        off.command(18.0, 0.0, PERIOD, speed_m_s=0.1)
-    assert off.tau > arrive
+    # a vehicle stuck far short of it: the reference waits (the lag rule), dwell unspent
+    stuck = PathTrajectory([(0.0, 0.0), (20.0, 0.0), (40.0, 0.0)], 5.0, 15.0,
+                           dwell_s=[0.0, 2.0, 0.0])
+    stuck.tau, stuck._i = arrive, int(np.searchsorted(stuck.s, 20.0 - LAG_STOP_M - 1.0))
+    for _ in range(50):
+        assert stuck.command(20.0 - LAG_STOP_M - 1.0, 0.0, PERIOD).passed == 1
+    assert stuck.tau == arrive

@@ -23,10 +23,12 @@ velocity and acceleration forward and only corrects the error.
 In flight the reference time runs with the clock but slows, then waits, for a vehicle
 more than ``LAG_OK_M`` behind it (wind, a slow autopilot, a link outage), so the setpoint
 never runs away from the vehicle; the vertices count as passed by the vehicle's own
-progress (its projection onto the path, never going back). At a dwell the reference
-stops at the vertex until the vehicle has arrived there (as at the end), then holds the
-dwell out: the vehicle hovers there for the whole dwell, however late it came; the vertex
-counts as passed once the dwell is held. ENU metres and seconds.
+progress (its projection onto the path, never going back), a vertex with a dwell once
+the reference has held its dwell out. The dwell runs on the reference's time: a vehicle
+that comes late (PX4 SITL: about 0.8 s after its reference) hovers there for the rest
+of it and leaves with the reference, so the stop costs no more than planned; waiting
+for it to arrive first cost PX4 SITL as much as a separate path per stop
+(docs/vehicles.md). ENU metres and seconds.
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ TURN_M_S2 = 6.0  # sideways in an arc: about 31 deg of tilt (PX4 allows 45)
 REVERSAL_DEG = 150.0  # a turn sharper than this stops at the vertex
 ARRIVED_M = 0.8  # the end counts as reached this close (the vehicle then holds there)
 SETTLED_M_S = 0.5  # ... or once the vehicle moves slower than this ...
-SETTLED_S = 0.3  # ... for this long after the reference stopped there (a few readings) ...
+SETTLED_S = 0.3  # ... for this long after the reference ended (a few readings) ...
 SETTLED_WITHIN_M = 4.0  # ... this close to the end
 LAG_OK_M = 3.0  # the reference time runs at full rate while the vehicle is this close ...
 LAG_STOP_M = 6.0  # ... and waits for it this far behind
@@ -112,8 +114,7 @@ class PathTrajectory:
         self.total_m = float(self.s[-1])
         self.tau = 0.0
         self._i = 0  # the sample the vehicle's progress is at
-        self._settled_s = 0.0  # how long the vehicle has been slow since the reference stopped
-        self._dwell_i = 0  # the next dwell the vehicle has not arrived at
+        self._settled_s = 0.0  # how long the vehicle has been slow since the reference ended
 
     # ------------------------------------------------------------------ planning
     def _build(self, pts: np.ndarray, speed: float, turn: float, dwell: np.ndarray) -> None:
@@ -224,9 +225,6 @@ class PathTrajectory:
         self.t = np.concatenate([[0.0], np.cumsum(dt)])
         # a vertex with a dwell counts as passed once the reference has held it out
         self.vertex_release_t = np.where(self._dwell_end > 0, self.t[self._dwell_end], 0.0)
-        ends = sorted(set(int(j) for j in self._dwell_end if j > 0))
-        # (the reference's arrival there, the vertex) of each dwell, in order
-        self._dwells = [(float(self.t[j - 1]), self.xy[j]) for j in ends]
         # tangential acceleration over each interval, v dv/ds
         safe_ds = np.where(ds > 0, ds, 1.0)
         self.a_tan = np.where(ds > 0, (v[1:] ** 2 - v[:-1] ** 2) / (2.0 * safe_ds), 0.0)
@@ -252,15 +250,6 @@ class PathTrajectory:
             float(acc[0]), float(acc[1]),
             passed, done,
         )
-
-    def _arrived(self, at: np.ndarray, east: float, north: float,
-                 fix: tuple[float, float] | None) -> bool:
-        """The vehicle (or the autopilot's ``fix``) within ``ARRIVED_M`` of ``at``, or
-        within ``SETTLED_WITHIN_M`` once settled there."""
-        to = float(np.hypot(*(at - (east, north))))
-        if fix is not None:
-            to = min(to, float(np.hypot(*(at - fix))))
-        return to < ARRIVED_M or (self._settled_s >= SETTLED_S and to < SETTLED_WITHIN_M)
 
     def progress_m(self, east: float, north: float) -> float:
         """The vehicle's arc length along the path: its nearest sample within
@@ -291,19 +280,13 @@ class PathTrajectory:
         rate = min(1.0, max(0.0, (LAG_STOP_M - (ref - progress)) / (LAG_STOP_M - LAG_OK_M)))
         dt = min(max(dt_s, 0.0), MAX_TICK_S)
         ended = self.tau >= self.duration_s
-        # the reference waits at the next dwell's vertex (or the end) for the vehicle
-        stop_t, stop_xy = self._dwells[self._dwell_i] if self._dwell_i < len(self._dwells) else (
-            self.duration_s, self.points[-1])
-        waiting = self.tau >= stop_t - 1e-9
-        self._settled_s = self._settled_s + dt if waiting and speed_m_s < SETTLED_M_S else 0.0
-        arrived = waiting and self._arrived(stop_xy, east, north, fix)
-        if arrived and not ended:  # there: its dwell runs, the reference goes on after it
-            self._dwell_i += 1
-            self._settled_s = 0.0
-            stop_t = (self._dwells[self._dwell_i][0] if self._dwell_i < len(self._dwells)
-                      else self.duration_s)
-        self.tau = min(self.tau + rate * dt, max(stop_t, self.tau), self.duration_s)
-        done = ended and arrived
+        self._settled_s = self._settled_s + dt if ended and speed_m_s < SETTLED_M_S else 0.0
+        self.tau = min(self.tau + rate * dt, self.duration_s)
+        to_end = float(np.hypot(*(self.points[-1] - (east, north))))
+        if fix is not None:
+            to_end = min(to_end, float(np.hypot(*(self.points[-1] - fix))))
+        near = to_end < ARRIVED_M or (self._settled_s >= SETTLED_S and to_end < SETTLED_WITHIN_M)
+        done = ended and near
         passed = len(self.points) if done else int(
             np.searchsorted(self.vertex_s, progress + 1e-9, side="right"))
         held = np.flatnonzero(self.vertex_release_t[:passed] > self.tau + 1e-9)
