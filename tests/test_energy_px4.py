@@ -67,12 +67,12 @@ def test_the_trajectory_scouts_inspect_stop_costs_its_planned_braking_not_a_mode
     assert traj.scout_leg(20.0, 5.0, stop=True).time_s == pytest.approx(
         4.0 + energy.PX4_TRAJECTORY_PASS_S + energy.PX4_DWELL_STOP_S)
     assert traj.scout_leg(20.0, 5.0, stop=False) == traj.leg(20.0, 5.0, stop=False)
-    # at least what the trajectory plans for a stop: braking into it and accelerating out
+    # what the trajectory plans for a stop: braking into it and accelerating out
     # of it, against passing through (a zero-length dwell makes the vertex a stop)
     line = [(0.0, 0.0), (20.0, 0.0), (40.0, 0.0)]
     stop_s = planned_time_s(line, 5.0, dwell_s=[0.0, 1e-9, 0.0]) - planned_time_s(line, 5.0)
     assert stop_s == pytest.approx(5.0 / (2 * ACCEL_M_S2) + 5.0 / (2 * BRAKE_M_S2), abs=0.02)
-    assert energy.PX4_DWELL_STOP_S >= stop_s
+    assert energy.PX4_DWELL_STOP_S == pytest.approx(stop_s, abs=0.02)
     # a velocity scout still leaves OFFBOARD at each stop: a stopped leg, as before
     velocity = FlightModel.for_mission(load_mission(_px4_mission(tmp_path, flight="velocity")))
     assert velocity.scout_leg(20.0, 5.0, stop=True) == velocity.leg(20.0, 5.0, stop=True)

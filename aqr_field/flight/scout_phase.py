@@ -5,8 +5,9 @@ The route comes from ``policy.routes.plan_route`` (``value-coverage`` by default
 stopping; INSPECT hovers. How the moves are flown (``scout.flight``): ``trajectory``
 (default) flies the whole route (the rest, on resume) as one timed path of position +
 velocity + acceleration setpoints, each INSPECT a stop in it with its hover built into
-the time profile (a dwell), so the vehicle stays in OFFBOARD through it (a hold and a
-fresh OFFBOARD per stop cost PX4 SITL about 2.6 s each); ``velocity`` flies each run of
+the time profile (a dwell), so the vehicle stays in OFFBOARD through it (a path per stop
+lost PX4 SITL 0.66 s a stop beyond its plan: the arrival, the hold, the restart);
+``velocity`` flies each run of
 cells up to the next stop as velocity setpoints along them, hovering between
 (``FlightAgent.follow_path``: PX4 OFFBOARD), so the autopilot keeps its speed;
 ``mission`` uploads the whole route as the autopilot's mission and follows its progress

@@ -80,10 +80,10 @@ PX4_REPOSITION_PASS_S = 0.95  # a cell passed as a reposition aimed beyond it
 PX4_MISSION_PASS_S = 0.84
 # a stop of the trajectory scout at an INSPECT cell, beyond the cell's PX4_TRAJECTORY_PASS_S:
 # the braking and the acceleration the trajectory plans (cruise / (2 ACCEL) + cruise /
-# (2 BRAKE), 1.25 s at 5 m/s and 4 m/s^2), the vehicle arriving after its reference and
-# the time the dwell's reference waits for it (fitted on the demo route, docs/vehicles.md).
-# The dwell itself is the INSPECT hover, counted apart. Other flights stop as any leg
-PX4_DWELL_STOP_S = 1.75
+# (2 BRAKE), 1.25 s at 5 m/s and 4 m/s^2), flown in OFFBOARD with the hover as a dwell
+# (PX4 SITL's demo route: 397.9 s against the plan's 396.5 s; docs/vehicles.md). The
+# dwell itself is the INSPECT hover, counted apart. Other flights stop as any leg
+PX4_DWELL_STOP_S = 1.25
 PX4_FRAME_S = 3.84
 PX4_DRAIN = 0.934  # PX4 SITL's reported charge per armed second, in 1 / capacity_s
 PX4_VISIT_S = 78.8  # a planner visit (hop, capture frame, orbit) as PX4 SITL flew them
