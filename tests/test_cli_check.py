@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from aqr_field.cli import main
+from aqr_field.flight.capture_tour import PLAN_MARGIN_FRAC
 from aqr_field.planning import energy
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
@@ -308,11 +309,11 @@ def test_both_role_vehicle_carries_both_flights(capsys):
     assert px4["battery_frac"] == pytest.approx(
         px4["time_s"] * energy.PX4_DRAIN / (20 * 60.0), abs=0.002)
     # as many visits as fit what the scout flight leaves (its return is not flown): one
-    # more would eat into the 30 % reserve; PX4 SITL flew 4 here (charging the scout's
-    # return too, check budgeted 3)
+    # more would eat into the 30 % reserve and the planner's margin; PX4 SITL flew 4 here
+    # (charging the scout's return too, check budgeted 3)
     visit_frac = est["capture"]["orbit_s"] * energy.PX4_DRAIN / (20 * 60.0)
     assert est["capture"]["orbits"] == 4
-    assert px4["battery_frac"] <= 1 - 0.30 < px4["battery_frac"] + visit_frac
+    assert px4["battery_frac"] <= 1 - 0.30 < px4["battery_frac"] + visit_frac + PLAN_MARGIN_FRAC
 
 
 def test_a_flight_that_cannot_keep_its_reserve_fails_the_check(tmp_path, capsys):
