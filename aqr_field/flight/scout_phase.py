@@ -7,8 +7,8 @@ stopping; INSPECT hovers. How the moves are flown (``scout.flight``): ``trajecto
 velocity + acceleration setpoints, each INSPECT a stop in it with its hover built into
 the time profile (a dwell), so the vehicle stays in OFFBOARD through it (a path per stop
 lost PX4 SITL 0.66 s a stop beyond its plan: the arrival, the hold, the restart);
-``velocity`` flies each run of
-cells up to the next stop as velocity setpoints along them, hovering between
+``velocity`` flies each run of cells up to the next stop as velocity setpoints along
+them, hovering between
 (``FlightAgent.follow_path``: PX4 OFFBOARD), so the autopilot keeps its speed;
 ``mission`` uploads the whole route as the autopilot's mission and follows its progress
 (``FlightAgent.fly_mission``: PX4 AUTO.MISSION), what it does not fly (refused, or left

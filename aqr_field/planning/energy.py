@@ -28,10 +28,11 @@ refit them from its own logs: the form stays, the numbers are the airframe's.
 ``Px4FlightModel`` (missions whose vehicles fly ``backend: mavsdk``) keeps this time form
 and replaces the costs PX4 SITL (SIH quad, PX4 5b6e441) showed to differ: the take-off, a
 cell passed (flown as a trajectory, as velocity setpoints, as PX4's own mission or as
-repositions, ``scout.flight``) and a frame, fitted on the journals of 60-step PX4 flights
-of one route (the trajectory's: armed to the last scout step, 145.2 s, against the
-estimate's 176.5 s at the velocity cost, over 60 cells passed: the corners it cuts pay for
-its turns).
+repositions, ``scout.flight``), a trajectory scout's INSPECT stop (its planned braking
+and acceleration, ``PX4_DWELL_STOP_S``, flown on PX4 SITL to +0.4 %) and a frame,
+fitted on the journals of 60-step PX4 flights of one route (the trajectory's: armed to
+the last scout step, 145.2 s, against the estimate's 176.5 s at the velocity cost, over
+60 cells passed: the corners it cuts pay for its turns).
 Its battery is PX4 SITL's simulated one, which `--backend sitl` sets to drain over the
 mission's capacity (``SIM_BAT_DRAIN``) whatever the vehicle does: a drain linear in armed
 time, ``PX4_DRAIN / capacity_s`` a second aloft or armed on the ground (``PX4_DRAIN``:
