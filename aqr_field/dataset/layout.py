@@ -39,7 +39,7 @@ __all__ = [
 DATA_YAML = "data.yaml"
 INDEX = "index.jsonl"
 SPLITS = ("train", "val")
-SOURCES = ("scout", "capture", "orbit")  # flight phase that took a frame
+SOURCES = ("scout", "capture", "orbit", "import")  # flight phase that took a frame, or import
 FRAME_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 # the only paths an index may name: a file directly in one split folder, no "..", not absolute
 _MEMBER = re.compile(r"^(images|labels)/(train|val)/[A-Za-z0-9][A-Za-z0-9._-]{0,140}$")
