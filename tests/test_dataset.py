@@ -308,7 +308,7 @@ def test_stats_counts_classes_sources_and_aqr(dataset, capsys):
     s = json.loads(capsys.readouterr().out)
     records = read_index(dataset)
     assert s["frames"] == 12
-    assert s["frames_by_source"] == {"scout": 0, "capture": 8, "orbit": 4}
+    assert s["frames_by_source"] == {"scout": 0, "capture": 8, "orbit": 4, "import": 0}
     for cls, name in enumerate(CLASS_NAMES):
         assert s["boxes_by_class"][name] == sum(b[0] == cls for r in records for b in r["boxes"])
     assert sum(s["aqr_hist"]) + s["no_positive"] == 12

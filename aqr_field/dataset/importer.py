@@ -84,7 +84,9 @@ def class_map_of(names: list[str], overrides: dict[str, int], ignore_unknown: bo
 
 def _find_image(name: str, bases: list[Path]) -> Path | None:
     """The image an annotation names: as a relative path, then by its file name, under each
-    of ``bases``; a name that is absolute or climbs out (``..``) is looked up by file name."""
+    of ``bases`` (``--images``, else beside the annotation file and in its ``images/``, the
+    layout ``export`` writes); a name that is absolute or climbs out (``..``) is looked up
+    by its file name only."""
     key = image_key(name)
     relative = name.replace("\\", "/")
     tries = [key, _UPLOAD_PREFIX.sub("", key)]
@@ -110,7 +112,8 @@ def _plan(sources: list[Path], fmt: str | None, images_dir: Path | None,
                                     ignore_unknown)
     planned, stems = [], {}
     for src, labels in read:
-        bases = ([images_dir] if images_dir else []) + [src if src.is_dir() else src.parent]
+        beside = src if src.is_dir() else src.parent
+        bases = [images_dir] if images_dir else [beside, beside / "images"]
         path = _find_image(labels.image, bases)
         if path is None:
             raise DatasetError(f"{labels.where}: image {labels.image!r} not found in "
@@ -122,7 +125,7 @@ def _plan(sources: list[Path], fmt: str | None, images_dir: Path | None,
         if labels.width is not None and (labels.width, labels.height) != (width, height):
             raise DatasetError(f"{labels.where}: size {labels.width}x{labels.height} is not the "
                                f"image's {width}x{height} ({path})")
-        stem = _frame_stem(labels.image)
+        stem = _frame_stem(path.name)
         if stem in stems and stems[stem] != path.resolve():
             raise DatasetError(f"{labels.where}: image {labels.image!r} has the name of "
                                f"{stems[stem]}; one frame id per image")

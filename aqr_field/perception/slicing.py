@@ -81,7 +81,10 @@ def greedy_nmm(dets: Detections, threshold: float = MATCH_THRESHOLD) -> Detectio
 
     Best score first, each kept box absorbs the remaining boxes of its class that overlap
     it by more than ``threshold`` of the smaller one's area: the kept box becomes their
-    union, its score the best of them (it is the first). Returns best score first.
+    union, its score the best of them (it is the first). The union is matched again until
+    nothing more joins: a plant on a corner of four windows shows as parts that overlap
+    the whole box well but each other little (SAHI merges pair by pair against the first
+    box and can leave such a part apart). Returns best score first.
     """
     if len(dets) == 0:
         return dets
@@ -94,11 +97,16 @@ def greedy_nmm(dets: Detections, threshold: float = MATCH_THRESHOLD) -> Detectio
         if not alive[i]:
             continue
         alive[i] = False
-        rest = np.flatnonzero(alive & (classes == classes[i]))
-        match = rest[_intersection_over_smaller(xyxy[i], xyxy[rest]) > threshold]
-        alive[match] = False
-        group = xyxy[np.concatenate([[i], match])]
-        boxes.append([*group[:, :2].min(axis=0), *group[:, 2:].max(axis=0)])
+        union = xyxy[i].copy()
+        while True:  # the union grows: a part it now covers joins (a seam cut twice)
+            rest = np.flatnonzero(alive & (classes == classes[i]))
+            match = rest[_intersection_over_smaller(union, xyxy[rest]) > threshold]
+            if match.size == 0:
+                break
+            alive[match] = False
+            union = np.concatenate([np.minimum(union[:2], xyxy[match, :2].min(axis=0)),
+                                    np.maximum(union[2:], xyxy[match, 2:].max(axis=0))])
+        boxes.append(union)
         kept.append(i)
     return Detections(np.array(boxes), scores[kept], classes[kept])
 
