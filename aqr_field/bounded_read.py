@@ -37,7 +37,10 @@ def read_bounded(path: str | os.PathLike, max_bytes: int) -> bytes:
     with os.fdopen(fd, "rb") as f:
         if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
             raise FileRefused("not a regular file (a device, FIFO or socket)")
-        data = f.read(max_bytes + 1)
+        # sized by the file, not the limit: read(n) allocates n bytes before it reads
+        data = f.read(min(st.st_size, max_bytes) + 1)
+        if max_bytes >= len(data) > st.st_size:  # it grew since stat: read on to the limit
+            data += f.read(max_bytes + 1 - len(data))
     if len(data) > max_bytes:
         raise FileRefused(f"more than the {max_bytes}-byte limit")
     return data

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import yaml
 from exec_support import write_small_mission
+from PIL import Image
 from test_detector import constant_model
 
 from aqr_field.cli import main
@@ -593,6 +594,178 @@ add("dataset-curate-empty", "no frames to curate", lambda tmp: [
     "--out", str(tmp / "out")])
 
 
+# ------------------------------------------------------------ dataset import / export
+# one malformed labelling-tool file per format (and per field that can be wrong), for a
+# 40 x 30 photo beside it: refused in one line naming the file and field, nothing written
+def _photo(tmp: Path) -> None:
+    Image.fromarray(np.full((30, 40, 3), 90, np.uint8)).save(tmp / "p.png")
+
+
+def _voc_text(objects: str, size: str = "<size><width>40</width><height>30</height></size>"
+              ) -> str:
+    return f"<annotation><filename>p.png</filename>{size}{objects}</annotation>"
+
+
+def _voc_box(name: str = "dead", xmin: str = "1", ymin: str = "2", xmax: str = "9",
+             ymax: str = "9", drop: str = "") -> str:
+    fields = {"xmin": xmin, "ymin": ymin, "xmax": xmax, "ymax": ymax}
+    inner = "".join(f"<{k}>{v}</{k}>" for k, v in fields.items() if k != drop)
+    return f"<object><name>{name}</name><bndbox>{inner}</bndbox></object>"
+
+
+_COCO = {"images": [{"id": 1, "file_name": "p.png", "width": 40, "height": 30}],
+         "categories": [{"id": 1, "name": "dead"}],
+         "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [1, 2, 8, 7]}]}
+_LS_BOX = {"type": "rectanglelabels", "original_width": 40, "original_height": 30,
+           "value": {"x": 10, "y": 10, "width": 20, "height": 20, "rotation": 0,
+                     "rectanglelabels": ["dead"]}}
+
+
+def _coco_edit(edit: Callable[[dict], None]) -> str:
+    doc = copy.deepcopy(_COCO)
+    edit(doc)
+    return json.dumps(doc)
+
+
+def _ls(box_edit: Callable[[dict], None]) -> str:
+    box = copy.deepcopy(_LS_BOX)
+    box_edit(box)
+    return json.dumps([{"data": {"image": "p.png"}, "annotations": [{"result": [box]}]}])
+
+
+def _import(name: str, needle: str, filename: str, text: str, *extra: str) -> None:
+    def setup(tmp: Path) -> list[str]:
+        _photo(tmp)
+        (tmp / filename).write_text(text)
+        return ["dataset", "import", str(tmp / filename), "--out", str(tmp / "set"), *extra]
+
+    add(f"import-{name}", needle, setup)
+
+
+_CVAT = ('<annotations><version>1.1</version><image id="0" name="p.png" width="{w}" '
+         'height="30"><box label="dead" {box}/></image></annotations>')
+_BOMB = ('<?xml version="1.0"?><!DOCTYPE a [<!ENTITY x "xxxxxxxxxxxxxxxxxxxx">'
+         '<!ENTITY y "&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;">]>')
+_import("voc-no-xmin", "object[0]/bndbox/xmin: missing", "a.xml", _voc_text(_voc_box(
+    drop="xmin")))
+_import("voc-text-number", "bndbox/ymax: 'nine' is not a number", "a.xml",
+        _voc_text(_voc_box(ymax="nine")))
+_import("voc-no-area", "has no area", "a.xml", _voc_text(_voc_box(xmin="9")))
+_import("voc-outside", "lies outside the 40x30 image", "a.xml",
+        _voc_text(_voc_box(xmin="50", xmax="60")))
+_import("voc-size-mismatch", "is not the image's 40x30", "a.xml", _voc_text(
+    _voc_box(), "<size><width>400</width><height>300</height></size>"))
+_import("voc-size-text", "size/width", "a.xml", _voc_text(
+    _voc_box(), "<size><width>wide</width><height>30</height></size>"))
+_import("voc-no-name", "object[0]/name: missing", "a.xml", _voc_text(
+    "<object><bndbox><xmin>1</xmin></bndbox></object>"))
+_import("voc-unknown-class", "Alive (1)", "a.xml", _voc_text(_voc_box(name="Alive")))
+_import("voc-not-xml", "not well-formed XML", "a.xml", "<annotation><filename>p.png")
+_import("voc-wrong-root", "is not <annotation>", "a.xml", "<html/>", "--format", "voc")
+_import("voc-entity-bomb", "DTDForbidden", "a.xml",
+        _BOMB + "<annotation><filename>&y;</filename></annotation>")
+_import("voc-external-entity", "DTDForbidden", "a.xml",
+        '<?xml version="1.0"?><!DOCTYPE a [<!ENTITY e SYSTEM "file:///etc/passwd">]>'
+        "<annotation><filename>&e;</filename></annotation>")
+_import("voc-missing-image", "image 'q.png' not found", "a.xml",
+        _voc_text(_voc_box()).replace("p.png", "q.png"))
+_import("coco-bbox-short", "annotations[0]/bbox: [1, 2, 8] is not [x, y, width, height]",
+        "a.json", _coco_edit(lambda d: d["annotations"][0].update(bbox=[1, 2, 8])))
+_import("coco-bbox-text", "annotations[0]/bbox: 'x' is not a number", "a.json",
+        _coco_edit(lambda d: d["annotations"][0].update(bbox=["x", 2, 8, 7])))
+_import("coco-category", "annotations[0]/category_id: 9 is no category", "a.json",
+        _coco_edit(lambda d: d["annotations"][0].update(category_id=9)))
+_import("coco-image-id", "annotations[0]/image_id: [1] is no image", "a.json",
+        _coco_edit(lambda d: d["annotations"][0].update(image_id=[1])))
+_import("coco-images-not-list", "images is not a list", "a.json",
+        _coco_edit(lambda d: d.update(images={"id": 1})))
+_import("coco-width-negative", "images[0]/width: -40", "a.json",
+        _coco_edit(lambda d: d["images"][0].update(width=-40)))
+_import("coco-not-json", "not valid JSON", "a.json", '{"images": [')
+_import("coco-deep", "nested too deeply", "a.json", "[" * 100_000, "--format", "coco")
+_import("cvat-no-xtl", "box[0]: attribute xtl missing", "a.xml",
+        _CVAT.format(w="40", box='ytl="1" xbr="9" ybr="9"'))
+_import("cvat-width-text", "image[0]/width: 'forty'", "a.xml",
+        _CVAT.format(w="forty", box='xtl="1" ytl="1" xbr="9" ybr="9"'))
+_import("cvat-nan", "box[0]/xbr: 'nan' is not a finite number", "a.xml",
+        _CVAT.format(w="40", box='xtl="1" ytl="1" xbr="nan" ybr="9"'))
+_import("labelstudio-rotated", "value/rotation: 30 deg", "a.json",
+        _ls(lambda b: b["value"].update(rotation=30)))
+_import("labelstudio-two-labels", "value/rectanglelabels: ['dead', 'rust'] is not one label",
+        "a.json", _ls(lambda b: b["value"].update(rectanglelabels=["dead", "rust"])))
+_import("labelstudio-no-width", "result[0]/original_width: None", "a.json",
+        _ls(lambda b: b.pop("original_width")))
+_import("labelstudio-x-text", "value/x: 'left' is not a number", "a.json",
+        _ls(lambda b: b["value"].update(x="left")))
+_import("labelstudio-not-tasks", "not a list of Label Studio tasks", "a.json", "3",
+        "--format", "labelstudio")
+_import("csv-no-label-column", "lacks label", "a.csv", "image,xmin,ymin,xmax,ymax\n")
+_import("csv-text-number", "a.csv:2: ymin: 'top' is not a number", "a.csv",
+        "image,xmin,ymin,xmax,ymax,label\np.png,1,top,9,9,dead\n")
+_import("csv-short-row", "a.csv:2: expected 6 fields", "a.csv",
+        "image,xmin,ymin,xmax,ymax,label\np.png,1,2,9\n")
+add("import-csv-binary", "not UTF-8 text", lambda tmp: [
+    "dataset", "import", str(_write(tmp, "a.csv", b"\xff\xfe\x00") / "a.csv"), "--out",
+    str(tmp / "set")])
+
+
+def _yolo_folder(tmp: Path, names: str | None, label: str) -> list[str]:
+    (tmp / "y" / "images").mkdir(parents=True)
+    (tmp / "y" / "labels").mkdir()
+    Image.fromarray(np.full((30, 40, 3), 90, np.uint8)).save(tmp / "y" / "images" / "p.png")
+    (tmp / "y" / "labels" / "p.txt").write_text(label)
+    if names is not None:
+        (tmp / "y" / "data.yaml").write_text(names)
+    return ["dataset", "import", str(tmp / "y"), "--out", str(tmp / "set"), "--format", "yolo"]
+
+
+add("import-yolo-fields", "p.txt:1: expected 5 fields", lambda tmp: _yolo_folder(
+    tmp, "names: [dead]\n", "0 0.5 0.5\n"))
+add("import-yolo-class", "p.txt:1: class 3 is not one of 0..0", lambda tmp: _yolo_folder(
+    tmp, "names: [dead]\n", "3 0.5 0.5 0.2 0.2\n"))
+add("import-yolo-no-names", "no data.yaml, classes.txt or obj.names", lambda tmp: _yolo_folder(
+    tmp, None, "0 0.5 0.5 0.2 0.2\n"))
+add("import-yolo-names-text", "names 'dead' is not a list", lambda tmp: _yolo_folder(
+    tmp, "names: dead\n", "0 0.5 0.5 0.2 0.2\n"))
+
+
+@case("import-bad-file-into-a-dataset", "bndbox/xmin: missing")
+def _(tmp: Path) -> list[str]:
+    root = _dataset(tmp)
+    _photo(tmp)
+    (tmp / "a.xml").write_text(_voc_text(_voc_box(drop="xmin")))
+    return ["dataset", "import", str(tmp / "a.xml"), "--out", str(root)]
+
+
+@case("import-out-is-a-file", "exists and is not a dataset folder")
+def _(tmp: Path) -> list[str]:
+    _photo(tmp)
+    (tmp / "a.xml").write_text(_voc_text(_voc_box()))
+    (tmp / "notes.txt").write_text("mine")
+    return ["dataset", "import", str(tmp / "a.xml"), "--out", str(tmp / "notes.txt")]
+
+
+add("import-dev-zero", "not a regular file", lambda tmp: [
+    "dataset", "import", "/dev/zero", "--format", "coco", "--out", str(tmp / "set")])
+add("import-no-such-file", "no such file or folder", lambda tmp: [
+    "dataset", "import", str(tmp / "none.xml"), "--out", str(tmp / "set")])
+add("import-unknown-suffix", "cannot tell the format", lambda tmp: [
+    "dataset", "import", str(_write(tmp, "a.txt", "x") / "a.txt"), "--out", str(tmp / "set")])
+add("import-tile-small", "WxH", lambda tmp: [
+    "dataset", "import", str(tmp / "a.xml"), "--out", str(tmp / "set"), "--tile", "10x10"])
+add("import-map-bad", "NAME=healthy|diseased|dead", lambda tmp: [
+    "dataset", "import", str(tmp / "a.xml"), "--out", str(tmp / "set"), "--map", "Alive=sick"])
+add("export-bad-format", "invalid choice", lambda tmp: [
+    "dataset", "export", str(_dataset(tmp)), "--format", "pascal", "--out", str(tmp / "o")])
+add("export-no-index", "no index.jsonl", lambda tmp: [
+    "dataset", "export", str(tmp), "--format", "coco", "--out", str(tmp / "o")])
+add("export-model-dev-zero", "not a readable ONNX model", lambda tmp: [
+    "dataset", "export", str(_dataset(tmp)), "--format", "cvat", "--out", str(tmp / "o"),
+    "--model", "/dev/zero"])
+add("export-out-exists", "already exists", lambda tmp: [
+    "dataset", "export", str(_dataset(tmp)), "--format", "cvat", "--out", str(tmp)])
+
+
 # ------------------------------------------------------------------------ run folders
 def _run_folder(tmp: Path, events: list[object]) -> list[str]:
     mission = write_small_mission(tmp / "m")
@@ -835,7 +1008,8 @@ def test_a_journal_line_nested_too_deeply_ends_the_journal_there(tmp_path):
 
 # a few through the installed command in their own process: exit status, stderr, memory
 PROCESS_CASES = ["mission-dev-zero", "mission-fifo", "flag-mistyped-check",
-                 "dataset-huge-label-check", "flag-sim-serve-param-inf", "pkg-truncated"]
+                 "dataset-huge-label-check", "flag-sim-serve-param-inf", "pkg-truncated",
+                 "import-voc-entity-bomb"]
 
 
 def _limit_memory() -> None:
