@@ -8,6 +8,7 @@ computed by hand from SAHI's rule.
 from __future__ import annotations
 
 import json
+import tracemalloc
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -18,6 +19,7 @@ import yaml
 from pycocotools.coco import COCO
 from test_detector import constant_model, ultralytics_output
 
+from aqr_field.bounded_read import read_bounded
 from aqr_field.cli import main
 from aqr_field.dataset.check import check_dataset
 from aqr_field.dataset.layout import read_index
@@ -357,3 +359,16 @@ def test_an_entity_bomb_is_refused_before_expansion(tmp_path, capsys):
     assert main(["dataset", "import", str(bomb), "--out", str(tmp_path / "set")]) == 2
     assert "DTDForbidden" in capsys.readouterr().err
     assert not (tmp_path / "set").exists()
+
+
+def test_read_bounded_allocates_by_the_file_not_the_limit(tmp_path):
+    # an import reads each photo under a 1 GiB limit: a 1 kB file must not cost 1 GiB
+    path = tmp_path / "small.bin"
+    path.write_bytes(b"x" * 1000)
+    tracemalloc.start()
+    try:
+        assert read_bounded(path, 1 << 30) == b"x" * 1000
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20, peak

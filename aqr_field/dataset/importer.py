@@ -176,7 +176,12 @@ def _decode(path: Path) -> np.ndarray:
         data = read_bounded(path, MAX_IMAGE_BYTES)
     except (OSError, FileRefused) as err:
         raise DatasetError(f"{path}: cannot read ({err})") from None
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # GeoTIFF tags: noise
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if image is None:
         raise DatasetError(f"{path}: OpenCV cannot decode the image")
     return image
