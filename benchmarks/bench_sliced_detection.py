@@ -5,8 +5,8 @@ orthophoto) is shrunk to fit when detected in one pass, and its plants shrink wi
 Here rendered frames of fresh fields at twice the scout's altitude and twice its width
 (30 m, 1280 x 720: the plants the size in pixels the model was trained on at 15 m, 640 x
 360) are scored three ways with pycocotools: the whole frame in one pass (the baseline),
-sliced into 640 x 360 windows (``perception.slicing.detect_sliced``, 0.2 overlap, with
-the whole-frame pass merged in, SAHI's default) and sliced without it.
+sliced into 640 x 360 windows (``perception.slicing.detect_sliced``, 0.2 overlap) with
+the whole-frame pass merged in (SAHI's default) and without it (ours).
 
     nice python benchmarks/bench_sliced_detection.py [--fields 3] [--frames-per-field 8]
 """
@@ -46,10 +46,10 @@ def main() -> None:
                   for f in list_frames([Path(tmp) / "set"], split)]
     ways = {
         "whole frame, one pass (baseline)": lambda im: detector.detect(im),
-        "sliced 640x360, overlap 0.2, + whole frame": lambda im: detect_sliced(
+        "sliced 640x360, overlap 0.2, + whole frame (SAHI's default)": lambda im: detect_sliced(
+            detector, im, (640, 360), 0.2, full_frame=True),
+        "sliced 640x360, overlap 0.2, windows only (ours)": lambda im: detect_sliced(
             detector, im, (640, 360), 0.2),
-        "sliced 640x360, overlap 0.2, windows only": lambda im: detect_sliced(
-            detector, im, (640, 360), 0.2, full_frame=False),
     }
     print(f"{len(frames)} frames {args.width}x{height} at {args.altitude:g} m, fields "
           f"{args.seed}..{args.seed + args.fields - 1}; model {args.model}")

@@ -4,8 +4,8 @@ F. C. Akyon, S. O. Altinuc, A. Temizel, *Slicing Aided Hyper Inference and Fine-
 for Small Object Detection*, ICIP 2022 (the ``sahi`` package): the frame is cut into
 overlapping windows (:func:`slice_windows`, SAHI's ``get_slice_bboxes``: a fixed step of
 ``size - int(overlap * size)``, the last window of a row or column pulled back to end on
-the frame's edge), the detector runs on each window and once on the whole frame (SAHI's
-``perform_standard_pred``), and the boxes are merged by greedy non-maximum *merging*
+the frame's edge), the detector runs on each window (and, if asked, once on the whole
+frame: SAHI's ``perform_standard_pred``), and the boxes are merged by greedy non-maximum *merging*
 (:func:`greedy_nmm`, SAHI's default ``GREEDYNMM`` with ``IOS`` 0.5, class-wise): a plant
 cut by a window's edge shows as a part box that lies inside its whole box from the
 neighbouring window, so intersection over the *smaller* box matches them and the union
@@ -113,12 +113,15 @@ def greedy_nmm(dets: Detections, threshold: float = MATCH_THRESHOLD) -> Detectio
 
 def detect_sliced(
     detector: FrameDetector, image_bgr: np.ndarray, tile: tuple[int, int], overlap: float = 0.2,
-    *, full_frame: bool = True, threshold: float = MATCH_THRESHOLD,
+    *, full_frame: bool = False, threshold: float = MATCH_THRESHOLD,
 ) -> Detections:
     """The detector's boxes over every window of the frame (and the whole frame), merged.
 
     Boxes are in the frame's own pixels. ``full_frame`` adds the whole frame's pass, as
-    SAHI does by default (large plants a window cuts in pieces are seen whole there).
+    SAHI does by default; off here, measured (``benchmarks/bench_sliced_detection.py``):
+    on 1280 x 720 frames the shrunken whole frame's boxes are loose, and merged by union
+    they spoil the windows' good ones (mAP@0.5 0.35x the one-pass baseline with it, 1.59x
+    without).
     """
     height, width = image_bgr.shape[:2]
     parts = []
