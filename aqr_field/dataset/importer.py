@@ -24,7 +24,7 @@ import numpy as np
 
 from aqr_field.atomic_io import write_atomic
 from aqr_field.bounded_read import FileRefused, read_bounded
-from aqr_field.dataset.annotations import ImageLabels, image_key, image_size, read_annotations
+from aqr_field.dataset.annotations import image_key, image_size, read_annotations
 from aqr_field.dataset.layout import (
     DATA_YAML,
     INDEX,
@@ -52,7 +52,6 @@ _NOT_ID = re.compile(r"[^A-Za-z0-9._-]+")
 
 @dataclass
 class _Planned:
-    labels: ImageLabels
     source: Path  # the annotation file (or folder) it came from
     path: Path  # the image
     stem: str  # its frame id (tiles add -xX-yY)
@@ -143,7 +142,7 @@ def _plan(sources: list[Path], fmt: str | None, images_dir: Path | None,
             b = kept[outside[0]]
             raise DatasetError(f"{labels.where}: box {b.name} {b.x0:g},{b.y0:g}..{b.x1:g},"
                                f"{b.y1:g} lies outside the {width}x{height} image")
-        planned.append(_Planned(labels, src, path, stem, width, height, clipped,
+        planned.append(_Planned(src, path, stem, width, height, clipped,
                                 np.array([mapping[b.name] for b in kept], dtype=int)))
     return planned, unknown
 
