@@ -372,3 +372,23 @@ def test_read_bounded_allocates_by_the_file_not_the_limit(tmp_path):
     finally:
         tracemalloc.stop()
     assert peak < 1 << 20, peak
+
+
+def test_coco_round_trip_changes_exactly_the_edited_box(tmp_path):
+    run, model = _flight(tmp_path)
+    _export(run, model, "coco", tmp_path / "queue")
+    path = tmp_path / "queue" / "instances.json"
+    train = tmp_path / "train"
+    assert main(["dataset", "import", str(path), "--out", str(train)]) == 0
+    before = _labels(train)
+    doc = json.loads(path.read_text())
+    last = next(a for a in doc["annotations"] if a["image_id"] == 3 and a["category_id"] == 2)
+    last["category_id"] = 3  # the third frame's diseased box is a dead plant
+    path.write_text(json.dumps(doc))
+    assert main(["dataset", "import", str(path), "--out", str(train)]) == 0
+    after = _labels(train)
+    assert sorted(after) == sorted(QUEUE)
+    changed = {fid for fid in QUEUE if before[fid] != after[fid]}
+    assert changed == {"scout-000001"}
+    assert after["scout-000001"] == ["2 0.312500 0.416667 0.156250 0.208333",
+                                     "2 0.625000 0.625000 0.187500 0.166667"]

@@ -110,9 +110,8 @@ def _labelstudio(queue, sizes, found, model: str, image_root: str) -> bytes:
         } for j, ((x0, y0, x1, y1), score, cls) in enumerate(zip(dets.xyxy, dets.confidence,
                                                                   dets.class_id, strict=True))]
         mean = float(dets.confidence.mean()) if len(dets) else 0.0
-        tasks.append({"id": frame.rank, "data": {"image": image_root + frame.name,
-                                                 "frame_id": frame.frame_id, "aqr": frame.aqr,
-                                                 "rank": frame.rank},
+        tasks.append({"data": {"image": image_root + frame.name, "frame_id": frame.frame_id,
+                               "aqr": frame.aqr, "rank": frame.rank},
                       "predictions": [{"model_version": model, "score": round(mean, 4),
                                        "result": results}]})
     return json.dumps(tasks, indent=1).encode()
