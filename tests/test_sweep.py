@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -175,3 +177,66 @@ def test_code_version_outside_git_is_the_package_version_and_a_hash_of_its_sourc
     target = package / "sweep" / "spec.py"
     target.write_bytes(target.read_bytes() + b"#")
     assert sources_hash(package) != version["sources"]
+
+
+def _rows_without_seconds(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in csv.DictReader(fh)]
+
+
+def test_local_runs_the_same_trials_as_ray_in_the_same_folders(tmp_path, local_ray, capsys):
+    doc = {**TINY, "grid": {"seed": [0, 1]}, "report": {}}
+    path = _write(tmp_path, doc)
+    by_ray, by_local = tmp_path / "ray", tmp_path / "local"
+    assert main(["sweep", path, "--out", str(by_ray)]) == 0
+    assert main(["sweep", path, "--out", str(by_local), "--local", "--cpus", "2"]) == 0
+    rows = _rows_without_seconds(by_local / "trials.csv")
+    assert [r["trial"] for r in rows] == ["seed=0", "seed=1"]
+    # every metric and the code version, column by column, as Ray's run wrote them
+    assert rows == _rows_without_seconds(by_ray / "trials.csv")
+    for trial in ("seed=0", "seed=1"):
+        assert (by_local / trial / "run" / "qtable.json").is_file()
+        ray_doc = json.loads((by_ray / trial / RESULT_FILE).read_text())
+        local_doc = json.loads((by_local / trial / RESULT_FILE).read_text())
+        assert local_doc["metrics"] == ray_doc["metrics"]
+        assert local_doc["code"]["sources"] == sources_hash()
+
+    # the same resume: a lost result is the one trial that runs again
+    before = (by_local / "seed=0" / RESULT_FILE).read_text()
+    (by_local / "seed=1" / RESULT_FILE).unlink()
+    ran = []
+    run_sweep(load_sweep(path), by_local, tmp_path, local=True,
+              on_result=lambda r: ran.append((r.trial.id, r.skipped)))
+    assert ran == [("seed=0", True), ("seed=1", False)]
+    assert (by_local / "seed=0" / RESULT_FILE).read_text() == before
+    assert _rows_without_seconds(by_local / "trials.csv") == rows  # the CLI's table, unchanged
+    again = json.loads((by_local / "seed=1" / RESULT_FILE).read_text())
+    assert again["metrics"] == json.loads((by_ray / "seed=1" / RESULT_FILE).read_text())["metrics"]
+
+
+def test_local_reports_a_trial_that_fails_in_one_line(tmp_path, capsys):
+    # a mission path that does not exist: the trial's own error, raised in the worker
+    doc = {**TINY, "grid": {"seed": [0]}, "report": {},
+           "params": {**TINY["params"], "mission": "no_such_mission.yaml"}}
+    assert main(["sweep", _write(tmp_path, doc), "--out", str(tmp_path / "o"), "--local"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: trial seed=0 failed: ")
+    assert "no_such_mission.yaml" in err[0]
+    assert not (tmp_path / "o" / "seed=0" / RESULT_FILE).exists()
+
+
+def test_local_ray_that_does_not_start_is_one_line_naming_the_setting(tmp_path):
+    """A real Ray start that fails: the sweep file gives it under a second, so Ray's wait
+    for its GCS (RAY_gcs_server_port_wait_time_s, set from it) runs out at once."""
+    doc = {**TINY, "grid": {"seed": [0]}, "report": {}, "ray_start_timeout_s": 0.5}
+    code = "import sys; from aqr_field.cli import main; sys.exit(main(sys.argv[1:]))"
+    done = subprocess.run([sys.executable, "-c", code, "sweep", _write(tmp_path, doc),
+                           "--out", str(tmp_path / "o")], capture_output=True, text=True,
+                          check=False, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    assert done.returncode == 2
+    err = done.stderr.strip().splitlines()
+    assert len(err) == 1, done.stderr
+    assert err[0].startswith("error: local Ray did not start (")
+    assert "ray_start_timeout_s (--ray-start-timeout) is 0.5 s" in err[0]
+    assert err[0].endswith("--local")
+    assert not (tmp_path / "o" / "seed=0" / RESULT_FILE).exists()

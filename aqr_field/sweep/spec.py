@@ -18,6 +18,7 @@
         - {kind: bar, metric: converged_mean_aqr}
         - {kind: curve, file: episodes.csv, column: mean_aqr, window: 50}
     cpus_per_trial: 1           # Ray CPUs each trial asks for
+    ray_start_timeout_s: 600    # how long local Ray may take to start (--ray-start-timeout)
 
 A trial's id names its axis values (``arm=+AQR,seed=0``), which is also its folder's
 name, so a rerun finds the trials it already finished.
@@ -87,6 +88,9 @@ class SweepSpec(BaseModel):
     report: ReportSpec = ReportSpec()
     cpus_per_trial: float = Field(1.0, gt=0)
     """Ray CPUs a trial asks for (one core: every trial runs torch on one thread)."""
+    ray_start_timeout_s: float | None = Field(None, gt=0)
+    """Seconds local Ray may take to start (default ``runner.RAY_START_TIMEOUT_S``); the
+    CLI's ``--ray-start-timeout`` overrides it."""
 
     @field_validator("name")
     @classmethod
