@@ -28,7 +28,7 @@ report:
   baseline: fresh
   metrics: [prior_positive_share, prior_enrichment, prior_foci_found, prior_corner_cells,
             audc_value-coverage, audc_lawnmower, audc_ratio_value-coverage,
-            detection_value-coverage]
+            detection_value-coverage, training_foci]
   plots:
     - {kind: curve, file: detection_curves.csv, column: value-coverage, xlabel: scout step,
        title: "value-coverage route: detected fraction vs scout step"}
