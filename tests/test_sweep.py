@@ -240,3 +240,23 @@ def test_local_ray_that_does_not_start_is_one_line_naming_the_setting(tmp_path):
     assert "ray_start_timeout_s (--ray-start-timeout) is 0.5 s" in err[0]
     assert err[0].endswith("--local")
     assert not (tmp_path / "o" / "seed=0" / RESULT_FILE).exists()
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--local", "--address", "127.0.0.1:1"], "--local runs the trials without Ray: it takes "
+                                                  "no --address"),
+        (["--ray-start-timeout", "0"], "--ray-start-timeout: must be between 1 and 86400"),
+    ],
+)
+def test_bad_run_flags_are_one_line_errors(tmp_path, capsys, flags, message):
+    path = _write(tmp_path, {**TINY, "grid": {"seed": [0]}})
+    try:
+        status = main(["sweep", path, "--out", str(tmp_path / "o"), *flags])
+    except SystemExit as exit_:  # argparse's own refusal
+        status = exit_.code
+    assert status == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
