@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import re
 import sys
 import tempfile
@@ -61,6 +62,12 @@ def f2_or_zero(m: float, s: float) -> str:
     return "0" if m == 0 and s == 0 else f2(m, s)
 
 
+def sig3(m: float, s: float) -> str:
+    """Three significant digits, the sd to the same decimals: ``0.678 ± 0.022``, ``150 ± 16``."""
+    decimals = max(0, 2 - math.floor(math.log10(abs(m)))) if m else 2
+    return f"{m:.{decimals}f} ± {s:.{decimals}f}"
+
+
 def count(m: float) -> str:
     """A mean count: ``0``, ``1``, ``0.17``."""
     return f"{m:.2f}".rstrip("0").rstrip(".")
@@ -71,6 +78,7 @@ class Column:
     header: str  # the table's header cell in docs/results.md
     metric: str  # the trials.csv column
     cell: Callable[[float, float], str]  # (mean, sd) -> the table's cell
+    ratio: bool = False  # the cell ends with "(xR)": the group mean over the baseline's
 
 
 @dataclass(frozen=True)
@@ -80,6 +88,7 @@ class Study:
     sweep: str  # its sweep file under sweeps/
     columns: tuple[Column, ...]
     claims: Callable[[SweepSpec, Stats, list[dict[str, str]]], list[str]]  # the prose's
+    row_names: tuple[tuple[str, str], ...] = ()  # group label -> the table's row name
 
 
 def _field_memory_claims(spec: SweepSpec, st: Stats, rows: list[dict[str, str]]) -> list[str]:
@@ -115,6 +124,18 @@ def _field_memory_claims(spec: SweepSpec, st: Stats, rows: list[dict[str, str]])
     ]
 
 
+def _ablation_claims(spec: SweepSpec, st: Stats, rows: list[dict[str, str]]) -> list[str]:
+    aqr = {g: sig3(*st[g]["converged_mean_aqr"]) for g in st}
+    base = st["scout-only"]["converged_positives_framed"][0]
+    framed = [st[g]["converged_positives_framed"][0] / base for g in ("+DQN", "+ICM", "+AQR")]
+    seeds = len({r["seed"] for r in rows})
+    return [
+        f"{seeds} seeds, {spec.params['episodes']} episodes",
+        f"({aqr['+AQR']} against {aqr['scout-only']})",
+        f"frames {min(framed):.2f}-{max(framed):.2f}x the new positives random capture does",
+    ]
+
+
 STUDIES = (
     Study(
         section="## 2. The field's memory",
@@ -131,6 +152,21 @@ STUDIES = (
             Column("ratio", "audc_ratio_value-coverage", f2),
         ),
         claims=_field_memory_claims,
+    ),
+    Study(
+        section="## 4. The ablation",
+        folder="ablation",
+        sweep="ablation.yaml",
+        columns=(
+            Column("converged mean capture AQR", "converged_mean_aqr", sig3, ratio=True),
+            Column("new positives framed / ep", "converged_positives_framed", sig3,
+                   ratio=True),
+            Column("frames with a positive / ep", "converged_dataset_yield", sig3),
+            Column("detection rate", "converged_detection_rate", sig3),
+        ),
+        claims=_ablation_claims,
+        row_names=(("scout-only", "scout only"), ("+DQN", "+ DQN"), ("+ICM", "+ ICM"),
+                   ("+AQR", "+ AQR")),
     ),
 )
 
@@ -189,9 +225,20 @@ def group_stats(spec, rows: list[dict[str, str]], metrics: list[str]) -> Stats:
     return st
 
 
-def expected_table(study: Study, spec, st: Stats) -> list[list[str]]:
+def _cell(column: Column, spec: SweepSpec, st: Stats, group: str) -> str:
+    mean, sd = st[group][column.metric]
+    text = column.cell(mean, sd)
+    if column.ratio:
+        base = spec.report.baseline
+        text += " (x1)" if group == base else f" (x{mean / st[base][column.metric][0]:.2f})"
+    return text
+
+
+def expected_table(study: Study, spec: SweepSpec, st: Stats) -> list[list[str]]:
+    names = dict(study.row_names)
     head = [spec.group_axes()[0], *(c.header for c in study.columns)]
-    return [head] + [[g, *(c.cell(*st[g][c.metric]) for c in study.columns)] for g in st]
+    return [head] + [[names.get(g, g), *(_cell(c, spec, st, g) for c in study.columns)]
+                     for g in st]
 
 
 def check_study(study: Study, body: str, root: Path = ROOT) -> list[str]:
