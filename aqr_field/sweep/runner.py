@@ -51,10 +51,10 @@ _THREAD_ENV = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_
 # a loaded laptop, where one `nice` sweep shares two cores with everything else
 RAY_START_TIMEOUT_S = 600.0
 # Ray's knobs (environment variables its processes read at start) that the timeout sets:
-# the wait for the GCS's port (Python side, ray/_private/node.py), the raylet's start-up
-# wait and a worker process's registration with the raylet (RayConfig). Ray 2.61's wait
-# for the node to register is a fixed 30 s in node.py: no setting reaches it; --local is
-# the way round it.
+# the wait for the GCS's port (ray/_private/node.py), the wait for the node to register
+# (RayConfig raylet_start_wait_time_s: earlier Rays' node.py read it, 2.32's among them;
+# 2.61's is a fixed 30 s no setting reaches, so --local is the way round it there) and a
+# worker process's registration with the raylet (RayConfig).
 START_KNOBS = ("RAY_gcs_server_port_wait_time_s", "RAY_raylet_start_wait_time_s",
                "RAY_worker_register_timeout_seconds")
 
