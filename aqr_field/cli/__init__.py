@@ -40,6 +40,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                            "dataset"),
     "detector": ("detector", "train the default scout detector (ONNX) or score a detector on "
                              "a dataset"),
+    "export": ("export", "write the run's sick plants (row, plant, lat/lon, photos) as CSV, "
+                         "KML, GeoPackage or GeoJSON"),
     "report": ("report", "write one self-contained HTML report of a mission or training run"),
     "sweep": ("sweep", "run a grid of trials (train, detector-train, eval, fly) on Ray"),
 }
