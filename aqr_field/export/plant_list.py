@@ -85,7 +85,8 @@ def _positives(root: Path, events: list[dict], grid: GridMap) -> tuple[list[dict
     try:
         state = ResumeState.from_events(events)
     except ConfigError as err:
-        raise AqrError(str(err).replace("this run cannot be resumed", "cannot list its plants")) from None
+        why = str(err).replace("this run cannot be resumed", "cannot list its plants")
+        raise AqrError(why) from None
     if state.mapped:
         return [p for p in state.mapped.values() if p["class"] != "healthy"], "camera"
     found = list(dict.fromkeys(p for kind, _, new in state.scout_log if kind == "detection"
