@@ -88,7 +88,7 @@ def test_layout_follows_ultralytics_format(dataset):
     this torch), so check its documented detection format the way its loader reads it
     (ultralytics.data.utils: check_det_dataset, img2label_paths, verify_image_label)."""
     doc = yaml.safe_load((dataset / "data.yaml").read_text())
-    assert Path(doc["path"]) == dataset.resolve()
+    assert "path" not in doc  # Ultralytics roots it at data.yaml's folder: it may move
     assert doc["train"] == "images/train" and doc["val"] == "images/val"
     assert doc["names"] == {0: "healthy", 1: "diseased", 2: "dead"} and doc["nc"] == 3
     n_images = 0
@@ -250,8 +250,12 @@ def test_check_refuses_a_moved_data_yaml_and_missing_folder(tmp_path, capsys):
     write_box_frames(root, [0.1] * 8, val_frac=0.5)
     moved = tmp_path / "moved"
     root.rename(moved)
+    assert check_dataset(moved)[0] == []  # data.yaml names no root: the folder may move
+    # an older writer's data.yaml with its absolute root: right only where it was written
+    doc = yaml.safe_load((moved / "data.yaml").read_text())
+    (moved / "data.yaml").write_text(yaml.safe_dump({"path": str(root.resolve()), **doc}))
     assert any("not this folder" in p for p in check_dataset(moved)[0])
-    DatasetWriter(moved, seed=0, val_frac=0.5).close()  # reopening repairs the path
+    DatasetWriter(moved, seed=0, val_frac=0.5).close()  # reopening rewrites it without
     assert check_dataset(moved)[0] == []
     assert main(["dataset", "check", str(tmp_path / "nope")]) == 2
     assert "no such folder" in capsys.readouterr().err

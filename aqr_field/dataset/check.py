@@ -152,17 +152,15 @@ def _check_data_yaml(root: Path) -> list[str]:
     if "nc" in doc and doc["nc"] != len(CLASS_NAMES):
         problems.append(f"{where}: nc is {doc['nc']!r}, expected {len(CLASS_NAMES)}")
     path = doc.get("path")
-    if path is None:
-        problems.append(f"{where}: path is missing")
-    else:
+    if path is not None:  # an older writer's absolute root: right only where it was written
         try:
-            same = Path(path).resolve() == root.resolve()
+            same = (root / Path(path)).resolve() == root.resolve()
         except (TypeError, OSError):
             same = False
         if not same:
             problems.append(
-                f"{where}: path {path!r} is not this folder (moved?); "
-                f"set it to {str(root.resolve())!r}"
+                f"{where}: path {path!r} is not this folder (moved?); delete the path line "
+                "(without it Ultralytics reads the folder data.yaml is in)"
             )
     return problems
 

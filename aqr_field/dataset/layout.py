@@ -196,9 +196,12 @@ def read_index(root: Path, *, drop_torn_tail: bool = True, strict: bool = True) 
 
 
 def data_yaml_document(root: Path, names: dict[int, str]) -> dict:
-    """The data.yaml Ultralytics reads: dataset root, split folders, class names."""
+    """The data.yaml Ultralytics reads: split folders and class names.
+
+    No ``path``: without one Ultralytics roots the dataset at data.yaml's own folder
+    (``check_det_dataset``), so a dataset moved or copied elsewhere still loads.
+    """
     return {
-        "path": str(Path(root).resolve()),
         "train": "images/train",
         "val": "images/val",
         "nc": len(names),
