@@ -9,6 +9,7 @@ import sys
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from aqr_field.cli import dataset_attach
 from aqr_field.cli.argtypes import number_between, whole_number
 from aqr_field.cli.terminal import make_console
 from aqr_field.dataset.check import check_dataset
@@ -99,6 +100,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           help="share of the fields held out for val (default 0.2)")
     generate.add_argument("--quiet", action="store_true", help="no progress bar")
     generate.set_defaults(func=run_generate)
+
+    dataset_attach.register(sub)
 
 
 def run_check(args: argparse.Namespace) -> int:
