@@ -30,6 +30,7 @@ from aqr_field.errors import ConfigError, DatasetError
 from aqr_field.perception.detector import OnnxDetector
 from aqr_field.perception.evaluation import coco_scores
 from aqr_field.training.detector_data import input_size_for
+from aqr_field.training.extra import require_train_extra
 
 OPERATING_CONF = 0.25
 EVAL_CONF = 0.001
@@ -144,6 +145,7 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    require_train_extra("aqr-fly detector train", ("torch", "onnx"))
     # torch enters here, not at import: `aqr-fly --help` and flight never load it
     from aqr_field.training.detector_train import DetectorConfig, export_onnx, train_detector
     from aqr_field.training.plots import plot_detector_curves

@@ -21,6 +21,7 @@ from aqr_field.cli.terminal import make_console
 from aqr_field.errors import ConfigError
 from aqr_field.mission import load_mission
 from aqr_field.training.config import TrainConfig, load_config, mission_overrides
+from aqr_field.training.extra import require_train_extra
 from aqr_field.training.field_history import history_foci, history_grid
 from aqr_field.training.metrics import final_metrics
 from aqr_field.training.plots import plot_learning_curves, plot_qtable_heatmap
@@ -104,8 +105,7 @@ def _factory(config, mission, base_dir):
 
 
 def run(args: argparse.Namespace) -> int:
-
-
+    require_train_extra("aqr-fly train")  # before anything is read or written
     config = load_config(args.config) if args.config else TrainConfig()
     overrides: dict = {}
     mission = None
