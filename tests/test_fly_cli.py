@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import time
 from datetime import datetime, timezone
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -17,6 +19,8 @@ from exec_support import AQR_FLY, write_small_mission
 from aqr_field.cli import main
 from aqr_field.dataset.layout import read_index
 from aqr_field.flight.journal import read_journal
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
@@ -248,3 +252,26 @@ def test_check_and_fly_refuse_the_same_missions(mission, tmp_path, capsys, edit,
     assert not (tmp_path / "run").exists()
     # and the unedited mission passes both
     assert main(["check", str(mission)]) == 0
+
+
+@pytest.mark.parametrize("out_given", [True, False])
+def test_a_flight_that_hears_no_autopilot_leaves_no_run_folder(tmp_path, monkeypatch, capsys,
+                                                               out_given):
+    # no PX4 on the port: the connection times out before anything is armed; the retry
+    # with the same --out must not be refused for a folder holding no flight
+    monkeypatch.setattr("aqr_field.flight.executor.CONNECT_TIMEOUT_S", 1.0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    text = (REPO / "missions" / "px4_sitl.yaml").read_text()
+    text = text.replace("udpin://0.0.0.0:14540", f"udpin://127.0.0.1:{port}")
+    text = text.replace("../policies/demo.aqrpkg", str(REPO / "policies" / "demo.aqrpkg"))
+    text = text.replace("output: ../runs/px4-sitl", f"output: {tmp_path / 'runs'}")
+    mission = tmp_path / "px4.yaml"
+    mission.write_text(text)
+    out = tmp_path / "run"
+    argv = ["fly", str(mission), "--plain", "--yes"] + (["--out", str(out)] if out_given else [])
+    assert main(argv) == 2
+    assert "no autopilot heard" in capsys.readouterr().err
+    assert not out.exists()
+    assert not any((tmp_path / "runs").glob("*"))

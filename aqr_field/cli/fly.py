@@ -36,7 +36,7 @@ from aqr_field.cli.terminal import make_console
 from aqr_field.errors import AqrError, ConfigError
 from aqr_field.flight.autopilot_params import sitl_battery_params
 from aqr_field.flight.executor import MissionExecutor
-from aqr_field.flight.journal import JOURNAL, TELEMETRY, last_battery
+from aqr_field.flight.journal import JOURNAL, TELEMETRY, last_battery, read_journal
 from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
 from aqr_field.perception.frames import FrameSource, scout_frame_source
@@ -347,6 +347,18 @@ def _run_folder(args: argparse.Namespace, mission: Any):
     return run_dir
 
 
+def _discard_if_nothing_armed(run_dir: Path) -> None:
+    """Remove the run folder this run made when it failed before any drone armed (no
+    autopilot heard, preflight refused): there is no flight to keep, and the retry with
+    the same ``--out`` is then not refused for a folder that holds none."""
+    try:
+        events = read_journal(run_dir / JOURNAL) if (run_dir / JOURNAL).exists() else []
+    except OSError:
+        return
+    if not any(e.get("ev") == "armed" for e in events):
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
 # ----------------------------------------------------------------------------- display
 def _percent(fraction: float) -> str:
     """``47%``, or ``-`` before the first battery reading (NaN)."""
@@ -474,6 +486,7 @@ def run(args: argparse.Namespace) -> int:
     _check_faults_fit(faults, backend)
     speed = _sim_speed(args, backend)
     run_dir = _run_folder(args, mission)
+    made_here = not args.resume and (run_dir is None or not run_dir.exists())
 
     # a resumed simulation's drones keep the charge they had when the run stopped
     charge = last_battery(run_dir / TELEMETRY) if args.resume else None
@@ -526,7 +539,12 @@ def run(args: argparse.Namespace) -> int:
             await asyncio.gather(display, return_exceptions=True)
             await fleet.close()
 
-    summary = asyncio.run(main())
+    try:
+        summary = asyncio.run(main())
+    except BaseException:
+        if made_here:
+            _discard_if_nothing_armed(run_dir)
+        raise
     summary["backend"] = fleet.backend
     w, g = mission.sim.wind, mission.sim.gps
     summary["sim"] = (
