@@ -28,13 +28,17 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from rich.text import Text
 
 from aqr_field.atomic_io import write_atomic
 from aqr_field.dataset.layout import read_index
 from aqr_field.dataset.preview import contact_sheet, pick_frames
 from aqr_field.dataset.stats import dataset_stats
 from aqr_field.errors import AqrError
+from aqr_field.export.formats import rows_of
+from aqr_field.export.plant_list import PlantList, plant_list
 from aqr_field.flight.journal import read_journal
+from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
 from aqr_field.perception.map_files import DETECTIONS_FILE, TRUTH_FILE, read_points
 from aqr_field.policy.package import load_package
@@ -48,8 +52,16 @@ _KEY_EPISODE_COLUMNS = ("detection_rate", "mean_aqr", "dataset_yield", "scout_re
 _SOURCE_MARKERS = {"scout": ("s", "tab:blue"), "capture": ("o", "tab:red"), "orbit": ("*", "gold")}
 
 _CSS = """
-body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:2rem auto;
-max-width:1100px;color:#1d2327;background:#fafaf7;padding:0 1rem}
+body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:1.2rem auto;
+max-width:1360px;color:#1d2327;background:#fafaf7;padding:0 1rem}
+.glance{font-size:1.15rem;margin:.3rem 0 1rem}
+.lead{display:grid;grid-template-columns:minmax(0,5fr) minmax(0,6fr);gap:1rem;
+align-items:start}.plants{max-height:78vh;overflow:auto}
+.plants table{display:table;width:100%}.plants td{vertical-align:middle}
+.plants img{width:112px;border:0}.plants td,.plants th{font-size:.85rem}
+.nowrap{white-space:nowrap}.diseased{color:#b45f06}.dead{color:#7f6000}
+@media print{.lead{display:block}.plants{max-height:none;overflow:visible}
+body{max-width:none;background:#fff}tr{break-inside:avoid}}
 h1{margin-bottom:.2rem}h2{margin-top:2.2rem;border-bottom:2px solid #7a9e3d;padding-bottom:.2rem}
 .sub{color:#5b6770}.missing{color:#8a5a00;background:#fff4d6;padding:.4rem .7rem;border-radius:4px}
 table{border-collapse:collapse;margin:.5rem 0;display:block;overflow-x:auto;max-width:100%}
@@ -282,10 +294,10 @@ def _document_tables(doc: dict, title: str) -> str:
 
 def _section_summary(run: _Run) -> str:
     parts = []
-    if isinstance(run.summary, dict):
+    if run.is_mission:
+        parts.append(_section_flight_summary(run))
+    elif isinstance(run.summary, dict):
         parts.append(_document_tables(run.summary, "summary"))
-    elif run.is_mission:
-        parts.append(_missing("summary.json is missing: the run may have been interrupted."))
     if isinstance(run.metrics, dict):
         parts.append(_document_tables(run.metrics, "metric"))
     return "".join(parts)
@@ -424,6 +436,123 @@ def _section_field(run: _Run) -> str:
     return body + "".join(_missing(n) for n in notes)
 
 
+def _plants_of(run: _Run) -> PlantList | str:
+    """The sick-plant list (``aqr-fly export``'s), or why there is none."""
+    try:
+        return plant_list(run.root)
+    except AqrError as err:
+        return str(err)
+
+
+def _glance(run: _Run, plants: PlantList | str) -> str:
+    """One sentence: what was found and whether the drones are down and inside the fence."""
+    words = []
+    if isinstance(plants, PlantList):
+        n = {c: sum(p.class_name == c for p in plants.plants) for c in ("diseased", "dead")}
+        words.append(f"{len(plants.plants)} sick plants mapped ({n['diseased']} diseased, "
+                     f"{n['dead']} dead)")
+    vehicles = run.summary.get("vehicles") if isinstance(run.summary, dict) else None
+    if isinstance(vehicles, dict) and vehicles:
+        down = all(v.get("landed") and v.get("inside_fence") for v in vehicles.values())
+        words.append("every drone landed inside the fence" if down else
+                     "NOT every drone is known landed inside the fence: see the summary")
+    return f'<p class="glance">{html.escape("; ".join(words))}.</p>' if words else ""
+
+
+def _crew_map(run: _Run, plants: PlantList) -> str:
+    """The sick plants by row and plant number: the map a crew walks the field with."""
+    g, pl = plants.grid, plants.planting
+    fig = _figure(6.4, min(9.0, max(3.0, 5.6 * g.length_m / g.width_m + 1.2)))
+    ax = fig.add_subplot()
+    ax.plot([0, g.width_m, g.width_m, 0, 0], [0, 0, g.length_m, g.length_m, 0], color="black",
+            lw=1.2)
+    for row in range(1, pl.rows + 1):
+        u, _ = pl.position(row, 1)
+        ax.plot([u, u], [0, g.length_m], color="#cfd8c0", lw=0.6, zorder=1)
+    for cls, (colour, _) in _CLASS_STYLE.items():
+        sel = [p for p in plants.plants if p.class_name == cls]
+        if sel:
+            u, v = g.enu_to_field(np.array([p.east_m for p in sel]),
+                                  np.array([p.north_m for p in sel]))
+            ax.scatter(u, v, s=26, color=colour, edgecolors="black", linewidths=0.3,
+                       label=f"{cls} ({len(sel)})", zorder=3)
+    step = 5 if pl.rows > 12 else 1
+    rows = list(range(1, pl.rows + 1, step))
+    ax.set_xticks(pl.position(np.array(rows), 1)[0], [str(r) for r in rows])
+    marks = list(range(1, pl.plants_per_row + 1, 10 if pl.plants_per_row > 25 else 1))
+    ax.set_yticks(pl.position(1, np.array(marks))[1], [str(m) for m in marks])
+    ax.set_xlabel(f"row ({pl.row_spacing_m:g} m apart; row 1 on the field's origin edge)")
+    ax.set_ylabel(f"plant along the row ({pl.plant_spacing_m:g} m apart)")
+    ax.set_aspect("equal", adjustable="box")
+    ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=2, frameon=False)
+    return _png_tag(fig, "Sick plants by row and plant number (the field seen from above, "
+                         "rows upright).")
+
+
+@functools.cache
+def _thumbnail(path: Path) -> str | None:
+    """A frame as a small base64 JPEG ``img`` tag (None if unreadable)."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        return None
+    h, w = image.shape[:2]
+    small = cv2.resize(image, (256, max(1, round(256 * h / w))), interpolation=cv2.INTER_AREA)
+    ok, jpg = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, 70])
+    if not ok:
+        return None
+    return f'<img alt="" src="data:image/jpeg;base64,{base64.b64encode(jpg).decode()}">'
+
+
+def _plant_table(run: _Run, plants: PlantList) -> str:
+    """The sick-plant list: row, plant, class, confidence, photos; best photo as thumbnail."""
+    if not plants.plants:
+        return "<p>No sick plant was mapped.</p>"
+    out = ['<div class="plants"><table><tr><th>row</th><th>plant</th><th>class</th>'
+           '<th>confi&shy;dence</th><th>best photo</th><th>lat, lon</th><th>id</th></tr>']
+    for plant, row in zip(plants.plants, rows_of(plants.plants), strict=True):
+        best = next((f for f in plant.frames if f.image), None)
+        thumb = _thumbnail(run.root / "dataset" / best.image) if best and run.dataset else None
+        count = f"{len(plant.frames)} photo{'s' if len(plant.frames) != 1 else ''}"
+        photo = (f'<span title="{html.escape(best.frame_id)}">{thumb}</span><br>'
+                 f"AQR {best.aqr:.2f}, {count}" if thumb else
+                 (count if plant.frames else "not photographed"))
+        out.append(
+            f"<tr><td>{plant.row}</td><td>{plant.plant}</td>"
+            f'<td class="{plant.class_name}">{plant.class_name}</td>'
+            f"<td>{plant.confidence:.0%}</td><td>{photo}</td>"
+            f'<td>{row["lat"]:.6f},<br>{row["lon"]:.6f}</td>'
+            f"<td>{plant.label}</td></tr>")
+    out.append("</table></div>")
+    return "".join(out)
+
+
+def _section_lead(run: _Run) -> str:
+    """The first screen: the crew's map beside the sick-plant list."""
+    if not run.is_mission:
+        return ""
+    plants = _plants_of(run)
+    if not isinstance(plants, PlantList):
+        return _glance(run, plants) + _missing(f"no sick-plant list: {plants}")
+    return (_glance(run, plants) + '<div class="lead"><div>' + _crew_map(run, plants)
+            + "</div><div>" + _plant_table(run, plants)
+            + "<p class=\"sub\">The same list as a file: <code>aqr-fly export RUN_DIR "
+              "--format csv|kml|gpkg|geojson</code>.</p></div></div>")
+
+
+def _section_flight_summary(run: _Run) -> str:
+    """The run's figures in plain words (the table ``fly`` / ``rehearse`` print at the end)."""
+    if not isinstance(run.summary, dict):
+        return _missing("summary.json is missing: the run may have been interrupted.")
+    try:
+        table = summary_table(run.summary)
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        return _missing(f"summary.json is not a flight summary ({type(err).__name__}: {err})")
+    label, value = table.columns[:2]
+    rows = [(Text.from_markup(str(a)).plain, Text.from_markup(str(b)).plain)
+            for a, b in zip(label.cells, value.cells, strict=True)]
+    return _table(rows)
+
+
 _CLASS_STYLE = {  # class -> (colour, marker size) on the detection map
     "healthy": ("#6aa84f", 4),
     "diseased": ("#e69138", 22),
@@ -467,23 +596,32 @@ def _section_detection_map(run: _Run) -> str:
     return _png_tag(fig, caption + "; both open in QGIS.")
 
 
-def _section_detection_curve(run: _Run) -> str:
-    steps = run.events("scout_step")
-    if run.is_mission and steps:
-        times = np.array([float(s.get("time_s", math.nan)) for s in steps])
-        index = np.array([int(s.get("index", k)) for k, s in enumerate(steps)])
-        found = np.zeros(len(steps))
-        for d in run.events("detection"):
+def detection_curve(events: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Scout step index and positives found so far at each step, from a run's journal:
+    the oracle's ``detection`` events and a camera scout's ``mapped`` (newly positive)."""
+    steps = [e for e in events if e.get("ev") == "scout_step"]
+    times = np.array([float(s.get("time_s", math.nan)) for s in steps])
+    index = np.array([int(s.get("index", k)) for k, s in enumerate(steps)])
+    found = np.zeros(len(steps))
+    for d in events:
+        if d.get("ev") in ("detection", "mapped"):
             k = np.searchsorted(times, float(d.get("time_s", math.inf)), side="left")
             if k < len(found):
                 found[k] += len(d.get("plants", []))
+    return index, np.cumsum(found)
+
+
+def _section_detection_curve(run: _Run) -> str:
+    steps = run.events("scout_step")
+    if run.is_mission and steps:
+        index, found = detection_curve(run.journal)
         fig = _figure()
         ax = fig.add_subplot()
-        ax.step(index, np.cumsum(found), where="post", color="tab:red")
+        ax.step(index, found, where="post", color="tab:red")
         ax.set_xlabel("scout step")
-        ax.set_ylabel("positives detected (cumulative)")
+        ax.set_ylabel("sick plants found so far")
         ax.grid(alpha=0.3)
-        return _png_tag(fig, "Detection versus scout step.")
+        return _png_tag(fig, "Sick plants found as the scout flew its route (step by step).")
     if run.is_mission:
         return _missing("no scout_step events in journal.jsonl: no detection curve")
     return ""
@@ -640,9 +778,10 @@ def build_report(run_dir: str | Path, mission=None) -> str:
         k for k, on in (("mission", run.is_mission), ("training", run.is_training)) if on
     )
     sections = [
+        ("Sick plants", _section_lead(run)),
         ("Summary", _section_summary(run)),
-        ("Field and flight paths", _section_field(run)),
         ("Detection map", _section_detection_map(run)),
+        ("Field and flight paths", _section_field(run)),
         ("Detections over the scout route", _section_detection_curve(run)),
         ("Position estimate", _section_kf(run)),
         ("Dataset", _section_dataset(run)),

@@ -163,7 +163,8 @@ def self_contained(page: str) -> _Refs:
     parser = _Refs()
     parser.feed(page)
     for tag, key, value in parser.refs:
-        assert value.startswith("data:image/png;base64,"), (tag, key, value[:60])
+        assert value.startswith(("data:image/png;base64,", "data:image/jpeg;base64,")), (
+            tag, key, value[:60])
     assert "<script" not in page and "@import" not in page and "url(" not in page
     return parser
 
@@ -282,3 +283,81 @@ def test_report_renders_in_headless_chromium(tmp_path):
     # not blank: the plots put many colours on the page
     colours = np.unique((img[::4, ::4] // 16).reshape(-1, 3), axis=0)
     assert len(colours) > 50
+
+
+# --- a camera scout's flight: the crew's map and list first, in plain words -----------------
+
+
+@pytest.fixture(scope="module")
+def camera_flight(tmp_path_factory):
+    """A small flight whose scout maps with the camera detector, with rendered pixels."""
+    from exec_support import fly, write_small_mission
+    from test_planner_resume import _camera_model
+
+    folder = tmp_path_factory.mktemp("camera-report")
+    path = write_small_mission(folder, policy="planner", scout_steps=10, capacity_min=8.0,
+                               detector="model", detector_model=_camera_model())
+    summary, _, _ = fly(path, folder / "run", images=True)
+    run = folder / "run"
+    shutil.copy(path, run / "mission.yaml")  # as `aqr-fly rehearse` leaves it
+    (run / "summary.json").write_text(json.dumps(summary))
+    return run
+
+
+def test_the_report_leads_with_the_crews_map_and_the_sick_plant_list(camera_flight, capsys):
+    assert main(["report", str(camera_flight)]) == 0
+    page = (camera_flight / "report.html").read_text()
+    self_contained(page)
+    headings = re.findall(r"<h2>([^<]+)</h2>", page)
+    assert headings[:2] == ["Sick plants", "Summary"]
+    lead = page.split("<h2>Sick plants</h2>")[1].split("<h2>")[0]
+    assert "Sick plants by row and plant number" in lead
+    assert main(["export", str(camera_flight), "--out", str(camera_flight / "p.csv")]) == 0
+    ids = [line.split(",")[0] for line in (camera_flight / "p.csv").read_text().splitlines()[1:]]
+    listed = re.findall(r"<td>(m\d{5})</td>", lead)
+    assert listed == ids  # the same list as the export, in its order
+    assert lead.count('src="data:image/jpeg') >= 1  # a visited plant's best photo
+
+
+def test_the_summary_is_plain_words_with_percentages(camera_flight):
+    page = build_report(camera_flight)
+    summary = page.split("<h2>Summary</h2>")[1].split("<h2>")[0]
+    text = re.sub(r"<[^>]+>", " ", summary)
+    assert not re.findall(r"\b[a-z]+_[a-z_]+\b", text)  # no snake_case keys
+    assert "battery used" in text and "%" in text
+
+
+def test_the_detection_curve_counts_a_camera_scouts_mapped_plants(camera_flight):
+    from aqr_field.flight.journal import read_journal
+    from aqr_field.report import detection_curve
+
+    events = read_journal(camera_flight / "journal.jsonl")
+    mapped = sum(len(e["plants"]) for e in events if e["ev"] == "mapped")
+    assert mapped > 0 and not any(e["ev"] == "detection" for e in events)
+    index, found = detection_curve(events)
+    assert found[-1] > 0 and found[-1] <= mapped  # a plant mapped after the last step is not
+    assert np.all(np.diff(found) >= 0)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (apt-get install chromium)")
+def test_the_first_screen_at_1400_px_shows_the_map_and_the_list(camera_flight, tmp_path):
+    page = write_report(camera_flight, tmp_path / "report.html")
+    shot = tmp_path / "first-screen.png"
+    subprocess.run(
+        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+         "--no-first-run", "--disable-background-networking", "--disable-component-update",
+         "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}",
+         "--window-size=1400,1000", page.as_uri()],
+        check=True, capture_output=True, timeout=120,
+    )
+    img = cv2.imread(str(shot))
+    assert img is not None and img.shape[:2] == (1000, 1400)
+    below_title = img[220:]
+    left, right = below_title[:, :600], below_title[:, 700:]
+    # the map (left): the plot's class colours (orange diseased); the list (right): table
+    # rule lines, many rows of them
+    orange = (np.abs(left.astype(int) - (56, 145, 230)).sum(axis=2) < 60).sum()
+    assert orange > 30
+    grey_rows = ((np.abs(right.astype(int) - (220, 217, 213)).sum(axis=2) < 25).mean(axis=1)
+                 > 0.5).sum()
+    assert grey_rows >= 3

@@ -42,6 +42,17 @@ class Planting:
         """Plants that fit along a row."""
         return max(1, int(self.length_m // self.plant_spacing_m))
 
+    def _origin(self) -> tuple[float, float]:
+        """Field-frame ``u`` of row 1 and ``v`` of plant 1."""
+        return ((self.width_m - (self.rows - 1) * self.row_spacing_m) / 2.0,
+                (self.length_m - (self.plants_per_row - 1) * self.plant_spacing_m) / 2.0)
+
+    def position(self, row, plant) -> tuple[np.ndarray, np.ndarray]:
+        """Field-frame ``u, v`` (m) of 1-based row and plant numbers (the inverse)."""
+        u0, v0 = self._origin()
+        return (u0 + (np.asarray(row, float) - 1) * self.row_spacing_m,
+                v0 + (np.asarray(plant, float) - 1) * self.plant_spacing_m)
+
     def row_and_plant(self, u_m, v_m) -> tuple[np.ndarray, np.ndarray]:
         """1-based row number and plant number along the row of field-frame points.
 
@@ -56,8 +67,7 @@ class Planting:
             The nearest row and plant slot, clipped to the field's (a point mapped a
             metre outside the block belongs to its edge row).
         """
-        u0 = (self.width_m - (self.rows - 1) * self.row_spacing_m) / 2.0
-        v0 = (self.length_m - (self.plants_per_row - 1) * self.plant_spacing_m) / 2.0
+        u0, v0 = self._origin()
         row = np.rint((np.asarray(u_m, float) - u0) / self.row_spacing_m)
         plant = np.rint((np.asarray(v_m, float) - v0) / self.plant_spacing_m)
         return (np.clip(row, 0, self.rows - 1).astype(int) + 1,
