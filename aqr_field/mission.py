@@ -32,6 +32,7 @@ from pydantic_core import PydanticCustomError
 from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import MissionError
 from aqr_field.field.geo import Geofence, GridMap, fence_polygon_problem, lat_lon_wrap_problem
+from aqr_field.yaml_depth import load_yaml
 
 __all__ = [
     "Altitudes",
@@ -588,7 +589,7 @@ def load_mission(path: str | Path) -> Mission:
     path = Path(path)
     text = _read_mission_text(path)
     try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+        data = load_yaml(text, _UniqueKeyLoader)  # a SafeLoader subclass
     except yaml.YAMLError as err:
         raise MissionError(f"{path}: {_yaml_problem(err)}") from None
     except RecursionError:  # [[[[... thousands deep: PyYAML's composer recurses per level

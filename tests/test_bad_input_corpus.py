@@ -789,7 +789,6 @@ def test_the_corpus_is_large_and_its_names_unique():
     assert len(set(names)) == len(names)
 
 
-@pytest.mark.timeout(90)
 @pytest.mark.parametrize("name,setup,needle", CASES, ids=[c[0] for c in CASES])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(
     name, setup, needle, tmp_path, inputs, capsys, monkeypatch

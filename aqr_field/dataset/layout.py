@@ -13,11 +13,13 @@ import math
 import re
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import DatasetError
 from aqr_field.field.camera import CLASS_NAMES
+from aqr_field.yaml_depth import load_yaml
 
 __all__ = [
     "DATA_YAML",
@@ -55,6 +57,23 @@ def split_of(frame_id: str, seed: int, val_frac: float) -> str:
     """
     digest = hashlib.blake2b(f"{seed}:{frame_id}".encode(), digest_size=8).digest()
     return "val" if int.from_bytes(digest, "big") / 2.0**64 < val_frac else "train"
+
+
+def place_split(grid, east_m: float, north_m: float, val_frac: float) -> str:
+    """The split of a mission frame by the place it shows: the scout-grid cell of that
+    ground point (ENU metres) on its field, hashed with the field's origin.
+
+    Every frame of one plant lands in one split, and so do the plants of one cell; the
+    same field flown again puts each cell in the same split as before, so no plant is
+    trained on in one flight and validated on in the next. (``dataset generate`` splits
+    by whole simulated field; a mission flies one field, so it splits by its cells.)
+    """
+    cols, rows = grid.field_cell_of_enu(np.atleast_1d(float(east_m)), np.atleast_1d(float(north_m)))
+    u, v = grid.enu_to_field(float(east_m), float(north_m))
+    col = int(cols[0]) if cols[0] >= 0 else int(np.clip(u // grid.cell_width_m, 0, grid.cols - 1))
+    row = int(rows[0]) if rows[0] >= 0 else int(np.clip(v // grid.cell_length_m, 0, grid.rows - 1))
+    key = f"field {grid.origin_lat:.5f},{grid.origin_lon:.5f} cell {col},{row}"
+    return split_of(key, 0, val_frac)
 
 
 def image_relpath(split: str, frame_id: str, ext: str) -> str:
@@ -215,7 +234,7 @@ def read_data_yaml(root: Path) -> dict:
     if not path.exists():
         raise DatasetError(f"{path}: missing (not a dataset folder?)")
     try:
-        doc = yaml.safe_load(read_bounded(path, MAX_DATA_YAML_BYTES).decode("utf-8"))
+        doc = load_yaml(read_bounded(path, MAX_DATA_YAML_BYTES).decode("utf-8"))
     except (OSError, FileRefused, UnicodeDecodeError) as err:
         reason = err.strerror if isinstance(err, OSError) and err.strerror else err
         raise DatasetError(f"{path}: cannot read ({reason})") from None

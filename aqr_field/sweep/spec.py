@@ -36,6 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import ConfigError
+from aqr_field.yaml_depth import load_yaml
 
 __all__ = ["TRIAL_KINDS", "PlotSpec", "ReportSpec", "SweepSpec", "Trial", "load_sweep"]
 
@@ -156,7 +157,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
     """Read and validate a sweep file; ``ConfigError`` (one line naming the field) otherwise."""
     path = Path(path)
     try:
-        data = yaml.safe_load(read_bounded(path, MAX_SWEEP_BYTES).decode("utf-8"))
+        data = load_yaml(read_bounded(path, MAX_SWEEP_BYTES).decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: sweep file not found") from None
     except IsADirectoryError:

@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import ConfigError
+from aqr_field.yaml_depth import load_yaml
 
 __all__ = [
     "TrainConfig",
@@ -241,7 +242,7 @@ def load_config(path: str | Path) -> TrainConfig:
     except (OSError, UnicodeDecodeError, FileRefused) as err:
         raise ConfigError(f"{path}: cannot read ({err})") from None
     try:
-        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+        data = json.loads(text) if path.suffix == ".json" else load_yaml(text)
     except (json.JSONDecodeError, yaml.YAMLError, RecursionError) as err:
         msg = str(err).splitlines()[0] if not isinstance(err, RecursionError) else (
             "nested too deeply")
