@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from aqr_field.dataset.layout import place_split
 from aqr_field.field.aqr import frame_aqr
 from aqr_field.field.geo import GridMap
 from aqr_field.flight.context import RunContext
@@ -200,12 +201,15 @@ async def take_frame(
     commits: FrameCommits,
     frame_id: str,
     source: str,
+    subject: tuple[float, float] | None = None,
     **meta: Any,
 ) -> tuple[float, list[int]]:
     """Capture and label one frame and queue its commit; returns (AQR, positive plant ids).
 
-    A frame already committed (a resumed run) is not taken again: its AQR and
-    positives come from the journal.
+    ``subject``: the ground point (ENU) the frame is of (the plant visited or orbited);
+    the frame's dataset split is its place's (``dataset.layout.place_split``), the
+    vehicle's position without one. A frame already committed (a resumed run) is not
+    taken again: its AQR and positives come from the journal.
     """
     if frame_id in ctx.frames:
         done = ctx.frames[frame_id]
@@ -214,6 +218,8 @@ async def take_frame(
     projected = frame.ground_truth_boxes is None
     boxes = frame.ground_truth_boxes if not projected else ctx.project(agent, frame)
     aqr = frame_aqr(boxes)
+    where = subject if subject is not None else agent.position[:2]
+    split = place_split(agent.grid, where[0], where[1], ctx.writer.val_frac)
 
     def write() -> bool:
         ctx.writer.write_frame(
@@ -229,6 +235,7 @@ async def take_frame(
             mission=ctx.mission.name,
             projected=projected,
             frame_id=frame_id,
+            split=split,
         )
         return frame.image is not None
 
@@ -347,6 +354,7 @@ async def orbit_plant(
             commits,
             fid,
             "orbit",
+            subject=tuple(plan.center_enu[:2]),
             plant=plant,
             waypoint=k,
             planned=[wp.east, wp.north, wp.up],

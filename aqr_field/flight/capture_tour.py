@@ -190,11 +190,12 @@ async def fly_visit(
         if st.frame == "capture":
             agent.phase = "capture"
             await take_frame(agent, ctx, commits, _frame_id(name, st), "capture",
-                             plant=name, planned=list(st.point))
+                             subject=(east, north), plant=name, planned=list(st.point))
         else:
             agent.phase = "orbit"
             await take_frame(agent, ctx, commits, _frame_id(name, st), "orbit",
-                             plant=name, waypoint=st.waypoint, planned=list(st.point))
+                             subject=(east, north), plant=name, waypoint=st.waypoint,
+                             planned=list(st.point))
     agent.phase = "capture"
     if any(st.frame == "orbit" for st in plan.stops):
         ctx.orbited.add(name)
