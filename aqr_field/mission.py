@@ -418,6 +418,9 @@ class Mission(_Section):
     safety: SafetySpec = SafetySpec()
     vehicles: Annotated[list[VehicleSpec], Field(min_length=1)]
     policy: str | None = None
+    # an Ed25519 public key (the .pub of `aqr-fly keygen`): flight refuses a policy package
+    # not signed by it (unsigned, or signed by another key)
+    policy_public_key: str | None = None
     output: str
     sim: SimSpec = SimSpec()
 
@@ -548,6 +551,10 @@ class Mission(_Section):
     @property
     def policy_path(self) -> Path | None:
         return None if self.policy is None else self.resolve(self.policy)
+
+    @property
+    def policy_public_key_path(self) -> Path | None:
+        return None if self.policy_public_key is None else self.resolve(self.policy_public_key)
 
     @property
     def output_dir(self) -> Path:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from aqr_field.errors import MissionError
+from aqr_field.errors import MissionError, PackageError
 from aqr_field.field.plan_export import ScoutPlan, plan_scout
 from aqr_field.flight.executor import preflight_plan
 from aqr_field.mission import Mission
@@ -59,7 +59,16 @@ def check_ready(
     if not path.exists():
         raise MissionError(f"{label}: policy: {path} does not exist; flying needs it (build "
                            "one with `aqr-fly train` + `aqr-fly package`)")
-    package = load_package(path)  # PackageError: tampered, truncated, not a package
+    key = mission.policy_public_key_path
+    if key is not None and not key.is_file():
+        raise MissionError(f"{label}: policy_public_key: {key} is not a file (the .pub that "
+                           "`aqr-fly keygen` writes)")
+    try:  # tampered, truncated, not a package; with a key: unsigned or signed by another
+        package = load_package(path, public_key=key, require_signature=key is not None)
+    except PackageError as err:
+        if key is None:
+            raise
+        raise PackageError(f"policy_public_key {key}: {err}") from None
     problems = preflight_plan(mission, package)
     if problems:
         raise MissionError([f"{label}: {p}" for p in problems])
