@@ -491,7 +491,7 @@ class AutopilotEndpoint:
             if self.failsafe and not self.failsafe.done:
                 state = M.MAV_STATE_CRITICAL
             return mav.heartbeat_encode(
-                self.mav_type, self.autopilot, base, px4_custom_mode(self._shown_mode()), state
+                self.mav_type, self.autopilot, base, px4_custom_mode(self.shown_mode()), state
             )
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             health = SENSORS
@@ -1089,8 +1089,9 @@ class AutopilotEndpoint:
         self.failsafe = None
         return M.MAV_RESULT_ACCEPTED
 
-    def _shown_mode(self) -> str:
-        """The mode the heartbeat reports: MISSION while the mission flies."""
+    def shown_mode(self) -> str:
+        """The mode the heartbeat reports (and `sim serve` prints): MISSION while the mission
+        flies, whatever mode the airframe holds under it."""
         return "MISSION" if self.mission.active else self.vehicle.mode
 
     def _send_mission_current_due(self, now_wall: float) -> None:

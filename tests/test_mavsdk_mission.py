@@ -391,7 +391,7 @@ def test_a_vehicle_left_in_mission_on_the_ground_flies_no_stale_mission(tmp_path
                 0, 2, 0, math.nan, int(lat * 1e7), int(lon * 1e7), 20.0, 0,
             )
             endpoint.mission.items[0], endpoint.mission.active = [stale], True
-            assert endpoint._shown_mode() == "MISSION"
+            assert endpoint.shown_mode() == "MISSION"
 
     summary, fleet, executor, run_dir = fly_mavlink(
         tmp_path, left_in_mission, scout_steps=4, capture_steps=1

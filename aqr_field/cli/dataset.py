@@ -81,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="render scout-altitude frames of fresh simulated plantations (detector training)",
         description="Render labelled scout frames of N fresh plantations into a new YOLO "
         "dataset, split by field (no field in both train and val). Labels keep boxes down "
-        f"to {SCOUT_MIN_AREA_FRAC:.1%} of the frame (a dead plant at 15 m is ~0.5 %%).",
+        f"to {SCOUT_MIN_AREA_FRAC:.1%} of the frame (a dead plant at 15 m is ~0.5 %).",
     )
     generate.add_argument("--fields", type=whole_number(1), required=True, metavar="N",
                           help="plantations to draw")

@@ -40,38 +40,51 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "to HOST:PORT; connect MAVSDK with udpin://0.0.0.0:PORT. Fault options take "
         "AT (simulated seconds since start) and a value.",
     )
-    p.add_argument("--sysid", type=whole_number(1, 254), default=1, help="MAVLink system ID (1)")
-    p.add_argument("--port", type=whole_number(1, 65535), default=14540, help="client UDP port")
-    p.add_argument("--host", default="127.0.0.1", help="client address (127.0.0.1)")
+    p.add_argument("--sysid", type=whole_number(1, 254), default=1,
+        help="MAVLink system ID (default: %(default)s)")
+    p.add_argument("--port", type=whole_number(1, 65535), default=14540,
+        help="client UDP port (default: %(default)s)")
+    p.add_argument("--host", default="127.0.0.1", help="client address (default: %(default)s)")
     p.add_argument(
         "--bind",
         default="127.0.0.1",
         help="local address the autopilot listens on (127.0.0.1: this machine only; "
-        "0.0.0.0 opens it to the network, for a --host elsewhere)",
+        "0.0.0.0 opens it to the network, for a --host elsewhere; default: %(default)s)",
     )
-    p.add_argument("--count", type=whole_number(1, 16), default=1, help="drones to serve (1)")
-    p.add_argument("--lat", type=number_between(-90, 90), default=DEFAULT_LAT, help="home latitude")
+    p.add_argument("--count", type=whole_number(1, 16), default=1,
+        help="drones to serve (default: %(default)s)")
+    p.add_argument("--lat", type=number_between(-90, 90), default=DEFAULT_LAT,
+        help="home latitude (default: %(default)s)")
     p.add_argument(
-        "--lon", type=number_between(-180, 180), default=DEFAULT_LON, help="home longitude"
-    )
-    p.add_argument(
-        "--alt", type=number_between(-500, 9000), default=DEFAULT_ALT, help="ground AMSL"
-    )
-    p.add_argument(
-        "--spacing", type=number_between(0, 1000), default=5.0, help="metres between homes (5)"
+        "--lon", type=number_between(-180, 180), default=DEFAULT_LON,
+            help="home longitude (default: %(default)s)"
     )
     p.add_argument(
-        "--speed", type=number_between(0.01, 100), default=1.0, help="sim speed x wall clock (1)"
+        "--alt", type=number_between(-500, 9000), default=DEFAULT_ALT,
+            help="ground altitude AMSL, m (default: %(default)s)"
     )
     p.add_argument(
-        "--seed", type=whole_number(0), default=0, help="random seed of wind and GPS noise"
+        "--spacing", type=number_between(0, 1000), default=5.0,
+            help="metres between homes (default: %(default)s)"
     )
-    p.add_argument("--wind", type=number_between(0, 30), default=0.0, help="mean wind, m/s (0)")
     p.add_argument(
-        "--wind-from", type=number_between(0, 360), default=270.0, help="wind from bearing, deg"
+        "--speed", type=number_between(0.01, 100), default=1.0,
+            help="sim speed x wall clock (default: %(default)s)"
     )
-    p.add_argument("--gusts", type=number_between(0, 10), default=0.0, help="gust sigma, m/s (0)")
-    p.add_argument("--gps-sigma", type=number_between(0, 50), default=1.0, help="GPS noise, m (1)")
+    p.add_argument(
+        "--seed", type=whole_number(0), default=0,
+            help="random seed of wind and GPS noise (default: %(default)s)"
+    )
+    p.add_argument("--wind", type=number_between(0, 30), default=0.0,
+        help="mean wind, m/s (default: %(default)s)")
+    p.add_argument(
+        "--wind-from", type=number_between(0, 360), default=270.0,
+            help="wind from bearing, deg (default: %(default)s)"
+    )
+    p.add_argument("--gusts", type=number_between(0, 10), default=0.0,
+        help="gust sigma, m/s (default: %(default)s)")
+    p.add_argument("--gps-sigma", type=number_between(0, 50), default=1.0,
+        help="GPS noise, m (default: %(default)s)")
     p.add_argument("--no-gimbal", action="store_true", help="drones without a pitch gimbal")
     p.add_argument(
         "--param",
@@ -81,7 +94,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=_param,
         help="PX4 parameter, e.g. COM_DL_LOSS_T=5 (repeatable)",
     )
-    p.add_argument("--duration", type=number_between(0, 1e6), default=None, help="stop after S s")
+    p.add_argument("--duration", type=number_between(0, 1e6), default=None,
+        help="stop after S s (default: run until interrupted)")
     for flag, metavar, meaning in FAULT_FLAGS:
         p.add_argument(
             flag, type=_fault, action="append", default=[], metavar=metavar, help=meaning
@@ -195,10 +209,11 @@ def run(args: argparse.Namespace) -> int:
                 n_texts, mode = seen[e.sysid]
                 for text in e.status_texts[n_texts:]:
                     print(f"sysid {e.sysid}: {text}", flush=True)
-                if e.vehicle.mode != mode:
+                shown = e.shown_mode()  # what the heartbeat says, as a GCS sees it
+                if shown != mode:
                     state = "armed" if e.vehicle.armed else "disarmed"
-                    print(f"sysid {e.sysid}: mode {e.vehicle.mode} ({state})", flush=True)
-                seen[e.sysid] = (len(e.status_texts), e.vehicle.mode)
+                    print(f"sysid {e.sysid}: mode {shown} ({state})", flush=True)
+                seen[e.sysid] = (len(e.status_texts), shown)
     except KeyboardInterrupt:
         pass
     finally:
