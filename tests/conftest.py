@@ -13,6 +13,7 @@ import pytest
 
 SLOW_MODULES = {
     "test_bad_input_corpus",
+    "test_battery_count",
     "test_capture",
     "test_capture_planner",
     "test_capture_seen",
@@ -32,6 +33,7 @@ SLOW_MODULES = {
     "test_mavlink_hardening",
     "test_mavlink_mission",
     "test_mavsdk_backend",
+    "test_mavsdk_log",
     "test_mavsdk_mission",
     "test_mission_split",
     "test_no_way_out",
@@ -49,8 +51,16 @@ SLOW_MODULES = {
     "test_vehicle_ownership",
 }
 
+# single slow tests of otherwise fast modules (module::test name, without parameters)
+SLOW_TESTS = {
+    "test_orbit_legs::test_the_demo_capture_drones_true_track_keeps_clear_of_every_canopy",
+    "test_capture_net::test_matches_the_trainers_qnetwork_after_learning",
+}
+
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in SLOW_MODULES:
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module is not None else ""
+        name = getattr(item, "originalname", item.name)
+        if module in SLOW_MODULES or f"{module}::{name}" in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
