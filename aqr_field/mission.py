@@ -32,6 +32,7 @@ from pydantic_core import PydanticCustomError
 from aqr_field.bounded_read import FileRefused, read_bounded
 from aqr_field.errors import MissionError
 from aqr_field.field.geo import Geofence, GridMap, fence_polygon_problem, lat_lon_wrap_problem
+from aqr_field.yaml_depth import load_yaml
 
 __all__ = [
     "Altitudes",
@@ -417,6 +418,9 @@ class Mission(_Section):
     safety: SafetySpec = SafetySpec()
     vehicles: Annotated[list[VehicleSpec], Field(min_length=1)]
     policy: str | None = None
+    # an Ed25519 public key (the .pub of `aqr-fly keygen`): flight refuses a policy package
+    # not signed by it (unsigned, or signed by another key)
+    policy_public_key: str | None = None
     output: str
     sim: SimSpec = SimSpec()
 
@@ -549,6 +553,10 @@ class Mission(_Section):
         return None if self.policy is None else self.resolve(self.policy)
 
     @property
+    def policy_public_key_path(self) -> Path | None:
+        return None if self.policy_public_key is None else self.resolve(self.policy_public_key)
+
+    @property
     def output_dir(self) -> Path:
         return self.resolve(self.output)
 
@@ -588,7 +596,7 @@ def load_mission(path: str | Path) -> Mission:
     path = Path(path)
     text = _read_mission_text(path)
     try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+        data = load_yaml(text, _UniqueKeyLoader)  # a SafeLoader subclass
     except yaml.YAMLError as err:
         raise MissionError(f"{path}: {_yaml_problem(err)}") from None
     except RecursionError:  # [[[[... thousands deep: PyYAML's composer recurses per level

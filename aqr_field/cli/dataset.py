@@ -9,7 +9,7 @@ import sys
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from aqr_field.cli import dataset_labels
+from aqr_field.cli import dataset_attach, dataset_labels
 from aqr_field.cli.argtypes import number_between, whole_number
 from aqr_field.cli.terminal import make_console
 from aqr_field.dataset.check import check_dataset
@@ -81,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="render scout-altitude frames of fresh simulated plantations (detector training)",
         description="Render labelled scout frames of N fresh plantations into a new YOLO "
         "dataset, split by field (no field in both train and val). Labels keep boxes down "
-        f"to {SCOUT_MIN_AREA_FRAC:.1%} of the frame (a dead plant at 15 m is ~0.5 %%).",
+        f"to {SCOUT_MIN_AREA_FRAC:.1%} of the frame (a dead plant at 15 m is ~0.5 %).",
     )
     generate.add_argument("--fields", type=whole_number(1), required=True, metavar="N",
                           help="plantations to draw")
@@ -101,6 +101,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     generate.add_argument("--quiet", action="store_true", help="no progress bar")
     generate.set_defaults(func=run_generate)
     dataset_labels.register(sub)  # import, export
+    dataset_attach.register(sub)
 
 
 def run_check(args: argparse.Namespace) -> int:
