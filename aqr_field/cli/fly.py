@@ -21,7 +21,6 @@ import asyncio
 import json
 import math
 import re
-import shutil
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -37,6 +36,7 @@ from aqr_field.errors import AqrError, ConfigError
 from aqr_field.flight.autopilot_params import sitl_battery_params
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import JOURNAL, TELEMETRY, last_battery
+from aqr_field.flight.run_lock import clear_run_folder, lock_run_folder
 from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
 from aqr_field.perception.frames import FrameSource, scout_frame_source
@@ -314,9 +314,11 @@ def _fresh_run_folder(output: Any, rehearse: bool):
 
 
 def _run_folder(args: argparse.Namespace, mission: Any):
-    """The run folder, checked: never overwrite a run without --resume or --force.
+    """The run folder, checked, and its lock: never overwrite a run without --resume or
+    --force, never resume or replace a run another aqr-fly is still writing.
 
-    ``None`` without ``--out``: that run gets a fresh folder under the mission's ``output``.
+    ``(None, None)`` without ``--out``: that run gets a fresh folder under the mission's
+    ``output``; ``lock`` is None for a folder not made yet.
     """
 
 
@@ -326,9 +328,9 @@ def _run_folder(args: argparse.Namespace, mission: Any):
             raise ConfigError(f"--resume {run_dir}: no {JOURNAL} there; nothing to resume")
         if args.force:
             raise ConfigError("--resume and --force: pick one (continue the run, or replace it)")
-        return run_dir
+        return run_dir, lock_run_folder(run_dir, "not resuming it")
     if not args.out:
-        return None  # a fresh folder, made once the fleet is built (bad input writes nothing)
+        return None, None  # a fresh folder, made once the fleet is built (bad input writes nothing)
     run_dir = Path(args.out)
     above = next(p for p in run_dir.absolute().parents if p.exists())
     if not run_dir.exists() and not above.is_dir():
@@ -343,8 +345,10 @@ def _run_folder(args: argparse.Namespace, mission: Any):
             raise ConfigError(
                 f"--force: {run_dir} is not a run folder (no {JOURNAL}); not deleting it"
             )
-        shutil.rmtree(run_dir)
-    return run_dir
+        lock = lock_run_folder(run_dir, "--force: not deleting it")
+        clear_run_folder(run_dir)
+        return run_dir, lock
+    return run_dir, None
 
 
 # ----------------------------------------------------------------------------- display
@@ -473,7 +477,7 @@ def run(args: argparse.Namespace) -> int:
     backend = args.backend if args.rehearse else None
     _check_faults_fit(faults, backend)
     speed = _sim_speed(args, backend)
-    run_dir = _run_folder(args, mission)
+    run_dir, run_lock = _run_folder(args, mission)
 
     # a resumed simulation's drones keep the charge they had when the run stopped
     charge = last_battery(run_dir / TELEMETRY) if args.resume else None
@@ -493,6 +497,7 @@ def run(args: argparse.Namespace) -> int:
         except OSError as err:
             raise ConfigError(f"--out {run_dir}: cannot make the run folder "
                               f"({err.strerror or err})") from None
+        run_lock = run_lock or lock_run_folder(run_dir, "not flying into it")  # held to the end
     except BaseException:  # nothing has flown: stop the sim autopilots before reporting
         asyncio.run(fleet.close())
         raise

@@ -9,6 +9,7 @@ when the process ends, however it ends, so a crashed run leaves no stale lock.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import re
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from aqr_field.errors import VehicleError
 
-__all__ = ["ConnectionLock", "connection_key", "lock_connection"]
+__all__ = ["ConnectionLock", "connection_key", "lock_connection", "try_lock_file"]
 
 LOCK_DIR_ENV = "AQR_FLY_LOCK_DIR"  # where the lock files live (default: the temp folder)
 _LISTEN = re.compile(r"^(udpin|tcpin)://[^:/]*:(\d+)$")
@@ -53,22 +54,34 @@ class ConnectionLock:
             os.close(self._fd)  # closing the descriptor drops the flock
             self._fd = None
 
+    __del__ = release  # a lock dropped (its run over, however it ended) is freed
+
+
+def try_lock_file(path: Path, holder: str) -> ConnectionLock | str:
+    """An exclusive ``flock`` on ``path`` (created), written ``holder``; or, when another
+    process holds it, the holder text that process wrote there."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        held_by = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+        os.close(fd)
+        return held_by
+    with contextlib.suppress(OSError):  # a full disk still takes the lock, unlabelled
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{holder}\n".encode(), 0)
+    return ConnectionLock(path, fd)
+
 
 def lock_connection(url: str, who: str) -> ConnectionLock:
     """Take the lock for ``url`` for vehicle ``who``, or ``VehicleError`` naming the holder."""
     folder = Path(os.environ.get(LOCK_DIR_ENV) or Path(tempfile.gettempdir()) / "aqr-fly-locks")
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{connection_key(url)}.lock"
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
-        os.close(fd)
+    lock = try_lock_file(path, f"aqr-fly pid {os.getpid()} ({who})")
+    if isinstance(lock, str):
         raise VehicleError(
-            f"{who}: {url} is already in use by {holder} (lock {path}); one aqr-fly per "
+            f"{who}: {url} is already in use by {lock} (lock {path}); one aqr-fly per "
             "vehicle: a second client on the same port would silently take the vehicle"
-        ) from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"aqr-fly pid {os.getpid()} ({who})\n".encode(), 0)
-    return ConnectionLock(path, fd)
+        )
+    return lock
