@@ -124,6 +124,11 @@ CAPABILITIES = (
 )
 PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0, FIRMWARE_VERSION_TYPE_OFFICIAL
 
+# datagrams read per server tick: MAVSDK sends tens a second (setpoints, heartbeats,
+# mission items one at a time); a 2,000-a-second COMMAND_LONG flood read unbounded held
+# the thread in receive() for its whole 10 s (no heartbeat, no physics step)
+MAX_DATAGRAMS_PER_TICK = 32
+
 # default stream intervals, sim seconds (the heartbeat's is wall seconds: MAVSDK times it)
 DEFAULT_INTERVALS_S: dict[int, float] = {
     M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -420,7 +425,10 @@ class AutopilotEndpoint:
         self.sent_counts[name] = self.sent_counts.get(name, 0) + 1
 
     def receive(self, now_wall: float) -> None:
-        while True:
+        """Read and handle at most ``MAX_DATAGRAMS_PER_TICK`` datagrams: a flood waits in
+        the socket (or the kernel drops it, as a saturated radio does) while heartbeats
+        and physics keep their rate."""
+        for _ in range(MAX_DATAGRAMS_PER_TICK):
             try:
                 data, _addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):

@@ -33,6 +33,7 @@ from rich.table import Table
 from aqr_field.atomic_io import write_atomic
 from aqr_field.cli.terminal import make_console
 from aqr_field.errors import AqrError, ConfigError
+from aqr_field.exit_status import ExitStatus
 from aqr_field.flight.autopilot_params import sitl_battery_params
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import JOURNAL, TELEMETRY, last_battery
@@ -560,4 +561,6 @@ def run(args: argparse.Namespace) -> int:
     if executor.interrupted:
         return 130
     safe = all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
-    return 0 if safe else 1
+    if not safe:
+        return 1
+    return ExitStatus.ABORTED_LANDED if summary["errors"] else ExitStatus.COMPLETED

@@ -14,6 +14,7 @@ from collections import Counter
 from typing import Any, Protocol
 
 import numpy as np
+from rich.markup import escape
 from rich.table import Table
 
 from aqr_field.flight.context import RunContext
@@ -119,6 +120,9 @@ def summarise(executor: SummarySource) -> dict:
         "positives": positives,
         "detection_rate": None if not positives else round(detected / positives, 4),
         "perception": perception,
+        # what went wrong without ending the flight (the operator must see it: not exit 0)
+        "errors": [f"scout camera: {perception['camera_error']}"]
+        if perception.get("camera_error") else [],
         "frames": len(frames),
         "frames_by_source": dict(by_source),
         "frames_dropped": ctx.frames_dropped,
@@ -222,6 +226,8 @@ def summary_table(summary: dict):
             f"{_fmt(v['battery_used_frac'], pct=True)}, left "
             f"{_fmt(v['battery_left_frac'], pct=True)}",
         )
+    for error in summary.get("errors") or []:
+        table.add_row("[red]error[/]", f"[red]{escape(error)}[/]")
     faults = ", ".join(f"{k} x{n}" for k, n in sorted(summary["faults"].items())) or "none"
     table.add_row("faults met", faults)
     ratio = summary["sim_wall_ratio"]

@@ -22,6 +22,9 @@ scout senses with (``scout.detector``):
   ``ctx.detections``, each new positive journalled (``mapped``). A camera that cannot
   open or stops delivering is journalled once (``camera_lost``) and the scout flies its
   route on; the coordinator then falls back to the prior region as with no detections.
+  A camera loop that fails (the detector's output unusable, any error) is the same
+  for the flight, and an error for the operator: journalled (``camera_failed``), shown,
+  in the summary's ``errors``, and the run's exit status is not 0.
   When the camera loop ends the map is re-solved from all its frames
   (``DetectionMap.refine``) and its positives journalled as they now stand
   (``map_refined``), which a resumed run rebuilds its map from.
@@ -38,7 +41,7 @@ import math
 
 import numpy as np
 
-from aqr_field.errors import CameraError
+from aqr_field.errors import AqrError, CameraError
 from aqr_field.field.camera import class_of_stage
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent, MissionRefused
@@ -399,6 +402,13 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                             time_s=frame_time,
                         )
             await clock.sleep(cam.period_s)
+    except Exception as err:  # noqa: BLE001 - a dead camera task is reported, the scout flies on
+        reason = str(err) if isinstance(err, AqrError) else f"{type(err).__name__}: {err}"
+        stats["camera_lost"] = stats["camera_error"] = reason
+        journal.write("camera_failed", vehicle=agent.name, error=reason, frames=mapper.frames,
+                      time_s=clock.now())
+        agent.notify(f"{agent.name}: the scout camera failed ({reason}); the scout flies its "
+                     "route on without it, the capture side plans from what was mapped")
     finally:
         source.close()
         # the route is flown (or the camera gone): the map re-solved from all its frames,

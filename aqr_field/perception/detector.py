@@ -34,6 +34,7 @@ __all__ = [
     "decode",
     "letterbox",
     "nms",
+    "output_problem",
     "postprocess",
     "scale_boxes",
     "PAD_VALUE",
@@ -213,6 +214,26 @@ def postprocess(
     )
 
 
+def output_problem(output: np.ndarray) -> str | None:
+    """What makes a raw ``[1, 4 + nc, N]`` output unusable, or None.
+
+    A value that is not finite (inf, NaN) anywhere, or a class score outside [0, 1]
+    (Ultralytics exports sigmoid scores): such a model would map nothing (NaN scores pass
+    no threshold) or everything (inf), without a word, so its frames are refused instead.
+    """
+    bad = ~np.isfinite(output)
+    if bad.any():
+        kinds = [name for name, hit in (("NaN", np.isnan(output).any()),
+                                        ("inf", np.isinf(output).any())) if hit]
+        return (f"{int(bad.sum())} of its {output.size} output values are not finite "
+                f"({', '.join(kinds)})")
+    scores = output[0, 4:]
+    if scores.size and (scores.min() < 0.0 or scores.max() > 1.0):
+        return (f"class scores outside [0, 1] ({float(scores.min()):.3g} to "
+                f"{float(scores.max()):.3g}): not the export's sigmoid scores")
+    return None
+
+
 def _names_from(
     session: ort.InferenceSession, class_names: Mapping[int, str] | Sequence[str] | None
 ) -> dict[int, str] | None:
@@ -345,7 +366,13 @@ class OnnxDetector:
             raise DetectorError(f"{self.source}: inference failed: {first}") from None
 
     def detect(self, image_bgr: np.ndarray) -> Detections:
-        """Boxes of one BGR frame, in its own pixels, with project class ids."""
+        """Boxes of one BGR frame, in its own pixels, with project class ids.
+
+        ``DetectorError`` when the model's output for it is unusable (``output_problem``).
+        """
         tensor, scale, pad = letterbox(image_bgr, self.input_size)
-        return postprocess(self._run(tensor), scale, pad, image_bgr.shape, self.conf, self.iou,
+        output = self._run(tensor)
+        if problem := output_problem(output):
+            raise DetectorError(f"{self.source}: {problem}")
+        return postprocess(output, scale, pad, image_bgr.shape, self.conf, self.iou,
                            self._columns, self._project_id)

@@ -22,6 +22,7 @@ from aqr_field.field.camera import Camera
 from aqr_field.mission import Mission
 from aqr_field.perception.detection_map import DetectionMap, MappedPlant
 from aqr_field.perception.detector import OnnxDetector
+from aqr_field.perception.detector_probe import probe_detector
 from aqr_field.perception.georef import georeference
 from aqr_field.policy.package import DETECTOR, PolicyPackage
 from aqr_field.vehicles.base import CameraPoseStamp
@@ -86,8 +87,9 @@ def load_scout_detector(mission: Mission, package: PolicyPackage) -> OnnxDetecto
     """The detector a mission's scout flies, loaded; None for ``oracle``.
 
     Raises ``ConfigError`` when a ``model`` mission's package holds no detector and
-    ``DetectorError`` (from the detector) when the model does not load: both one line,
-    before any vehicle is touched.
+    ``DetectorError`` (from the detector) when the model does not load or gives an
+    unusable output on a rendered frame (``probe_detector``): both one line, before any
+    vehicle is touched.
     """
     s = mission.scout
     if s.detector == "oracle":
@@ -99,8 +101,10 @@ def load_scout_detector(mission: Mission, package: PolicyPackage) -> OnnxDetecto
             "(aqr-fly package ... --detector MODEL.onnx; or scout.detector: oracle, the "
             "simulator's sensor)"
         )
-    return OnnxDetector(package.detector, conf=s.confidence, iou=s.iou,
-                        source=f"policy {package.source}: {DETECTOR}")
+    detector = OnnxDetector(package.detector, conf=s.confidence, iou=s.iou,
+                            source=f"policy {package.source}: {DETECTOR}")
+    probe_detector(detector)
+    return detector
 
 
 @dataclass

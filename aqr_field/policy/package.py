@@ -475,12 +475,15 @@ def build_package(
 def _describe_detector(
     model: bytes, path: str | os.PathLike, eval_path: str | os.PathLike | None
 ) -> dict[str, Any]:
-    """The manifest's detector block; the model must load (``DetectorError`` otherwise)."""
+    """The manifest's detector block; the model must load and give a usable output on a
+    rendered frame (``PackageError`` otherwise)."""
     # lazy: onnxruntime loads only when a detector is packaged or flown, not for every package
     from aqr_field.perception.detector import OnnxDetector
+    from aqr_field.perception.detector_probe import probe_detector
 
     try:
         detector = OnnxDetector(model, source=f"--detector {path}")
+        probe_detector(detector)
     except AqrError as err:
         raise PackageError(str(err)) from None
     info: dict[str, Any] = {
