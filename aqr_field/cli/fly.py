@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import json
 import math
 import re
@@ -549,13 +550,17 @@ def run(args: argparse.Namespace) -> int:
         else None
     )
     summary["mission_file"] = str(mission.source) if mission.source else None
-    write_atomic(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    try:  # the journal's reserve, freed at its close, holds it on a full disk
+        write_atomic(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    except OSError as err:
+        summary["disk_full"] |= err.errno == errno.ENOSPC
+        console.print(f"summary.json not written: {err.strerror or err}")
     console.print(summary_table(summary))
-    if not args.no_report:
+    if not args.no_report and not summary["disk_full"]:
 
         try:  # the flight is over and recorded: a report problem must not fail the run
             console.print(f"report: {write_report(run_dir, mission=mission)}")
-        except AqrError as err:
+        except (AqrError, OSError) as err:
             console.print(f"report not written: {err}")
     console.print(f"run folder: {run_dir}", soft_wrap=True)
     if executor.interrupted:
@@ -563,4 +568,9 @@ def run(args: argparse.Namespace) -> int:
     safe = all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
     if not safe:
         return 1
+    if summary["disk_full"]:
+        print(f"disk full: {run_dir} is incomplete ({summary['frames_dropped']} frames dropped, "
+              f"{summary['telemetry_rows_lost']} telemetry rows lost); every drone landed, the "
+              "journal holds the rest of the run", file=sys.stderr)
+        return ExitStatus.DISK_FULL
     return ExitStatus.ABORTED_LANDED if summary["errors"] else ExitStatus.COMPLETED

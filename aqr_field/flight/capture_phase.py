@@ -21,6 +21,7 @@ behind the frames they follow.
 from __future__ import annotations
 
 import asyncio
+import errno
 import math
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -155,6 +156,8 @@ class FrameCommits:
                     continue
                 write, done = payload
                 try:
+                    if self.ctx.journal.disk_full:  # its reserve given back: no frame is tried
+                        raise OSError(errno.ENOSPC, "disk full: the space left is the journal's")
                     if self._error is None:
                         image = await loop.run_in_executor(self._pool, write)
                         record = self.ctx.journal.write("frame", image=image, **fields)

@@ -188,6 +188,7 @@ class MissionExecutor:
         self.sim_start = 0.0
         self.recovered_frames = 0
         self.earlier_segments: list[dict] = []  # a resumed run's killed flights (telemetry)
+        self.files_not_written: list[str] = []  # the end's maps a full disk refused
         self._library_logged = False
 
     # ------------------------------------------------------------- set-up
@@ -257,6 +258,7 @@ class MissionExecutor:
             self.run_dir / TELEMETRY, segment=self.ctx.resume.resumes + int(self.resume)
         )
         self.earlier_segments = segment_totals(telemetry.path, before=telemetry.segment)
+        telemetry.paused = lambda: journal.disk_full  # a full disk's space is the journal's
         self._telemetry = telemetry
         for spec in self.mission.vehicles:
             vehicle = self.vehicles[spec.name]
@@ -684,7 +686,8 @@ class MissionExecutor:
             self._journal_library_log(journal)
             if getattr(self, "_telemetry", None) is not None:
                 self._telemetry.close()
-            writer.close()
+            with contextlib.suppress(OSError):  # a full disk: the frames' index is journalled
+                writer.close()
             journal.close()
 
     def _restore_map(self, state: ResumeState) -> None:
@@ -719,11 +722,30 @@ class MissionExecutor:
         ctx.plant_ids = PlantIds.rebuilt(restored, len(ctx.detections.plants), state.max_plant_id)
 
     def _write_maps(self) -> None:
-        """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth."""
+        """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth.
+
+        Not on a full disk: the space left is the journal's and the summary's (the map is
+        in the journal: ``mapped``, ``map_refined``); a map the disk refuses is journalled.
+        """
         grid = self.mission.grid_map()
-        write_geojson(self.run_dir / DETECTIONS_FILE, detections_geojson(self.ctx.detections, grid))
+        journal = self.ctx.journal
+        maps = [(DETECTIONS_FILE, lambda: detections_geojson(self.ctx.detections, grid))]
         if self.plants is not None:
-            write_geojson(self.run_dir / TRUTH_FILE, truth_geojson(self.plants, grid))
+            maps.append((TRUTH_FILE, lambda: truth_geojson(self.plants, grid)))
+        for name, document in maps:
+            if journal.disk_full:
+                journal.write("file_not_written", file=name, error="disk full",
+                              time_s=self._now())
+                self.files_not_written.append(name)
+                continue
+            try:
+                write_geojson(self.run_dir / name, document())
+            except OSError as err:
+                journal.write("file_not_written", file=name, error=f"{type(err).__name__}: {err}",
+                              time_s=self._now())
+            else:
+                continue
+            self.files_not_written.append(name)
 
     # ------------------------------------------------------------- live view
     def status(self) -> list[dict]:

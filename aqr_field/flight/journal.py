@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
+import io
 import json
 import math
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -61,16 +63,25 @@ def _cut_torn_tail(path: Path) -> None:
             os.fsync(fh.fileno())
 
 
+# Held on disk beside the journal while a run writes (``journal.jsonl.reserve``) and given
+# back when the disk fills: what the end of a run needs (the return's and landing's
+# events, ``run_end`` with the summary, ``summary.json``: under 20 KiB on the demo) still
+# fits after frames and telemetry have filled the disk.
+RESERVE_BYTES = 64 * 1024
+
+
 class Journal:
     """Append events to ``path``; every ``write`` is durable when it returns.
 
     A write the disk refuses (full, failing) never raises into the flight: the
     journal cuts the half-written line back off, counts the event in ``failed`` and
     keeps ``last_error``, and the flight's failsafes go on (a journal must not be
-    the reason a drone stays in the air).
+    the reason a drone stays in the air). A full disk (ENOSPC) first gives back the
+    journal's reserve (``RESERVE_BYTES``, held from the start) and sets ``disk_full``:
+    the other writers then stop (telemetry, frames), so the rest of the run's events fit.
     """
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, reserve_bytes: int = RESERVE_BYTES):
         self.path = Path(path)
         _cut_torn_tail(self.path)
         self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
@@ -78,30 +89,59 @@ class Journal:
         self.count = 0
         self.failed = 0
         self.last_error: str | None = None
+        self.disk_full = False
+        self.reserve = self.path.with_name(self.path.name + ".reserve")
+        try:  # a killed run's reserve is taken over as it is
+            fd = os.open(self.reserve, os.O_WRONLY | os.O_CREAT, 0o644)
+            try:
+                os.posix_fallocate(fd, 0, reserve_bytes)
+            finally:
+                os.close(fd)
+        except OSError as err:  # the disk is already full: nothing held back
+            self._give_back(err)
+
+    def _give_back(self, err: OSError) -> bool:
+        """The disk refused a write: on ENOSPC the reserve is freed (True the first time)."""
+        if err.errno != errno.ENOSPC:
+            return False
+        self.disk_full = True
+        try:
+            self.reserve.unlink()
+        except OSError:
+            return False
+        return True
 
     def write(self, ev: str, **data: Any) -> dict:
         """Record event ``ev`` with its fields; returns the record (written or counted failed)."""
         record = {"ev": ev, **_plain(data)}
         line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
-        try:
-            view = memoryview(line)
-            while view:
-                view = view[os.write(self._fd, view) :]
-            os.fsync(self._fd)
-        except OSError as err:
-            self.failed += 1
-            self.last_error = f"{type(err).__name__}: {err}"
-            with contextlib.suppress(OSError):
-                os.ftruncate(self._fd, self._size)
+        for _ in range(2):  # a second try once a full disk gave the reserve back
+            try:
+                view = memoryview(line)
+                while view:
+                    view = view[os.write(self._fd, view) :]
+                os.fsync(self._fd)
+            except OSError as err:
+                with contextlib.suppress(OSError):
+                    os.ftruncate(self._fd, self._size)
+                if self._give_back(err):
+                    continue
+                self.failed += 1
+                self.last_error = f"{type(err).__name__}: {err}"
+                return record
+            self._size += len(line)
+            self.count += 1
             return record
-        self._size += len(line)
-        self.count += 1
         return record
 
     def close(self) -> None:
+        """Close the journal and free its reserve: what is written after the run's end
+        (``summary.json``, the report) takes the space."""
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+        with contextlib.suppress(OSError):
+            self.reserve.unlink()
 
 
 def read_journal(path: str | os.PathLike) -> list[dict]:
@@ -251,17 +291,45 @@ TELEMETRY_COLUMNS = (
 
 
 class TelemetryCsv:
-    """One row per vehicle per sample; flushed every row, fsynced at close."""
+    """One row per vehicle per sample, appended whole (a row the disk refuses is cut back
+    off and counted in ``failed``, never raised); fsynced at close.
+
+    After the first ENOSPC, or once ``paused()`` says so (the journal's ``disk_full``),
+    rows are counted in ``skipped`` and not written: the space left is the journal's.
+    """
 
     def __init__(self, path: str | os.PathLike, segment: int = 0):
         self.path = Path(path)
         self.segment = segment
+        self.failed = 0
+        self.skipped = 0
+        self.paused: Callable[[], bool] = lambda: False
+        self._stopped = False
         _cut_torn_tail(self.path)
         new = not self.path.exists() or self.path.stat().st_size == 0
-        self._fh = open(self.path, "a", newline="")  # noqa: SIM115 - held open for the run
-        self._w = csv.writer(self._fh)
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self._size = os.fstat(self._fd).st_size
         if new:
-            self._w.writerow(TELEMETRY_COLUMNS)
+            self._append(TELEMETRY_COLUMNS)
+
+    def _append(self, cells: Iterable[Any]) -> None:
+        if self._stopped or self.paused():
+            self.skipped += 1
+            return
+        text = io.StringIO()
+        csv.writer(text).writerow(cells)
+        data = text.getvalue().encode()
+        view = memoryview(data)
+        try:
+            while view:
+                view = view[os.write(self._fd, view) :]
+        except OSError as err:
+            self.failed += 1
+            self._stopped = err.errno == errno.ENOSPC
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self._size)
+            return
+        self._size += len(data)
 
     def row(self, **values: Any) -> None:
         out = []
@@ -277,14 +345,14 @@ class TelemetryCsv:
                     else f"{v:.3f}"
                 )
             out.append(v)
-        self._w.writerow(out)
-        self._fh.flush()
+        self._append(out)
 
     def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-            self._fh.close()
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                os.fsync(self._fd)
+            os.close(self._fd)
+            self._fd = None
 
 
 def last_battery(path: str | os.PathLike) -> dict[str, float]:

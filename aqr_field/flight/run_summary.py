@@ -105,6 +105,8 @@ def summarise(executor: SummarySource) -> dict:
     segment_s = executor._now() - executor.sim_start
     sim_s = segment_s + sum(seg["sim_time_s"] for seg in executor.earlier_segments)
     wall_s = time.monotonic() - executor.wall_start
+    telemetry = getattr(executor, "_telemetry", None)  # None: stopped before preflight
+    rows_lost = 0 if telemetry is None else telemetry.failed + telemetry.skipped
     return {
         "mission": executor.mission.name,
         "route": executor.route or executor.mission.scout.route,
@@ -127,6 +129,11 @@ def summarise(executor: SummarySource) -> dict:
         "frames_by_source": dict(by_source),
         "frames_dropped": ctx.frames_dropped,
         "journal_write_failures": ctx.journal.failed,
+        # the run folder is incomplete: the disk filled up (ExitStatus.DISK_FULL)
+        "disk_full": bool(ctx.journal.disk_full or ctx.frames_dropped or rows_lost
+                          or executor.files_not_written),
+        "telemetry_rows_lost": rows_lost,
+        "files_not_written": list(executor.files_not_written),
         "capture_actions": len(capture_aqr),
         "mean_aqr": _mean(capture_aqr),
         "mean_orbit_aqr": _mean(orbit_aqr),
@@ -208,6 +215,10 @@ def summary_table(summary: dict):
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")
     if summary.get("frames_dropped"):
         table.add_row("frames dropped (disk full)", f"[red]{summary['frames_dropped']}[/]")
+    if summary.get("disk_full"):
+        lost = ", ".join(summary["files_not_written"]) or "none"
+        table.add_row("[red]disk full[/]", f"[red]{summary['telemetry_rows_lost']} telemetry rows "
+                      f"lost, not written: {lost}; the journal holds the run[/]")
     table.add_row("mean AQR (capture actions)", _fmt(summary["mean_aqr"]))
     table.add_row("mean AQR (orbit frames)", _fmt(summary["mean_orbit_aqr"]))
     table.add_row("orbits", str(summary["orbits"]))
