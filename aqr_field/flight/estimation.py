@@ -24,6 +24,12 @@ consecutive rejections (5 s of 5 Hz fixes by default) the filter resets its posi
 to GPS, as PX4's EKF2 resets to GPS after its no-aiding timeout: by then the filter,
 not the receiver, is the likelier one to be wrong (a real jump of the vehicle, a long
 dropout), and a filter that refuses the truth forever is worse than one glitch.
+
+Without fixes (a link loss) the estimate coasts at most ``EXTRAPOLATE_MAX_S`` on its
+velocity and then holds: a constant-velocity model run for a minute's outage put a
+drone that sat at home 300 m out. The first fix after more than ``MAX_COAST_S``
+without one resets the filter to it (EKF2's no-aiding timeout, ``EKF2_NOAID_TOUT``),
+rather than gating it against a prediction nobody measured.
 """
 
 from __future__ import annotations
@@ -42,6 +48,8 @@ __all__ = [
     "DragWindEstimator",
     "CellTracker",
     "CELL_MARGIN_M",
+    "EXTRAPOLATE_MAX_S",
+    "MAX_COAST_S",
 ]
 
 PX4_GPS_P_GATE = 5.0  # EKF2_GPS_P_GATE, standard deviations
@@ -49,6 +57,8 @@ GRAVITY = 9.81
 # cell hysteresis: above the filtered position's jitter (about 0.1-0.4 m), small enough that
 # the lag at a border stays short (bench_estimation: flicker 0.99 changes per true change)
 CELL_MARGIN_M = 0.3
+EXTRAPOLATE_MAX_S = 1.0  # the estimate runs on its velocity this far past the last fix
+MAX_COAST_S = 5.0  # a fix after a longer gap resets the filter (PX4 EKF2_NOAID_TOUT: 5 s)
 
 
 @dataclass(frozen=True)
@@ -58,6 +68,7 @@ class GateResult:
     accepted: bool
     mahalanobis: float
     reset: bool = False
+    gap_s: float = 0.0  # a reset after this long without a fix (0: not a gap's reset)
 
 
 class PositionFilter:
@@ -170,6 +181,10 @@ class PositionFilter:
             self._reset(t_s, e, n)
             self.accepted += 1
             return GateResult(True, 0.0, reset=True)
+        if (gap := self._gap_s(t_s)) > MAX_COAST_S:  # an outage: the fix is the best there is
+            self._reset(t_s, e, n)
+            self.resets += 1
+            return GateResult(True, 0.0, reset=True, gap_s=gap)
         self._predict_to(t_s)
         kf = self.kf
         z = np.array([[e], [n]])
@@ -192,17 +207,22 @@ class PositionFilter:
 
     def update_velocity(self, t_s: float, v_e: float, v_n: float) -> None:
         """Fuse the autopilot's velocity estimate (m/s); ignored before the first fix."""
-        if not self.initialised:
+        if not self.initialised or self._gap_s(t_s) > MAX_COAST_S:  # the next fix resets
             return
         self._predict_to(t_s)
         self.kf.update(np.array([[v_e], [v_n]]), R=self.R_vel, H=self.H_vel)
 
+    def _gap_s(self, t_s: float) -> float:
+        """Seconds since the filter's last measurement."""
+        return 0.0 if self.time_s is None else t_s - self.time_s
+
     # ------------------------------------------------------------- outputs
     def position(self, t_s: float | None = None) -> tuple[float, float]:
-        """Filtered (east, north) in metres, propagated to ``t_s`` if given (no update)."""
+        """Filtered (east, north) in metres, propagated to ``t_s`` if given (no update),
+        by at most ``EXTRAPOLATE_MAX_S``: during an outage the estimate holds."""
         x = self.kf.x[:, 0]
         if t_s is not None and self.time_s is not None and t_s > self.time_s:
-            dt = t_s - self.time_s
+            dt = min(t_s - self.time_s, EXTRAPOLATE_MAX_S)
             return float(x[0] + x[2] * dt), float(x[1] + x[3] * dt)
         return float(x[0]), float(x[1])
 

@@ -281,7 +281,8 @@ class FlightAgent:
                 "filter_reset",
                 vehicle=self.name,
                 time_s=fix.time_s,
-                reason="GPS rejected for too long (EKF2-style reset to GPS)",
+                reason=f"no fix for {result.gap_s:.0f} s: reset to the autopilot's fix"
+                if result.gap_s else "GPS rejected for too long (EKF2-style reset to GPS)",
             )
         after = self.filter.position()
         if self.last_fix is not None and self.state is not None and self.state.in_air:

@@ -59,7 +59,8 @@ def summarise(executor: SummarySource) -> dict:
     for a in executor.agents.values():
         truth = getattr(a.vehicle, "truth", None)
         t = truth() if truth is not None else None
-        end = t["enu"] if t else (*a.position, a.alt_rel_m)
+        # without the sim's truth, the autopilot's own last fix: never the filter's estimate
+        end = t["enu"] if t else (*(a.last_gps_enu or a.position), a.alt_rel_m)
         landed = (
             bool(t["on_ground"] and not t["armed"])
             if t
