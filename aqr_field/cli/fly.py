@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import errno
 import json
 import math
@@ -462,6 +463,12 @@ def confirm_vehicles(rows: list[dict], *, yes: bool, console: Console) -> bool:
 
 # ----------------------------------------------------------------------------- run
 def run(args: argparse.Namespace) -> int:
+    """Fly or rehearse; the run folder's lock is held to the end, however it ends."""
+    with contextlib.ExitStack() as held:
+        return _run(args, held)
+
+
+def _run(args: argparse.Namespace, held: contextlib.ExitStack) -> int:
 
 
 
@@ -480,6 +487,8 @@ def run(args: argparse.Namespace) -> int:
     _check_faults_fit(faults, backend)
     speed = _sim_speed(args, backend)
     run_dir, run_lock = _run_folder(args, mission)
+    if run_lock is not None:
+        held.callback(run_lock.release)
 
     # a resumed simulation's drones keep the charge they had when the run stopped
     charge = last_battery(run_dir / TELEMETRY) if args.resume else None
@@ -499,7 +508,8 @@ def run(args: argparse.Namespace) -> int:
         except OSError as err:
             raise ConfigError(f"--out {run_dir}: cannot make the run folder "
                               f"({err.strerror or err})") from None
-        run_lock = run_lock or lock_run_folder(run_dir, "not flying into it")  # held to the end
+        if run_lock is None:
+            held.callback(lock_run_folder(run_dir, "not flying into it").release)
     except BaseException:  # nothing has flown: stop the sim autopilots before reporting
         asyncio.run(fleet.close())
         raise

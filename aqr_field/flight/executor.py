@@ -53,7 +53,7 @@ from aqr_field.flight.journal import (
 )
 from aqr_field.flight.plant_ids import PlantIds
 from aqr_field.flight.run_summary import summarise
-from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout
+from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout, set_camera_map_model
 from aqr_field.mission import Mission
 from aqr_field.perception.frames import FrameSource
 from aqr_field.perception.map_files import (
@@ -63,7 +63,7 @@ from aqr_field.perception.map_files import (
     truth_geojson,
     write_geojson,
 )
-from aqr_field.perception.scout_perception import load_scout_detector
+from aqr_field.perception.scout_perception import load_scout_detector, replay_frame
 from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.package import PolicyPackage
 from aqr_field.vehicles.base import Vehicle
@@ -691,17 +691,26 @@ class MissionExecutor:
             journal.close()
 
     def _restore_map(self, state: ResumeState) -> None:
-        """A resumed run's detection map: the positives journalled before the stop (a
-        camera's as its last ``map_refined`` left them, once the scout's route was flown),
-        and ``ctx.plant_ids``, the run's id of each rebuilt plant.
+        """A resumed run's detection map and ``ctx.plant_ids``, the run's id of each
+        rebuilt plant.
 
-        (Healthy plants were never journalled; the scout maps them again where it flies.
-        So a camera's map is rebuilt with other map ids; the oracle's, only positives,
-        keeps them.)
+        A camera's: every journalled frame's ground points (``map_frame``) replayed in
+        order, refined where the run refined it (``map_refined``): the same map, healthy
+        plants and ids included. (A journal without frames, from before they were
+        journalled: its positives as last journalled, under other map ids.) The oracle's,
+        only positives, keeps its ids.
         """
         ctx = self.ctx
         restored: dict[int, int] = {}  # rebuilt map id -> run id
-        for run_id, plant in state.mapped.items():
+        if state.map_log:
+            set_camera_map_model(ctx)
+            for kind, frame in state.map_log:
+                if frame is not None:
+                    replay_frame(ctx.detections, frame)
+                elif kind == "refine":
+                    ctx.detections.refine()
+            restored = {k: k for k in range(len(ctx.detections.plants))}
+        for run_id, plant in ({} if state.map_log else state.mapped).items():
             e, n = plant["enu"]
             cls = CLASS_NAMES.index(plant["class"])
             sigma = float(plant.get("sigma_m", 1.0))

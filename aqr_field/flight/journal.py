@@ -172,6 +172,9 @@ class ResumeState:
     # the scout camera's positives by run id (``flight.plant_ids``): as first mapped, or as
     # the map's last ``map_refined`` left them (the scout's route flown)
     mapped: dict[int, dict] = field(default_factory=dict)
+    # the scout camera's map in journal order: ("frame", its ground points) per merged
+    # frame (``map_frame``), ("refine", None) per ``map_refined``: replayed, the same map
+    map_log: list[tuple[str, dict | None]] = field(default_factory=list)
     max_plant_id: int = -1  # the largest plant id any event named (-1: none)
     capture_steps_done: int = 0
     capture_sub_cell: tuple[int, int] | None = None
@@ -220,9 +223,12 @@ class ResumeState:
             plants = [s._mapped_plant(plant) for plant in e["plants"]]
             if ev == "map_refined":  # the whole map's positives, re-solved: they replace it
                 s.mapped.clear()
+                s.map_log.append(("refine", None))
             else:
                 s.scout_log.append(("mapped", None, [p["enu"] for p in plants]))
             s.mapped.update((p["id"], p) for p in plants)
+        elif ev == "map_frame":
+            s.map_log.append(("frame", _map_frame_points(e["points"])))
         elif ev == "capture_step":
             s.capture_steps_done = max(s.capture_steps_done, int(e["step"]) + 1)
             s.capture_sub_cell = (int(e["sub_cell"][0]), int(e["sub_cell"][1]))
@@ -263,6 +269,25 @@ class ResumeState:
             raise ValueError(f"unknown class {plant['class']!r}")
         return {**plant, "id": self._plant(plant["id"]), "enu": [east, north],
                 "confidence": float(plant["confidence"])}
+
+
+MAP_FRAME_KEYS = ("east", "north", "class_id", "confidence", "sigma_m", "cut")
+
+
+def _map_frame_points(points: dict) -> dict:
+    """A ``map_frame`` event's ground points, checked: one value per point in every list,
+    finite numbers, known classes."""
+    n = len(points["east"])
+    for key in MAP_FRAME_KEYS:
+        if not isinstance(points[key], list) or len(points[key]) != n:
+            raise ValueError(f"points.{key}: not a list of {n} values")
+    numbers = [float(v) for key in ("east", "north", "confidence", "sigma_m")
+               for v in points[key]] + [float(points["time_s"])]
+    if not all(math.isfinite(v) for v in numbers):
+        raise ValueError("a point that is not finite")
+    if any(int(c) not in (0, 1, 2) for c in points["class_id"]):
+        raise ValueError("a class id outside 0..2")
+    return {**{key: points[key] for key in MAP_FRAME_KEYS}, "time_s": float(points["time_s"])}
 
 
 TELEMETRY_COLUMNS = (

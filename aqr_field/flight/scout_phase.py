@@ -25,9 +25,10 @@ scout senses with (``scout.detector``):
   A camera loop that fails (the detector's output unusable, any error) is the same
   for the flight, and an error for the operator: journalled (``camera_failed``), shown,
   in the summary's ``errors``, and the run's exit status is not 0.
-  When the camera loop ends the map is re-solved from all its frames
-  (``DetectionMap.refine``) and its positives journalled as they now stand
-  (``map_refined``), which a resumed run rebuilds its map from.
+  Each merged frame's ground points are journalled (``map_frame``); when the camera
+  loop ends the map is re-solved from all its frames (``DetectionMap.refine``) and its
+  positives journalled as they now stand (``map_refined``). A resumed run replays the
+  frames and the refinement in journal order: the same map, healthy plants included.
 - ``oracle``: the paper's proximity sensor (8 m moving, 14 m on INSPECT, horizontal
   distance), which only a simulator has (``detect_positives``); the plants it finds
   go into the same ``ctx.detections`` at their true positions.
@@ -56,6 +57,7 @@ __all__ = [
     "ORACLE_SIGMA_M",
     "SENSE_PERIOD_S",
     "run_scout",
+    "set_camera_map_model",
 ]
 
 MOVING_RADIUS_M = 8.0
@@ -330,6 +332,13 @@ def _oracle_positions(ctx: RunContext, plants: list[int], agent: FlightAgent):
     return out
 
 
+def set_camera_map_model(ctx: RunContext) -> None:
+    """The map registers frames at the rate the GPS bias wanders (the filter's model too):
+    set before the camera's first frame, and before a resumed run replays its frames."""
+    gps = ctx.mission.sim.gps
+    ctx.detections.bias_sigma_m, ctx.detections.bias_tau_s = gps.bias_sigma_m, gps.bias_tau_s
+
+
 async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
     """The camera loop of a ``model`` scout: a frame each period, detected and mapped.
 
@@ -348,10 +357,11 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
         journal.write("camera_lost", vehicle=agent.name, reason="no frame source",
                       time_s=clock.now())
         return
-    gps = mission.sim.gps
-    # the map registers frames at the rate the GPS bias wanders (the filter's model too)
-    ctx.detections.bias_sigma_m, ctx.detections.bias_tau_s = gps.bias_sigma_m, gps.bias_tau_s
+    set_camera_map_model(ctx)
     mapper = FrameMapper(ctx.detector, source.camera, ctx.detections)
+    # a resumed run's positives were journalled (``mapped``): not news again
+    mapper.reported.update(ctx.plant_ids.map_id(r) for r in ctx.resume.mapped)
+    mapper.reported.discard(None)
     try:
         await clock.pause_while(asyncio.to_thread(source.open))
     except CameraError as err:
@@ -391,6 +401,9 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                     dets = await clock.pause_while(asyncio.to_thread(mapper.detect, frame.image))
                     new = mapper.merge(dets, pose, frame_time)
                     stats["frames"], stats["boxes"] = mapper.frames, mapper.boxes
+                    if mapper.last_frame is not None:  # what a resume replays the map from
+                        journal.write("map_frame", vehicle=agent.name, points=mapper.last_frame,
+                                      time_s=frame_time)
                     if new:
                         ctx.coordinator.add_positions([(p.east, p.north) for p in new], agent.grid)
                         journal.write(

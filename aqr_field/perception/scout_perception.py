@@ -27,7 +27,8 @@ from aqr_field.perception.georef import georeference
 from aqr_field.policy.package import DETECTOR, PolicyPackage
 from aqr_field.vehicles.base import CameraPoseStamp
 
-__all__ = ["BOX_CENTRE_UP_M", "FrameMapper", "load_scout_detector", "scout_camera"]
+__all__ = ["BOX_CENTRE_UP_M", "FrameMapper", "load_scout_detector", "replay_frame",
+           "scout_camera"]
 
 # A box centre is where the camera sees the middle of the plant's body, not its stem: the
 # ray through it is cut at half the class's typical height (healthy bushes about 1.8 m,
@@ -107,6 +108,17 @@ def load_scout_detector(mission: Mission, package: PolicyPackage) -> OnnxDetecto
     return detector
 
 
+def replay_frame(detections: DetectionMap, frame: dict) -> list[MappedPlant | None]:
+    """One frame's ground points (``FrameMapper.last_frame``, or as journalled) merged
+    into ``detections``: replayed in order, a journal's frames rebuild the map exactly."""
+    return detections.add_frame(
+        np.asarray(frame["east"], float), np.asarray(frame["north"], float),
+        np.asarray(frame["class_id"], int), np.asarray(frame["confidence"], float),
+        np.asarray(frame["sigma_m"], float), float(frame["time_s"]),
+        cut=np.asarray(frame["cut"], bool),
+    )
+
+
 @dataclass
 class FrameMapper:
     """One frame at a time: detect, georeference the box centres, merge into the map."""
@@ -119,7 +131,11 @@ class FrameMapper:
     cut_visible_frac: float = CUT_VISIBLE_FRAC  # above 1: cut boxes left out
     frames: int = 0
     boxes: int = 0
-    _reported: set[int] = field(default_factory=set)
+    # map ids already reported as new positives (a resumed run's: those it journalled)
+    reported: set[int] = field(default_factory=set)
+    # the last merged frame's ground points as ``DetectionMap.add_frame`` took them (None:
+    # nothing merged): journalled, a resumed run replays them into the same map
+    last_frame: dict | None = None
 
     def detect(self, image: np.ndarray):
         """The detector's boxes on one BGR frame (pure: safe to run in a worker thread)."""
@@ -128,6 +144,7 @@ class FrameMapper:
     def merge(self, dets, pose: CameraPoseStamp, time_s: float) -> list[MappedPlant]:
         """Merge one frame's boxes; returns the plants that became positive with it."""
         self.frames += 1
+        self.last_frame = None
         w, h = self.camera.width_px, self.camera.height_px
         centres, cut = cut_box_centres(dets.xyxy, w, h)
         keep = ~cut | (cut_visible(dets.xyxy, w, h) >= self.cut_visible_frac)
@@ -149,14 +166,16 @@ class FrameMapper:
         if not ok.any():
             return []
         sigma = np.where(cut, np.maximum(points.sigma_m, CUT_SIGMA_M), points.sigma_m)
-        plants = self.detections.add_frame(
-            points.east[ok], points.north[ok], dets.class_id[ok], dets.confidence[ok],
-            sigma[ok], time_s, cut=cut[ok],
-        )
+        self.last_frame = {
+            "east": points.east[ok].tolist(), "north": points.north[ok].tolist(),
+            "class_id": dets.class_id[ok].tolist(), "confidence": dets.confidence[ok].tolist(),
+            "sigma_m": sigma[ok].tolist(), "time_s": float(time_s), "cut": cut[ok].tolist(),
+        }
+        plants = replay_frame(self.detections, self.last_frame)
         news = []
         for plant in plants:
-            if plant is not None and plant.positive and plant.id not in self._reported:
-                self._reported.add(plant.id)
+            if plant is not None and plant.positive and plant.id not in self.reported:
+                self.reported.add(plant.id)
                 news.append(plant)
         return news
 
