@@ -6,14 +6,16 @@ together, a full disk (a ``DatasetWriter`` whose disk fills after 5 frames: a re
 full disk cannot be had cheaply), an unexpected error in the scout's flight (raised
 at its tenth step: a +-1e308 Q-table once overflowed there, and is now refused at load),
 and a run killed (in process, at a journal write: nothing after
-it is recorded) at scout steps 8-22 and in the capture planner's tour (after its third visit, at its
-20th frame), then resumed. Per row:
+it is recorded) at scout steps 8-22, at the scout's landing, and in the capture planner's tour
+(after its third visit, its second orbit, at its 20th frame), then resumed. Per row:
 how each drone ended (landed inside the fence, landed in place after an escalation,
 or NOT LANDED), the failsafes, frames (dropped), whether ``run_end`` was written, and
 for the kills whether the resumed run's frames and orbits equal the uninterrupted run's
 (if not: how many frames were taken before the kill, how many of those were taken
 again after the resume, and how many frames of the visits flown after it were not taken
-because the killed run had used their ids). A resumed run's simulated drones keep the
+because the killed run had used their ids), and its map (``detections.geojson``) against
+the uninterrupted one's: entries, and those with one of the same class within 0.5 m.
+A resumed run's simulated drones keep the
 charge they had at the kill.
 Winds of 20 and 25 m/s are refused by ``check`` / ``rehearse``; here they are flown
 anyway, to show the in-flight escalation.
@@ -33,6 +35,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import errno
+import json
+import math
 import shutil
 import tempfile
 import time
@@ -49,6 +53,7 @@ from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import TELEMETRY, Journal, last_battery, read_journal
 from aqr_field.mission import load_mission
 from aqr_field.perception.frames import scout_frame_source
+from aqr_field.perception.map_files import DETECTIONS_FILE
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.factory import build_fleet
 
@@ -139,6 +144,23 @@ def fly(mission_path: Path, run_dir: Path, *, faults=(), resume=False, wind=None
     return summary
 
 
+def _map_entries(run_dir: Path) -> list[tuple[str, float, float]]:
+    """``detections.geojson``'s entries: class, lon, lat."""
+    doc = json.loads((run_dir / DETECTIONS_FILE).read_text())
+    return [(f["properties"]["class"], *f["geometry"]["coordinates"]) for f in doc["features"]]
+
+
+def _map_match(entries: list, baseline: list, within_m: float = 0.5) -> str:
+    """The resumed map against the uninterrupted one: entries, and how many of them have an
+    entry of the same class within ``within_m`` (less than half the plant spacing) there."""
+    m_per_deg = 111_320.0
+    def near(a) -> bool:
+        return any(b[0] == a[0] and math.hypot((a[1] - b[1]) * m_per_deg * math.cos(
+            math.radians(a[2])), (a[2] - b[2]) * m_per_deg) < within_m for b in baseline)
+    matched = sum(near(a) for a in entries)
+    return f"{len(entries)} vs {len(baseline)} entries, {matched} within {within_m:g} m"
+
+
 def _row(table: Table, name: str, summary: dict | None, events: list[dict], wall: float,
          same: str = "") -> None:
     if summary is None:
@@ -224,9 +246,12 @@ def main() -> None:
     base_dir = work / "baseline_(wind_3)"
     base_events = read_journal(base_dir / "journal.jsonl")
     frames0 = sorted(e["frame_id"] for e in base_events if e["ev"] == "frame")
+    map0 = _map_entries(base_dir)
     kills = [("scout_step", k) for k in (8, 10, 12, 14, 16, 18, 20, 22)]
-    kills += [("capture_step" if doc["capture"].get("policy") == "dqn" else "visit_done", 3),
-              ("frame", 20)]
+    # the scout's landing (the map final), the capture phase, an orbit done, a mid-orbit frame
+    kills += [("landed", 1),
+              ("capture_step" if doc["capture"].get("policy") == "dqn" else "visit_done", 3),
+              ("orbit_done", 2), ("frame", 20)]
     for ev, count in kills:
         name = f"SIGKILL at {ev} {count} + resume"
         run_dir = work / f"kill_{ev}_{count}"
@@ -262,9 +287,12 @@ def main() -> None:
         same = (
             "not killed" if not killed
             else "yes" if frames == frames0 and summary["orbits"] == baseline["orbits"]
-            else f"NO ({len(frames)} vs {len(frames0)} frames; {len(before)} before the kill, "
+            else f"NO ({len(frames)} vs {len(frames0)} frames, {summary['orbits']} vs "
+            f"{baseline['orbits']} orbits; {len(before)} before the kill, "
             f"{again} of them flown again; {missing} not taken under a used id)"
         )
+        if killed:
+            same += "; map " + _map_match(_map_entries(run_dir), map0)
         _row(table, name, summary, events, time.monotonic() - t, same)
     Console(width=200).print(table)
     shutil.rmtree(work, ignore_errors=True)
