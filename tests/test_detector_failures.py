@@ -82,3 +82,29 @@ def test_a_failing_detector_forced_into_a_flight_is_reported_and_the_scout_flies
     assert summary["errors"] == [f"scout camera: {failed[0]['error']}"]
     assert all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
     assert "error" in captured.out and "not finite" in captured.out  # the summary table
+
+
+def test_an_oracle_sensor_that_dies_is_an_error_of_the_run(tmp_path):
+    from exec_support import fly
+
+    def breaking(fleet, mission):
+        scout, calls = fleet.vehicles["scout"], []
+        real = scout.detect_positives
+
+        def sensor(radius):  # a stand-in defect: the third reading raises
+            calls.append(radius)
+            if len(calls) == 3:
+                raise RuntimeError("stand-in sensor defect")
+            return real(radius)
+
+        scout.detect_positives = sensor
+
+    mission = write_small_mission(tmp_path, scout_steps=8, capture_steps=2)
+    notes: list[str] = []
+    summary, _, _ = fly(mission, tmp_path / "run", setup=breaking, notify=notes.append)
+    events = read_journal(tmp_path / "run" / "journal.jsonl")
+    failed = [e for e in events if e["ev"] == "sensor_failed"]
+    assert len(failed) == 1 and "stand-in sensor defect" in failed[0]["error"]
+    assert summary["errors"] == ["scout sensor: RuntimeError: stand-in sensor defect"]
+    assert any("sensor failed" in n for n in notes)
+    assert len([e for e in events if e["ev"] == "scout_step"]) == 8

@@ -1,11 +1,12 @@
 """The run's ids of mapped plants: one id per plant across a run and its ``--resume``s.
 
 The capture planner names visits, orbits and frames (``visit-m00012``) by plant. A
-fresh run's ids are its detection map's. A resumed run rebuilds its map from the
-journal's positives only (a camera's healthy plants were never journalled), so its
-map ids differ: there, each restored plant keeps the id the journal gave it, and a
-plant first mapped after the resume is numbered past every id the run has used,
-so no name of the killed run is given to another plant.
+fresh run's ids are its detection map's, and so are those of a map a resume rebuilt as
+it was (a camera's journalled frames replayed, the oracle's positives in the order
+found). A map rebuilt from a journal's positives only (one from before camera frames
+were journalled) has other map ids: there, each restored plant keeps the id the journal
+gave it, and a plant first mapped after the resume is numbered past every id the run
+has used, so no name of the killed run is given to another plant.
 """
 
 from __future__ import annotations

@@ -124,8 +124,8 @@ def summarise(executor: SummarySource) -> dict:
         "detection_rate": None if not positives else round(detected / positives, 4),
         "perception": perception,
         # what went wrong without ending the flight (the operator must see it: not exit 0)
-        "errors": [f"scout camera: {perception['camera_error']}"]
-        if perception.get("camera_error") else [],
+        "errors": [f"scout {what}: {perception[key]}" for what, key in
+                   (("camera", "camera_error"), ("sensor", "sensor_error")) if perception.get(key)],
         "frames": len(frames),
         "frames_by_source": dict(by_source),
         "frames_dropped": ctx.frames_dropped,

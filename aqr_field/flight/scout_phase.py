@@ -306,7 +306,9 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
     finally:
         if sensing_task is not None:
             sensing_task.cancel()
-            await asyncio.gather(sensing_task, return_exceptions=True)
+            (outcome,) = await asyncio.gather(sensing_task, return_exceptions=True)
+            if isinstance(outcome, Exception):  # the camera's own errors are reported in it
+                _sensor_failed(agent, ctx, outcome)
     journal.write(
         "phase_done",
         vehicle=agent.name,
@@ -315,6 +317,15 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
         detections=len(ctx.detections.positives()),
     )
     coord.scout_done()
+
+
+def _sensor_failed(agent: FlightAgent, ctx: RunContext, err: Exception) -> None:
+    """The scout's sensor task died: journalled, shown, an error of the run (not exit 0)."""
+    reason = f"{type(err).__name__}: {err}"
+    ctx.perception["sensor_error"] = reason
+    ctx.journal.write("sensor_failed", vehicle=agent.name, error=reason,
+                      time_s=agent.clock.now())
+    agent.notify(f"{agent.name}: the scout's sensor failed ({reason}); it sensed nothing after")
 
 
 def _oracle_positions(ctx: RunContext, plants: list[int], agent: FlightAgent):
