@@ -38,6 +38,7 @@ class SummarySource(Protocol):
     agents: dict[str, FlightAgent]
     interrupted: bool
     recovered_frames: int
+    files_not_written: list[str]
     resume: bool
     route: str | None
     sim_start: float
