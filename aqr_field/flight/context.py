@@ -43,6 +43,9 @@ class RunContext:
     # the plant-level map both scout detectors fill (the model's georeferenced boxes, or
     # the oracle's true positions), so the capture side reads one source
     detections: DetectionMap = field(default_factory=DetectionMap)
+    # added to the vehicle clock for the map's frame times: a resumed run's clock starts
+    # again at 0, its frames go on after the replayed ones (``executor._restore_map``)
+    map_time_offset: float = 0.0
     # the run's ids of its map's plants (what the journal and frame ids name), the same
     # across --resume; the map's own ids for a fresh run
     plant_ids: PlantIds = field(default_factory=PlantIds)

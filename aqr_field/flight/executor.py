@@ -72,6 +72,10 @@ __all__ = ["MissionExecutor", "preflight_plan"]
 
 MIN_ARM_BATTERY_MARGIN = 0.10  # above the reserve, or the vehicle does not take off
 CONNECT_TIMEOUT_S = 30.0
+# a resumed camera run's map takes the GPS bias of the frames after the restart as
+# unrelated to the frames before (the receiver restarted, or minutes passed): this many
+# bias correlation times between them in the map's frame times
+RESUME_DECORRELATED_TAUS = 10.0
 
 
 def _pose_list(pose) -> list[float] | None:
@@ -710,6 +714,10 @@ class MissionExecutor:
                 elif kind == "refine":
                     ctx.detections.refine()
             restored = {k: k for k in range(len(ctx.detections.plants))}
+            # this segment's clock starts again: its frames come after the replayed ones,
+            # the GPS bias (the frames' offsets) decorrelated over the restart
+            last = max((f["time_s"] for _, f in state.map_log if f is not None), default=0.0)
+            ctx.map_time_offset = last + RESUME_DECORRELATED_TAUS * self.mission.sim.gps.bias_tau_s
         for run_id, plant in ({} if state.map_log else state.mapped).items():
             e, n = plant["enu"]
             cls = CLASS_NAMES.index(plant["class"])

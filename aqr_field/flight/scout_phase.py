@@ -410,7 +410,7 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                     stats["no_pose"] += 1
                 else:
                     dets = await clock.pause_while(asyncio.to_thread(mapper.detect, frame.image))
-                    new = mapper.merge(dets, pose, frame_time)
+                    new = mapper.merge(dets, pose, frame_time + ctx.map_time_offset)
                     stats["frames"], stats["boxes"] = mapper.frames, mapper.boxes
                     if mapper.last_frame is not None:  # what a resume replays the map from
                         journal.write("map_frame", vehicle=agent.name, points=mapper.last_frame,
