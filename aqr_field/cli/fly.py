@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import errno
 import json
 import math
 import re
-import shutil
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -34,9 +35,11 @@ from rich.table import Table
 from aqr_field.atomic_io import write_atomic
 from aqr_field.cli.terminal import make_console
 from aqr_field.errors import AqrError, ConfigError
+from aqr_field.exit_status import ExitStatus
 from aqr_field.flight.autopilot_params import sitl_battery_params
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import JOURNAL, TELEMETRY, last_battery, read_journal
+from aqr_field.flight.run_lock import clear_run_folder, lock_run_folder
 from aqr_field.flight.run_summary import summary_table
 from aqr_field.mission import load_mission
 from aqr_field.perception.frames import FrameSource, scout_frame_source
@@ -314,9 +317,11 @@ def _fresh_run_folder(output: Any, rehearse: bool):
 
 
 def _run_folder(args: argparse.Namespace, mission: Any):
-    """The run folder, checked: never overwrite a run without --resume or --force.
+    """The run folder, checked, and its lock: never overwrite a run without --resume or
+    --force, never resume or replace a run another aqr-fly is still writing.
 
-    ``None`` without ``--out``: that run gets a fresh folder under the mission's ``output``.
+    ``(None, None)`` without ``--out``: that run gets a fresh folder under the mission's
+    ``output``; ``lock`` is None for a folder not made yet.
     """
 
 
@@ -326,9 +331,9 @@ def _run_folder(args: argparse.Namespace, mission: Any):
             raise ConfigError(f"--resume {run_dir}: no {JOURNAL} there; nothing to resume")
         if args.force:
             raise ConfigError("--resume and --force: pick one (continue the run, or replace it)")
-        return run_dir
+        return run_dir, lock_run_folder(run_dir, "not resuming it")
     if not args.out:
-        return None  # a fresh folder, made once the fleet is built (bad input writes nothing)
+        return None, None  # a fresh folder, made once the fleet is built (bad input writes nothing)
     run_dir = Path(args.out)
     above = next(p for p in run_dir.absolute().parents if p.exists())
     if not run_dir.exists() and not above.is_dir():
@@ -343,8 +348,10 @@ def _run_folder(args: argparse.Namespace, mission: Any):
             raise ConfigError(
                 f"--force: {run_dir} is not a run folder (no {JOURNAL}); not deleting it"
             )
-        shutil.rmtree(run_dir)
-    return run_dir
+        lock = lock_run_folder(run_dir, "--force: not deleting it")
+        clear_run_folder(run_dir)
+        return run_dir, lock
+    return run_dir, None
 
 
 def _discard_if_nothing_armed(run_dir: Path) -> None:
@@ -468,6 +475,12 @@ def confirm_vehicles(rows: list[dict], *, yes: bool, console: Console) -> bool:
 
 # ----------------------------------------------------------------------------- run
 def run(args: argparse.Namespace) -> int:
+    """Fly or rehearse; the run folder's lock is held to the end, however it ends."""
+    with contextlib.ExitStack() as held:
+        return _run(args, held)
+
+
+def _run(args: argparse.Namespace, held: contextlib.ExitStack) -> int:
 
 
 
@@ -485,8 +498,10 @@ def run(args: argparse.Namespace) -> int:
     backend = args.backend if args.rehearse else None
     _check_faults_fit(faults, backend)
     speed = _sim_speed(args, backend)
-    run_dir = _run_folder(args, mission)
+    run_dir, run_lock = _run_folder(args, mission)
     made_here = not args.resume and (run_dir is None or not run_dir.exists())
+    if run_lock is not None:
+        held.callback(run_lock.release)
 
     # a resumed simulation's drones keep the charge they had when the run stopped
     charge = last_battery(run_dir / TELEMETRY) if args.resume else None
@@ -506,6 +521,8 @@ def run(args: argparse.Namespace) -> int:
         except OSError as err:
             raise ConfigError(f"--out {run_dir}: cannot make the run folder "
                               f"({err.strerror or err})") from None
+        if run_lock is None:
+            held.callback(lock_run_folder(run_dir, "not flying into it").release)
     except BaseException:  # nothing has flown: stop the sim autopilots before reporting
         asyncio.run(fleet.close())
         raise
@@ -561,16 +578,27 @@ def run(args: argparse.Namespace) -> int:
         else None
     )
     summary["mission_file"] = str(mission.source) if mission.source else None
-    write_atomic(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    try:  # the journal's reserve, freed at its close, holds it on a full disk
+        write_atomic(run_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    except OSError as err:
+        summary["disk_full"] |= err.errno == errno.ENOSPC
+        console.print(f"summary.json not written: {err.strerror or err}")
     console.print(summary_table(summary))
-    if not args.no_report:
+    if not args.no_report and not summary["disk_full"]:
 
         try:  # the flight is over and recorded: a report problem must not fail the run
             console.print(f"report: {write_report(run_dir, mission=mission)}")
-        except AqrError as err:
+        except (AqrError, OSError) as err:
             console.print(f"report not written: {err}")
     console.print(f"run folder: {run_dir}", soft_wrap=True)
     if executor.interrupted:
         return 130
     safe = all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
-    return 0 if safe else 1
+    if not safe:
+        return 1
+    if summary["disk_full"]:
+        print(f"disk full: {run_dir} is incomplete ({summary['frames_dropped']} frames dropped, "
+              f"{summary['telemetry_rows_lost']} telemetry rows lost); every drone landed, the "
+              "journal holds the rest of the run", file=sys.stderr)
+        return ExitStatus.DISK_FULL
+    return ExitStatus.ABORTED_LANDED if summary["errors"] else ExitStatus.COMPLETED

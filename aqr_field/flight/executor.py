@@ -53,7 +53,7 @@ from aqr_field.flight.journal import (
 )
 from aqr_field.flight.plant_ids import PlantIds
 from aqr_field.flight.run_summary import summarise
-from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout
+from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout, set_camera_map_model
 from aqr_field.mission import Mission
 from aqr_field.perception.frames import FrameSource
 from aqr_field.perception.map_files import (
@@ -63,7 +63,7 @@ from aqr_field.perception.map_files import (
     truth_geojson,
     write_geojson,
 )
-from aqr_field.perception.scout_perception import load_scout_detector
+from aqr_field.perception.scout_perception import load_scout_detector, replay_frame
 from aqr_field.planning.orbit import PlantMap
 from aqr_field.policy.package import PolicyPackage
 from aqr_field.vehicles.base import Vehicle
@@ -72,6 +72,10 @@ __all__ = ["MissionExecutor", "preflight_plan"]
 
 MIN_ARM_BATTERY_MARGIN = 0.10  # above the reserve, or the vehicle does not take off
 CONNECT_TIMEOUT_S = 30.0
+# a resumed camera run's map takes the GPS bias of the frames after the restart as
+# unrelated to the frames before (the receiver restarted, or minutes passed): this many
+# bias correlation times between them in the map's frame times
+RESUME_DECORRELATED_TAUS = 10.0
 
 
 def _pose_list(pose) -> list[float] | None:
@@ -188,6 +192,7 @@ class MissionExecutor:
         self.sim_start = 0.0
         self.recovered_frames = 0
         self.earlier_segments: list[dict] = []  # a resumed run's killed flights (telemetry)
+        self.files_not_written: list[str] = []  # the end's maps a full disk refused
         self._library_logged = False
 
     # ------------------------------------------------------------- set-up
@@ -257,6 +262,7 @@ class MissionExecutor:
             self.run_dir / TELEMETRY, segment=self.ctx.resume.resumes + int(self.resume)
         )
         self.earlier_segments = segment_totals(telemetry.path, before=telemetry.segment)
+        telemetry.paused = lambda: journal.disk_full  # a full disk's space is the journal's
         self._telemetry = telemetry
         for spec in self.mission.vehicles:
             vehicle = self.vehicles[spec.name]
@@ -684,21 +690,35 @@ class MissionExecutor:
             self._journal_library_log(journal)
             if getattr(self, "_telemetry", None) is not None:
                 self._telemetry.close()
-            writer.close()
+            with contextlib.suppress(OSError):  # a full disk: the frames' index is journalled
+                writer.close()
             journal.close()
 
     def _restore_map(self, state: ResumeState) -> None:
-        """A resumed run's detection map: the positives journalled before the stop (a
-        camera's as its last ``map_refined`` left them, once the scout's route was flown),
-        and ``ctx.plant_ids``, the run's id of each rebuilt plant.
+        """A resumed run's detection map and ``ctx.plant_ids``, the run's id of each
+        rebuilt plant.
 
-        (Healthy plants were never journalled; the scout maps them again where it flies.
-        So a camera's map is rebuilt with other map ids; the oracle's, only positives,
-        keeps them.)
+        A camera's: every journalled frame's ground points (``map_frame``) replayed in
+        order, refined where the run refined it (``map_refined``): the same map, healthy
+        plants and ids included. (A journal without frames, from before they were
+        journalled: its positives as last journalled, under other map ids.) The oracle's,
+        only positives, keeps its ids.
         """
         ctx = self.ctx
         restored: dict[int, int] = {}  # rebuilt map id -> run id
-        for run_id, plant in state.mapped.items():
+        if state.map_log:
+            set_camera_map_model(ctx)
+            for kind, frame in state.map_log:
+                if frame is not None:
+                    replay_frame(ctx.detections, frame)
+                elif kind == "refine":
+                    ctx.detections.refine()
+            restored = {k: k for k in range(len(ctx.detections.plants))}
+            # this segment's clock starts again: its frames come after the replayed ones,
+            # the GPS bias (the frames' offsets) decorrelated over the restart
+            last = max((f["time_s"] for _, f in state.map_log if f is not None), default=0.0)
+            ctx.map_time_offset = last + RESUME_DECORRELATED_TAUS * self.mission.sim.gps.bias_tau_s
+        for run_id, plant in ({} if state.map_log else state.mapped).items():
             e, n = plant["enu"]
             cls = CLASS_NAMES.index(plant["class"])
             sigma = float(plant.get("sigma_m", 1.0))
@@ -719,11 +739,30 @@ class MissionExecutor:
         ctx.plant_ids = PlantIds.rebuilt(restored, len(ctx.detections.plants), state.max_plant_id)
 
     def _write_maps(self) -> None:
-        """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth."""
+        """``detections.geojson`` (what the scout mapped) and, with a plant map, the truth.
+
+        Not on a full disk: the space left is the journal's and the summary's (the map is
+        in the journal: ``mapped``, ``map_refined``); a map the disk refuses is journalled.
+        """
         grid = self.mission.grid_map()
-        write_geojson(self.run_dir / DETECTIONS_FILE, detections_geojson(self.ctx.detections, grid))
+        journal = self.ctx.journal
+        maps = [(DETECTIONS_FILE, lambda: detections_geojson(self.ctx.detections, grid))]
         if self.plants is not None:
-            write_geojson(self.run_dir / TRUTH_FILE, truth_geojson(self.plants, grid))
+            maps.append((TRUTH_FILE, lambda: truth_geojson(self.plants, grid)))
+        for name, document in maps:
+            if journal.disk_full:
+                journal.write("file_not_written", file=name, error="disk full",
+                              time_s=self._now())
+                self.files_not_written.append(name)
+                continue
+            try:
+                write_geojson(self.run_dir / name, document())
+            except OSError as err:
+                journal.write("file_not_written", file=name, error=f"{type(err).__name__}: {err}",
+                              time_s=self._now())
+            else:
+                continue
+            self.files_not_written.append(name)
 
     # ------------------------------------------------------------- live view
     def status(self) -> list[dict]:

@@ -14,6 +14,7 @@ from collections import Counter
 from typing import Any, Protocol
 
 import numpy as np
+from rich.markup import escape
 from rich.table import Table
 
 from aqr_field.flight.context import RunContext
@@ -37,6 +38,7 @@ class SummarySource(Protocol):
     agents: dict[str, FlightAgent]
     interrupted: bool
     recovered_frames: int
+    files_not_written: list[str]
     resume: bool
     route: str | None
     sim_start: float
@@ -58,7 +60,8 @@ def summarise(executor: SummarySource) -> dict:
     for a in executor.agents.values():
         truth = getattr(a.vehicle, "truth", None)
         t = truth() if truth is not None else None
-        end = t["enu"] if t else (*a.position, a.alt_rel_m)
+        # without the sim's truth, the autopilot's own last fix: never the filter's estimate
+        end = t["enu"] if t else (*(a.last_gps_enu or a.position), a.alt_rel_m)
         landed = (
             bool(t["on_ground"] and not t["armed"])
             if t
@@ -104,6 +107,8 @@ def summarise(executor: SummarySource) -> dict:
     segment_s = executor._now() - executor.sim_start
     sim_s = segment_s + sum(seg["sim_time_s"] for seg in executor.earlier_segments)
     wall_s = time.monotonic() - executor.wall_start
+    telemetry = getattr(executor, "_telemetry", None)  # None: stopped before preflight
+    rows_lost = 0 if telemetry is None else telemetry.failed + telemetry.skipped
     return {
         "mission": executor.mission.name,
         "route": executor.route or executor.mission.scout.route,
@@ -119,10 +124,18 @@ def summarise(executor: SummarySource) -> dict:
         "positives": positives,
         "detection_rate": None if not positives else round(detected / positives, 4),
         "perception": perception,
+        # what went wrong without ending the flight (the operator must see it: not exit 0)
+        "errors": [f"scout {what}: {perception[key]}" for what, key in
+                   (("camera", "camera_error"), ("sensor", "sensor_error")) if perception.get(key)],
         "frames": len(frames),
         "frames_by_source": dict(by_source),
         "frames_dropped": ctx.frames_dropped,
         "journal_write_failures": ctx.journal.failed,
+        # the run folder is incomplete: the disk filled up (ExitStatus.DISK_FULL)
+        "disk_full": bool(ctx.journal.disk_full or ctx.frames_dropped or rows_lost
+                          or executor.files_not_written),
+        "telemetry_rows_lost": rows_lost,
+        "files_not_written": list(executor.files_not_written),
         "capture_actions": len(capture_aqr),
         "mean_aqr": _mean(capture_aqr),
         "mean_orbit_aqr": _mean(orbit_aqr),
@@ -204,6 +217,10 @@ def summary_table(summary: dict):
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")
     if summary.get("frames_dropped"):
         table.add_row("frames dropped (disk full)", f"[red]{summary['frames_dropped']}[/]")
+    if summary.get("disk_full"):
+        lost = ", ".join(summary["files_not_written"]) or "none"
+        table.add_row("[red]disk full[/]", f"[red]{summary['telemetry_rows_lost']} telemetry rows "
+                      f"lost, not written: {lost}; the journal holds the run[/]")
     table.add_row("mean AQR (capture actions)", _fmt(summary["mean_aqr"]))
     table.add_row("mean AQR (orbit frames)", _fmt(summary["mean_orbit_aqr"]))
     table.add_row("orbits", str(summary["orbits"]))
@@ -222,6 +239,8 @@ def summary_table(summary: dict):
             f"{_fmt(v['battery_used_frac'], pct=True)}, left "
             f"{_fmt(v['battery_left_frac'], pct=True)}",
         )
+    for error in summary.get("errors") or []:
+        table.add_row("[red]error[/]", f"[red]{escape(error)}[/]")
     faults = ", ".join(f"{k} x{n}" for k, n in sorted(summary["faults"].items())) or "none"
     table.add_row("faults met", faults)
     ratio = summary["sim_wall_ratio"]

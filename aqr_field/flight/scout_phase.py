@@ -22,9 +22,13 @@ scout senses with (``scout.detector``):
   ``ctx.detections``, each new positive journalled (``mapped``). A camera that cannot
   open or stops delivering is journalled once (``camera_lost``) and the scout flies its
   route on; the coordinator then falls back to the prior region as with no detections.
-  When the camera loop ends the map is re-solved from all its frames
-  (``DetectionMap.refine``) and its positives journalled as they now stand
-  (``map_refined``), which a resumed run rebuilds its map from.
+  A camera loop that fails (the detector's output unusable, any error) is the same
+  for the flight, and an error for the operator: journalled (``camera_failed``), shown,
+  in the summary's ``errors``, and the run's exit status is not 0.
+  Each merged frame's ground points are journalled (``map_frame``); when the camera
+  loop ends the map is re-solved from all its frames (``DetectionMap.refine``) and its
+  positives journalled as they now stand (``map_refined``). A resumed run replays the
+  frames and the refinement in journal order: the same map, healthy plants included.
 - ``oracle``: the paper's proximity sensor (8 m moving, 14 m on INSPECT, horizontal
   distance), which only a simulator has (``detect_positives``); the plants it finds
   go into the same ``ctx.detections`` at their true positions.
@@ -38,7 +42,7 @@ import math
 
 import numpy as np
 
-from aqr_field.errors import CameraError
+from aqr_field.errors import AqrError, CameraError
 from aqr_field.field.camera import class_of_stage
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent, MissionRefused
@@ -53,6 +57,7 @@ __all__ = [
     "ORACLE_SIGMA_M",
     "SENSE_PERIOD_S",
     "run_scout",
+    "set_camera_map_model",
 ]
 
 MOVING_RADIUS_M = 8.0
@@ -301,7 +306,9 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
     finally:
         if sensing_task is not None:
             sensing_task.cancel()
-            await asyncio.gather(sensing_task, return_exceptions=True)
+            (outcome,) = await asyncio.gather(sensing_task, return_exceptions=True)
+            if isinstance(outcome, Exception):  # the camera's own errors are reported in it
+                _sensor_failed(agent, ctx, outcome)
     journal.write(
         "phase_done",
         vehicle=agent.name,
@@ -310,6 +317,15 @@ async def run_scout(agent: FlightAgent, ctx: RunContext) -> None:
         detections=len(ctx.detections.positives()),
     )
     coord.scout_done()
+
+
+def _sensor_failed(agent: FlightAgent, ctx: RunContext, err: Exception) -> None:
+    """The scout's sensor task died: journalled, shown, an error of the run (not exit 0)."""
+    reason = f"{type(err).__name__}: {err}"
+    ctx.perception["sensor_error"] = reason
+    ctx.journal.write("sensor_failed", vehicle=agent.name, error=reason,
+                      time_s=agent.clock.now())
+    agent.notify(f"{agent.name}: the scout's sensor failed ({reason}); it sensed nothing after")
 
 
 def _oracle_positions(ctx: RunContext, plants: list[int], agent: FlightAgent):
@@ -325,6 +341,13 @@ def _oracle_positions(ctx: RunContext, plants: list[int], agent: FlightAgent):
         ctx.detections.add(e, n, int(c), 1.0, ORACLE_SIGMA_M, now)
         out.append((e, n))
     return out
+
+
+def set_camera_map_model(ctx: RunContext) -> None:
+    """The map registers frames at the rate the GPS bias wanders (the filter's model too):
+    set before the camera's first frame, and before a resumed run replays its frames."""
+    gps = ctx.mission.sim.gps
+    ctx.detections.bias_sigma_m, ctx.detections.bias_tau_s = gps.bias_sigma_m, gps.bias_tau_s
 
 
 async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
@@ -345,10 +368,11 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
         journal.write("camera_lost", vehicle=agent.name, reason="no frame source",
                       time_s=clock.now())
         return
-    gps = mission.sim.gps
-    # the map registers frames at the rate the GPS bias wanders (the filter's model too)
-    ctx.detections.bias_sigma_m, ctx.detections.bias_tau_s = gps.bias_sigma_m, gps.bias_tau_s
+    set_camera_map_model(ctx)
     mapper = FrameMapper(ctx.detector, source.camera, ctx.detections)
+    # a resumed run's positives were journalled (``mapped``): not news again
+    mapper.reported.update(ctx.plant_ids.map_id(r) for r in ctx.resume.mapped)
+    mapper.reported.discard(None)
     try:
         await clock.pause_while(asyncio.to_thread(source.open))
     except CameraError as err:
@@ -386,8 +410,11 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                     stats["no_pose"] += 1
                 else:
                     dets = await clock.pause_while(asyncio.to_thread(mapper.detect, frame.image))
-                    new = mapper.merge(dets, pose, frame_time)
+                    new = mapper.merge(dets, pose, frame_time + ctx.map_time_offset)
                     stats["frames"], stats["boxes"] = mapper.frames, mapper.boxes
+                    if mapper.last_frame is not None:  # what a resume replays the map from
+                        journal.write("map_frame", vehicle=agent.name, points=mapper.last_frame,
+                                      time_s=frame_time)
                     if new:
                         ctx.coordinator.add_positions([(p.east, p.north) for p in new], agent.grid)
                         journal.write(
@@ -399,6 +426,13 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                             time_s=frame_time,
                         )
             await clock.sleep(cam.period_s)
+    except Exception as err:  # noqa: BLE001 - a dead camera task is reported, the scout flies on
+        reason = str(err) if isinstance(err, AqrError) else f"{type(err).__name__}: {err}"
+        stats["camera_lost"] = stats["camera_error"] = reason
+        journal.write("camera_failed", vehicle=agent.name, error=reason, frames=mapper.frames,
+                      time_s=clock.now())
+        agent.notify(f"{agent.name}: the scout camera failed ({reason}); the scout flies its "
+                     "route on without it, the capture side plans from what was mapped")
     finally:
         source.close()
         # the route is flown (or the camera gone): the map re-solved from all its frames,
