@@ -43,7 +43,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("export", "write the run's sick plants (row, plant, lat/lon, photos) as CSV, "
                          "KML, GeoPackage or GeoJSON"),
     "report": ("report", "write one self-contained HTML report of a mission or training run"),
-    "sweep": ("sweep", "run a grid of trials (train, detector-train, eval, fly) on Ray"),
+    "sweep": ("sweep", "run a grid of trials (train, detector-train, eval, fly) on Ray or locally"),
 }
 COMMAND_MODULES = list(dict.fromkeys(module for module, _ in COMMANDS.values()))
 
