@@ -28,9 +28,13 @@ z forward), ``x_cam = R @ x_world + t``.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.special import ndtri
+
+from sim_backend.looks import DEFAULT_LOOK, DISEASE_LOOKS, FieldLook, frame_effects
 
 __all__ = ["render", "visible_fractions", "NEAR_M", "CANOPY_RING", "canopy_volume_points"]
 
@@ -99,9 +103,11 @@ def _periodic_noise(shape: tuple[int, int], sigma_px: tuple[float, float], rng) 
     return out / (out.std() + 1e-12)
 
 
-@functools.lru_cache(maxsize=2)
-def _field_texture(seed: int = 7) -> np.ndarray:
-    """The ground tile: columns along u (across rows), rows along v; rows at u = 0 and 3.5 m."""
+@functools.lru_cache(maxsize=8)
+def _field_texture(key: tuple = DEFAULT_LOOK.ground_key) -> np.ndarray:
+    """The ground tile of a field (``FieldLook.ground_key``): columns along u (across
+    rows), rows along v; rows at u = 0 and 3.5 m. Made once per field (cached)."""
+    seed, soil, mulch, grass, grass_edge, weeds, gaps, shadows = key
     rng = np.random.default_rng(seed)
     w, h = _TEX_SIZE
     u = (np.arange(w) * _TEX_M_PER_PX)[None, :]
@@ -111,20 +117,34 @@ def _field_texture(seed: int = 7) -> np.ndarray:
     streak = _periodic_noise((h, w), (25.0, 1.5), rng)  # grass blades along the rows
     clods = _periodic_noise((h, w), (4.0, 4.0), rng)
 
-    soil = np.array((45.0, 70.0, 125.0))  # red latosol
-    mulch = np.array((40.0, 60.0, 85.0))  # leaf litter under the rows
-    grass = np.array((45.0, 118.0, 92.0))  # inter-row cover
+    soil, mulch, grass = (np.array(c, float) for c in (soil, mulch, grass))
     # distance (m) across the rows to the nearest row line, with a wavy edge
     d_row = np.abs(((u + _ROW_SPACING_M / 2) % _ROW_SPACING_M) - _ROW_SPACING_M / 2)
     d_row = d_row + 0.12 * mid
-    w_grass = np.clip((d_row - 0.85) / 0.25, 0.0, 1.0) * np.clip(0.75 + 0.35 * coarse, 0, 1)
+    w_grass = np.clip((d_row - grass_edge) / 0.25, 0.0, 1.0) * np.clip(0.75 + 0.35 * coarse, 0, 1)
     w_mulch = np.clip((0.75 - d_row) / 0.3, 0.0, 1.0) * np.clip(0.5 + 0.5 * clods, 0, 1)
+    if gaps > 0:  # bare patches in the cover crop
+        patches = _periodic_noise((h, w), (30.0, 30.0), rng)
+        w_grass = w_grass * np.clip((patches - _quantile(gaps)) / 0.3 + 0.5, 0.0, 1.0)
     base = soil[None, None, :] * (1.0 + 0.10 * coarse + 0.08 * mid)[..., None]
     base = base * (1 - w_mulch[..., None]) + mulch * w_mulch[..., None]
     grass_px = grass[None, None, :] * (1.0 + 0.18 * streak + 0.08 * coarse)[..., None]
     base = base * (1 - w_grass[..., None]) + grass_px * w_grass[..., None]
+    if weeds > 0:  # weed patches on the soil strips: the cover crop's green, leafier
+        patches = _periodic_noise((h, w), (8.0, 8.0), rng)
+        w_weed = np.clip((patches - _quantile(weeds)) / 0.4, 0.0, 1.0) * (1 - w_grass)
+        weed_px = grass[None, None, :] * (0.8 + 0.25 * clods)[..., None]
+        base = base * (1 - w_weed[..., None]) + weed_px * w_weed[..., None]
+    if shadows > 0:  # soft large shadows (shade trees, clouds) cut by the tile
+        dark = np.clip(_periodic_noise((h, w), (90.0, 90.0), rng) - 0.5, 0.0, 1.5) / 1.5
+        base = base * (1.0 - shadows * dark)[..., None]
     base = base * (1.0 + 0.07 * fine)[..., None]
     return np.clip(base, 0, 255).astype(np.uint8)
+
+
+def _quantile(share: float) -> float:
+    """The N(0, 1) level a share ``share`` of the noise lies above (patch cover)."""
+    return float(ndtri(1.0 - share))
 
 
 def _row_phase(plants, heading_deg: float) -> float:
@@ -138,10 +158,11 @@ def _row_phase(plants, heading_deg: float) -> float:
     return float(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean()) / (2 * np.pi) * _ROW_SPACING_M)
 
 
-def _draw_ground(img, K, R, t, heading_deg, u_phase, haze_colour) -> None:
+def _draw_ground(img, K, R, t, heading_deg, u_phase, haze_colour,
+                 look: FieldLook = DEFAULT_LOOK) -> None:
     """Texture onto the ground plane, sky above the horizon, distance haze."""
     height, width = img.shape[:2]
-    tex = _field_texture()
+    tex = _field_texture(look.ground_key)
     h = np.radians(heading_deg)
     c, s = np.cos(h), np.sin(h)
     m = _TEX_M_PER_PX
@@ -256,7 +277,82 @@ def _plant_rng(x: float, y: float) -> np.random.Generator:
     return np.random.default_rng([int(round(v * 100)) & 0xFFFFFFFF for v in (x, y)])
 
 
-def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
+@dataclass(frozen=True)
+class _PlantLook:
+    """How one plant is drawn: its base colour, outline, leaf count and disease look."""
+
+    base: np.ndarray  # BGR before lighting
+    lobe: np.ndarray | None  # radius share per ring angle (None: the cylinder's circle)
+    disease: str  # "rust", "chlorosis", "defoliation" (diseased plants), else ""
+    leaf_share: float  # of the leaves a plant of its size has
+    spots: float  # share of leaves that are rust or lesion spots (diseased)
+
+
+_DEFAULT_PLANT = {stage: _PlantLook(_STAGE_BASE[stage], None, "rust" if stage == 5 else "",
+                                    1.0, 0.35) for stage in range(len(_STAGE_BASE))}
+
+
+def _plant_look(x: float, y: float, stage: int, look: FieldLook) -> _PlantLook:
+    """The plant's look in a field: the simulator's own with ``DEFAULT_LOOK``; otherwise
+    the field's foliage tint, an irregular outline and one of the field's disease looks,
+    all seeded by the plant's position (the same plant looks the same in every frame)."""
+    if look is DEFAULT_LOOK or not look.effects:
+        return _DEFAULT_PLANT[stage]
+    prng = np.random.default_rng([int(round(v * 100)) & 0xFFFFFFFF for v in (x, y)] + [7])
+    tint = np.asarray(look.foliage) * prng.uniform(0.9, 1.1, 3)
+    lobe = None
+    if look.lobes > 0:  # a few lobes of random phase: the outline is a bush, not a disc
+        a = np.linspace(0.0, 2.0 * np.pi, CANOPY_RING, endpoint=False)
+        k = prng.integers(3, 8, 3)
+        g = sum(np.cos(kk * a + prng.uniform(0, 2 * np.pi)) for kk in k)
+        g = (g - g.min()) / max(np.ptp(g), 1e-9)  # 0 at the deepest notch, 1 at the lobes
+        lobe = 1.0 - look.lobes * (1.0 - g)
+    base = _STAGE_BASE[stage] * tint
+    if stage != 5:
+        return _PlantLook(base, lobe, "", 1.0, 0.0)
+    disease = DISEASE_LOOKS[int(prng.choice(len(DISEASE_LOOKS), p=look.disease_mix))]
+    green, yellow = _STAGE_BASE[2] * tint, _STAGE_BASE[5] * tint
+    if disease == "rust":  # green leaves under orange pustules and brown lesions
+        u = prng.uniform(0.25, 0.7)
+        return _PlantLook(green * (1 - u) + yellow * u, lobe, disease, 1.0,
+                          float(prng.uniform(0.2, 0.5)))
+    if disease == "chlorosis":  # yellowing, uneven, few spots
+        u = prng.uniform(0.6, 1.1)
+        return _PlantLook(np.clip(green * (1 - u) + yellow * u, 0, 255), lobe, disease, 1.0,
+                          float(prng.uniform(0.0, 0.1)))
+    # defoliation: few leaves left, yellow-brown, the ground and twigs show through
+    u = prng.uniform(0.3, 0.9)
+    return _PlantLook(yellow * (1 - u) + _STAGE_BASE[6] * u, lobe, disease,
+                      float(prng.uniform(0.25, 0.5)), float(prng.uniform(0.1, 0.3)))
+
+
+def _silhouette(K, R, t, x, y, hgt, rad, lobe, origin) -> list[np.ndarray] | None:
+    """Sub-pixel polygons (relative to ``origin`` pixels) whose union is the projected
+    canopy with a lobed outline: its top and bottom rings and the side faces between them.
+    None when part of it is behind the near plane (the caller draws the hull)."""
+    a = np.linspace(0.0, 2.0 * np.pi, CANOPY_RING, endpoint=False)
+    r = rad * lobe
+    ring = np.column_stack([x + r * np.cos(a), y + r * np.sin(a)])
+    pts = np.vstack([np.column_stack([ring, np.zeros(CANOPY_RING)]),
+                     np.column_stack([ring, np.full(CANOPY_RING, hgt)])])
+    uv, depth = _project(K, R, t, pts)
+    if (depth < NEAR_M).any():
+        return None
+    q = ((uv - np.asarray(origin, float)) * _SCALE).astype(np.int32)
+    bottom, top = q[:CANOPY_RING], q[CANOPY_RING:]
+    nxt = np.roll(np.arange(CANOPY_RING), -1)
+    sides = np.stack([bottom, bottom[nxt], top[nxt], top], axis=1)
+    return [bottom, top, *sides]
+
+
+def _fill_union(canvas, polys: list[np.ndarray], colour, line=cv2.LINE_8) -> None:
+    """Fill each polygon (one ``fillPoly`` would XOR where they overlap)."""
+    for poly in polys:
+        cv2.fillPoly(canvas, [poly], colour, line, _SHIFT)
+
+
+def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient,
+                look: FieldLook = DEFAULT_LOOK):
     """Draw one plant (nothing when none of it is in the image)."""
     hull = _clipped_hull(K, R, t, canopy_volume_points(x, y, hgt, rad))
     box = None if hull is None else _hull_roi(hull, img.shape[1], img.shape[0])
@@ -264,31 +360,39 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
         return
     x0, y0, x1, y1 = box
     bw, bh = cv2.boundingRect(hull)[2:]
-    base = _STAGE_BASE[stage]
+    plant = _plant_look(x, y, int(stage), look)
+    base = plant.base
     dead = stage == 6
     if max(bw, bh) < _TINY_PX * _SCALE:  # a few pixels: leaves would not show
         colour = base * ambient * (1.0 if dead else 0.9)
         cv2.fillPoly(img, [hull], tuple(colour), cv2.LINE_AA, _SHIFT)
         return
     local = hull - np.array([[x0 * _SCALE, y0 * _SCALE]], np.int32)
+    outline = [local]
+    if plant.lobe is not None:
+        outline = _silhouette(K, R, t, x, y, hgt, rad, plant.lobe, (x0, y0)) or outline
     roi = img[y0:y1, x0:x1]
     mask = np.zeros(roi.shape[:2], np.uint8)
-    cv2.fillPoly(mask, [local], 255, cv2.LINE_8, _SHIFT)
-    if dead:  # leafless: ground shows through a thin veil
+    _fill_union(mask, outline, 255)
+    sparse = dead or plant.disease == "defoliation"
+    if sparse:  # leafless: ground shows through a thin veil
         veil = roi.copy()
-        cv2.fillPoly(veil, [local], tuple(base * ambient), cv2.LINE_AA, _SHIFT)
-        cv2.addWeighted(veil, 0.75, roi, 0.25, 0.0, dst=roi)
+        _fill_union(veil, outline, tuple(base * ambient), cv2.LINE_AA)
+        cv2.addWeighted(veil, 0.75 if dead else 0.55, roi, 0.25 if dead else 0.45, 0.0, dst=roi)
         canvas = roi
     else:
         canvas = roi.copy()
-        cv2.fillPoly(canvas, [local], tuple(base * (0.8 * ambient)), cv2.LINE_AA, _SHIFT)
+        _fill_union(canvas, outline, tuple(base * (0.8 * ambient)), cv2.LINE_AA)
     size_px = max(bw, bh) / _SCALE
     prng = _plant_rng(x, y)
     n_leaf = int(np.clip(size_px / 1.5, 6, 400))
     # leaf clusters on the cylinder's surface: the top cap and the sides
     on_top = prng.random(n_leaf) < 0.4
     ang = prng.uniform(0, 2 * np.pi, n_leaf)
-    rr = np.where(on_top, rad * np.sqrt(prng.random(n_leaf)) * 0.95, rad)
+    r_ang = rad if plant.lobe is None else rad * np.interp(
+        ang, np.linspace(0.0, 2.0 * np.pi, CANOPY_RING + 1),
+        np.append(plant.lobe, plant.lobe[0]))
+    rr = np.where(on_top, r_ang * np.sqrt(prng.random(n_leaf)) * 0.95, r_ang)
     zz = np.where(on_top, hgt, hgt * prng.uniform(0.08, 0.97, n_leaf))
     pts = np.column_stack([x + rr * np.cos(ang), y + rr * np.sin(ang), zz])
     side_normals = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(n_leaf)])
@@ -298,18 +402,20 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
     facing = np.einsum("ij,ij->i", normals, cam_pos - pts) > 0
     uv, depth = _project(K, R, t, pts)
     keep = facing & (depth > NEAR_M)
+    if plant.leaf_share < 1.0:
+        keep &= prng.random(n_leaf) < plant.leaf_share
     light = ambient + (1.0 - ambient) * np.clip(normals @ sun, 0.0, 1.0)
     colours = base[None, :] * (light * (0.8 + 0.4 * kinds))[:, None]
     if dead:
         colours = np.array(_TWIG, float)[None, :] * light[:, None]
     elif stage == 5:
-        spot = kinds < 0.35
+        spot = kinds < plant.spots
         colours[spot] = (
             np.where((kinds[spot] < 0.2)[:, None], np.array(_RUST, float), np.array(_LESION, float))
             * light[spot, None]
         )
     colours = np.clip(colours, 0, 255)
-    leaf_m = rad * (0.06 if dead else 0.11)
+    leaf_m = rad * (0.06 if sparse else 0.11)
     r_px = np.clip(K[0, 0] * leaf_m / np.maximum(depth, NEAR_M), 0.7, 500.0) * _SCALE
     centre = np.clip((uv - np.array([x0, y0])) * _SCALE, -1e6, 1e6)
     on = np.flatnonzero(keep)
@@ -320,7 +426,7 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
         rim = 0.3 * r_px[dots]
         polys = _ellipses(centre[dots], rim, rim, np.zeros(dots.size), _DOT_SIDES)
         _fill_grouped(canvas, polys, np.tile(np.array(extra[1], float), (dots.size, 1)))
-    if dead:
+    if sparse:
         # twigs from the stem to the rim of the volume, so the sparse plant spans its box
         n_twig = int(np.clip(size_px / 6.0, 6, 40))
         tang = prng.uniform(0, 2 * np.pi, n_twig)
@@ -335,8 +441,9 @@ def _draw_plant(img, K, R, t, cam_pos, x, y, hgt, rad, stage, sun, ambient):
                 pa_i = (int((pa[0] - x0) * _SCALE), int((pa[1] - y0) * _SCALE))
                 pb_i = (int((pb[0] - x0) * _SCALE), int((pb[1] - y0) * _SCALE))
                 cv2.line(canvas, pa_i, pb_i, _TWIG, thick, cv2.LINE_AA, _SHIFT)
-        cv2.polylines(canvas, [local], True, _TWIG, thick, cv2.LINE_AA, _SHIFT)
-    if not dead:
+        rim = outline[1] if len(outline) > 1 else local  # the top ring when lobed
+        cv2.polylines(canvas, [rim], True, _TWIG, thick, cv2.LINE_AA, _SHIFT)
+    if not sparse:
         cv2.copyTo(canvas, mask, roi)
 
 
@@ -416,6 +523,7 @@ def render(
     background: str = "field",
     row_heading_deg: float = 0.0,
     visibility: bool = False,
+    look: FieldLook | None = None,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """One BGR uint8 frame (height, width, 3) of the plantation from a pinhole camera.
 
@@ -440,6 +548,11 @@ def render(
         Also return, per plant of ``plants``, the share of its silhouette's pixels that
         no nearer plant covers (0 for plants not drawn): labels of plants hidden behind
         others can then be dropped, which the camera's boxes alone cannot know.
+    look : FieldLook, optional
+        The field's ground, plants and camera (``sim_backend.looks``; ``FieldLook.random``
+        for detector training). Default: the simulator's field (``DEFAULT_LOOK``), drawn
+        as before looks existed. Lens distortion is not drawn here (``lens_distort`` bends
+        frame and labels together).
 
     Returns
     -------
@@ -453,6 +566,7 @@ def render(
     if width < 1 or height < 1:
         raise ValueError(f"image size must be positive, got {width}x{height}")
     rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    look = DEFAULT_LOOK if look is None else look
     K = np.asarray(camera_K, float)
     R = np.asarray(R, float)
     t = np.asarray(t, float).reshape(3)
@@ -473,7 +587,7 @@ def render(
         phase = _row_phase(plants, row_heading_deg)
         scale = min(1.0, float(np.sqrt(_GROUND_MAX_PX / (width * height))))
         if scale > 0.99:
-            _draw_ground(img, K, R, t, row_heading_deg, phase, haze)
+            _draw_ground(img, K, R, t, row_heading_deg, phase, haze, look)
             _draw_shadows(img, K, R, t, plants, idx, sun)
         else:
             gw, gh = max(1, round(width * scale)), max(1, round(height * scale))
@@ -481,14 +595,17 @@ def render(
             # pixel centres map as cv2.resize maps them: u' + 0.5 = s (u + 0.5)
             S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
             ground = np.empty((gh, gw, 3), np.uint8)
-            _draw_ground(ground, S @ K, R, t, row_heading_deg, phase, haze)
+            _draw_ground(ground, S @ K, R, t, row_heading_deg, phase, haze, look)
             _draw_shadows(ground, S @ K, R, t, plants, idx, sun, blur_px=2.0 * sx)
             cv2.resize(ground, (width, height), dst=img, interpolation=cv2.INTER_LINEAR)
     if len(idx):
         stage = np.asarray(plants.stage)[idx].astype(int)
         for j in order:  # painter's order: far to near
-            _draw_plant(img, K, R, t, cam_pos, x[j], y[j], hgt[j], rad[j], stage[j], sun, ambient)
+            _draw_plant(img, K, R, t, cam_pos, x[j], y[j], hgt[j], rad[j], stage[j], sun, ambient,
+                        look)
     _colour_jitter(img, rng, noise=background == "field")
+    if look.effects and background == "field":
+        img = frame_effects(img, look, rng)
     if not visibility:
         return img
     return img, visible_fractions(K, R, t, width, height, plants)

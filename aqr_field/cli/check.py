@@ -111,6 +111,12 @@ def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> 
             "classes": [detector.names[i] for i in sorted(detector.names)],
             "bytes": detector.model_bytes,
         }
+        envelope = trained_envelope(detector.metadata)
+        if envelope is not None:
+            scout["model"]["trained_for"] = envelope
+            outside = _outside_envelope(mission, envelope)
+            if outside:
+                warnings.append(outside)
     for v in mission.vehicles:
         if v.flies_capture and v.fixed_pitch_deg is not None:
             # a typical mature plant (1.2 m): its centroid at 0.6 m
@@ -175,6 +181,31 @@ def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> 
         "warnings": warnings,
         "problems": problems,
     }
+
+
+def trained_envelope(metadata: dict[str, str]) -> dict[str, list[float]] | None:
+    """The altitudes and ground sample distance a detector says it was trained for (its
+    ``altitudes_m`` and ``gsd_m_per_px`` metadata, written by ``detector train``)."""
+    try:
+        return {key: [float(v) for v in json.loads(metadata[key])]
+                for key in ("altitudes_m", "gsd_m_per_px")}
+    except (KeyError, ValueError, TypeError):
+        return None
+
+
+def _outside_envelope(mission: Mission, envelope: dict[str, list[float]]) -> str | None:
+    """A warning when the scout's frames have a ground sample distance the detector was
+    not trained for (altitude and camera together: m per pixel at nadir)."""
+    cam = mission.scout.camera
+    altitude = mission.altitudes.scout_m
+    gsd = altitude * 2 * math.tan(math.radians(cam.hfov_deg) / 2) / cam.width
+    lo, hi = envelope["gsd_m_per_px"]
+    if lo * 0.999 <= gsd <= hi * 1.001:
+        return None
+    a_lo, a_hi = envelope["altitudes_m"]
+    return (f"scout.detector: frames at {altitude:g} m with this camera are {gsd * 100:.2f} "
+            f"cm/px; the model was trained for {lo * 100:.2f}-{hi * 100:.2f} cm/px "
+            f"({a_lo:g}-{a_hi:g} m with its training camera): expect fewer and worse boxes")
 
 
 def _battery_problem(mission, v: dict, estimate: dict) -> str:

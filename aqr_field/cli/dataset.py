@@ -85,7 +85,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     generate.add_argument("--fields", type=whole_number(1), required=True, metavar="N",
                           help="plantations to draw")
     generate.add_argument("--altitude", type=number_between(2.0, 120.0), default=15.0,
-                          metavar="M", help="scout altitude above ground, m (default 15)")
+                          metavar="M", help="scout altitude above ground, m (default 15; "
+                          "+-10 %% unless --altitude-max)")
+    generate.add_argument("--altitude-max", type=number_between(2.0, 120.0), metavar="M",
+                          help="draw each frame's altitude uniformly in [--altitude, M]")
+    generate.add_argument("--look", choices=["random", "sim"], default="random",
+                          help="random: every field its own ground, plants, colour profile "
+                          "and optics (default); sim: the simulator's own field")
     generate.add_argument("--out", required=True, metavar="DIR", help="new dataset folder")
     generate.add_argument("--seed", type=int, default=0,
                           help="field i is plantation (seed, i) (default 0)")
@@ -193,7 +199,8 @@ def run_generate(args: argparse.Namespace) -> int:
     task = bar.add_task("generate", total=total)
     with bar:
         s = generate_scout_frames(
-            args.out, args.fields, altitude_m=args.altitude, frames_per_field=args.frames_per_field,
+            args.out, args.fields, altitude_m=args.altitude, altitude_max_m=args.altitude_max,
+            look=args.look, frames_per_field=args.frames_per_field,
             seed=args.seed, width_px=args.imgsz, height_px=round(args.imgsz * 9 / 16),
             pitch_deg=args.pitch, val_frac=args.val_frac,
             on_frame=lambda n: bar.update(task, completed=n),

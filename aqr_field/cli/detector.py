@@ -13,6 +13,7 @@ import csv
 import dataclasses
 import io
 import json
+import math
 import shlex
 import time
 from datetime import datetime, timezone
@@ -60,6 +61,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--batch", type=whole_number(1), default=16, help="crops per step")
     train.add_argument("--threads", type=whole_number(1), default=1,
                        help="torch threads (default 1: a shared machine)")
+    train.add_argument("--init", metavar="MODEL.onnx",
+                       help="start from this model's weights (the shipped policies/"
+                       "detector.onnx or another CenterNetTiny export): fine-tuning")
+    train.add_argument("--steps", type=whole_number(1), metavar="N",
+                       help="optimizer steps in all (overrides --epochs; equal budgets)")
+    train.add_argument("--warmup-frac", type=number_between(0.0, 0.5), default=0.05,
+                       metavar="F", help="warm-up share of the run's steps (default 0.05)")
+    train.add_argument("--lr", type=number_between(1e-6, 1.0), default=3e-3,
+                       help="peak learning rate (default 3e-3)")
+    train.add_argument("--patience", type=whole_number(0), default=5, metavar="E",
+                       help="stop after E epochs without a better val mAP@0.5 "
+                       "(default 5; 0: never)")
+    train.add_argument("--no-augment", action="store_true",
+                       help="crops and flips only (no scale, colour or rotation jitter)")
     train.add_argument("--run-dir", metavar="DIR",
                        help="run folder (default runs/detector/<UTC time>)")
     train.add_argument("--force", action="store_true", help="overwrite an existing --out")
@@ -135,16 +150,19 @@ def run_eval(args: argparse.Namespace) -> int:
 def command_line(args: argparse.Namespace) -> str:
     """The ``aqr-fly detector train ...`` line that reproduces this run."""
     words = ["aqr-fly", "detector", "train", *args.datasets]
-    for flag in ("out", "epochs", "imgsz", "seed", "batch", "threads", "run_dir"):
-        value = getattr(args, flag)
+    for flag in ("out", "epochs", "steps", "imgsz", "seed", "batch", "lr", "warmup_frac",
+                 "patience", "init", "threads", "run_dir"):
+        value = getattr(args, flag, None)
         if value is not None:
             words += [f"--{flag.replace('_', '-')}", str(value)]
-    words += [f"--{flag}" for flag in ("force", "quiet") if getattr(args, flag)]
+    words += [f"--{flag.replace('_', '-')}" for flag in ("no_augment", "force", "quiet")
+              if getattr(args, flag, False)]
     return shlex.join(words)
 
 
 def run_train(args: argparse.Namespace) -> int:
     # torch enters here, not at import: `aqr-fly --help` and flight never load it
+    from aqr_field.training.detector_data import Augment
     from aqr_field.training.detector_train import DetectorConfig, export_onnx, train_detector
     from aqr_field.training.plots import plot_detector_curves
 
@@ -162,9 +180,17 @@ def run_train(args: argparse.Namespace) -> int:
     if run_dir.exists() and any(run_dir.iterdir()) and not args.force:
         raise ConfigError(f"--run-dir: {run_dir} exists and is not empty (use --force)")
     (run_dir / "plots").mkdir(parents=True, exist_ok=True)
+    if args.init and not Path(args.init).is_file():
+        raise ConfigError(f"--init: {args.init} is not a file")
+    augment = Augment.none() if args.no_augment else Augment()
     config = DetectorConfig(epochs=args.epochs, imgsz=args.imgsz,
                             input_size=input_size_for(args.imgsz), batch=args.batch,
-                            seed=args.seed, threads=args.threads)
+                            seed=args.seed, threads=args.threads, lr=args.lr,
+                            warmup_frac=args.warmup_frac, patience=args.patience,
+                            augment=augment, init=args.init, steps=args.steps)
+    if args.init:
+        _check_init(args.init, config.input_size)
+    trained_for = training_envelope(args.datasets, augment)
     write_atomic(run_dir / "command.txt", (command_line(args) + "\n").encode())
     write_atomic(run_dir / "config.json", (json.dumps(
         {**dataclasses.asdict(config), "datasets": args.datasets,
@@ -172,7 +198,7 @@ def run_train(args: argparse.Namespace) -> int:
     ).encode())
 
     records = []
-    steps = -(-len(train_frames) // config.batch) * config.epochs
+    steps = config.total_steps(len(train_frames))
     bar = Progress(TextColumn("[bold]detector"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("loss {task.fields[loss]:.3f}  val mAP50 {task.fields[map]:.3f}"),
                    TimeRemainingColumn(), console=make_console(stderr=True), disable=args.quiet)
@@ -194,11 +220,13 @@ def run_train(args: argparse.Namespace) -> int:
     model = export_onnx(result.net, config.input_size, {
         "description": "aqr-field CenterNetTiny scout detector (Zhou et al. 2019)",
         "params": params, "best_epoch": result.best_epoch, "epochs": len(result.records),
-        "command": command_line(args),
+        "steps": result.steps, "command": command_line(args),
+        **{k: json.dumps(v) for k, v in trained_for.items()},
     })
     write_atomic(out, model)
     metrics = {"params": params, "best_epoch": result.best_epoch,
-               "interrupted": result.interrupted, "model_bytes": len(model),
+               "interrupted": result.interrupted, "stopped_early": result.stopped_early,
+               "steps": result.steps, "trained_for": trained_for, "model_bytes": len(model),
                "seconds": round(sum(r.seconds for r in result.records), 1)}
     if val_frames:
         metrics["val"] = {}
@@ -212,6 +240,38 @@ def run_train(args: argparse.Namespace) -> int:
     for scores in metrics.get("val", {}).values():
         print_scores(scores, console)
     return 130 if result.interrupted else 0
+
+
+def _check_init(model: str, input_size: tuple[int, int]) -> None:
+    """--init must be a readable detector of this input size (one line, exit 2, if not)."""
+    detector = OnnxDetector(model)
+    if tuple(detector.input_size) != tuple(input_size):
+        raise ConfigError(f"--init: {model} takes {detector.input_size[0]}x"
+                          f"{detector.input_size[1]} input, this run {input_size[0]}x"
+                          f"{input_size[1]} (set --imgsz to match)")
+
+
+def training_envelope(datasets, augment) -> dict:
+    """What the model is trained for, from the datasets' ``generate.json`` (rendered sets):
+    the scout altitudes and ground sample distance (nadir, m per frame pixel) of their
+    frames, and the scale augmentation on top; empty when a set's altitude is unknown
+    (photos)."""
+    altitudes, gsd = [], []
+    for dataset in map(Path, datasets):
+        spec = dataset / "generate.json"
+        if not spec.is_file():
+            return {}
+        g = json.loads(spec.read_text(encoding="utf-8"))
+        lo = g.get("altitude_min_m", g["altitude_m"] * (1 - g.get("altitude_jitter", 0.1)))
+        hi = g.get("altitude_max_m", g["altitude_m"] * (1 + g.get("altitude_jitter", 0.1)))
+        metres_per_px = 2 * math.tan(math.radians(g["hfov_deg"]) / 2) / g["image"][0]
+        altitudes += [lo, hi]
+        gsd += [lo * metres_per_px, hi * metres_per_px]
+    if not altitudes:
+        return {}
+    return {"altitudes_m": [round(min(altitudes), 2), round(max(altitudes), 2)],
+            "gsd_m_per_px": [round(min(gsd), 5), round(max(gsd), 5)],
+            "scale_augment": list(augment.scale)}
 
 
 def _write_csv(path: Path, records) -> None:

@@ -303,6 +303,7 @@ class OnnxDetector:
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise DetectorError(f"{label}: not a readable ONNX model: {first}") from None
         self.model_bytes = len(payload)
+        self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
         self._input_name = self._session.get_inputs()[0].name
         self.input_size = _input_size(self._session)
 

@@ -19,12 +19,16 @@ h`` in input pixels, so ``aqr_field.perception.detector`` reads it like a YOLO e
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+import numpy as np
+import onnx
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["STRIDE", "CenterNetTiny", "UltralyticsHead", "centernet_loss"]
+__all__ = ["STRIDE", "CenterNetTiny", "UltralyticsHead", "centernet_loss", "load_onnx_weights",
+           "freeze_batchnorm"]
 
 STRIDE = 8
 PRIOR = 0.01  # initial heatmap probability (focal-loss initialisation, RetinaNet)
@@ -143,3 +147,55 @@ def centernet_loss(
         box_mask.sum().clamp(min=1) * 4
     )
     return heat_loss, box_loss
+
+
+def _conv_layers(net: CenterNetTiny) -> list[tuple[nn.Conv2d, nn.BatchNorm2d | None]]:
+    """Every convolution in forward order, with the batch norm after it (None for the heads'
+    last layers)."""
+    pairs = []
+    for module in net.modules():  # registration order is forward order in CenterNetTiny
+        if isinstance(module, ConvBN):
+            pairs.append((module[0], module[1]))
+        elif isinstance(module, nn.Conv2d) and not any(module is c for c, _ in pairs):
+            pairs.append((module, None))
+    return pairs
+
+
+def load_onnx_weights(net: CenterNetTiny, model: str | Path) -> None:
+    """Start ``net`` from an exported ``CenterNetTiny`` ONNX model (``export_onnx``'s graph).
+
+    The exporter folds each batch norm into its convolution, so the convolutions take the
+    folded weights and the batch norms become the identity plus the folded bias (mean 0,
+    variance 1 - eps): with the batch norms frozen (``freeze_batchnorm``) the network
+    computes what the model does. Raises ``ValueError`` when the graph's convolutions do
+    not match the network's layer for layer.
+    """
+    graph = onnx.load(str(model)).graph
+    inits = {t.name: onnx.numpy_helper.to_array(t) for t in graph.initializer}
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    layers = _conv_layers(net)
+    if len(convs) != len(layers):
+        raise ValueError(f"{model}: {len(convs)} convolutions, CenterNetTiny has {len(layers)}")
+    with torch.no_grad():
+        for node, (conv, bn) in zip(convs, layers, strict=True):
+            weight = inits.get(node.input[1])
+            bias = inits.get(node.input[2]) if len(node.input) > 2 else None
+            if weight is None or tuple(weight.shape) != tuple(conv.weight.shape):
+                raise ValueError(f"{model}: convolution {node.name} does not match "
+                                 f"{tuple(conv.weight.shape)}")
+            bias = np.zeros(weight.shape[0], np.float32) if bias is None else bias
+            conv.weight.copy_(torch.from_numpy(np.array(weight)))
+            if bn is None:
+                conv.bias.copy_(torch.from_numpy(np.array(bias)))
+            else:
+                bn.weight.fill_(1.0)
+                bn.bias.copy_(torch.from_numpy(np.array(bias)))
+                bn.running_mean.zero_()
+                bn.running_var.fill_(1.0 - bn.eps)
+
+
+def freeze_batchnorm(net: nn.Module) -> None:
+    """Batch norms in eval mode (their statistics fixed) while the rest trains."""
+    for module in net.modules():
+        if isinstance(module, nn.BatchNorm2d):
+            module.eval()

@@ -1,9 +1,13 @@
 """Train the default scout detector (``CenterNetTiny``) on YOLO datasets and export it to ONNX.
 
-The loop: AdamW with a linear warm-up and a cosine decay, batches of random crops of
-the train splits; after every epoch the val splits are scored (COCO mAP@0.5 through
-``aqr_field.perception.evaluation``, the boxes decoded by the flight-time
-``postprocess``) and the best epoch's weights are kept. Export writes the
+The loop: AdamW with a linear warm-up and a cosine decay, both sized as fractions of
+the run (so 30 tiles and 1,500 frames get the same schedule), batches of augmented random
+crops of the train splits (``detector_data.Augment``); after every epoch the val splits
+are scored (COCO mAP@0.5 through ``aqr_field.perception.evaluation``, the boxes decoded
+by the flight-time ``postprocess``), the best epoch's weights are kept, and training stops
+early after ``patience`` epochs without a better one. ``init`` starts from a compatible
+ONNX model's weights (``detector_net.load_onnx_weights``; batch norm stays frozen at the
+model's statistics, as detectors are fine-tuned). Export writes the
 ``UltralyticsHead`` graph with ``torch.onnx.export`` and Ultralytics-style metadata
 (``names``, ``imgsz``, ``stride``), so ``OnnxDetector`` loads it like a YOLO export.
 """
@@ -27,12 +31,20 @@ from aqr_field.perception.detections import CLASS_NAMES, Detections
 from aqr_field.perception.detector import letterbox, postprocess
 from aqr_field.perception.evaluation import coco_scores
 from aqr_field.training.detector_data import (
+    Augment,
     centernet_targets,
     load_frame,
     min_area_px,
     random_crop,
 )
-from aqr_field.training.detector_net import STRIDE, CenterNetTiny, UltralyticsHead, centernet_loss
+from aqr_field.training.detector_net import (
+    STRIDE,
+    CenterNetTiny,
+    UltralyticsHead,
+    centernet_loss,
+    freeze_batchnorm,
+    load_onnx_weights,
+)
 
 __all__ = ["DetectorConfig", "EpochRecord", "train_detector", "export_onnx", "torch_detect"]
 
@@ -49,11 +61,29 @@ class DetectorConfig:
     batch: int = 16
     lr: float = 3e-3
     weight_decay: float = 1e-4
-    warmup_steps: int = 100
+    warmup_frac: float = 0.05  # of the run's steps: the schedule scales with the data
     box_weight: float = 1.0
     seed: int = 0
     threads: int = 1
     eval_frames: int = 200  # val frames scored per epoch (all of them at the end)
+    patience: int = 0  # stop after this many epochs without a better val mAP (0: never)
+    augment: Augment = field(default_factory=Augment)
+    init: str | None = None  # ONNX model whose weights training starts from
+    steps: int | None = None  # optimizer steps in all, overriding epochs x steps per epoch
+
+    def total_steps(self, train_frames: int) -> int:
+        """Optimizer steps of the run: ``steps``, else ``epochs`` passes over the frames."""
+        if self.steps is not None:
+            return self.steps
+        return max(1, math.ceil(train_frames / self.batch)) * self.epochs
+
+    def lr_at(self, step: int, total: int) -> float:
+        """Linear warm-up over ``warmup_frac`` of the run, then cosine decay to 2 %."""
+        warmup = max(1, round(self.warmup_frac * total))
+        if step < warmup:
+            return self.lr * (step + 1) / warmup
+        done = (step - warmup) / max(1, total - warmup)
+        return self.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(done, 1.0))))
 
     @property
     def crop(self) -> tuple[int, int]:
@@ -82,6 +112,8 @@ class DetectorResult:
     records: list[EpochRecord] = field(default_factory=list)
     best_epoch: int = 0
     interrupted: bool = False
+    stopped_early: bool = False
+    steps: int = 0
 
 
 def torch_detect(head: UltralyticsHead, image_bgr: np.ndarray, size: tuple[int, int],
@@ -99,7 +131,8 @@ def _batch(frames: Sequence[Frame], idx: np.ndarray, config: DetectorConfig, rng
     floor = min_area_px(config.input_size)
     for i in idx:
         tensor, xyxy, classes = load_frame(frames[i], config.input_size)
-        crop, cxyxy, ccls = random_crop(tensor, xyxy, classes, config.crop, floor, rng)
+        crop, cxyxy, ccls = random_crop(tensor, xyxy, classes, config.crop, floor, rng,
+                                        config.augment)
         heat, box, mask = centernet_targets(cxyxy, ccls, grid, STRIDE)
         images.append(crop)
         heats.append(heat)
@@ -135,17 +168,14 @@ def train_detector(
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     net = CenterNetTiny(len(CLASS_NAMES))
+    if config.init:
+        load_onnx_weights(net, config.init)
     head = UltralyticsHead(net)
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr,
                                   weight_decay=config.weight_decay)
     steps_per_epoch = max(1, math.ceil(len(train_frames) / config.batch))
-    total = steps_per_epoch * config.epochs
-
-    def lr_at(step: int) -> float:
-        if step < config.warmup_steps:
-            return config.lr * (step + 1) / config.warmup_steps
-        done = (step - config.warmup_steps) / max(1, total - config.warmup_steps)
-        return config.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(done, 1.0))))
+    total = config.total_steps(len(train_frames))
+    epochs = math.ceil(total / steps_per_epoch)
 
     eval_rng = np.random.default_rng(config.seed + 1)
     per_epoch_val = (
@@ -156,16 +186,19 @@ def train_detector(
     result = DetectorResult(net)
     best_state, best_map, step = copy.deepcopy(net.state_dict()), -1.0, 0
     try:
-        for epoch in range(1, config.epochs + 1):
+        for epoch in range(1, epochs + 1):
             t0 = time.perf_counter()
             net.train()
+            if config.init:
+                freeze_batchnorm(net)
             order = rng.permutation(len(train_frames))
             sums = np.zeros(3)
-            for k in range(steps_per_epoch):
+            n_steps = min(steps_per_epoch, total - step)
+            for k in range(n_steps):
                 idx = order[k * config.batch:(k + 1) * config.batch]
                 images, heat_t, box_t, mask = _batch(train_frames, idx, config, rng)
                 for group in optimiser.param_groups:
-                    group["lr"] = lr_at(step)
+                    group["lr"] = config.lr_at(step, total)
                 heat_logits, box = net(images)
                 heat_loss, box_loss = centernet_loss(heat_logits, box, heat_t, box_t, mask)
                 loss = heat_loss + config.box_weight * box_loss
@@ -180,7 +213,7 @@ def train_detector(
             scores = _score(head, per_epoch_val, config.input_size) if per_epoch_val else None
             overall = scores["overall"] if scores else {}
             record = EpochRecord(
-                epoch, lr_at(step - 1), *(sums / steps_per_epoch),
+                epoch, config.lr_at(step - 1, total), *(sums / max(1, n_steps)),
                 *(float(overall.get(k) or 0.0)
                   for k in ("ap50", "ap50_95", "precision", "recall")),
                 time.perf_counter() - t0,
@@ -191,8 +224,12 @@ def train_detector(
                 best_state = copy.deepcopy(net.state_dict())
             if on_epoch:
                 on_epoch(record)
+            if config.patience and epoch - result.best_epoch >= config.patience:
+                result.stopped_early = True
+                break
     except KeyboardInterrupt:
         result.interrupted = True
+    result.steps = step
     net.load_state_dict(best_state)
     net.eval()
     return result
