@@ -1,7 +1,7 @@
 """The scout detector on held-out fields: COCO mAP and ms per frame beside the rate the scout needs.
 
 Run: ``taskset -c 0 nice python benchmarks/bench_detector.py [--model policies/detector.onnx]
-[--fields 20 --frames-per-field 10 --seed 1000]``
+[--fields 20 --frames-per-field 10 --seed 1000] [--look sim|random] [--robustness]``
 
 Quality: frames of ``--fields`` fresh plantations drawn from a seed training never used
 (the default set is drawn from seed 0), rendered at the scout's altitude as ``aqr-fly
@@ -10,6 +10,13 @@ code). Speed: the whole flight-time call (letterbox, onnxruntime on one thread, 
 scaling) per frame, pinned to one core. Baseline: the frame rate the mission's scout
 route needs so every plant is in at least two frames (the along-track footprint at
 scout altitude, half of it per frame, at cruise speed), read from ``--mission``.
+
+``--robustness`` (issue 24): the same frames with their colours changed as another camera
+or day would (saturation x0.6 / x1.4, hue -10 / +10 deg, brightness x0.6 / x1.4), the
+diseased + dead AP@0.5 of each as a ratio of the unchanged frames' (goal >= 0.9); and
+fresh fields rendered at 10, 15, 20 and 25 m (``--alt-fields``), mAP@0.5 each (goal >=
+0.85). ``--look`` picks the held-out frames' look: the simulator's field (``sim``, the
+default, what flights see) or every field its own (``random``).
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from aqr_field.cli.detector import print_scores  # noqa: E402
@@ -49,6 +57,55 @@ def needed_rate_hz(mission_path: Path, camera: Camera) -> tuple[float, dict]:
                   "along_track_footprint_m": round(footprint, 2)}
 
 
+PERTURBATIONS = {  # name: (saturation gain, hue shift deg, brightness gain)
+    "saturation x0.6": (0.6, 0, 1.0), "saturation x1.4": (1.4, 0, 1.0),
+    "hue -10 deg": (1.0, -10, 1.0), "hue +10 deg": (1.0, 10, 1.0),
+    "brightness x0.6": (1.0, 0, 0.6), "brightness x1.4": (1.0, 0, 1.4),
+}
+
+
+def perturb(image: np.ndarray, saturation: float, hue_deg: float, brightness: float):
+    """The frame's colours changed in HSV (OpenCV's 8-bit hue: 2 degrees a step)."""
+    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV).astype(np.float32)
+    hsv[..., 0] = (hsv[..., 0] + hue_deg / 2) % 180
+    hsv[..., 1] = np.clip(hsv[..., 1] * saturation, 0, 255)
+    hsv[..., 2] = np.clip(hsv[..., 2] * brightness, 0, 255)
+    return cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2BGR)
+
+
+def robustness(model: str, images, truths, args, camera: Camera) -> dict:
+    """Colour perturbations (positives' AP ratio) and altitudes (mAP) on held-out fields."""
+    ranked = OnnxDetector(model, conf=0.001, threads=1)
+    base = coco_scores(truths, [ranked.detect(im) for im in images], args.conf)
+    ref = base["positives"]["ap50"]
+    out = {"unchanged": {"positives_ap50": ref, "map50": base["overall"]["ap50"]}}
+    print(f"\n{'frames':<22} {'dis+dead AP50':>13} {'ratio':>6} {'mAP50':>6}")
+    print(f"{'unchanged':<22} {ref:>13.3f} {1.0:>6.2f} {base['overall']['ap50']:>6.3f}")
+    for name, (sat, hue, val) in PERTURBATIONS.items():
+        dets = [ranked.detect(perturb(im, sat, hue, val)) for im in images]
+        s = coco_scores(truths, dets, args.conf)
+        pos = s["positives"]["ap50"]
+        out[name] = {"positives_ap50": pos, "ratio": pos / ref, "map50": s["overall"]["ap50"]}
+        print(f"{name:<22} {pos:>13.3f} {pos / ref:>6.2f} {s['overall']['ap50']:>6.3f}")
+    for altitude in (10.0, 15.0, 20.0, 25.0):
+        with tempfile.TemporaryDirectory() as tmp:
+            generate_scout_frames(Path(tmp) / "alt", args.alt_fields, altitude_m=altitude,
+                                  frames_per_field=args.frames_per_field, seed=args.seed + 500,
+                                  width_px=camera.width_px, height_px=camera.height_px,
+                                  look=args.look)
+            frames = [f for split in ("train", "val")
+                      for f in list_frames([Path(tmp) / "alt"], split)]
+            pairs = [read_frame(f) for f in frames]
+        s = coco_scores([t for _, t in pairs], [ranked.detect(im) for im, _ in pairs],
+                        args.conf)
+        out[f"{altitude:g} m"] = {"map50": s["overall"]["ap50"],
+                                  "positives_ap50": s["positives"]["ap50"],
+                                  "dead_ap50": s["classes"]["dead"]["ap50"]}
+        print(f"{f'{altitude:g} m (+-10 %)':<22} {s['positives']['ap50']:>13.3f} {'':>6} "
+              f"{s['overall']['ap50']:>6.3f}   dead AP50 {s['classes']['dead']['ap50']:.3f}")
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default=str(ROOT / "policies" / "detector.onnx"))
@@ -58,6 +115,11 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1000, help="field seed (training used 0)")
     p.add_argument("--conf", type=float, default=0.25)
     p.add_argument("--core", type=int, default=0, help="pin to this core (-1: do not pin)")
+    p.add_argument("--look", choices=["sim", "random"], default="sim",
+                   help="held-out frames: the simulator's field (default) or random looks")
+    p.add_argument("--robustness", action="store_true",
+                   help="also colour perturbations and altitudes 10-25 m")
+    p.add_argument("--alt-fields", type=int, default=6, help="fields per altitude")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     args = p.parse_args()
     if args.core >= 0:
@@ -68,7 +130,8 @@ def main() -> None:
         t0 = time.perf_counter()
         generate_scout_frames(Path(tmp) / "held-out", args.fields,
                               frames_per_field=args.frames_per_field, seed=args.seed,
-                              width_px=camera.width_px, height_px=camera.height_px)
+                              width_px=camera.width_px, height_px=camera.height_px,
+                              look=args.look)
         render_s = time.perf_counter() - t0
         frames = [f for split in ("train", "val")
                   for f in list_frames([Path(tmp) / "held-out"], split)]
@@ -76,9 +139,10 @@ def main() -> None:
 
     ranked = OnnxDetector(args.model, conf=0.001, threads=1)  # COCO ranks boxes down to here
     scores = coco_scores(truths, [ranked.detect(image) for image in images], args.conf)
-    scores.update(model=args.model, dataset=f"{args.fields} held-out fields (seed {args.seed})",
-                  split="all")
+    scores.update(model=args.model, dataset=f"{args.fields} held-out fields (seed {args.seed}, "
+                  f"{args.look} look)", split="all")
     print_scores(scores)
+    robust = robustness(args.model, images, truths, args, camera) if args.robustness else None
 
     # speed at the operating threshold, as flight runs it; wall and this thread's CPU time
     detector = OnnxDetector(args.model, conf=args.conf, threads=1)
@@ -108,7 +172,8 @@ def main() -> None:
         Path(args.json).write_text(json.dumps({
             "scores": scores, "ms_median": median, "ms_p95": p95, "cpu_ms_median": cpu_median,
             "needed_hz": rate,
-            "ratio": detector_hz / rate, "route": route, "frames": len(frames)}, indent=2))
+            "ratio": detector_hz / rate, "route": route, "frames": len(frames),
+            "robustness": robust}, indent=2))
 
 
 if __name__ == "__main__":

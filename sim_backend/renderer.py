@@ -18,6 +18,14 @@ What the camera sees, far to near (painter's order):
 
 Then per-frame light and colour jitter (white balance, exposure, gamma) and sensor
 noise. Sizes come from the plant arrays (the generator sizes plants by stage).
+
+``look`` (``sim_backend.looks.FieldLook``) changes what a real field and camera vary:
+the ground tile (its own seed, colours, weeds, bare gaps, large shadows; cached per
+field), the foliage tint, lobed canopy outlines (``_silhouette``), the diseased plants'
+look (rust spots on green, chlorosis, defoliation), and the camera's colour profile and
+optics (``frame_effects``). Without one the frame is the simulator's field as before.
+Plants are drawn one by one by ``_draw_plant`` in painter's order, so other things on
+the ground (markers) can be drawn by functions of their own in the same pass.
 ``background="plain"`` draws plants alone on a flat grey, for tests that compare the
 drawn pixels with the label boxes.
 

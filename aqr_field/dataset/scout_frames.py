@@ -131,7 +131,7 @@ def generate_scout_frames(
                                int(rng.integers(2**63)), look=field_look)
                 if field_look is not None and field_look.distortion_k1 > 0:
                     image, boxes = _through_lens(image, boxes, K, field_look.distortion_k1
-                                                 * lens_rng.uniform(-1.0, 1.0))
+                                                 * lens_rng.uniform(-1.0, 1.0), min_area_frac)
                 lat, lon, _ = pymap3d.enu2geodetic(
                     pose.east_m, pose.north_m, pose.up_m, ORIGIN_LAT, ORIGIN_LON, ORIGIN_ALT
                 )
@@ -168,12 +168,14 @@ def generate_scout_frames(
     return summary
 
 
-def _through_lens(image, boxes, K, k1: float):
-    """The frame and its labels through a radial lens (``lens_distort``)."""
+def _through_lens(image, boxes, K, k1: float, min_area_frac: float):
+    """The frame and its labels through a radial lens (``lens_distort``); a label the lens
+    shrinks under the area floor is dropped, as ``label_view`` would have."""
     h, w = image.shape[:2]
     xyxy = np.array([[(b.cx - b.w / 2) * w, (b.cy - b.h / 2) * h, (b.cx + b.w / 2) * w,
                       (b.cy + b.h / 2) * h] for b in boxes]).reshape(-1, 4)
     image, bent = lens_distort(image, xyxy, K, k1)
-    return image, [dataclasses.replace(b, cx=(x0 + x1) / 2 / w, cy=(y0 + y1) / 2 / h,
-                                       w=(x1 - x0) / w, h=(y1 - y0) / h)
-                   for b, (x0, y0, x1, y1) in zip(boxes, bent, strict=True)]
+    bent_boxes = [dataclasses.replace(b, cx=(x0 + x1) / 2 / w, cy=(y0 + y1) / 2 / h,
+                                      w=(x1 - x0) / w, h=(y1 - y0) / h)
+                  for b, (x0, y0, x1, y1) in zip(boxes, bent, strict=True)]
+    return image, [b for b in bent_boxes if b.w * b.h >= min_area_frac]
