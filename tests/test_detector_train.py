@@ -30,7 +30,7 @@ def tiny_set(tmp_path_factory):
 def test_export_loads_in_onnxruntime_and_matches_torch(tiny_set):
     size = input_size_for(160)
     assert size == (160, 96)
-    config = DetectorConfig(epochs=1, imgsz=160, input_size=size, batch=2, warmup_steps=1)
+    config = DetectorConfig(epochs=1, imgsz=160, input_size=size, batch=2, warmup_frac=0.5)
     result = train_detector(list_frames([tiny_set], "train"), list_frames([tiny_set], "val"),
                             config)
     model = export_onnx(result.net, size, {"params": 1})
