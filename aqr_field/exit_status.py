@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-__all__ = ["ExitStatus"]
+__all__ = ["ExitStatus", "exit_status_of"]
+
+# a vehicle's last phase when its part of the mission was flown to its end
+_FINISHED_PHASES = ("landed", "done")
 
 
 class ExitStatus(IntEnum):
@@ -22,3 +25,21 @@ class ExitStatus(IntEnum):
     """Every drone landed, but the run folder is incomplete: the disk filled up."""
     INTERRUPTED = 130
     """Ctrl-C and every drone known landed (the shell's code for SIGINT)."""
+
+
+def exit_status_of(summary: dict) -> ExitStatus:
+    """The exit status of a flown run from its summary (``flight.run_summary``).
+
+    Worst first: a drone not known landed; Ctrl-C; any drone that ended early (a
+    failsafe of aqr-fly's or the autopilot's, an abort, a landing outside the fence);
+    else completed.
+    """
+    vehicles = summary["vehicles"].values()
+    if not all(v["landed"] for v in vehicles):
+        return ExitStatus.NOT_LANDED
+    if summary.get("interrupted"):
+        return ExitStatus.INTERRUPTED
+    if any(v["failsafe"] is not None or v["phase"] not in _FINISHED_PHASES
+           or not v["inside_fence"] for v in vehicles):
+        return ExitStatus.ABORTED_LANDED
+    return ExitStatus.COMPLETED

@@ -274,6 +274,11 @@ class SafetySpec(_Section):
     # the autopilot's own failsafe parameters (NAV_DLL_ACT, GF_ACTION, ...): ``set`` them
     # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
     autopilot_failsafes: Literal["set", "check"] = "set"
+    # what the autopilot does when aqr-fly's offboard setpoints stop (PX4 COM_OBL_RC_ACT,
+    # set with the failsafes): ``hold`` where it is (the link-loss return follows if the
+    # link is gone too), or ``return`` home; never PX4's default Position mode, which
+    # with no RC sinks
+    offboard_loss: Literal["hold", "return"] = "hold"
     # upload: the mission's fence goes to the autopilot at preflight as an inclusion
     # polygon (MAVSDK geofence plugin), and PX4's cylinder around home (GF_MAX_HOR_DIST,
     # GF_MAX_VER_DIST) is set just around it, so PX4 keeps it (GF_ACTION) with the link

@@ -35,7 +35,11 @@ What an endpoint speaks (MAVLink 2, system ``sysid``, component 1):
 - Offboard (PX4's OFFBOARD mode): SET_POSITION_TARGET_LOCAL_NED velocity setpoints
   (NED, yaw), or position setpoints (NED from home, as LOCAL_POSITION_NED) with
   velocity and acceleration fed forward; DO_SET_MODE OFFBOARD is accepted only while
-  they stream and the drone flies; setpoints silent for COM_OF_LOSS_T wall seconds: hold.
+  they stream and the drone flies; setpoints silent for COM_OF_LOSS_T wall seconds: the
+  mode COM_OBL_RC_ACT names (PX4's default 0, Position mode, sinks at
+  ``POSCTL_SINK_M_S`` without an RC, as PX4 SITL did; 3 return and 4 land after
+  COM_FAIL_ACT_T in hold; 5 hold). PX4's user-intended mode comes back when a failsafe's
+  landing disarms: an offboard flight ended by a failsafe reports OFFBOARD on the ground.
 - Geofence (the mission protocol's fence type, as MAVSDK's geofence plugin uploads it):
   inclusion polygons (NAV_FENCE_POLYGON_VERTEX_INCLUSION); leaving every one of them,
   or the cylinder around home (GF_MAX_HOR_DIST, GF_MAX_VER_DIST), is a breach, acted
@@ -144,6 +148,11 @@ GIMBAL_DEVICE_ID = 1  # a non-MAVLink gimbal driven by the autopilot's gimbal ma
 SWALLOW_RETRIES_S = 2.0  # MAVSDK retries an unanswered command for 3 x 0.5 s
 MAGIC_FORCE = 21196  # COMPONENT_ARM_DISARM param2 that forces arm/disarm
 MAX_ALT_FROM_HOME_M = 10_000.0  # a setpoint further above or below home is denied
+# PX4 SITL in Position mode after an offboard loss, no RC: 15 -> 7.4 m in 12 s
+POSCTL_SINK_M_S = 0.6
+# COM_OBL_RC_ACT -> what the offboard loss does (Position, Altitude and Stabilized with no
+# pilot: the sink PX4 SITL showed; Terminate and Disarm are not modelled: hold)
+OFFBOARD_LOSS_ACTIONS = {0: "POSCTL", 1: "POSCTL", 2: "POSCTL", 3: "RTL", 4: "LAND"}
 
 
 MISSION_MESSAGES = (
@@ -335,6 +344,11 @@ class AutopilotEndpoint:
         # the last offboard setpoint and the wall time it came
         self.offboard_setpoint: tuple[OffboardSetpoint, float] | None = None
         self.offboard_counts = {"velocity": 0, "trajectory": 0}  # setpoints received, by kind
+        # PX4's user intention: OFFBOARD as the client last chose it (a failsafe does not
+        # change it), shown again once a failsafe's landing disarms the vehicle
+        self.offboard_intended = False
+        self.sinking = False  # Position mode after an offboard loss, no pilot: descending
+        self._was_armed = False
         self._apply_params()
 
     # ----------------------------------------------------------------- fault switches
@@ -795,6 +809,11 @@ class AutopilotEndpoint:
             result = self._execute(cmd, msg)
             if result == M.MAV_RESULT_ACCEPTED and cmd in LEAVES_MISSION:
                 self.mission.active = False  # PX4 leaves AUTO.MISSION for it
+            if result == M.MAV_RESULT_ACCEPTED and cmd in (*LEAVES_MISSION, M.MAV_CMD_DO_SET_MODE,
+                                                           M.MAV_CMD_MISSION_START):
+                # the client chose a mode: OFFBOARD only if that is the one it chose
+                self.offboard_intended = self.vehicle.mode == "OFFBOARD"
+                self.sinking = False
             return result
         except CommandDenied as err:
             self.statustext(str(err))
@@ -908,6 +927,9 @@ class AutopilotEndpoint:
             sp = self.offboard_setpoint
             if sp is None or time.monotonic() - sp[1] > self.params["COM_OF_LOSS_T"]:
                 raise CommandDenied("Offboard denied: no setpoint stream")
+            if not v.armed and v.on_ground:  # as PX4: the mode is taken on the ground too
+                v.mode = "OFFBOARD"
+                return M.MAV_RESULT_ACCEPTED
             v.offboard(sp[0])
             self.failsafe = None
             return M.MAV_RESULT_ACCEPTED
@@ -942,6 +964,9 @@ class AutopilotEndpoint:
             if math.isfinite(msg.param1) and msg.param1 > 0
             else self.params["MPC_XY_CRUISE"]
         )
+        if not v.armed and v.on_ground:  # PX4 switches to Hold and stays on the ground
+            v.hold()
+            return M.MAV_RESULT_ACCEPTED
         v.goto(east, north, up, yaw, speed_m_s=speed)
         self.failsafe = None
         return M.MAV_RESULT_ACCEPTED
@@ -990,13 +1015,34 @@ class AutopilotEndpoint:
             self.vehicle.offboard(sp)
 
     def _offboard_loss(self, now_wall: float) -> None:
-        """PX4's offboard loss: setpoints silent for COM_OF_LOSS_T: hold (no RC to fall to)."""
+        """PX4's offboard loss: setpoints silent for COM_OF_LOSS_T: COM_OBL_RC_ACT's mode."""
         sp, v = self.offboard_setpoint, self.vehicle
-        if v.mode == "OFFBOARD" and v.armed and (
+        if v.mode == "OFFBOARD" and v.armed and v.in_air and (
             sp is None or now_wall - sp[1] > self.params["COM_OF_LOSS_T"]
         ):  # disarmed on the ground, PX4 stays in OFFBOARD (and will not arm in it)
+            action = OFFBOARD_LOSS_ACTIONS.get(int(self.params["COM_OBL_RC_ACT"]), "HOLD")
             v.hold()
-            self.statustext("Offboard loss: holding", M.MAV_SEVERITY_CRITICAL)
+            if action == "POSCTL":
+                v.mode, self.sinking = "POSCTL", True
+                self.statustext("Offboard loss: Position mode", M.MAV_SEVERITY_CRITICAL)
+            elif action == "HOLD":
+                self.statustext("Offboard loss: holding", M.MAV_SEVERITY_CRITICAL)
+            else:
+                self._start_failsafe("offboard loss", action)
+
+    def _after_failsafe(self) -> None:
+        """Per physics step: Position mode with no pilot sinks; a disarm ends the failsafe and
+        PX4 shows the user's mode again (OFFBOARD, if that is what the client last chose)."""
+        v = self.vehicle
+        if self.sinking and v.mode == "POSCTL" and v.armed and v.in_air:
+            v.target[2] = v.pos[2] - POSCTL_SINK_M_S / v.limits.k_pz
+        elif self.sinking and v.mode != "POSCTL":
+            self.sinking = False
+        if self._was_armed and not v.armed:
+            self.failsafe, self.sinking = None, False
+            if self.offboard_intended and v.on_ground:
+                v.mode = "OFFBOARD"
+        self._was_armed = v.armed
 
     # ----------------------------------------------------------------- mission protocol
     def _mission_message(self, kind: str, msg) -> None:
@@ -1303,6 +1349,7 @@ class AutopilotEndpoint:
             fs.done = True
             if v.armed and v.in_air:
                 {"HOLD": v.hold, "RTL": v.return_to_launch, "LAND": v.land}[fs.action]()
+        self._after_failsafe()
         if not self.mode_log or self.mode_log[-1][1] != v.mode:
             self.mode_log.append((self.world.clock.now(), v.mode))
         # a mission's leg switches at its acceptance radius: once a wall tick, a loaded

@@ -53,6 +53,12 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec(
         "COM_OF_LOSS_T", REAL32, 1.0, "offboard setpoints silent this long: lost, s", 0.0, 60.0
     ),
+    # PX4's default 0 (Position mode): with no RC, PX4 SITL sank at about 0.6 m/s in it
+    ParamSpec(
+        "COM_OBL_RC_ACT", INT32, 0,
+        "offboard-loss mode: 0 position, 1 altitude, 2 stabilized, 3 return, 4 land, 5 hold",
+        0, 7,
+    ),
     ParamSpec(
         "COM_LOW_BAT_ACT", INT32, 3, "battery action: 0 warn, 2 land, 3 return then land", 0, 3
     ),

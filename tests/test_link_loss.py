@@ -37,8 +37,11 @@ def test_preflight_sets_px4_failsafes_from_px4_defaults_and_journals_them(tmp_pa
     # the mission's 10 s timeout at 12x sim speed, never under three heartbeats
     assert params["COM_DL_LOSS_T"]["now"] == 3
     assert params["RTL_RETURN_ALT"]["now"] == 12.0  # the mission's scout altitude
+    # offboard setpoints lost: hold (safety.offboard_loss), not PX4's sinking Position mode
+    assert (params["COM_OBL_RC_ACT"]["was"], params["COM_OBL_RC_ACT"]["now"]) == (0, 5)
     for endpoint in fleet.server.endpoints:
         assert endpoint.params["NAV_DLL_ACT"] == 2 and endpoint.params["GF_ACTION"] == 3
+        assert endpoint.params["COM_OBL_RC_ACT"] == 5
     # journalled before anything armed
     order = [e["ev"] for e in read_journal(run_dir / "journal.jsonl")]
     assert order.index("autopilot_params") < order.index("armed")

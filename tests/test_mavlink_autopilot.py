@@ -235,15 +235,16 @@ def _velocity_setpoint(gcs, north: float, east: float) -> None:
                                                0, 0, 0, north, east, 0.0, 0, 0, 0, 0.0, 0)
 
 
-def test_offboard_velocity_needs_a_setpoint_stream_flies_it_and_holds_when_it_stops(link):
+def test_offboard_velocity_needs_a_setpoint_stream_flies_it_and_sinks_when_it_stops(link):
     import time
 
-    _, endpoint, gcs = link
-    drone = endpoint.vehicle
+    server, endpoint, gcs = link
+    world, drone = server.world, endpoint.vehicle
+    endpoint.set_param("MIS_TAKEOFF_ALT", 15.0)  # room to sink
     main, sub = PX4_MODES["OFFBOARD"]
     assert command(gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
     assert command(gcs, M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
-    recv(gcs, "HEARTBEAT", timeout=15, pred=lambda m: m.custom_mode == px4_custom_mode("HOLD"))
+    recv(gcs, "HEARTBEAT", timeout=25, pred=lambda m: m.custom_mode == px4_custom_mode("HOLD"))
     # PX4 refuses OFFBOARD until setpoints stream
     assert command(gcs, M.MAV_CMD_DO_SET_MODE, 1, main, sub) == M.MAV_RESULT_DENIED
     _velocity_setpoint(gcs, 2.0, 0.0)
@@ -257,9 +258,67 @@ def test_offboard_velocity_needs_a_setpoint_stream_flies_it_and_holds_when_it_st
     moved = [a - b for a, b in zip(drone.true_enu(), start, strict=True)]
     assert moved[1] >= 20.0 and abs(moved[0]) < 1.0 and abs(moved[2]) < 0.3
     assert drone.vel[1] == pytest.approx(2.0, abs=0.3)
-    # the stream stops: after COM_OF_LOSS_T (1 wall second) the drone holds where it is
+    # the stream stops: after COM_OF_LOSS_T (1 wall second) PX4's default offboard-loss
+    # mode (COM_OBL_RC_ACT 0): Position mode, which with no RC sinks, as PX4 SITL did
+    recv(gcs, "HEARTBEAT", timeout=5, pred=lambda m: m.custom_mode == px4_custom_mode("POSCTL"))
+    assert "Offboard loss: Position mode" in endpoint.status_texts
+    t0, z0 = world.clock.now(), drone.true_enu()[2]
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and world.clock.now() - t0 < 10.0:
+        time.sleep(0.05)
+    t1, z1 = world.clock.now(), drone.true_enu()[2]
+    # 0.6 m/s (POSCTL_SINK_M_S) once the vertical speed has settled, within a 0.5 s lag
+    assert z0 - z1 == pytest.approx(0.6 * (t1 - t0), abs=0.6 * 0.5 + 0.1)
+    assert z0 - z1 > 4.0
+
+
+def _offboard_flight(gcs, params_endpoint, **params):
+    """Armed, climbed to MIS_TAKEOFF_ALT (2.5 m) and flying OFFBOARD velocity setpoints."""
+    for name, value in params.items():
+        params_endpoint.set_param(name, value)
+    main, sub = PX4_MODES["OFFBOARD"]
+    assert command(gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert command(gcs, M.MAV_CMD_NAV_TAKEOFF) == M.MAV_RESULT_ACCEPTED
+    recv(gcs, "HEARTBEAT", timeout=15, pred=lambda m: m.custom_mode == px4_custom_mode("HOLD"))
+    _velocity_setpoint(gcs, 0.0, 0.0)
+    assert command(gcs, M.MAV_CMD_DO_SET_MODE, 1, main, sub) == M.MAV_RESULT_ACCEPTED
+
+
+def test_offboard_loss_holds_at_altitude_with_com_obl_rc_act_hold(link):
+    import time
+
+    server, endpoint, gcs = link
+    drone = endpoint.vehicle
+    _offboard_flight(gcs, endpoint, COM_OBL_RC_ACT=5)
+    z0 = drone.true_enu()[2]
     recv(gcs, "HEARTBEAT", timeout=5, pred=lambda m: m.custom_mode == px4_custom_mode("HOLD"))
     assert "Offboard loss: holding" in endpoint.status_texts
+    t0 = server.world.clock.now()
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and server.world.clock.now() - t0 < 10.0:
+        time.sleep(0.05)
+    assert server.world.clock.now() - t0 >= 10.0
+    assert abs(drone.true_enu()[2] - z0) < 0.3
+
+
+def test_after_a_failsafe_landing_px4_shows_offboard_again_and_will_not_arm_in_it(link):
+    """PX4's user intention: the client chose OFFBOARD; the link-loss return landed and
+    disarmed the vehicle; the heartbeat then reports OFFBOARD again, on the ground."""
+    _, endpoint, gcs = link
+    drone = endpoint.vehicle
+    gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    _offboard_flight(gcs, endpoint, COM_OBL_RC_ACT=5, NAV_DLL_ACT=2, COM_DL_LOSS_T=2,
+                     COM_FAIL_ACT_T=0.0)
+    # no heartbeat and no setpoint since: offboard loss (hold), then the link-loss return
+    recv(gcs, "HEARTBEAT", timeout=10, pred=lambda m: m.custom_mode == px4_custom_mode("RTL"))
+    down = recv(gcs, "HEARTBEAT", timeout=30,
+                pred=lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+    assert down.custom_mode == px4_custom_mode("OFFBOARD")
+    assert drone.on_ground and not drone.armed
+    modes = [mode for _, mode in endpoint.mode_log]
+    assert modes[-2:] == ["RTL", "OFFBOARD"] and "OFFBOARD" in modes[:-2]
+    # without a setpoint stream PX4 refuses to arm in OFFBOARD
+    assert command(gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_DENIED
 
 
 def test_offboard_position_setpoints_with_feed_forward_are_flown_in_the_local_frame(link):

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import os
+import subprocess
+import sys
 
 import pytest
 from exec_support import SINGLE, fly
@@ -15,15 +18,10 @@ from aqr_field.vehicles.connection_lock import connection_key, lock_connection
 from aqr_field.vehicles.mavsdk_backend import MavsdkVehicle
 
 
-@pytest.fixture(autouse=True)
-def private_lock_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("AQR_FLY_LOCK_DIR", str(tmp_path / "locks"))
-
-
 @pytest.mark.parametrize(
     ("a", "b"),
     [
-        ("udpin://0.0.0.0:14547", "udpin://127.0.0.1:14547"),  # one port under address reuse
+        ("udpin://0.0.0.0:14797", "udpin://127.0.0.1:14797"),  # one port under address reuse
         ("serial:///dev/ttyACM0:57600", "serial:///dev/ttyACM0:921600"),
         ("tcpout://10.0.0.2:5760", "tcpout://10.0.0.2:5760"),
     ],
@@ -31,16 +29,16 @@ def private_lock_dir(tmp_path, monkeypatch):
 def test_urls_that_reach_one_vehicle_share_a_lock(a, b):
     assert connection_key(a) == connection_key(b)
     held = lock_connection(a, "first")
-    with pytest.raises(VehicleError, match=r"already in use by aqr-fly pid \d+ \(first\)"):
+    with pytest.raises(VehicleError, match=rf"already in use by pid {os.getpid()} \(user "):
         lock_connection(b, "second")
     held.release()
     lock_connection(b, "second").release()  # free again once released
 
 
 def test_different_ports_do_not_conflict():
-    assert connection_key("udpin://0.0.0.0:14540") != connection_key("udpin://0.0.0.0:14541")
-    a = lock_connection("udpin://0.0.0.0:14540", "a")
-    lock_connection("udpin://0.0.0.0:14541", "b").release()
+    assert connection_key("udpin://0.0.0.0:14790") != connection_key("udpin://0.0.0.0:14791")
+    a = lock_connection("udpin://0.0.0.0:14790", "a")
+    lock_connection("udpin://0.0.0.0:14791", "b").release()
     a.release()
 
 
@@ -96,3 +94,21 @@ def test_a_run_refuses_a_vehicle_that_is_already_flying(tmp_path):
         fly(path, tmp_path / "run", setup=airborne)
     events = [e["ev"] for e in read_journal(tmp_path / "run" / "journal.jsonl")]
     assert "armed" not in events and "preflight_ok" not in events
+
+
+def test_the_lock_is_machine_wide_whatever_the_temp_folder(tmp_path):
+    """A second aqr-fly with another TMPDIR (or another user) meets the same lock."""
+    url = "udpin://0.0.0.0:14793"
+    held = lock_connection(url, "first")
+    try:
+        code = (
+            "from aqr_field.vehicles.connection_lock import lock_connection\n"
+            f"lock_connection({url!r}, 'second')"
+        )
+        env = {**os.environ, "TMPDIR": str(tmp_path)}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                             text=True, check=False)
+        assert out.returncode != 0
+        assert f"already in use by pid {os.getpid()}" in out.stderr
+    finally:
+        held.release()

@@ -34,6 +34,7 @@ from rich.table import Table
 from aqr_field.atomic_io import write_atomic
 from aqr_field.cli.terminal import make_console
 from aqr_field.errors import AqrError, ConfigError
+from aqr_field.exit_status import exit_status_of
 from aqr_field.flight.autopilot_params import sitl_battery_params
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import JOURNAL, TELEMETRY, last_battery
@@ -552,7 +553,4 @@ def run(args: argparse.Namespace) -> int:
         except AqrError as err:
             console.print(f"report not written: {err}")
     console.print(f"run folder: {run_dir}", soft_wrap=True)
-    if executor.interrupted:
-        return 130
-    safe = all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
-    return 0 if safe else 1
+    return int(exit_status_of(summary))  # the table in docs/vehicles.md

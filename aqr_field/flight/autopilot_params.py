@@ -6,12 +6,14 @@ failsafe parameters and, with ``safety.autopilot_failsafes: set`` (the default),
 sets those that differ; with ``check`` it refuses a vehicle whose values differ.
 PX4's defaults are not what a mission needs: ``NAV_DLL_ACT = 0`` (link loss: no
 action) and ``COM_LOW_BAT_ACT = 0`` (warn only), ``RTL_RETURN_ALT = 60`` m (above
-most fences). Under ``--backend sitl`` PX4's battery simulation is also set to drain
-over the mission's capacity (``SIM_BAT_DRAIN``) down to empty (``SIM_BAT_MIN_PCT``),
-so a rehearsal meets the low-battery failsafe where the flight would. With the mission
-fence given to the autopilot (``safety.autopilot_fence: upload``) PX4's parameter fence,
-a cylinder around home (``GF_MAX_HOR_DIST``, ``GF_MAX_VER_DIST``), is set around the
-mission's fence as a backstop: it needs no mission storage, so it holds on an autopilot
+most fences), ``COM_OBL_RC_ACT = 0`` (offboard setpoints lost: Position mode, which
+with no RC sank at 0.6 m/s on PX4 SITL). Under ``--backend sitl`` PX4's battery
+simulation is also set to drain over the mission's capacity (``SIM_BAT_DRAIN``) down
+to empty (``SIM_BAT_MIN_PCT``), so a rehearsal meets the low-battery failsafe where
+the flight would. With the mission fence given to the autopilot
+(``safety.autopilot_fence: upload``) PX4's parameter fence, a cylinder around home
+(``GF_MAX_HOR_DIST``, ``GF_MAX_VER_DIST``), is set around the mission's fence as a
+backstop: it needs no mission storage, so it holds on an autopilot
 that refuses the polygon upload, and with the link gone.
 
 A read or set that goes unanswered (MAVSDK's param plugin times out now and then on a
@@ -45,6 +47,7 @@ MIN_LINK_LOSS_T_S = 3  # PX4 counts GCS heartbeats (1 Hz): fewer than three is a
 # its own estimate: this much wider and higher than the mission's fence, so aqr-fly's
 # own fence is met first and the cylinder only acts when that one did not
 FENCE_CYLINDER_MARGIN_M = 2.0
+OFFBOARD_LOSS_ACT = {"hold": 5, "return": 3}  # safety.offboard_loss -> PX4 COM_OBL_RC_ACT
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,11 @@ def failsafe_params(mission: Any, time_scale: float = 1.0) -> list[AutopilotPara
         AutopilotParam("COM_LOW_BAT_ACT", 3, True, "battery: return when critical, land at empty"),
         AutopilotParam(
             "RTL_RETURN_ALT", mission.altitudes.scout_m, False, "return altitude: the scout's, m"
+        ),
+        AutopilotParam(
+            "COM_OBL_RC_ACT", OFFBOARD_LOSS_ACT[mission.safety.offboard_loss], True,
+            f"offboard setpoints lost: {mission.safety.offboard_loss} "
+            "(PX4 default 0: Position mode, which sinks with no RC)",
         ),
     ]
 

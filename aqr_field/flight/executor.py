@@ -267,6 +267,16 @@ class MissionExecutor:
                 vehicle.fix_camera(spec.fixed_pitch_deg)
             self.agents[spec.name] = agent
         await asyncio.gather(*(a.start(CONNECT_TIMEOUT_S) for a in self.agents.values()))
+        for agent in self.agents.values():  # before a single command or write reaches it
+            s = agent.state
+            if not self.resume and (s.armed or s.in_air):
+                raise VehicleError(
+                    f"{agent.name}: the vehicle is already {'flying' if s.in_air else 'armed'} "
+                    f"(mode {s.flight_mode}); another program may be flying it. Not taking "
+                    "it over (land and disarm it first, or --resume the run that flew it)"
+                )
+        for agent in self.agents.values():
+            agent.owned = True
         await self._identify_and_confirm(grid)
         for agent in self.agents.values():
             await self._autopilot_params(agent)
@@ -289,13 +299,6 @@ class MissionExecutor:
                 )
             if agent.gps_info is not None and agent.gps_info.fix_type < 3:
                 raise VehicleError(f"{agent.name}: no 3-D GPS fix")
-            s = agent.state
-            if not self.resume and (s.armed or s.in_air):
-                raise VehicleError(
-                    f"{agent.name}: the vehicle is already {'flying' if s.in_air else 'armed'} "
-                    f"(mode {s.flight_mode}); another program may be flying it. Not taking "
-                    "it over (land and disarm it first, or --resume the run that flew it)"
-                )
         journal.write(
             "preflight_ok",
             time_s=self._now(),
@@ -592,8 +595,8 @@ class MissionExecutor:
         """Failsafe ``name`` on every vehicle still flying its mission: return and land
         the airborne, disarm the armed, stop the rest before they take off."""
         for agent in self.agents.values():
-            if agent.failsafe is not None:
-                continue
+            if agent.failsafe is not None or not agent.owned:
+                continue  # (a vehicle not yet found free at preflight is never commanded)
             if agent.in_air:
                 agent.trigger(name, "rtl", detail)
             elif agent.state is not None and agent.state.armed:
@@ -677,7 +680,8 @@ class MissionExecutor:
                 loop.remove_signal_handler(signal.SIGINT)
             for agent in self.agents.values():
                 # the run is ending on an error: nothing is left in the air without a try
-                if agent.airborne and not agent.landing_attempted:
+                # (a vehicle refused at preflight is another program's: never commanded)
+                if agent.owned and agent.airborne and not agent.landing_attempted:
                     with contextlib.suppress(Exception):
                         await _last_landing(agent)
                 await agent.stop()

@@ -69,6 +69,8 @@ LAND_SPEED_M_S = 0.7  # PX4's MPC_LAND_SPEED
 FRESH_STATE_WAIT_S = 15.0
 # modes an autopilot enters on its own failsafes (NAV_DLL_ACT, COM_LOW_BAT_ACT, GF_ACTION)
 AUTOPILOT_FAILSAFE_MODES = ("RTL", "LAND")
+# aqr-fly's failsafes that leave the vehicle to the autopilot (or a pilot) to land
+AUTOPILOT_OWNED_FAILSAFES = ("link_loss", "autopilot_failsafe", "pilot_takeover")
 # modes a pilot (RC or another ground station) takes a vehicle into: never commanded from
 # here, and any command of ours (a reposition) would take the vehicle back from the pilot
 PILOT_MODES = ("POSCTL", "ALTCTL", "MANUAL", "STABILIZED", "ACRO", "RATTITUDE")
@@ -173,6 +175,14 @@ class FlightAgent:
         self.ground_rel_m = 0.0
         self.landing_attempted = False
         self.fixed_pitch_deg: float | None = None  # a camera fixed to the frame (no gimbal)
+        # armed by this run, then disarmed: the vehicle's flight is over; nothing in this
+        # run arms it again (an autopilot's failsafe landing ends the mission, SPEC)
+        self._armed_by_us = False
+        self._seen_armed = False
+        self.flight_over: str | None = None
+        # preflight found the vehicle free (not flying, not armed by another program):
+        # until then nothing is commanded or written to it, not even a last landing
+        self.owned = False
 
     # ------------------------------------------------------------- lifecycle
     async def start(self, timeout_s: float = 30.0) -> None:
@@ -320,10 +330,11 @@ class FlightAgent:
         return max(0.0, self.battery_start - self._battery_lowest)
 
     def _on_state(self, s: VehicleState) -> None:
-        if self.state is None or (s.armed, s.in_air, s.flight_mode) != (
-            self.state.armed,
-            self.state.in_air,
-            self.state.flight_mode,
+        before = self.state
+        if before is None or (s.armed, s.in_air, s.flight_mode) != (
+            before.armed,
+            before.in_air,
+            before.flight_mode,
         ):
             self.journal.write(
                 "vehicle_state",
@@ -334,6 +345,40 @@ class FlightAgent:
                 mode=s.flight_mode,
             )
         self.state = s
+        # (a state sent before the arm was acknowledged still says disarmed: not a landing)
+        self._seen_armed = self._seen_armed or (self._armed_by_us and s.armed)
+        if self._seen_armed and not s.armed and not s.in_air and self.flight_over is None:
+            self._disarmed(s)
+
+    def _disarmed(self, s: VehicleState) -> None:
+        """The vehicle this run armed is down and disarmed: its flight is over for this run.
+
+        Where aqr-fly did not land it (no return, landing or failsafe of its own under
+        way), the autopilot did, on a failsafe it owns (PX4 then shows the mode it had
+        before, OFFBOARD after an offboard flight, as if nothing happened): the mission
+        task stops here, and the vehicle is never armed again in this run.
+        """
+        ours = self.phase in ("return", "landed") or self.landing_attempted or (
+            self.failsafe not in (None, *AUTOPILOT_OWNED_FAILSAFES))
+        self.flight_over = "landed by aqr-fly" if ours else "landed by the autopilot"
+        if ours:
+            return
+        self.journal.write(
+            "autopilot_landed", vehicle=self.name, time_s=s.time_s, mode=s.flight_mode,
+            phase=self.phase, failsafe=self.failsafe, enu=list(self.position),
+        )
+        self.notify(
+            f"{self.name}: the autopilot landed and disarmed the vehicle on its own during "
+            f"the {self.phase} phase (it reports {s.flight_mode}): its mission is over, "
+            "it is not armed again in this run"
+        )
+        if self.failsafe is None:
+            self.trigger(
+                "autopilot_landed",
+                "follow",
+                f"landed and disarmed by the autopilot during the {self.phase} phase "
+                f"(mode {s.flight_mode}); never armed again in this run",
+            )
 
     def _on_gps(self, g: GpsInfo) -> None:
         if g.fix_type < 3 and (self.gps_info is None or self.gps_info.fix_type >= 3):
@@ -724,8 +769,15 @@ class FlightAgent:
                 mode=self.state.flight_mode,
                 alt_rel_m=round(self.alt_rel_m, 2),
             )
+            self._armed_by_us = True  # this run flies it from here: its disarm ends it
             return
+        if self.flight_over is not None:
+            raise VehicleError(
+                f"{self.name}: {self.flight_over} earlier in this run: not arming it again "
+                "(start a new run, or --resume, to fly it again)"
+            )
         await self.command("arm", self.vehicle.arm)
+        self._armed_by_us = True
         self.journal.write("armed", vehicle=self.name, time_s=self.clock.now())
         self._measure_ground()
         await self.command("takeoff", lambda: self.vehicle.takeoff(alt_rel_m))

@@ -1,25 +1,31 @@
-"""One aqr-fly per vehicle connection on a machine: a lock file per connection URL.
+"""One aqr-fly per vehicle connection on a machine: a lock per connection URL.
 
 MAVSDK binds UDP ports with address reuse, so a second client listening on the same
 port silently takes the vehicle's traffic (and with it the vehicle) from the first.
-``lock_connection`` takes an exclusive ``flock`` on a file named after what the URL
-binds or opens (a local port, a serial device, a remote address); the kernel drops it
-when the process ends, however it ends, so a crashed run leaves no stale lock.
+``lock_connection`` binds a Linux abstract-namespace socket named after what the URL
+binds or opens (a local port, a serial device, a remote address). That name lives in
+the kernel, not in a folder: every user, every ``TMPDIR`` and every container sharing
+the machine's network namespace (which is what shares its UDP ports) sees the same
+one, and the kernel drops it when the process ends, however it ends, so a crashed run
+leaves no stale lock. A refused client names the holder from the socket's peer
+credentials (its pid, user and command line).
 """
 
 from __future__ import annotations
 
-import fcntl
-import os
+import errno
+import hashlib
+import pwd
 import re
-import tempfile
-from pathlib import Path
+import socket
+import struct
 
 from aqr_field.errors import VehicleError
 
 __all__ = ["ConnectionLock", "connection_key", "lock_connection"]
 
-LOCK_DIR_ENV = "AQR_FLY_LOCK_DIR"  # where the lock files live (default: the temp folder)
+LOCK_PREFIX = "aqr-fly/connection/"  # the abstract socket's name: this, then the key
+_MAX_NAME = 100  # abstract socket names hold 107 bytes
 _LISTEN = re.compile(r"^(udpin|tcpin)://[^:/]*:(\d+)$")
 _REMOTE = re.compile(r"^(udpout|tcpout)://([^:/]+):(\d+)$")
 _SERIAL = re.compile(r"^serial(?:_flowcontrol)?://(.+):\d+$")
@@ -41,34 +47,66 @@ def connection_key(url: str) -> str:
     return "url-" + re.sub(r"[^A-Za-z0-9_.-]", "_", url)
 
 
+def _address(key: str) -> str:
+    name = LOCK_PREFIX + key
+    if len(name) > _MAX_NAME:
+        name = LOCK_PREFIX + hashlib.sha256(key.encode()).hexdigest()[:32]
+    return "\0" + name
+
+
 class ConnectionLock:
     """A held lock; ``release()`` (or the process ending) frees it."""
 
-    def __init__(self, path: Path, fd: int):
-        self.path = path
-        self._fd: int | None = fd
+    def __init__(self, key: str, sock: socket.socket):
+        self.key = key
+        self._sock: socket.socket | None = sock
 
     def release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)  # closing the descriptor drops the flock
-            self._fd = None
+        if self._sock is not None:
+            self._sock.close()  # the name is free the moment the socket closes
+            self._sock = None
+
+
+def _holder(address: str) -> str:
+    """Who holds ``address``: pid, user and command line from the listener's credentials."""
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.setblocking(False)
+    try:
+        probe.connect(address)
+        pid, uid, _gid = struct.unpack(
+            "3i", probe.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+        )
+    except OSError:
+        return "another process"
+    finally:
+        probe.close()
+    try:
+        user = pwd.getpwuid(uid).pw_name
+    except KeyError:
+        user = f"uid {uid}"
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            command = f.read(300).replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        command = ""
+    return f"pid {pid} (user {user}" + (f": {command})" if command else ")")
 
 
 def lock_connection(url: str, who: str) -> ConnectionLock:
     """Take the lock for ``url`` for vehicle ``who``, or ``VehicleError`` naming the holder."""
-    folder = Path(os.environ.get(LOCK_DIR_ENV) or Path(tempfile.gettempdir()) / "aqr-fly-locks")
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{connection_key(url)}.lock"
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    key = connection_key(url)
+    address = _address(key)
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
-        os.close(fd)
+        sock.bind(address)
+    except OSError as err:
+        sock.close()
+        if err.errno != errno.EADDRINUSE:
+            raise VehicleError(f"{who}: cannot take the lock for {url}: {err}") from None
         raise VehicleError(
-            f"{who}: {url} is already in use by {holder} (lock {path}); one aqr-fly per "
-            "vehicle: a second client on the same port would silently take the vehicle"
+            f"{who}: {url} is already in use by {_holder(address)} (lock {key!r}); one "
+            "aqr-fly per vehicle: a second client on the same port would silently take the "
+            "vehicle. Nothing was sent to it"
         ) from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"aqr-fly pid {os.getpid()} ({who})\n".encode(), 0)
-    return ConnectionLock(path, fd)
+    sock.listen(64)  # refused clients connect only to read the holder's credentials
+    return ConnectionLock(key, sock)
