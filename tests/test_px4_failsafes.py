@@ -86,6 +86,40 @@ def test_a_failsafe_landing_during_a_freeze_ends_the_flight_and_nothing_arms_aga
     assert exit_status_of(summary) == ExitStatus.ABORTED_LANDED
 
 
+def test_a_short_freeze_holds_altitude_not_the_sinking_position_mode(tmp_path):
+    """aqr-fly frozen 2 wall s (24 sim s) mid-scout, shorter than the link-loss timeout
+    (3 wall s here): PX4's offboard loss alone (MAVSDK's thread, which resends the last
+    setpoint, is frozen too). Preflight set COM_OBL_RC_ACT to hold: the vehicle holds
+    its height, where PX4's default, Position mode with no RC, sank at 0.6 m/s."""
+    heights = []
+
+    def setup(fleet, mission):
+        vehicle = fleet.vehicles["solo"]
+        (endpoint,) = fleet.server.endpoints
+        send, calls = vehicle.set_trajectory, []
+
+        async def freezing(*args):
+            calls.append(args)
+            if len(calls) == 30:
+                clock = fleet.world.clock
+                t0, z0 = clock.now(), endpoint.vehicle.pos[2]
+                endpoint.lose_link(2.0)
+                time.sleep(2.0)  # the process stopped: no setpoint, no heartbeat
+                heights.append((z0, endpoint.vehicle.pos[2], clock.now() - t0))
+            await send(*args)
+
+        vehicle.set_trajectory = freezing
+
+    summary, fleet, _, run_dir = fly_mavlink(tmp_path, setup, vehicles=SINGLE, scout_steps=8,
+                                             capture_steps=1)
+    assert isinstance(summary, dict), summary
+    ((z0, z1, frozen_s),) = heights
+    assert frozen_s > 10.0 and z0 > 10.0
+    assert abs(z1 - z0) < 1.0  # held (sinking: 0.6 m/s over the freeze)
+    assert "Offboard loss: holding" in fleet.server.endpoints[0].status_texts
+    assert all(v["landed"] for v in summary["vehicles"].values())
+
+
 @pytest.fixture
 def flying_vehicle():
     """A sim PX4 on a free port, already flying (armed and hovering at 8 m), with the
