@@ -557,9 +557,12 @@ class Mission(_Section):
     def output_dir(self) -> Path:
         return self.resolve(self.output)
 
-    def orbit_pass_heights(self) -> list[float]:
-        """The orbit passes as flown: each at least ``safety.min_agl_m`` above the ground."""
-        return [max(h, self.safety.min_agl_m) for h in self.altitudes.orbit_passes_m]
+    def orbit_pass_heights(self, drift_margin_m: float = 0.0) -> list[float]:
+        """The orbit passes as flown, by both capture policies: each at least
+        ``safety.min_agl_m`` plus ``drift_margin_m`` (the vehicle's altitude-estimate
+        drift, ``vehicles.base.Vehicle.altitude_drift_m``) above the ground."""
+        low = self.safety.min_agl_m + drift_margin_m
+        return [max(h, low) for h in self.altitudes.orbit_passes_m]
 
     def vehicle_for(self, role: Literal["scout", "capture"]) -> VehicleSpec:
         """The (first) vehicle flying ``role`` (validation guarantees at least one)."""

@@ -20,6 +20,9 @@ geofence: {margin_m: 20, max_alt_m: 40}
 battery: {reserve_frac: 0.30, capacity_min: 20}
 safety: {min_clearance_m: 0.5, link_loss_timeout_s: 10, command_retries: 3}
 vehicles:
-  - {name: px4, role: both, backend: mavsdk, connection: "udpin://0.0.0.0:14540"}
+  # PX4 SITL's SIH quad has no gimbal: a camera fixed at 45 deg down, so that orbits
+  # are flown at the radius it looks at the plant from (a nadir camera would see tops only)
+  - {name: px4, role: both, backend: mavsdk, connection: "udpin://0.0.0.0:14540",
+     camera_mount: fixed, mount_pitch_deg: -45}
 policy: ../policies/demo.aqrpkg
 output: ../runs/px4-sitl

@@ -230,3 +230,25 @@ def test_interrupted_is_130_unless_a_drone_is_still_up():
     assert exit_status_of(s) == ExitStatus.INTERRUPTED == 130
     s["vehicles"]["b"]["landed"] = False
     assert exit_status_of(s) == ExitStatus.NOT_LANDED
+
+
+def test_the_planners_orbit_passes_are_lifted_to_min_agl_as_the_dqns_are(tmp_path):
+    """One derivation of the pass heights (``Mission.orbit_pass_heights``) for both capture
+    policies: a 0.2 m pass is flown at safety.min_agl_m (0.5 m), never below it."""
+    from exec_support import fly
+
+    def diseased_patch(fleet, mission):
+        fleet.world.plants.stage[:] = 2  # mature, healthy: only the patch below is visited
+        plant_disease_under_region(fleet, mission, radius_m=3.0)
+
+    path = write_small_mission(tmp_path / "m", scout_steps=25, policy="planner")
+    path.write_text(path.read_text().replace("orbit_passes_m: [0.5, 2.0]",
+                                             "orbit_passes_m: [0.2, 2.0]"))
+    run = tmp_path / "run"
+    summary, fleet, ex = fly(path, run, setup=diseased_patch)
+    orbit = [e for e in events_of(run, "frame") if e["frame_id"].startswith("orbit-")]
+    assert orbit, "no orbit was flown"
+    heights = sorted({round(e["planned"][2], 3) for e in orbit})
+    assert heights[0] == pytest.approx(0.5) and max(heights) == pytest.approx(2.0)
+    assert ex.mission.orbit_pass_heights() == [0.5, 2.0]
+    assert ex.mission.orbit_pass_heights(0.5) == [1.0, 2.0]  # with PX4's drift margin

@@ -33,6 +33,7 @@ from aqr_field.planning.energy import (
 )
 from aqr_field.planning.orbit import fixed_mount_passes
 from aqr_field.readiness import Readiness, check_ready
+from aqr_field.vehicles.base import PX4_ALTITUDE_DRIFT_M
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -78,6 +79,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def altitude_drift_m(mission: Mission) -> float:
+    """The height-drift margin the capture vehicles' orbits keep: PX4's for MAVSDK ones."""
+    px4 = any(v.backend == "mavsdk" for v in mission.vehicles if v.flies_capture)
+    return PX4_ALTITUDE_DRIFT_M if px4 else 0.0
+
+
 def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> dict[str, Any]:
     """Everything ``check`` reports, as plain JSON-ready data."""
 
@@ -88,11 +95,15 @@ def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> 
               "status": f"ok ({ready.package.signature})"}
     plan = ready.plan
 
-    low = [h for h in mission.altitudes.orbit_passes_m if h < mission.safety.min_agl_m]
+    drift = altitude_drift_m(mission)
+    least = mission.safety.min_agl_m + drift
+    low = [h for h in mission.altitudes.orbit_passes_m if h < least]
     if low:
+        why = f" + {drift:g} m for PX4's height drift" if drift else ""
         warnings.append(
             f"orbit: pass(es) at {', '.join(f'{h:g}' for h in low)} m are flown at "
-            f"safety.min_agl_m ({mission.safety.min_agl_m:g} m above the ground)"
+            f"{least:g} m above the ground (safety.min_agl_m {mission.safety.min_agl_m:g} m"
+            f"{why})"
         )
     cam = mission.scout.camera
     scout: dict[str, Any] = {
@@ -112,9 +123,16 @@ def summarise(mission: Mission, ready: Readiness, orbits: int | None = None) -> 
             "bytes": detector.model_bytes,
         }
     for v in mission.vehicles:
+        if v.flies_capture and v.backend == "mavsdk" and v.fixed_pitch_deg is None:
+            warnings.append(
+                f"orbit: {v.name} is declared with a gimbal (camera_mount: gimbal): on a "
+                "vehicle without one (PX4 SITL's quad) the camera stays at -90 deg and every "
+                "orbit frame looks straight down; declare camera_mount: fixed and its "
+                "mount_pitch_deg"
+            )
         if v.flies_capture and v.fixed_pitch_deg is not None:
             # a typical mature plant (1.2 m): its centroid at 0.6 m
-            fixed = fixed_mount_passes(mission.orbit_pass_heights(), 0.6, v.fixed_pitch_deg)
+            fixed = fixed_mount_passes(mission.orbit_pass_heights(drift), 0.6, v.fixed_pitch_deg)
             if not fixed:
                 warnings.append(
                     f"orbit: skipped: {v.name}'s camera is fixed at {v.fixed_pitch_deg:g} deg, "
@@ -302,7 +320,7 @@ def _nominal_visit(mission, model: FlightModel) -> Cost:
     ring = [(r * math.sin(2 * math.pi * k / n), r * math.cos(2 * math.pi * k / n))
             for k in range(n)]
     points = [(0.0, 0.0, up)]
-    for i, h in enumerate(mission.orbit_pass_heights()):
+    for i, h in enumerate(mission.orbit_pass_heights(altitude_drift_m(mission))):
         points += [(e, nn, h) for e, nn in (ring if i % 2 == 0 else ring[::-1])]
     points.append((*points[-1][:2], up))
     speed = mission.speeds.capture_m_s

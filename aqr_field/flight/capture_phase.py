@@ -264,10 +264,11 @@ def _plan_plant_orbit(agent: FlightAgent, ctx: RunContext, plant: int) -> OrbitP
     m, plants = ctx.mission, ctx.plants
     centre = (float(plants.x_m[plant]), float(plants.y_m[plant]))
     height = float(plants.height_m[plant])
+    heights = m.orbit_pass_heights(agent.vehicle.altitude_drift_m)
     if agent.fixed_pitch_deg is None:
-        passes = [(m.orbit.radius_m, tuple(m.orbit_pass_heights()))]
+        passes = [(m.orbit.radius_m, tuple(heights))]
     else:
-        fixed = fixed_mount_passes(m.orbit_pass_heights(), height / 2, agent.fixed_pitch_deg)
+        fixed = fixed_mount_passes(heights, height / 2, agent.fixed_pitch_deg)
         passes = [(r, (h,)) for h, r in fixed]
     d = np.hypot(np.asarray(plants.x_m) - centre[0], np.asarray(plants.y_m) - centre[1])
     waypoints, dropped, approach = [], [], []

@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from aqr_field.field.camera import CLASS_NAMES, Camera
-from aqr_field.flight.capture_phase import FrameCommits, _settle_yaw, take_frame
+from aqr_field.flight.capture_phase import FrameCommits, _settle_yaw, point_camera, take_frame
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.perception.detection_map import MappedPlant
@@ -71,9 +71,10 @@ class _Planner:
             margin_m=TRACK_MARGIN_M,
             orbit_radius_m=m.orbit.radius_m,
             orbit_azimuths=m.orbit.azimuths,
-            orbit_passes_m=tuple(m.altitudes.orbit_passes_m),
+            orbit_passes_m=tuple(m.orbit_pass_heights(agent.vehicle.altitude_drift_m)),
             yaw_deg=agent.grid.heading_deg,
             grid=agent.grid,
+            fixed_pitch_deg=agent.fixed_pitch_deg,
         )
         self._plans: dict[tuple, VisitPlan | None] = {}
         if ctx.framing is None:  # the first capture drone's: every drone's frames count
@@ -167,7 +168,7 @@ async def fly_visit(
     speed = m.speeds.capture_m_s
     for k, (p, v) in enumerate(legs):
         if k < len(legs) - 1 or v != speed:  # the capture pose itself is flown below
-            await agent.fly_to(*p, tol_m=0.5, speed_m_s=v)
+            await agent.fly_to(p[0], p[1], agent.rel_alt_for_agl(p[2]), tol_m=0.5, speed_m_s=v)
     east, north, class_id, sigma_m = plan.planned_from
     commits.journal("visit_start", vehicle=agent.name, plant=name,
                     mapped={"enu": [east, north], "class": CLASS_NAMES[class_id],
@@ -179,14 +180,16 @@ async def fly_visit(
     pitch = None
     for st in plan.stops[first:]:
         if st.frame is not None and st.pitch_deg != pitch:
-            await agent.command("gimbal", lambda p=st.pitch_deg: agent.vehicle.set_gimbal_pitch(p))
+            await point_camera(agent, st.pitch_deg)  # a fixed camera stays as mounted
             pitch = st.pitch_deg
-        await agent.fly_to(st.east, st.north, st.up, yaw_deg=st.yaw_deg,
+        # stops are heights above the ground (home can sit below the resting vehicle)
+        await agent.fly_to(st.east, st.north, agent.rel_alt_for_agl(st.up), yaw_deg=st.yaw_deg,
                            tol_m=0.3 if st.frame else 0.5, speed_m_s=speed)
         if st.frame is None:
             continue
         await _settle_yaw(agent, st.yaw_deg)
-        planner.record.add(FramePose(st.east, st.north, st.up, st.yaw_deg, st.pitch_deg))
+        seen = st.pitch_deg if agent.fixed_pitch_deg is None else agent.fixed_pitch_deg
+        planner.record.add(FramePose(st.east, st.north, st.up, st.yaw_deg, seen))
         if st.frame == "capture":
             agent.phase = "capture"
             await take_frame(agent, ctx, commits, _frame_id(name, st), "capture",
@@ -270,7 +273,7 @@ async def run_tour_capture(
     try:
         commits.journal("phase", vehicle=agent.name, phase="capture", policy="planner",
                         solver=solver, time_s=agent.clock.now())
-        await agent.command("gimbal", lambda: agent.vehicle.set_gimbal_pitch(-90.0))
+        await point_camera(agent, -90.0)
         left = agent.battery.remaining_frac if agent.battery else 0.0
         await _finish_open_visit(agent, ctx, commits, planner,
                                  left - m.battery.reserve_frac - PLAN_MARGIN_FRAC)

@@ -21,7 +21,7 @@ from aqr_field.field.camera import Camera
 from aqr_field.planning.energy import Cost, FlightModel
 from aqr_field.planning.framing import FramingPose, frame_pose, plant_size
 from aqr_field.planning.legs import Canopies, clear_path
-from aqr_field.planning.orbit import OrbitPlan, plan_orbit
+from aqr_field.planning.orbit import OrbitPlan, fixed_mount_passes, plan_orbit
 from aqr_field.planning.tour import Visit
 
 __all__ = [
@@ -66,6 +66,9 @@ class VisitSettings:
     yaw_deg: float = 0.0  # the capture frame's yaw (along the rows)
     grid: object = None
     cruise_m_s: float | None = None  # long level legs between visits (None: speed_m_s)
+    # a camera fixed to the frame at this pitch (no gimbal): each orbit pass is flown at
+    # the radius the mount looks at the plant from (``orbit.fixed_mount_passes``)
+    fixed_pitch_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -106,13 +109,24 @@ def plan_visit(
     stops = [Stop(pose.east, pose.north, pose.up, pose.yaw_deg, pose.pitch_deg, "capture")]
     plan, skipped = None, []
     if orbit:
+        passes = [(s.orbit_radius_m, s.orbit_passes_m)]
+        if s.fixed_pitch_deg is not None:
+            fixed = fixed_mount_passes(s.orbit_passes_m, height / 2, s.fixed_pitch_deg)
+            passes = [(r, (h,)) for h, r in fixed]
         # every leg of the orbit stays within this of the plant: only these canopies matter
-        canopies = canopies.within(east, north, s.orbit_radius_m + NEIGHBOUR_REACH_M)
-        plan = plan_orbit(
-            (east, north, 0.0), height, _Subset(canopies), radius_m=s.orbit_radius_m,
-            n_azimuths=s.orbit_azimuths, pass_alts_m=s.orbit_passes_m, min_clearance_m=need,
-            grid=s.grid, plant_radius_m=radius,
-        )
+        reach = max([r for r, _ in passes], default=s.orbit_radius_m)
+        canopies = canopies.within(east, north, reach + NEIGHBOUR_REACH_M)
+        rings = [
+            plan_orbit(
+                (east, north, 0.0), height, _Subset(canopies), radius_m=r,
+                n_azimuths=s.orbit_azimuths, pass_alts_m=heights, min_clearance_m=need,
+                grid=s.grid, plant_radius_m=radius,
+            )
+            for r, heights in passes
+        ]
+        plan = rings[0] if len(rings) == 1 else OrbitPlan(
+            (east, north), height / 2, [w for o in rings for w in o.waypoints],
+            [d for o in rings for d in o.dropped])
         here = stops[0].point
         left = dict(enumerate(plan.waypoints))
         while left:

@@ -172,6 +172,11 @@ class Home:
     alt_amsl_m: float
 
 
+# PX4's EKF2 height (baro-aided) drifted 0.47 m over PX4 SITL's demo-sized mission
+# (824.9 s armed; issue 22): the margin a PX4 vehicle's lowest orbit pass keeps
+PX4_ALTITUDE_DRIFT_M = 0.5
+
+
 class Vehicle(abc.ABC):
     """An autopilot we can command: ``vehicles.sim``, ``vehicles.mavsdk_backend``."""
 
@@ -179,6 +184,9 @@ class Vehicle(abc.ABC):
     clock: Clock
     # the mode ``wait_ready`` took the vehicle out of, on the ground, so that it could arm
     mode_reset_from: str | None = None
+    # how far the autopilot's height estimate can drift over a flight, m: the lowest
+    # orbit pass is lifted by it above ``safety.min_agl_m`` (``Mission.orbit_pass_heights``)
+    altitude_drift_m: float = 0.0
 
     @abc.abstractmethod
     async def connect(self, timeout_s: float) -> None:

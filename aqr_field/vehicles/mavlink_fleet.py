@@ -111,6 +111,7 @@ def build_mavlink_sim_fleet(
             detector=_positives_near(world.plants, lambda d=drone: d.true_enu()[:2]),
             clock=clock,
         )
+        vehicles[spec.name].altitude_drift_m = 0.0  # the sim reports its true height
     server.start()
 
     async def stop() -> None:

@@ -39,6 +39,7 @@ from mavsdk.system import System
 
 from aqr_field.errors import CommandRejected, CommandTimeout, VehicleError
 from aqr_field.vehicles.base import (
+    PX4_ALTITUDE_DRIFT_M,
     BatteryState,
     CameraPoseStamp,
     CapturedFrame,
@@ -124,6 +125,7 @@ class MavsdkVehicle(StreamingVehicle):
     """
 
     has_params = True
+    altitude_drift_m = PX4_ALTITUDE_DRIFT_M  # the sim's MAVLink endpoint sets 0: ideal heights
     has_velocity_control = True
     has_trajectory_control = True
     has_fence_upload = True
