@@ -1031,15 +1031,15 @@ class AutopilotEndpoint:
                 self._start_failsafe("offboard loss", action)
 
     def _after_failsafe(self) -> None:
-        """Per physics step: Position mode with no pilot sinks; a disarm ends the failsafe and
-        PX4 shows the user's mode again (OFFBOARD, if that is what the client last chose)."""
+        """Per physics step: Position mode with no pilot sinks; once disarmed, PX4 shows the
+        user's mode again (OFFBOARD, if that is what the client last chose)."""
         v = self.vehicle
         if self.sinking and v.mode == "POSCTL" and v.armed and v.in_air:
             v.target[2] = v.pos[2] - POSCTL_SINK_M_S / v.limits.k_pz
         elif self.sinking and v.mode != "POSCTL":
             self.sinking = False
         if self._was_armed and not v.armed:
-            self.failsafe, self.sinking = None, False
+            self.sinking = False
             if self.offboard_intended and v.on_ground:
                 v.mode = "OFFBOARD"
         self._was_armed = v.armed

@@ -749,7 +749,8 @@ class MissionExecutor:
                     "failsafe": a.failsafe,
                     "detections": len(ctx.detections.positives()) if ctx else 0,
                     "frames": len(ctx.frames) if ctx else 0,
-                    "time_s": a.clock.now(),
+                    # mission time, from the run's start (a wall clock's is the host's uptime)
+                    "time_s": a.clock.now() - self.sim_start,
                 }
             )
         return rows
