@@ -303,17 +303,20 @@ def test_both_role_vehicle_carries_both_flights(capsys):
     assert scout["return_s"] > 15 / 0.7  # at least the landing from the scout altitude
     assert px4["time_s"] == pytest.approx(
         scout["time_s"] - scout["return_s"] + est["capture"]["time_s"], abs=0.3)
-    # a PX4: each planner visit budgeted as PX4 SITL flew them, its simulated battery
-    # drained linearly in armed time
-    assert est["capture"]["orbit_s"] == pytest.approx(energy.PX4_VISIT_S, abs=0.05)
+    # a PX4: each planner visit budgeted as PX4 SITL flew them (the shipped mission's
+    # camera is fixed: one orbit pass), its simulated battery drained linearly in armed time
+    assert est["capture"]["orbit_s"] == pytest.approx(energy.PX4_FIXED_VISIT_S, abs=0.05)
     assert px4["battery_frac"] == pytest.approx(
         px4["time_s"] * energy.PX4_DRAIN / (20 * 60.0), abs=0.002)
     # as many visits as fit what the scout flight leaves (its return is not flown): one
-    # more would eat into the 30 % reserve and the planner's margin; PX4 SITL flew 4 here
-    # (charging the scout's return too, check budgeted 3)
+    # more would eat into the 30 % reserve and the planner's margin; PX4 SITL flew 10
+    # shorter ones here (issue 22: check 64 %, flown 68 % of the battery)
+    # (the return home from the last visit kept in the budget too)
     visit_frac = est["capture"]["orbit_s"] * energy.PX4_DRAIN / (20 * 60.0)
-    assert est["capture"]["orbits"] == 4
-    assert px4["battery_frac"] <= 1 - 0.30 < px4["battery_frac"] + visit_frac + PLAN_MARGIN_FRAC
+    return_frac = scout["return_s"] * energy.PX4_DRAIN / (20 * 60.0)
+    assert est["capture"]["orbits"] == 7
+    assert px4["battery_frac"] <= 1 - 0.30 < (px4["battery_frac"] + visit_frac
+                                              + PLAN_MARGIN_FRAC + return_frac)
 
 
 def test_a_flight_that_cannot_keep_its_reserve_fails_the_check(tmp_path, capsys):

@@ -25,6 +25,7 @@ from aqr_field.flight.capture_tour import PLAN_MARGIN_FRAC
 from aqr_field.mission import Mission, load_mission
 from aqr_field.perception.frames import describe_source
 from aqr_field.planning.energy import (
+    PX4_FIXED_VISIT_S,
     PX4_VISIT_S,
     RETURN_MARGIN,
     Cost,
@@ -312,9 +313,11 @@ NOMINAL_HOP_M = 4.0  # between visited plants: a cluster's plants are a row or t
 
 def _nominal_visit(mission, model: FlightModel) -> Cost:
     """One visit: hop from the last plant, the capture frame, the orbit's passes, back up;
-    on PX4, the mean visit PX4 SITL flew (``planning.energy.PX4_VISIT_S``)."""
+    on PX4, the mean visit PX4 SITL flew (``planning.energy.PX4_VISIT_S``; with a fixed
+    camera, one orbit pass: ``PX4_FIXED_VISIT_S``)."""
     if isinstance(model, Px4FlightModel):
-        return model.hover(PX4_VISIT_S)
+        fixed = any(v.fixed_pitch_deg is not None for v in mission.vehicles if v.flies_capture)
+        return model.hover(PX4_FIXED_VISIT_S if fixed else PX4_VISIT_S)
     n, r = mission.orbit.azimuths, mission.orbit.radius_m
     up = mission.altitudes.capture_m
     ring = [(r * math.sin(2 * math.pi * k / n), r * math.cos(2 * math.pi * k / n))

@@ -36,8 +36,8 @@ the last scout step, 145.2 s, against the estimate's 176.5 s at the velocity cos
 Its battery is PX4 SITL's simulated one, which `--backend sitl` sets to drain over the
 mission's capacity (``SIM_BAT_DRAIN``) whatever the vehicle does: a drain linear in armed
 time, ``PX4_DRAIN / capacity_s`` a second aloft or armed on the ground (``PX4_DRAIN``:
-the slope of the charge PX4 reported against armed wall-clock time in the PX4 flights,
-fitted). On a real drone both would be refitted from its logs. The runs,
+the charge PX4 reported used over armed wall-clock time in the demo-sized PX4
+flights). On a real drone both would be refitted from its logs. The runs,
 the commands and the estimate against flights not fitted on are in ``docs/vehicles.md``.
 ``aqr-fly check`` budgets each planner visit on PX4 at ``PX4_VISIT_S``, the mean of the
 visits PX4 SITL flew (start to start, 6 visits of a 60-step flight) rather than the sum of
@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "Cost", "FlightModel", "FRAME_S", "GUST_GAIN", "K_AIR", "K_CLIMB", "PASS_S", "Px4FlightModel",
-    "PX4_DWELL_STOP_S", "PX4_VISIT_S", "RETURN_MARGIN", "STOP_S", "WIND_GAIN",
+    "PX4_DWELL_STOP_S", "PX4_FIXED_VISIT_S", "PX4_VISIT_S", "RETURN_MARGIN", "STOP_S", "WIND_GAIN",
 ]
 
 # fitted by benchmarks/fit_flight_model.py (least squares); see the module docstring
@@ -86,8 +86,14 @@ PX4_MISSION_PASS_S = 0.84
 # dwell itself is the INSPECT hover, counted apart. Other flights stop as any leg
 PX4_DWELL_STOP_S = 1.25
 PX4_FRAME_S = 3.84
-PX4_DRAIN = 0.934  # PX4 SITL's reported charge per armed second, in 1 / capacity_s
+# PX4 SITL's reported charge per armed wall second, in 1 / capacity_s: SIM_BAT_DRAIN's own
+# rate, as the two demo-sized flights of issue 22 showed it (0.993 and 1.004; the earlier
+# 0.934 fit came from flights on a less loaded host: the budget errs on the safe side there)
+PX4_DRAIN = 1.0
 PX4_VISIT_S = 78.8  # a planner visit (hop, capture frame, orbit) as PX4 SITL flew them
+# the same with a camera fixed at -45 deg (one orbit pass; PX4 SITL has no gimbal): the
+# mean of the 9 visits (start to start) of issue 22's demo-sized flight
+PX4_FIXED_VISIT_S = 38.5
 _PX4_PASS = {"trajectory": PX4_TRAJECTORY_PASS_S, "velocity": PX4_PASS_S,
              "mission": PX4_MISSION_PASS_S, "reposition": PX4_REPOSITION_PASS_S}
 
