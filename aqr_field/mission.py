@@ -275,6 +275,11 @@ class SafetySpec(_Section):
     # the autopilot's own failsafe parameters (NAV_DLL_ACT, GF_ACTION, ...): ``set`` them
     # to the mission's at preflight, or only ``check`` them and refuse a vehicle that differs
     autopilot_failsafes: Literal["set", "check"] = "set"
+    # what the autopilot does when aqr-fly's offboard setpoints stop (PX4 COM_OBL_RC_ACT,
+    # set with the failsafes): ``hold`` where it is (the link-loss return follows if the
+    # link is gone too), or ``return`` home; never PX4's default Position mode, which
+    # with no RC sinks
+    offboard_loss: Literal["hold", "return"] = "hold"
     # upload: the mission's fence goes to the autopilot at preflight as an inclusion
     # polygon (MAVSDK geofence plugin), and PX4's cylinder around home (GF_MAX_HOR_DIST,
     # GF_MAX_VER_DIST) is set just around it, so PX4 keeps it (GF_ACTION) with the link
@@ -560,9 +565,12 @@ class Mission(_Section):
     def output_dir(self) -> Path:
         return self.resolve(self.output)
 
-    def orbit_pass_heights(self) -> list[float]:
-        """The orbit passes as flown: each at least ``safety.min_agl_m`` above the ground."""
-        return [max(h, self.safety.min_agl_m) for h in self.altitudes.orbit_passes_m]
+    def orbit_pass_heights(self, drift_margin_m: float = 0.0) -> list[float]:
+        """The orbit passes as flown, by both capture policies: each at least
+        ``safety.min_agl_m`` plus ``drift_margin_m`` (the vehicle's altitude-estimate
+        drift, ``vehicles.base.Vehicle.altitude_drift_m``) above the ground."""
+        low = self.safety.min_agl_m + drift_margin_m
+        return [max(h, low) for h in self.altitudes.orbit_passes_m]
 
     def vehicle_for(self, role: Literal["scout", "capture"]) -> VehicleSpec:
         """The (first) vehicle flying ``role`` (validation guarantees at least one)."""

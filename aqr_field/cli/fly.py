@@ -36,7 +36,7 @@ from rich.table import Table
 from aqr_field.atomic_io import write_atomic
 from aqr_field.cli.terminal import make_console
 from aqr_field.errors import AqrError, ConfigError
-from aqr_field.exit_status import ExitStatus
+from aqr_field.exit_status import exit_status_of
 from aqr_field.flight.autopilot_params import sitl_battery_params
 from aqr_field.flight.executor import MissionExecutor
 from aqr_field.flight.journal import JOURNAL, TELEMETRY, last_battery, read_journal
@@ -592,14 +592,8 @@ def _run(args: argparse.Namespace, held: contextlib.ExitStack) -> int:
         except (AqrError, OSError) as err:
             console.print(f"report not written: {err}")
     console.print(f"run folder: {run_dir}", soft_wrap=True)
-    if executor.interrupted:
-        return 130
-    safe = all(v["landed"] and v["inside_fence"] for v in summary["vehicles"].values())
-    if not safe:
-        return 1
-    if summary["disk_full"]:
+    if summary.get("disk_full"):
         print(f"disk full: {run_dir} is incomplete ({summary['frames_dropped']} frames dropped, "
               f"{summary['telemetry_rows_lost']} telemetry rows lost); every drone landed, the "
               "journal holds the rest of the run", file=sys.stderr)
-        return ExitStatus.DISK_FULL
-    return ExitStatus.ABORTED_LANDED if summary["errors"] else ExitStatus.COMPLETED
+    return int(exit_status_of(summary))  # the table in docs/vehicles.md
