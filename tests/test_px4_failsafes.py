@@ -187,8 +187,7 @@ def test_a_vehicle_flown_by_another_program_is_refused_before_any_command(
     assert done.returncode == ExitStatus.BAD_INPUT, done.stderr[-2000:]
     assert "the vehicle is already flying" in done.stderr
     _untouched(endpoint)
-    events = [e["ev"] for e in read_journal(tmp_path / "run" / "journal.jsonl")]
-    assert "autopilot_params" not in events and "last_landing_attempt" not in events
+    assert not (tmp_path / "run").exists()  # refused before arming: no run folder is left
 
 
 def test_exit_status_of_a_run_ended_by_a_failsafe_is_aborted_landed(tmp_path, capsys):
