@@ -104,6 +104,11 @@ class FieldSpec(_Section):
     width_m: PositiveFloat | None = None
     length_m: PositiveFloat | None = None
     ground_alt_amsl_m: Annotated[float, Field(ge=-500, le=9000)] = 0.0
+    # the planting geometry (SPEC "Real inputs"): rows along the field's length, this far
+    # apart across it; plants this far apart along a row. Every gate of the map derives
+    # from it; dense Brazilian blocks are 2.5 m x 0.7 m
+    row_spacing_m: Annotated[float, Field(ge=0.5, le=20)] = 3.5
+    plant_spacing_m: Annotated[float, Field(ge=0.3, le=10)] = 1.5
 
     @model_validator(mode="after")
     def _one_shape(self) -> FieldSpec:
@@ -386,10 +391,56 @@ class GpsGlitchSpec(_Section):
 
 
 class GpsSpec(_Section):
+    """The simulated receiver (``sim.gps``): how the simulated world errs, and the fix
+    type it reports (default: what the mission's ``gps.kind`` promises)."""
+
     sigma_m: Annotated[float, Field(ge=0, le=50)] = 1.0
     bias_sigma_m: Annotated[float, Field(ge=0, le=50)] = 1.5
     bias_tau_s: PositiveFloat = 30.0
     glitch: GpsGlitchSpec | None = None
+    fix: Literal["3d", "rtk_float", "rtk_fixed"] | None = None
+
+
+# MAVLink GPS_FIX_TYPE (MAVSDK telemetry's FixType): what a receiver of each kind reports
+FIX_TYPES = {"3d": 3, "dgps": 4, "rtk_float": 5, "rtk_fixed": 6}
+# receiver kind: (white sigma m, bias sigma m, bias tau s) per horizontal axis, the defaults
+# of the mission's ``gps:`` (docs/georeferencing.md): a u-blox M8 alone; with SBAS (WAAS,
+# EGNOS: ~1 m 95 %); RTK fixed (2 cm)
+GPS_RECEIVERS = {
+    "standard": (1.0, 1.5, 30.0),
+    "sbas": (0.5, 0.6, 60.0),
+    "rtk": (0.02, 0.02, 30.0),
+}
+
+
+class ReceiverSpec(_Section):
+    """The mission's GPS (``gps:``): the receiver the position filter and the map model,
+    on real vehicles and in the simulator alike. Figures default to the kind's."""
+
+    kind: Literal["standard", "sbas", "rtk"] = "standard"
+    sigma_m: Annotated[float, Field(ge=0, le=50)]
+    bias_sigma_m: Annotated[float, Field(ge=0, le=50)]
+    bias_tau_s: PositiveFloat
+
+    @model_validator(mode="before")
+    @classmethod
+    def _kind_defaults(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        kind = data.get("kind", "standard")
+        if kind not in GPS_RECEIVERS:
+            return data  # the Literal says what is wrong
+        sigma, bias, tau = GPS_RECEIVERS[kind]
+        return {"sigma_m": sigma, "bias_sigma_m": bias, "bias_tau_s": tau, **data}
+
+    @property
+    def expects_rtk(self) -> bool:
+        return self.kind == "rtk"
+
+    @property
+    def fix_type(self) -> int:
+        """The fix type a receiver of this kind reports (RTK fixed, or a 3-D fix)."""
+        return FIX_TYPES["rtk_fixed"] if self.expects_rtk else FIX_TYPES["3d"]
 
 
 class SimSpec(_Section):
@@ -418,6 +469,7 @@ class Mission(_Section):
     vehicles: Annotated[list[VehicleSpec], Field(min_length=1)]
     policy: str | None = None
     output: str
+    gps: ReceiverSpec = ReceiverSpec()
     sim: SimSpec = SimSpec()
 
     _source: Path | None = PrivateAttr(default=None)
@@ -551,6 +603,19 @@ class Mission(_Section):
     @property
     def output_dir(self) -> Path:
         return self.resolve(self.output)
+
+    def simulated_gps(self) -> GpsSpec:
+        """The simulator's receiver: ``sim.gps`` where the mission gives it, else the
+        mission's own ``gps:`` receiver (the simulator flies RTK when the mission does)."""
+        if "gps" in self.sim.model_fields_set:
+            return self.sim.gps
+        g = self.gps
+        return GpsSpec(sigma_m=g.sigma_m, bias_sigma_m=g.bias_sigma_m, bias_tau_s=g.bias_tau_s)
+
+    def simulated_fix_type(self) -> int:
+        """The fix type the simulated receiver reports: ``sim.gps.fix``, else the kind's."""
+        fix = self.simulated_gps().fix
+        return self.gps.fix_type if fix is None else FIX_TYPES[fix]
 
     def orbit_pass_heights(self) -> list[float]:
         """The orbit passes as flown: each at least ``safety.min_agl_m`` above the ground."""

@@ -104,10 +104,10 @@ def fence_margin_warning(mission: Mission, simulated: bool = True) -> str | None
     The geofence failsafe acts on the filtered position, which errs by the GPS's error:
     an orbit around a plant at the field's edge flown 0.1 m inside the fence (a 1.3 m
     margin) read 2.2 m outside it and returned the capture drone with half its battery
-    left. ``simulated``: the error is the mission's ``sim.gps`` (white noise and bias),
-    else a u-blox M8's.
+    left. ``simulated``: the error is the simulated receiver's (``Mission.simulated_gps``:
+    white noise and bias), else a u-blox M8's.
     """
-    gps = mission.sim.gps
+    gps = mission.simulated_gps()
     sigma = math.hypot(gps.sigma_m, gps.bias_sigma_m) if simulated else REAL_GPS_SIGMA_M
     grid, fence = mission.grid_map(), mission.geofence_area()
     gap = fence.shape.exterior.distance(grid.field_shape())

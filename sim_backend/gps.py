@@ -69,10 +69,12 @@ class GpsModel:
         rng: np.random.Generator | int | None = None,
         vel_sigma_m_s: float = 0.1,
         vel_tau_s: float = 20.0,
+        fix_type: int = 3,
     ):
         if bias_tau_s <= 0 or rate_hz <= 0:
             raise ValueError("bias_tau_s and rate_hz must be positive")
         self.sigma_m = float(sigma_m)
+        self.fix_type = int(fix_type)  # reported with every fix: 3 a 3-D fix, 6 RTK fixed
         self.bias_sigma_m = float(bias_sigma_m)
         self.bias_tau_s = float(bias_tau_s)
         self.period_s = 1.0 / rate_hz
@@ -126,4 +128,5 @@ class GpsModel:
             if g.start_s <= t_s < g.start_s + g.duration_s:
                 pos = pos + np.asarray(g.offset_enu_m)
         hdop = 0.8 * max(self.sigma_m, 0.3)
-        return GpsSample(t_s, float(pos[0]), float(pos[1]), float(pos[2]), 3, 14, hdop, self._seq)
+        return GpsSample(t_s, float(pos[0]), float(pos[1]), float(pos[2]), self.fix_type, 14, hdop,
+                         self._seq)

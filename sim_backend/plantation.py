@@ -106,6 +106,8 @@ class Plantation:
         seeded from a map without a grid.
     width_m, length_m : float
         Field extent across and along the rows, metres.
+    row_spacing_m, plant_spacing_m : float
+        The planting geometry: rows this far apart, plants this far apart along a row.
     """
 
     x_m: np.ndarray
@@ -117,6 +119,8 @@ class Plantation:
     plant_index: np.ndarray
     width_m: float
     length_m: float
+    row_spacing_m: float = ROW_SPACING_M
+    plant_spacing_m: float = PLANT_SPACING_M
     _tree: cKDTree | None = field(default=None, init=False, repr=False)
 
     def __len__(self) -> int:
@@ -151,6 +155,8 @@ class Plantation:
             self.plant_index[indices],
             self.width_m,
             self.length_m,
+            self.row_spacing_m,
+            self.plant_spacing_m,
         )
 
     def in_enu(self, heading_deg: float) -> Plantation:
@@ -249,6 +255,8 @@ def generate_plantation(
     focus_factor: float = 4.0,
     background_factor: float = 0.25,
     contagion_p: float = CONTAGION_P,
+    row_spacing_m: float = ROW_SPACING_M,
+    plant_spacing_m: float = PLANT_SPACING_M,
 ) -> Plantation:
     """Draw one plantation.
 
@@ -270,31 +278,35 @@ def generate_plantation(
         from every focus (only used when ``foci`` is not empty).
     contagion_p : float
         Probability that an initially diseased plant infects each adjacent plant.
+    row_spacing_m, plant_spacing_m : float
+        The planting geometry (today's 3.5 m x 1.5 m; dense Brazilian blocks 2.5 x 0.7 m).
 
     Returns
     -------
     Plantation
     """
     rng = _rng(rng_or_seed)
+    if not (row_spacing_m > 0 and plant_spacing_m > 0):
+        raise ValueError(f"spacings must be > 0, got {row_spacing_m} x {plant_spacing_m}")
     if width_m is not None:
         if width_m <= 0:
             raise ValueError(f"width_m must be > 0, got {width_m}")
-        rows = max(1, int(width_m // ROW_SPACING_M))
+        rows = max(1, int(width_m // row_spacing_m))
     if length_m is not None:
         if length_m <= 0:
             raise ValueError(f"length_m must be > 0, got {length_m}")
-        plants_per_row = max(1, int(length_m // PLANT_SPACING_M))
+        plants_per_row = max(1, int(length_m // plant_spacing_m))
     if rows < 1 or plants_per_row < 1:
         raise ValueError(f"need at least one row and one plant, got {rows} x {plants_per_row}")
-    width = float(width_m) if width_m is not None else rows * ROW_SPACING_M
-    length = float(length_m) if length_m is not None else plants_per_row * PLANT_SPACING_M
+    width = float(width_m) if width_m is not None else rows * row_spacing_m
+    length = float(length_m) if length_m is not None else plants_per_row * plant_spacing_m
 
     row_idx, plant_idx = np.divmod(np.arange(rows * plants_per_row), plants_per_row)
-    u0 = (width - (rows - 1) * ROW_SPACING_M) / 2.0
-    v0 = (length - (plants_per_row - 1) * PLANT_SPACING_M) / 2.0
+    u0 = (width - (rows - 1) * row_spacing_m) / 2.0
+    v0 = (length - (plants_per_row - 1) * plant_spacing_m) / 2.0
     n = rows * plants_per_row
-    u = u0 + row_idx * ROW_SPACING_M + JITTER_SIGMA_M * rng.standard_normal(n)
-    v = v0 + plant_idx * PLANT_SPACING_M + JITTER_SIGMA_M * rng.standard_normal(n)
+    u = u0 + row_idx * row_spacing_m + JITTER_SIGMA_M * rng.standard_normal(n)
+    v = v0 + plant_idx * plant_spacing_m + JITTER_SIGMA_M * rng.standard_normal(n)
 
     if foci:
         stage = _draw_stages(
@@ -307,6 +319,7 @@ def generate_plantation(
     return Plantation(
         u, v, stage, height, canopy,
         row_idx.astype(np.int32), plant_idx.astype(np.int32), width, length,
+        float(row_spacing_m), float(plant_spacing_m),
     )
 
 
@@ -394,6 +407,8 @@ def from_geojson(
     rng_or_seed: np.random.Generator | int | None = None,
     *,
     contagion_p: float = CONTAGION_P,
+    row_spacing_m: float = ROW_SPACING_M,
+    plant_spacing_m: float = PLANT_SPACING_M,
 ) -> Plantation:
     """A plantation seeded from a surveyed plant map.
 

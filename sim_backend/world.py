@@ -81,6 +81,7 @@ class World:
         gps_bias_sigma_m: float = 1.5,
         gps_bias_tau_s: float = 30.0,
         gps_rate_hz: float = 5.0,
+        gps_fix_type: int = 3,
     ) -> Multirotor:
         """Place a disarmed drone on the ground at ``home_enu`` (metres) and return it."""
         if name in self.vehicles:
@@ -91,6 +92,7 @@ class World:
             gps_bias_tau_s,
             gps_rate_hz,
             rng=self.rng(1 + len(self.vehicles)),
+            fix_type=gps_fix_type,
         )
         vehicle = Multirotor(name, home_enu, limits=limits, battery=battery, gps=gps)
         # a receiver has a fix before the first step, as a powered-up drone has

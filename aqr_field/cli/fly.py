@@ -149,7 +149,8 @@ def _overridden(mission: Any, args: argparse.Namespace) -> Any:
     if args.gps_sigma is not None:
         if not 0.0 <= args.gps_sigma <= 50.0:
             raise ConfigError(f"--gps-sigma: {args.gps_sigma} m is outside 0-50 m")
-        sim = sim.model_copy(update={"gps": sim.gps.model_copy(update={"sigma_m": args.gps_sigma})})
+        gps = mission.simulated_gps().model_copy(update={"sigma_m": args.gps_sigma})
+        sim = sim.model_copy(update={"gps": gps})
     if args.seed is not None:
         if args.seed < 0:
             raise ConfigError(f"--seed: {args.seed} must be 0 or more")
@@ -528,7 +529,7 @@ def run(args: argparse.Namespace) -> int:
 
     summary = asyncio.run(main())
     summary["backend"] = fleet.backend
-    w, g = mission.sim.wind, mission.sim.gps
+    w, g = mission.sim.wind, mission.simulated_gps()
     summary["sim"] = (
         {
             "seed": mission.sim.seed,
@@ -536,6 +537,7 @@ def run(args: argparse.Namespace) -> int:
             "wind_from_deg": w.direction_deg,
             "gps_sigma_m": g.sigma_m,
             "gps_bias_sigma_m": g.bias_sigma_m,
+            "gps_fix_type": mission.simulated_fix_type(),
             "faults": args.fault if args.rehearse else [],
             "speed": fleet.server.speed if fleet.server is not None else None,
         }

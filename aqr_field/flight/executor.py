@@ -54,7 +54,8 @@ from aqr_field.flight.journal import (
 from aqr_field.flight.plant_ids import PlantIds
 from aqr_field.flight.run_summary import summarise
 from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout
-from aqr_field.mission import Mission
+from aqr_field.mission import FIX_TYPES, Mission
+from aqr_field.perception.detection_map import DetectionMap
 from aqr_field.perception.frames import FrameSource
 from aqr_field.perception.map_files import (
     DETECTIONS_FILE,
@@ -289,6 +290,7 @@ class MissionExecutor:
                 )
             if agent.gps_info is not None and agent.gps_info.fix_type < 3:
                 raise VehicleError(f"{agent.name}: no 3-D GPS fix")
+            self._warn_fix(agent)
             s = agent.state
             if not self.resume and (s.armed or s.in_air):
                 raise VehicleError(
@@ -438,10 +440,24 @@ class MissionExecutor:
         if kinds:
             journal.write("library_log", time_s=self._now(), kinds=list(kinds.values()))
 
+    def _warn_fix(self, agent: FlightAgent) -> None:
+        """One warning before arming when the mission models an RTK receiver and the
+        vehicle reports less than an RTK fix: the map's sigmas and gates assume 2 cm."""
+        fix = None if agent.gps_info is None else agent.gps_info.fix_type
+        if not self.mission.gps.expects_rtk or (fix is not None and fix >= FIX_TYPES["rtk_float"]):
+            return
+        text = (f"{agent.name}: gps: the mission expects RTK (kind rtk) but the vehicle "
+                f"reports fix type {fix} (RTK float is 5, fixed 6); the map will be only as "
+                "good as that fix")
+        print(f"warning: {text}", file=sys.stderr)
+        self.ctx.journal.write("gps_fix_warning", vehicle=agent.name, fix_type=fix,
+                               expected="rtk", time_s=self._now())
+
     def _sim_settings(self) -> dict:
         """The simulator settings a resumed run must share (the same field and noise)."""
         sim = self.mission.sim
-        return {"seed": sim.seed, "wind_m_s": sim.wind.mean_m_s, "gps_sigma_m": sim.gps.sigma_m}
+        return {"seed": sim.seed, "wind_m_s": sim.wind.mean_m_s,
+                "gps_sigma_m": self.mission.simulated_gps().sigma_m}
 
     def _now(self) -> float:
         first = next(iter(self.vehicles.values()))
@@ -622,6 +638,9 @@ class MissionExecutor:
             journal,
             next(iter(self.vehicles.values())).clock,
             wait_s=self.handover_wait_s,
+            detections=DetectionMap(plant_spacing_m=self.mission.field.plant_spacing_m,
+                                    bias_sigma_m=self.mission.gps.bias_sigma_m,
+                                    bias_tau_s=self.mission.gps.bias_tau_s),
         )
         for kind, cell, plants in state.scout_log:  # the coordinator as it was, in order
             where = None if cell is None else (int(cell[0]), int(cell[1]))

@@ -127,7 +127,7 @@ class FlightAgent:
         self.journal = journal
         self.telemetry = telemetry
         self.clock = vehicle.clock
-        gps = mission.sim.gps
+        gps = mission.gps  # the mission's receiver, never the simulator's (sim:)
         self.filter = PositionFilter(gps.sigma_m or 1.0, gps.bias_sigma_m, gps.bias_tau_s)
         self.cells = CellTracker(grid)
         self.wind = DragWindEstimator()

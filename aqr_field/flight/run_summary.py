@@ -19,7 +19,7 @@ from rich.table import Table
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.mission import Mission
-from aqr_field.perception.scoring import score_positions
+from aqr_field.perception.scoring import match_radius, score_map
 
 __all__ = ["summarise", "summary_table"]
 
@@ -149,7 +149,7 @@ def _perception(mission: Mission, ctx: RunContext) -> dict:
         pos = np.asarray(plants.positive)
         truth = np.column_stack([np.asarray(plants.x_m)[pos], np.asarray(plants.y_m)[pos]])
         mapped = ctx.detections.positions(positive_only=True)
-        out["truth"] = score_positions(mapped, truth).as_dict()
+        out["truth"] = score_map(mapped, truth, match_radius(mission.field.plant_spacing_m))
     return out
 def _positives_orbited(ctx: RunContext, frames: list[dict]) -> int:
     """Orbited plants whose orbit frames' labels show a positive (the orbit count when no
@@ -196,9 +196,17 @@ def summary_table(summary: dict):
         )
     if truth and truth.get("true_positives"):
         table.add_row(
-            "recall / precision (vs truth)",
+            f"recall / precision (vs truth, 1:1 within {truth['match_m']:.2f} m)",
             f"{_fmt(truth['recall'], pct=True)} / {_fmt(truth['precision'], pct=True)}"
-            f" (median position error {_fmt(truth['error_median_m'])} m)",
+            f" (median position error {_fmt(truth['error_median_m'])} m,"
+            f" {truth['duplicates']} duplicates)",
+        )
+        shape = truth.get("shape") or {}
+        table.add_row(
+            "map offset; shape recall / precision",
+            f"{_fmt(truth.get('offset_m'))} m; {_fmt(shape.get('recall'), pct=True)} / "
+            f"{_fmt(shape.get('precision'), pct=True)}"
+            f" (median {_fmt(shape.get('error_median_m'))} m)",
         )
     by = ", ".join(f"{k} {v}" for k, v in sorted(summary["frames_by_source"].items()))
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")

@@ -339,13 +339,14 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
     source = ctx.scout_frames
     stats = ctx.perception
     stats.update(detector="model", camera=describe_source(cam.source), frames=0,
-                 undecodable=0, no_pose=0, boxes=0, camera_lost=None)
+                 undecodable=0, no_pose=0, boxes=0, camera_lost=None,
+                 gps_model=mission.gps.kind, fix_types={})
     if source is None or ctx.detector is None:
         stats["camera_lost"] = "no frame source"
         journal.write("camera_lost", vehicle=agent.name, reason="no frame source",
                       time_s=clock.now())
         return
-    gps = mission.sim.gps
+    gps = mission.gps  # the receiver the filter models too; never sim: on any vehicle
     # the map registers frames at the rate the GPS bias wanders (the filter's model too)
     ctx.detections.bias_sigma_m, ctx.detections.bias_tau_s = gps.bias_sigma_m, gps.bias_tau_s
     mapper = FrameMapper(ctx.detector, source.camera, ctx.detections)
@@ -388,6 +389,11 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                     dets = await clock.pause_while(asyncio.to_thread(mapper.detect, frame.image))
                     new = mapper.merge(dets, pose, frame_time)
                     stats["frames"], stats["boxes"] = mapper.frames, mapper.boxes
+                    fix = None if agent.gps_info is None else int(agent.gps_info.fix_type)
+                    fixes = stats.setdefault("fix_types", {})
+                    fixes[str(fix)] = fixes.get(str(fix), 0) + 1
+                    journal.write("scout_frame", vehicle=agent.name, fix_type=fix,
+                                  boxes=len(dets), time_s=frame_time)
                     if new:
                         ctx.coordinator.add_positions([(p.east, p.north) for p in new], agent.grid)
                         journal.write(

@@ -55,8 +55,9 @@ __all__ = [
     "REGISTER_GATE_M",
 ]
 
-# plants stand 1.5 m apart along a row and 3.5 m between rows: a view farther than
-# this from a mapped plant (after registration) is another plant
+# the gates scale with the planting (``plant_spacing_m``); these are today's 1.5 m along
+# a row: a view farther than GATE_M from a mapped plant (after registration) is another
+PLANT_SPACING_M = 1.5
 GATE_M = 0.7
 REGISTER_GATE_M = 0.7  # margin around a frame's predicted extent for the entries it may meet
 SEARCH_M = 1.4  # candidate offsets this far from the prediction (~3 sigma of 1.5 s of bias)
@@ -107,19 +108,28 @@ class MappedPlant:
 class DetectionMap:
     """Detections merged per plant; ``version`` counts changes so readers can tell news.
 
-    ``bias_sigma_m`` and ``bias_tau_s`` are the GPS bias's (the mission's ``sim.gps``,
-    which the position filter uses too); ``confirm`` is ``CONFIRM_EVIDENCE``.
+    ``bias_sigma_m`` and ``bias_tau_s`` are the GPS bias's (the mission's ``gps:``,
+    which the position filter uses too); ``confirm`` is ``CONFIRM_EVIDENCE``;
+    ``plant_spacing_m`` (the mission's ``field.plant_spacing_m``) scales the association
+    gate, the registration's margin and the duplicate radius from today's 1.5 m (the
+    registration's search, ``SEARCH_M``, is the bias's reach between frames, not the
+    planting's: its lattice aliases are told apart by the kernel, not by the search).
     """
 
     def __init__(
         self,
-        gate_m: float = GATE_M,
+        gate_m: float | None = None,
         *,
         bias_sigma_m: float = 1.5,
         bias_tau_s: float = 30.0,
         confirm: float = CONFIRM_EVIDENCE,
+        plant_spacing_m: float = PLANT_SPACING_M,
     ):
-        self.gate_m = gate_m
+        scale = plant_spacing_m / PLANT_SPACING_M
+        self.plant_spacing_m = plant_spacing_m
+        self.gate_m = GATE_M * scale if gate_m is None else gate_m
+        self.register_gate_m = REGISTER_GATE_M * scale
+        self.duplicate_m = DUPLICATE_M * scale
         self.bias_sigma_m = bias_sigma_m
         self.bias_tau_s = bias_tau_s
         self.confirm = confirm
@@ -262,8 +272,8 @@ class DetectionMap:
         offset, offset_var = self._predict_offset(time_s)
         plants: list[MappedPlant] = []
         if len(pts):
-            lo = pts.min(axis=0) - offset - 2 * REGISTER_GATE_M
-            hi = pts.max(axis=0) - offset + 2 * REGISTER_GATE_M
+            lo = pts.min(axis=0) - offset - 2 * self.register_gate_m
+            hi = pts.max(axis=0) - offset + 2 * self.register_gate_m
             plants = self._near(lo, hi)
         whole = ~cut
         if plants and whole.any():
@@ -507,7 +517,7 @@ class DetectionMap:
             frames_of[c].add(f)
         folded = 0
         gone: set[int] = set()
-        for i, j in sorted(cKDTree(where).query_pairs(DUPLICATE_M)):
+        for i, j in sorted(cKDTree(where).query_pairs(self.duplicate_m)):
             if i in gone or j in gone or frames_of[i] & frames_of[j]:
                 continue
             first_wins = self.plants[ids[i]].views >= self.plants[ids[j]].views

@@ -51,7 +51,7 @@ def _home_positions(mission: Mission, n: int) -> list[tuple[float, float]]:
     """
     grid, fence = mission.grid_map(), mission.geofence_area()
     margin = mission.geofence.margin_m if mission.geofence.margin_m is not None else 15.0
-    gps = mission.sim.gps
+    gps = mission.simulated_gps()
     clear = 2.0 * math.hypot(gps.sigma_m, gps.bias_sigma_m)
     d = min(5.0, margin - clear)
     if d < 1.0:  # no room outside the field: 2 m inside it
@@ -108,7 +108,9 @@ def sim_world_for(
 
     grid = mission.grid_map()
     sim = mission.sim
-    plants = generate_plantation(sim.seed, width_m=grid.width_m, length_m=grid.length_m)
+    plants = generate_plantation(sim.seed, width_m=grid.width_m, length_m=grid.length_m,
+                                 row_spacing_m=mission.field.row_spacing_m,
+                                 plant_spacing_m=mission.field.plant_spacing_m)
     plants = plants.in_enu(grid.heading_deg)
     world = World(
         grid.origin_lat,
@@ -121,7 +123,7 @@ def sim_world_for(
     w = sim.wind
     world.wind = Wind(w.mean_m_s, w.direction_deg, w.gust_sigma_m_s, w.gust_tau_s, rng=world.rng(0))
     limits = sim_limits(mission)
-    g = sim.gps
+    g = mission.simulated_gps()
     for spec, home in zip(
         mission.vehicles, _home_positions(mission, len(mission.vehicles)), strict=True
     ):
@@ -135,6 +137,7 @@ def sim_world_for(
             gps_sigma_m=g.sigma_m,
             gps_bias_sigma_m=g.bias_sigma_m,
             gps_bias_tau_s=g.bias_tau_s,
+            gps_fix_type=mission.simulated_fix_type(),
         )
         if g.glitch is not None:
             drone.gps.add_glitch(

@@ -136,7 +136,9 @@ def build_mavsdk_fleet(mission: Mission, backend: str) -> Fleet:
     if backend == "sitl":
 
         plants = generate_plantation(
-            mission.sim.seed, width_m=grid.width_m, length_m=grid.length_m
+            mission.sim.seed, width_m=grid.width_m, length_m=grid.length_m,
+            row_spacing_m=mission.field.row_spacing_m,
+            plant_spacing_m=mission.field.plant_spacing_m,
         ).in_enu(grid.heading_deg)
     vehicles = {}
     for i, spec in enumerate(mission.vehicles):
