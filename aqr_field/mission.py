@@ -95,6 +95,16 @@ class Corner(_Section):
     lon: Annotated[float, Field(ge=-180, le=180)]
 
 
+class GcpSpec(_Section):
+    """A ground control point: an ArUco marker (``perception.gcp.ARUCO_DICTIONARY``,
+    ids 0-49) laid flat, the WGS84 lat/lon and metres AMSL of its centre."""
+
+    id: Annotated[int, Field(ge=0, le=49)]
+    lat: Annotated[float, Field(ge=-90, le=90)]
+    lon: Annotated[float, Field(ge=-180, le=180)]
+    alt: Annotated[float, Field(ge=-500, le=9000)]
+
+
 class FieldSpec(_Section):
     """Either ``bounds``, or ``corner`` + ``heading_deg`` + ``width_m`` + ``length_m``."""
 
@@ -109,9 +119,18 @@ class FieldSpec(_Section):
     # from it; dense Brazilian blocks are 2.5 m x 0.7 m
     row_spacing_m: Annotated[float, Field(ge=0.5, le=20)] = 3.5
     plant_spacing_m: Annotated[float, Field(ge=0.3, le=10)] = 1.5
+    # surveyed markers the map is registered to, here or in an OpenDroneMap gcp_list.txt
+    gcps: list[GcpSpec] = []
+    gcp_file: str | None = None
+    gcp_size_m: Annotated[float, Field(ge=0.2, le=5)] = 1.0  # the marker's printed side
 
     @model_validator(mode="after")
     def _one_shape(self) -> FieldSpec:
+        ids = [g.id for g in self.gcps]
+        for i, marker in enumerate(ids):
+            if marker in ids[:i]:
+                raise _problem(f"gcps[{i}].id",
+                               f"marker {marker} is already gcps[{ids.index(marker)}]")
         corner_keys = {"corner": self.corner, "heading_deg": self.heading_deg,
                        "width_m": self.width_m, "length_m": self.length_m}
         given = [k for k, v in corner_keys.items() if v is not None]

@@ -45,17 +45,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
-from scipy.spatial.distance import cdist
 
 from aqr_field.flight import scout_phase
 from aqr_field.flight.executor import MissionExecutor
-from aqr_field.mission import load_mission
+from aqr_field.mission import ReceiverSpec, SimSpec, load_mission
 from aqr_field.perception.detector import OnnxDetector
 from aqr_field.perception.frames import SimFrameSource, scout_frame_source
 from aqr_field.perception.georef import georeference
-from aqr_field.perception.scoring import MATCH_M, score_positions
+from aqr_field.perception.scoring import match_radius, score_map, score_positions
 from aqr_field.perception.scout_perception import BOX_CENTRE_UP_M, EDGE_PX, FrameMapper
 from aqr_field.policy.package import load_package
 from aqr_field.vehicles.base import CameraPoseStamp
@@ -63,8 +61,6 @@ from aqr_field.vehicles.factory import build_fleet
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "missions" / "demo.yaml"
-# RTK fixed: centimetre noise, a centimetre-level wander (the same tau as the mission's)
-RTK_GPS = {"sigma_m": 0.02, "bias_sigma_m": 0.02}
 
 
 class RecordingSource(SimFrameSource):
@@ -94,16 +90,24 @@ class TimedDetector:
 
 
 def _mission(seed: int, detector: str, period_s: float, steps: int | None = None,
-             gps: dict | None = None):
-    base = load_mission(DEMO)
+             gps: str | None = None, path: Path = DEMO, planting: tuple | None = None):
+    """The bench's mission: ``path`` at ``seed``; ``gps`` a receiver kind the mission and
+    the simulator then both fly (the mission's own ``sim.gps`` dropped); ``planting``
+    (row spacing, plant spacing) in metres."""
+    base = load_mission(path)
     scout = base.scout.model_copy(
         update={"detector": detector, "steps": steps or base.scout.steps,
                 "camera": base.scout.camera.model_copy(update={"period_s": period_s})}
     )
     sim = base.sim.model_copy(update={"seed": seed})
+    update = {"scout": scout, "sim": sim}
     if gps is not None:
-        sim = sim.model_copy(update={"gps": sim.gps.model_copy(update=gps)})
-    mission = base.model_copy(update={"scout": scout, "sim": sim})
+        update["gps"] = ReceiverSpec(kind=gps)
+        update["sim"] = SimSpec(seed=seed, wind=base.sim.wind)  # flies the mission's gps:
+    if planting is not None:
+        update["field"] = base.field.model_copy(
+            update={"row_spacing_m": planting[0], "plant_spacing_m": planting[1]})
+    mission = base.model_copy(update=update)
     mission._source = base.source
     return mission
 
@@ -115,16 +119,17 @@ class RecordingMapper(FrameMapper):
     record: list
     source: RecordingSource
 
-    def merge(self, dets, pose, time_s):
+    def merge(self, dets, pose, time_s, markers=None):
         self.record.append((dets, pose, self.source.poses[-1], time_s))
-        return super().merge(dets, pose, time_s)
+        return super().merge(dets, pose, time_s, markers)
 
 
 def fly(seed: int, kind: str, package, detector: OnnxDetector | None, period_s: float,
-        steps: int | None, gps: dict | None = None):
+        steps: int | None, gps: str | None = None, path: Path = DEMO,
+        planting: tuple | None = None):
     """One flight; returns (executor, fleet, recording source or None, timed detector,
     the merges' record)."""
-    mission = _mission(seed, kind, period_s, steps, gps)
+    mission = _mission(seed, kind, period_s, steps, gps, path, planting)
     fleet = build_fleet(mission, "sim", images=False)
     source = timed = None
     record: list = []
@@ -184,6 +189,7 @@ def save_record(path: Path, record: list, plants, camera, gps) -> None:
         plant_positive=np.asarray(plants.positive, bool),
         camera=np.array([camera.width_px, camera.height_px, camera.hfov_deg]),
         gps=np.array([gps.sigma_m, gps.bias_sigma_m, gps.bias_tau_s]),
+        planting=np.array([plants.row_spacing_m, plants.plant_spacing_m]),
     )
 
 
@@ -208,29 +214,26 @@ def true_pose_errors(source: RecordingSource, timed: TimedDetector, plants) -> n
     return np.asarray(out)
 
 
-def relative_errors(mapped: np.ndarray, truth: np.ndarray, match_m: float) -> np.ndarray:
-    """The one-to-one pairs' errors once the map's common offset (their mean) is removed:
-    how well the map agrees with itself, whatever its anchoring."""
-    if len(mapped) == 0 or len(truth) == 0:
-        return np.zeros(0)
-    d = cdist(mapped, truth)
-    rows, cols = linear_sum_assignment(np.where(d <= match_m, d, 1e6))
-    keep = d[rows, cols] <= match_m
-    vec = mapped[rows[keep]] - truth[cols[keep]]
-    return np.linalg.norm(vec - vec.mean(axis=0), axis=1)
+def mean_pose_error(record: list) -> list[float]:
+    """The flight's mean pose error over its scout frames: the estimated camera position
+    minus the true one, averaged (east, north), metres: the floor no map beats."""
+    if not record:
+        return [math.nan, math.nan]
+    err = np.array([[r[1].east_m - r[2].east_m, r[1].north_m - r[2].north_m] for r in record])
+    return [round(float(v), 3) for v in err.mean(axis=0)]
 
 
-def model_figures(model_ex, source, timed, plants, truth, match_m: float) -> dict:
-    """A model flight's map against the truth and its georeferencing errors."""
+def model_figures(model_ex, source, timed, record, plants, truth, match_m: float) -> dict:
+    """A model flight's map against the truth (the honest score, its offset and shape),
+    the flight's mean pose error and the georeferencing of its boxes from the true pose."""
     mapped = model_ex.ctx.detections.positions(True)
     m = score_positions(mapped, truth, match_m)
     te = true_pose_errors(source, timed, plants)
-    rel = relative_errors(mapped, truth, match_m)
     return {
-        "score": m.as_dict(), "frames": len(timed.boxes),
+        "score": score_map(mapped, truth, match_m), "frames": len(timed.boxes),
         "map_errors_m": [round(float(v), 3) for v in m.errors_m],
         "true_pose_errors_m": [round(float(v), 3) for v in te],
-        "relative_errors_m": [round(float(v), 3) for v in rel],
+        "mean_pose_error_en_m": mean_pose_error(record),
         "registered_frames": model_ex.ctx.detections.registered,
         "anchor_sigma_m": round(model_ex.ctx.detections.anchor_sigma_m, 3),
         "detect_ms": [round(v, 2) for v in timed.ms],
@@ -238,27 +241,32 @@ def model_figures(model_ex, source, timed, plants, truth, match_m: float) -> dic
 
 
 def field_figures(
-    seed: int, detector_path: str, period: float, match_m: float, steps: int | None,
-    rtk: bool, record_dir: str | None,
+    seed: int, detector_path: str, period: float, steps: int | None, gps_kinds: list,
+    record_dir: str | None, path: str, planting: tuple | None,
 ) -> dict:
     """The flights over one field and their figures (runs in a worker process)."""
-    base = load_mission(DEMO)
+    base = load_mission(path)
     model_bytes = Path(detector_path).read_bytes()
     package = dataclasses.replace(load_package(base.policy_path), detector=model_bytes)
     detector = OnnxDetector(model_bytes, conf=base.scout.confidence, iou=base.scout.iou,
                             threads=1)
-    oracle_ex, fleet, _, _, _ = fly(seed, "oracle", package, None, period, steps)
+    oracle_ex, fleet, _, _, _ = fly(seed, "oracle", package, None, period, steps,
+                                    path=Path(path), planting=planting)
     plants = fleet.plants
+    match_m = match_radius(plants.plant_spacing_m)
     pos = np.asarray(plants.positive)
     truth = np.column_stack([np.asarray(plants.x_m)[pos], np.asarray(plants.y_m)[pos]])
     o = score_positions(oracle_ex.ctx.detections.positions(True), truth, match_m)
-    row = {"seed": seed, "true_positives": int(pos.sum()), "oracle": o.as_dict()}
-    for name, gps in [("model", None), ("rtk", RTK_GPS)][: 2 if rtk else 1]:
-        ex, _, source, timed, record = fly(seed, "model", package, detector, period, steps, gps)
-        row[name] = model_figures(ex, source, timed, plants, truth, match_m)
+    row = {"seed": seed, "true_positives": int(pos.sum()), "match_m": match_m,
+           "oracle": o.as_dict()}
+    for kind in gps_kinds:
+        ex, _, source, timed, record = fly(seed, "model", package, detector, period, steps,
+                                           None if kind == "mission" else kind, Path(path),
+                                           planting)
+        row[kind] = model_figures(ex, source, timed, record, plants, truth, match_m)
         if record_dir is not None:
-            save_record(Path(record_dir) / f"{name}-{seed}.npz", record, plants,
-                        source.camera, ex.mission.sim.gps)
+            save_record(Path(record_dir) / f"{kind}-{seed}.npz", record, plants,
+                        source.camera, ex.mission.simulated_gps())
     return row
 
 
@@ -267,20 +275,36 @@ def rayleigh(sigma: float) -> tuple[float, float]:
     return sigma * math.sqrt(2 * math.log(2)), sigma * math.sqrt(2 * math.log(20))
 
 
-def report_map(rows: list[dict], kind: str, label: str) -> None:
-    """The pooled georeferencing figures of one GPS's model flights."""
+def report_map(rows: list[dict], kind: str) -> None:
+    """The pooled figures of one GPS's model flights: the honest score, its shape, the
+    offset against the flight's mean pose error, and the georeferencing."""
+    def pooled(key: str, part=lambda sc: sc) -> tuple[float, float]:
+        matched = sum(part(r[kind]["score"])["matched"] for r in rows)
+        truth = sum(part(r[kind]["score"])["true_positives"] for r in rows)
+        det = sum(part(r[kind]["score"])["detected_positives"] for r in rows)
+        return matched / max(truth, 1), matched / max(det, 1)
+
+    rec, prec = pooled("score")
+    s_rec, s_prec = pooled("shape", lambda sc: sc["shape"])
+    dup = sum(r[kind]["score"]["duplicates"] for r in rows)
+    det = sum(r[kind]["score"]["detected_positives"] for r in rows)
+    offset = np.array([r[kind]["score"]["offset_m"] or math.nan for r in rows])
+    pose = np.array([math.hypot(*r[kind]["mean_pose_error_en_m"]) for r in rows])
     me = np.concatenate([np.asarray(r[kind]["map_errors_m"]) for r in rows])
-    re = np.concatenate([np.asarray(r[kind]["relative_errors_m"]) for r in rows])
     te = np.concatenate([np.asarray(r[kind]["true_pose_errors_m"]) for r in rows])
     anchor = float(np.sqrt(np.mean([r[kind]["anchor_sigma_m"] ** 2 for r in rows])))
     lo, hi = rayleigh(anchor)
-    print(f"  {label}: map plants median {np.median(me):.2f} m, p95 "
-          f"{np.percentile(me, 95):.2f} m (goal <= 0.5 / 1.5 m); the map against itself "
-          f"(each field's common offset removed) median {np.median(re):.2f} m, p95 "
-          f"{np.percentile(re, 95):.2f} m; box centres from the true pose median "
-          f"{np.median(te):.2f} m, p95 {np.percentile(te, 95):.2f} m")
-    print(f"    the anchoring's floor (the bias's flight average, {anchor:.2f} m per axis): "
-          f"median {lo:.2f} m, p95 {hi:.2f} m; frames registered against the map "
+    print(f"  {kind} GPS: absolute recall {rec:.3f}, precision {prec:.3f} (one to one within "
+          f"{rows[0]['match_m']:g} m; {dup} duplicates of {det} mapped positives), error "
+          f"median {np.median(me) if me.size else math.nan:.2f} m; shape recall {s_rec:.3f}, "
+          f"precision {s_prec:.3f}")
+    print(f"    map offset median {np.nanmedian(offset):.2f} m (p90 "
+          f"{np.nanpercentile(offset, 90):.2f}); the flight's mean pose error median "
+          f"{np.median(pose):.2f} m; offset / pose error per field: median "
+          f"{np.nanmedian(offset / np.maximum(pose, 1e-3)):.2f}x (goal <= 1.0x)")
+    print(f"    box centres from the true pose median {np.median(te):.2f} m, p95 "
+          f"{np.percentile(te, 95):.2f} m; the anchoring's floor ({anchor:.2f} m per axis): "
+          f"median {lo:.2f} m, p95 {hi:.2f} m; frames registered "
           f"{sum(r[kind]['registered_frames'] for r in rows)} of "
           f"{sum(r[kind]['frames'] for r in rows)}")
 
@@ -289,75 +313,76 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fields", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=5000)
+    ap.add_argument("--mission", default=str(DEMO),
+                    help="the mission each field is flown as (default missions/demo.yaml)")
     ap.add_argument("--detector", default=str(ROOT / "policies" / "detector.onnx"))
     ap.add_argument("--period", type=float, default=None,
-                    help="scout frame period, s (default: the demo mission's)")
-    ap.add_argument("--match", type=float, default=MATCH_M, help="scoring tolerance, m")
+                    help="scout frame period, s (default: the mission's)")
     ap.add_argument("--steps", type=int, default=None,
-                    help="scout route steps (default: the demo mission's 200)")
-    ap.add_argument("--rtk", action="store_true",
-                    help="fly each field's model route again with an RTK-grade GPS "
-                    f"({RTK_GPS['sigma_m']} m noise, {RTK_GPS['bias_sigma_m']} m bias)")
+                    help="scout route steps (default: the mission's)")
+    ap.add_argument("--gps", nargs="+", default=["mission"],
+                    choices=["mission", "standard", "sbas", "rtk"],
+                    help="receivers each field's model route is flown with (mission: the "
+                    "mission's own gps: and sim.gps)")
+    ap.add_argument("--rtk", action="store_true", help="short for --gps mission rtk")
+    ap.add_argument("--planting", type=parse_planting, default=None, metavar="RxP",
+                    help="row spacing x plant spacing, m (e.g. 2.5x0.7; default the mission's)")
     ap.add_argument("--record", metavar="DIR",
                     help="keep each model flight's frames here for replay_perception.py")
     ap.add_argument("--workers", type=int, default=1, help="fields flown in parallel")
     ap.add_argument("--json", help="write the per-field figures here")
     args = ap.parse_args()
+    kinds = list(dict.fromkeys(args.gps + (["rtk"] if args.rtk else [])))
 
-    base = load_mission(DEMO)
+    base = load_mission(args.mission)
     period = args.period or base.scout.camera.period_s
     detector = OnnxDetector(args.detector)
     if args.record:
         Path(args.record).mkdir(parents=True, exist_ok=True)
-    print(f"{args.fields} held-out fields (demo mission, sim.seed {args.first_seed}..), "
-          f"{args.steps or base.scout.steps} scout steps, frame period {period:g} s, match "
-          f"within {args.match:g} m, detector "
+    planting = args.planting or (base.field.row_spacing_m, base.field.plant_spacing_m)
+    print(f"{args.fields} held-out fields ({Path(args.mission).name}, sim.seed "
+          f"{args.first_seed}..), {args.steps or base.scout.steps} scout steps, frame period "
+          f"{period:g} s, planting {planting[0]:g} x {planting[1]:g} m, detector "
           f"{Path(args.detector).name} {detector.input_size[0]}x{detector.input_size[1]}")
     t0 = time.time()
-    jobs = [(args.first_seed + i, args.detector, period, args.match, args.steps, args.rtk,
-             args.record) for i in range(args.fields)]
-    kinds = ["model", "rtk"] if args.rtk else ["model"]
+    jobs = [(args.first_seed + i, args.detector, period, args.steps, kinds, args.record,
+             args.mission, args.planting) for i in range(args.fields)]
     rows = []
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
         for row in pool.imap(_field_job, jobs):
             rows.append(row)
-            o, m = row["oracle"], row["model"]["score"]
+            o = row["oracle"]
+            line = ", ".join(
+                f"{k}: recall {row[k]['score']['recall']} precision "
+                f"{row[k]['score']['precision']} offset {row[k]['score']['offset_m']} m "
+                f"(pose {math.hypot(*row[k]['mean_pose_error_en_m']):.2f} m) shape "
+                f"{row[k]['score']['shape']['recall']}/{row[k]['score']['shape']['precision']}"
+                for k in kinds)
             print(f"seed {row['seed']}: {row['true_positives']} positives, "
-                  f"{row['model']['frames']} frames; oracle recall {o['recall']}; model "
-                  f"recall {m['recall']} precision {m['precision']} dup {m['duplicates']}; "
-                  f"map error median {m['error_median_m']} m"
-                  + (f"; RTK map error median {row['rtk']['score']['error_median_m']} m"
-                     if args.rtk else "")
-                  + f"  [{time.time() - t0:.0f} s]", flush=True)
-    ms = np.concatenate([np.asarray(r["model"]["detect_ms"]) for r in rows])
-
-    def pooled(kind: str, key: str) -> float:
-        score = (lambda r: r[kind]) if kind == "oracle" else (lambda r: r[kind]["score"])
-        num = sum(score(r)[key] * r["true_positives"] for r in rows
-                  if score(r)[key] is not None)
-        return num / sum(r["true_positives"] for r in rows)
-
+                  f"{row[kinds[0]]['frames']} frames; oracle recall {o['recall']}; {line}"
+                  f"  [{time.time() - t0:.0f} s]", flush=True)
+    ms = np.concatenate([np.asarray(r[kinds[0]]["detect_ms"]) for r in rows])
+    o_rec = sum(r["oracle"]["matched"] for r in rows) / sum(r["true_positives"] for r in rows)
     print()
     print(f"pooled over {args.fields} fields ({sum(r['true_positives'] for r in rows)} "
-          f"positives):")
-    o_rec = pooled("oracle", "recall")
+          f"positives; oracle recall {o_rec:.3f}):")
     for kind in kinds:
-        label = "mission GPS" if kind == "model" else "RTK-grade GPS"
-        rec = pooled(kind, "recall")
-        det = sum(r[kind]["score"]["detected_positives"] for r in rows)
-        prec = sum(r[kind]["score"]["precision"] * r[kind]["score"]["detected_positives"]
-                   for r in rows if r[kind]["score"]["precision"] is not None) / max(det, 1)
-        dup = sum(r[kind]["score"]["duplicates"] for r in rows)
-        print(f"  {label}: recall oracle {o_rec:.3f}, model {rec:.3f} = {rec / o_rec:.3f}x "
-              f"the oracle's (goal >= 0.95x); precision {prec:.3f} (goal >= 0.9); "
-              f"duplicates {dup} of {det} mapped positives")
-    print("georeferencing:")
-    for kind in kinds:
-        report_map(rows, kind, "mission GPS" if kind == "model" else "RTK-grade GPS")
+        report_map(rows, kind)
     print(f"detector: {np.median(ms):.1f} ms per frame median (wall, this process), "
           f"{len(ms)} frames, one per {period:g} s of flight")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+def parse_planting(text: str) -> tuple[float, float]:
+    """``2.5x0.7`` -> (row spacing, plant spacing), metres."""
+    try:
+        row, plant = (float(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give ROWxPLANT metres, e.g. 2.5x0.7"
+                                         ) from None
+    return row, plant
+
 
 def _field_job(job: tuple) -> dict:
     return field_figures(*job)

@@ -37,7 +37,7 @@ from aqr_field.field.camera import Camera
 from aqr_field.perception.detection_map import DetectionMap
 from aqr_field.perception.detections import POSITIVE_CLASSES, Detections
 from aqr_field.perception.georef import georeference
-from aqr_field.perception.scoring import MATCH_M, score_positions
+from aqr_field.perception.scoring import match_radius, score_map, score_positions
 from aqr_field.perception.scout_perception import (
     BOX_CENTRE_UP_M,
     CUT_VISIBLE_FRAC,
@@ -66,7 +66,8 @@ def replay(rec, refine: bool = True, cut: bool = True) -> DetectionMap:
     """The map the flight would have built with the code as it is now (without the final
     refine, or leaving cut boxes out, as asked)."""
     sigma, bias_sigma, tau = rec["gps"]
-    detections = DetectionMap(bias_sigma_m=float(bias_sigma), bias_tau_s=float(tau))
+    detections = DetectionMap(bias_sigma_m=float(bias_sigma), bias_tau_s=float(tau),
+                              plant_spacing_m=_spacing(rec))
     mapper = FrameMapper(None, Camera(*rec["camera"]), detections,
                          cut_visible_frac=CUT_VISIBLE_FRAC if cut else math.inf)
     for dets, pose, _, t in frames(rec):
@@ -101,12 +102,19 @@ def views(rec, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return whole, cut & ~whole
 
 
-def field(path: Path, match_m: float, refine: bool, cut: bool) -> dict:
+def _spacing(rec: dict) -> float:
+    """The recorded field's plant spacing (records before it was kept: 1.5 m)."""
+    return float(rec["planting"][1]) if "planting" in rec else 1.5
+
+
+def field(path: Path, match_m: float | None, refine: bool, cut: bool) -> dict:
     rec = dict(np.load(path))
     truth = rec["plant_en"][rec["plant_positive"]]
     detections = replay(rec, refine, cut)
     mapped = detections.positions(True)
+    match_m = match_radius(_spacing(rec)) if match_m is None else match_m
     score = score_positions(mapped, truth, match_m)
+    honest = score_map(mapped, truth, match_m)
     whole, cut_only = views(rec, truth)
     near_pos = (cKDTree(mapped).query(truth)[0] if len(mapped)
                 else np.full(len(truth), np.inf))
@@ -125,6 +133,7 @@ def field(path: Path, match_m: float, refine: bool, cut: bool) -> dict:
             causes["lost"] += 1
     bias = (rec["pose"][:, :2] - rec["true_pose"][:, :2]).mean(axis=0)
     return {"seed": path.stem, "score": score, "causes": causes, "truth": len(truth),
+            "offset_m": honest["offset_m"], "shape": honest["shape"],
             "mean_pose_error_m": float(np.hypot(*bias)),
             "span_s": float(rec["time_s"][-1] - rec["time_s"][0]) if len(rec["time_s"]) else 0.0,
             "anchor_sigma_m": detections.anchor_sigma_m}
@@ -134,7 +143,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dir", type=Path)
     ap.add_argument("--kind", default="model", help="model (mission GPS) or rtk")
-    ap.add_argument("--match", type=float, default=MATCH_M, help="scoring tolerance, m")
+    ap.add_argument("--match", type=float, default=None,
+                    help="scoring radius, m (default min(1 m, plant spacing / 2))")
     ap.add_argument("--online", action="store_true",
                     help="the map as merged in flight, without the final refine")
     ap.add_argument("--whole-only", action="store_true",
@@ -149,21 +159,26 @@ def main() -> None:
         rows.append(r)
         s = r["score"]
         print(f"{r['seed']}: recall {s.recall:.3f} precision {s.precision:.3f} dup "
-              f"{s.duplicates} error median {np.median(s.errors_m):.2f} m; flight's mean pose "
-              f"error {r['mean_pose_error_m']:.2f} m; misses "
+              f"{s.duplicates} error median {np.median(s.errors_m):.2f} m; offset "
+              f"{r['offset_m']} m, shape {r['shape']['recall']} / {r['shape']['precision']}; "
+              f"flight's mean pose error {r['mean_pose_error_m']:.2f} m; misses "
               + ", ".join(f"{k} {v}" for k, v in r["causes"].items() if v), flush=True)
     truth = sum(r["truth"] for r in rows)
-    found = sum(r["score"].found for r in rows)
+    found = sum(r["score"].matched for r in rows)
     det = sum(r["score"].detected for r in rows)
-    sup = sum(r["score"].supported for r in rows)
     dup = sum(r["score"].duplicates for r in rows)
     err = np.concatenate([r["score"].errors_m for r in rows])
+    s_found = sum(r["shape"]["matched"] for r in rows)
     print(f"\npooled over {len(rows)} fields ({truth} positives): recall {found / truth:.3f}, "
-          f"precision {sup / max(det, 1):.3f}, duplicates {dup} of {det}; map error median "
-          f"{np.median(err):.2f} m, p95 {np.percentile(err, 95):.2f} m")
+          f"precision {found / max(det, 1):.3f} (one to one), duplicates {dup} of {det}; map "
+          f"error median {np.median(err):.2f} m, p95 {np.percentile(err, 95):.2f} m; shape "
+          f"recall {s_found / truth:.3f}, precision {s_found / max(det, 1):.3f}")
     mpe = np.array([r["mean_pose_error_m"] for r in rows])
+    off = np.array([r["offset_m"] if r["offset_m"] is not None else np.nan for r in rows])
     print(f"flight's mean pose error (estimated - true, averaged over its frames): median "
-          f"{np.median(mpe):.2f} m, max {mpe.max():.2f} m")
+          f"{np.median(mpe):.2f} m, max {mpe.max():.2f} m; map offset median "
+          f"{np.nanmedian(off):.2f} m, offset / pose error median "
+          f"{np.nanmedian(off / np.maximum(mpe, 1e-3)):.2f}x")
     print("misses: " + ", ".join(f"{k} {sum(r['causes'][k] for r in rows)}" for k in CAUSES))
 
 

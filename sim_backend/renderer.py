@@ -32,6 +32,8 @@ import functools
 import cv2
 import numpy as np
 
+from sim_backend.markers import draw_markers
+
 __all__ = ["render", "visible_fractions", "NEAR_M", "CANOPY_RING", "canopy_volume_points"]
 
 NEAR_M = 0.01  # near clipping plane, metres in front of the lens (as aqr_field.field.camera)
@@ -416,6 +418,7 @@ def render(
     background: str = "field",
     row_heading_deg: float = 0.0,
     visibility: bool = False,
+    markers=(),
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """One BGR uint8 frame (height, width, 3) of the plantation from a pinhole camera.
 
@@ -440,6 +443,8 @@ def render(
         Also return, per plant of ``plants``, the share of its silhouette's pixels that
         no nearer plant covers (0 for plants not drawn): labels of plants hidden behind
         others can then be dropped, which the camera's boxes alone cannot know.
+    markers : sequence of ``sim_backend.markers.GroundMarker``
+        Ground control targets, drawn on the ground under the plants.
 
     Returns
     -------
@@ -484,6 +489,8 @@ def render(
             _draw_ground(ground, S @ K, R, t, row_heading_deg, phase, haze)
             _draw_shadows(ground, S @ K, R, t, plants, idx, sun, blur_px=2.0 * sx)
             cv2.resize(ground, (width, height), dst=img, interpolation=cv2.INTER_LINEAR)
+    if markers:
+        draw_markers(img, K, R, t, markers)
     if len(idx):
         stage = np.asarray(plants.stage)[idx].astype(int)
         for j in order:  # painter's order: far to near

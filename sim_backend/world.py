@@ -58,6 +58,7 @@ class World:
         self.origin = (float(origin_lat), float(origin_lon), float(origin_alt_m))
         self._geo = LocalGeodesy(*self.origin)  # pymap3d's numbers, without its overhead
         self.plants = plants
+        self.markers: list = []  # ground control targets (sim_backend.markers.GroundMarker)
         self.seed = int(seed)
         self.clock = SimClock()
         self.dt_s = float(dt_s)

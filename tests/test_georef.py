@@ -89,8 +89,9 @@ def test_map_scoring_counts_recall_precision_and_duplicates_by_hand():
     # plant 0 found twice (a revisit), plant 1 found 1.2 m off, plant 2 missed, one false
     mapped = np.array([[0.3, 0.0], [-0.5, 0.4], [10.0, 1.2], [30.0, 0.0]])
     s = score_positions(mapped, truth, match_m=2.0)
-    assert (s.found, s.truth, s.supported, s.detected, s.duplicates) == (2, 3, 3, 4, 1)
-    assert s.recall == pytest.approx(2 / 3) and s.precision == pytest.approx(3 / 4)
+    # one to one: the revisit is a false positive (counted as a duplicate too)
+    assert (s.matched, s.truth, s.detected, s.duplicates) == (2, 3, 4, 1)
+    assert s.recall == pytest.approx(2 / 3) and s.precision == pytest.approx(2 / 4)
     np.testing.assert_allclose(sorted(s.errors_m), [0.3, 1.2])
     tight = score_positions(mapped, truth, match_m=1.0)
-    assert (tight.found, tight.supported) == (1, 2)
+    assert (tight.matched, tight.duplicates) == (1, 1)

@@ -57,6 +57,7 @@ from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout
 from aqr_field.mission import FIX_TYPES, Mission
 from aqr_field.perception.detection_map import DetectionMap
 from aqr_field.perception.frames import FrameSource
+from aqr_field.perception.gcp import ground_control_points
 from aqr_field.perception.map_files import (
     DETECTIONS_FILE,
     TRUTH_FILE,
@@ -642,6 +643,7 @@ class MissionExecutor:
                                     bias_sigma_m=self.mission.gps.bias_sigma_m,
                                     bias_tau_s=self.mission.gps.bias_tau_s),
         )
+        coordinator.detections.set_gcps(ground_control_points(self.mission))
         for kind, cell, plants in state.scout_log:  # the coordinator as it was, in order
             where = None if cell is None else (int(cell[0]), int(cell[1]))
             if kind == "detection":

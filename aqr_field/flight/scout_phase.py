@@ -386,14 +386,17 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                 if pose is None:
                     stats["no_pose"] += 1
                 else:
-                    dets = await clock.pause_while(asyncio.to_thread(mapper.detect, frame.image))
-                    new = mapper.merge(dets, pose, frame_time)
+                    dets, markers = await clock.pause_while(
+                        asyncio.to_thread(mapper.look, frame.image))
+                    new = mapper.merge(dets, pose, frame_time, markers)
                     stats["frames"], stats["boxes"] = mapper.frames, mapper.boxes
                     fix = None if agent.gps_info is None else int(agent.gps_info.fix_type)
                     fixes = stats.setdefault("fix_types", {})
                     fixes[str(fix)] = fixes.get(str(fix), 0) + 1
                     journal.write("scout_frame", vehicle=agent.name, fix_type=fix,
-                                  boxes=len(dets), time_s=frame_time)
+                                  boxes=len(dets), time_s=frame_time,
+                                  markers=[] if markers is None else markers[0].tolist())
+                    stats["markers_seen"] = mapper.markers_seen
                     if new:
                         ctx.coordinator.add_positions([(p.east, p.north) for p in new], agent.grid)
                         journal.write(

@@ -46,6 +46,7 @@ from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
 from aqr_field.perception.detections import CLASS_NAMES, POSITIVE_CLASSES
+from aqr_field.perception.gcp import Registration, fit_registration
 
 __all__ = [
     "CONFIRM_EVIDENCE",
@@ -74,6 +75,7 @@ REFINE_WHITE_M = 0.1  # a frame's pose error beside the bias (the filter's jitte
 REFINE_ROBUST = 2.5  # a view's residual past this many sigmas is down-weighted (Huber)
 REFINE_ITERATIONS = 3
 DUPLICATE_M = 0.5  # two refined entries this close, never in one frame together: one plant
+GCP_SIGMA_M = 0.1  # a marker's centre georeferenced within its frame (per axis)
 
 
 @dataclass
@@ -157,6 +159,12 @@ class DetectionMap:
         # cut views no entry took: (GPS-frame point, map-frame point, var, class, conf,
         # time, frame), each waiting for a second one
         self._waiting: list[tuple] = []
+        # ground control points: surveyed ENU per marker id, and each sighting as
+        # (frame, id, GPS-frame point, map-frame point when seen)
+        self.gcps: dict[int, np.ndarray] = {}
+        self.gcp_up: dict[int, float] = {}
+        self._gcp_views: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+        self.registration: Registration | None = None  # the refined map's, to the markers
 
     # ------------------------------------------------------------ geometry helpers
     def _key(self, east: float, north: float) -> tuple[int, int]:
@@ -173,10 +181,13 @@ class DetectionMap:
 
     @property
     def anchor_sigma_m(self) -> float:
-        """1-sigma (per axis) of the map's anchoring: the bias's average over the flight
-        (0 before any frame: points added on their own are where they are said to be)."""
+        """1-sigma (per axis) of the map's anchoring: the bias's average over the flight,
+        or the markers' when ground control points were seen (0 before any frame: points
+        added on their own are where they are said to be)."""
         if self._frames == 0:
             return 0.0
+        if self._gcp_views:
+            return GCP_SIGMA_M / math.sqrt(len({v[1] for v in self._gcp_views}))
         span = self._last_s - self._first_s
         return self.bias_sigma_m / math.sqrt(1.0 + span / (2.0 * self.bias_tau_s))
 
@@ -412,9 +423,43 @@ class DetectionMap:
                                      float(conf[r]), float(var[r]), time_s)
         return out
 
+    def set_gcps(self, points) -> None:
+        """The field's ground control points: (id, east, north, up) each, ENU metres."""
+        self.gcps = {int(i): np.array([e, n], float) for i, e, n, _ in points}
+        self.gcp_up = {int(i): float(u) for i, _, _, u in points}
+
+    @property
+    def last_frame_s(self) -> float | None:
+        """The time of the frame ``add_frame`` merged last (None before any)."""
+        return self._frame_times[-1] if self._frame_times else None
+
+    def add_markers(self, ids: np.ndarray, east: np.ndarray, north: np.ndarray) -> int:
+        """Sightings of ground control markers in the frame ``add_frame`` merged last
+        (their GPS-frame ground points); returns how many are surveyed markers. From the
+        first, the map is anchored to them instead of to the mean offset."""
+        if not self._frame_times:
+            return 0
+        frame = len(self._frame_times) - 1
+        kept = 0
+        for i, e, n in zip(np.asarray(ids, int).reshape(-1), np.asarray(east, float).reshape(-1),
+                           np.asarray(north, float).reshape(-1), strict=True):
+            if int(i) in self.gcps and math.isfinite(e) and math.isfinite(n):
+                x = np.array([e, n])
+                self._gcp_views.append((frame, int(i), x, x - self._offset))
+                kept += 1
+        if kept:
+            self._reanchor()
+            self.version += 1
+        return kept
+
     def _reanchor(self) -> None:
-        """Public positions follow the map's anchoring when it moves by ``REANCHOR_M``."""
-        anchor = self._offset_sum / max(self._frames, 1)
+        """Public positions follow the map's anchoring when it moves by ``REANCHOR_M``:
+        the markers' (their surveyed positions less their map-frame ones, averaged) once
+        one was seen, else the mean of the frames' offsets."""
+        if self._gcp_views:
+            anchor = np.mean([self.gcps[i] - m for _, i, _, m in self._gcp_views], axis=0)
+        else:
+            anchor = self._offset_sum / max(self._frames, 1)
         if np.hypot(*(anchor - self._anchor)) >= REANCHOR_M:
             self._anchor = anchor
             a2 = self._anchor_var()
@@ -459,12 +504,30 @@ class DetectionMap:
             folded += merged
             if not merged:
                 break
+        if self._gcp_views:
+            self._register_to_gcps(offsets, ids, where)
         self._buckets = {}
         for plant in self.plants:
             if plant.merged_into is None:
                 self._buckets.setdefault(self._key(plant._map_e, plant._map_n), []).append(plant)
         self.version += 1
         return folded
+
+    def _register_to_gcps(self, offsets: np.ndarray, ids: np.ndarray, where: np.ndarray) -> None:
+        """The refined map moved onto the markers: each marker's refined map position (its
+        sightings less their frames' solved offsets, averaged) against its surveyed one,
+        the transform fitted (``fit_registration``) and applied to every entry."""
+        seen: dict[int, list[np.ndarray]] = {}
+        for frame, marker, x, _ in self._gcp_views:
+            seen.setdefault(marker, []).append(x - offsets[frame])
+        markers = sorted(seen)
+        mapped = np.array([np.mean(seen[m], axis=0) for m in markers])
+        self.registration = fit_registration(mapped, np.array([self.gcps[m] for m in markers]))
+        moved = self.registration.apply(where)
+        for k, i in enumerate(ids):
+            plant = self.plants[i]
+            plant.east, plant.north = moved[k]
+            plant._map_e, plant._map_n = moved[k] - self._anchor
 
     def _survivor(self, i: int) -> int:
         while self.plants[i].merged_into is not None:

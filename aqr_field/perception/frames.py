@@ -138,6 +138,7 @@ class SimFrameSource(FrameSource):
             view,
             int(self._rng.integers(2**63)),
             row_heading_deg=self.row_heading_deg,
+            markers=getattr(self.world, "markers", ()),
         )
         return self._decoded(image, t)
 

@@ -22,6 +22,7 @@ from aqr_field.field.camera import Camera
 from aqr_field.mission import Mission
 from aqr_field.perception.detection_map import DetectionMap, MappedPlant
 from aqr_field.perception.detector import OnnxDetector
+from aqr_field.perception.gcp import find_markers
 from aqr_field.perception.georef import georeference
 from aqr_field.policy.package import DETECTOR, PolicyPackage
 from aqr_field.vehicles.base import CameraPoseStamp
@@ -115,14 +116,41 @@ class FrameMapper:
     cut_visible_frac: float = CUT_VISIBLE_FRAC  # above 1: cut boxes left out
     frames: int = 0
     boxes: int = 0
+    markers_seen: int = 0  # ground control marker sightings merged
     _reported: set[int] = field(default_factory=set)
 
     def detect(self, image: np.ndarray):
         """The detector's boxes on one BGR frame (pure: safe to run in a worker thread)."""
         return self.detector.detect(image)
 
-    def merge(self, dets, pose: CameraPoseStamp, time_s: float) -> list[MappedPlant]:
-        """Merge one frame's boxes; returns the plants that became positive with it."""
+    def look(self, image: np.ndarray) -> tuple:
+        """The detector's boxes and, where the map has ground control points, the markers
+        in view (``gcp.find_markers``: ids, centre pixels); pure, as ``detect``."""
+        gcps = self.detections.gcps
+        return self.detect(image), (find_markers(image, set(gcps)) if gcps else None)
+
+    def merge(self, dets, pose: CameraPoseStamp, time_s: float,
+              markers: tuple | None = None) -> list[MappedPlant]:
+        """Merge one frame's boxes (and its ground control markers, ``look``'s); returns
+        the plants that became positive with it."""
+        news = self._merge_boxes(dets, pose, time_s)
+        if markers is not None and len(markers[0]):
+            self.markers_seen += self._merge_markers(markers, pose, time_s)
+        return news
+
+    def _merge_markers(self, markers: tuple, pose: CameraPoseStamp, time_s: float) -> int:
+        """The markers' centres georeferenced onto their surveyed heights, handed to the map
+        for the frame just merged (none if the frame merged no boxes)."""
+        if self.detections.last_frame_s != time_s:
+            return 0
+        ids, centres = markers
+        up = np.array([self.detections.gcp_up.get(int(i), 0.0) for i in ids])
+        points = georeference(self.camera, pose, centres, position_sigma_m=0.0,
+                              altitude_sigma_m=self.altitude_sigma_m, plane_up_m=up)
+        ok = points.valid
+        return self.detections.add_markers(ids[ok], points.east[ok], points.north[ok])
+
+    def _merge_boxes(self, dets, pose: CameraPoseStamp, time_s: float) -> list[MappedPlant]:
         self.frames += 1
         w, h = self.camera.width_px, self.camera.height_px
         centres, cut = cut_box_centres(dets.xyxy, w, h)

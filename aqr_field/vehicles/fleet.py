@@ -9,9 +9,11 @@ from dataclasses import dataclass, field
 from aqr_field.field.camera import Camera
 from aqr_field.field.geo import GridMap
 from aqr_field.mission import Mission
+from aqr_field.perception.gcp import ground_control_points
 from aqr_field.vehicles.base import Vehicle
 from aqr_field.vehicles.sim import SimWorldRunner
 from sim_backend.battery import Battery
+from sim_backend.markers import GroundMarker
 from sim_backend.mavlink_autopilot import MavlinkSimServer
 from sim_backend.multirotor import MultirotorLimits
 from sim_backend.plantation import Plantation, generate_plantation
@@ -143,6 +145,8 @@ def sim_world_for(
             drone.gps.add_glitch(
                 g.glitch.start_s, g.glitch.duration_s, tuple(g.glitch.offset_enu_m)
             )
+    world.markers = [GroundMarker(i, e, n, u, mission.field.gcp_size_m)
+                     for i, e, n, u in ground_control_points(mission)]
     runner = SimWorldRunner(world)
     camera = Camera()
     return world, runner, camera, grid
