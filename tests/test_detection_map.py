@@ -132,3 +132,20 @@ def test_refine_keeps_a_wandering_flight_rigid_and_anchored_on_its_bias():
     mean_bias = np.asarray(biases).mean(axis=0)
     assert np.linalg.norm(err.mean(axis=0)) <= np.linalg.norm(mean_bias) + 0.2
     assert [p.id for p in dmap.positives()] == [p.id for p in dmap.plants if p.positive]
+
+
+def test_the_refined_map_sits_at_the_flight_mean_pose_error_whatever_the_last_frames():
+    """The map may be no farther off than the flight's mean pose error. The filter errs
+    most at the route's ends (the turn for home: 5.9 m on a held-out field); the smoother's
+    prior alone weights the end frames ~20x an inner one, which put such maps 1.2-1.3x
+    the mean pose error off."""
+    xy, cls = _field()
+    biases = [(0.3, -0.2)] * 5 + [(1.2, 0.2), (2.0, 0.6), (2.8, 1.0)]  # the last frames off
+    dmap = DetectionMap()
+    _fly(dmap, xy, cls, biases)
+    dmap.refine()
+    got = dmap.positions()
+    nearest = np.argmin(np.linalg.norm(got[:, None] - xy[None], axis=2), axis=1)
+    offset = (got - xy[nearest]).mean(axis=0)
+    mean_pose_error = np.mean(biases, axis=0)
+    np.testing.assert_allclose(offset, mean_pose_error, atol=0.1)

@@ -479,8 +479,9 @@ class DetectionMap:
         per axis: each view ``x = p_j + o_f`` (its own variance, Huber-weighted past
         ``REFINE_ROBUST`` sigmas), the offsets a zero-mean Gauss-Markov sequence (the
         GPS bias, plus ``REFINE_WHITE_M`` of white pose error). Every frame then informs
-        every other (a smoother, not a filter), and the map's anchoring is the bias's
-        flight average by construction. Entries that end within ``DUPLICATE_M`` of each
+        every other (a smoother, not a filter), and the map is anchored where the solved
+        offsets average to zero: the flight-mean pose error (or on the ground control
+        markers, when some were seen). Entries that end within ``DUPLICATE_M`` of each
         other and never share a frame are one plant seen on two passes: folded together
         and solved again. Called once the scout has flown (``FrameMapper.finish``).
         """
@@ -496,6 +497,13 @@ class DetectionMap:
             entry = np.array([self._survivor(i) for i in views])
             ids, col = np.unique(entry, return_inverse=True)
             offsets, where = self._smooth(frame, pts, var, col, len(ids))
+            # the gauge: the frames' offsets average to zero, so the map sits at the
+            # flight-mean pose error, the floor. The Gauss-Markov prior alone fixes it
+            # with the first and last frames weighted ~1 / (1 - a) (20x) an inner one's,
+            # and the filter errs most just there (the climb in, the turn for home): on
+            # held-out fields that put the map 1.2-1.3x the mean pose error off
+            gauge = offsets.mean(axis=0)
+            offsets, where = offsets - gauge, where + gauge
             for k, i in enumerate(ids):
                 plant = self.plants[i]
                 plant._map_e, plant._map_n = where[k] - self._anchor
