@@ -446,10 +446,8 @@ class ReceiverSpec(_Section):
     def _kind_defaults(cls, data: Any) -> Any:
         if not isinstance(data, dict):
             return data
-        kind = data.get("kind", "standard")
-        if kind not in GPS_RECEIVERS:
-            return data  # the Literal says what is wrong
-        sigma, bias, tau = GPS_RECEIVERS[kind]
+        # an unknown kind: the Literal names it; the figures are the standard's meanwhile
+        sigma, bias, tau = GPS_RECEIVERS.get(data.get("kind"), GPS_RECEIVERS["standard"])
         return {"sigma_m": sigma, "bias_sigma_m": bias, "bias_tau_s": tau, **data}
 
     @property

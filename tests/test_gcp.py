@@ -48,7 +48,8 @@ def _lattice(seed=0):
     return np.column_stack([e.ravel(), n.ravel()]) + rng.normal(0, 0.1, (180, 2))
 
 
-def _gm_bias(n, seed=2, sigma=1.5, a=np.exp(-1.5 / 30)):
+def _gm_bias(n, seed=2, sigma=1.5):
+    a = np.exp(-1.5 / 30)
     rng = np.random.default_rng(seed)
     b = [rng.normal(0, sigma, 2)]
     for _ in range(n - 1):

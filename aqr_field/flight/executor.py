@@ -291,7 +291,6 @@ class MissionExecutor:
                 )
             if agent.gps_info is not None and agent.gps_info.fix_type < 3:
                 raise VehicleError(f"{agent.name}: no 3-D GPS fix")
-            self._warn_fix(agent)
             s = agent.state
             if not self.resume and (s.armed or s.in_air):
                 raise VehicleError(
@@ -299,6 +298,7 @@ class MissionExecutor:
                     f"(mode {s.flight_mode}); another program may be flying it. Not taking "
                     "it over (land and disarm it first, or --resume the run that flew it)"
                 )
+        self._warn_fix()
         journal.write(
             "preflight_ok",
             time_s=self._now(),
@@ -441,21 +441,27 @@ class MissionExecutor:
         if kinds:
             journal.write("library_log", time_s=self._now(), kinds=list(kinds.values()))
 
-    def _warn_fix(self, agent: FlightAgent) -> None:
-        """One warning before arming when the mission models an RTK receiver and the
+    def _warn_fix(self) -> None:
+        """One warning before arming when the mission models an RTK receiver and a
         vehicle reports less than an RTK fix: the map's sigmas and gates assume 2 cm."""
-        fix = None if agent.gps_info is None else agent.gps_info.fix_type
-        if not self.mission.gps.expects_rtk or (fix is not None and fix >= FIX_TYPES["rtk_float"]):
+        if not self.mission.gps.expects_rtk:
             return
-        text = (f"{agent.name}: gps: the mission expects RTK (kind rtk) but the vehicle "
-                f"reports fix type {fix} (RTK float is 5, fixed 6); the map will be only as "
-                "good as that fix")
-        print(f"warning: {text}", file=sys.stderr)
-        self.ctx.journal.write("gps_fix_warning", vehicle=agent.name, fix_type=fix,
-                               expected="rtk", time_s=self._now())
+        fixes = {a.name: None if a.gps_info is None else int(a.gps_info.fix_type)
+                 for a in self.agents.values()}
+        short = {n: f for n, f in fixes.items() if f is None or f < FIX_TYPES["rtk_float"]}
+        if not short:
+            return
+        which = ", ".join(f"{n} fix type {f}" for n, f in short.items())
+        print(f"warning: gps: the mission expects RTK (kind rtk) but {which} (RTK float is "
+              "5, fixed 6): the map will be only as good as that fix", file=sys.stderr)
+        self.ctx.journal.write("gps_fix_warning", vehicles=short, expected="rtk",
+                               time_s=self._now())
 
-    def _sim_settings(self) -> dict:
-        """The simulator settings a resumed run must share (the same field and noise)."""
+    def _sim_settings(self) -> dict | None:
+        """The simulator settings a resumed run must share (the same field and noise);
+        None for real vehicles (no simulated world: ``sim:`` is not theirs to read)."""
+        if self.plants is None:
+            return None
         sim = self.mission.sim
         return {"seed": sim.seed, "wind_m_s": sim.wind.mean_m_s,
                 "gps_sigma_m": self.mission.simulated_gps().sigma_m}
