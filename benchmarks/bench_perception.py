@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 
 from aqr_field.flight import scout_phase
 from aqr_field.flight.executor import MissionExecutor
-from aqr_field.mission import ReceiverSpec, SimSpec, load_mission
+from aqr_field.mission import GcpSpec, ReceiverSpec, SimSpec, load_mission
 from aqr_field.perception.detector import OnnxDetector
 from aqr_field.perception.frames import SimFrameSource, scout_frame_source
 from aqr_field.perception.georef import georeference
@@ -61,6 +61,9 @@ from aqr_field.vehicles.factory import build_fleet
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "missions" / "demo.yaml"
+
+
+GCPS = 4  # ``--gps gcps``: ground control markers laid between the rows
 
 
 class RecordingSource(SimFrameSource):
@@ -89,11 +92,28 @@ class TimedDetector:
         return dets
 
 
+def inter_row_gcps(mission, n: int) -> list[GcpSpec]:
+    """``n`` (0-4) surveyed markers between the rows, near the field's corners (the second
+    inter-row from each side, a fifth of the way in along the rows)."""
+    grid, f = mission.grid_map(), mission.field
+    rows = max(1, int(grid.width_m // f.row_spacing_m))
+    u0 = (grid.width_m - (rows - 1) * f.row_spacing_m) / 2.0
+    us = [u0 + 1.5 * f.row_spacing_m, u0 + (rows - 2.5) * f.row_spacing_m]
+    spots = [(us[0], 0.2), (us[1], 0.8), (us[1], 0.2), (us[0], 0.8)][:n]
+    out = []
+    for k, (u, frac) in enumerate(spots):
+        e, north = grid.field_to_enu(u, frac * grid.length_m)
+        lat, lon, _ = grid.enu_to_geodetic(e, north, 0.0)
+        out.append(GcpSpec(id=k, lat=float(lat), lon=float(lon), alt=f.ground_alt_amsl_m))
+    return out
+
+
 def _mission(seed: int, detector: str, period_s: float, steps: int | None = None,
-             gps: str | None = None, path: Path = DEMO, planting: tuple | None = None):
+             gps: str | None = None, path: Path = DEMO, planting: tuple | None = None,
+             gcps: int = 0):
     """The bench's mission: ``path`` at ``seed``; ``gps`` a receiver kind the mission and
     the simulator then both fly (the mission's own ``sim.gps`` dropped); ``planting``
-    (row spacing, plant spacing) in metres."""
+    (row spacing, plant spacing) in metres; ``gcps`` markers between the rows."""
     base = load_mission(path)
     scout = base.scout.model_copy(
         update={"detector": detector, "steps": steps or base.scout.steps,
@@ -108,6 +128,9 @@ def _mission(seed: int, detector: str, period_s: float, steps: int | None = None
         update["field"] = base.field.model_copy(
             update={"row_spacing_m": planting[0], "plant_spacing_m": planting[1]})
     mission = base.model_copy(update=update)
+    if gcps:
+        field = mission.field.model_copy(update={"gcps": inter_row_gcps(mission, gcps)})
+        mission = mission.model_copy(update={"field": field})
     mission._source = base.source
     return mission
 
@@ -126,16 +149,17 @@ class RecordingMapper(FrameMapper):
 
 def fly(seed: int, kind: str, package, detector: OnnxDetector | None, period_s: float,
         steps: int | None, gps: str | None = None, path: Path = DEMO,
-        planting: tuple | None = None):
+        planting: tuple | None = None, gcps: int = 0):
     """One flight; returns (executor, fleet, recording source or None, timed detector,
     the merges' record)."""
-    mission = _mission(seed, kind, period_s, steps, gps, path, planting)
+    mission = _mission(seed, kind, period_s, steps, gps, path, planting, gcps)
     fleet = build_fleet(mission, "sim", images=False)
     source = timed = None
     record: list = []
     if kind == "model":
         base = scout_frame_source(mission, world=fleet.world, drone_name="scout")
-        source = RecordingSource(fleet.world, "scout", base.camera, seed=seed)
+        source = RecordingSource(fleet.world, "scout", base.camera, seed=seed,
+                                 row_heading_deg=base.row_heading_deg)
         source.poses = []
         timed = TimedDetector(detector)
         mapper = type("Mapper", (RecordingMapper,), {"record": record, "source": source})
@@ -235,6 +259,7 @@ def model_figures(model_ex, source, timed, record, plants, truth, match_m: float
         "true_pose_errors_m": [round(float(v), 3) for v in te],
         "mean_pose_error_en_m": mean_pose_error(record),
         "registered_frames": model_ex.ctx.detections.registered,
+        "markers_seen": model_ex.ctx.perception.get("markers_seen", 0),
         "anchor_sigma_m": round(model_ex.ctx.detections.anchor_sigma_m, 3),
         "detect_ms": [round(v, 2) for v in timed.ms],
     }
@@ -260,9 +285,10 @@ def field_figures(
     row = {"seed": seed, "true_positives": int(pos.sum()), "match_m": match_m,
            "oracle": o.as_dict()}
     for kind in gps_kinds:
+        gps = None if kind in ("mission", "gcps") else kind
         ex, _, source, timed, record = fly(seed, "model", package, detector, period, steps,
-                                           None if kind == "mission" else kind, Path(path),
-                                           planting)
+                                           gps, Path(path), planting,
+                                           GCPS if kind == "gcps" else 0)
         row[kind] = model_figures(ex, source, timed, record, plants, truth, match_m)
         if record_dir is not None:
             save_record(Path(record_dir) / f"{kind}-{seed}.npz", record, plants,
@@ -321,9 +347,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None,
                     help="scout route steps (default: the mission's)")
     ap.add_argument("--gps", nargs="+", default=["mission"],
-                    choices=["mission", "standard", "sbas", "rtk"],
+                    choices=["mission", "standard", "sbas", "rtk", "gcps"],
                     help="receivers each field's model route is flown with (mission: the "
-                    "mission's own gps: and sim.gps)")
+                    f"mission's own gps: and sim.gps; gcps: that and {GCPS} markers)")
     ap.add_argument("--rtk", action="store_true", help="short for --gps mission rtk")
     ap.add_argument("--planting", type=parse_planting, default=None, metavar="RxP",
                     help="row spacing x plant spacing, m (e.g. 2.5x0.7; default the mission's)")

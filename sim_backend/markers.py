@@ -1,7 +1,7 @@
 """Ground control markers in the simulated world: printed ArUco targets lying on the ground.
 
 Each marker is a square of ``size_m`` (the black-bordered ArUco pattern) on a white quiet
-zone a third wider each side, flat at ``up`` metres, its top edge facing north. The
+zone a quarter side wider each side, flat at ``up`` metres, its top edge facing north. The
 renderer projects its corners through the camera and warps OpenCV's own marker image
 onto the frame (``cv2.aruco.generateImageMarker``), so the scout detects exactly what
 a printed target would give (the dictionary is the mission's: ``DICT_4X4_50``).
@@ -18,7 +18,7 @@ import numpy as np
 __all__ = ["GroundMarker", "draw_markers"]
 
 DICTIONARY = cv2.aruco.DICT_4X4_50
-QUIET_ZONE = 1.0 / 3.0  # white margin each side, in marker sides
+QUIET_ZONE = 0.25  # white margin each side, in marker sides
 _TEXTURE_PX = 6 * 16  # the marker's pixels before warping (6 modules incl. border, 16 px each)
 
 
