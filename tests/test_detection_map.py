@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from aqr_field.perception.detection_map import CONFIRM_EVIDENCE, DetectionMap
+from aqr_field.perception.scoring import match_radius, score_map
 
 ROWS, PER_ROW = 5, 24  # east 3.5 m apart, north 1.5 m apart (the plantation's spacing)
 
@@ -149,3 +150,34 @@ def test_the_refined_map_sits_at_the_flight_mean_pose_error_whatever_the_last_fr
     offset = (got - xy[nearest]).mean(axis=0)
     mean_pose_error = np.mean(biases, axis=0)
     np.testing.assert_allclose(offset, mean_pose_error, atol=0.1)
+
+
+def test_a_dense_planting_maps_one_entry_per_plant():
+    """A 2.5 m x 0.7 m block (common in Brazil), the simulator's 0.15 m jitter, 0.1 m of
+    noise per view: one entry per plant seen, every positive, no duplicate; gates scaled
+    down with the spacing (0.33 m) instead of capped by it split the plants."""
+    rng = np.random.default_rng(1)
+    e, n = np.meshgrid(np.arange(4) * 2.5, np.arange(37) * 0.7, indexing="ij")
+    xy = np.column_stack([e.ravel(), n.ravel()]) + rng.normal(0, 0.15, (148, 2))
+    cls = np.where(np.arange(len(xy)) % 5 == 2, 1, 0)
+
+    def fly(dmap):
+        seen_any = np.zeros(len(xy), bool)
+        starts = list(np.arange(0.0, 24.0, 3.0))
+        for k, start in enumerate(starts + starts[::-1]):
+            seen = (xy[:, 1] >= start) & (xy[:, 1] < start + 6.0)
+            seen_any |= seen
+            pts = xy[seen] + [0.06 * k, -0.04 * k] + rng.normal(0, 0.1, (int(seen.sum()), 2))
+            dmap.add_frame(pts[:, 0], pts[:, 1], cls[seen], np.full(len(pts), 0.8),
+                           np.full(len(pts), 0.1), 1.5 * k)
+        dmap.refine()
+        return dmap, seen_any
+
+    dense, seen = fly(DetectionMap(plant_spacing_m=0.7))
+    assert len(dense) == int(seen.sum())
+    assert len(dense.positives()) == int((cls[seen] == 1).sum())
+    # one to one within half the spacing, the map's common offset removed: every plant
+    shape = score_map(dense.positions(), xy[seen], match_radius(0.7))["shape"]
+    assert (shape["recall"], shape["precision"], shape["error_median_m"] < 0.1) == (1, 1, True)
+    scaled, _ = fly(DetectionMap(gate_m=0.33))
+    assert len(scaled) > int(seen.sum())

@@ -112,10 +112,10 @@ class DetectionMap:
 
     ``bias_sigma_m`` and ``bias_tau_s`` are the GPS bias's (the mission's ``gps:``,
     which the position filter uses too); ``confirm`` is ``CONFIRM_EVIDENCE``;
-    ``plant_spacing_m`` (the mission's ``field.plant_spacing_m``) scales the association
-    gate, the registration's margin and the duplicate radius from today's 1.5 m (the
-    registration's search, ``SEARCH_M``, is the bias's reach between frames, not the
-    planting's: its lattice aliases are told apart by the kernel, not by the search).
+    ``plant_spacing_m`` (the mission's ``field.plant_spacing_m``) caps the association
+    gate and the registration's margin at one spacing and the duplicate radius at two
+    thirds of one (the registration's search, ``SEARCH_M``, is the bias's reach between
+    frames, not the planting's: its lattice aliases are told apart by the kernel).
     """
 
     def __init__(
@@ -127,11 +127,14 @@ class DetectionMap:
         confirm: float = CONFIRM_EVIDENCE,
         plant_spacing_m: float = PLANT_SPACING_M,
     ):
-        scale = plant_spacing_m / PLANT_SPACING_M
+        # capped by the spacing, not scaled with it: within a spacing the per-frame
+        # one-to-one assignment and the chi-square gate tell neighbours apart, and a gate
+        # under ~5 sigma of a view's noise splits plants (0.33 m at 0.7 m spacing: 14-20
+        # duplicates of 148 plants in tests/test_detection_map.py's dense block; 0.7 m: 0)
         self.plant_spacing_m = plant_spacing_m
-        self.gate_m = GATE_M * scale if gate_m is None else gate_m
-        self.register_gate_m = REGISTER_GATE_M * scale
-        self.duplicate_m = DUPLICATE_M * scale
+        self.gate_m = min(GATE_M, plant_spacing_m) if gate_m is None else gate_m
+        self.register_gate_m = min(REGISTER_GATE_M, plant_spacing_m)
+        self.duplicate_m = min(DUPLICATE_M, DUPLICATE_M / PLANT_SPACING_M * 2 * plant_spacing_m)
         self.bias_sigma_m = bias_sigma_m
         self.bias_tau_s = bias_tau_s
         self.confirm = confirm
