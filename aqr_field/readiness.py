@@ -17,6 +17,7 @@ from aqr_field.field.plan_export import ScoutPlan, plan_scout
 from aqr_field.flight.executor import preflight_plan
 from aqr_field.mission import Mission
 from aqr_field.perception.detector import OnnxDetector
+from aqr_field.perception.gcp import ground_control_points
 from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.policy.package import PolicyPackage, load_package
 from aqr_field.vehicles.fleet import sim_wind_verdict
@@ -64,6 +65,7 @@ def check_ready(
     if problems:
         raise MissionError([f"{label}: {p}" for p in problems])
     detector = load_scout_detector(mission, package)  # a model without a working detector
+    ground_control_points(mission)  # ConfigError: field.gcp_file unreadable, an id twice
     plan = plan_scout(mission, route=route)
     problems = fence_problems(mission)
     if problems:

@@ -144,6 +144,9 @@ def _perception(mission: Mission, ctx: RunContext) -> dict:
     out = {"detector": mission.scout.detector, **ctx.perception}
     out["mapped_plants"] = len(ctx.detections)
     out["mapped_positives"] = len(ctx.detections.positives())
+    seen = ctx.detections.gcp_sightings
+    out["anchored_to"] = (f"{len(seen)} ground control points ({sum(seen.values())} sightings)"
+                          if seen else f"{mission.gps.kind} GPS (the flight-mean pose)")
     plants = ctx.plants
     if plants is not None and hasattr(plants, "positive"):
         pos = np.asarray(plants.positive)
@@ -194,6 +197,10 @@ def summary_table(summary: dict):
             "scout camera",
             f"{p.get('frames', 0)} frames{bad}, {p['mapped_positives']} positives mapped{lost}",
         )
+        fixes = ", ".join(f"fix type {k} x {v}" for k, v in sorted(
+            (p.get("fix_types") or {}).items()))
+        table.add_row("map anchored to", f"{p.get('anchored_to', '-')}"
+                      + (f"; frames under {fixes}" if fixes else ""))
     if truth and truth.get("true_positives"):
         table.add_row(
             f"recall / precision (vs truth, 1:1 within {truth['match_m']:.2f} m)",

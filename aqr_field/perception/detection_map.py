@@ -432,6 +432,14 @@ class DetectionMap:
         self.gcp_up = {int(i): float(u) for i, _, _, u in points}
 
     @property
+    def gcp_sightings(self) -> dict[int, int]:
+        """Sightings merged per ground control marker id."""
+        out: dict[int, int] = {}
+        for _, marker, _, _ in self._gcp_views:
+            out[marker] = out.get(marker, 0) + 1
+        return out
+
+    @property
     def last_frame_s(self) -> float | None:
         """The time of the frame ``add_frame`` merged last (None before any)."""
         return self._frame_times[-1] if self._frame_times else None

@@ -189,6 +189,10 @@ class PolicyPackage:
         if trained is None:
             return None
         here = _plain(mission.field.model_dump(mode="json", exclude_none=True))
+        # keys newer than the package (planting, ground control) count only when set
+        fields = type(mission.field).model_fields
+        here = {k: v for k, v in here.items() if k in trained or k not in fields
+                or getattr(mission.field, k) != fields[k].default}
         if trained == here:
             return None
         name = self.manifest["field"].get("mission", "another mission")
