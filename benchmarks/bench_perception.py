@@ -1,33 +1,30 @@
 """Positives mapped from pixels vs the paper's oracle sensor, on the same route, held-out fields.
 
 Run: ``python benchmarks/bench_perception.py [--fields 20] [--first-seed 5000]
-[--detector policies/detector.onnx] [--period 1.5] [--steps 200] [--workers 2]
-[--rtk] [--record DIR] [--json OUT.json]``
+[--mission missions/demo.yaml] [--detector policies/detector.onnx] [--period S]
+[--steps 200] [--gps mission rtk gcps] [--planting 2.5x0.7] [--workers 2]
+[--record DIR] [--json OUT.json]``
 
-Each field is the demo mission with ``sim.seed`` = first-seed + i (plantations the
-detector never saw: ``aqr-fly dataset generate`` draws its fields from
-``default_rng([seed, i])``, the mission from the integer seed). It is flown twice in the
-in-process simulator with the mission's wind and GPS noise, the same value-coverage
-route both times: once with ``scout.detector: oracle`` (the paper's 8 m / 14 m
-proximity sensor, which knows every plant's stage), once with ``model`` (the ONNX
-detector on the renderer's 640 x 360 frames, georeferenced from the *estimated* pose).
-Printed per field and pooled:
+Each field is the mission (default the demo) with ``sim.seed`` = first-seed + i
+(plantations the detector never saw: ``aqr-fly dataset generate`` draws its fields from
+``default_rng([seed, i])``, the mission from the integer seed). It is flown in the
+in-process simulator, the same value-coverage route every time: once with
+``scout.detector: oracle`` (the paper's proximity sensor), then with ``model`` (the ONNX
+detector on the renderer's frames, georeferenced from the *estimated* pose) once per
+``--gps`` receiver: ``mission`` (its own ``gps:`` and ``sim.gps``), ``standard``,
+``sbas`` or ``rtk`` (the mission and the simulator both fly that kind), ``gcps`` (the
+mission's GPS and ``GCPS`` ArUco markers laid between the rows, the map registered to
+them). ``--planting`` sets the row and plant spacing. Printed per field and pooled:
 
-- plant-level recall and precision of positives of each map against the truth (within
-  the scoring tolerance, ``--match``; default the GPS-scale 2 m), the model's recall
-  as a ratio of the oracle's, and duplicates (a plant mapped twice on a revisit);
-- georeferencing error: (a) of the map's plants, one-to-one with the true positives,
-  under the mission's GPS noise (what the capture drone gets), and (b) of every box
-  centre from the *true* pose (the geometry and the detector alone), against the
-  nearest true plant; and (c) of the map against itself (the one-to-one pairs with
-  the field's common offset removed: the shape of the map, whatever its anchoring);
-- scout frames processed, and detector milliseconds per frame (wall clock in this
-  process, load included; ``benchmarks/bench_detector.py`` times it on a pinned core).
+- the honest score (``perception/scoring.py``): recall and precision of positives, one
+  to one within ``min(1 m, plant spacing / 2)``, duplicates false positives; the map's
+  offset and the shape score (the offset removed);
+- the flight's mean pose error (estimated minus true camera position, averaged over
+  the scout's frames: the floor) and the offset's ratio to it per field (goal <= 1.0x);
+- the map's error, box centres from the *true* pose (the geometry and the detector
+  alone), the anchoring's floor (``DetectionMap.anchor_sigma_m``), frames registered;
+- detector milliseconds per frame (wall clock in this process, load included).
 
-``--rtk`` flies each field's model route a second time with an RTK-grade GPS (2 cm
-noise and bias, ``RTK_GPS``) and prints its figures beside the mission GPS's: the
-georeferencing floor measured, not argued. Both print the anchoring's floor, the 2-D
-error of a bias averaged over the flight (``DetectionMap.anchor_sigma_m`` per axis).
 ``--record DIR`` keeps every model flight's frames for
 ``benchmarks/replay_perception.py``, which rebuilds the map from them in seconds.
 """
