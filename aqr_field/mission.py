@@ -96,6 +96,16 @@ class Corner(_Section):
     lon: Annotated[float, Field(ge=-180, le=180)]
 
 
+class GcpSpec(_Section):
+    """A ground control point: an ArUco marker (``perception.gcp.ARUCO_DICTIONARY``,
+    ids 0-49) laid flat, the WGS84 lat/lon and metres AMSL of its centre."""
+
+    id: Annotated[int, Field(ge=0, le=49)]
+    lat: Annotated[float, Field(ge=-90, le=90)]
+    lon: Annotated[float, Field(ge=-180, le=180)]
+    alt: Annotated[float, Field(ge=-500, le=9000)]
+
+
 class FieldSpec(_Section):
     """Either ``bounds``, or ``corner`` + ``heading_deg`` + ``width_m`` + ``length_m``."""
 
@@ -105,9 +115,23 @@ class FieldSpec(_Section):
     width_m: PositiveFloat | None = None
     length_m: PositiveFloat | None = None
     ground_alt_amsl_m: Annotated[float, Field(ge=-500, le=9000)] = 0.0
+    # the planting geometry (SPEC "Real inputs"): rows along the field's length, this far
+    # apart across it; plants this far apart along a row. Every gate of the map derives
+    # from it; dense Brazilian blocks are 2.5 m x 0.7 m
+    row_spacing_m: Annotated[float, Field(ge=0.5, le=20)] = 3.5
+    plant_spacing_m: Annotated[float, Field(ge=0.3, le=10)] = 1.5
+    # surveyed markers the map is registered to, here or in an OpenDroneMap gcp_list.txt
+    gcps: list[GcpSpec] = []
+    gcp_file: str | None = None
+    gcp_size_m: Annotated[float, Field(ge=0.2, le=5)] = 1.0  # the marker's printed side
 
     @model_validator(mode="after")
     def _one_shape(self) -> FieldSpec:
+        ids = [g.id for g in self.gcps]
+        for i, marker in enumerate(ids):
+            if marker in ids[:i]:
+                raise _problem(f"gcps[{i}].id",
+                               f"marker {marker} is already gcps[{ids.index(marker)}]")
         corner_keys = {"corner": self.corner, "heading_deg": self.heading_deg,
                        "width_m": self.width_m, "length_m": self.length_m}
         given = [k for k, v in corner_keys.items() if v is not None]
@@ -392,10 +416,54 @@ class GpsGlitchSpec(_Section):
 
 
 class GpsSpec(_Section):
+    """The simulated receiver (``sim.gps``): how the simulated world errs, and the fix
+    type it reports (default: what the mission's ``gps.kind`` promises)."""
+
     sigma_m: Annotated[float, Field(ge=0, le=50)] = 1.0
     bias_sigma_m: Annotated[float, Field(ge=0, le=50)] = 1.5
     bias_tau_s: PositiveFloat = 30.0
     glitch: GpsGlitchSpec | None = None
+    fix: Literal["3d", "rtk_float", "rtk_fixed"] | None = None
+
+
+# MAVLink GPS_FIX_TYPE (MAVSDK telemetry's FixType): what a receiver of each kind reports
+FIX_TYPES = {"3d": 3, "dgps": 4, "rtk_float": 5, "rtk_fixed": 6}
+# receiver kind: (white sigma m, bias sigma m, bias tau s) per horizontal axis, the defaults
+# of the mission's ``gps:`` (docs/georeferencing.md): a u-blox M8 alone; with SBAS (WAAS,
+# EGNOS: ~1 m 95 %); RTK fixed (2 cm)
+GPS_RECEIVERS = {
+    "standard": (1.0, 1.5, 30.0),
+    "sbas": (0.5, 0.6, 60.0),
+    "rtk": (0.02, 0.02, 30.0),
+}
+
+
+class ReceiverSpec(_Section):
+    """The mission's GPS (``gps:``): the receiver the position filter and the map model,
+    on real vehicles and in the simulator alike. Figures default to the kind's."""
+
+    kind: Literal["standard", "sbas", "rtk"] = "standard"
+    sigma_m: Annotated[float, Field(ge=0, le=50)]
+    bias_sigma_m: Annotated[float, Field(ge=0, le=50)]
+    bias_tau_s: PositiveFloat
+
+    @model_validator(mode="before")
+    @classmethod
+    def _kind_defaults(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        # an unknown kind: the Literal names it; the figures are the standard's meanwhile
+        sigma, bias, tau = GPS_RECEIVERS.get(data.get("kind"), GPS_RECEIVERS["standard"])
+        return {"sigma_m": sigma, "bias_sigma_m": bias, "bias_tau_s": tau, **data}
+
+    @property
+    def expects_rtk(self) -> bool:
+        return self.kind == "rtk"
+
+    @property
+    def fix_type(self) -> int:
+        """The fix type a receiver of this kind reports (RTK fixed, or a 3-D fix)."""
+        return FIX_TYPES["rtk_fixed"] if self.expects_rtk else FIX_TYPES["3d"]
 
 
 class SimSpec(_Section):
@@ -427,6 +495,7 @@ class Mission(_Section):
     # not signed by it (unsigned, or signed by another key)
     policy_public_key: str | None = None
     output: str
+    gps: ReceiverSpec = ReceiverSpec()
     sim: SimSpec = SimSpec()
 
     _source: Path | None = PrivateAttr(default=None)
@@ -564,6 +633,19 @@ class Mission(_Section):
     @property
     def output_dir(self) -> Path:
         return self.resolve(self.output)
+
+    def simulated_gps(self) -> GpsSpec:
+        """The simulator's receiver: ``sim.gps`` where the mission gives it, else the
+        mission's own ``gps:`` receiver (the simulator flies RTK when the mission does)."""
+        if "gps" in self.sim.model_fields_set:
+            return self.sim.gps
+        g = self.gps
+        return GpsSpec(sigma_m=g.sigma_m, bias_sigma_m=g.bias_sigma_m, bias_tau_s=g.bias_tau_s)
+
+    def simulated_fix_type(self) -> int:
+        """The fix type the simulated receiver reports: ``sim.gps.fix``, else the kind's."""
+        fix = self.simulated_gps().fix
+        return self.gps.fix_type if fix is None else FIX_TYPES[fix]
 
     def orbit_pass_heights(self, drift_margin_m: float = 0.0) -> list[float]:
         """The orbit passes as flown, by both capture policies: each at least

@@ -17,6 +17,7 @@ from aqr_field.field.plan_export import ScoutPlan, plan_scout
 from aqr_field.flight.executor import preflight_plan
 from aqr_field.mission import Mission
 from aqr_field.perception.detector import OnnxDetector
+from aqr_field.perception.gcp import ground_control_points
 from aqr_field.perception.scout_perception import load_scout_detector
 from aqr_field.policy.package import PolicyPackage, load_package
 from aqr_field.vehicles.fleet import sim_wind_verdict
@@ -73,6 +74,7 @@ def check_ready(
     if problems:
         raise MissionError([f"{label}: {p}" for p in problems])
     detector = load_scout_detector(mission, package)  # a model without a working detector
+    ground_control_points(mission)  # ConfigError: field.gcp_file unreadable, an id twice
     plan = plan_scout(mission, route=route)
     problems = fence_problems(mission)
     if problems:
@@ -113,10 +115,10 @@ def fence_margin_warning(mission: Mission, simulated: bool = True) -> str | None
     The geofence failsafe acts on the filtered position, which errs by the GPS's error:
     an orbit around a plant at the field's edge flown 0.1 m inside the fence (a 1.3 m
     margin) read 2.2 m outside it and returned the capture drone with half its battery
-    left. ``simulated``: the error is the mission's ``sim.gps`` (white noise and bias),
-    else a u-blox M8's.
+    left. ``simulated``: the error is the simulated receiver's (``Mission.simulated_gps``:
+    white noise and bias), else a u-blox M8's.
     """
-    gps = mission.sim.gps
+    gps = mission.simulated_gps()
     sigma = math.hypot(gps.sigma_m, gps.bias_sigma_m) if simulated else REAL_GPS_SIGMA_M
     grid, fence = mission.grid_map(), mission.geofence_area()
     gap = fence.shape.exterior.distance(grid.field_shape())

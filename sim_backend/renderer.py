@@ -43,6 +43,7 @@ import numpy as np
 from scipy.special import ndtri
 
 from sim_backend.looks import DEFAULT_LOOK, DISEASE_LOOKS, FieldLook, frame_effects
+from sim_backend.markers import draw_markers
 
 __all__ = ["render", "visible_fractions", "NEAR_M", "CANOPY_RING", "canopy_volume_points"]
 
@@ -532,6 +533,7 @@ def render(
     row_heading_deg: float = 0.0,
     visibility: bool = False,
     look: FieldLook | None = None,
+    markers=(),
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """One BGR uint8 frame (height, width, 3) of the plantation from a pinhole camera.
 
@@ -561,6 +563,8 @@ def render(
         for detector training). Default: the simulator's field (``DEFAULT_LOOK``), drawn
         as before looks existed. Lens distortion is not drawn here (``lens_distort`` bends
         frame and labels together).
+    markers : sequence of ``sim_backend.markers.GroundMarker``
+        Ground control targets, drawn on the ground under the plants.
 
     Returns
     -------
@@ -606,6 +610,8 @@ def render(
             _draw_ground(ground, S @ K, R, t, row_heading_deg, phase, haze, look)
             _draw_shadows(ground, S @ K, R, t, plants, idx, sun, blur_px=2.0 * sx)
             cv2.resize(ground, (width, height), dst=img, interpolation=cv2.INTER_LINEAR)
+    if markers:
+        draw_markers(img, K, R, t, markers)
     if len(idx):
         stage = np.asarray(plants.stage)[idx].astype(int)
         for j in order:  # painter's order: far to near

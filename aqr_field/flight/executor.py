@@ -54,8 +54,10 @@ from aqr_field.flight.journal import (
 from aqr_field.flight.plant_ids import PlantIds
 from aqr_field.flight.run_summary import summarise
 from aqr_field.flight.scout_phase import ORACLE_SIGMA_M, run_scout, set_camera_map_model
-from aqr_field.mission import Mission
+from aqr_field.mission import FIX_TYPES, Mission
+from aqr_field.perception.detection_map import DetectionMap
 from aqr_field.perception.frames import FrameSource
+from aqr_field.perception.gcp import ground_control_points
 from aqr_field.perception.map_files import (
     DETECTIONS_FILE,
     TRUTH_FILE,
@@ -305,6 +307,7 @@ class MissionExecutor:
                 )
             if agent.gps_info is not None and agent.gps_info.fix_type < 3:
                 raise VehicleError(f"{agent.name}: no 3-D GPS fix")
+        self._warn_fix()
         journal.write(
             "preflight_ok",
             time_s=self._now(),
@@ -447,10 +450,30 @@ class MissionExecutor:
         if kinds:
             journal.write("library_log", time_s=self._now(), kinds=list(kinds.values()))
 
-    def _sim_settings(self) -> dict:
-        """The simulator settings a resumed run must share (the same field and noise)."""
+    def _warn_fix(self) -> None:
+        """One warning before arming when the mission models an RTK receiver and a
+        vehicle reports less than an RTK fix: the map's sigmas and gates assume 2 cm."""
+        if not self.mission.gps.expects_rtk:
+            return
+        fixes = {a.name: None if a.gps_info is None else int(a.gps_info.fix_type)
+                 for a in self.agents.values()}
+        short = {n: f for n, f in fixes.items() if f is None or f < FIX_TYPES["rtk_float"]}
+        if not short:
+            return
+        which = ", ".join(f"{n} fix type {f}" for n, f in short.items())
+        print(f"warning: gps: the mission expects RTK (kind rtk) but {which} (RTK float is "
+              "5, fixed 6): the map will be only as good as that fix", file=sys.stderr)
+        self.ctx.journal.write("gps_fix_warning", vehicles=short, expected="rtk",
+                               time_s=self._now())
+
+    def _sim_settings(self) -> dict | None:
+        """The simulator settings a resumed run must share (the same field and noise);
+        None for real vehicles (no simulated world: ``sim:`` is not theirs to read)."""
+        if self.plants is None:
+            return None
         sim = self.mission.sim
-        return {"seed": sim.seed, "wind_m_s": sim.wind.mean_m_s, "gps_sigma_m": sim.gps.sigma_m}
+        return {"seed": sim.seed, "wind_m_s": sim.wind.mean_m_s,
+                "gps_sigma_m": self.mission.simulated_gps().sigma_m}
 
     def _now(self) -> float:
         first = next(iter(self.vehicles.values()))
@@ -631,7 +654,11 @@ class MissionExecutor:
             journal,
             next(iter(self.vehicles.values())).clock,
             wait_s=self.handover_wait_s,
+            detections=DetectionMap(plant_spacing_m=self.mission.field.plant_spacing_m,
+                                    bias_sigma_m=self.mission.gps.bias_sigma_m,
+                                    bias_tau_s=self.mission.gps.bias_tau_s),
         )
+        coordinator.detections.set_gcps(ground_control_points(self.mission))
         for kind, cell, plants in state.scout_log:  # the coordinator as it was, in order
             where = None if cell is None else (int(cell[0]), int(cell[1]))
             if kind == "detection":

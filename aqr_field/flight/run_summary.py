@@ -20,7 +20,7 @@ from rich.table import Table
 from aqr_field.flight.context import RunContext
 from aqr_field.flight.flight_agent import FlightAgent
 from aqr_field.mission import Mission
-from aqr_field.perception.scoring import score_positions
+from aqr_field.perception.scoring import match_radius, score_map
 
 __all__ = ["summarise", "summary_table"]
 
@@ -157,12 +157,15 @@ def _perception(mission: Mission, ctx: RunContext) -> dict:
     out = {"detector": mission.scout.detector, **ctx.perception}
     out["mapped_plants"] = len(ctx.detections)
     out["mapped_positives"] = len(ctx.detections.positives())
+    seen = ctx.detections.gcp_sightings
+    out["anchored_to"] = (f"{len(seen)} ground control points ({sum(seen.values())} sightings)"
+                          if seen else f"{mission.gps.kind} GPS (the flight-mean pose)")
     plants = ctx.plants
     if plants is not None and hasattr(plants, "positive"):
         pos = np.asarray(plants.positive)
         truth = np.column_stack([np.asarray(plants.x_m)[pos], np.asarray(plants.y_m)[pos]])
         mapped = ctx.detections.positions(positive_only=True)
-        out["truth"] = score_positions(mapped, truth).as_dict()
+        out["truth"] = score_map(mapped, truth, match_radius(mission.field.plant_spacing_m))
     return out
 def _positives_orbited(ctx: RunContext, frames: list[dict]) -> int:
     """Orbited plants whose orbit frames' labels show a positive (the orbit count when no
@@ -207,11 +210,23 @@ def summary_table(summary: dict):
             "scout camera",
             f"{p.get('frames', 0)} frames{bad}, {p['mapped_positives']} positives mapped{lost}",
         )
+        fixes = ", ".join(f"fix type {k} x {v}" for k, v in sorted(
+            (p.get("fix_types") or {}).items()))
+        table.add_row("map anchored to", f"{p.get('anchored_to', '-')}"
+                      + (f"; frames under {fixes}" if fixes else ""))
     if truth and truth.get("true_positives"):
         table.add_row(
-            "recall / precision (vs truth)",
+            f"recall / precision (vs truth, 1:1 within {truth['match_m']:.2f} m)",
             f"{_fmt(truth['recall'], pct=True)} / {_fmt(truth['precision'], pct=True)}"
-            f" (median position error {_fmt(truth['error_median_m'])} m)",
+            f" (median position error {_fmt(truth['error_median_m'])} m,"
+            f" {truth['duplicates']} duplicates)",
+        )
+        shape = truth.get("shape") or {}
+        table.add_row(
+            "map offset; shape recall / precision",
+            f"{_fmt(truth.get('offset_m'))} m; {_fmt(shape.get('recall'), pct=True)} / "
+            f"{_fmt(shape.get('precision'), pct=True)}"
+            f" (median {_fmt(shape.get('error_median_m'))} m)",
         )
     by = ", ".join(f"{k} {v}" for k, v in sorted(summary["frames_by_source"].items()))
     table.add_row("frames", f"{summary['frames']} ({by})" if by else "0")

@@ -345,8 +345,9 @@ def _oracle_positions(ctx: RunContext, plants: list[int], agent: FlightAgent):
 
 def set_camera_map_model(ctx: RunContext) -> None:
     """The map registers frames at the rate the GPS bias wanders (the filter's model too):
-    set before the camera's first frame, and before a resumed run replays its frames."""
-    gps = ctx.mission.sim.gps
+    set before the camera's first frame, and before a resumed run replays its frames. The
+    mission's receiver (``gps:``), never ``sim:``: a real flight has no simulator."""
+    gps = ctx.mission.gps
     ctx.detections.bias_sigma_m, ctx.detections.bias_tau_s = gps.bias_sigma_m, gps.bias_tau_s
 
 
@@ -362,7 +363,8 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
     source = ctx.scout_frames
     stats = ctx.perception
     stats.update(detector="model", camera=describe_source(cam.source), frames=0,
-                 undecodable=0, no_pose=0, boxes=0, camera_lost=None)
+                 undecodable=0, no_pose=0, boxes=0, camera_lost=None,
+                 gps_model=mission.gps.kind, fix_types={})
     if source is None or ctx.detector is None:
         stats["camera_lost"] = "no frame source"
         journal.write("camera_lost", vehicle=agent.name, reason="no frame source",
@@ -409,12 +411,20 @@ async def _looking(agent: FlightAgent, ctx: RunContext) -> None:
                 if pose is None:
                     stats["no_pose"] += 1
                 else:
-                    dets = await clock.pause_while(asyncio.to_thread(mapper.detect, frame.image))
-                    new = mapper.merge(dets, pose, frame_time + ctx.map_time_offset)
+                    dets, markers = await clock.pause_while(
+                        asyncio.to_thread(mapper.look, frame.image))
+                    new = mapper.merge(dets, pose, frame_time + ctx.map_time_offset, markers)
                     stats["frames"], stats["boxes"] = mapper.frames, mapper.boxes
                     if mapper.last_frame is not None:  # what a resume replays the map from
                         journal.write("map_frame", vehicle=agent.name, points=mapper.last_frame,
                                       time_s=frame_time)
+                    fix = None if agent.gps_info is None else int(agent.gps_info.fix_type)
+                    fixes = stats.setdefault("fix_types", {})
+                    fixes[str(fix)] = fixes.get(str(fix), 0) + 1
+                    journal.write("scout_frame", vehicle=agent.name, fix_type=fix,
+                                  boxes=len(dets), time_s=frame_time,
+                                  markers=[] if markers is None else markers[0].tolist())
+                    stats["markers_seen"] = mapper.markers_seen
                     if new:
                         ctx.coordinator.add_positions([(p.east, p.north) for p in new], agent.grid)
                         journal.write(

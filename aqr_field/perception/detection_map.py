@@ -46,6 +46,7 @@ from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
 from aqr_field.perception.detections import CLASS_NAMES, POSITIVE_CLASSES
+from aqr_field.perception.gcp import Registration, fit_registration
 
 __all__ = [
     "CONFIRM_EVIDENCE",
@@ -55,8 +56,9 @@ __all__ = [
     "REGISTER_GATE_M",
 ]
 
-# plants stand 1.5 m apart along a row and 3.5 m between rows: a view farther than
-# this from a mapped plant (after registration) is another plant
+# the gates scale with the planting (``plant_spacing_m``); these are today's 1.5 m along
+# a row: a view farther than GATE_M from a mapped plant (after registration) is another
+PLANT_SPACING_M = 1.5
 GATE_M = 0.7
 REGISTER_GATE_M = 0.7  # margin around a frame's predicted extent for the entries it may meet
 SEARCH_M = 1.4  # candidate offsets this far from the prediction (~3 sigma of 1.5 s of bias)
@@ -73,6 +75,7 @@ REFINE_WHITE_M = 0.1  # a frame's pose error beside the bias (the filter's jitte
 REFINE_ROBUST = 2.5  # a view's residual past this many sigmas is down-weighted (Huber)
 REFINE_ITERATIONS = 3
 DUPLICATE_M = 0.5  # two refined entries this close, never in one frame together: one plant
+GCP_SIGMA_M = 0.1  # a marker's centre georeferenced within its frame (per axis)
 
 
 @dataclass
@@ -107,19 +110,31 @@ class MappedPlant:
 class DetectionMap:
     """Detections merged per plant; ``version`` counts changes so readers can tell news.
 
-    ``bias_sigma_m`` and ``bias_tau_s`` are the GPS bias's (the mission's ``sim.gps``,
-    which the position filter uses too); ``confirm`` is ``CONFIRM_EVIDENCE``.
+    ``bias_sigma_m`` and ``bias_tau_s`` are the GPS bias's (the mission's ``gps:``,
+    which the position filter uses too); ``confirm`` is ``CONFIRM_EVIDENCE``;
+    ``plant_spacing_m`` (the mission's ``field.plant_spacing_m``) caps the association
+    gate and the registration's margin at one spacing and the duplicate radius at two
+    thirds of one (the registration's search, ``SEARCH_M``, is the bias's reach between
+    frames, not the planting's: its lattice aliases are told apart by the kernel).
     """
 
     def __init__(
         self,
-        gate_m: float = GATE_M,
+        gate_m: float | None = None,
         *,
         bias_sigma_m: float = 1.5,
         bias_tau_s: float = 30.0,
         confirm: float = CONFIRM_EVIDENCE,
+        plant_spacing_m: float = PLANT_SPACING_M,
     ):
-        self.gate_m = gate_m
+        # capped by the spacing, not scaled with it: within a spacing the per-frame
+        # one-to-one assignment and the chi-square gate tell neighbours apart, and a gate
+        # under ~5 sigma of a view's noise splits plants (0.33 m at 0.7 m spacing: 14-20
+        # duplicates of 148 plants in tests/test_detection_map.py's dense block; 0.7 m: 0)
+        self.plant_spacing_m = plant_spacing_m
+        self.gate_m = min(GATE_M, plant_spacing_m) if gate_m is None else gate_m
+        self.register_gate_m = min(REGISTER_GATE_M, plant_spacing_m)
+        self.duplicate_m = min(DUPLICATE_M, DUPLICATE_M / PLANT_SPACING_M * 2 * plant_spacing_m)
         self.bias_sigma_m = bias_sigma_m
         self.bias_tau_s = bias_tau_s
         self.confirm = confirm
@@ -147,6 +162,12 @@ class DetectionMap:
         # cut views no entry took: (GPS-frame point, map-frame point, var, class, conf,
         # time, frame), each waiting for a second one
         self._waiting: list[tuple] = []
+        # ground control points: surveyed ENU per marker id, and each sighting as
+        # (frame, id, GPS-frame point, map-frame point when seen)
+        self.gcps: dict[int, np.ndarray] = {}
+        self.gcp_up: dict[int, float] = {}
+        self._gcp_views: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+        self.registration: Registration | None = None  # the refined map's, to the markers
 
     # ------------------------------------------------------------ geometry helpers
     def _key(self, east: float, north: float) -> tuple[int, int]:
@@ -163,10 +184,13 @@ class DetectionMap:
 
     @property
     def anchor_sigma_m(self) -> float:
-        """1-sigma (per axis) of the map's anchoring: the bias's average over the flight
-        (0 before any frame: points added on their own are where they are said to be)."""
+        """1-sigma (per axis) of the map's anchoring: the bias's average over the flight,
+        or the markers' when ground control points were seen (0 before any frame: points
+        added on their own are where they are said to be)."""
         if self._frames == 0:
             return 0.0
+        if self._gcp_views:
+            return GCP_SIGMA_M / math.sqrt(len({v[1] for v in self._gcp_views}))
         span = self._last_s - self._first_s
         return self.bias_sigma_m / math.sqrt(1.0 + span / (2.0 * self.bias_tau_s))
 
@@ -262,8 +286,8 @@ class DetectionMap:
         offset, offset_var = self._predict_offset(time_s)
         plants: list[MappedPlant] = []
         if len(pts):
-            lo = pts.min(axis=0) - offset - 2 * REGISTER_GATE_M
-            hi = pts.max(axis=0) - offset + 2 * REGISTER_GATE_M
+            lo = pts.min(axis=0) - offset - 2 * self.register_gate_m
+            hi = pts.max(axis=0) - offset + 2 * self.register_gate_m
             plants = self._near(lo, hi)
         whole = ~cut
         if plants and whole.any():
@@ -402,9 +426,51 @@ class DetectionMap:
                                      float(conf[r]), float(var[r]), time_s)
         return out
 
+    def set_gcps(self, points) -> None:
+        """The field's ground control points: (id, east, north, up) each, ENU metres."""
+        self.gcps = {int(i): np.array([e, n], float) for i, e, n, _ in points}
+        self.gcp_up = {int(i): float(u) for i, _, _, u in points}
+
+    @property
+    def gcp_sightings(self) -> dict[int, int]:
+        """Sightings merged per ground control marker id."""
+        out: dict[int, int] = {}
+        for _, marker, _, _ in self._gcp_views:
+            out[marker] = out.get(marker, 0) + 1
+        return out
+
+    @property
+    def last_frame_s(self) -> float | None:
+        """The time of the frame ``add_frame`` merged last (None before any)."""
+        return self._frame_times[-1] if self._frame_times else None
+
+    def add_markers(self, ids: np.ndarray, east: np.ndarray, north: np.ndarray) -> int:
+        """Sightings of ground control markers in the frame ``add_frame`` merged last
+        (their GPS-frame ground points); returns how many are surveyed markers. From the
+        first, the map is anchored to them instead of to the mean offset."""
+        if not self._frame_times:
+            return 0
+        frame = len(self._frame_times) - 1
+        kept = 0
+        for i, e, n in zip(np.asarray(ids, int).reshape(-1), np.asarray(east, float).reshape(-1),
+                           np.asarray(north, float).reshape(-1), strict=True):
+            if int(i) in self.gcps and math.isfinite(e) and math.isfinite(n):
+                x = np.array([e, n])
+                self._gcp_views.append((frame, int(i), x, x - self._offset))
+                kept += 1
+        if kept:
+            self._reanchor()
+            self.version += 1
+        return kept
+
     def _reanchor(self) -> None:
-        """Public positions follow the map's anchoring when it moves by ``REANCHOR_M``."""
-        anchor = self._offset_sum / max(self._frames, 1)
+        """Public positions follow the map's anchoring when it moves by ``REANCHOR_M``:
+        the markers' (their surveyed positions less their map-frame ones, averaged) once
+        one was seen, else the mean of the frames' offsets."""
+        if self._gcp_views:
+            anchor = np.mean([self.gcps[i] - m for _, i, _, m in self._gcp_views], axis=0)
+        else:
+            anchor = self._offset_sum / max(self._frames, 1)
         if np.hypot(*(anchor - self._anchor)) >= REANCHOR_M:
             self._anchor = anchor
             a2 = self._anchor_var()
@@ -424,8 +490,9 @@ class DetectionMap:
         per axis: each view ``x = p_j + o_f`` (its own variance, Huber-weighted past
         ``REFINE_ROBUST`` sigmas), the offsets a zero-mean Gauss-Markov sequence (the
         GPS bias, plus ``REFINE_WHITE_M`` of white pose error). Every frame then informs
-        every other (a smoother, not a filter), and the map's anchoring is the bias's
-        flight average by construction. Entries that end within ``DUPLICATE_M`` of each
+        every other (a smoother, not a filter), and the map is anchored where the solved
+        offsets average to zero: the flight-mean pose error (or on the ground control
+        markers, when some were seen). Entries that end within ``DUPLICATE_M`` of each
         other and never share a frame are one plant seen on two passes: folded together
         and solved again. Called once the scout has flown (``FrameMapper.finish``).
         """
@@ -441,6 +508,13 @@ class DetectionMap:
             entry = np.array([self._survivor(i) for i in views])
             ids, col = np.unique(entry, return_inverse=True)
             offsets, where = self._smooth(frame, pts, var, col, len(ids))
+            # the gauge: the frames' offsets average to zero, so the map sits at the
+            # flight-mean pose error, the floor. The Gauss-Markov prior alone fixes it
+            # with the first and last frames weighted ~1 / (1 - a) (20x) an inner one's,
+            # and the filter errs most just there (the climb in, the turn for home): on
+            # held-out fields that put the map 1.2-1.3x the mean pose error off
+            gauge = offsets.mean(axis=0)
+            offsets, where = offsets - gauge, where + gauge
             for k, i in enumerate(ids):
                 plant = self.plants[i]
                 plant._map_e, plant._map_n = where[k] - self._anchor
@@ -449,12 +523,30 @@ class DetectionMap:
             folded += merged
             if not merged:
                 break
+        if self._gcp_views:
+            self._register_to_gcps(offsets, ids, where)
         self._buckets = {}
         for plant in self.plants:
             if plant.merged_into is None:
                 self._buckets.setdefault(self._key(plant._map_e, plant._map_n), []).append(plant)
         self.version += 1
         return folded
+
+    def _register_to_gcps(self, offsets: np.ndarray, ids: np.ndarray, where: np.ndarray) -> None:
+        """The refined map moved onto the markers: each marker's refined map position (its
+        sightings less their frames' solved offsets, averaged) against its surveyed one,
+        the transform fitted (``fit_registration``) and applied to every entry."""
+        seen: dict[int, list[np.ndarray]] = {}
+        for frame, marker, x, _ in self._gcp_views:
+            seen.setdefault(marker, []).append(x - offsets[frame])
+        markers = sorted(seen)
+        mapped = np.array([np.mean(seen[m], axis=0) for m in markers])
+        self.registration = fit_registration(mapped, np.array([self.gcps[m] for m in markers]))
+        moved = self.registration.apply(where)
+        for k, i in enumerate(ids):
+            plant = self.plants[i]
+            plant.east, plant.north = moved[k]
+            plant._map_e, plant._map_n = moved[k] - self._anchor
 
     def _survivor(self, i: int) -> int:
         while self.plants[i].merged_into is not None:
@@ -507,7 +599,7 @@ class DetectionMap:
             frames_of[c].add(f)
         folded = 0
         gone: set[int] = set()
-        for i, j in sorted(cKDTree(where).query_pairs(DUPLICATE_M)):
+        for i, j in sorted(cKDTree(where).query_pairs(self.duplicate_m)):
             if i in gone or j in gone or frames_of[i] & frames_of[j]:
                 continue
             first_wins = self.plants[ids[i]].views >= self.plants[ids[j]].views
