@@ -29,6 +29,7 @@ from aqr_field.field.planting import Planting, planting_of
 from aqr_field.flight.journal import JOURNAL, ResumeState, read_journal
 from aqr_field.mission import Mission, load_mission
 from aqr_field.perception.map_files import TRUTH_FILE, read_points
+from aqr_field.vehicles.base import CameraPoseStamp
 from sim_backend.plantation import DEAD, DISEASED, STAGE_SIZE_M
 
 __all__ = ["SickPlant", "PlantList", "FrameRef", "plant_list"]
@@ -106,15 +107,6 @@ def _positives(root: Path, events: list[dict], grid: GridMap) -> tuple[list[dict
 
 
 @dataclass(frozen=True)
-class _Pose:
-    east_m: float
-    north_m: float
-    up_m: float
-    yaw_deg: float
-    pitch_deg: float
-
-
-@dataclass(frozen=True)
 class _NominalPlants:
     """The mapped positives as a plant map (``field.camera.PlantMap``) of the simulator's
     nominal diseased and dead sizes: the camera model boxes them in each frame."""
@@ -144,8 +136,8 @@ def _frames_showing(records: list[dict], east: np.ndarray, north: np.ndarray,
         if r.get("source") not in FRAME_SOURCES or not isinstance(pose, dict) or not len(east):
             continue
         try:
-            boxes = project_plants(Camera(int(r.get("width") or 1920),
-                                          int(r.get("height") or 1080)), _Pose(**pose), plants)
+            camera = Camera(int(r.get("width") or 1920), int(r.get("height") or 1080))
+            boxes = project_plants(camera, CameraPoseStamp(**pose), plants)
         except (TypeError, ValueError):
             continue  # a record without a whole pose shows nothing
         for b in boxes:
