@@ -1,14 +1,14 @@
-"""One aqr-fly per run folder: a held lock file inside it while a run writes there.
+"""One aqr-fly per run folder: an exclusive lock on the folder itself while a run writes it.
 
-An exclusive ``flock`` the kernel drops when the process ends, however it ends (like the
-vehicle connection's lock, ``vehicles.connection_lock``), so a killed run leaves a folder
-that ``--resume`` or ``--force`` may take, and a live one is never replaced under the run
-still writing it. The lock lives in the folder itself: whoever can see the folder sees it.
+An ``flock`` on the folder's own descriptor, which the kernel drops when the process
+ends, however it ends (like the vehicle connection's lock, ``vehicles.connection_lock``):
+a killed run leaves a folder that ``--resume`` or ``--force`` may take, and a live one is
+never replaced under the run still writing it. Locking the folder, not a file in it,
+writes nothing, so a refused ``--resume`` leaves the folder exactly as it found it.
 """
 
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import os
 import shutil
@@ -16,16 +16,13 @@ from pathlib import Path
 
 from aqr_field.errors import ConfigError
 
-__all__ = ["RUN_LOCK", "RunLock", "clear_run_folder", "lock_run_folder"]
-
-RUN_LOCK = "run.lock"
+__all__ = ["RunLock", "clear_run_folder", "lock_run_folder"]
 
 
 class RunLock:
     """A held run-folder lock; ``release()`` (or the process ending) frees it."""
 
-    def __init__(self, path: Path, fd: int):
-        self.path = path
+    def __init__(self, fd: int):
         self._fd: int | None = fd
 
     def release(self) -> None:
@@ -36,36 +33,43 @@ class RunLock:
     __del__ = release  # a lock dropped (its run over, however it ended) is freed
 
 
-def _try_lock_file(path: Path, holder: str) -> RunLock | str:
-    """An exclusive ``flock`` on ``path`` (created), written ``holder``; or, when another
-    process holds it, the holder text that process wrote there."""
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+def _holder(run_dir: Path) -> str:
+    """Who holds ``run_dir``'s flock: the pid and command line ``/proc/locks`` names."""
+    st = os.stat(run_dir)
+    inode = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        held_by = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
-        os.close(fd)
-        return held_by
-    with contextlib.suppress(OSError):  # a full disk still takes the lock, unlabelled
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{holder}\n".encode(), 0)
-    return RunLock(path, fd)
+        with open("/proc/locks") as f:
+            pids = [line.split()[4] for line in f
+                    if "FLOCK" in line and line.split()[5] == inode]
+    except (OSError, IndexError):
+        pids = []
+    if not pids:
+        return "another process"
+    try:
+        with open(f"/proc/{pids[0]}/cmdline", "rb") as f:
+            command = f.read(300).replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        command = ""
+    return f"pid {pids[0]}" + (f": {command}" if command else "")
 
 
 def lock_run_folder(run_dir: Path, refused: str) -> RunLock:
     """Hold ``run_dir``'s lock for this process; ``ConfigError`` (one line, ending in
     ``refused``) when another aqr-fly holds it."""
-    lock = _try_lock_file(run_dir / RUN_LOCK, f"aqr-fly pid {os.getpid()}")
-    if isinstance(lock, str):
-        raise ConfigError(f"{run_dir}: a live run is writing there ({lock}); {refused}")
-    return lock
+    fd = os.open(run_dir, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise ConfigError(
+            f"{run_dir}: a live run is writing there ({_holder(run_dir)}); {refused}"
+        ) from None
+    return RunLock(fd)
 
 
 def clear_run_folder(run_dir: Path) -> None:
-    """Delete a run folder's contents but its (held) lock file: ``--force``."""
+    """Delete a run folder's contents, the folder (and so its held lock) kept: ``--force``."""
     for entry in run_dir.iterdir():
-        if entry.name == RUN_LOCK:
-            continue
         if entry.is_dir() and not entry.is_symlink():
             shutil.rmtree(entry)
         else:
