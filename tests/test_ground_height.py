@@ -54,7 +54,8 @@ def _with_min_agl(tmp_path, value: float):
 def test_check_says_which_passes_are_raised_to_the_minimum_height(tmp_path, capsys):
     assert main(["check", str(_with_min_agl(tmp_path, 1.0))]) == 0
     err = capsys.readouterr().err
-    assert "warning: orbit: pass(es) at 0.5 m are flown at safety.min_agl_m (1 m above" in err
+    assert ("warning: orbit: pass(es) at 0.5 m are flown at 1 m above the ground "
+            "(safety.min_agl_m 1 m)") in err
 
 
 def test_a_minimum_height_above_the_capture_altitude_is_refused(tmp_path, capsys):

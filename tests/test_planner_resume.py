@@ -183,11 +183,12 @@ def camera_runs(tmp_path_factory):
                                detector="model", detector_model=_camera_model())
     fly(path, folder / "whole")
     whole = read_journal(folder / "whole" / "journal.jsonl")
-    # killed at the second orbit frame of the second visit with an orbit, after the scout's
-    # route was flown and its map refined
-    orbiting = [e["plant"] for e in whole if e["ev"] == "visit_start" and e["orbit_waypoints"]]
+    # killed after the first orbit frame of the second visit with an orbit of two frames or
+    # more, after the scout's route was flown and its map refined
+    orbiting = [e["plant"] for e in whole if e["ev"] == "visit_start"
+                and e["orbit_waypoints"] >= 2]
     ids = [f["frame_id"] for f in _frames(whole)]
-    at = ids.index(next(i for i in ids if i.startswith(f"orbit-m{orbiting[1]:05d}"))) + 2
+    at = ids.index(next(i for i in ids if i.startswith(f"orbit-m{orbiting[1]:05d}"))) + 1
     mp = pytest.MonkeyPatch()
     mp.setattr("aqr_field.flight.executor.Journal", _killing_journal(at))
     with pytest.raises(Killed):
