@@ -15,6 +15,7 @@ import shutil
 from pathlib import Path
 
 from aqr_field.errors import ConfigError
+from aqr_field.vehicles.connection_lock import command_line
 
 __all__ = ["RunLock", "clear_run_folder", "lock_run_folder"]
 
@@ -45,11 +46,7 @@ def _holder(run_dir: Path) -> str:
         pids = []
     if not pids:
         return "another process"
-    try:
-        with open(f"/proc/{pids[0]}/cmdline", "rb") as f:
-            command = f.read(300).replace(b"\0", b" ").decode(errors="replace").strip()
-    except OSError:
-        command = ""
+    command = command_line(pids[0])
     return f"pid {pids[0]}" + (f": {command}" if command else "")
 
 

@@ -22,7 +22,7 @@ import struct
 
 from aqr_field.errors import VehicleError
 
-__all__ = ["ConnectionLock", "connection_key", "lock_connection"]
+__all__ = ["ConnectionLock", "command_line", "connection_key", "lock_connection"]
 
 LOCK_PREFIX = "aqr-fly/connection/"  # the abstract socket's name: this, then the key
 _MAX_NAME = 100  # abstract socket names hold 107 bytes
@@ -84,12 +84,17 @@ def _holder(address: str) -> str:
         user = pwd.getpwuid(uid).pw_name
     except KeyError:
         user = f"uid {uid}"
+    command = command_line(pid)
+    return f"pid {pid} (user {user}" + (f": {command})" if command else ")")
+
+
+def command_line(pid: int | str) -> str:
+    """A process's command line as a refusal names its holder ('' once it is gone)."""
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
-            command = f.read(300).replace(b"\0", b" ").decode(errors="replace").strip()
+            return f.read(300).replace(b"\0", b" ").decode(errors="replace").strip()
     except OSError:
-        command = ""
-    return f"pid {pid} (user {user}" + (f": {command})" if command else ")")
+        return ""
 
 
 def lock_connection(url: str, who: str) -> ConnectionLock:
