@@ -144,7 +144,10 @@ def test_a_pilot_taking_over_from_another_ground_station_is_not_fought(tmp_path)
 
         def fly():
             deadline = time.monotonic() + 60
-            while drone.mode != "OFFBOARD" and time.monotonic() < deadline:
+            # mid-scout: in the air under aqr-fly's OFFBOARD (the sim, as PX4, takes OFFBOARD
+            # on the ground too while setpoints stream)
+            while ((drone.mode != "OFFBOARD" or not drone.in_air)
+                   and time.monotonic() < deadline):
                 time.sleep(0.02)
             gcs.set_mode(*PX4_MODES["POSCTL"])  # the pilot has it
             clock = fleet.world.clock
